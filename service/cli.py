@@ -1,0 +1,262 @@
+"""The `illumgrid` command line: bake, demo volumes, reference renders, and the service."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+class CliError(Exception):
+    """A problem with the command's input, reported as one line, exit status 2."""
+
+
+def _add_volume_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("volume", help="volume file: .npy, .nrrd, .nii, .nii.gz or raw bytes (.raw with --shape)")
+    p.add_argument("--shape", help="raw only: sample counts x,y,z (e.g. 128,128,64)")
+    p.add_argument("--dtype", default="float32", help="raw only: numpy dtype (default float32)")
+    p.add_argument("--byte-order", choices=["little", "big"], default="little", help="raw only")
+    p.add_argument("--spacing", help="raw only: voxel spacing x,y,z in world units (default 1,1,1)")
+
+
+def _triple(text: str | None, kind, name: str):
+    if text is None:
+        return None
+    parts = text.split(",")
+    try:
+        values = tuple(kind(p) for p in parts)
+    except ValueError:
+        raise CliError(f"--{name} wants three comma-separated numbers, got {text!r}") from None
+    if len(values) != 3:
+        raise CliError(f"--{name} wants three comma-separated numbers, got {text!r}")
+    return values
+
+
+def _load_volume(args):
+    from service.volumes import RawLayout, read_volume
+
+    raw = None
+    shape = _triple(args.shape, int, "shape")
+    if shape is not None:
+        raw = RawLayout(shape_xyz=shape, dtype=args.dtype, byte_order=args.byte_order,
+                        spacing=_triple(args.spacing, float, "spacing") or (1.0, 1.0, 1.0))
+    path = Path(args.volume)
+    if not path.exists():
+        raise CliError(f"no such volume file: {path}")
+    return read_volume(path, raw=raw)
+
+
+def _add_settings_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--settings", help="JSON file of bake settings (see `illumgrid settings`)")
+    p.add_argument("--samples", type=int, help="paths per illuminated point")
+    p.add_argument("--grid", type=int, help="grid points along the longest axis")
+    p.add_argument("--method", choices=["bracket", "shepard"], help="interpolation into the grid")
+    p.add_argument("--max-levels", type=int, help="most level sets to bake")
+    p.add_argument("--seed", type=int, help="random seed")
+
+
+def _settings(args):
+    from worker.bake import BakeSettings
+
+    data = {}
+    if getattr(args, "settings", None):
+        try:
+            data = json.loads(Path(args.settings).read_text())
+        except FileNotFoundError:
+            raise CliError(f"no such settings file: {args.settings}") from None
+        except json.JSONDecodeError as e:
+            raise CliError(f"settings file {args.settings} is not JSON: {e}") from None
+    if getattr(args, "samples", None) is not None:
+        data.setdefault("transport", {})["samples"] = args.samples
+    if getattr(args, "grid", None) is not None:
+        data.setdefault("grid", {})["resolution"] = args.grid
+    if getattr(args, "method", None) is not None:
+        data.setdefault("grid", {})["method"] = args.method
+    if getattr(args, "max_levels", None) is not None:
+        data.setdefault("isovalues", {})["max_count"] = args.max_levels
+    if getattr(args, "seed", None) is not None:
+        data["seed"] = args.seed
+    return BakeSettings.model_validate(data)
+
+
+def _bar(desc: str):
+    from tqdm import tqdm
+
+    state = {}
+
+    def progress(done: int, total: int):
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, desc=desc, unit="level set", file=sys.stderr)
+        bar = state["bar"]
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    return progress
+
+
+def cmd_bake(args) -> int:
+    from worker.bake import bake, write_bake
+
+    volume = _load_volume(args)
+    settings = _settings(args)
+    plan, assembled = bake(volume, settings, processes=args.processes, cache_dir=args.cache,
+                           progress=_bar("illuminating"))
+    write_bake(args.output, volume, plan, assembled)
+    m = assembled.meta
+    print(f"wrote {args.output}: {len(plan.isovalues)} level sets, grid "
+          f"{'x'.join(map(str, plan.grid.dims_xyz))}, {m['rays'] / 1e6:.1f} M rays, "
+          f"{m['seconds_total']:.1f} s")
+    return 0
+
+
+def cmd_demo_volume(args) -> int:
+    from service.demos import DEMO_NAMES, make_demo
+
+    if args.name not in DEMO_NAMES:
+        raise CliError(f"unknown demo {args.name!r}; choose one of {', '.join(DEMO_NAMES)}")
+    volume = make_demo(args.name, size=args.size, seed=args.seed)
+    out = Path(args.output)
+    if out.suffix != ".npy":
+        raise CliError("demo volumes are written as .npy (spacing 1): give an -o ending in .npy")
+    np.save(out, volume.values)
+    print(f"wrote {out}: {args.name}, {'x'.join(map(str, volume.shape_xyz))} (x, y, z)")
+    return 0
+
+
+def cmd_render_levelset(args) -> int:
+    from worker.bake import render_level_set
+
+    volume = _load_volume(args)
+    settings = _settings(args)
+    t0 = time.perf_counter()
+    r = render_level_set(volume, args.iso, settings, samples=args.samples_ref,
+                         rng=np.random.default_rng(settings.seed))
+    if r is None:
+        raise CliError(f"the level set at isovalue {args.iso} is empty")
+    np.savez(args.output, **r.arrays())
+    rel = float(np.mean(r.radiance_stderr) / max(np.mean(r.radiance), 1e-12))
+    print(f"wrote {args.output}: {len(r.vertices)} vertices, mean relative standard error "
+          f"{100 * rel:.2f} %, {r.rays / 1e6:.1f} M rays, {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_settings(args) -> int:
+    from worker.bake import BakeSettings
+
+    print(BakeSettings().model_dump_json(indent=2))
+    return 0
+
+
+def cmd_serve(args) -> int:
+    from service.api import serve
+
+    serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
+          scheduler=args.scheduler)
+    return 0
+
+
+def cmd_submit(args) -> int:
+    from service.client import submit
+
+    return submit(args.volume, server=args.server, wait=args.wait, settings_path=args.settings)
+
+
+def cmd_status(args) -> int:
+    from service.client import status
+
+    return status(args.id, server=args.server)
+
+
+def cmd_demo(args) -> int:
+    from service.client import run_demo
+
+    return run_demo(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.name,
+                    size=args.size)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="illumgrid", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("bake", help="bake a volume into an illumination grid (OpenEXR)")
+    _add_volume_args(p)
+    _add_settings_args(p)
+    p.add_argument("-o", "--output", required=True, help="grid file to write (.exr)")
+    p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--cache", help="folder that keeps finished level sets, to resume a bake")
+    p.set_defaults(func=cmd_bake)
+
+    p = sub.add_parser("demo-volume", help="write one of the demo volumes")
+    p.add_argument("name", help="head, fluid, neuron or pasta")
+    p.add_argument("-o", "--output", required=True)
+    p.add_argument("--size", type=int, default=100, help="samples along the longest axis")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo_volume)
+
+    p = sub.add_parser("render-levelset", help="illuminate every vertex of one level set (reference)")
+    _add_volume_args(p)
+    _add_settings_args(p)
+    p.add_argument("--iso", type=float, required=True, help="isovalue")
+    p.add_argument("--samples-ref", "--paths", dest="samples_ref", type=int, default=256,
+                   help="paths per vertex (default 256)")
+    p.add_argument("-o", "--output", required=True, help=".npz to write")
+    p.set_defaults(func=cmd_render_levelset)
+
+    p = sub.add_parser("settings", help="print the default bake settings as JSON")
+    p.set_defaults(func=cmd_settings)
+
+    p = sub.add_parser("serve", help="run the baking service")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:8786) to run level sets on")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("submit", help="send a volume to a running service")
+    p.add_argument("volume")
+    p.add_argument("--server", default="http://127.0.0.1:8000")
+    p.add_argument("--settings", help="JSON file of bake settings")
+    p.add_argument("--wait", action="store_true", help="poll with a progress bar until done")
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("status", help="show a job's state")
+    p.add_argument("id")
+    p.add_argument("--server", default="http://127.0.0.1:8000")
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("demo", help="start the service, bake a demo volume through it, print the viewer URL")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--name", default="head")
+    p.add_argument("--size", type=int, default=100)
+    p.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from pydantic import ValidationError
+
+    from service.volumes import VolumeError
+
+    try:
+        return args.func(args)
+    except (CliError, VolumeError) as e:
+        print(f"illumgrid {args.command}: {e}", file=sys.stderr)
+        return 2
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
+        print(f"illumgrid {args.command}: invalid settings: {errs}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

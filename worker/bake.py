@@ -1,0 +1,386 @@
+"""The bake: plan -> illuminate(level set k) -> assemble, each a pure function of its inputs.
+
+A `BakePlan` fixes everything a bake depends on (isovalues, scene, grid, settings) and is named by
+a stable hash; `illuminate_level` turns one level set of the plan into radiance samples
+(`LevelResult`, cached as `.npz`); `assemble` scatters all samples into the illumination grid.
+`bake` runs the three on a process pool with a progress callback and an optional on-disk cache.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
+from worker.gridfile import WallSamples, write_grid
+from worker.levelset import extract_level_set, representative_points
+from worker.sampling import IsovalueSettings, choose_isovalues
+from worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
+from worker.transport import TransportSettings, estimate_radiance
+from worker.volume import Volume
+
+FORMAT_VERSION = 1
+
+
+class GridSettings(BaseModel):
+    """How samples become the illumination grid."""
+
+    model_config = ConfigDict(extra="forbid")
+    resolution: int = Field(64, ge=4, le=512, description="grid points along the volume's longest axis")
+    method: Literal["bracket", "shepard"] = Field("bracket", description="scattered-data interpolation")
+    neighbours: int = Field(16, ge=1, le=256, description="nearest samples blended per grid point")
+    power: float = Field(2.0, gt=0, description="inverse-distance weighting exponent")
+
+
+class BakeSettings(BaseModel):
+    """Everything a bake depends on besides the volume; the same model for CLI and service."""
+
+    model_config = ConfigDict(extra="forbid")
+    isovalues: IsovalueSettings = Field(default_factory=IsovalueSettings)
+    scene: SceneSettings = Field(default_factory=SceneSettings)
+    transport: TransportSettings = Field(default_factory=TransportSettings)
+    grid: GridSettings = Field(default_factory=GridSettings)
+    wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
+    seed: int = Field(0, ge=0, description="seed of every random generator of the bake")
+
+
+@dataclass(frozen=True)
+class BakePlan:
+    """What a bake will compute: JSON-serialisable, named by `hash`."""
+
+    settings: BakeSettings
+    isovalues: tuple[float, ...]
+    scene: Scene
+    grid: GridSpec
+    volume_hash: str
+    report: dict = field(default_factory=dict)
+
+    @property
+    def hash(self) -> str:
+        h = hashlib.sha256()
+        h.update(f"illumgrid-bake-{FORMAT_VERSION}".encode())
+        h.update(self.volume_hash.encode())
+        h.update(self.settings.model_dump_json().encode())
+        h.update(json.dumps([float(c) for c in self.isovalues]).encode())
+        return h.hexdigest()[:32]
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "settings": self.settings.model_dump(mode="json"),
+                "isovalues": [float(c) for c in self.isovalues],
+                "scene": json.loads(self.scene.to_json()),
+                "grid": self.grid.to_dict(),
+                "volume_hash": self.volume_hash,
+                "report": self.report,
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> "BakePlan":
+        d = json.loads(text)
+        return cls(
+            settings=BakeSettings.model_validate(d["settings"]),
+            isovalues=tuple(d["isovalues"]),
+            scene=Scene.from_json(json.dumps(d["scene"])),
+            grid=GridSpec.from_dict(d["grid"]),
+            volume_hash=d["volume_hash"],
+            report=d.get("report", {}),
+        )
+
+
+def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
+    """Choose the isovalues, build the scene and the grid for `volume`."""
+    settings = settings or BakeSettings()
+    spec = grid_spec_for(volume, settings.grid.resolution)
+    t0 = time.perf_counter()
+    choice = choose_isovalues(volume, settings.isovalues, default_delta=float(max(spec.spacing)))
+    report = dict(choice.report, seconds=time.perf_counter() - t0)
+    scene = build_scene(settings.scene, *volume.bounds())
+    return BakePlan(
+        settings=settings,
+        isovalues=tuple(float(c) for c in choice.isovalues),
+        scene=scene,
+        grid=spec,
+        volume_hash=volume.content_hash(),
+        report=report,
+    )
+
+
+_ARRAYS = ("points", "normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr",
+           "wall_emitted", "wall_direct", "wall_indirect")
+
+
+@dataclass(frozen=True, eq=False)
+class LevelResult:
+    """Radiance samples of one baked level set (world xyz; radiance in scene units W/(sr m^2)).
+
+    `points`/`normals` (n, 3) are the illuminated level-set points; the radiance arrays are (n, 3)
+    RGB; the `wall_*` arrays are (w, 3) at the wall vertices for this isovalue.
+    """
+
+    index: int
+    isovalue: float
+    points: np.ndarray
+    normals: np.ndarray
+    emitted: np.ndarray
+    direct: np.ndarray
+    indirect: np.ndarray
+    direct_stderr: np.ndarray
+    indirect_stderr: np.ndarray
+    wall_emitted: np.ndarray
+    wall_direct: np.ndarray
+    wall_indirect: np.ndarray
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def total(self) -> np.ndarray:
+        return self.emitted + self.direct + self.indirect
+
+    @property
+    def wall_total(self) -> np.ndarray:
+        return self.wall_emitted + self.wall_direct + self.wall_indirect
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write as `.npz`, atomically (temporary file, then rename)."""
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, index=self.index, isovalue=self.isovalue, stats=json.dumps(self.stats),
+                     **{k: getattr(self, k) for k in _ARRAYS})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "LevelResult":
+        with np.load(path) as z:
+            return cls(index=int(z["index"]), isovalue=float(z["isovalue"]),
+                       stats=json.loads(str(z["stats"])), **{k: z[k] for k in _ARRAYS})
+
+
+def level_rng(plan: BakePlan, k: int) -> np.random.Generator:
+    """The generator of level set `k`: independent of which process runs it."""
+    return np.random.default_rng([plan.settings.seed, k])
+
+
+def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
+    """Extract level set `k` of the plan, illuminate its grid-representative points and the walls."""
+    t0 = time.perf_counter()
+    c = plan.isovalues[k]
+    rng = level_rng(plan, k)
+    transport = plan.settings.transport
+    level_set = extract_level_set(volume, c)
+    t_extract = time.perf_counter() - t0
+    if level_set is None:
+        geometry = scene_geometry(plan.scene, None, None)
+        points = np.zeros((0, 3), np.float32)
+        normals = np.zeros((0, 3), np.float32)
+    else:
+        geometry = scene_geometry(plan.scene, level_set.vertices, level_set.faces)
+        keep = representative_points(level_set, plan.grid)
+        points, normals = level_set.vertices[keep], level_set.normals[keep]
+    obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
+                            samples=transport.samples, rng=rng, settings=transport)
+    walls = wall_points(plan.scene, plan.settings.wall_resolution)
+    wall = estimate_radiance(geometry, walls.vertices, walls.normals, walls.material(),
+                             samples=transport.samples, rng=rng, settings=transport)
+    stats = {
+        "isovalue": c,
+        "vertices": 0 if level_set is None else int(len(level_set.vertices)),
+        "points": int(len(points)),
+        "rays": int(obj.rays_traced + wall.rays_traced),
+        "seconds_extract": t_extract,
+        "seconds": time.perf_counter() - t0,
+        "empty": level_set is None,
+    }
+    return LevelResult(
+        index=k, isovalue=c, points=points, normals=normals,
+        emitted=obj.emitted, direct=obj.direct, indirect=obj.indirect,
+        direct_stderr=obj.direct_stderr, indirect_stderr=obj.indirect_stderr,
+        wall_emitted=wall.emitted, wall_direct=wall.direct, wall_indirect=wall.indirect,
+        stats=stats,
+    )
+
+
+@dataclass(frozen=True)
+class Assembled:
+    """The finished bake: the grid, the walls' colour vectors and the file's metadata."""
+
+    grid: IlluminationGrid
+    walls: WallSamples
+    meta: dict
+
+
+def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Assembled:
+    """Scatter every level set's samples into the illumination grid (total and indirect)."""
+    t0 = time.perf_counter()
+    results = sorted(results, key=lambda r: r.index)
+    if len(results) != len(plan.isovalues):
+        raise ValueError(f"assemble needs {len(plan.isovalues)} level results, got {len(results)}")
+    points = np.concatenate([r.points for r in results])
+    level = np.concatenate([np.full(len(r.points), r.index, np.int32) for r in results])
+    values = np.concatenate(
+        [np.concatenate([r.total, r.indirect], axis=1) for r in results]).astype(np.float32)
+    g = plan.settings.grid
+    splat, confidence = splat_to_grid(points, values, level, np.asarray(plan.isovalues), volume,
+                                      plan.grid, method=g.method, k=g.neighbours, power=g.power)
+    alpha = confidence[..., None]
+    grid = IlluminationGrid(total=np.concatenate([splat[..., 0:3], alpha], axis=-1),
+                            indirect=np.concatenate([splat[..., 3:6], alpha], axis=-1),
+                            spec=plan.grid)
+    wm = wall_points(plan.scene, plan.settings.wall_resolution)
+    walls = WallSamples(vertices=wm.vertices, normals=wm.normals, albedo=wm.albedo, faces=wm.faces,
+                        total=np.stack([r.wall_total for r in results]).astype(np.float32),
+                        indirect=np.stack([r.wall_indirect for r in results]).astype(np.float32))
+    seconds_grid = time.perf_counter() - t0
+    meta = {
+        "hash": plan.hash,
+        "format_version": FORMAT_VERSION,
+        "settings": plan.settings.model_dump(mode="json"),
+        "isovalue_report": plan.report,
+        "samples_per_point": plan.settings.transport.samples,
+        "points": int(len(points)),
+        "rays": int(sum(r.stats.get("rays", 0) for r in results)),
+        "seconds_levels": float(sum(r.stats.get("seconds", 0.0) for r in results)),
+        "seconds_grid": seconds_grid,
+        "levels": [r.stats for r in results],
+    }
+    return Assembled(grid=grid, walls=walls, meta=meta)
+
+
+def write_bake(path: str | os.PathLike, volume: Volume, plan: BakePlan, assembled: Assembled) -> None:
+    """Write the assembled bake as the illumgrid OpenEXR file."""
+    write_grid(path, assembled.grid, assembled.walls, dict(assembled.meta),
+               isovalues=plan.isovalues, scene_json=plan.scene.to_json(), volume=volume)
+
+
+# ----------------------------------------------------------------------------- process pool
+
+_POOL_VOLUME: Volume | None = None
+_POOL_PLAN: BakePlan | None = None
+
+
+def _pool_init(values, spacing, origin, plan_json):
+    global _POOL_VOLUME, _POOL_PLAN
+    _POOL_VOLUME = Volume(values, spacing, origin)
+    _POOL_PLAN = BakePlan.from_json(plan_json)
+
+
+def _pool_level(k: int) -> LevelResult:
+    return illuminate_level(_POOL_VOLUME, _POOL_PLAN, k)
+
+
+def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
+                   cache_dir: str | os.PathLike | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> list[LevelResult]:
+    """Illuminate every level set of the plan on `processes` processes (1: in this process).
+
+    With `cache_dir`, results are kept as `cache_dir/<plan hash>/level_<k>.npz` and reused.
+    `progress(done, total)` is called after each level set.
+    """
+    n = len(plan.isovalues)
+    cache = Path(cache_dir) / plan.hash if cache_dir is not None else None
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+    results: dict[int, LevelResult] = {}
+    todo = []
+    for k in range(n):
+        f = cache / f"level_{k:03d}.npz" if cache is not None else None
+        if f is not None and f.exists():
+            results[k] = LevelResult.load(f)
+        else:
+            todo.append(k)
+
+    def done(r: LevelResult):
+        results[r.index] = r
+        if cache is not None:
+            r.save(cache / f"level_{r.index:03d}.npz")
+        if progress:
+            progress(len(results), n)
+
+    if progress:
+        progress(len(results), n)
+    if processes <= 1 or len(todo) <= 1:
+        for k in todo:
+            done(illuminate_level(volume, plan, k))
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=_pool_init,
+                                 initargs=(volume.values, volume.spacing, volume.origin,
+                                           plan.to_json())) as pool:
+            futures = [pool.submit(_pool_level, k) for k in todo]
+            for fut in as_completed(futures):
+                done(fut.result())
+    return [results[k] for k in range(n)]
+
+
+def bake(volume: Volume, settings: BakeSettings | None = None, *, processes: int = 2,
+         cache_dir: str | os.PathLike | None = None,
+         progress: Callable[[int, int], None] | None = None) -> tuple[BakePlan, Assembled]:
+    """Plan, illuminate every level set and assemble the grid; returns the plan and the result."""
+    t0 = time.perf_counter()
+    plan = plan_bake(volume, settings)
+    t_plan = time.perf_counter() - t0
+    results = illuminate_all(volume, plan, processes=processes, cache_dir=cache_dir, progress=progress)
+    t_levels = time.perf_counter() - t0 - t_plan
+    assembled = assemble(volume, plan, results)
+    assembled.meta.update(seconds_plan=t_plan, seconds_wall_levels=t_levels,
+                          seconds_total=time.perf_counter() - t0, processes=processes)
+    return plan, assembled
+
+
+@dataclass(frozen=True, eq=False)
+class LevelSetRendering:
+    """Direct (grid-free) radiance at every vertex of one level set: the accuracy reference."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    radiance: np.ndarray
+    radiance_direct: np.ndarray
+    radiance_indirect: np.ndarray
+    radiance_stderr: np.ndarray
+    scene: str
+    rays: int
+
+    def arrays(self) -> dict:
+        return {k: getattr(self, k) for k in ("vertices", "faces", "normals", "radiance",
+                                               "radiance_direct", "radiance_indirect",
+                                               "radiance_stderr", "scene")}
+
+
+def render_level_set(volume: Volume, isovalue: float, settings: BakeSettings | None = None, *,
+                     samples: int | None = None, rng: np.random.Generator | None = None
+                     ) -> LevelSetRendering | None:
+    """Illuminate every vertex of the level set at `isovalue` in the bake's scene (no grid).
+
+    Returns None when the level set is empty. `radiance_stderr` is the standard error of the
+    total (direct and indirect estimates combined in quadrature).
+    """
+    settings = settings or BakeSettings()
+    level_set = extract_level_set(volume, isovalue)
+    if level_set is None:
+        return None
+    scene = build_scene(settings.scene, *volume.bounds())
+    geometry = scene_geometry(scene, level_set.vertices, level_set.faces)
+    rng = rng if rng is not None else np.random.default_rng(settings.seed)
+    est = estimate_radiance(geometry, level_set.vertices, level_set.normals, scene.object_material(),
+                            samples=samples or settings.transport.samples, rng=rng,
+                            settings=settings.transport)
+    return LevelSetRendering(
+        vertices=level_set.vertices, faces=level_set.faces, normals=level_set.normals,
+        radiance=(est.emitted + est.direct + est.indirect).astype(np.float32),
+        radiance_direct=est.direct, radiance_indirect=est.indirect,
+        radiance_stderr=np.sqrt(est.direct_stderr ** 2 + est.indirect_stderr ** 2).astype(np.float32),
+        scene=scene.to_json(), rays=int(est.rays_traced))
