@@ -1,0 +1,139 @@
+"""The service's API contract: pydantic models of every JSON body it sends (OpenAPI at /openapi.json)."""
+from __future__ import annotations
+
+from enum import Enum
+
+from pydantic import BaseModel, Field
+
+
+class JobState(str, Enum):
+    """Life of a job: queued -> running -> done | failed; cancelled at any point before done."""
+
+    queued = "queued"
+    running = "running"
+    done = "done"
+    failed = "failed"
+    cancelled = "cancelled"
+
+
+ACTIVE_STATES = (JobState.queued, JobState.running)
+
+
+class JobLinks(BaseModel):
+    """Where to find a job's parts (paths relative to the server)."""
+
+    status: str = Field(description="GET: the job's state and progress")
+    log: str = Field(description="GET: the job's log")
+    grid: str = Field(description="GET: the baked illumination grid (OpenEXR), once done")
+    volume: str = Field(description="GET: the normalised float32 volume as .npy, C-order (z, y, x)")
+    viewer: str = Field(description="the WebGL viewer page of this job")
+
+
+class JobProgress(BaseModel):
+    """How far the bake is: level sets illuminated out of the plan's total."""
+
+    levels_done: int = Field(ge=0)
+    levels_total: int = Field(ge=0)
+    fraction: float = Field(ge=0.0, le=1.0, description="levels_done / levels_total (1 when done)")
+    eta_seconds: float | None = Field(None, description="estimated seconds to finish; null if unknown")
+
+
+class JobTimings(BaseModel):
+    """Wall-clock times of a job, Unix seconds (UTC) and durations in seconds."""
+
+    created: float
+    started: float | None = None
+    finished: float | None = None
+    queued_seconds: float | None = Field(None, description="from created to the first task claimed")
+    run_seconds: float | None = Field(None, description="from the first task claimed to finished (or now)")
+    task_seconds: float = Field(0.0, description="sum of the seconds spent in finished tasks")
+
+
+class VolumeInfo(BaseModel):
+    """The normalised volume of a job (frames as in docs/design.md)."""
+
+    shape_zyx: tuple[int, int, int] = Field(description="(D, H, W) of the C-order float32 array")
+    spacing: tuple[float, float, float] = Field(description="sample spacing x, y, z in world units")
+    origin: tuple[float, float, float] = Field(description="world xyz of sample [0, 0, 0]")
+    value_range: tuple[float, float]
+    content_hash: str = Field(description="digest of values, spacing and origin (the volume's ETag)")
+    filename: str = Field(description="the uploaded file's name, for display only")
+
+
+class Job(BaseModel):
+    """A bake job as `GET /jobs/{id}` reports it."""
+
+    id: str
+    state: JobState
+    progress: JobProgress
+    timings: JobTimings
+    settings: dict = Field(description="the BakeSettings of the job, all fields")
+    isovalues: list[float]
+    plan_hash: str
+    volume: VolumeInfo
+    rays: int = Field(0, description="rays traced by the finished level sets")
+    error: str | None = None
+    links: JobLinks
+
+
+class JobCreated(BaseModel):
+    """The answer to `POST /jobs` (202): the job is queued; follow `links.status`."""
+
+    id: str
+    state: JobState
+    levels_total: int
+    isovalues: list[float]
+    links: JobLinks
+
+
+class JobList(BaseModel):
+    """A page of jobs, newest first."""
+
+    jobs: list[Job]
+    total: int
+    offset: int
+    limit: int
+
+
+class LogEntry(BaseModel):
+    """One line of a job's log."""
+
+    time: float = Field(description="Unix seconds")
+    event: str = Field(description="created, level_done, assemble_done, task_failed, requeued, cancelled, ...")
+    task: int | None = Field(None, description="level-set index, or null for the assemble task / the job")
+    message: str
+    data: dict = Field(default_factory=dict, description="figures of the event (seconds, rays, points, ...)")
+
+
+class JobLog(BaseModel):
+    """A job's log, oldest first."""
+
+    id: str
+    entries: list[LogEntry]
+
+
+class Health(BaseModel):
+    status: str = "ok"
+
+
+class Stats(BaseModel):
+    """The service at a glance."""
+
+    queue_depth: int = Field(description="tasks waiting (queued or with an expired lease)")
+    tasks_running: int
+    jobs_by_state: dict[str, int]
+    workers_configured: int
+    workers_alive: int
+    worker_restarts: int
+    tasks_done_last_minute: int
+    tasks_done_last_hour: int
+    rays_last_hour: int
+    rays_per_second_last_hour: float = Field(description="rays of the level sets done in the last hour / task seconds")
+    disk_bytes: int = Field(description="bytes under the data directory")
+    disk_free_bytes: int
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx answer: what was wrong."""
+
+    detail: str

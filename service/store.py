@@ -1,0 +1,485 @@
+"""Durable jobs: the SQLite (WAL) queue of bake jobs and their tasks, and each job's folder.
+
+A job is one uploaded volume baked with one `BakeSettings`; its tasks are one per level set of the
+plan (`idx` = level index k >= 0) plus one assemble task (`idx` = -1) that becomes claimable once
+every level set is done. Workers claim a task with a lease (a deadline they keep pushing by
+heartbeats); a task whose lease ran out is claimable again, so a worker killed with SIGKILL only
+costs the lease. The database is the only source of truth; result files are written atomically
+before their task is marked done, so a done task always has its file.
+
+Scheduling: among the `FAIR_WINDOW` (2) oldest unfinished jobs with claimable work, a worker takes
+the job with the fewest tasks running now (ties: the older one), and in it the lowest level index.
+Jobs progress in order, but a big job cannot block the next one forever: with 2 workers, one works
+on each of the two oldest jobs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import sqlite3
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from service.models import ACTIVE_STATES, JobState
+
+ASSEMBLE = -1
+FAIR_WINDOW = 2
+JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
+_JOB_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT UNIQUE NOT NULL,
+    state TEXT NOT NULL,
+    created REAL NOT NULL,
+    started REAL,
+    finished REAL,
+    filename TEXT NOT NULL,
+    settings TEXT NOT NULL,
+    plan_hash TEXT NOT NULL,
+    isovalues TEXT NOT NULL,
+    volume TEXT NOT NULL,
+    n_levels INTEGER NOT NULL,
+    error TEXT
+);
+CREATE TABLE IF NOT EXISTS tasks (
+    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    worker TEXT,
+    lease_until REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    started REAL,
+    finished REAL,
+    seconds REAL,
+    rays INTEGER,
+    PRIMARY KEY (job_id, idx)
+);
+CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state, job_id);
+CREATE INDEX IF NOT EXISTS tasks_finished ON tasks(finished);
+CREATE TABLE IF NOT EXISTS log (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    time REAL NOT NULL,
+    event TEXT NOT NULL,
+    task INTEGER,
+    message TEXT NOT NULL,
+    data TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS log_job ON log(job_id, seq);
+"""
+
+
+class StoreError(RuntimeError):
+    """The job store cannot do what was asked."""
+
+
+class UnknownJobError(StoreError, KeyError):
+    """No job has this id."""
+
+
+def new_job_id() -> str:
+    """An unguessable job id (URL-safe, 16 characters)."""
+    return secrets.token_urlsafe(JOB_ID_BYTES)
+
+
+def is_job_id(text: str) -> bool:
+    """Whether `text` has the shape of a job id (so it is safe as one path component)."""
+    return len(text) == 16 and set(text) <= _JOB_ID_CHARS
+
+
+@dataclass(frozen=True)
+class JobFiles:
+    """Where a job's files live: `<data_dir>/jobs/<id>/`. Names are ours, never the uploader's."""
+
+    root: Path
+
+    @property
+    def volume_npz(self) -> Path:
+        return self.root / "volume.npz"
+
+    @property
+    def volume_npy(self) -> Path:
+        return self.root / "volume.npy"
+
+    @property
+    def volume_npy_gz(self) -> Path:
+        return self.root / "volume.npy.gz"
+
+    @property
+    def plan_json(self) -> Path:
+        return self.root / "plan.json"
+
+    @property
+    def grid_exr(self) -> Path:
+        return self.root / "grid.exr"
+
+    def level_npz(self, k: int) -> Path:
+        return self.root / "levels" / f"level_{k:04d}.npz"
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """A row of `jobs` with its task tallies."""
+
+    id: str
+    seq: int
+    state: JobState
+    created: float
+    started: float | None
+    finished: float | None
+    filename: str
+    settings: dict
+    plan_hash: str
+    isovalues: list[float]
+    volume: dict
+    n_levels: int
+    error: str | None
+    levels_done: int
+    task_seconds: float
+    rays: int
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A task a worker holds: level set `idx` of job `job_id` (or the assemble task, idx -1)."""
+
+    job_id: str
+    idx: int
+    worker: str
+    attempt: int
+
+    @property
+    def is_assemble(self) -> bool:
+        return self.idx == ASSEMBLE
+
+
+class Store:
+    """The job queue in `<data_dir>/illumgrid.db` (SQLite, WAL) and the job folders beside it.
+
+    Safe to use from many threads and processes at once: every call opens its own connection and
+    every change is one transaction (`BEGIN IMMEDIATE` where it reads before it writes).
+
+    Parameters
+    ----------
+    data_dir : path
+        Folder of the database and of `jobs/<id>/`; created if missing.
+    lease_seconds : float
+        How long a claim lasts without a heartbeat.
+    max_attempts : int
+        Claims of one task before its job fails (a task that kills its worker every time).
+    """
+
+    def __init__(self, data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
+                 max_attempts: int = 3):
+        self.data_dir = Path(data_dir)
+        self.lease_seconds = float(lease_seconds)
+        self.max_attempts = int(max_attempts)
+        (self.data_dir / "jobs").mkdir(parents=True, exist_ok=True)
+        (self.data_dir / "incoming").mkdir(parents=True, exist_ok=True)
+        self.db_path = self.data_dir / "illumgrid.db"
+        with self._connect() as db:
+            db.execute("PRAGMA journal_mode=WAL")
+            db.executescript(_SCHEMA)
+
+    # ------------------------------------------------------------------ plumbing
+    @contextmanager
+    def _connect(self):
+        db = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
+        db.row_factory = sqlite3.Row
+        db.execute("PRAGMA foreign_keys=ON")
+        db.execute("PRAGMA synchronous=NORMAL")
+        try:
+            yield db
+        finally:
+            db.close()
+
+    @contextmanager
+    def _write(self):
+        """One write transaction, taking the write lock at its start."""
+        with self._connect() as db:
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield db
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+
+    @staticmethod
+    def _log(db, job_id: str, event: str, message: str, task: int | None = None,
+             data: dict | None = None, now: float | None = None) -> None:
+        db.execute("INSERT INTO log(job_id, time, event, task, message, data) VALUES (?,?,?,?,?,?)",
+                   (job_id, now or time.time(), event, task, message, json.dumps(data or {})))
+
+    def files(self, job_id: str) -> JobFiles:
+        """The folder layout of job `job_id` (the id must have passed `is_job_id`)."""
+        if not is_job_id(job_id):
+            raise UnknownJobError(job_id)
+        return JobFiles(self.data_dir / "jobs" / job_id)
+
+    def incoming_path(self) -> Path:
+        """A fresh path for an upload in progress."""
+        return self.data_dir / "incoming" / f"{secrets.token_hex(8)}.part"
+
+    # ------------------------------------------------------------------ jobs
+    def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
+                   isovalues: list[float], volume: dict) -> None:
+        """Insert a queued job with one task per level set and the assemble task."""
+        now = time.time()
+        n = len(isovalues)
+        with self._write() as db:
+            db.execute(
+                "INSERT INTO jobs(id, state, created, filename, settings, plan_hash, isovalues,"
+                " volume, n_levels) VALUES (?,?,?,?,?,?,?,?,?)",
+                (job_id, JobState.queued.value, now, filename, json.dumps(settings), plan_hash,
+                 json.dumps([float(c) for c in isovalues]), json.dumps(volume), n))
+            db.executemany("INSERT INTO tasks(job_id, idx, state) VALUES (?,?,'queued')",
+                           [(job_id, k) for k in [*range(n), ASSEMBLE]])
+            self._log(db, job_id, "created", f"job created: {n} level sets, plan {plan_hash}",
+                      data={"levels": n, "isovalues": [float(c) for c in isovalues]}, now=now)
+
+    _JOB_SELECT = """
+        SELECT j.*,
+          (SELECT COUNT(*) FROM tasks t WHERE t.job_id=j.id AND t.idx>=0 AND t.state='done') AS levels_done,
+          (SELECT COALESCE(SUM(t.seconds),0) FROM tasks t WHERE t.job_id=j.id AND t.state='done') AS task_seconds,
+          (SELECT COALESCE(SUM(t.rays),0) FROM tasks t WHERE t.job_id=j.id AND t.state='done') AS rays
+        FROM jobs j"""
+
+    @staticmethod
+    def _record(row) -> JobRecord:
+        return JobRecord(
+            id=row["id"], seq=row["seq"], state=JobState(row["state"]), created=row["created"],
+            started=row["started"], finished=row["finished"], filename=row["filename"],
+            settings=json.loads(row["settings"]), plan_hash=row["plan_hash"],
+            isovalues=json.loads(row["isovalues"]), volume=json.loads(row["volume"]),
+            n_levels=row["n_levels"], error=row["error"], levels_done=row["levels_done"],
+            task_seconds=float(row["task_seconds"]), rays=int(row["rays"]))
+
+    def get_job(self, job_id: str) -> JobRecord:
+        """The job `job_id`; raises `UnknownJobError`."""
+        with self._connect() as db:
+            row = db.execute(self._JOB_SELECT + " WHERE j.id=?", (job_id,)).fetchone()
+        if row is None:
+            raise UnknownJobError(job_id)
+        return self._record(row)
+
+    def list_jobs(self, offset: int = 0, limit: int = 50) -> tuple[list[JobRecord], int]:
+        """A page of jobs, newest first, and the number of jobs."""
+        with self._connect() as db:
+            rows = db.execute(self._JOB_SELECT + " ORDER BY j.seq DESC LIMIT ? OFFSET ?",
+                              (limit, offset)).fetchall()
+            total = db.execute("SELECT COUNT(*) FROM jobs").fetchone()[0]
+        return [self._record(r) for r in rows], total
+
+    def job_state(self, job_id: str) -> JobState:
+        with self._connect() as db:
+            row = db.execute("SELECT state FROM jobs WHERE id=?", (job_id,)).fetchone()
+        if row is None:
+            raise UnknownJobError(job_id)
+        return JobState(row[0])
+
+    def cancel_job(self, job_id: str) -> bool:
+        """Mark an unfinished job cancelled and its open tasks with it; False if it had finished.
+
+        Workers holding its tasks lose their lease at their next heartbeat and stop.
+        """
+        now = time.time()
+        with self._write() as db:
+            row = db.execute("SELECT state FROM jobs WHERE id=?", (job_id,)).fetchone()
+            if row is None:
+                raise UnknownJobError(job_id)
+            if JobState(row[0]) not in ACTIVE_STATES:
+                return False
+            db.execute("UPDATE jobs SET state='cancelled', finished=? WHERE id=?", (now, job_id))
+            db.execute("UPDATE tasks SET state='cancelled', lease_until=NULL"
+                       " WHERE job_id=? AND state IN ('queued','running')", (job_id,))
+            self._log(db, job_id, "cancelled", "job cancelled", now=now)
+        return True
+
+    def delete_job(self, job_id: str) -> None:
+        """Remove a job's rows and its folder."""
+        files = self.files(job_id)
+        with self._write() as db:
+            if db.execute("DELETE FROM jobs WHERE id=?", (job_id,)).rowcount == 0:
+                raise UnknownJobError(job_id)
+        shutil.rmtree(files.root, ignore_errors=True)
+
+    def fail_job(self, job_id: str, message: str) -> None:
+        """Mark an unfinished job failed with `message`."""
+        with self._write() as db:
+            self._fail_job(db, job_id, message, time.time())
+
+    def _fail_job(self, db, job_id: str, message: str, now: float) -> None:
+        n = db.execute("UPDATE jobs SET state='failed', finished=?, error=? WHERE id=?"
+                       " AND state IN ('queued','running')", (now, message, job_id)).rowcount
+        if n:
+            db.execute("UPDATE tasks SET state='cancelled', lease_until=NULL"
+                       " WHERE job_id=? AND state IN ('queued','running')", (job_id,))
+            self._log(db, job_id, "failed", message, now=now)
+
+    def log_entries(self, job_id: str) -> list[dict]:
+        """The job's log, oldest first: dicts with time, event, task, message, data."""
+        with self._connect() as db:
+            if db.execute("SELECT 1 FROM jobs WHERE id=?", (job_id,)).fetchone() is None:
+                raise UnknownJobError(job_id)
+            rows = db.execute("SELECT time, event, task, message, data FROM log WHERE job_id=?"
+                              " ORDER BY seq", (job_id,)).fetchall()
+        return [dict(time=r["time"], event=r["event"], task=r["task"], message=r["message"],
+                     data=json.loads(r["data"])) for r in rows]
+
+    def log(self, job_id: str, event: str, message: str, task: int | None = None,
+            data: dict | None = None) -> None:
+        """Append a line to a job's log."""
+        with self._write() as db:
+            self._log(db, job_id, event, message, task, data)
+
+    # ------------------------------------------------------------------ tasks
+    _CLAIMABLE = """
+        (t.state='queued' OR (t.state='running' AND t.lease_until < :now))
+        AND (t.idx >= 0 OR NOT EXISTS (SELECT 1 FROM tasks l WHERE l.job_id=t.job_id
+                                       AND l.idx >= 0 AND l.state != 'done'))"""
+
+    def claim(self, worker: str) -> Claim | None:
+        """Atomically take the next task for `worker` (see the module's scheduling rule), or None.
+
+        A task taken over from an expired lease is logged as requeued; one claimed more than
+        `max_attempts` times fails its job instead.
+        """
+        while True:
+            now = time.time()
+            with self._write() as db:
+                jobs = db.execute(
+                    f"""SELECT j.id, j.seq,
+                          (SELECT COUNT(*) FROM tasks r WHERE r.job_id=j.id AND r.state='running'
+                             AND r.lease_until >= :now) AS busy
+                        FROM jobs j WHERE j.state IN ('queued','running')
+                          AND EXISTS (SELECT 1 FROM tasks t WHERE t.job_id=j.id AND {self._CLAIMABLE})
+                        ORDER BY j.seq LIMIT {FAIR_WINDOW}""", {"now": now}).fetchall()
+                if not jobs:
+                    return None
+                job = min(jobs, key=lambda r: (r["busy"], r["seq"]))
+                task = db.execute(
+                    f"""SELECT t.idx, t.state, t.attempts, t.worker FROM tasks t
+                        WHERE t.job_id=:job AND {self._CLAIMABLE}
+                        ORDER BY (t.idx < 0), t.idx LIMIT 1""", {"now": now, "job": job["id"]}).fetchone()
+                job_id, idx = job["id"], task["idx"]
+                if task["state"] == "running":
+                    self._log(db, job_id, "requeued", f"{_task_name(idx)}: lease of {task['worker']}"
+                              " expired, task requeued", idx, now=now)
+                if task["attempts"] >= self.max_attempts:
+                    self._fail_job(db, job_id, f"{_task_name(idx)} was started {task['attempts']} times"
+                                   " and never finished (its worker died each time)", now)
+                    continue
+                db.execute("UPDATE tasks SET state='running', worker=?, lease_until=?,"
+                           " attempts=attempts+1, started=? WHERE job_id=? AND idx=?",
+                           (worker, now + self.lease_seconds, now, job_id, idx))
+                db.execute("UPDATE jobs SET state='running', started=COALESCE(started, ?)"
+                           " WHERE id=? AND state='queued'", (now, job_id))
+                return Claim(job_id=job_id, idx=idx, worker=worker, attempt=task["attempts"] + 1)
+
+    def heartbeat(self, claim: Claim) -> bool:
+        """Extend the claim's lease; False when it is no longer the holder's (cancelled or taken)."""
+        with self._connect() as db:
+            n = db.execute("UPDATE tasks SET lease_until=? WHERE job_id=? AND idx=? AND worker=?"
+                           " AND state='running'",
+                           (time.time() + self.lease_seconds, claim.job_id, claim.idx,
+                            claim.worker)).rowcount
+        return n == 1
+
+    def complete(self, claim: Claim, *, seconds: float, rays: int = 0, message: str = "",
+                 data: dict | None = None) -> bool:
+        """Mark the claimed task done (its result file is already in place).
+
+        The assemble task finishes its job. Returns False (and changes nothing) if the claim had
+        been lost meanwhile.
+        """
+        now = time.time()
+        with self._write() as db:
+            n = db.execute("UPDATE tasks SET state='done', finished=?, seconds=?, rays=?,"
+                           " lease_until=NULL WHERE job_id=? AND idx=? AND worker=? AND state='running'",
+                           (now, seconds, rays, claim.job_id, claim.idx, claim.worker)).rowcount
+            if n == 0:
+                return False
+            event = "assemble_done" if claim.is_assemble else "level_done"
+            self._log(db, claim.job_id, event, message or f"{_task_name(claim.idx)} done",
+                      claim.idx, dict(data or {}, seconds=seconds, rays=rays, worker=claim.worker), now)
+            if claim.is_assemble:
+                db.execute("UPDATE jobs SET state='done', finished=? WHERE id=? AND state='running'",
+                           (now, claim.job_id))
+                self._log(db, claim.job_id, "done", "job done", now=now)
+        return True
+
+    def fail(self, claim: Claim, message: str) -> None:
+        """The claimed task raised: the task and its job fail with `message`."""
+        now = time.time()
+        with self._write() as db:
+            n = db.execute("UPDATE tasks SET state='failed', finished=?, lease_until=NULL"
+                           " WHERE job_id=? AND idx=? AND worker=? AND state='running'",
+                           (now, claim.job_id, claim.idx, claim.worker)).rowcount
+            if n:
+                self._fail_job(db, claim.job_id, f"{_task_name(claim.idx)} failed: {message}", now)
+
+    def release(self, worker: str) -> int:
+        """Requeue every task `worker` holds now (it is being stopped); returns how many."""
+        now = time.time()
+        with self._write() as db:
+            rows = db.execute("SELECT job_id, idx FROM tasks WHERE worker=? AND state='running'",
+                              (worker,)).fetchall()
+            for r in rows:
+                db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL,"
+                           " attempts=MAX(attempts-1, 0) WHERE job_id=? AND idx=?", (r[0], r[1]))
+                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: worker {worker} stopped,"
+                          " task requeued", r[1], now=now)
+        return len(rows)
+
+    def requeue_expired(self) -> int:
+        """Requeue tasks whose lease ran out (at server start: their workers died with it)."""
+        now = time.time()
+        with self._write() as db:
+            rows = db.execute("SELECT job_id, idx, worker FROM tasks WHERE state='running'"
+                              " AND lease_until < ?", (now,)).fetchall()
+            for r in rows:
+                db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL"
+                           " WHERE job_id=? AND idx=?", (r[0], r[1]))
+                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: lease of {r[2]} expired,"
+                          " task requeued", r[1], now=now)
+        return len(rows)
+
+    def task_states(self, job_id: str) -> dict[int, str]:
+        """State of each task of a job by index (-1: assemble)."""
+        with self._connect() as db:
+            rows = db.execute("SELECT idx, state FROM tasks WHERE job_id=?", (job_id,)).fetchall()
+        return {r[0]: r[1] for r in rows}
+
+    # ------------------------------------------------------------------ figures
+    def queue_figures(self, window_seconds: float = 3600.0) -> dict:
+        """Queue depth, running tasks, jobs by state and recent throughput."""
+        now = time.time()
+        with self._connect() as db:
+            depth = db.execute(
+                "SELECT COUNT(*) FROM tasks WHERE state='queued'"
+                " OR (state='running' AND lease_until < ?)", (now,)).fetchone()[0]
+            running = db.execute("SELECT COUNT(*) FROM tasks WHERE state='running'"
+                                 " AND lease_until >= ?", (now,)).fetchone()[0]
+            by_state = {s.value: 0 for s in JobState}
+            for r in db.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state"):
+                by_state[r[0]] = r[1]
+            minute = db.execute("SELECT COUNT(*) FROM tasks WHERE state='done' AND finished >= ?",
+                                (now - 60,)).fetchone()[0]
+            hour = db.execute("SELECT COUNT(*), COALESCE(SUM(rays),0), COALESCE(SUM(seconds),0)"
+                              " FROM tasks WHERE state='done' AND finished >= ?",
+                              (now - window_seconds,)).fetchone()
+        return dict(queue_depth=depth, tasks_running=running, jobs_by_state=by_state,
+                    tasks_done_last_minute=minute, tasks_done_last_hour=hour[0],
+                    rays_last_hour=int(hour[1]),
+                    rays_per_second_last_hour=float(hour[1] / hour[2]) if hour[2] > 0 else 0.0)
+
+
+def _task_name(idx: int) -> str:
+    return "assemble" if idx == ASSEMBLE else f"level set {idx}"
