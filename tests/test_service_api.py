@@ -1,0 +1,156 @@
+"""The REST API over real HTTP: every bad input gets a 4xx naming the problem; the token guards all."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
+
+GOOD = npy_bytes(sphere_values(16))
+
+
+def post(client, content: bytes, name: str = "v.npy", **fields):
+    data = {k: (json.dumps(v) if isinstance(v, dict) else str(v)) for k, v in fields.items()}
+    return client.post("/jobs", files={"file": (name, content)}, data=data)
+
+
+def expect(r, status: int, *words: str):
+    assert r.status_code == status, f"expected {status}, got {r.status_code}: {r.text}"
+    detail = r.json()["detail"]
+    assert isinstance(detail, str), f"detail should be one message: {detail!r}"
+    for w in words:
+        assert w.lower() in detail.lower(), f"{w!r} not named in {detail!r}"
+
+
+BAD_UPLOADS = [
+    pytest.param(b"hello", "notes.txt", {}, 415, ["unknown volume format"], id="unknown-format"),
+    pytest.param(npy_bytes(np.zeros((8, 8), np.float32)), "v.npy", {}, 422, ["3"], id="not-3d"),
+    pytest.param(npy_bytes(np.ones((1, 8, 8), np.float32)), "v.npy", {}, 422, [], id="too-small"),
+    pytest.param(npy_bytes(np.where(sphere_values(8) > 3, np.nan, 1).astype(np.float32)), "v.npy",
+                 {}, 422, ["nan"], id="nan"),
+    pytest.param(npy_bytes(np.ones((8, 8, 8), np.float32)), "v.npy", {}, 422, ["same value"],
+                 id="constant"),
+    pytest.param(b"\0" * 100, "v.raw", {"shape": "8,8,8", "dtype": "float32"}, 422, ["100"],
+                 id="raw-sizes-disagree"),
+    pytest.param(b"\0" * 512, "v.raw", {}, 422, ["layout"], id="raw-without-shape"),
+    pytest.param(b"\0" * 512, "v.raw", {"shape": "8,8"}, 422, ["shape"], id="raw-shape-not-3"),
+    pytest.param(b"\0" * 512, "v.raw", {"shape": "8,8,8", "dtype": "complex64"}, 422, ["complex64"],
+                 id="raw-bad-dtype"),
+    pytest.param(b"\x93NUMPY garbage", "v.npy", {}, 422, ["npy"], id="corrupt-npy"),
+    pytest.param(b"", "v.npy", {}, 422, ["empty"], id="empty-file"),
+    pytest.param(GOOD, "v.npy", {"spacing": "1,0,1"}, 422, ["spacing"], id="zero-spacing"),
+    pytest.param(GOOD, "v.npy", {"settings": {"transport": {"samples": 0}}}, 422,
+                 ["transport.samples"], id="settings-bad-value"),
+    pytest.param(GOOD, "v.npy", {"settings": {"grid": {"colour": 1}}}, 422, ["grid.colour"],
+                 id="settings-unknown-field"),
+    pytest.param(GOOD, "v.npy", {"settings": "{not json"}, 422, ["settings"], id="settings-not-json"),
+]
+
+
+@pytest.mark.parametrize("content,name,fields,status,words", BAD_UPLOADS)
+def test_bad_upload_gets_4xx_naming_the_problem(shared_server, content, name, fields, status, words):
+    with shared_server.client() as c:
+        expect(post(c, content, name, **fields), status, *words)
+        assert c.get("/healthz").status_code == 200, "the server must keep serving"
+
+
+def test_upload_file_name_never_becomes_a_path(shared_server, tmp_path):
+    with shared_server.client() as c:
+        r = post(c, GOOD, "../../../../tmp/evil.npy", settings=TINY_SETTINGS)
+        assert r.status_code == 202, r.text
+        job = c.get(r.json()["links"]["status"]).json()
+        assert job["volume"]["filename"] == "evil.npy"
+        c.delete(f"/jobs/{job['id']}")
+    assert not list(shared_server.data_dir.rglob("evil*")), "the uploaded name must not be a file name"
+
+
+def test_request_that_is_not_multipart_is_415(shared_server):
+    with shared_server.client() as c:
+        expect(c.post("/jobs", content=GOOD, headers={"content-type": "application/octet-stream"}),
+               415, "multipart")
+
+
+def test_multipart_without_file_part_is_422(shared_server):
+    with shared_server.client() as c:
+        expect(c.post("/jobs", data={"settings": "{}"}, files={"other": ("x", b"1")}), 422, "file")
+
+
+@pytest.mark.parametrize("method,path", [
+    ("GET", "/jobs/AAAAAAAAAAAAAAAA"), ("DELETE", "/jobs/AAAAAAAAAAAAAAAA"),
+    ("GET", "/jobs/AAAAAAAAAAAAAAAA/log"), ("GET", "/jobs/AAAAAAAAAAAAAAAA/grid.exr"),
+    ("GET", "/jobs/AAAAAAAAAAAAAAAA/volume"), ("GET", "/view/AAAAAAAAAAAAAAAA"),
+    ("GET", "/jobs/x"), ("GET", "/jobs/AAAAAAAAAAAAAAA."),
+])
+def test_unknown_job_is_404(shared_server, method, path):
+    with shared_server.client() as c:
+        expect(c.request(method, path), 404, "unknown job")
+
+
+def test_path_outside_the_routes_is_404(shared_server):
+    with shared_server.client() as c:
+        expect(c.get("/jobs/..%2F..%2Fetc%2Fpasswd"), 404)
+        expect(c.get("/web/..%2F..%2Fservice%2Fapi.py"), 404)
+
+
+def test_bad_query_is_422_with_one_message(shared_server):
+    with shared_server.client() as c:
+        expect(c.get("/jobs", params={"limit": 0}), 422, "limit")
+
+
+def test_openapi_describes_the_routes(shared_server):
+    with shared_server.client() as c:
+        spec = c.get("/openapi.json").json()
+    for path in ["/jobs", "/jobs/{job_id}", "/jobs/{job_id}/log", "/jobs/{job_id}/grid.exr",
+                 "/jobs/{job_id}/volume", "/healthz", "/stats", "/view/{job_id}"]:
+        assert path in spec["paths"], path
+    assert "multipart/form-data" in spec["paths"]["/jobs"]["post"]["requestBody"]["content"]
+    assert "Job" in spec["components"]["schemas"]
+
+
+def test_stats_reports_workers_and_queue(shared_server):
+    with shared_server.client() as c:
+        s = c.get("/stats").json()
+    assert s["workers_configured"] == 2 and s["workers_alive"] == 2
+    assert s["queue_depth"] >= 0 and s["disk_bytes"] > 0
+
+
+def chunked_multipart(content: bytes, boundary: str = "b0undary"):
+    """A multipart body sent without Content-Length (chunked), so the limit must act mid-stream."""
+    yield (f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"v.npy\"\r\n"
+           f"Content-Type: application/octet-stream\r\n\r\n").encode()
+    for k in range(0, len(content), 65536):
+        yield content[k:k + 65536]
+    yield f"\r\n--{boundary}--\r\n".encode()
+
+
+def test_upload_over_the_limit_is_413_while_streaming(server_factory):
+    s = server_factory(max_upload_bytes=200_000, workers=0)
+    big = npy_bytes(np.zeros((40, 40, 40), np.float32))  # 256 kB
+    with s.client() as c:
+        expect(post(c, big), 413, "limit")
+        r = c.post("/jobs", content=chunked_multipart(big),
+                   headers={"content-type": "multipart/form-data; boundary=b0undary"})
+        expect(r, 413, "limit")
+        assert c.get("/healthz").status_code == 200
+    assert not list((s.data_dir / "incoming").iterdir()), "a refused upload leaves no file"
+
+
+def test_token_guards_every_route(server_factory):
+    s = server_factory(token="s3cret-token", workers=0)
+    routes = [("GET", "/healthz"), ("GET", "/stats"), ("GET", "/jobs"), ("POST", "/jobs"),
+              ("GET", "/jobs/AAAAAAAAAAAAAAAA"), ("DELETE", "/jobs/AAAAAAAAAAAAAAAA"),
+              ("GET", "/jobs/AAAAAAAAAAAAAAAA/grid.exr"), ("GET", "/jobs/AAAAAAAAAAAAAAAA/volume"),
+              ("GET", "/jobs/AAAAAAAAAAAAAAAA/log"), ("GET", "/view/AAAAAAAAAAAAAAAA"),
+              ("GET", "/"), ("GET", "/web/index.html"), ("GET", "/openapi.json"), ("GET", "/docs")]
+    for token in (None, "wrong"):
+        with s.client(token=token) as c:
+            for method, path in routes:
+                r = c.request(method, path)
+                assert r.status_code == 401, f"{method} {path} without the token: {r.status_code}"
+    with s.client() as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/jobs").status_code == 200
+    with s.client(token=None) as c:
+        assert c.get("/jobs", params={"token": "s3cret-token"}).status_code == 200
