@@ -1,0 +1,164 @@
+"""Ray queries against a triangle soup: the only module that talks to embreex.
+
+Everything here is in world xyz. Embree's tnear is fixed at 0, so callers move ray origins off the
+surface they leave with `offset` before tracing.
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from embreex import rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+
+# Below this many rays a second thread costs more than it saves.
+_MIN_RAYS_PER_THREAD = 4096
+_MISS_T = np.float32(1e37)
+
+
+class RayQueryError(ValueError):
+    """Ray arrays of the wrong shape or length."""
+
+
+@dataclass(frozen=True, eq=False)
+class Hits:
+    """Closest hits of a batch of rays.
+
+    Attributes
+    ----------
+    t : ndarray, float32, shape (n,)
+        Ray parameter of the hit (world units when directions are unit), ``inf`` on a miss.
+    prim : ndarray, int32, shape (n,)
+        Index of the hit triangle in the scene's soup, -1 on a miss.
+    """
+
+    t: np.ndarray
+    prim: np.ndarray
+
+
+def _rays(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise RayQueryError(f"{name} must be (n, 3), got shape {a.shape}")
+    return a
+
+
+def offset(points: np.ndarray, normals: np.ndarray, eps: float,
+           directions: np.ndarray | None = None) -> np.ndarray:
+    """Ray origins moved `eps` off their surface, to the side the rays leave towards.
+
+    Parameters
+    ----------
+    points, normals : ndarray, shape (n, 3)
+        Surface points and unit normals, world xyz.
+    eps : float
+        Offset distance in world units.
+    directions : ndarray, shape (n, 3), optional
+        Ray directions; when given, each origin moves to the side of its surface that its ray
+        leaves towards (two-sided surfaces), else along `normals`.
+
+    Returns
+    -------
+    ndarray, float32, shape (n, 3)
+    """
+    n = np.asarray(normals, dtype=np.float32)
+    if directions is None:
+        step = np.float32(eps)
+    else:
+        cos = np.einsum("ij,ij->i", directions, n)
+        step = np.where(cos >= 0, np.float32(eps), np.float32(-eps))[:, None]
+    return np.ascontiguousarray(points + step * n, dtype=np.float32)
+
+
+class RayScene:
+    """An Embree scene over a triangle soup, answering closest-hit and occlusion queries.
+
+    Parameters
+    ----------
+    triangles : ndarray, shape (m, 3, 3)
+        Triangle corners in world xyz; triangle index = `prim` in `Hits`.
+    threads : int
+        Python threads one query is split over (Embree releases the GIL while tracing).
+    robust : bool
+        Embree's robust (slower, watertight-at-edges) traversal mode.
+    """
+
+    def __init__(self, triangles: np.ndarray, *, threads: int = 1, robust: bool = True):
+        tri = np.ascontiguousarray(triangles, dtype=np.float32)
+        if tri.ndim != 3 or tri.shape[1:] != (3, 3) or len(tri) == 0:
+            raise RayQueryError(f"triangles must be a non-empty (m, 3, 3) soup, got {tri.shape}")
+        self.n_triangles = len(tri)
+        self.threads = max(1, int(threads))
+        self._scene = rtcore_scene.EmbreeScene(robust=robust)
+        TriangleMesh(self._scene, tri)
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
+
+    def __getstate__(self):
+        raise TypeError("an Embree scene cannot be pickled: build a RayScene in each process")
+
+    def _split(self, n: int) -> list[slice]:
+        k = min(self.threads, max(1, n // _MIN_RAYS_PER_THREAD))
+        edges = np.linspace(0, n, k + 1).astype(int)
+        return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+    def _map(self, fn, n: int) -> None:
+        parts = self._split(n)
+        if len(parts) == 1 or self._pool is None:
+            for s in parts:
+                fn(s)
+        else:
+            list(self._pool.map(fn, parts))
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """Closest hit of each ray ``origins + t * directions``, t > 0.
+
+        Parameters
+        ----------
+        origins, directions : ndarray, shape (n, 3)
+            World xyz; directions need not be unit (t is then in units of their length).
+
+        Returns
+        -------
+        Hits
+        """
+        o, d = _rays(origins, "origins"), _rays(directions, "directions")
+        if len(o) != len(d):
+            raise RayQueryError(f"{len(o)} origins but {len(d)} directions")
+        t = np.empty(len(o), np.float32)
+        prim = np.empty(len(o), np.int32)
+
+        def run(s: slice) -> None:
+            out = self._scene.run(o[s], d[s], query="INTERSECT", output=True)
+            t[s] = out["tfar"]
+            prim[s] = out["primID"]
+
+        self._map(run, len(o))
+        t[prim < 0] = np.inf
+        return Hits(t=t, prim=prim)
+
+    def occluded(self, origins: np.ndarray, directions: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+        """Whether anything blocks each segment ``origins + t * directions``, 0 < t < tmax.
+
+        Parameters
+        ----------
+        origins, directions : ndarray, shape (n, 3)
+            World xyz.
+        tmax : ndarray, shape (n,)
+            Segment end, in units of each direction's length.
+
+        Returns
+        -------
+        ndarray, bool, shape (n,)
+        """
+        o, d = _rays(origins, "origins"), _rays(directions, "directions")
+        dist = np.array(tmax, dtype=np.float32, copy=True).reshape(-1)
+        if not (len(o) == len(d) == len(dist)):
+            raise RayQueryError(f"{len(o)} origins, {len(d)} directions, {len(dist)} tmax")
+        blocked = np.empty(len(o), bool)
+
+        def run(s: slice) -> None:
+            blocked[s] = self._scene.run(o[s], d[s], dists=dist[s], query="OCCLUDED") == 0
+
+        self._map(run, len(o))
+        return blocked
