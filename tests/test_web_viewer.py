@@ -1,0 +1,392 @@
+"""The browser viewer (web/) in a real headless Chromium: EXR reading, drawing, shadows, job states.
+
+A small HTTP server in this file serves web/ and fake jobs under the service's routes
+(`/view/{id}`, `/web/*`, `/jobs/{id}`, `/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's
+grid.exr is written with Python's OpenEXR as docs/design.md "The file" says, around a scene built
+by worker/scene.py.
+"""
+from __future__ import annotations
+
+import io
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import OpenEXR
+import pytest
+
+from worker.scene import SceneSettings, build_scene, wall_points
+
+pytestmark = pytest.mark.browser
+
+REPO = Path(__file__).resolve().parent.parent
+WEB = REPO / "web"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+HAS_MC_WORKER = (WEB / "mc-worker.js").exists()
+needs_mc = pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")
+
+# The fake job: a ball whose radius grows as the isovalue falls, inside the box.
+VOL_DIMS_XYZ = (26, 22, 30)
+VOL_SPACING = (1.0, 1.25, 0.9)
+VOL_ORIGIN = (-12.0, 3.0, 5.0)
+GRID_DIMS_XYZ = (13, 11, 15)
+ISOVALUES = np.array([0.2, 0.4, 0.6, 0.8], np.float32)
+LIGHT_LE = (16.0, 16.0, 16.0)
+
+
+def ball_volume() -> np.ndarray:
+    """C-order (z, y, x) float32 in [0, 1]: 1 at the ball's centre, 0 at its radius 0.45 * extent."""
+    w, h, d = VOL_DIMS_XYZ
+    z, y, x = np.meshgrid(*(np.arange(n) * s + o for n, s, o in zip((d, h, w), VOL_SPACING[::-1], VOL_ORIGIN[::-1])),
+                          indexing="ij")
+    lo = np.asarray(VOL_ORIGIN)
+    hi = lo + (np.asarray(VOL_DIMS_XYZ) - 1) * VOL_SPACING
+    c = (lo + hi) / 2
+    r = np.sqrt((x - c[0]) ** 2 + (y - c[1]) ** 2 + (z - c[2]) ** 2)
+    return np.clip(1 - r / (0.3 * np.max(hi - lo)), 0, 1).astype(np.float32)
+
+
+def volume_bounds():
+    lo = np.asarray(VOL_ORIGIN, np.float64)
+    return lo, lo + (np.asarray(VOL_DIMS_XYZ) - 1) * VOL_SPACING
+
+
+def write_job_exr(path: Path) -> dict:
+    """grid.exr as docs/design.md says; returns what was written, for the tests' expectations."""
+    lo, hi = volume_bounds()
+    scene = build_scene(SceneSettings(light_radiance=LIGHT_LE), lo, hi)
+    walls = wall_points(scene, 6)
+    W, H, D = GRID_DIMS_XYZ
+    spacing = (hi - lo) / (np.asarray(GRID_DIMS_XYZ) - 1)
+    k, j, i = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
+    total = np.stack([0.6 + 0.3 * i / W, 0.5 + 0.3 * j / H, 0.4 + 0.3 * k / D, np.ones_like(i, float)], -1)
+    indirect = total * np.array([0.3, 0.3, 0.3, 1.0])
+    rows = lambda a: a.reshape(D * H, W).astype(np.float16)
+    display = (np.array([0, 0], np.int32), np.array([W - 1, D * H - 1], np.int32))
+    L, n = len(ISOVALUES), len(walls.vertices)
+    level = (1 + 0.1 * np.arange(L))[:, None, None]
+    wall_total = (walls.albedo[None] * 1.2 * level).astype(np.float32)       # (L, n, 3)
+    wall_indirect = (walls.albedo[None] * 0.15 * level).astype(np.float32)
+    grid_header = {
+        "compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+        "illumgridVersion": 1,
+        "gridDims": np.array(GRID_DIMS_XYZ, np.int32), "gridOrigin": lo.astype(np.float32),
+        "gridSpacing": spacing.astype(np.float32),
+        "volumeDims": np.array(VOL_DIMS_XYZ, np.int32), "volumeOrigin": np.array(VOL_ORIGIN, np.float32),
+        "volumeSpacing": np.array(VOL_SPACING, np.float32),
+        "isovalues": [float(c) for c in ISOVALUES], "scene": scene.to_json(),
+        "bake": json.dumps({"method": "fake"}),
+    }
+    grid_channels = {}
+    for name, arr in (("total", total), ("indirect", indirect)):
+        for c, ch in enumerate("RGBA"):
+            grid_channels[f"{name}.{ch}"] = rows(arr[..., c])
+    walls_header = {
+        "compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, "displayWindow": display,
+        "wallVertices": walls.vertices.ravel().tolist(), "wallNormals": walls.normals.ravel().tolist(),
+        "wallAlbedo": walls.albedo.ravel().tolist(), "wallFaces": walls.faces.ravel().astype(float).tolist(),
+    }
+    walls_channels = {}
+    for name, arr in (("total", wall_total), ("indirect", wall_indirect)):
+        for c, ch in enumerate("RGB"):
+            walls_channels[f"{name}.{ch}"] = np.ascontiguousarray(arr[..., c])
+    OpenEXR.File([OpenEXR.Part(grid_header, grid_channels, "grid"),
+                  OpenEXR.Part(walls_header, walls_channels, "walls")]).write(str(path))
+    return {"scene": scene, "walls": walls}
+
+
+class FakeService(BaseHTTPRequestHandler):
+    """The service's routes for the page, over fixed files and job states."""
+
+    jobs: dict = {}
+    files: dict = {}
+
+    def log_message(self, *args):  # keep pytest output clean
+        pass
+
+    def send(self, code: int, body: bytes, ctype: str):
+        self.send_response(code)
+        self.send_header("Content-Type", ctype)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        self.wfile.write(body)
+
+    def do_GET(self):
+        path = self.path.split("?")[0]
+        parts = [p for p in path.split("/") if p]
+        if len(parts) == 2 and parts[0] == "view":
+            return self.send(200, (WEB / "index.html").read_bytes(), "text/html")
+        if len(parts) == 2 and parts[0] == "web" and (WEB / parts[1]).is_file():
+            ctype = {"js": "text/javascript", "css": "text/css", "html": "text/html"}.get(
+                parts[1].rsplit(".", 1)[-1], "application/octet-stream")
+            return self.send(200, (WEB / parts[1]).read_bytes(), ctype)
+        if parts and parts[0] == "files" and path in self.files:
+            return self.send(200, self.files[path], "application/octet-stream")
+        if len(parts) >= 2 and parts[0] == "jobs" and parts[1] in self.jobs:
+            job = self.jobs[parts[1]]
+            if len(parts) == 2:
+                return self.send(200, json.dumps(job["json"]).encode(), "application/json")
+            key = "/".join(parts[2:])
+            if key in job.get("files", {}):
+                return self.send(200, job["files"][key], "application/octet-stream")
+        return self.send(404, b'{"detail": "not found"}', "application/json")
+
+
+@pytest.fixture(scope="module")
+def fake_service(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("viewer")
+    written = write_job_exr(tmp / "grid.exr")
+    buf = io.BytesIO()
+    np.save(buf, ball_volume())
+    files = {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()}
+    FakeService.jobs = {
+        "done1": {"json": {"id": "done1", "state": "done", "progress": {"done": 4, "total": 4, "fraction": 1.0,
+                                                                        "eta_s": 0}, "error": None},
+                  "files": files},
+        "run1": {"json": {"id": "run1", "state": "running", "progress": {"done": 3, "total": 10, "fraction": 0.3,
+                                                                         "eta_s": 12}, "error": None}},
+        "fail1": {"json": {"id": "fail1", "state": "failed", "progress": {"done": 1, "total": 10, "fraction": 0.1,
+                                                                          "eta_s": None},
+                           "error": "ray tracer ran out of memory"}},
+    }
+    FakeService.files = {}
+    server = ThreadingHTTPServer(("127.0.0.1", 0), FakeService)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield {"url": f"http://127.0.0.1:{server.server_port}", "tmp": tmp, **written}
+    server.shutdown()
+    server.server_close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url: str):
+    page = browser.new_page(viewport={"width": 800, "height": 560})
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    return page, errors
+
+
+@pytest.fixture(scope="module")
+def viewer(browser, fake_service):
+    """The viewer on the finished fake job, its first surface drawn."""
+    if not HAS_MC_WORKER:
+        pytest.skip("web/mc-worker.js (surface extraction) is not there yet")
+    page, errors = open_page(browser, fake_service["url"] + "/view/done1")
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.evaluate("window.illumgrid.settled()")
+    yield page, errors
+    page.close()
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The canvas as an (h, w, 3) uint8 array, from a screenshot."""
+    import matplotlib.image as mpimg
+
+    png = page.locator("#view").screenshot()
+    return (mpimg.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------- the EXR reader
+
+
+def test_exr_reader_matches_python_openexr(browser, fake_service):
+    rng = np.random.default_rng(3)
+    half = rng.normal(1.0, 2.0, (37, 9)).astype(np.float16)          # 37 rows: a partial ZIP block
+    floats = rng.normal(0.0, 5.0, (5, 11)).astype(np.float32)
+    smooth = np.linspace(0, 1, 40 * 8, dtype=np.float32).reshape(40, 8)  # compresses: really zipped
+    attrs = {"anInt": 42, "aFloat": 2.5, "aString": "héllo {\"json\": 1}",
+             "aV3i": np.array([3, -4, 5], np.int32), "aV3f": np.array([0.5, 1.5, -2.0], np.float32),
+             "aList": [0.25, -1.0, 1e6]}
+    display = (np.array([0, 0], np.int32), np.array([8, 36], np.int32))
+    multi = fake_service["tmp"] / "reader-multi.exr"
+    OpenEXR.File([
+        OpenEXR.Part({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **attrs},
+                     {"h.R": half, "h.G": -half}, "zipped"),
+        OpenEXR.Part({"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage, "displayWindow": display},
+                     {"f": floats}, "raw"),
+        OpenEXR.Part({"compression": OpenEXR.ZIPS_COMPRESSION, "type": OpenEXR.scanlineimage, "displayWindow": display},
+                     {"s": smooth}, "zips"),
+    ]).write(str(multi))
+    single = fake_service["tmp"] / "reader-single.exr"
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"Y": smooth.astype(np.float16)}).write(str(single))
+    FakeService.files = {"/files/multi.exr": multi.read_bytes(), "/files/single.exr": single.read_bytes()}
+
+    page, _ = open_page(browser, fake_service["url"] + "/view/none")  # an unknown job: just a page to run in
+    got = page.evaluate("""async () => {
+      const m = await import('/web/exr.js');
+      const out = {};
+      for (const f of ['multi', 'single']) {
+        const parts = await m.parseExr(await (await fetch(`/files/${f}.exr`)).arrayBuffer());
+        out[f] = parts.map((p) => {
+          const h = {};
+          for (const [k, v] of Object.entries(p.header)) h[k] = ArrayBuffer.isView(v) ? Array.from(v) : v;
+          const ch = {};
+          for (const n of Object.keys(p.channels)) ch[n] = { type: p.channels[n].type, data: Array.from(m.channelAsFloat(p, n)) };
+          return { name: p.name ?? null, width: p.width, height: p.height, header: h, channels: ch };
+        });
+      }
+      return out;
+    }""")
+    page.close()
+    zipped, raw, zips = got["multi"]
+    assert (zipped["name"], raw["name"], zips["name"]) == ("zipped", "raw", "zips")
+    assert (zipped["width"], zipped["height"]) == (9, 37)
+    assert zipped["channels"]["h.R"]["type"] == "half" and raw["channels"]["f"]["type"] == "float"
+    np.testing.assert_array_equal(np.array(zipped["channels"]["h.R"]["data"], np.float32).reshape(37, 9),
+                                  half.astype(np.float32), err_msg="ZIP HALF channel differs from OpenEXR's")
+    np.testing.assert_array_equal(np.array(zipped["channels"]["h.G"]["data"], np.float32).reshape(37, 9),
+                                  -half.astype(np.float32))
+    np.testing.assert_array_equal(np.array(raw["channels"]["f"]["data"], np.float32).reshape(5, 11), floats,
+                                  err_msg="uncompressed FLOAT channel differs")
+    np.testing.assert_array_equal(np.array(zips["channels"]["s"]["data"], np.float32).reshape(40, 8), smooth,
+                                  err_msg="ZIPS FLOAT channel differs")
+    h = zipped["header"]
+    assert h["anInt"] == 42 and h["aFloat"] == 2.5 and h["aString"] == attrs["aString"]
+    assert h["aV3i"] == [3, -4, 5] and h["aV3f"] == [0.5, 1.5, -2.0]
+    np.testing.assert_allclose(h["aList"], attrs["aList"], rtol=1e-7)
+    assert h["compression"] == "zip" and raw["header"]["compression"] == "none"
+    (only,) = got["single"]
+    np.testing.assert_array_equal(np.array(only["channels"]["Y"]["data"], np.float32).reshape(40, 8),
+                                  smooth.astype(np.float16).astype(np.float32))
+
+
+# ------------------------------------------------------------------------------- job states
+
+
+@pytest.mark.parametrize("job, expected", [
+    ("run1", ["still running", "30 %", "3 / 10"]),
+    ("fail1", ["failed", "ray tracer ran out of memory"]),
+    ("nosuchjob", ["Unknown job", "nosuchjob"]),
+])
+def test_job_state_is_shown(browser, fake_service, job, expected):
+    page, _ = open_page(browser, fake_service["url"] + f"/view/{job}")
+    page.wait_for_function("document.getElementById('status-text').textContent !== 'Loading…'", timeout=20_000)
+    text = page.locator("#status").inner_text()
+    page.close()
+    for e in expected:
+        assert e in text, f"status for {job} should say {e!r}, says {text!r}"
+
+
+# ------------------------------------------------------------------------------- drawing
+
+
+@needs_mc
+def test_canvas_shows_a_lit_surface(viewer):
+    page, _ = viewer
+    img = canvas_pixels(page).astype(float)
+    assert page.evaluate("window.illumgrid.state().triangles") > 100
+    assert img.std() > 20, "canvas looks blank (almost uniform)"
+    assert (img.max(-1) > 60).mean() > 0.3, "less than 30 % of the canvas is lit"
+
+
+@needs_mc
+def test_isovalue_slider_changes_triangles_and_image(viewer):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.7)")
+    t_small, img_small = page.evaluate("window.illumgrid.state().triangles"), canvas_pixels(page)
+    # Drive the real range input, as a user would.
+    page.locator("#isovalue").fill("0.3")
+    page.wait_for_function("window.illumgrid.state().meshIsovalue === 0.3", timeout=20_000)
+    page.evaluate("window.illumgrid.settled()")
+    t_big, img_big = page.evaluate("window.illumgrid.state().triangles"), canvas_pixels(page)
+    assert page.locator("#isovalue-value").inner_text().startswith("0.3")
+    assert t_big > t_small * 1.5, f"a lower isovalue should give a bigger ball: {t_small} -> {t_big} triangles"
+    assert np.abs(img_big.astype(int) - img_small).mean() > 3, "image did not change with the isovalue"
+    assert float(page.locator("#extract-ms").inner_text()) >= 0
+    assert float(page.locator("#frame-ms").inner_text()) > 0
+    assert int(page.locator("#triangles").inner_text()) == t_big
+
+
+@needs_mc
+def test_global_and_local_lighting_differ(viewer):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.5)")
+    images = {}
+    for mode in ("hybrid", "grid", "local"):
+        page.evaluate(f"window.illumgrid.setMode('{mode}')")
+        images[mode] = canvas_pixels(page).astype(int)
+    page.evaluate("window.illumgrid.setMode('hybrid')")
+    assert np.abs(images["hybrid"] - images["local"]).mean() > 5, "GI and local lighting look the same"
+    assert np.abs(images["grid"] - images["local"]).mean() > 5, "grid and local lighting look the same"
+
+
+def floor_points(fake_service, fractions):
+    """World points on the floor at (right, depth) fractions of the box."""
+    scene = fake_service["scene"]
+    floor = scene.wall("floor")
+    c, u, v = (np.asarray(a) for a in (floor.corner, floor.u, floor.v))
+    return [(c + s * u + t * v).tolist() for s, t in fractions]
+
+
+@needs_mc
+def test_floor_under_the_object_is_shadowed(viewer, fake_service):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.2)")
+    page.evaluate("window.illumgrid.setCamera({azimuth: 0, elevation: 0.75})")
+    under = floor_points(fake_service, [(0.5, 0.5)])
+    corners = floor_points(fake_service, [(0.1, 0.9), (0.9, 0.9)])
+    xy = page.evaluate("(p) => window.illumgrid.project(p)", under + corners)
+    img = canvas_pixels(page).astype(float)
+    lum = [img[int(y) - 2:int(y) + 3, int(x) - 2:int(x) + 3].mean() for x, y in xy]
+    page.evaluate("window.illumgrid.resetView()")
+    assert lum[0] < 0.7 * min(lum[1:]), f"floor under the ball ({lum[0]:.0f}) not darker than its corners {lum[1:]}"
+
+
+@needs_mc
+def test_live_direct_light_matches_quadrature_where_unshadowed(viewer, fake_service):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.5)")
+    pts = np.array(floor_points(fake_service, [(0.15, 0.2), (0.8, 0.85), (0.5, 0.95)]))
+    n = np.tile(np.asarray(fake_service["scene"].wall("floor").normal), (len(pts), 1))
+    albedo = [0.5, 0.5, 0.5]
+    got = np.array(page.evaluate("([p, n, a]) => Array.from(window.illumgrid.readDirectAt(p, n, {albedo: a, transmission: [0, 0, 0]}))",
+                                 [pts.ravel().tolist(), n.ravel().tolist(), albedo])).reshape(-1, 3)
+    light = fake_service["scene"].light
+    s = (np.arange(200) + 0.5) / 200
+    ys = (np.asarray(light.corner) + s[:, None, None] * np.asarray(light.u) + s[None, :, None] * np.asarray(light.v)).reshape(-1, 3)
+    wi = ys[None] - pts[:, None]
+    d2 = (wi ** 2).sum(-1)
+    wi /= np.sqrt(d2)[..., None]
+    g = np.clip((wi * n[:, None]).sum(-1), 0, None) * np.clip(-(wi @ np.asarray(light.normal)), 0, None) / d2
+    expected = 0.5 / np.pi * LIGHT_LE[0] * light.area * g.mean(-1)
+    np.testing.assert_allclose(got[:, 0], expected, rtol=0.05,
+                               err_msg="GPU direct light differs from the light's quadrature on open floor")
+    shadowed = np.array(page.evaluate("([p, n]) => Array.from(window.illumgrid.readDirectAt(p, n))",
+                                      [floor_points(fake_service, [(0.5, 0.5)])[0], n[0].tolist()]))
+    assert shadowed[0] < 0.1 * expected.max(), f"floor under the ball gets direct light {shadowed[0]}"
+
+
+@needs_mc
+def test_viewer_logs_no_console_errors(viewer):
+    page, errors = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.45)")
+    page.locator("#play").click()
+    page.wait_for_timeout(500)
+    page.locator("#play").click()
+    page.locator("#reset-view").click()
+    assert not errors, f"console errors: {errors}"
+
+
+@needs_mc
+def test_screenshot_of_the_viewer_is_saved(viewer):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.4)")
+    png = page.screenshot()
+    (REPO / "docs").mkdir(exist_ok=True)
+    out = REPO / "docs" / "viewer.png"
+    out.write_bytes(png)
+    assert out.stat().st_size > 10_000

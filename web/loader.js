@@ -1,0 +1,174 @@
+// Fetching a job: its state, then its volume and grid with byte progress.
+
+import { parseExr, channelAsFloat } from './exr.js';
+import { parseNpy } from './npy.js';
+
+export class JobError extends Error {
+  /** @param {'unknown'|'failed'|'cancelled'|'network'} kind */
+  constructor(kind, message) {
+    super(message);
+    this.name = 'JobError';
+    this.kind = kind;
+  }
+}
+
+/** The job id from `/view/{id}` or `?job=`. */
+export function jobIdFromLocation(loc = window.location) {
+  const q = new URLSearchParams(loc.search).get('job');
+  if (q) return q;
+  const m = /\/view\/([^/?#]+)/.exec(loc.pathname);
+  return m ? decodeURIComponent(m[1]) : null;
+}
+
+/** GET /jobs/{id}; throws JobError('unknown') on 404. */
+export async function fetchJob(id) {
+  const r = await fetch(`/jobs/${encodeURIComponent(id)}`, { cache: 'no-store' });
+  if (r.status === 404) throw new JobError('unknown', `No job with id “${id}”.`);
+  if (!r.ok) throw new JobError('network', `GET /jobs/${id} answered ${r.status}.`);
+  return r.json();
+}
+
+/**
+ * Poll the job until it is done.
+ * @param {(job: object) => void} onState  called with every state seen
+ */
+export async function waitForJob(id, onState, intervalMs = 1000) {
+  for (;;) {
+    const job = await fetchJob(id);
+    onState(job);
+    if (job.state === 'done') return job;
+    if (job.state === 'failed') throw new JobError('failed', job.error || 'the bake failed');
+    if (job.state === 'cancelled') throw new JobError('cancelled', 'the job was cancelled');
+    await new Promise((res) => setTimeout(res, intervalMs));
+  }
+}
+
+/** Fetch a URL into an ArrayBuffer, reporting (loadedBytes, totalBytes|0). */
+export async function fetchWithProgress(url, onProgress) {
+  const r = await fetch(url);
+  if (!r.ok) throw new JobError(r.status === 404 ? 'unknown' : 'network', `GET ${url} answered ${r.status}.`);
+  const total = Number(r.headers.get('content-length')) || 0;
+  if (!r.body) {
+    const b = await r.arrayBuffer();
+    onProgress(b.byteLength, total);
+    return b;
+  }
+  const reader = r.body.getReader();
+  const chunks = [];
+  let loaded = 0;
+  for (;;) {
+    const { done, value } = await reader.read();
+    if (done) break;
+    chunks.push(value);
+    loaded += value.length;
+    onProgress(loaded, total);
+  }
+  const out = new Uint8Array(loaded);
+  let o = 0;
+  for (const c of chunks) { out.set(c, o); o += c.length; }
+  return out.buffer;
+}
+
+function v3(h, name, fallback) {
+  const v = h[name];
+  if (!v) {
+    if (fallback) return fallback;
+    throw new JobError('network', `grid.exr has no ${name} attribute`);
+  }
+  return Array.from(v);
+}
+
+/**
+ * Turn the parsed grid.exr into the viewer's data.
+ * @returns {{grid, walls, volumeMeta, isovalues: Float32Array, scene: object, bake: object}}
+ */
+export function interpretGridFile(parts) {
+  const grid = parts.find((p) => p.name === 'grid') ?? parts[0];
+  const walls = parts.find((p) => p.name === 'walls');
+  const h = grid.header;
+  const dims = v3(h, 'gridDims');
+  const [W, H, D] = dims;
+  if (grid.width !== W || grid.height !== H * D) {
+    throw new JobError('network', `grid part is ${grid.width}x${grid.height}, gridDims say ${W}x${H * D}`);
+  }
+  const interleave = (prefix) => {
+    const n = W * H * D;
+    const out = new Uint16Array(n * 4);
+    const names = ['R', 'G', 'B', 'A'].map((c) => `${prefix}.${c}`);
+    names.forEach((name, c) => {
+      const ch = grid.channels[name];
+      if (!ch) {
+        if (c === 3) { for (let i = 0; i < n; i++) out[i * 4 + 3] = 0x3c00; return; } // alpha 1
+        throw new JobError('network', `grid part has no channel ${name}`);
+      }
+      const src = ch.type === 'half' ? ch.data : null;
+      if (!src) throw new JobError('network', `grid channel ${name} is ${ch.type}, expected half`);
+      for (let i = 0; i < n; i++) out[i * 4 + c] = src[i];
+    });
+    return out;
+  };
+  const parseJson = (s) => { try { return s ? JSON.parse(s) : {}; } catch { return {}; } };
+  const result = {
+    grid: {
+      dims, origin: v3(h, 'gridOrigin'), spacing: v3(h, 'gridSpacing'),
+      total: interleave('total'), indirect: interleave('indirect'),
+    },
+    volumeMeta: {
+      dims: v3(h, 'volumeDims', dims), origin: v3(h, 'volumeOrigin', [0, 0, 0]),
+      spacing: v3(h, 'volumeSpacing', [1, 1, 1]),
+    },
+    isovalues: Float32Array.from(h.isovalues ?? []),
+    scene: parseJson(h.scene),
+    bake: parseJson(h.bake),
+    walls: null,
+  };
+  if (walls) {
+    const wh = walls.header;
+    const rgb = (prefix) => {
+      const n = walls.width * walls.height;
+      const out = new Float32Array(n * 3);
+      ['R', 'G', 'B'].forEach((c, k) => {
+        const src = channelAsFloat(walls, `${prefix}.${c}`);
+        for (let i = 0; i < n; i++) out[i * 3 + k] = src[i];
+      });
+      return out;
+    };
+    result.walls = {
+      vertexCount: walls.width, levels: walls.height,
+      positions: Float32Array.from(wh.wallVertices ?? []),
+      normals: Float32Array.from(wh.wallNormals ?? []),
+      albedo: Float32Array.from(wh.wallAlbedo ?? []),
+      indices: Uint32Array.from(wh.wallFaces ?? []),
+      total: rgb('total'), indirect: rgb('indirect'),
+    };
+  }
+  return result;
+}
+
+/**
+ * Download and decode a finished job's grid and volume.
+ * @param {(fraction: number, text: string) => void} onProgress
+ */
+export async function loadJobData(id, onProgress) {
+  const loaded = { grid: 0, volume: 0 };
+  const totals = { grid: 0, volume: 0 };
+  const report = () => {
+    const t = totals.grid + totals.volume;
+    const l = loaded.grid + loaded.volume;
+    const mb = (x) => (x / 1048576).toFixed(1);
+    onProgress(t ? l / t : 0, t ? `${mb(l)} / ${mb(t)} MB` : `${mb(l)} MB`);
+  };
+  const get = (key, url) => fetchWithProgress(url, (l, t) => { loaded[key] = l; totals[key] = t; report(); });
+  const base = `/jobs/${encodeURIComponent(id)}`;
+  const [gridBuf, volBuf] = await Promise.all([get('grid', `${base}/grid.exr`), get('volume', `${base}/volume`)]);
+  onProgress(1, 'decoding');
+  const data = interpretGridFile(await parseExr(gridBuf));
+  const npy = parseNpy(volBuf);
+  if (npy.shape.length !== 3) throw new JobError('network', `volume has shape (${npy.shape}), expected 3 dims`);
+  const [D, H, W] = npy.shape;
+  data.volume = {
+    data: npy.data instanceof Float32Array ? npy.data : Float32Array.from(npy.data),
+    dims: [W, H, D], spacing: data.volumeMeta.spacing, origin: data.volumeMeta.origin,
+  };
+  return data;
+}

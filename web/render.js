@@ -1,0 +1,606 @@
+// WebGL2 drawing: the isosurface, the Cornell box walls, the light, and live area-light shadows.
+//
+// Direct light is computed per fragment from N stratified points on the light rectangle; each
+// point has six depth faces (a cube map laid out in a 2D texture array, storing distance/far),
+// rendered progressively after each new mesh. All positions are world xyz.
+
+import { lookAt, multiply, perspective, sub, length, normalize, cross, add, scale } from './math.js';
+
+export class WebGLUnavailableError extends Error {
+  constructor(message) {
+    super(message);
+    this.name = 'WebGLUnavailableError';
+  }
+}
+
+export const MAX_LIGHT_POINTS = 16;
+
+const SHADE_GLSL = `
+#define PI 3.14159265
+#define MAXL ${MAX_LIGHT_POINTS}
+uniform highp sampler2DArrayShadow uShadow;
+uniform int uLightCount;
+uniform vec3 uLightPts[MAXL];
+uniform vec3 uLightN;
+uniform vec3 uLe;
+uniform float uLightArea;
+uniform float uShadowFar;
+uniform float uShadowTexel;   // 2 / map size: a face texel's width at unit distance
+
+// Visibility of light point l from world point p (1 lit, 0 shadowed), filtered 2x2 by the sampler.
+float visibility(int l, vec3 p) {
+  vec3 d = p - uLightPts[l];
+  vec3 ad = abs(d);
+  float major, u, v, s;
+  int axis;
+  if (ad.x >= ad.y && ad.x >= ad.z) { axis = 0; major = ad.x; s = d.x; u = d.y; v = d.z; }
+  else if (ad.y >= ad.z) { axis = 1; major = ad.y; s = d.y; u = d.z; v = d.x; }
+  else { axis = 2; major = ad.z; s = d.z; u = d.x; v = d.y; }
+  int face = axis * 2 + (s > 0.0 ? 0 : 1);
+  float dist = length(d);
+  float ref = (dist - 1.5 * uShadowTexel * dist) / uShadowFar;
+  return texture(uShadow, vec4(0.5 * u / major + 0.5, 0.5 * v / major + 0.5, float(l * 6 + face), ref));
+}
+
+// Lo from the area light at p: albedo/pi * E_front + transmission/pi * E_back, with a Phong
+// lobe (normalised, exponent shin, weight ks) seen from direction wo. n is the unit normal.
+vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, out vec3 spec) {
+  float Ef = 0.0, Eb = 0.0, S = 0.0;
+  for (int l = 0; l < MAXL; l++) {
+    if (l >= uLightCount) break;
+    vec3 wi = uLightPts[l] - p;
+    float d2 = dot(wi, wi);
+    wi *= inversesqrt(d2);
+    float cl = dot(uLightN, -wi);
+    if (cl <= 0.0) continue;
+    float cn = dot(n, wi);
+    // Offset along the normal toward the light side by about two texels, against acne.
+    float off = 2.0 * uShadowTexel * sqrt(d2);
+    float V = visibility(l, p + n * (cn >= 0.0 ? off : -off));
+    float g = cl / d2 * V;
+    if (cn >= 0.0) {
+      Ef += g * cn;
+      S += g * cn * pow(max(dot(reflect(-wi, n), wo), 0.0), shin);
+    } else {
+      Eb -= g * cn;
+    }
+  }
+  float w = uLightArea / float(max(uLightCount, 1));
+  spec = uLe * w * S * ks * (shin + 2.0) / (2.0 * PI);
+  return uLe * w * (albedo / PI * Ef + trans / PI * Eb);
+}
+`;
+
+const TONE_GLSL = `
+uniform float uExposure;
+vec3 aces(vec3 x) {
+  return clamp((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0);
+}
+vec4 display(vec3 L) {
+  return vec4(pow(aces(L * uExposure), vec3(1.0 / 2.2)), 1.0);
+}
+`;
+
+const SCENE_VS = `#version 300 es
+in vec3 aPos;
+in vec3 aNormal;
+in vec3 aColor;      // walls: indirect or total radiance for the current isovalue
+in vec3 aAlbedo;
+uniform mat4 uViewProj;
+out vec3 vWorld;
+out vec3 vNormal;
+out vec3 vColor;
+out vec3 vAlbedo;
+void main() {
+  vWorld = aPos;
+  vNormal = aNormal;
+  vColor = aColor;
+  vAlbedo = aAlbedo;
+  gl_Position = uViewProj * vec4(aPos, 1.0);
+}`;
+
+// uMode: 0 local (headlight), 1 grid, 2 hybrid. uKind: 0 surface, 1 wall, 2 light.
+const SCENE_FS = `#version 300 es
+precision highp float;
+precision highp sampler3D;
+${SHADE_GLSL}
+${TONE_GLSL}
+in vec3 vWorld;
+in vec3 vNormal;
+in vec3 vColor;
+in vec3 vAlbedo;
+uniform int uMode;
+uniform int uKind;
+uniform bool uSpecular;
+uniform vec3 uEye;
+uniform sampler3D uGridTotal;
+uniform sampler3D uGridIndirect;
+uniform vec3 uGridOrigin, uGridSpacing, uGridDims;
+uniform vec3 uAlbedo, uTrans;
+uniform float uKs, uShin;
+out vec4 outColor;
+void main() {
+  vec3 wo = normalize(uEye - vWorld);
+  vec3 n = normalize(vNormal);
+  if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : display(uLe); return; }
+  if (uKind == 1) {
+    if (dot(n, wo) < 0.0) discard;   // walls are seen from inside the box only
+  } else if (dot(n, wo) < 0.0) {
+    n = -n;                          // two-sided surface: shade the side we see
+  }
+  vec3 albedo = uKind == 0 ? uAlbedo : vAlbedo;
+  vec3 trans = uKind == 0 ? uTrans : vec3(0.0);
+  float ks = uSpecular && uKind == 0 ? uKs : 0.0;
+  if (uMode == 0) {
+    float c = max(dot(n, wo), 0.0);
+    vec3 h = ks * pow(c, uShin) * vec3(1.0);
+    outColor = vec4(pow(clamp(albedo * (0.15 + 0.85 * c) + h, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+    return;
+  }
+  vec3 L;
+  vec3 spec;
+  if (uKind == 0) {
+    vec3 tc = ((vWorld - uGridOrigin) / uGridSpacing + 0.5) / uGridDims;
+    if (uMode == 1) {
+      L = texture(uGridTotal, tc).rgb;
+      if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, spec); else spec = vec3(0.0);
+    } else {
+      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, spec);
+    }
+  } else {
+    L = vColor;
+    if (uMode == 2) L += areaLight(vWorld, n, wo, albedo, trans, 0.0, 1.0, spec);
+    spec = vec3(0.0);
+  }
+  outColor = display(L + spec);
+}`;
+
+const SHADOW_VS = `#version 300 es
+in vec3 aPos;
+uniform vec3 uLightPos;
+uniform int uAxis;
+uniform float uSign, uNear, uFar;
+out vec3 vD;
+void main() {
+  vec3 d = aPos - uLightPos;
+  vD = d;
+  float f, u, v;
+  if (uAxis == 0) { f = d.x; u = d.y; v = d.z; }
+  else if (uAxis == 1) { f = d.y; u = d.z; v = d.x; }
+  else { f = d.z; u = d.x; v = d.y; }
+  f *= uSign;
+  gl_Position = vec4(u, v, f * (uFar + uNear) / (uFar - uNear) - 2.0 * uFar * uNear / (uFar - uNear), f);
+}`;
+
+const SHADOW_FS = `#version 300 es
+precision highp float;
+in vec3 vD;
+uniform float uFar;
+void main() { gl_FragDepth = length(vD) / uFar; }`;
+
+// Direct light at arbitrary points, one per pixel of a float target (for readDirectAt).
+const PROBE_VS = `#version 300 es
+in vec3 aPos;
+in vec3 aNormal;
+uniform vec2 uTarget;  // target width, height in pixels
+out vec3 vWorld;
+out vec3 vNormal;
+void main() {
+  float i = float(gl_VertexID);
+  float x = mod(i, uTarget.x), y = floor(i / uTarget.x);
+  gl_Position = vec4((x + 0.5) / uTarget.x * 2.0 - 1.0, (y + 0.5) / uTarget.y * 2.0 - 1.0, 0.0, 1.0);
+  gl_PointSize = 1.0;
+  vWorld = aPos;
+  vNormal = aNormal;
+}`;
+
+const PROBE_FS = `#version 300 es
+precision highp float;
+${SHADE_GLSL}
+in vec3 vWorld;
+in vec3 vNormal;
+uniform vec3 uAlbedo, uTrans;
+out vec4 outColor;
+void main() {
+  vec3 spec;
+  outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, spec), 1.0);
+}`;
+
+function compile(gl, vs, fs) {
+  const make = (type, src) => {
+    const s = gl.createShader(type);
+    gl.shaderSource(s, src);
+    gl.compileShader(s);
+    if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(`shader: ${gl.getShaderInfoLog(s)}`);
+    return s;
+  };
+  const p = gl.createProgram();
+  gl.attachShader(p, make(gl.VERTEX_SHADER, vs));
+  gl.attachShader(p, make(gl.FRAGMENT_SHADER, fs));
+  gl.bindAttribLocation(p, 0, 'aPos');
+  gl.bindAttribLocation(p, 1, 'aNormal');
+  gl.bindAttribLocation(p, 2, 'aColor');
+  gl.bindAttribLocation(p, 3, 'aAlbedo');
+  gl.linkProgram(p);
+  if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
+  const n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
+  const u = {};
+  for (let i = 0; i < n; i++) {
+    const name = gl.getActiveUniform(p, i).name.replace(/\[0\]$/, '');
+    u[name] = gl.getUniformLocation(p, name);
+  }
+  return { program: p, u };
+}
+
+/** A mesh in GPU buffers: attributes 0 position, 1 normal, 2 colour, 3 albedo; Uint32 indices. */
+class GpuMesh {
+  constructor(gl) {
+    this.gl = gl;
+    this.vao = gl.createVertexArray();
+    this.buffers = [];
+    this.ibo = gl.createBuffer();
+    this.count = 0;
+  }
+  attribute(slot, data, usage) {
+    const gl = this.gl;
+    gl.bindVertexArray(this.vao);
+    if (!this.buffers[slot]) this.buffers[slot] = gl.createBuffer();
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
+    gl.bufferData(gl.ARRAY_BUFFER, data, usage ?? gl.STATIC_DRAW);
+    gl.enableVertexAttribArray(slot);
+    gl.vertexAttribPointer(slot, 3, gl.FLOAT, false, 0, 0);
+    gl.bindVertexArray(null);
+  }
+  indices(data) {
+    const gl = this.gl;
+    gl.bindVertexArray(this.vao);
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
+    gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, data, gl.STATIC_DRAW);
+    gl.bindVertexArray(null);
+    this.count = data.length;
+  }
+  draw() {
+    if (!this.count) return;
+    const gl = this.gl;
+    gl.bindVertexArray(this.vao);
+    gl.drawElements(gl.TRIANGLES, this.count, gl.UNSIGNED_INT, 0);
+    gl.bindVertexArray(null);
+  }
+}
+
+/**
+ * Owns the GL context and everything drawn in it.
+ *
+ * @param {HTMLCanvasElement} canvas
+ * @param {object} data    the loaded job (see loader.interpretGridFile)
+ * @param {object} scene   readScene() output
+ * @param {number[][]} lightPoints  world xyz points on the light (at most MAX_LIGHT_POINTS)
+ * @throws {WebGLUnavailableError} when WebGL2 or float render targets are missing
+ */
+export class Renderer {
+  constructor(canvas, data, scene, lightPoints, { shadowSize = 256 } = {}) {
+    const gl = canvas.getContext('webgl2', { antialias: true, preserveDrawingBuffer: false });
+    if (!gl) throw new WebGLUnavailableError('This browser has no WebGL2, which the viewer needs.');
+    this.canvas = canvas;
+    this.gl = gl;
+    this.scene = scene;
+    this.data = data;
+    this.lightPoints = lightPoints.slice(0, MAX_LIGHT_POINTS);
+    this.shadowSize = shadowSize;
+    this.pointsReady = 0;
+    this.floatTargets = !!gl.getExtension('EXT_color_buffer_float');
+
+    this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
+    this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
+    this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
+
+    this.gridTotal = this.#gridTexture(data.grid.total);
+    this.gridIndirect = this.#gridTexture(data.grid.indirect);
+
+    const n = this.lightPoints.length;
+    this.shadowTex = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.shadowTex);
+    gl.texStorage3D(gl.TEXTURE_2D_ARRAY, 1, gl.DEPTH_COMPONENT32F, shadowSize, shadowSize, Math.max(n, 1) * 6);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_T, gl.CLAMP_TO_EDGE);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_COMPARE_MODE, gl.COMPARE_REF_TO_TEXTURE);
+    gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_COMPARE_FUNC, gl.LEQUAL);
+    this.shadowFbo = gl.createFramebuffer();
+
+    this.surface = new GpuMesh(gl);
+    this.walls = new GpuMesh(gl);
+    this.light = new GpuMesh(gl);
+    this.#buildWalls();
+    this.#buildLight();
+
+    const { lo, hi } = this.bounds();
+    this.shadowFar = 2 * length(sub(hi, lo));
+    this.shadowNear = 1e-3 * this.shadowFar;
+    this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
+  }
+
+  #gridTexture(rgbaHalf) {
+    const gl = this.gl;
+    const [W, H, D] = this.data.grid.dims;
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_3D, t);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texImage3D(gl.TEXTURE_3D, 0, gl.RGBA16F, W, H, D, 0, gl.RGBA, gl.HALF_FLOAT, rgbaHalf);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+    for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
+    return t;
+  }
+
+  #buildWalls() {
+    const w = this.data.walls;
+    if (!w || !w.vertexCount) return;
+    this.walls.attribute(0, w.positions);
+    this.walls.attribute(1, w.normals);
+    this.walls.attribute(3, w.albedo.length ? w.albedo : new Float32Array(w.vertexCount * 3).fill(0.7));
+    this.walls.attribute(2, new Float32Array(w.vertexCount * 3), this.gl.DYNAMIC_DRAW);
+    this.walls.indices(w.indices);
+  }
+
+  #buildLight() {
+    const L = this.scene.light;
+    // Just inside the ceiling so it does not fight with the wall in depth.
+    const c = add(L.corner, scale(L.normal, 1e-3 * length(L.edgeU)));
+    const p = [c, add(c, L.edgeU), add(add(c, L.edgeU), L.edgeV), add(c, L.edgeV)].flat();
+    this.light.attribute(0, new Float32Array(p));
+    this.light.attribute(1, new Float32Array([0, 1, 2, 3].flatMap(() => L.normal)));
+    this.light.indices(new Uint32Array([0, 1, 2, 0, 2, 3]));
+  }
+
+  /** World xyz box of everything drawn: the walls if any, else the volume. */
+  bounds() {
+    const w = this.data.walls;
+    const lo = [Infinity, Infinity, Infinity];
+    const hi = [-Infinity, -Infinity, -Infinity];
+    if (w && w.vertexCount) {
+      for (let i = 0; i < w.positions.length; i += 3) {
+        for (let a = 0; a < 3; a++) {
+          lo[a] = Math.min(lo[a], w.positions[i + a]);
+          hi[a] = Math.max(hi[a], w.positions[i + a]);
+        }
+      }
+      return { lo, hi };
+    }
+    const v = this.data.volume;
+    return { lo: [...v.origin], hi: v.origin.map((o, a) => o + (v.dims[a] - 1) * v.spacing[a]) };
+  }
+
+  /** Replace the isosurface mesh (world xyz positions and normals, Uint32 triangle indices). */
+  setSurface(positions, normals, indices) {
+    this.surface.attribute(0, positions);
+    this.surface.attribute(1, normals);
+    this.surface.indices(indices);
+    this.pointsReady = 0;  // the shadows must be redrawn for the new surface
+  }
+
+  /** Wall radiance for isovalue `iso`: lerp between the two baked levels that bracket it. */
+  setWallIsovalue(iso, isovalues) {
+    const w = this.data.walls;
+    if (!w || !w.vertexCount) return;
+    const src = this.settings.mode === 'grid' ? w.total : w.indirect;
+    const L = isovalues.length;
+    let l = 0;
+    let t = 0;
+    if (L > 1) {
+      while (l < L - 2 && iso > isovalues[l + 1]) l++;
+      t = Math.min(Math.max((iso - isovalues[l]) / (isovalues[l + 1] - isovalues[l] || 1), 0), 1);
+    }
+    const n = w.vertexCount * 3;
+    const a = src.subarray(l * n, (l + 1) * n);
+    const b = L > 1 ? src.subarray((l + 1) * n, (l + 2) * n) : a;
+    const out = new Float32Array(n);
+    for (let i = 0; i < n; i++) out[i] = a[i] + t * (b[i] - a[i]);
+    this.walls.attribute(2, out, this.gl.DYNAMIC_DRAW);
+    this.wallIso = iso;
+  }
+
+  /** True while there are light points whose shadows are not yet drawn. */
+  refining() { return this.pointsReady < this.lightPoints.length; }
+
+  /** Draw the shadow faces of up to `count` more light points. */
+  refineShadows(count) {
+    const gl = this.gl;
+    const end = Math.min(this.pointsReady + count, this.lightPoints.length);
+    if (end <= this.pointsReady) return;
+    const { program, u } = this.shadowProg;
+    gl.useProgram(program);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, this.shadowFbo);
+    gl.drawBuffers([gl.NONE]);
+    gl.readBuffer(gl.NONE);
+    gl.viewport(0, 0, this.shadowSize, this.shadowSize);
+    gl.enable(gl.DEPTH_TEST);
+    gl.disable(gl.CULL_FACE);
+    gl.disable(gl.BLEND);
+    gl.uniform1f(u.uNear, this.shadowNear);
+    gl.uniform1f(u.uFar, this.shadowFar);
+    for (let l = this.pointsReady; l < end; l++) {
+      gl.uniform3fv(u.uLightPos, this.lightPoints[l]);
+      for (let face = 0; face < 6; face++) {
+        gl.framebufferTextureLayer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, this.shadowTex, 0, l * 6 + face);
+        gl.clearDepth(1);
+        gl.clear(gl.DEPTH_BUFFER_BIT);
+        gl.uniform1i(u.uAxis, face >> 1);
+        gl.uniform1f(u.uSign, face & 1 ? -1 : 1);
+        this.surface.draw();
+      }
+    }
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    this.pointsReady = end;
+  }
+
+  #bindLightUniforms(u) {
+    const gl = this.gl;
+    const L = this.scene.light;
+    gl.activeTexture(gl.TEXTURE0);
+    gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.shadowTex);
+    gl.uniform1i(u.uShadow, 0);
+    gl.uniform1i(u.uLightCount, this.pointsReady);
+    gl.uniform3fv(u.uLightPts, new Float32Array(this.lightPoints.flat()));
+    gl.uniform3fv(u.uLightN, L.normal);
+    gl.uniform3fv(u.uLe, L.radiance);
+    gl.uniform1f(u.uLightArea, L.area);
+    gl.uniform1f(u.uShadowFar, this.shadowFar);
+    gl.uniform1f(u.uShadowTexel, 2 / this.shadowSize);
+  }
+
+  /** Draw a frame with the camera {eye, target, up, fovy}. */
+  draw(camera) {
+    const gl = this.gl;
+    const canvas = this.canvas;
+    const { lo, hi } = this.bounds();
+    const diag = length(sub(hi, lo));
+    const dist = length(sub(camera.eye, camera.target));
+    const near = Math.max(dist - 2 * diag, dist * 0.01, 1e-4 * diag);
+    const far = dist + 2 * diag;
+    const proj = perspective(camera.fovy, canvas.width / canvas.height, near, far);
+    this.viewProj = multiply(proj, lookAt(camera.eye, camera.target, camera.up));
+
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.viewport(0, 0, canvas.width, canvas.height);
+    gl.clearColor(0.06, 0.06, 0.07, 1);
+    gl.clearDepth(1);
+    gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+    gl.enable(gl.DEPTH_TEST);
+    gl.disable(gl.CULL_FACE);
+
+    const { program, u } = this.sceneProg;
+    const s = this.settings;
+    const m = this.scene.material;
+    const g = this.data.grid;
+    gl.useProgram(program);
+    this.#bindLightUniforms(u);
+    gl.activeTexture(gl.TEXTURE1);
+    gl.bindTexture(gl.TEXTURE_3D, this.gridTotal);
+    gl.uniform1i(u.uGridTotal, 1);
+    gl.activeTexture(gl.TEXTURE2);
+    gl.bindTexture(gl.TEXTURE_3D, this.gridIndirect);
+    gl.uniform1i(u.uGridIndirect, 2);
+    gl.uniform3fv(u.uGridOrigin, g.origin);
+    gl.uniform3fv(u.uGridSpacing, g.spacing);
+    gl.uniform3fv(u.uGridDims, g.dims);
+    gl.uniformMatrix4fv(u.uViewProj, false, this.viewProj);
+    gl.uniform3fv(u.uEye, camera.eye);
+    gl.uniform1i(u.uMode, { local: 0, grid: 1, hybrid: 2 }[s.mode]);
+    gl.uniform1i(u.uSpecular, s.specular ? 1 : 0);
+    gl.uniform1f(u.uExposure, s.exposure);
+    gl.uniform3fv(u.uAlbedo, m.albedo);
+    gl.uniform3fv(u.uTrans, m.transmission);
+    gl.uniform1f(u.uKs, m.specular);
+    gl.uniform1f(u.uShin, m.shininess);
+
+    gl.uniform1i(u.uKind, 0);
+    this.surface.draw();
+    if (s.walls) {
+      gl.uniform1i(u.uKind, 1);
+      this.walls.draw();
+      gl.uniform1i(u.uKind, 2);
+      this.light.draw();
+    }
+  }
+
+  /**
+   * Live direct light (no specular) at world points, from all light points' shadows.
+   * @param {Float32Array} positions  n*3 world xyz
+   * @param {Float32Array} normals    n*3 unit normals (the side to light)
+   * @param {{albedo: number[], transmission: number[]}} material
+   * @returns {Float32Array} n*3 radiance, W/(sr m^2)
+   */
+  readDirectAt(positions, normals, material) {
+    const gl = this.gl;
+    if (!this.floatTargets) throw new WebGLUnavailableError('float render targets (EXT_color_buffer_float) are missing');
+    this.refineShadows(this.lightPoints.length);
+    const n = positions.length / 3;
+    const width = Math.min(n, 1024);
+    const height = Math.ceil(n / width);
+    const tex = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, tex);
+    gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA32F, width, height);
+    const fbo = gl.createFramebuffer();
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+    gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
+    gl.drawBuffers([gl.COLOR_ATTACHMENT0]);
+    gl.viewport(0, 0, width, height);
+    gl.clearBufferfv(gl.COLOR, 0, [0, 0, 0, 0]);
+    gl.disable(gl.DEPTH_TEST);
+    gl.disable(gl.BLEND);
+    const mesh = new GpuMesh(gl);
+    mesh.attribute(0, positions);
+    mesh.attribute(1, normals);
+    const { program, u } = this.probeProg;
+    gl.useProgram(program);
+    this.#bindLightUniforms(u);
+    gl.uniform2f(u.uTarget, width, height);
+    gl.uniform3fv(u.uAlbedo, material.albedo);
+    gl.uniform3fv(u.uTrans, material.transmission);
+    gl.bindVertexArray(mesh.vao);
+    gl.drawArrays(gl.POINTS, 0, n);
+    gl.bindVertexArray(null);
+    const rgba = new Float32Array(width * height * 4);
+    gl.readPixels(0, 0, width, height, gl.RGBA, gl.FLOAT, rgba);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.deleteFramebuffer(fbo);
+    gl.deleteTexture(tex);
+    for (const b of mesh.buffers) if (b) gl.deleteBuffer(b);
+    gl.deleteBuffer(mesh.ibo);
+    gl.deleteVertexArray(mesh.vao);
+    const out = new Float32Array(n * 3);
+    for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) out[i * 3 + c] = rgba[i * 4 + c];
+    return out;
+  }
+}
+
+/**
+ * Orbit camera about a target in the scene's frame: starts at the open front of the box looking
+ * along +depth, `up` the scene's up axis.
+ */
+export class OrbitCamera {
+  constructor(bounds, up, depth) {
+    this.up = up;
+    this.forward0 = depth;
+    this.right0 = cross(depth, up);
+    this.bounds = bounds;
+    this.fovy = (40 * Math.PI) / 180;
+    this.reset();
+  }
+  reset() {
+    const { lo, hi } = this.bounds;
+    this.target = scale(add(lo, hi), 0.5);
+    const size = sub(hi, lo);
+    const radius = 0.5 * length(size);
+    this.distance = (radius / Math.sin(this.fovy / 2)) * 0.95;
+    this.azimuth = 0;
+    this.elevation = 0.12;
+  }
+  /** Unit vector from the target toward the eye. */
+  direction() {
+    const ce = Math.cos(this.elevation);
+    const back = scale(this.forward0, -ce * Math.cos(this.azimuth));
+    const side = scale(this.right0, ce * Math.sin(this.azimuth));
+    return normalize(add(add(back, side), scale(this.up, Math.sin(this.elevation))));
+  }
+  get eye() { return add(this.target, scale(this.direction(), this.distance)); }
+  basis() {
+    const f = scale(this.direction(), -1);
+    const r = normalize(cross(f, this.up));
+    return { forward: f, right: r, up: cross(r, f) };
+  }
+  orbit(dAzimuth, dElevation) {
+    this.azimuth += dAzimuth;
+    this.elevation = Math.min(Math.max(this.elevation + dElevation, -1.5), 1.5);
+  }
+  zoom(factor) { this.distance *= factor; }
+  pan(dx, dy) {
+    const { right, up } = this.basis();
+    const s = this.distance * Math.tan(this.fovy / 2) * 2;
+    this.target = add(this.target, add(scale(right, -dx * s), scale(up, dy * s)));
+  }
+  view() { return { eye: this.eye, target: this.target, up: this.basis().up, fovy: this.fovy }; }
+}
+

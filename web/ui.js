@@ -1,0 +1,123 @@
+// Controls and pointer interaction. Knows the DOM, not GL.
+
+const $ = (id) => document.getElementById(id);
+
+/** Show a status message over the canvas; `fraction` null hides the bar. */
+export function showStatus(text, { fraction = null, detail = '', error = false } = {}) {
+  const box = $('status');
+  box.hidden = false;
+  box.classList.toggle('error', error);
+  $('status-text').textContent = text;
+  $('status-detail').textContent = detail;
+  const bar = $('progress');
+  bar.hidden = fraction === null;
+  if (fraction !== null) bar.value = Math.min(Math.max(fraction, 0), 1);
+}
+
+export function hideStatus() { $('status').hidden = true; }
+
+export function setReadout(id, text) { $(id).textContent = text; }
+
+export function setNote(text) { $('note').textContent = text; }
+
+/**
+ * Wire the panel's controls to handlers.
+ * @param {{lo: number, hi: number, value: number}} range  the baked isovalue range
+ * @param {object} on  {isovalue(c), mode(m), specular(b), walls(b), exposure(ev), resetView(), screenshot()}
+ * @returns {{setIsovalue(c): void, setMode(m): void}}  update the controls from code
+ */
+export function bindControls(range, on) {
+  $('panel').hidden = false;
+  const slider = $('isovalue');
+  slider.min = String(range.lo);
+  slider.max = String(range.hi);
+  slider.step = String((range.hi - range.lo) / 1000 || 'any');
+  const showIso = (c) => { $('isovalue-value').textContent = Number(c).toPrecision(4); };
+  const setIsovalue = (c) => { slider.value = String(c); showIso(c); };
+  setIsovalue(range.value);
+  slider.addEventListener('input', () => { showIso(slider.value); on.isovalue(Number(slider.value)); });
+
+  let playing = null;
+  const play = $('play');
+  const stop = () => {
+    if (playing) cancelAnimationFrame(playing.raf);
+    playing = null;
+    play.setAttribute('aria-pressed', 'false');
+    play.textContent = '▶';
+  };
+  play.addEventListener('click', () => {
+    if (playing) { stop(); return; }
+    play.setAttribute('aria-pressed', 'true');
+    play.textContent = '⏸';
+    let dir = 1;
+    let last = performance.now();
+    const period = 8000; // ms for one sweep across the range
+    const step = (now) => {
+      const span = range.hi - range.lo;
+      let c = Number(slider.value) + (dir * span * (now - last)) / period;
+      last = now;
+      if (c >= range.hi) { c = range.hi; dir = -1; }
+      if (c <= range.lo) { c = range.lo; dir = 1; }
+      setIsovalue(c);
+      on.isovalue(c);
+      playing.raf = requestAnimationFrame(step);
+    };
+    playing = { raf: requestAnimationFrame(step) };
+  });
+
+  const radios = document.querySelectorAll('input[name=mode]');
+  radios.forEach((r) => r.addEventListener('change', () => { if (r.checked) on.mode(r.value); }));
+  const setMode = (m) => radios.forEach((r) => { r.checked = r.value === m; });
+  $('specular').addEventListener('change', (e) => on.specular(e.target.checked));
+  $('walls').addEventListener('change', (e) => on.walls(e.target.checked));
+  const exposure = $('exposure');
+  exposure.addEventListener('input', () => {
+    $('exposure-value').textContent = `${Number(exposure.value) > 0 ? '+' : ''}${exposure.value} EV`;
+    on.exposure(Number(exposure.value));
+  });
+  $('reset-view').addEventListener('click', () => on.resetView());
+  $('screenshot').addEventListener('click', () => on.screenshot());
+  return { setIsovalue, setMode };
+}
+
+/**
+ * Mouse and touch: left drag orbits, right or shift drag pans, wheel or pinch zooms.
+ * @param {() => void} changed  called after every camera change
+ */
+export function bindOrbit(canvas, camera, changed) {
+  const pointers = new Map();
+  let pinch = 0;
+  canvas.addEventListener('contextmenu', (e) => e.preventDefault());
+  canvas.addEventListener('pointerdown', (e) => {
+    canvas.setPointerCapture(e.pointerId);
+    pointers.set(e.pointerId, { x: e.clientX, y: e.clientY, pan: e.button === 2 || e.shiftKey });
+  });
+  const end = (e) => { pointers.delete(e.pointerId); pinch = 0; };
+  canvas.addEventListener('pointerup', end);
+  canvas.addEventListener('pointercancel', end);
+  canvas.addEventListener('pointermove', (e) => {
+    const p = pointers.get(e.pointerId);
+    if (!p) return;
+    const h = canvas.clientHeight || 1;
+    const dx = (e.clientX - p.x) / h;
+    const dy = (e.clientY - p.y) / h;
+    p.x = e.clientX;
+    p.y = e.clientY;
+    if (pointers.size === 2) {
+      const [a, b] = [...pointers.values()];
+      const d = Math.hypot(a.x - b.x, a.y - b.y);
+      if (pinch) camera.zoom(pinch / d);
+      pinch = d;
+    } else if (p.pan) {
+      camera.pan(dx, dy);
+    } else {
+      camera.orbit(-dx * 3, dy * 3);
+    }
+    changed();
+  });
+  canvas.addEventListener('wheel', (e) => {
+    e.preventDefault();
+    camera.zoom(Math.exp(e.deltaY * 0.001));
+    changed();
+  }, { passive: false });
+}

@@ -1,0 +1,290 @@
+// Entry point of /view/{id}: wait for the job, load it, extract surfaces in the worker, draw.
+
+import { JobError, jobIdFromLocation, loadJobData, waitForJob } from './loader.js';
+import { readScene, lightSamplePoints, seededRandom } from './scene.js';
+import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from './render.js';
+import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } from './ui.js';
+import { volumeNormals } from './volume.js';
+import { transformPoint } from './math.js';
+
+const canvas = document.getElementById('view');
+
+function fail(text, detail = '') {
+  showStatus(text, { error: true, detail });
+  document.body.dataset.state = 'error';
+}
+
+function describeJob(job) {
+  const p = job.progress ?? {};
+  const pct = p.fraction != null ? `${Math.round(p.fraction * 100)} %` : '';
+  const count = p.total ? `${p.done ?? 0} / ${p.total} level sets` : '';
+  const eta = p.eta_s != null ? `about ${Math.ceil(p.eta_s)} s left` : '';
+  return { fraction: p.fraction ?? 0, detail: [pct, count, eta].filter(Boolean).join(' · ') };
+}
+
+async function main() {
+  const id = jobIdFromLocation();
+  if (!id) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
+  if (!document.createElement('canvas').getContext('webgl2')) {
+    fail('WebGL2 is not available in this browser.', 'The viewer draws with WebGL2; try a current Chrome, Firefox or Safari.');
+    return;
+  }
+
+  let data;
+  try {
+    await waitForJob(id, (job) => {
+      if (job.state === 'queued' || job.state === 'running') {
+        const { fraction, detail } = describeJob(job);
+        document.body.dataset.state = job.state;
+        showStatus(job.state === 'queued' ? 'The job is queued; waiting for it to start…' : 'The job is still running: baking the illumination grid…',
+          { fraction, detail });
+      }
+    });
+    document.body.dataset.state = 'loading';
+    showStatus('Loading volume and illumination grid…', { fraction: 0 });
+    data = await loadJobData(id, (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }));
+  } catch (e) {
+    if (e instanceof JobError && e.kind === 'unknown') fail('Unknown job.', e.message);
+    else if (e instanceof JobError && e.kind === 'failed') fail('The job failed.', e.message);
+    else if (e instanceof JobError && e.kind === 'cancelled') fail('The job was cancelled.', '');
+    else fail('Could not load the job.', String(e.message ?? e));
+    return;
+  }
+  start(data);
+}
+
+function exposureBase(data) {
+  // Put the walls' (or grid's) mean luminance near the middle of the tone curve.
+  const src = data.walls?.total ?? null;
+  let sum = 0;
+  let n = 0;
+  if (src && src.length) {
+    for (let i = 0; i < src.length; i += 3) { sum += 0.2126 * src[i] + 0.7152 * src[i + 1] + 0.0722 * src[i + 2]; n++; }
+  }
+  const mean = n ? sum / n : 0;
+  return mean > 0 ? 0.6 / mean : 1;
+}
+
+function start(data) {
+  const isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);
+  const range = { lo: isovalues[0], hi: isovalues[isovalues.length - 1] };
+  let renderer;
+  let scene;
+  try {
+    const box = (() => {
+      const v = data.volume;
+      const lo = [...v.origin];
+      const hi = v.origin.map((o, a) => o + (v.dims[a] - 1) * v.spacing[a]);
+      const w = data.walls;
+      if (!w || !w.vertexCount) return { lo, hi };
+      for (let i = 0; i < w.positions.length; i += 3) {
+        for (let a = 0; a < 3; a++) { lo[a] = Math.min(lo[a], w.positions[i + a]); hi[a] = Math.max(hi[a], w.positions[i + a]); }
+      }
+      return { lo, hi };
+    })();
+    scene = readScene(data.scene, box);
+    const side = Math.round(Math.sqrt(MAX_LIGHT_POINTS));
+    renderer = new Renderer(canvas, data, scene, lightSamplePoints(scene.light, side, seededRandom(7)));
+  } catch (e) {
+    if (e instanceof WebGLUnavailableError) fail('WebGL2 is not available.', e.message);
+    else fail('The viewer could not start.', String(e.message ?? e));
+    return;
+  }
+  const camera = new OrbitCamera(renderer.bounds(), scene.up, scene.depth);
+  const base = exposureBase(data);
+  renderer.settings.exposure = base;
+
+  let iso = isovalues[Math.floor((isovalues.length - 1) / 2)] ?? range.lo;
+  if (isovalues.length > 1) iso = 0.5 * (isovalues[Math.floor((isovalues.length - 1) / 2)] + isovalues[Math.ceil((isovalues.length - 1) / 2)]);
+  let meshIso = null;
+  let triangles = 0;
+  let dirty = true;
+  let rafPending = false;
+  let frameMs = 0;
+  const drawnWaiters = [];
+
+  const resize = () => {
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.max(1, Math.round(canvas.clientWidth * dpr));
+    const h = Math.max(1, Math.round(canvas.clientHeight * dpr));
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; dirty = true; }
+  };
+
+  const drawNow = () => {
+    resize();
+    const t0 = performance.now();
+    if (renderer.refining()) renderer.refineShadows(4);
+    renderer.draw(camera.view());
+    frameMs = performance.now() - t0;
+  };
+
+  const frame = () => {
+    rafPending = false;
+    if (!dirty) return;
+    dirty = false;
+    drawNow();
+    setReadout('frame-ms', frameMs.toFixed(1));
+    setReadout('shadow-samples', `${renderer.pointsReady} / ${renderer.lightPoints.length}`);
+    if (renderer.refining()) requestDraw();
+    if (meshIso !== null) {
+      document.body.dataset.ready = '1';
+      if (!renderer.refining()) {
+        while (drawnWaiters.length) drawnWaiters.shift()();
+      }
+    }
+  };
+  function requestDraw() {
+    dirty = true;
+    if (!rafPending) { rafPending = true; requestAnimationFrame(frame); }
+  }
+  new ResizeObserver(requestDraw).observe(canvas);
+
+  // Surface extraction in the worker: one request in flight, the latest isovalue wins.
+  let worker = null;
+  let inFlight = false;
+  let wanted = iso;
+  let nextId = 1;
+  const isoWaiters = [];
+  const extract = () => {
+    if (!worker || inFlight || wanted === meshIso) return;
+    inFlight = true;
+    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++ });
+  };
+  const setIso = (c) => {
+    iso = c;
+    wanted = c;
+    renderer.setWallIsovalue(c, isovalues);
+    requestDraw();
+    extract();
+  };
+  try {
+    worker = new Worker('/web/mc-worker.js', { type: 'module' });
+  } catch (e) {
+    worker = null;
+  }
+  if (worker) {
+    worker.onerror = (e) => {
+      e.preventDefault?.();
+      worker = null;
+      setNote('Surface extraction is unavailable (the marching-cubes worker did not load); showing the box only.');
+      hideStatus();
+      requestDraw();
+    };
+    worker.onmessage = (e) => {
+      const m = e.data;
+      if (m.type === 'ready') {
+        hideStatus();
+        extract();
+      } else if (m.type === 'mesh') {
+        inFlight = false;
+        renderer.setSurface(m.positions, m.normals, m.indices);
+        meshIso = m.iso;
+        triangles = m.triangleCount;
+        setReadout('extract-ms', Number(m.ms).toFixed(1));
+        setReadout('triangles', String(triangles));
+        requestDraw();
+        for (let i = isoWaiters.length - 1; i >= 0; i--) {
+          if (isoWaiters[i].iso === m.iso) { isoWaiters[i].resolve(); isoWaiters.splice(i, 1); }
+        }
+        extract();
+      } else if (m.type === 'error') {
+        inFlight = false;
+        setNote(`Surface extraction failed: ${m.message ?? 'unknown error'}`);
+      }
+    };
+    const v = data.volume;
+    showStatus('Indexing the volume for surface extraction…', { fraction: null });
+    worker.postMessage({ type: 'volume', data: v.data.slice(), dims: v.dims, spacing: v.spacing, origin: v.origin });
+  }
+
+  const controls = bindControls({ ...range, value: iso }, {
+    isovalue: setIso,
+    mode: (m) => { renderer.settings.mode = m; renderer.setWallIsovalue(iso, isovalues); requestDraw(); },
+    specular: (b) => { renderer.settings.specular = b; requestDraw(); },
+    walls: (b) => { renderer.settings.walls = b; requestDraw(); },
+    exposure: (ev) => { renderer.settings.exposure = base * 2 ** ev; requestDraw(); },
+    resetView: () => { camera.reset(); requestDraw(); },
+    screenshot: () => {
+      drawNow(); // the drawing buffer is only valid until the task ends: capture right after drawing
+      canvas.toBlob((blob) => {
+        const a = document.createElement('a');
+        a.href = URL.createObjectURL(blob);
+        a.download = `illumgrid-${iso.toPrecision(4)}.png`;
+        a.click();
+        setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+      }, 'image/png');
+    },
+  });
+  bindOrbit(canvas, camera, requestDraw);
+  renderer.setWallIsovalue(iso, isovalues);
+  requestDraw();
+
+  const settled = () => new Promise((resolve) => { drawnWaiters.push(resolve); requestDraw(); });
+
+  // A small hook for tests and scripts.
+  window.illumgrid = {
+    isovalues: Array.from(isovalues),
+    /** Set the isovalue; resolves once its surface is drawn with all shadow samples. */
+    setIsovalue(c) {
+      controls.setIsovalue(c);
+      const done = new Promise((resolve) => {
+        if (meshIso === c) resolve(); else isoWaiters.push({ iso: c, resolve });
+      });
+      setIso(c);
+      return done.then(settled);
+    },
+    setMode(m) {
+      if (!['grid', 'hybrid', 'local'].includes(m)) throw new RangeError(`mode ${m} is not grid, hybrid or local`);
+      controls.setMode(m);
+      renderer.settings.mode = m;
+      renderer.setWallIsovalue(iso, isovalues);
+      return settled();
+    },
+    setOptions({ specular, walls, exposureEv } = {}) {
+      if (specular !== undefined) renderer.settings.specular = specular;
+      if (walls !== undefined) renderer.settings.walls = walls;
+      if (exposureEv !== undefined) renderer.settings.exposure = base * 2 ** exposureEv;
+      return settled();
+    },
+    /** Camera angles in radians about the box centre; distance in world units. */
+    setCamera({ azimuth, elevation, distance } = {}) {
+      if (azimuth !== undefined) camera.azimuth = azimuth;
+      if (elevation !== undefined) camera.elevation = elevation;
+      if (distance !== undefined) camera.distance = distance;
+      return settled();
+    },
+    resetView() { camera.reset(); return settled(); },
+    /** Canvas CSS-pixel coordinates [x, y] of world points (array of [x, y, z]). */
+    project(points) {
+      const m = renderer.viewProj;
+      return points.map((p) => {
+        const c = transformPoint(m, p);
+        return [(c[0] / c[3] * 0.5 + 0.5) * canvas.clientWidth, (0.5 - c[1] / c[3] * 0.5) * canvas.clientHeight];
+      });
+    },
+    /**
+     * Live direct light (all shadow samples, no specular) at world points.
+     * @param {number[]|Float32Array} positions  flat n*3 world xyz
+     * @param {number[]|Float32Array} [normals]  flat n*3; default: -grad of the volume
+     * @param {{albedo, transmission}} [material] default: the object's
+     * @returns {Float32Array} flat n*3 radiance W/(sr m^2)
+     */
+    readDirectAt(positions, normals = null, material = null) {
+      const p = Float32Array.from(positions);
+      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p);
+      const out = renderer.readDirectAt(p, n, material ?? scene.material);
+      requestDraw();
+      return out;
+    },
+    state() {
+      return {
+        isovalue: iso, meshIsovalue: meshIso, triangles, mode: renderer.settings.mode,
+        pointsReady: renderer.pointsReady, lightPoints: renderer.lightPoints.length,
+        light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
+      };
+    },
+    settled,
+  };
+}
+
+main().catch((e) => fail('The viewer stopped on an error.', String(e?.message ?? e)));
