@@ -1,0 +1,87 @@
+// Time web/mc.js per isovalue on synthetic head-like volumes (node, single thread).
+//
+// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
+// The field is a ball whose shell is folded by a gyroid and roughened by a few random low
+// frequency waves, a stand-in for an MRI head's brain / skull surfaces. Prints the index build
+// time and the median (and min) extraction ms for three isovalues per size.
+import { buildIndex, extract } from '../web/mc.js';
+
+/** Small seeded generator (mulberry32) so every run times the same volume. */
+function makeRandom(seed) {
+  let a = seed >>> 0;
+  return () => {
+    a = (a + 0x6d2b79f5) >>> 0;
+    let t = a;
+    t = Math.imul(t ^ (t >>> 15), t | 1);
+    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
+    return ((t ^ (t >>> 14)) >>> 0) / 4294967296;
+  };
+}
+
+export function headLikeVolume(n, seed = 1) {
+  const random = makeRandom(seed);
+  const waves = Array.from({ length: 6 }, () => ({
+    k: [0, 1, 2].map(() => (random() - 0.5) * 0.5),
+    phase: random() * 2 * Math.PI,
+    amp: 0.04 + 0.04 * random(),
+  }));
+  const volume = new Float32Array(n * n * n);
+  const fold = (2 * Math.PI * 6) / n; // six gyroid periods across the box
+  let v = 0;
+  for (let k = 0; k < n; k++) {
+    for (let j = 0; j < n; j++) {
+      for (let i = 0; i < n; i++, v++) {
+        const x = (2 * i) / (n - 1) - 1;
+        const y = (2 * j) / (n - 1) - 1;
+        const z = (2 * k) / (n - 1) - 1;
+        const r = Math.sqrt(x * x + 1.2 * y * y + 0.9 * z * z);
+        const gyroid = Math.sin(i * fold) * Math.cos(j * fold) + Math.sin(j * fold) * Math.cos(k * fold) +
+          Math.sin(k * fold) * Math.cos(i * fold);
+        let noise = 0;
+        for (const w of waves) noise += w.amp * Math.sin(w.k[0] * i * 8 / n * 16 + w.k[1] * j * 8 / n * 16 + w.k[2] * k * 8 / n * 16 + w.phase);
+        volume[v] = Math.max(0, 1 - r) * (1 + 0.25 * gyroid) + noise;
+      }
+    }
+  }
+  return volume;
+}
+
+function median(xs) {
+  const s = [...xs].sort((a, b) => a - b);
+  return s[Math.floor(s.length / 2)];
+}
+
+function main() {
+  const sizes = (process.argv[2] || '64,128,256').split(',').map(Number);
+  const repeats = Number(process.argv[3] || 15);
+  const isovalues = [0.15, 0.3, 0.45];
+  console.log('size   index_ms  iso   median_ms  min_ms  vertices  triangles');
+  for (const n of sizes) {
+    const volume = headLikeVolume(n);
+    const dims = [n, n, n];
+    const spacing = [1, 1, 1];
+    const origin = [0, 0, 0];
+    const builds = [];
+    let index;
+    for (let r = 0; r < 5; r++) {
+      const t0 = performance.now();
+      index = buildIndex(volume, dims);
+      builds.push(performance.now() - t0);
+    }
+    let mesh;
+    for (const iso of isovalues) mesh = extract(volume, dims, spacing, origin, iso, index, mesh); // warm up
+    for (const iso of isovalues) {
+      const times = [];
+      for (let r = 0; r < repeats; r++) {
+        const t0 = performance.now();
+        mesh = extract(volume, dims, spacing, origin, iso, index, mesh);
+        times.push(performance.now() - t0);
+      }
+      console.log(`${String(n).padEnd(6)} ${median(builds).toFixed(1).padStart(8)}  ${iso.toFixed(2)}  ` +
+        `${median(times).toFixed(2).padStart(9)}  ${Math.min(...times).toFixed(2).padStart(6)}  ` +
+        `${String(mesh.vertexCount).padStart(8)}  ${String(mesh.triangleCount).padStart(9)}`);
+    }
+  }
+}
+
+if (import.meta.url === `file://${process.argv[1]}`) main();
