@@ -43,6 +43,7 @@ def test_grid_spec_corners_lie_on_the_bounding_box():
     far = np.asarray(spec.origin) + (np.asarray(spec.dims_xyz) - 1) * spec.spacing
     assert np.allclose(far, hi), f"far corner {far}, bounding box {hi}"
     assert max(spec.spacing) <= (hi - lo).max() / 15 + 1e-12
+    assert GridSpec.from_dict(spec.to_dict()) == spec
 
 
 # The field's steepest slope (channel B, about 0.085 per world unit here) times one grid cell

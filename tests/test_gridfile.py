@@ -8,6 +8,7 @@ import pytest
 
 from worker.grid import GridSpec, IlluminationGrid
 from worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
+from worker.volume import Volume
 
 
 def sample_bake(rng, dims=(5, 4, 3), n=7, levels=3):
@@ -45,6 +46,18 @@ def test_round_trip_through_our_reader(written):
     assert json.loads(got.scene_json) == {"up": "+z"} and got.bake_meta == meta["bake"]
     assert got.volume_dims == (40, 30, 20)
     assert np.allclose(got.volume_origin, meta["volume_origin"]) and np.allclose(got.volume_spacing, meta["volume_spacing"])
+
+
+def test_metadata_from_keywords_and_volume(tmp_path):
+    grid, walls, meta = sample_bake(np.random.default_rng(5))
+    vol = Volume(np.zeros((20, 30, 40)), spacing=(0.05, 0.0333, 0.225), origin=(-1.0, 2.0, 0.5))
+    path = write_grid(tmp_path / "g.exr", grid, walls, {"hash": "cd34"}, isovalues=meta["isovalues"],
+                      scene_json=meta["scene"], volume=vol)
+    got = read_grid(path)
+    assert got.bake_meta == {"hash": "cd34"} and got.volume_dims == (40, 30, 20)
+    assert np.allclose(got.volume_spacing, vol.spacing) and np.allclose(got.isovalues, meta["isovalues"])
+    with pytest.raises(GridFileError, match="together"):
+        write_grid(path, grid, walls, {}, volume=vol)
 
 
 def test_layout_read_with_openexr_itself(written):

@@ -70,6 +70,15 @@ class GridSpec:
         """The grid's cell size in world units: its largest spacing."""
         return max(self.spacing)
 
+    def to_dict(self) -> dict:
+        """JSON-ready form: ``dims_xyz``, ``origin``, ``spacing`` as lists (xyz)."""
+        return {"dims_xyz": list(self.dims_xyz), "origin": list(self.origin), "spacing": list(self.spacing)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GridSpec:
+        """Inverse of ``to_dict``."""
+        return cls(tuple(d["dims_xyz"]), tuple(d["origin"]), tuple(d["spacing"]))
+
     def points(self, flat_index: np.ndarray | None = None) -> np.ndarray:
         """World xyz (n, 3) float64 of grid points given by C-order flat indices (all if None)."""
         if flat_index is None:

@@ -41,6 +41,7 @@ import numpy as np
 import OpenEXR
 
 from worker.grid import GridSpec, IlluminationGrid
+from worker.volume import Volume
 
 VERSION = 1
 GRID_CHANNELS = tuple(f"{q}.{c}" for q in ("total", "indirect") for c in "RGBA")
@@ -118,7 +119,16 @@ class GridFile:
     volume_spacing: tuple[float, float, float]
 
 
-def write_grid(path: str | os.PathLike, grid: IlluminationGrid, walls: WallSamples, meta: dict) -> Path:
+def write_grid(
+    path: str | os.PathLike,
+    grid: IlluminationGrid,
+    walls: WallSamples,
+    meta: dict,
+    *,
+    isovalues=None,
+    scene_json: str | None = None,
+    volume: Volume | None = None,
+) -> Path:
     """Write the grid file atomically (a temporary file in the same folder, then ``os.replace``).
 
     Parameters
@@ -128,8 +138,13 @@ def write_grid(path: str | os.PathLike, grid: IlluminationGrid, walls: WallSampl
     walls : WallSamples
         ``L`` rows, one per isovalue.
     meta : dict
-        ``isovalues`` (L floats, ascending), ``scene`` (JSON str or dict), ``bake`` (dict or
-        JSON str), ``volume_dims`` (W, H, D), ``volume_origin``, ``volume_spacing`` (xyz).
+        Either everything: ``isovalues`` (L floats, ascending), ``scene`` (JSON str or dict),
+        ``bake`` (dict or JSON str), ``volume_dims`` (W, H, D), ``volume_origin``,
+        ``volume_spacing`` (xyz); or, when the keywords below are given, the bake metadata alone.
+    isovalues : sequence of float, optional
+    scene_json : str, optional
+    volume : Volume, optional
+        Together, the rest of the metadata (the volume gives its dims, origin and spacing).
 
     Returns
     -------
@@ -142,6 +157,12 @@ def write_grid(path: str | os.PathLike, grid: IlluminationGrid, walls: WallSampl
         On missing metadata, inconsistent shapes, non-finite radiance, or a failed write.
     """
     path = Path(path)
+    keywords = (isovalues, scene_json, volume)
+    if any(k is not None for k in keywords):
+        if any(k is None for k in keywords):
+            raise GridFileError("isovalues, scene_json and volume go together")
+        meta = {"bake": meta, "isovalues": isovalues, "scene": scene_json, "volume_dims": volume.shape_xyz,
+                "volume_origin": volume.origin, "volume_spacing": volume.spacing}
     missing = {"isovalues", "scene", "bake", "volume_dims", "volume_origin", "volume_spacing"} - set(meta)
     if missing:
         raise GridFileError(f"grid file metadata lacks {sorted(missing)}")
