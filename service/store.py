@@ -19,6 +19,7 @@ import os
 import secrets
 import shutil
 import sqlite3
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -162,7 +163,7 @@ class Claim:
 class Store:
     """The job queue in `<data_dir>/illumgrid.db` (SQLite, WAL) and the job folders beside it.
 
-    Safe to use from many threads and processes at once: every call opens its own connection and
+    Safe to use from many threads and processes at once: each thread has its own connection and
     every change is one transaction (`BEGIN IMMEDIATE` where it reads before it writes).
 
     Parameters
@@ -183,6 +184,7 @@ class Store:
         (self.data_dir / "jobs").mkdir(parents=True, exist_ok=True)
         (self.data_dir / "incoming").mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "illumgrid.db"
+        self._local = threading.local()
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(_SCHEMA)
@@ -190,14 +192,15 @@ class Store:
     # ------------------------------------------------------------------ plumbing
     @contextmanager
     def _connect(self):
-        db = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
-        db.row_factory = sqlite3.Row
-        db.execute("PRAGMA foreign_keys=ON")
-        db.execute("PRAGMA synchronous=NORMAL")
-        try:
-            yield db
-        finally:
-            db.close()
+        """This thread's connection, kept open: closing the last one would checkpoint the WAL."""
+        db = getattr(self._local, "db", None)
+        if db is None:
+            db = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
+            db.row_factory = sqlite3.Row
+            db.execute("PRAGMA foreign_keys=ON")
+            db.execute("PRAGMA synchronous=NORMAL")
+            self._local.db = db
+        yield db
 
     @contextmanager
     def _write(self):

@@ -1,0 +1,204 @@
+"""Jobs end to end over real HTTP: the served grid equals an in-process bake; cancel, restarts,
+killed workers and many small jobs all end where they should."""
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import os
+import signal
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
+
+FINAL = ("done", "failed", "cancelled")
+
+
+def submit(client, values: np.ndarray, settings: dict) -> dict:
+    r = client.post("/jobs", files={"file": ("sphere.npy", npy_bytes(values))},
+                    data={"settings": json.dumps(settings)})
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def wait_until(client, job_id: str, pred, timeout: float = 120.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/jobs/{job_id}").json()
+        if pred(job):
+            return job
+        assert time.monotonic() < deadline, f"timed out; job is {job['state']}: {job}"
+        assert not (job["state"] in FINAL and job["state"] != "done"), f"job ended badly: {job}"
+        time.sleep(0.2)
+
+
+def done(job) -> bool:
+    return job["state"] == "done"
+
+
+def level_events(client, job_id: str) -> list[int]:
+    return [e["task"] for e in client.get(f"/jobs/{job_id}/log").json()["entries"]
+            if e["event"] == "level_done"]
+
+
+def worker_pids(server) -> list[int]:
+    """The server's child processes (its workers), from /proc."""
+    path = Path(f"/proc/{server.proc.pid}/task/{server.proc.pid}/children")
+    return [int(p) for p in path.read_text().split()]
+
+
+def exr_pixels(path) -> dict[str, np.ndarray]:
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return {f"{n}/{name}": np.array(ch.pixels) for n, part in enumerate(f.parts)
+                for name, ch in part.channels.items()}
+
+
+def test_served_grid_equals_an_in_process_bake(server, tmp_path):
+    from worker.bake import BakeSettings, assemble, illuminate_level, plan_bake, write_bake
+    from worker.volume import Volume
+
+    values = sphere_values(24)
+    with server.client() as c:
+        created = submit(c, values, TINY_SETTINGS)
+        assert created["levels_total"] == 3
+        job = wait_until(c, created["id"], done)
+        assert job["progress"] == {"levels_done": 3, "levels_total": 3, "fraction": 1.0,
+                                   "eta_seconds": 0.0}
+        assert job["rays"] > 0 and job["timings"]["finished"] >= job["timings"]["started"]
+        r = c.get(created["links"]["grid"])
+        assert r.status_code == 200 and r.headers["content-type"] == "image/x-exr"
+        assert int(r.headers["content-length"]) == len(r.content) and r.headers.get("etag")
+        served = tmp_path / "served.exr"
+        served.write_bytes(r.content)
+        log = c.get(created["links"]["log"]).json()["entries"]
+    assert sorted(e["task"] for e in log if e["event"] == "level_done") == [0, 1, 2]
+    assert all(e["data"]["rays"] > 0 for e in log if e["event"] == "level_done")
+
+    volume = Volume(values)
+    plan = plan_bake(volume, BakeSettings.model_validate(TINY_SETTINGS))
+    assert list(plan.isovalues) == job["isovalues"]
+    results = [illuminate_level(volume, plan, k) for k in range(len(plan.isovalues))]
+    direct = tmp_path / "direct.exr"
+    write_bake(direct, volume, plan, assemble(volume, plan, results))
+    a, b = exr_pixels(served), exr_pixels(direct)
+    assert a.keys() == b.keys() and len(a) >= 8
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=f"channel {name} differs")
+
+
+def test_volume_download_is_the_normalised_npy_with_gzip_and_etag(shared_server):
+    import httpx
+
+    values = sphere_values(16)
+    with shared_server.client() as c:
+        created = submit(c, values, TINY_SETTINGS)
+        url = created["links"]["volume"]
+        with httpx.stream("GET", shared_server.url + url, headers={"accept-encoding": "gzip"}) as r:
+            body = b"".join(r.iter_raw())
+            assert r.headers["content-encoding"] == "gzip"
+            assert int(r.headers["content-length"]) == len(body)
+        plain = c.get(url, headers={"accept-encoding": "identity"})
+        assert "content-encoding" not in plain.headers
+        assert int(plain.headers["content-length"]) == len(plain.content)
+        assert gzip.decompress(body) == plain.content
+        np.testing.assert_array_equal(np.load(io.BytesIO(plain.content)), values)
+        zipped = c.get(url, headers={"accept-encoding": "gzip"})  # httpx inflates it
+        np.testing.assert_array_equal(np.load(io.BytesIO(zipped.content)), values)
+        etag = plain.headers["etag"]
+        assert c.get(url, headers={"accept-encoding": "identity", "if-none-match": etag}).status_code == 304
+        c.delete(f"/jobs/{created['id']}")
+
+
+def test_cancel_stops_running_work_within_seconds(server):
+    slow = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
+                transport={"samples": 400, "max_bounces": 8})
+    with server.client() as c:
+        created = submit(c, sphere_values(24), slow)
+        job_id = created["id"]
+        wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)
+        time.sleep(0.5)
+        r = c.delete(f"/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled"
+        t0 = time.monotonic()
+        while c.get("/stats").json()["tasks_running"] > 0 or \
+                c.get("/stats").json()["workers_alive"] < 2:
+            assert time.monotonic() - t0 < 10, "cancelled work still running after 10 s"
+            time.sleep(0.2)
+        before = len(level_events(c, job_id))
+        time.sleep(2.0)
+        assert len(level_events(c, job_id)) == before, "a cancelled job's level sets kept finishing"
+        assert c.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
+        assert c.delete(f"/jobs/{job_id}").status_code == 204
+        assert c.get(f"/jobs/{job_id}").status_code == 404
+    assert not (server.data_dir / "jobs" / job_id).exists()
+
+
+def test_server_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp_path):
+    data = tmp_path / "data"
+    settings = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
+                    transport={"samples": 48, "max_bounces": 6})
+    first = server_factory(data)
+    with first.client() as c:
+        job_id = submit(c, sphere_values(24), settings)["id"]
+        job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
+    first.stop(signal.SIGKILL)
+    assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
+    levels = data / "jobs" / job_id / "levels"
+    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
+    assert len(kept) >= 2
+
+    second = server_factory(data)
+    with second.client() as c:
+        wait_until(c, job_id, done)
+        events = level_events(c, job_id)
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
+    for name, mtime in kept.items():
+        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+
+
+def test_worker_killed_mid_task_is_replaced_and_the_job_completes(server):
+    settings = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 4, "range": [3.0, 10.0]},
+                    transport={"samples": 64, "max_bounces": 6})
+    with server.client() as c:
+        job_id = submit(c, sphere_values(24), settings)["id"]
+        wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)
+        time.sleep(0.3)
+        victims = worker_pids(server)
+        assert len(victims) == 2
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        job = wait_until(c, job_id, done)
+        stats = c.get("/stats").json()
+        log = c.get(f"/jobs/{job_id}/log").json()["entries"]
+    assert stats["worker_restarts"] >= 2 and stats["workers_alive"] == 2
+    assert not set(victims) & set(worker_pids(server))
+    assert job["progress"]["levels_done"] == 4
+    assert any(e["event"] == "requeued" for e in log), "the killed workers' tasks were not requeued"
+
+
+def test_twenty_concurrent_small_jobs_all_complete(server):
+    tiny = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 1, "range": [3.0, 3.0]},
+                transport={"samples": 1, "max_bounces": 2}, grid={"resolution": 4})
+    vols = [sphere_values(10) * (1 + 0.01 * n) for n in range(20)]
+    with server.client() as c, ThreadPoolExecutor(8) as pool:
+        created = list(pool.map(lambda v: submit(c, v, tiny), vols))
+        ids = [j["id"] for j in created]
+        assert len(set(ids)) == 20
+        jobs = [wait_until(c, i, done, timeout=180) for i in ids]
+        listing = c.get("/jobs", params={"limit": 50}).json()
+    assert all(j["state"] == "done" for j in jobs)
+    assert listing["total"] >= 20
+    created = [j["timings"]["created"] for j in listing["jobs"]]
+    assert created == sorted(created, reverse=True), "GET /jobs lists newest first"
+    by_age = sorted(jobs, key=lambda j: j["timings"]["created"])
+    first_done = min(jobs, key=lambda j: j["timings"]["finished"])
+    assert first_done["id"] in [j["id"] for j in by_age[:4]], "the oldest jobs are served first"
