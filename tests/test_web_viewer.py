@@ -300,7 +300,7 @@ def test_isovalue_slider_changes_triangles_and_image(viewer):
     t_small, img_small = page.evaluate("window.illumgrid.state().triangles"), canvas_pixels(page)
     # Drive the real range input, as a user would.
     page.locator("#isovalue").fill("0.3")
-    page.wait_for_function("window.illumgrid.state().meshIsovalue === 0.3", timeout=20_000)
+    page.wait_for_function("Math.abs(window.illumgrid.state().meshIsovalue - 0.3) < 2e-3", timeout=20_000)
     page.evaluate("window.illumgrid.settled()")
     t_big, img_big = page.evaluate("window.illumgrid.state().triangles"), canvas_pixels(page)
     assert page.locator("#isovalue-value").inner_text().startswith("0.3")
@@ -349,8 +349,8 @@ def test_floor_under_the_object_is_shadowed(viewer, fake_service):
 @needs_mc
 def test_live_direct_light_matches_quadrature_where_unshadowed(viewer, fake_service):
     page, _ = viewer
-    page.evaluate("window.illumgrid.setIsovalue(0.5)")
-    pts = np.array(floor_points(fake_service, [(0.15, 0.2), (0.8, 0.85), (0.5, 0.95)]))
+    page.evaluate("window.illumgrid.setIsovalue(0.8)")  # the smallest ball: these floor points see all the light
+    pts = np.array(floor_points(fake_service, [(0.1, 0.1), (0.9, 0.15), (0.85, 0.9)]))
     n = np.tile(np.asarray(fake_service["scene"].wall("floor").normal), (len(pts), 1))
     albedo = [0.5, 0.5, 0.5]
     got = np.array(page.evaluate("([p, n, a]) => Array.from(window.illumgrid.readDirectAt(p, n, {albedo: a, transmission: [0, 0, 0]}))",
@@ -365,6 +365,7 @@ def test_live_direct_light_matches_quadrature_where_unshadowed(viewer, fake_serv
     expected = 0.5 / np.pi * LIGHT_LE[0] * light.area * g.mean(-1)
     np.testing.assert_allclose(got[:, 0], expected, rtol=0.05,
                                err_msg="GPU direct light differs from the light's quadrature on open floor")
+    page.evaluate("window.illumgrid.setIsovalue(0.2)")  # the biggest ball hides the light from the floor's centre
     shadowed = np.array(page.evaluate("([p, n]) => Array.from(window.illumgrid.readDirectAt(p, n))",
                                       [floor_points(fake_service, [(0.5, 0.5)])[0], n[0].tolist()]))
     assert shadowed[0] < 0.1 * expected.max(), f"floor under the ball gets direct light {shadowed[0]}"

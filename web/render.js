@@ -122,9 +122,9 @@ out vec4 outColor;
 void main() {
   vec3 wo = normalize(uEye - vWorld);
   vec3 n = normalize(vNormal);
-  if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : display(uLe); return; }
-  if (uKind == 1) {
-    if (dot(n, wo) < 0.0) discard;   // walls are seen from inside the box only
+  if (uKind != 0) {
+    if (dot(n, wo) < 0.0) discard;   // walls and light are seen from inside the box only
+    if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : display(uLe); return; }
   } else if (dot(n, wo) < 0.0) {
     n = -n;                          // two-sided surface: shade the side we see
   }
