@@ -103,8 +103,17 @@ def choose_isovalues(volume: Volume, settings: IsovalueSettings, default_delta: 
 
     Notes
     -----
+    ``gMin(c)`` is estimated robustly, once per volume: ``|grad f|`` per voxel (central
+    differences at world spacing), averaged over the 8 corners of each marching-cubes cell; a
+    cell lies on ``L_c`` when ``c`` is between its corners' min and max. Per value bin (2048
+    over the data range) ``gMin`` is the ``gmin_percentile`` (default 1 %) of the gradients of
+    the cells on it, so a few bad voxels cannot stall the loop; each step takes the smallest
+    ``gMin`` over the values it crosses (``[c, c + Delta]``), not only at ``c``.
+
     Integer-valued data (adaptive and uniform) gets isovalues only at midpoints between
     consecutive distinct values, so never more level sets than distinct values in range.
+    If the loop gives more than ``max_count`` (fewer than ``min_count``) isovalues, delta is
+    scaled and the loop rerun, then the result thinned (or the widest value gaps split).
     """
     finite = volume.values[np.isfinite(volume.values)]
     if finite.size == 0 or finite.min() == finite.max():
