@@ -1,0 +1,105 @@
+"""Demo volumes: reproducible, of the requested size, finite, with level sets worth baking."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo
+from service.volumes import validate_volume
+
+SIZE = 48
+EXTENT = {"head": 200.0, "fluid": (500 / 0.3) ** (1 / 3), "neuron": 150.0, "pasta": 160.0}
+
+
+@pytest.fixture(scope="module")
+def demos() -> dict:
+    return {name: make_demo(name, size=SIZE, seed=0) for name in DEMO_NAMES}
+
+
+def faces_at(values: np.ndarray, fraction: float) -> int:
+    """Triangle count of the level set at ``fraction`` of the way from the minimum to the maximum."""
+    lo, hi = float(values.min()), float(values.max())
+    _, faces, _, _ = marching_cubes(values, lo + fraction * (hi - lo))
+    return len(faces)
+
+
+def test_every_discipline_of_the_paper_has_a_demo():
+    assert set(DEMO_NAMES) == {"head", "fluid", "neuron", "pasta"}
+    assert {DEMOS[n].discipline for n in DEMO_NAMES} == {"medicine", "chemistry", "biology", "astrophysics"}
+
+
+@pytest.mark.parametrize("name", DEMO_NAMES)
+def test_demo_has_the_requested_size_and_finite_float32_values(demos, name):
+    vol = demos[name]
+    assert vol.values.shape == (SIZE, SIZE, SIZE)
+    assert vol.values.dtype == np.float32 and vol.values.flags.c_contiguous
+    assert np.all(np.isfinite(vol.values)), f"{name} has non-finite values"
+    validate_volume(vol.values, vol.spacing, vol.origin)  # what an upload would have to pass
+
+
+@pytest.mark.parametrize("name", DEMO_NAMES)
+def test_demo_keeps_its_physical_extent_whatever_the_size(demos, name):
+    vol = demos[name]
+    np.testing.assert_allclose(np.asarray(vol.spacing) * SIZE, EXTENT[name], rtol=1e-6,
+                               err_msg=f"{name}: spacing x size should be the fixed extent")
+
+
+@pytest.mark.parametrize("name", DEMO_NAMES)
+def test_demo_is_deterministic_for_a_seed_and_varies_with_it(demos, name):
+    again = make_demo(name, size=SIZE, seed=0)
+    assert np.array_equal(again.values, demos[name].values), f"{name} differs for the same seed"
+    assert again.spacing == demos[name].spacing and again.origin == demos[name].origin
+    other = make_demo(name, size=SIZE, seed=1)
+    assert not np.array_equal(other.values, demos[name].values), f"{name} ignores its seed"
+
+
+@pytest.mark.parametrize("name", DEMO_NAMES)
+def test_mid_range_level_set_is_not_empty(demos, name):
+    assert faces_at(demos[name].values, 0.5) > 1000, f"{name}: the mid-range level set is (nearly) empty"
+
+
+@pytest.mark.parametrize("name", DEMO_NAMES)
+def test_level_sets_exist_over_most_of_the_value_range(demos, name):
+    counts = {q: faces_at(demos[name].values, q) for q in (0.2, 0.35, 0.5, 0.65, 0.8)}
+    assert all(n >= 100 for n in counts.values()), f"{name}: triangles per level {counts}"
+
+
+def test_fluid_density_integrates_to_the_particle_count(demos):
+    vol = demos["fluid"]
+    particles = float(vol.values.sum(dtype=np.float64)) * np.prod(vol.spacing)
+    assert particles == pytest.approx(500, rel=1e-4), "the density splat should conserve particles"
+    assert vol.values.min() >= 0
+
+
+def test_fluid_has_liquid_and_vapour(demos):
+    rho = demos["fluid"].values
+    assert np.mean(rho < 0.05) > 0.1, "no vapour voids"
+    assert np.mean(rho > 0.5) > 0.05, "no liquid blobs"
+
+
+def test_head_has_dark_air_a_bright_lesion_and_mri_like_intensities(demos):
+    t1 = demos["head"].values
+    assert t1.min() >= 0 and 200 < t1.max() < 300
+    assert np.median(t1[:, :3, :]) < 15, "the air in front of the face should be dark"
+
+
+def test_neuron_is_positive_inside_and_negative_outside(demos):
+    d = demos["neuron"].values
+    inside = np.mean(d > 0)
+    assert 0.0005 < inside < 0.2, f"{inside:.3%} of the box inside the neuron"
+    assert d[0, 0, 0] < -5, "a box corner should be far outside"
+
+
+def test_pasta_density_lies_between_gas_and_nuclear_matter(demos):
+    rho = demos["pasta"].values
+    assert 0.01 <= rho.min() and rho.max() <= 0.08
+    top, bottom = rho[-8:], rho[:8]
+    assert bottom.mean() > top.mean(), "the deeper layer (lasagna) should be denser than gnocchi"
+
+
+@pytest.mark.parametrize("kwargs, match", [({"name": "brain"}, "unknown demo 'brain'"),
+                                           ({"name": "head", "size": 4}, "size 4 is out of range")])
+def test_bad_demo_requests_raise_demo_error(kwargs, match):
+    with pytest.raises(DemoError, match=match):
+        make_demo(**kwargs)
