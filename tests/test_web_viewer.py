@@ -2,13 +2,13 @@
 
 A small HTTP server in this file serves web/ and fake jobs under the service's routes
 (`/view/{id}`, `/web/*`, `/jobs/{id}`, `/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's
-grid.exr is written with Python's OpenEXR as docs/design.md "The file" says, around a scene built
-by worker/scene.py.
+grid.exr is written by worker/gridfile.py around a scene built by worker/scene.py.
 """
 from __future__ import annotations
 
 import io
 import json
+import os
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -17,7 +17,10 @@ import numpy as np
 import OpenEXR
 import pytest
 
+from worker.grid import GridSpec, IlluminationGrid
+from worker.gridfile import WallSamples, write_grid
 from worker.scene import SceneSettings, build_scene, wall_points
+from worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 
@@ -54,46 +57,21 @@ def volume_bounds():
 
 
 def write_job_exr(path: Path) -> dict:
-    """grid.exr as docs/design.md says; returns what was written, for the tests' expectations."""
+    """grid.exr written by worker/gridfile.py around a scene from worker/scene.py, with made-up
+    smooth radiance; returns the scene and walls, for the tests' expectations."""
     lo, hi = volume_bounds()
     scene = build_scene(SceneSettings(light_radiance=LIGHT_LE), lo, hi)
-    walls = wall_points(scene, 6)
+    mesh = wall_points(scene, 6)
     W, H, D = GRID_DIMS_XYZ
-    spacing = (hi - lo) / (np.asarray(GRID_DIMS_XYZ) - 1)
+    spec = GridSpec(dims_xyz=GRID_DIMS_XYZ, origin=tuple(lo), spacing=tuple((hi - lo) / (np.asarray(GRID_DIMS_XYZ) - 1)))
     k, j, i = np.meshgrid(np.arange(D), np.arange(H), np.arange(W), indexing="ij")
-    total = np.stack([0.6 + 0.3 * i / W, 0.5 + 0.3 * j / H, 0.4 + 0.3 * k / D, np.ones_like(i, float)], -1)
-    indirect = total * np.array([0.3, 0.3, 0.3, 1.0])
-    rows = lambda a: a.reshape(D * H, W).astype(np.float16)
-    display = (np.array([0, 0], np.int32), np.array([W - 1, D * H - 1], np.int32))
-    L, n = len(ISOVALUES), len(walls.vertices)
-    level = (1 + 0.1 * np.arange(L))[:, None, None]
-    wall_total = (walls.albedo[None] * 1.2 * level).astype(np.float32)       # (L, n, 3)
-    wall_indirect = (walls.albedo[None] * 0.15 * level).astype(np.float32)
-    grid_header = {
-        "compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
-        "illumgridVersion": 1,
-        "gridDims": np.array(GRID_DIMS_XYZ, np.int32), "gridOrigin": lo.astype(np.float32),
-        "gridSpacing": spacing.astype(np.float32),
-        "volumeDims": np.array(VOL_DIMS_XYZ, np.int32), "volumeOrigin": np.array(VOL_ORIGIN, np.float32),
-        "volumeSpacing": np.array(VOL_SPACING, np.float32),
-        "isovalues": [float(c) for c in ISOVALUES], "scene": scene.to_json(),
-        "bake": json.dumps({"method": "fake"}),
-    }
-    grid_channels = {}
-    for name, arr in (("total", total), ("indirect", indirect)):
-        for c, ch in enumerate("RGBA"):
-            grid_channels[f"{name}.{ch}"] = rows(arr[..., c])
-    walls_header = {
-        "compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, "displayWindow": display,
-        "wallVertices": walls.vertices.ravel().tolist(), "wallNormals": walls.normals.ravel().tolist(),
-        "wallAlbedo": walls.albedo.ravel().tolist(), "wallFaces": walls.faces.ravel().astype(float).tolist(),
-    }
-    walls_channels = {}
-    for name, arr in (("total", wall_total), ("indirect", wall_indirect)):
-        for c, ch in enumerate("RGB"):
-            walls_channels[f"{name}.{ch}"] = np.ascontiguousarray(arr[..., c])
-    OpenEXR.File([OpenEXR.Part(grid_header, grid_channels, "grid"),
-                  OpenEXR.Part(walls_header, walls_channels, "walls")]).write(str(path))
+    total = np.stack([0.6 + 0.3 * i / W, 0.5 + 0.3 * j / H, 0.4 + 0.3 * k / D], -1)
+    grid = IlluminationGrid.from_rgb(total, 0.3 * total, np.ones((D, H, W)), spec)
+    level = (1 + 0.1 * np.arange(len(ISOVALUES)))[:, None, None]
+    walls = WallSamples(vertices=mesh.vertices, normals=mesh.normals, albedo=mesh.albedo, faces=mesh.faces,
+                        total=mesh.albedo[None] * 1.2 * level, indirect=mesh.albedo[None] * 0.15 * level)
+    volume = Volume(ball_volume(), VOL_SPACING, VOL_ORIGIN)
+    write_grid(path, grid, walls, {"method": "fake"}, isovalues=ISOVALUES, scene_json=scene.to_json(), volume=volume)
     return {"scene": scene, "walls": walls}
 
 
@@ -383,11 +361,15 @@ def test_viewer_logs_no_console_errors(viewer):
 
 
 @needs_mc
-def test_screenshot_of_the_viewer_is_saved(viewer):
+def test_screenshot_button_saves_a_png(viewer, tmp_path):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.4)")
-    png = page.screenshot()
-    (REPO / "docs").mkdir(exist_ok=True)
-    out = REPO / "docs" / "viewer.png"
-    out.write_bytes(png)
-    assert out.stat().st_size > 10_000
+    with page.expect_download() as download:
+        page.locator("#screenshot").click()
+    path = tmp_path / "shot.png"
+    download.value.save_as(path)
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5_000, "screenshot is not a PNG of the view"
+    # ILLUMGRID_VIEWER_PNG=docs/viewer.png keeps a picture of the whole page for the docs.
+    if os.environ.get("ILLUMGRID_VIEWER_PNG"):
+        page.screenshot(path=os.environ["ILLUMGRID_VIEWER_PNG"])

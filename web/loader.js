@@ -20,9 +20,15 @@ export function jobIdFromLocation(loc = window.location) {
   return m ? decodeURIComponent(m[1]) : null;
 }
 
+/** Request options carrying the page's `?token=` as a bearer token, when it has one. */
+export function authorized(init = {}, loc = window.location) {
+  const token = new URLSearchParams(loc.search).get('token');
+  return token ? { ...init, headers: { ...(init.headers ?? {}), Authorization: `Bearer ${token}` } } : init;
+}
+
 /** GET /jobs/{id}; throws JobError('unknown') on 404. */
 export async function fetchJob(id) {
-  const r = await fetch(`/jobs/${encodeURIComponent(id)}`, { cache: 'no-store' });
+  const r = await fetch(`/jobs/${encodeURIComponent(id)}`, authorized({ cache: 'no-store' }));
   if (r.status === 404) throw new JobError('unknown', `No job with id “${id}”.`);
   if (!r.ok) throw new JobError('network', `GET /jobs/${id} answered ${r.status}.`);
   return r.json();
@@ -43,11 +49,18 @@ export async function waitForJob(id, onState, intervalMs = 1000) {
   }
 }
 
+/** Bytes a .npy of the service's `x-volume-shape-zyx` float32 volume holds (header included). */
+function npyBytes(headers) {
+  const shape = headers.get('x-volume-shape-zyx');
+  return shape ? shape.split(',').reduce((a, b) => a * Number(b), 4) + 128 : 0;
+}
+
 /** Fetch a URL into an ArrayBuffer, reporting (loadedBytes, totalBytes|0). */
 export async function fetchWithProgress(url, onProgress) {
-  const r = await fetch(url);
+  const r = await fetch(url, authorized());
   if (!r.ok) throw new JobError(r.status === 404 ? 'unknown' : 'network', `GET ${url} answered ${r.status}.`);
-  const total = Number(r.headers.get('content-length')) || 0;
+  // With Content-Encoding the length counts compressed bytes, but the body yields decoded ones.
+  const total = r.headers.get('content-encoding') ? npyBytes(r.headers) : Number(r.headers.get('content-length')) || 0;
   if (!r.body) {
     const b = await r.arrayBuffer();
     onProgress(b.byteLength, total);
@@ -154,7 +167,7 @@ export async function loadJobData(id, onProgress) {
   const totals = { grid: 0, volume: 0 };
   const report = () => {
     const t = totals.grid + totals.volume;
-    const l = loaded.grid + loaded.volume;
+    const l = Math.min(loaded.grid + loaded.volume, t || Infinity);
     const mb = (x) => (x / 1048576).toFixed(1);
     onProgress(t ? l / t : 0, t ? `${mb(l)} / ${mb(t)} MB` : `${mb(l)} MB`);
   };
