@@ -56,6 +56,7 @@ __all__ = [
     "read_volume_bytes",
     "save_normalised",
     "validate_volume",
+    "write_volume",
 ]
 
 DEFAULT_MAX_VOXELS = 512**3
@@ -65,6 +66,7 @@ DEFAULT_MAX_BYTES = 512**3 * 8
 
 FORMATS = ("npy", "nrrd", "nifti", "raw")
 """Format names accepted by ``fmt=``."""
+_FORMAT_ALIASES = {"nii": "nifti", "nii.gz": "nifti", "nifti1": "nifti", "nifti2": "nifti", "bin": "raw"}
 
 _CHUNK = 1 << 20  # inflate in 1 MiB steps so a bomb is stopped within a chunk of the limit
 _RAW_DTYPES = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
@@ -332,6 +334,42 @@ def validate_volume(
     return Volume(values=as32, spacing=spacing, origin=origin)
 
 
+def write_volume(volume: Volume, path: str | os.PathLike) -> Path:
+    """Write a volume as .nrrd, .nii / .nii.gz (spacing and origin kept) or .npy (values only).
+
+    NRRD is written in RAS space (gzip); NIfTI with a diagonal affine; both read back with
+    `read_volume` to the same values, spacing and origin. A ``.npy`` keeps only the values.
+
+    Raises
+    ------
+    UnknownFormatError
+        Any other suffix.
+    """
+    path = Path(path)
+    fmt = detect_format(path)
+    values_xyz = volume.values.transpose(2, 1, 0)
+    if fmt == "npy":
+        np.save(path, volume.values)
+    elif fmt == "nrrd":
+        import nrrd
+
+        nrrd.write(str(path), values_xyz, {
+            "space": "right-anterior-superior", "space directions": np.diag(volume.spacing),
+            "space origin": np.asarray(volume.origin), "encoding": "gzip"}, index_order="F")
+    elif fmt == "nifti":
+        import nibabel as nib
+
+        affine = np.eye(4)
+        affine[:3, :3] = np.diag(volume.spacing)
+        affine[:3, 3] = volume.origin
+        img = nib.Nifti1Image(np.asfortranarray(values_xyz), affine)
+        img.header.set_xyzt_units("mm")
+        nib.save(img, str(path))
+    else:
+        raise UnknownFormatError(f"{path.name}: volumes are written as .nrrd, .nii, .nii.gz or .npy")
+    return path
+
+
 # ---------------------------------------------------------------------------------------------
 # Canonical on-disk form
 # ---------------------------------------------------------------------------------------------
@@ -393,6 +431,7 @@ def load_normalised(path: str | os.PathLike) -> Volume:
 # ---------------------------------------------------------------------------------------------
 def _read_stream(fh: BinaryIO, fmt: str, *, name, raw, spacing, origin, max_voxels, max_bytes) -> Volume:
     readers = {"npy": _read_npy, "nrrd": _read_nrrd, "nifti": _read_nifti, "raw": _read_raw}
+    fmt = _FORMAT_ALIASES.get(str(fmt).lower().lstrip("."), str(fmt).lower().lstrip("."))
     if fmt not in readers:
         raise UnknownFormatError(f"{name}: unknown volume format {fmt!r}; expected one of "
                                  + ", ".join(FORMATS))
@@ -786,6 +825,9 @@ def _read_nifti(fh: BinaryIO, name: str, limits: _Limits):
         img = klass.from_bytes(body)
         values_xyz = np.asanyarray(img.dataobj).reshape(shape)
         affine = np.asarray(img.affine, dtype=np.float64)
+        if int(hdr["sform_code"]) == 0 and int(hdr["qform_code"]) == 0:
+            # NIfTI "method 1": voxel axes scaled by pixdim, no flip (nibabel would flip x here)
+            affine = np.diag([*(float(z) for z in hdr.get_zooms()[:3]), 1.0])
     except Exception as exc:
         raise VolumeFormatError(f"{name}: unreadable NIfTI data: {exc}") from exc
     return _to_canonical(values_xyz, affine, name)

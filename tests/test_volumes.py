@@ -532,3 +532,28 @@ def test_load_normalised_refuses_other_files(tmp_path, values):
         load_normalised(tmp_path / "y.npz")
     with pytest.raises(VolumeFormatError, match="not a normalised volume file"):
         load_normalised(tmp_path / "missing.npz")
+
+
+@pytest.mark.parametrize("name", ["out.nrrd", "out.nii", "out.nii.gz"])
+def test_written_volume_reads_back_identical(tmp_path, values, name):
+    from service.volumes import write_volume
+
+    path = write_volume(Volume(values, SPACING, ORIGIN), tmp_path / name)
+    assert_same_volume(read_volume(path), values)
+
+
+def test_format_aliases_are_accepted(tmp_path, values):
+    write_nifti(nib.Nifti1Image)(tmp_path / "a.nii", values)
+    path = tmp_path / "upload.bin"
+    path.write_bytes((tmp_path / "a.nii").read_bytes())
+    assert_same_volume(read_volume(path, fmt="nii"), values)
+
+
+def test_nifti_without_qform_or_sform_uses_pixdim_unflipped(tmp_path, values):
+    img = nib.Nifti1Image(values.T, None)
+    img.header.set_zooms(SPACING)
+    img.header.set_qform(None, code=0)
+    img.header.set_sform(None, code=0)
+    path = tmp_path / "method1.nii"
+    nib.save(img, str(path))
+    assert_same_volume(read_volume(path), values, origin=(0, 0, 0))
