@@ -75,6 +75,36 @@ function cubeFaces() {
   return faces;
 }
 
+/** Bit mask of the cube faces (2 * axis + side) edge e lies on. */
+function edgeFaces(e) {
+  const c = EDGE_OWNER[e];
+  let mask = 0;
+  for (let axis = 0; axis < 3; axis++) {
+    if (axis !== EDGE_AXIS[e]) mask |= 1 << (2 * axis + ((c >> axis) & 1));
+  }
+  return mask;
+}
+
+/**
+ * The loop vertex to fan from: the first whose fan has no triangle lying in a cube face. A loop
+ * through all four cut edges of an ambiguous face would otherwise put a triangle in that face,
+ * and the neighbour's twin triangle would make its edges non-manifold.
+ */
+function fanApex(loop) {
+  const n = loop.length;
+  for (let apex = 0; apex < n; apex++) {
+    let flat = false;
+    for (let t = 1; t + 1 < n; t++) {
+      const a = loop[apex];
+      const b = loop[(apex + t) % n];
+      const c = loop[(apex + t + 1) % n];
+      if (edgeFaces(a) & edgeFaces(b) & edgeFaces(c)) flat = true;
+    }
+    if (!flat) return apex;
+  }
+  throw new Error(`no fan of loop ${loop} keeps its triangles off the cube's faces`);
+}
+
 /**
  * Triangles of every case. On each face, seen from outside the cube, the surface's boundary runs
  * from an edge where the counter-clockwise walk round the face enters the inside to the next edge
@@ -110,10 +140,11 @@ function buildCaseTable() {
         seen[e] = 1;
         loop.push(e);
       }
+      const apex = fanApex(loop);
       for (let t = 1; t + 1 < loop.length; t++) {
-        edges[code * 16 + 3 * n] = loop[0];
-        edges[code * 16 + 3 * n + 1] = loop[t];
-        edges[code * 16 + 3 * n + 2] = loop[t + 1];
+        edges[code * 16 + 3 * n] = loop[apex];
+        edges[code * 16 + 3 * n + 1] = loop[(apex + t) % loop.length];
+        edges[code * 16 + 3 * n + 2] = loop[(apex + t + 1) % loop.length];
         n++;
       }
     }

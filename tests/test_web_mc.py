@@ -1,0 +1,421 @@
+"""web/mc.js, the viewer's marching cubes: geometry against scikit-image, closure, orientation, frames.
+
+Volumes are written with numpy, extracted by node running tests/js/mc_cli.mjs, and read back.
+The worker (web/mc-worker.js) is also driven once in a real headless Chromium.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import shutil
+import subprocess
+import threading
+from dataclasses import dataclass
+from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+from skimage.measure import marching_cubes
+
+from worker.volume import Volume
+
+REPO = Path(__file__).resolve().parent.parent
+CLI = REPO / "tests" / "js" / "mc_cli.mjs"
+NODE = shutil.which("node") or "/usr/bin/node"
+CHROMIUM = Path("/usr/bin/chromium")
+
+pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not installed")
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """One extraction: positions/normals (n, 3) world xyz, faces (m, 3) vertex ids."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+
+
+def run_mc(volume: Volume, isovalues, tmp: Path) -> list[Mesh]:
+    """Extract every isovalue of `volume` with web/mc.js (one node process, buffers reused)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    volume.values.tofile(tmp / "volume.f32")
+    meta = {"dims": list(volume.shape_xyz), "spacing": list(volume.spacing), "origin": list(volume.origin),
+            "isovalues": [float(c) for c in isovalues]}
+    (tmp / "meta.json").write_text(json.dumps(meta))
+    done = subprocess.run([NODE, str(CLI), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, f"mc_cli.mjs failed:\n{done.stderr}"
+    summary = json.loads((tmp / "summary.json").read_text())
+    meshes = []
+    for n, s in enumerate(summary):
+        p = np.fromfile(tmp / f"mesh_{n}.positions.f32", np.float32).reshape(-1, 3)
+        nn = np.fromfile(tmp / f"mesh_{n}.normals.f32", np.float32).reshape(-1, 3)
+        f = np.fromfile(tmp / f"mesh_{n}.indices.u32", np.uint32).reshape(-1, 3).astype(np.int64)
+        assert len(p) == s["vertexCount"] and len(f) == s["triangleCount"]
+        meshes.append(Mesh(p, nn, f))
+    return meshes
+
+
+def area_and_volume(positions: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """Surface area, and signed enclosed volume by the divergence theorem (> 0 if faces wind outward)."""
+    a, b, c = (positions.astype(np.float64)[faces[:, q]] for q in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    return float(area), float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)
+
+
+def skimage_mesh(volume: Volume, c: float, method: str = "lewiner") -> tuple[np.ndarray, np.ndarray]:
+    """scikit-image's level set f = c, vertices in world xyz."""
+    sx, sy, sz = volume.spacing
+    verts, faces, _, _ = marching_cubes(volume.values, c, spacing=(sz, sy, sx), method=method)
+    return verts[:, ::-1] + np.asarray(volume.origin), faces.astype(np.int64)
+
+
+def edge_uses(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges (e, 2) and how many triangles use each."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0, return_counts=True)
+
+
+# ------------------------------------------------------------------------------- the volumes
+
+
+def world_grid(shape_zyx, spacing, origin):
+    """World coordinates z, y, x of every sample, each (D, H, W)."""
+    return np.meshgrid(*(np.arange(n) * s + o for n, s, o in zip(shape_zyx, spacing[::-1], origin[::-1])),
+                       indexing="ij")
+
+
+SPACING = (0.8, 1.0, 1.25)  # anisotropic, xyz
+ORIGIN = (-10.0, 5.0, 2.0)
+SHAPE = (44, 40, 48)  # (D, H, W): not multiples of the brick size
+
+
+def centre():
+    return np.asarray(ORIGIN) + (np.asarray(SHAPE[::-1]) - 1) * np.asarray(SPACING) / 2
+
+
+def sphere() -> Volume:
+    """15 - distance from the box centre (world units): level set c is a sphere of radius 15 - c."""
+    z, y, x = world_grid(SHAPE, SPACING, ORIGIN)
+    cx, cy, cz = centre()
+    return Volume((15 - np.sqrt((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2)).astype(np.float32), SPACING, ORIGIN)
+
+
+def torus() -> Volume:
+    """6 - distance from a circle of radius 11 in the plane z = centre: tori of tube radius 6 - c."""
+    z, y, x = world_grid(SHAPE, SPACING, ORIGIN)
+    cx, cy, cz = centre()
+    ring = np.sqrt((x - cx) ** 2 + (y - cy) ** 2) - 11
+    return Volume((6 - np.sqrt(ring ** 2 + (z - cz) ** 2)).astype(np.float32), SPACING, ORIGIN)
+
+
+def folded(rng: np.random.Generator, n: int = 56) -> Volume:
+    """Smoothed noise on a ball: a folded, many-handled surface kept away from the border."""
+    noise = gaussian_filter(rng.normal(size=(n, n, n)), 2.0)
+    k, j, i = np.mgrid[:n, :n, :n]
+    r = np.sqrt((i - 27.5) ** 2 + (j - 27.5) ** 2 + (k - 27.5) ** 2) / 27.5
+    ball = 3 * (0.75 - r) - 8 * np.clip(r - 0.85, 0, None)  # steep beyond r = 0.85: nothing reaches the border
+    return Volume((0.5 * noise / noise.std() + ball).astype(np.float32))
+
+
+def exact_sample_near(volume: Volume, c: float) -> float:
+    """The sample value nearest c: an isovalue some samples equal exactly."""
+    v = volume.values.ravel()
+    return float(v[np.argmin(np.abs(v - c))])
+
+
+@functools.cache
+def volumes() -> dict[str, Volume]:
+    return {"sphere": sphere(), "torus": torus(), "folded": folded(np.random.default_rng(5))}
+
+
+def isovalues_for(name: str) -> list[float]:
+    v = volumes()[name]
+    return [0.0, 1.0, 2.0, exact_sample_near(v, 0.5), exact_sample_near(v, 1.5)]
+
+
+CASES = [(name, n) for name in ("sphere", "torus", "folded") for n in range(5)]
+
+
+@pytest.fixture(scope="module")
+def extracted(tmp_path_factory) -> dict[str, list[Mesh]]:
+    tmp = tmp_path_factory.mktemp("mc")
+    return {name: run_mc(v, isovalues_for(name), tmp / name) for name, v in volumes().items()}
+
+
+# ------------------------------------------------------------------------------- geometry vs skimage
+
+
+@pytest.mark.parametrize("name, n", CASES)
+def test_area_and_enclosed_volume_match_skimage_within_half_percent(extracted, name, n):
+    volume, c = volumes()[name], isovalues_for(name)[n]
+    mesh = extracted[name][n]
+    area, enclosed = area_and_volume(mesh.positions, mesh.faces)
+    for method in ("lewiner", "lorensen"):
+        sk_area, sk_enclosed = area_and_volume(*skimage_mesh(volume, c, method))
+        assert abs(area / sk_area - 1) < 0.005, f"{name} c={c}: area {area:.2f} vs skimage {method} {sk_area:.2f}"
+        assert abs(enclosed / abs(sk_enclosed) - 1) < 0.005, \
+            f"{name} c={c}: enclosed volume {enclosed:.2f} vs skimage {method} {abs(sk_enclosed):.2f}"
+
+
+@pytest.mark.parametrize("name, n", CASES)
+def test_counts_equal_classic_skimage_and_near_lewiner(extracted, name, n):
+    volume, c = volumes()[name], isovalues_for(name)[n]
+    mesh = extracted[name][n]
+    classic_v, classic_f = skimage_mesh(volume, c, "lorensen")
+    lewiner_v, lewiner_f = skimage_mesh(volume, c, "lewiner")
+    # Same table topology as skimage's classic cases; Lewiner resolves ambiguous cells otherwise.
+    assert (len(mesh.positions), len(mesh.faces)) == (len(classic_v), len(classic_f)), \
+        f"{name} c={c}: {len(mesh.positions)} vertices / {len(mesh.faces)} triangles, " \
+        f"classic skimage {len(classic_v)} / {len(classic_f)}"
+    assert abs(len(mesh.faces) - len(lewiner_f)) <= max(10, 0.002 * len(lewiner_f))
+    assert abs(len(mesh.positions) - len(lewiner_v)) <= max(5, 0.002 * len(lewiner_v))
+
+
+# ------------------------------------------------------------------------------- closure, orientation, frames
+
+
+@pytest.mark.parametrize("name, n", CASES)
+def test_mesh_is_closed_every_edge_shared_by_two_triangles(extracted, name, n):
+    mesh = extracted[name][n]
+    edges, uses = edge_uses(mesh.faces)
+    assert len(mesh.faces) > 100
+    assert np.all(uses == 2), f"{name}: {np.sum(uses != 2)} edges not shared by exactly 2 triangles"
+    # Consistent winding: every directed edge appears once, its reverse once.
+    directed = np.concatenate([mesh.faces[:, [0, 1]], mesh.faces[:, [1, 2]], mesh.faces[:, [2, 0]]])
+    assert len(np.unique(directed, axis=0)) == len(directed), f"{name}: a directed edge is used twice"
+
+
+@pytest.mark.parametrize("name, n", CASES)
+def test_winding_is_outward_and_normals_follow_minus_gradient(extracted, name, n):
+    volume = volumes()[name]
+    mesh = extracted[name][n]
+    _, enclosed = area_and_volume(mesh.positions, mesh.faces)
+    assert enclosed > 0, f"{name}: enclosed volume {enclosed} <= 0, faces wind inward"
+    assert np.all(np.isfinite(mesh.normals))
+    np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1, atol=1e-5)
+    # Face normals (from the winding) agree with the smooth vertex normals.
+    p = mesh.positions.astype(np.float64)
+    face_n = np.cross(p[mesh.faces[:, 1]] - p[mesh.faces[:, 0]], p[mesh.faces[:, 2]] - p[mesh.faces[:, 0]])
+    nonzero = np.linalg.norm(face_n, axis=1) > 1e-9
+    agree = np.einsum("ij,ij->i", face_n, mesh.normals[mesh.faces].sum(1))[nonzero] > 0
+    assert agree.mean() > 0.995, f"{name}: only {agree.mean():.3%} of faces agree with their vertex normals"
+    # Normals point along -grad f, estimated by differences of the trilinear field in world units.
+    h = 0.05 * min(volume.spacing)
+    grad = np.stack([(volume.sample_trilinear(p + h * e) - volume.sample_trilinear(p - h * e)) / (2 * h)
+                     for e in np.eye(3)], axis=1)
+    g = np.linalg.norm(grad, axis=1)
+    ok = g > 1e-3
+    cos = -np.einsum("ij,ij->i", grad[ok], mesh.normals[ok]) / g[ok]
+    assert np.median(cos) > 0.98 and (cos > 0).mean() > 0.99, \
+        f"{name}: normals vs -grad f: median cos {np.median(cos):.3f}, {(cos > 0).mean():.3%} positive"
+
+
+@pytest.mark.parametrize("name, n", CASES)
+def test_vertices_lie_on_the_level_set_in_world_coordinates(extracted, name, n):
+    volume, c = volumes()[name], isovalues_for(name)[n]
+    mesh = extracted[name][n]
+    lo, hi = volume.bounds()
+    assert np.all(mesh.positions >= lo - 1e-4) and np.all(mesh.positions <= hi + 1e-4)
+    # On a cut edge the trilinear field is linear: it equals c exactly at the vertex.
+    f = volume.sample_trilinear(mesh.positions)
+    np.testing.assert_allclose(f, c, atol=1e-4, err_msg=f"{name}: vertices are not on f = {c}")
+
+
+@pytest.mark.parametrize("name", ["sphere", "torus"])
+def test_edge_vertices_are_shared_not_duplicated(extracted, name):
+    for mesh in extracted[name][:3]:  # isovalues no sample equals: no two vertices coincide
+        unique = np.unique(np.round(mesh.positions, 5), axis=0)
+        assert len(unique) == len(mesh.positions), f"{name}: {len(mesh.positions) - len(unique)} duplicated vertices"
+
+
+def test_sphere_level_sets_have_the_analytic_area(tmp_path):
+    # Independent of skimage: radius 15 - c, so area 4 pi r^2 (chords shrink it by well under 1 %).
+    v = volumes()["sphere"]
+    for c, mesh in zip((0.0, 1.0, 2.0), run_mc(v, [0.0, 1.0, 2.0], tmp_path)):
+        area, enclosed = area_and_volume(mesh.positions, mesh.faces)
+        r = 15 - c
+        assert abs(area / (4 * np.pi * r * r) - 1) < 0.01
+        assert abs(enclosed / (4 / 3 * np.pi * r ** 3) - 1) < 0.01
+
+
+# ------------------------------------------------------------------------------- degenerate inputs
+
+
+def test_isovalues_equal_to_plateau_samples_give_closed_finite_meshes(tmp_path):
+    # Integer-valued data: whole shells of samples equal the isovalue, cut edges end on samples.
+    z, y, x = world_grid(SHAPE, SPACING, ORIGIN)
+    cx, cy, cz = centre()
+    r = np.sqrt((x - cx) ** 2 + (y - cy) ** 2 + (z - cz) ** 2)
+    stepped = Volume(np.floor(15 - r).astype(np.float32), SPACING, ORIGIN)
+    binary = Volume((r < 14).astype(np.float32), SPACING, ORIGIN)
+    cases = [(stepped, [0.0, 1.0, 3.0]), (binary, [0.0, 0.5])]
+    for k, (volume, isos) in enumerate(cases):
+        for c, mesh in zip(isos, run_mc(volume, isos, tmp_path / str(k))):
+            assert np.all(np.isfinite(mesh.positions)) and np.all(np.isfinite(mesh.normals))
+            np.testing.assert_allclose(np.linalg.norm(mesh.normals, axis=1), 1, atol=1e-5)
+            _, uses = edge_uses(mesh.faces)
+            assert np.all(uses == 2), f"c={c}: {np.sum(uses != 2)} open edges on a plateau isovalue"
+            area, enclosed = area_and_volume(mesh.positions, mesh.faces)
+            sk_area, sk_enclosed = area_and_volume(*skimage_mesh(volume, c, "lorensen"))
+            assert enclosed > 0
+            # Coincident vertices make polygons far from planar: triangulations differ more here.
+            assert abs(area / sk_area - 1) < 0.012 and abs(enclosed / abs(sk_enclosed) - 1) < 0.008, \
+                f"c={c}: area {area:.1f} vs {sk_area:.1f}, volume {enclosed:.1f} vs {abs(sk_enclosed):.1f}"
+
+
+def test_surface_cut_by_the_volume_border_matches_skimage(tmp_path):
+    # A sphere bigger than the box: the far faces' edges (owned by no cell corner 0) carry vertices.
+    v = sphere()
+    big = Volume(v.values + 8, v.spacing, v.origin)  # radius 23 > half the box
+    (mesh,) = run_mc(big, [0.0], tmp_path)
+    area, _ = area_and_volume(mesh.positions, mesh.faces)
+    sk_v, sk_f = skimage_mesh(big, 0.0, "lorensen")
+    assert (len(mesh.positions), len(mesh.faces)) == (len(sk_v), len(sk_f))
+    assert abs(area / area_and_volume(sk_v, sk_f)[0] - 1) < 1e-3
+    _, uses = edge_uses(mesh.faces)
+    open_edges = np.unique(np.sort(np.concatenate([mesh.faces[:, [0, 1]], mesh.faces[:, [1, 2]],
+                                                   mesh.faces[:, [2, 0]]]), axis=1), axis=0)[uses == 1]
+    lo, hi = big.bounds()
+    ends = mesh.positions[open_edges.ravel()]
+    on_border = np.any(np.isclose(ends, lo, atol=1e-4) | np.isclose(ends, hi, atol=1e-4), axis=1)
+    assert np.all(uses <= 2) and on_border.all(), "open edges must lie on the volume's border"
+
+
+def test_rough_noise_with_many_ambiguous_faces_is_closed_and_manifold(tmp_path):
+    # White noise: ambiguous faces everywhere; both cells on a face must split it the same way.
+    rng = np.random.default_rng(11)
+    values = rng.normal(size=(26, 27, 28)).astype(np.float32)
+    values[[0, -1], :, :] = values[:, [0, -1], :] = values[:, :, [0, -1]] = -10  # keep off the border
+    v = Volume(values)
+    isos = [0.0, 0.7, exact_sample_near(v, 0.3)]
+    for c, mesh in zip(isos, run_mc(v, isos, tmp_path)):
+        _, uses = edge_uses(mesh.faces)
+        assert np.all(uses == 2), f"c={c}: {np.sum(uses != 2)} edges not shared by exactly 2 triangles"
+        sk_v, sk_f = skimage_mesh(v, c, "lorensen")
+        assert (len(mesh.positions), len(mesh.faces)) == (len(sk_v), len(sk_f))
+        assert area_and_volume(mesh.positions, mesh.faces)[1] > 0
+
+
+def test_reused_buffers_give_the_same_mesh_as_a_fresh_extraction(tmp_path):
+    v = volumes()["folded"]
+    small, big, again = run_mc(v, [1.5, -0.5, 1.5], tmp_path)
+    assert len(big.faces) > 2 * len(small.faces)
+    np.testing.assert_array_equal(small.positions, again.positions)
+    np.testing.assert_array_equal(small.faces, again.faces)
+
+
+def test_isovalue_outside_the_data_range_gives_an_empty_mesh(tmp_path):
+    v = volumes()["sphere"]
+    for mesh in run_mc(v, [float(v.values.max()), float(v.values.max()) + 1, float(v.values.min()) - 1], tmp_path):
+        assert len(mesh.positions) == 0 and len(mesh.faces) == 0
+
+
+def test_thin_volume_two_samples_deep(tmp_path):
+    # D = 2: a single layer of cells, every cell on the far z face.
+    rng = np.random.default_rng(2)
+    values = gaussian_filter(rng.normal(size=(2, 30, 33)), (0, 3, 3)).astype(np.float32)
+    v = Volume(values, (1.0, 2.0, 0.5), (1.0, 2.0, 3.0))
+    (mesh,) = run_mc(v, [0.0], tmp_path)
+    sk_v, sk_f = skimage_mesh(v, 0.0, "lorensen")
+    assert (len(mesh.positions), len(mesh.faces)) == (len(sk_v), len(sk_f))
+    assert abs(area_and_volume(mesh.positions, mesh.faces)[0] / area_and_volume(sk_v, sk_f)[0] - 1) < 1e-3
+
+
+def test_mismatched_dims_raise_volume_shape_error():
+    script = """
+      import { buildIndex, extract, VolumeShapeError } from './web/mc.js';
+      const out = [];
+      const tryIt = (f) => { try { f(); out.push('ok'); } catch (e) { out.push(e.name + ': ' + e.message); } };
+      tryIt(() => buildIndex(new Float32Array(10), [2, 2, 2]));
+      tryIt(() => buildIndex(new Float32Array(8), [2, 2, 2]));
+      tryIt(() => buildIndex(new Float32Array(4), [1, 2, 2]));
+      const idx = buildIndex(new Float32Array(27), [3, 3, 3]);
+      tryIt(() => extract(new Float32Array(24), [2, 3, 4], [1, 1, 1], [0, 0, 0], 0, idx));
+      tryIt(() => extract(new Float32Array(27), [3, 3, 3], [1, 0, 1], [0, 0, 0], 0, idx));
+      console.log(JSON.stringify(out));
+    """
+    done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    results = json.loads(done.stdout)
+    assert results[1] == "ok"
+    for r in results[:1] + results[2:]:
+        assert r.startswith("VolumeShapeError"), f"expected a VolumeShapeError, got {r!r}"
+    assert "need 8 samples, volume has 10" in results[0]
+
+
+# ------------------------------------------------------------------------------- the worker in Chromium
+
+
+class _QuietHandler(SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+    def guess_type(self, path):  # module workers need a JavaScript MIME type
+        return "text/javascript" if str(path).endswith((".js", ".mjs")) else super().guess_type(path)
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_worker_protocol_in_headless_chromium(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    handler = functools.partial(_QuietHandler, directory=str(REPO / "web"))
+    server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_port}"
+    v = volumes()["torus"]
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=[
+                "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            page = browser.new_page()
+            page.goto(url + "/mc.js")  # same origin as the worker script
+            got = page.evaluate("""async ([values, dims, spacing, origin]) => {
+              const worker = new Worker('/mc-worker.js', { type: 'module' });
+              const replies = [];
+              const next = () => new Promise((resolve) => { worker.onmessage = (e) => resolve(e.data); });
+              let reply = next();
+              worker.postMessage({ type: 'extract', iso: 0, id: 0 });  // before any volume
+              replies.push(await reply);
+              const data = new Float32Array(values);
+              reply = next();
+              worker.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
+              replies.push(await reply);
+              const transferred = data.byteLength === 0;
+              const meshes = [];
+              for (const [id, iso] of [[1, 0.0], [2, 2.0], [3, 0.0]]) {
+                reply = next();
+                worker.postMessage({ type: 'extract', iso, id });
+                const m = await reply;
+                meshes.push({ type: m.type, id: m.id, iso: m.iso, ms: m.ms, vertexCount: m.vertexCount,
+                  triangleCount: m.triangleCount, kinds: [m.positions, m.normals, m.indices].map((a) => a.constructor.name),
+                  lengths: [m.positions.length, m.normals.length, m.indices.length],
+                  positions: Array.from(m.positions), indices: Array.from(m.indices) });
+              }
+              worker.terminate();
+              return { replies, transferred, meshes };
+            }""", [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing), list(v.origin)])
+            browser.close()
+    finally:
+        server.shutdown()
+        server.server_close()
+    error, ready = got["replies"]
+    assert error["type"] == "error" and error["id"] == 0 and "volume" in error["message"]
+    assert ready["type"] == "ready" and ready["indexMs"] >= 0 and ready["dims"] == list(v.shape_xyz)
+    np.testing.assert_allclose(ready["range"], [v.values.min(), v.values.max()])
+    assert got["transferred"], "the volume's buffer should be transferred to the worker"
+    first, second, third = got["meshes"]
+    expected = run_mc(v, [0.0, 2.0], tmp_path)
+    for m, e, iso, id_ in ((first, expected[0], 0.0, 1), (second, expected[1], 2.0, 2)):
+        assert (m["type"], m["id"], m["iso"]) == ("mesh", id_, iso)
+        assert m["kinds"] == ["Float32Array", "Float32Array", "Uint32Array"] and m["ms"] >= 0
+        assert m["lengths"] == [3 * m["vertexCount"], 3 * m["vertexCount"], 3 * m["triangleCount"]]
+        assert (m["vertexCount"], m["triangleCount"]) == (len(e.positions), len(e.faces))
+        np.testing.assert_allclose(np.reshape(m["positions"], (-1, 3)), e.positions, rtol=1e-6, atol=1e-5)
+        np.testing.assert_array_equal(np.reshape(m["indices"], (-1, 3)), e.faces)
+    # The third reply repeats the first: the worker's reused buffers left nothing behind.
+    assert third["positions"] == first["positions"] and third["indices"] == first["indices"]
