@@ -76,7 +76,9 @@ def _settings(args):
     if getattr(args, "method", None) is not None:
         data.setdefault("grid", {})["method"] = args.method
     if getattr(args, "max_levels", None) is not None:
-        data.setdefault("isovalues", {})["max_count"] = args.max_levels
+        iso = data.setdefault("isovalues", {})
+        iso["max_count"] = args.max_levels
+        iso.setdefault("min_count", min(args.max_levels, 8))
     if getattr(args, "seed", None) is not None:
         data["seed"] = args.seed
     return BakeSettings.model_validate(data)

@@ -1,0 +1,125 @@
+"""The bake end to end: plan, level sets on processes, cache, grid file, reference render, CLI."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from worker.bake import BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
+from worker.gridfile import read_grid
+from worker.volume import Volume
+
+
+def two_blobs(n=20):
+    """Two Gaussian blobs of different height: level sets with one or two components."""
+    z, y, x = np.mgrid[0:n, 0:n, 0:n].astype(np.float32) / (n - 1)
+    a = np.exp(-((x - 0.35) ** 2 + (y - 0.5) ** 2 + (z - 0.45) ** 2) / 0.03)
+    b = 0.6 * np.exp(-((x - 0.7) ** 2 + (y - 0.5) ** 2 + (z - 0.45) ** 2) / 0.02)
+    return Volume(a + b, spacing=(2.0, 2.0, 2.0), origin=(-10.0, 5.0, 0.0))
+
+
+SMALL = BakeSettings.model_validate({
+    "transport": {"samples": 4},
+    "grid": {"resolution": 12},
+    "isovalues": {"min_count": 3, "max_count": 5},
+    "wall_resolution": 4,
+})
+
+
+@pytest.fixture(scope="module")
+def baked():
+    volume = two_blobs()
+    plan, assembled = bake(volume, SMALL, processes=1)
+    return volume, plan, assembled
+
+
+def test_bake_grid_covers_the_volume_box_and_holds_positive_radiance(baked):
+    volume, plan, assembled = baked
+    lo, hi = volume.bounds()
+    spec = assembled.grid.spec
+    np.testing.assert_allclose(spec.origin, lo, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(spec.origin) + (np.asarray(spec.dims_xyz) - 1) * spec.spacing, hi,
+                               rtol=1e-6)
+    total = assembled.grid.total[..., :3]
+    indirect = assembled.grid.indirect[..., :3]
+    assert np.isfinite(total).all() and total.max() > 0, "the grid holds no light"
+    assert (indirect <= total + 1e-4).all(), "indirect light exceeds the total somewhere"
+    assert 3 <= len(plan.isovalues) <= 5
+    assert assembled.walls.total.shape == (len(plan.isovalues), assembled.walls.vertices.shape[0], 3)
+
+
+def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked, tmp_path):
+    volume, plan, assembled = baked
+    seen = []
+    plan2, again = bake(volume, SMALL, processes=2, cache_dir=tmp_path,
+                        progress=lambda d, t: seen.append((d, t)))
+    assert plan2.hash == plan.hash
+    np.testing.assert_array_equal(again.grid.total, assembled.grid.total)
+    assert seen[-1] == (len(plan.isovalues), len(plan.isovalues))
+    cached = sorted((tmp_path / plan.hash).glob("level_*.npz"))
+    assert len(cached) == len(plan.isovalues)
+    # A cached level set is reused, not recomputed: poison one and see it come back.
+    r = LevelResult.load(cached[0])
+    poisoned = LevelResult(**{**r.__dict__, "indirect": r.indirect + 7.0})
+    poisoned.save(cached[0])
+    _, resumed = bake(volume, SMALL, processes=1, cache_dir=tmp_path)
+    assert resumed.grid.indirect[..., :3].max() > assembled.grid.indirect[..., :3].max() + 1.0
+
+
+def test_a_different_seed_or_setting_names_a_different_bake(baked):
+    volume, plan, _ = baked
+    other = plan_bake(volume, SMALL.model_copy(update={"seed": 1}))
+    assert other.hash != plan.hash
+    assert plan_bake(volume, SMALL).hash == plan.hash
+
+
+def test_grid_file_round_trips_the_bake(baked, tmp_path):
+    volume, plan, assembled = baked
+    path = tmp_path / "grid.exr"
+    write_bake(path, volume, plan, assembled)
+    f = read_grid(path)
+    np.testing.assert_allclose(f.isovalues, plan.isovalues, rtol=1e-6)
+    np.testing.assert_allclose(f.grid.total, assembled.grid.total, rtol=2e-3, atol=1e-3)
+    assert f.bake_meta["hash"] == plan.hash
+    assert tuple(f.volume_dims) == volume.shape_xyz
+    assert '"light"' in f.scene_json
+
+
+def test_render_level_set_reports_every_vertex_with_its_error():
+    volume = two_blobs(16)
+    r = render_level_set(volume, 0.5, SMALL, samples=8, rng=np.random.default_rng(3))
+    n = len(r.vertices)
+    for name in ("normals", "radiance", "radiance_direct", "radiance_indirect", "radiance_stderr"):
+        assert getattr(r, name).shape == (n, 3), name
+    np.testing.assert_allclose(r.radiance, r.radiance_direct + r.radiance_indirect, rtol=1e-5, atol=1e-6)
+    assert (r.radiance_stderr > 0).any() and np.isfinite(r.radiance_stderr).all()
+    assert render_level_set(volume, 5.0, SMALL, samples=2) is None
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_cli_bakes_a_volume_file(tmp_path):
+    vol = tmp_path / "v.npy"
+    np.save(vol, two_blobs(14).values)
+    out = tmp_path / "g.exr"
+    r = _cli("bake", str(vol), "-o", str(out), "--samples", "2", "--grid", "8", "--max-levels", "3",
+             "--processes", "1")
+    assert r.returncode == 0, r.stderr
+    assert read_grid(out).grid.spec.dims_xyz[0] == 8
+
+
+@pytest.mark.parametrize("args, message", [
+    (["bake", "/nonexistent.npy", "-o", "x.exr"], "no such volume file"),
+    (["bake", "{vol}", "-o", "x.exr", "--samples", "0"], "transport.samples"),
+    (["bake", "{vol}", "-o", "x.exr", "--shape", "1,2"], "three comma-separated"),
+    (["demo-volume", "teapot", "-o", "x.npy"], "unknown demo"),
+])
+def test_cli_reports_bad_input_in_one_line(tmp_path, args, message):
+    vol = tmp_path / "v.npy"
+    np.save(vol, two_blobs(8).values)
+    r = _cli(*[a.format(vol=vol) for a in args])
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
