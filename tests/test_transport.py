@@ -108,7 +108,8 @@ def test_reported_standard_error_matches_spread_over_independent_runs():
         assert abs(ratio - 1) < 0.2, f"{name}: spread / reported error = {ratio:.2f}, expected ~1"
     # direct light is light-tailed, so its z-scores are near-Gaussian too
     L, se = est.direct.reshape(30, copies, 3), est.direct_stderr.reshape(30, copies, 3)
-    seen = (se > 0).all(axis=1)
+    # ... where the light is well in view (grazing points collect a few tiny samples: heavy tails)
+    seen = (se > 0).all(axis=1) & (L.mean(axis=1) > 0.1 * L.mean(axis=1).max())
     z = ((L - L.mean(1, keepdims=True)) / np.where(se > 0, se, 1)).transpose(0, 2, 1)[seen]
     z = z * np.sqrt(copies / (copies - 1))
     assert abs(z.std() - 1) < 0.2, f"direct: z-scores have std {z.std():.2f}, expected ~1"
@@ -126,7 +127,7 @@ def test_slab_transmits_light_to_its_back_side(transmission):
     rng = np.random.default_rng(2)
     under = np.array([[0.0, 0.0, 0.5], [0.4, 0.1, 0.5]])
     down = np.tile([0.0, 0.0, -1.0], (2, 1))
-    est = estimate_radiance(geometry, under, down, material, samples=4096, rng=rng)
+    est = estimate_radiance(geometry, under, down, material, samples=1 << 16, rng=rng)
     F = rectangle_form_factor(under[:, 0], under[:, 1], -0.5, 0.5, -0.25, 0.25, 0.5)
     expected = transmission * np.asarray(LIGHT.radiance) * F[:, None]  # transmission/pi * E
     if transmission == 0:

@@ -45,30 +45,30 @@ def _rays(a: np.ndarray, name: str) -> np.ndarray:
 
 
 def offset(points: np.ndarray, normals: np.ndarray, eps: float,
-           directions: np.ndarray | None = None) -> np.ndarray:
+           directions: np.ndarray | None = None, *, axis: int = -1) -> np.ndarray:
     """Ray origins moved `eps` off their surface, to the side the rays leave towards.
 
     Parameters
     ----------
-    points, normals : ndarray, shape (n, 3)
+    points, normals : ndarray, shape (n, 3) (or (3, n) with ``axis=0``)
         Surface points and unit normals, world xyz.
     eps : float
         Offset distance in world units.
-    directions : ndarray, shape (n, 3), optional
+    directions : ndarray, same shape, optional
         Ray directions; when given, each origin moves to the side of its surface that its ray
         leaves towards (two-sided surfaces), else along `normals`.
+    axis : int
+        The axis holding x, y, z.
 
     Returns
     -------
-    ndarray, float32, shape (n, 3)
+    ndarray, float32, same shape as `points`
     """
     n = np.asarray(normals, dtype=np.float32)
     if directions is None:
-        step = np.float32(eps)
-    else:
-        cos = np.einsum("ij,ij->i", directions, n)
-        step = np.where(cos >= 0, np.float32(eps), np.float32(-eps))[:, None]
-    return np.ascontiguousarray(points + step * n, dtype=np.float32)
+        return (points + np.float32(eps) * n).astype(np.float32, copy=False)
+    cos = np.sum(np.asarray(directions) * n, axis=axis, keepdims=True)
+    return (points + np.where(cos >= 0, np.float32(eps), np.float32(-eps)) * n).astype(np.float32, copy=False)
 
 
 class RayScene:

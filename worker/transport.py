@@ -18,7 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from worker.rays import offset
-from worker.scene import Material, SceneGeometry, SurfaceMaterial
+from worker.scene import Material, MaterialTable, SceneGeometry, SurfaceMaterial
 
 INV_PI = np.float32(1.0 / np.pi)
 _SHADOW_TMAX = np.float32(1 - 1e-5)  # fraction of the way to the light sample
@@ -98,26 +98,20 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
     tracer = _Tracer(geometry, settings, rng)
     sums = _Sums(len(points), samples)
     for chunk in _point_chunks(len(points), samples, settings.batch_paths):
-        path = _Paths.start(points[chunk], normals[chunk], surface.albedo[chunk],
-                            surface.transmission[chunk], samples)
-        direct = np.zeros((len(path.id), 3), np.float32)
-        indirect = np.zeros_like(direct)
-        for bounce in range(settings.max_bounces + 1):
-            # next-event estimation: the area light reflected at this vertex
-            L_light = tracer.sample_light(path)
-            (direct if bounce == 0 else indirect)[path.id] += path.throughput * L_light
-            if bounce == settings.max_bounces:
+        path = tracer.start(points[chunk], normals[chunk], surface, chunk, samples)
+        # next-event estimation at the points themselves: the area light reflected once
+        direct = tracer.sample_light(path)
+        for bounce in range(1, settings.max_bounces + 1):
+            # continue: reflect or transmit by their weights, wi cosine-weighted, then roulette
+            path = tracer.scatter(path, roulette=bounce >= settings.rr_start)
+            if path.size == 0:
                 break
-            # choose a continuation direction wi (reflect or transmit, cosine-weighted)
-            path = tracer.scatter(path)
-            if bounce + 1 >= settings.rr_start:
-                path = tracer.russian_roulette(path)
-            # trace wi to the next vertex; emitters other than the area light are collected here
-            path, Le = tracer.trace(path)
-            indirect[path.id] += path.throughput * Le
-            if len(path.id) == 0:
-                break
-        sums.add(chunk, direct, indirect)
+            # trace wi to the next vertex, collect emitters other than the area light there
+            path = tracer.trace(path)
+            tracer.add_emission(path)
+            # next-event estimation at that vertex
+            path.L += path.throughput * tracer.sample_light(path)
+        sums.add(chunk, direct, path.finish())
     emitted = np.broadcast_to(surface.Le, points.shape).astype(np.float32)
     return sums.estimate(emitted, tracer.rays_traced)
 
@@ -144,35 +138,82 @@ def _point_chunks(n_points: int, samples: int, batch_paths: int):
         yield slice(start, min(n_points, start + step))
 
 
-@dataclass(eq=False)
-class _Paths:
-    """The live paths of a batch: vertex x, normal n on the side wo came from, the vertex's
-    albedo and transmission, throughput, index `id` into the batch, and wi once scattered."""
-
-    x: np.ndarray
-    n: np.ndarray
-    albedo: np.ndarray
-    transmission: np.ndarray
-    throughput: np.ndarray
-    id: np.ndarray
-    wi: np.ndarray | None = None
-    origin: np.ndarray | None = None
-
-    @classmethod
-    def start(cls, points, normals, albedo, transmission, samples: int) -> "_Paths":
-        rep = lambda a: np.repeat(a, samples, axis=0)
-        m = len(points) * samples
-        return cls(rep(points), rep(normals), rep(albedo), rep(transmission),
-                   np.ones((m, 3), np.float32), np.arange(m, dtype=np.int64))
-
-    def keep(self, mask: np.ndarray) -> "_Paths":
-        take = lambda a: None if a is None else a[mask]
-        return _Paths(*(take(getattr(self, k)) for k in
-                        ("x", "n", "albedo", "transmission", "throughput", "id", "wi", "origin")))
+# Paths are stored component-major, vectors as (3, m) arrays: numpy broadcasts over a long inner
+# axis many times faster than over a length-3 one. Embree gets (m, 3) copies.
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", a, b)
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _max3(a: np.ndarray) -> np.ndarray:
+    return np.maximum(np.maximum(a[0], a[1]), a[2])
+
+
+@dataclass(eq=False)
+class _Paths:
+    """The live paths of a batch: vertex x, normal n on the side wo came from, material row `mat`,
+    throughput, radiance L gathered so far, index `id` into the batch; wi and origin once
+    scattered. Vectors (3, m). Dropped paths leave their L in `out` (3, batch)."""
+
+    x: np.ndarray
+    n: np.ndarray
+    mat: np.ndarray
+    throughput: np.ndarray
+    L: np.ndarray
+    id: np.ndarray
+    out: np.ndarray
+    wi: np.ndarray | None = None
+    origin: np.ndarray | None = None
+
+    @property
+    def size(self) -> int:
+        return len(self.id)
+
+    def keep(self, mask: np.ndarray) -> "_Paths":
+        """The paths where `mask` holds; the others' radiance goes to `out`."""
+        idx = np.flatnonzero(mask)
+        if len(idx) == len(mask):
+            return self
+        gone = np.flatnonzero(~mask)
+        self.out[:, self.id.take(gone)] = self.L.take(gone, axis=1)
+        vec = lambda a: None if a is None else a.take(idx, axis=1)
+        return _Paths(vec(self.x), vec(self.n), self.mat.take(idx), vec(self.throughput),
+                      vec(self.L), self.id.take(idx), self.out, vec(self.wi), vec(self.origin))
+
+    def finish(self) -> np.ndarray:
+        """Radiance (3, batch) gathered by every path of the batch."""
+        self.out[:, self.id] = self.L
+        return self.out
+
+
+class _Materials:
+    """The material rows the paths index: the scene's, a black `void` row (paths that left the
+    scene) and one per shading point of the current chunk, with what each bounce needs per row.
+    Per-row RGB tables are (3, rows)."""
+
+    def __init__(self, table: MaterialTable, albedo: np.ndarray, transmission: np.ndarray, Le_light):
+        self.void = len(table.names)
+        self.first_point = self.void + 1
+        zero = np.zeros((1, 3), np.float32)
+        rho = np.concatenate([table.albedo, zero, albedo]).astype(np.float64)
+        tau = np.concatenate([table.transmission, zero, transmission]).astype(np.float64)
+        Le = np.concatenate([table.Le, zero, np.zeros_like(albedo)])
+        self.Le = np.ascontiguousarray(Le.T, np.float32)
+        self.emissive = Le.max(axis=1) > 0
+        w_r, w_t = rho.sum(axis=1), tau.sum(axis=1)
+        self.alive = (w_r + w_t) > 0
+        p = np.where(self.alive, w_r / np.where(self.alive, w_r + w_t, 1), 0)[:, None]
+        self.p_reflect = p[:, 0].astype(np.float32)
+        # throughput weights f cos / pdf of the two lobes: rows 2k (reflect) and 2k+1 (transmit)
+        w_reflect = np.where(p > 0, rho / np.where(p > 0, p, 1), 0)
+        w_transmit = np.where(p < 1, tau / np.where(p < 1, 1 - p, 1), 0)
+        self.lobe_weight = np.ascontiguousarray(np.stack([w_reflect, w_transmit], 1).reshape(-1, 3).T,
+                                                np.float32)
+        # the light's Le times the BSDF f = rho/pi (front) or tau/pi (back), same row layout
+        light_f = np.stack([rho, tau], 1).reshape(-1, 3) / np.pi * np.asarray(Le_light)
+        self.light_f = np.ascontiguousarray(light_f.T, np.float32)
+        self.light_seen = light_f.max(axis=1) > 0
 
 
 class _Tracer:
@@ -181,111 +222,113 @@ class _Tracer:
     def __init__(self, geometry: SceneGeometry, settings: TransportSettings, rng: np.random.Generator):
         self.geometry = geometry
         self.rays = geometry.ray_scene(settings.threads)
-        self.normals = geometry.face_normals
-        self.table = geometry.materials
+        self.normals = np.ascontiguousarray(geometry.face_normals.T)
+        self.prim_material = geometry.material
         self.eps = np.float32(settings.eps * max(geometry.diagonal, 1e-30))
         self.rng = rng
         self.rays_traced = 0
         light = geometry.light
         self.light = None
         if light is not None and light.area > 0 and max(light.radiance) > 0:
-            self.light = tuple(np.asarray(a, np.float32) for a in
-                               (light.corner, light.u, light.v, light.normal, light.radiance))
+            self.light = tuple(np.asarray(a, np.float32)[:, None]
+                               for a in (light.corner, light.u, light.v, light.normal))
             self.light_area = np.float32(light.area)
+        self.light_Le = np.asarray(light.radiance if self.light else (0.0, 0.0, 0.0))
+
+    def start(self, points, normals, surface: SurfaceMaterial, chunk: slice, samples: int) -> _Paths:
+        """`samples` paths per point, at the points, throughput 1."""
+        self.mats = _Materials(self.geometry.materials, surface.albedo[chunk],
+                               surface.transmission[chunk], self.light_Le)
+        m = len(points) * samples
+        rep = lambda a: np.repeat(np.ascontiguousarray(a.T), samples, axis=1)
+        mat = self.mats.first_point + np.repeat(np.arange(len(points)), samples)
+        zeros = lambda: np.zeros((3, m), np.float32)
+        return _Paths(rep(points), rep(normals), mat, np.ones((3, m), np.float32), zeros(),
+                      np.arange(m), zeros())
 
     def sample_light(self, path: _Paths) -> np.ndarray:
-        """Radiance (m, 3) reflected/transmitted toward wo from one uniform point on the light."""
-        m = len(path.id)
-        L = np.zeros((m, 3), np.float32)
+        """Radiance (3, m) reflected/transmitted toward wo from one uniform point on the light."""
+        m = path.size
         if self.light is None or m == 0:
-            return L
-        corner, lu, lv, ln, Le = self.light
-        u = self.rng.random((m, 2), dtype=np.float32)
-        y = corner + u[:, :1] * lu + u[:, 1:] * lv
+            return np.zeros((3, m), np.float32)
+        corner, lu, lv, ln = self.light
+        u = self.rng.random((2, m), dtype=np.float32)
+        y = corner + lu * u[0] + lv * u[1]
         wi = y - path.x
-        d2 = _dot(wi, wi)
-        dist = np.sqrt(d2)
-        wi /= dist[:, None]
-        cos_light = -(wi @ ln)
+        inv_d2 = 1 / _dot(wi, wi)
+        wi *= np.sqrt(inv_d2)
+        cos_light = -_dot(wi, ln)
         cos_x = _dot(wi, path.n)
-        f = np.where((cos_x > 0)[:, None], path.albedo, path.transmission)
-        G = np.abs(cos_x) * cos_light / d2 * self.light_area
-        live = np.flatnonzero((cos_light > 0) & (f.max(axis=1) > 0) & (d2 > 0))
-        if len(live) == 0:
-            return L
-        origin = offset(path.x[live], path.n[live], self.eps, wi[live])
-        # the segment from the offset origin to y (t = 1 on the light itself)
-        blocked = self.rays.occluded(origin, y[live] - origin, np.full(len(live), _SHADOW_TMAX))
-        self.rays_traced += len(live)
-        lit = live[~blocked]
-        L[lit] = (Le * INV_PI) * f[lit] * G[lit, None]
-        return L
+        lobe = 2 * path.mat + (cos_x <= 0)
+        G = np.abs(cos_x) * cos_light * inv_d2 * self.light_area
+        live = np.flatnonzero((cos_light > 0) & self.mats.light_seen.take(lobe))
+        visible_G = np.zeros(m, np.float32)
+        if len(live):
+            origin = offset(path.x.take(live, axis=1), path.n.take(live, axis=1), self.eps,
+                            wi.take(live, axis=1), axis=0)
+            # the segment from the offset origin to y (t = 1 on the light itself)
+            blocked = self.rays.occluded(origin.T, (y.take(live, axis=1) - origin).T,
+                                         np.full(len(live), _SHADOW_TMAX))
+            self.rays_traced += len(live)
+            lit = live[~blocked]
+            visible_G[lit] = G.take(lit)
+        return self.mats.light_f.take(lobe, axis=1) * visible_G
 
-    def scatter(self, path: _Paths) -> _Paths:
-        """Pick reflection or transmission by their weights and a cosine-weighted wi around it."""
-        m = len(path.id)
-        w_r = path.albedo.sum(axis=1)
-        w_t = path.transmission.sum(axis=1)
-        alive = (w_r + w_t) > 0
-        if not alive.all():
-            path = path.keep(alive)
-            w_r, w_t, m = w_r[alive], w_t[alive], int(alive.sum())
-        u = self.rng.random((m, 3), dtype=np.float32)
-        p_reflect = w_r / (w_r + w_t)
-        reflect = u[:, 0] < p_reflect
-        # throughput *= f cos / pdf = (albedo/pi cos) / (p_reflect cos/pi)
-        weight = np.where(reflect[:, None], path.albedo / np.maximum(p_reflect, 1e-30)[:, None],
-                          path.transmission / np.maximum(1 - p_reflect, 1e-30)[:, None])
-        path.throughput *= weight
-        side = np.where(reflect, np.float32(1), np.float32(-1))[:, None] * path.n
-        path.wi = _cosine_direction(side, u[:, 1], u[:, 2])
-        path.origin = path.x + self.eps * side
+    def scatter(self, path: _Paths, roulette: bool) -> _Paths:
+        """Pick reflection or transmission by their weights and a cosine-weighted wi around it;
+        with `roulette`, kill paths with probability 1 - q, q = max throughput capped at 0.95."""
+        u = self.rng.random((4, path.size), dtype=np.float32)
+        reflect = u[0] < self.mats.p_reflect.take(path.mat)
+        path.throughput *= self.mats.lobe_weight.take(2 * path.mat + ~reflect, axis=1)
+        keep = self.mats.alive.take(path.mat)
+        if roulette:
+            q = np.minimum(_max3(path.throughput), np.float32(0.95))
+            keep &= u[3] < q
+            path.throughput /= np.where(keep, q, 1)
+        if not keep.all():
+            idx = np.flatnonzero(keep)
+            path = path.keep(keep)
+            u, reflect = u.take(idx, axis=1), reflect.take(idx)
+        side = path.n * np.where(reflect, np.float32(1), np.float32(-1))
+        path.wi = _cosine_direction(side, u[1], u[2])
+        path.origin = offset(path.x, side, self.eps)
         return path
 
-    def russian_roulette(self, path: _Paths) -> _Paths:
-        """Kill paths with probability 1 - q, q = max throughput capped at 0.95; reweight survivors."""
-        q = np.minimum(path.throughput.max(axis=1), np.float32(0.95))
-        survive = self.rng.random(len(q), dtype=np.float32) < q
-        path = path.keep(survive)
-        path.throughput /= q[survive][:, None]
-        return path
-
-    def trace(self, path: _Paths) -> tuple[_Paths, np.ndarray]:
-        """Move paths to their next hit (misses leave the scene); return it and its Le (m, 3)."""
-        if len(path.id) == 0:
-            return path, np.zeros((0, 3), np.float32)
-        hits = self.rays.intersect(path.origin, path.wi)
-        self.rays_traced += len(path.id)
+    def trace(self, path: _Paths) -> _Paths:
+        """Move paths to their next hit; those that leave the scene get the black `void` row."""
+        hits = self.rays.intersect(path.origin.T, path.wi.T)
+        self.rays_traced += path.size
         found = hits.prim >= 0
-        if not found.all():
-            path = path.keep(found)
-            hits_t, prim = hits.t[found], hits.prim[found]
-        else:
-            hits_t, prim = hits.t, hits.prim
-        path.x = path.origin + hits_t[:, None] * path.wi
-        ng = self.normals[prim]
-        path.n = np.where((_dot(path.wi, ng) < 0)[:, None], ng, -ng)
-        mat = self.geometry.material[prim]
-        path.albedo = self.table.albedo[mat]
-        path.transmission = self.table.transmission[mat]
+        prim = np.where(found, hits.prim, 0)
+        path.x = path.origin + np.where(found, hits.t, 0) * path.wi
+        ng = self.normals.take(prim, axis=1)
+        path.n = ng * np.where(_dot(path.wi, ng) < 0, np.float32(1), np.float32(-1))
+        path.mat = np.where(found, self.prim_material.take(prim), self.mats.void)
         path.wi = path.origin = None
-        return path, self.table.Le[mat]
+        return path
+
+    def add_emission(self, path: _Paths) -> None:
+        """Add throughput * Le of the emitters (other than the area light) the paths just hit."""
+        hit = np.flatnonzero(self.mats.emissive.take(path.mat))
+        if len(hit):
+            path.L[:, hit] += path.throughput.take(hit, axis=1) * self.mats.Le.take(path.mat.take(hit), axis=1)
 
 
 def _cosine_direction(n: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
-    """Cosine-weighted unit directions around unit normals n (m, 3): normalize(n + uniform on S^2)."""
+    """Cosine-weighted unit directions (3, m) around unit normals n (3, m): n + uniform on S^2,
+    normalised."""
     z = 1 - 2 * u1
     r = np.sqrt(np.maximum(0, 1 - z * z))
     phi = np.float32(2 * np.pi) * u2
     d = n.copy()
-    d[:, 0] += r * np.cos(phi)
-    d[:, 1] += r * np.sin(phi)
-    d[:, 2] += z
+    d[0] += r * np.cos(phi)
+    d[1] += r * np.sin(phi)
+    d[2] += z
     length = np.sqrt(_dot(d, d))
     bad = length < 1e-6
     if bad.any():
-        d[bad], length[bad] = n[bad], 1
-    d /= length[:, None]
+        d[:, bad], length[bad] = n[:, bad], 1
+    d /= length
     return d
 
 
@@ -298,10 +341,10 @@ class _Sums:
         self.s2 = np.zeros((2, n_points, 3), np.float64)
 
     def add(self, chunk: slice, direct: np.ndarray, indirect: np.ndarray) -> None:
-        for k, L in enumerate((direct, indirect)):
-            per_point = L.reshape(-1, self.samples, 3).astype(np.float64)
-            self.s[k, chunk] = per_point.sum(axis=1)
-            self.s2[k, chunk] = (per_point * per_point).sum(axis=1)
+        for k, L in enumerate((direct, indirect)):  # (3, points * samples), sample fastest
+            per_point = L.reshape(3, -1, self.samples).astype(np.float64)
+            self.s[k, chunk] = per_point.sum(axis=2).T
+            self.s2[k, chunk] = (per_point * per_point).sum(axis=2).T
 
     def estimate(self, emitted: np.ndarray, rays_traced: int) -> RadianceEstimate:
         N = self.samples
