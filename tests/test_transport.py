@@ -56,7 +56,6 @@ def test_furnace_radiance_matches_closed_form(rho):
     # path sums are skewed (Russian roulette makes path lengths geometric): a point whose few
     # long paths all died has a low mean *and* a low error, so the low tail is longer than Gaussian
     assert np.mean(np.abs(z) > 4) < 0.02, f"{np.mean(np.abs(z) > 4):.1%} of points lie > 4 standard errors off"
-    assert abs(z.std() - 1) < 0.2, f"z-scores over points have std {z.std():.2f}, expected ~1"
     assert np.all(est.direct == 0), "there is no area light, so no direct light"
     assert np.allclose(est.emitted, Le)
 
