@@ -320,6 +320,19 @@ def read_upload(up: Upload, config: ServiceConfig):
         raise ApiError(_volume_error_status(e), message) from None
 
 
+def parse_settings(text: str | None):
+    """The form's `settings` JSON as `BakeSettings`; 422 naming the offending field."""
+    from worker.bake import BakeSettings
+
+    if text is None or not text.strip():
+        return BakeSettings()
+    try:
+        return BakeSettings.model_validate_json(text)
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(map(str, x['loc'])) or 'settings'}: {x['msg']}" for x in e.errors())
+        raise ApiError(422, f"invalid settings: {errs}") from None
+
+
 def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
     from service.volumes import save_normalised

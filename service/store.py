@@ -234,9 +234,9 @@ class Store:
     def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
                    isovalues: list[float], volume: dict) -> None:
         """Insert a queued job with one task per level set and the assemble task."""
-        now = time.time()
         n = len(isovalues)
         with self._write() as db:
+            now = time.time()  # under the write lock, so `created` follows the insertion order
             db.execute(
                 "INSERT INTO jobs(id, state, created, filename, settings, plan_hash, isovalues,"
                 " volume, n_levels) VALUES (?,?,?,?,?,?,?,?,?)",
@@ -355,8 +355,8 @@ class Store:
         `max_attempts` times fails its job instead.
         """
         while True:
-            now = time.time()
             with self._write() as db:
+                now = time.time()
                 jobs = db.execute(
                     f"""SELECT j.id, j.seq,
                           (SELECT COUNT(*) FROM tasks r WHERE r.job_id=j.id AND r.state='running'

@@ -30,7 +30,7 @@ BAD_UPLOADS = [
     pytest.param(npy_bytes(np.ones((1, 8, 8), np.float32)), "v.npy", {}, 422, [], id="too-small"),
     pytest.param(npy_bytes(np.where(sphere_values(8) > 3, np.nan, 1).astype(np.float32)), "v.npy",
                  {}, 422, ["nan"], id="nan"),
-    pytest.param(npy_bytes(np.ones((8, 8, 8), np.float32)), "v.npy", {}, 422, ["same value"],
+    pytest.param(npy_bytes(np.ones((8, 8, 8), np.float32)), "v.npy", {}, 422, ["constant"],
                  id="constant"),
     pytest.param(b"\0" * 100, "v.raw", {"shape": "8,8,8", "dtype": "float32"}, 422, ["100"],
                  id="raw-sizes-disagree"),

@@ -88,7 +88,8 @@ def test_served_grid_equals_an_in_process_bake(server, tmp_path):
     direct = tmp_path / "direct.exr"
     write_bake(direct, volume, plan, assemble(volume, plan, results))
     a, b = exr_pixels(served), exr_pixels(direct)
-    assert a.keys() == b.keys() and len(a) >= 8
+    assert a.keys() == b.keys() and {"0/total", "0/indirect"} <= a.keys(), sorted(a)
+    assert np.any(a["0/total"] > 0), "the served grid is empty"
     for name in a:
         np.testing.assert_array_equal(a[name], b[name], err_msg=f"channel {name} differs")
 
