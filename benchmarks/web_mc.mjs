@@ -55,7 +55,8 @@ function main() {
   const sizes = (process.argv[2] || '64,128,256').split(',').map(Number);
   const repeats = Number(process.argv[3] || 15);
   const isovalues = [0.15, 0.3, 0.45];
-  console.log('size   index_ms  iso   median_ms  min_ms  vertices  triangles');
+  // cpu_ms (this thread's CPU time) is steadier than wall time on a shared, busy machine.
+  console.log('size   index_ms  iso   median_ms  min_ms  cpu_ms  vertices  triangles');
   for (const n of sizes) {
     const volume = headLikeVolume(n);
     const dims = [n, n, n];
@@ -72,13 +73,18 @@ function main() {
     for (const iso of isovalues) mesh = extract(volume, dims, spacing, origin, iso, index, mesh); // warm up
     for (const iso of isovalues) {
       const times = [];
+      const cpu = [];
       for (let r = 0; r < repeats; r++) {
+        const c0 = process.cpuUsage();
         const t0 = performance.now();
         mesh = extract(volume, dims, spacing, origin, iso, index, mesh);
         times.push(performance.now() - t0);
+        const c = process.cpuUsage(c0);
+        cpu.push((c.user + c.system) / 1000);
       }
       console.log(`${String(n).padEnd(6)} ${median(builds).toFixed(1).padStart(8)}  ${iso.toFixed(2)}  ` +
         `${median(times).toFixed(2).padStart(9)}  ${Math.min(...times).toFixed(2).padStart(6)}  ` +
+        `${median(cpu).toFixed(1).padStart(6)}  ` +
         `${String(mesh.vertexCount).padStart(8)}  ${String(mesh.triangleCount).padStart(9)}`);
     }
   }

@@ -332,6 +332,7 @@ export function extract(volume, dims, spacing, origin, iso, index, out) {
   const pass = {
     volume, W, H, D, WH: W * H, iso,
     sx: spacing[0], sy: spacing[1], sz: spacing[2], ox: origin[0], oy: origin[1], oz: origin[2],
+    hx: 0.5 / spacing[0], hy: 0.5 / spacing[1], hz: 0.5 / spacing[2], // central-difference factors
     nbx: index.bricks[0], nby: index.bricks[1], bmin: index.min, bmax: index.max,
     buffers, masks: new Int32Array((BRICK + 1) ** 2), gradients: new Float64Array(6), nv: 0, nc: 0,
   };
@@ -506,9 +507,9 @@ function addVertex(pass, positions, normals, n, i, j, k, axis) {
     const ax = volume[v + 1] - volume[v - 1];
     const ay = volume[v + W] - volume[v - W];
     const az = volume[v + WH] - volume[v - WH];
-    gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) / (2 * pass.sx);
-    gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) / (2 * pass.sy);
-    gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) / (2 * pass.sz);
+    gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * pass.hx;
+    gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * pass.hy;
+    gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * pass.hz;
   } else {
     const g = pass.gradients;
     gradient(volume, W, H, D, pass.sx, pass.sy, pass.sz, i, j, k, v, g, 0);
@@ -519,9 +520,10 @@ function addVertex(pass, positions, normals, n, i, j, k, axis) {
   }
   const len = Math.sqrt(gx * gx + gy * gy + gz * gz);
   if (len > 0 && len < Infinity) {
-    normals[p] = -gx / len;
-    normals[p + 1] = -gy / len;
-    normals[p + 2] = -gz / len;
+    const scale = -1 / len;
+    normals[p] = gx * scale;
+    normals[p + 1] = gy * scale;
+    normals[p + 2] = gz * scale;
   } else {
     // A flat (or non-finite) neighbourhood: the cut edge itself says which way f falls.
     const s = f1 > f0 ? -1 : 1;
