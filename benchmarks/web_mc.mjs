@@ -5,21 +5,10 @@
 // frequency waves, a stand-in for an MRI head's brain / skull surfaces. Prints the index build
 // time and the median (and min) extraction ms for three isovalues per size.
 import { buildIndex, extract } from '../web/mc.js';
-
-/** Small seeded generator (mulberry32) so every run times the same volume. */
-function makeRandom(seed) {
-  let a = seed >>> 0;
-  return () => {
-    a = (a + 0x6d2b79f5) >>> 0;
-    let t = a;
-    t = Math.imul(t ^ (t >>> 15), t | 1);
-    t ^= t + Math.imul(t ^ (t >>> 7), t | 61);
-    return ((t ^ (t >>> 14)) >>> 0) / 4294967296;
-  };
-}
+import { seededRandom } from '../web/scene.js';
 
 export function headLikeVolume(n, seed = 1) {
-  const random = makeRandom(seed);
+  const random = seededRandom(seed);
   const waves = Array.from({ length: 6 }, () => ({
     k: [0, 1, 2].map(() => (random() - 0.5) * 0.5),
     phase: random() * 2 * Math.PI,
