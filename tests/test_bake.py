@@ -23,6 +23,7 @@ SMALL = BakeSettings.model_validate({
     "grid": {"resolution": 12},
     "isovalues": {"min_count": 3, "max_count": 5},
     "wall_resolution": 4,
+    "wall_samples": 8,
 })
 
 

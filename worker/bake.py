@@ -49,6 +49,7 @@ class BakeSettings(BaseModel):
     transport: TransportSettings = Field(default_factory=TransportSettings)
     grid: GridSettings = Field(default_factory=GridSettings)
     wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
+    wall_samples: int = Field(256, ge=1, le=1 << 16, description="paths per wall vertex and level set")
     seed: int = Field(0, ge=0, description="seed of every random generator of the bake")
 
 
@@ -192,7 +193,7 @@ def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
                             samples=transport.samples, rng=rng, settings=transport)
     walls = wall_points(plan.scene, plan.settings.wall_resolution)
     wall = estimate_radiance(geometry, walls.vertices, walls.normals, walls.material(),
-                             samples=transport.samples, rng=rng, settings=transport)
+                             samples=plan.settings.wall_samples, rng=rng, settings=transport)
     stats = {
         "isovalue": c,
         "vertices": 0 if level_set is None else int(len(level_set.vertices)),
