@@ -54,7 +54,7 @@ def main() -> None:
     idx = rng.integers(0, len(verts), n)
     o = (verts[idx] + 1e-3 * normals[idx]).astype(np.float32)
     u = rng.random((n, 2), dtype=np.float32)
-    d = _cosine_direction(normals[idx], u[:, 0], u[:, 1])
+    d = np.ascontiguousarray(_cosine_direction(normals[idx].T.copy(), u[:, 0], u[:, 1]).T)
     light = scene.light
     target = (np.asarray(light.corner) + rng.random((n, 1)) * light.u + rng.random((n, 1)) * light.v)
     seg = (target - o).astype(np.float32)
@@ -63,6 +63,7 @@ def main() -> None:
         rays = geometry.ray_scene(threads)
         hit = rate(lambda: rays.intersect(o, d), n)
         occ = rate(lambda: rays.occluded(o, seg, tmax), n)
+        calls = _count_calls(rays)
         settings = TransportSettings(threads=threads)
         walls = wall_points(scene, 16)
         t = time.perf_counter()
@@ -73,13 +74,34 @@ def main() -> None:
         est_w = estimate_radiance(geometry, walls.vertices, walls.normals, walls.material(),
                                   samples=args.samples, rng=np.random.default_rng(2), settings=settings)
         t_wall = time.perf_counter() - t
+        del rays.intersect, rays.occluded  # drop the counting wrappers
         traced = est.rays_traced + est_w.rays_traced
-        # the estimator traces a mix of the two kinds: compare with raw at the same mix
-        mix = 0.5 * (hit + occ)
         ours = traced / (t_obj + t_wall) / 1e6
+        # raw Embree time for the same numbers of closest-hit and shadow rays
+        t_raw = calls["intersect"][0] / hit / 1e6 + calls["occluded"][0] / occ / 1e6
+        in_embree = calls["intersect"][1] + calls["occluded"][1]
         print(f"threads={threads}: raw intersect {hit:.2f}, occluded {occ:.2f} Mrays/s; "
-              f"estimator {ours:.2f} Mrays/s ({traced / 1e6:.2f} M rays, {t_obj:.2f} s object + "
-              f"{t_wall:.2f} s walls) = {ours / mix:.0%} of raw (mean of the two query rates)")
+              f"estimator {ours:.2f} Mrays/s ({traced / 1e6:.2f} M rays: "
+              f"{calls['intersect'][0] / 1e6:.2f} M closest-hit, {calls['occluded'][0] / 1e6:.2f} M shadow; "
+              f"{t_obj:.2f} s object + {t_wall:.2f} s walls); "
+              f"raw Embree on the same rays {t_raw:.2f} s = {t_raw / (t_obj + t_wall):.0%} of the estimator's time; "
+              f"time inside Embree calls {in_embree / (t_obj + t_wall):.0%}")
+
+
+def _count_calls(rays) -> dict:
+    """Wrap a RayScene's queries to count rays and the seconds spent in them."""
+    calls = {"intersect": [0, 0.0], "occluded": [0, 0.0]}
+    for name in calls:
+        method = getattr(rays, name)
+
+        def wrapped(o, *rest, _method=method, _name=name):
+            t = time.perf_counter()
+            out = _method(o, *rest)
+            calls[_name][0] += len(o)
+            calls[_name][1] += time.perf_counter() - t
+            return out
+        setattr(rays, name, wrapped)
+    return calls
 
 
 if __name__ == "__main__":

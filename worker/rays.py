@@ -52,8 +52,9 @@ def offset(points: np.ndarray, normals: np.ndarray, eps: float,
     ----------
     points, normals : ndarray, shape (n, 3) (or (3, n) with ``axis=0``)
         Surface points and unit normals, world xyz.
-    eps : float
-        Offset distance in world units.
+    eps : float or ndarray
+        Offset distance in world units (an array broadcasts against the points: a signed
+        distance per point moves it to either side).
     directions : ndarray, same shape, optional
         Ray directions; when given, each origin moves to the side of its surface that its ray
         leaves towards (two-sided surfaces), else along `normals`.
@@ -66,7 +67,7 @@ def offset(points: np.ndarray, normals: np.ndarray, eps: float,
     """
     n = np.asarray(normals, dtype=np.float32)
     if directions is None:
-        return (points + np.float32(eps) * n).astype(np.float32, copy=False)
+        return (points + np.asarray(eps, np.float32) * n).astype(np.float32, copy=False)
     cos = np.sum(np.asarray(directions) * n, axis=axis, keepdims=True)
     return (points + np.where(cos >= 0, np.float32(eps), np.float32(-eps)) * n).astype(np.float32, copy=False)
 
@@ -103,6 +104,9 @@ class RayScene:
         return [slice(a, b) for a, b in zip(edges[:-1], edges[1:])]
 
     def _map(self, fn, n: int) -> None:
+        if self._pool is None:
+            fn(slice(0, n))
+            return
         parts = self._split(n)
         if len(parts) == 1 or self._pool is None:
             for s in parts:

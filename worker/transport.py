@@ -34,7 +34,7 @@ class TransportSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     samples: int = Field(32, ge=1, le=1 << 16, description="paths per point")
     max_bounces: int = Field(64, ge=1, le=1024, description="hard cap on path length")
-    rr_start: int = Field(2, ge=1, description="bounces before Russian roulette starts")
+    rr_start: int = Field(2, ge=0, description="bounces a path makes before Russian roulette may end it")
     eps: float = Field(1e-5, gt=0, lt=1e-2,
                        description="ray-origin offset, fraction of the scene's bounding-box diagonal")
     batch_paths: int = Field(1 << 17, ge=1, description="paths advanced together (memory ~ 200 B each)")
@@ -103,7 +103,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
         direct = tracer.sample_light(path)
         for bounce in range(1, settings.max_bounces + 1):
             # continue: reflect or transmit by their weights, wi cosine-weighted, then roulette
-            path = tracer.scatter(path, roulette=bounce >= settings.rr_start)
+            path = tracer.scatter(path, roulette=bounce > settings.rr_start)
             if path.size == 0:
                 break
             # trace wi to the next vertex, collect emitters other than the area light there
@@ -264,10 +264,11 @@ class _Tracer:
         live = np.flatnonzero((cos_light > 0) & self.mats.light_seen.take(lobe))
         visible_G = np.zeros(m, np.float32)
         if len(live):
-            origin = offset(path.x.take(live, axis=1), path.n.take(live, axis=1), self.eps,
-                            wi.take(live, axis=1), axis=0)
-            # the segment from the offset origin to y (t = 1 on the light itself)
-            blocked = self.rays.occluded(origin.T, (y.take(live, axis=1) - origin).T,
+            # segments from the offset origins to y (t = 1 on the light itself); taking rows of
+            # the transposed views gathers and lays them out for Embree in one go
+            origin = offset(path.x, path.n, np.where(cos_x > 0, self.eps, -self.eps))
+            segment = y - origin
+            blocked = self.rays.occluded(origin.T.take(live, axis=0), segment.T.take(live, axis=0),
                                          np.full(len(live), _SHADOW_TMAX))
             self.rays_traced += len(live)
             lit = live[~blocked]
@@ -342,9 +343,9 @@ class _Sums:
 
     def add(self, chunk: slice, direct: np.ndarray, indirect: np.ndarray) -> None:
         for k, L in enumerate((direct, indirect)):  # (3, points * samples), sample fastest
-            per_point = L.reshape(3, -1, self.samples).astype(np.float64)
-            self.s[k, chunk] = per_point.sum(axis=2).T
-            self.s2[k, chunk] = (per_point * per_point).sum(axis=2).T
+            per_point = L.reshape(3, -1, self.samples)
+            self.s[k, chunk] = per_point.sum(axis=2, dtype=np.float64).T
+            self.s2[k, chunk] = np.square(per_point, dtype=np.float64).sum(axis=2).T
 
     def estimate(self, emitted: np.ndarray, rays_traced: int) -> RadianceEstimate:
         N = self.samples
