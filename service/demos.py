@@ -108,15 +108,12 @@ def _grid(coords: np.ndarray):
 # ---------------------------------------------------------------------------------------------
 # head: medicine
 # ---------------------------------------------------------------------------------------------
-def _sphere_waves(n_xyz, rng, count: int, freq: tuple[float, float]):
-    """Random smooth function on the unit sphere: a sum of plane waves of the direction."""
+def _sphere_waves(n_xyz: np.ndarray, rng, count: int, freq: tuple[float, float]) -> np.ndarray:
+    """Random smooth function of unit directions (n, 3): a sum of plane waves, unit variance."""
     k = rng.normal(size=(count, 3))
     k *= (rng.uniform(*freq, size=count) / np.linalg.norm(k, axis=1))[:, None]
     phase = rng.uniform(0, 2 * np.pi, size=count)
-    g = np.zeros(n_xyz[0].shape, dtype=np.float32)
-    for km, pm in zip(k, phase):  # a dozen waves, each over the whole grid
-        g += np.cos(km[0] * n_xyz[0] + km[1] * n_xyz[1] + km[2] * n_xyz[2] + pm)
-    return g / np.sqrt(count / 2)
+    return np.cos(n_xyz @ k.T.astype(np.float32) + phase.astype(np.float32)).sum(axis=1) / np.sqrt(count / 2)
 
 
 def _head(size: int, rng: np.random.Generator) -> Volume:
@@ -132,12 +129,17 @@ def _head(size: int, rng: np.random.Generator) -> Volume:
     # cortex: a folded radius, with sulci along the zero lines of a random field on the sphere
     ba, bb, bc = a - 15.0, b - 15.0, c - 16.0
     rb = np.sqrt((x / ba) ** 2 + (y / bb) ** 2 + (z / bc) ** 2) + 1e-6
-    n = (x / ba / rb, y / bb / rb, z / bc / rb)
+    nx, nz = x / ba / rb, z / bc / rb
+    fissure = np.exp(-((nx / 0.07) ** 2)) * (nz > -0.2)  # between the hemispheres
+    base = np.clip(-nz - 0.55, 0, None) * 0.5  # a flatter base
+    margin = 1.0 - 0.45 * fissure - base - rb  # > 0 inside the unfolded brain
+    # sulci cut up to 0.25 deep, so the folds matter only in that shell: evaluate them there
+    shell = (margin > 0) & (margin <= 0.25)
+    k, j, i = np.nonzero(shell)
+    n = np.stack([x[0, 0, i] / ba, y[0, j, 0] / bb, z[k, 0, 0] / bc], axis=1) / rb[shell][:, None]
     g = _sphere_waves(n, rng, count=24, freq=(9.0, 14.0))
-    sulci = np.exp(-((g / 0.4) ** 2))  # 1 on the sulcal lines, narrow grooves
-    fissure = np.exp(-((n[0] / 0.07) ** 2)) * (n[2] > -0.2)  # between the hemispheres
-    base = np.clip(-n[2] - 0.55, 0, None) * 0.5  # a flatter base
-    brain = rb < 1.0 - 0.25 * sulci - 0.45 * fissure - base
+    brain = margin > 0.25
+    brain[shell] = margin[shell] > 0.25 * np.exp(-((g / 0.4) ** 2))  # narrow grooves on g = 0
     brain &= depth > 14.0
 
     # grey matter: the outer 4 mm of brain (true distance, so it lines the sulcal banks)
@@ -295,15 +297,27 @@ def _neuron(size: int, rng: np.random.Generator) -> Volume:
     centre_pts, centre_r = _branch_tree(rng, soma_centre, soma_radius, extent)
 
     # distance to the tubes: for each voxel, min over its nearest centreline points of (d - r)
-    zz, yy, xx = np.meshgrid(coords, coords, coords, indexing="ij")
-    voxels = np.stack([xx.ravel(), yy.ravel(), zz.ravel()], axis=1)
     far = 12.0  # um: beyond this the exact distance does not matter, it is compressed away
-    dist, idx = cKDTree(centre_pts).query(voxels, k=6, distance_upper_bound=far + 4.0)
+    # only voxels near the centreline need the exact query: find them with a distance transform
+    kji = np.clip(np.round((centre_pts[:, ::-1] - coords[0]) / sp).astype(np.int64), 0, size - 1)
+    off_tree = np.ones((size, size, size), dtype=bool)
+    off_tree[tuple(kji.T)] = False
+    radius_at = np.zeros((size, size, size), dtype=np.float32)
+    np.maximum.at(radius_at, tuple(kji.T), centre_r.astype(np.float32))
+    # far from the tree: distance to the nearest centreline voxel, less its radius
+    edt, nearest = ndimage.distance_transform_edt(off_tree, sampling=sp, return_indices=True)
+    tube = (edt - radius_at[tuple(nearest)]).astype(np.float32)
+    near = edt < far + 4.0 + sp
+    k, j, i = np.nonzero(near)
+    voxels = np.stack([coords[i], coords[j], coords[k]], axis=1)  # world xyz, um
+    dist, idx = cKDTree(centre_pts).query(voxels, k=6, distance_upper_bound=far + 4.0 + 2 * sp)
     found = np.isfinite(dist)
-    tube = np.where(found, dist - centre_r[np.minimum(idx, len(centre_r) - 1)], far)
-    tube = tube.min(axis=1)
-    soma = np.linalg.norm(voxels - soma_centre, axis=1) - soma_radius
-    sdf = _smooth_min(tube, soma, k=4.0).reshape(size, size, size)
+    exact = np.where(found, dist - centre_r[np.minimum(idx, len(centre_r) - 1)], np.inf).min(axis=1)
+    tube[near] = np.minimum(exact, tube[near])  # the exact distance where the query found points
+    zz, yy, xx = _grid(coords)
+    soma = np.sqrt((xx - soma_centre[0]) ** 2 + (yy - soma_centre[1]) ** 2
+                   + (zz - soma_centre[2]) ** 2) - soma_radius
+    sdf = _smooth_min(tube, soma, k=4.0)
 
     # distance-like values: linear inside (up to the soma radius), compressed outside
     values = np.where(sdf < 0, -sdf, -10.0 * np.tanh(sdf / 10.0))
