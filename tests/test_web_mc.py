@@ -325,7 +325,7 @@ def test_thin_volume_two_samples_deep(tmp_path):
     assert abs(area_and_volume(mesh.positions, mesh.faces)[0] / area_and_volume(sk_v, sk_f)[0] - 1) < 1e-3
 
 
-def test_mismatched_dims_raise_volume_shape_error():
+def test_mismatched_dims_and_non_finite_samples_raise_typed_errors():
     script = """
       import { buildIndex, extract, VolumeShapeError } from './web/mc.js';
       const out = [];
@@ -336,15 +336,20 @@ def test_mismatched_dims_raise_volume_shape_error():
       const idx = buildIndex(new Float32Array(27), [3, 3, 3]);
       tryIt(() => extract(new Float32Array(24), [2, 3, 4], [1, 1, 1], [0, 0, 0], 0, idx));
       tryIt(() => extract(new Float32Array(27), [3, 3, 3], [1, 0, 1], [0, 0, 0], 0, idx));
+      const holed = new Float32Array(27);
+      holed[13] = NaN;
+      holed[5] = -Infinity;
+      tryIt(() => buildIndex(holed, [3, 3, 3]));
       console.log(JSON.stringify(out));
     """
     done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    results = json.loads(done.stdout)
+    *results, non_finite = json.loads(done.stdout)
     assert results[1] == "ok"
     for r in results[:1] + results[2:]:
         assert r.startswith("VolumeShapeError"), f"expected a VolumeShapeError, got {r!r}"
     assert "need 8 samples, volume has 10" in results[0]
+    assert non_finite.startswith("VolumeValueError") and "2 non-finite samples" in non_finite, non_finite
 
 
 # ------------------------------------------------------------------------------- the worker in Chromium

@@ -32,6 +32,14 @@ export class VolumeShapeError extends Error {
   }
 }
 
+/** Raised when a volume holds samples no isosurface can pass between (NaN or infinite). */
+export class VolumeValueError extends Error {
+  constructor(message) {
+    super(message);
+    this.name = 'VolumeValueError';
+  }
+}
+
 // ---------------------------------------------------------------------------------------------
 // The case table, derived once from the cube's geometry (no hand-typed 256 x 16 table).
 // Corner c of a cell sits at offset (c & 1, (c >> 1) & 1, (c >> 2) & 1) in (i, j, k).
@@ -190,6 +198,7 @@ function checkVolume(volume, dims) {
  * Raises
  * ------
  * VolumeShapeError if the buffer does not hold W*H*D float32 samples or a dim is below 2.
+ * VolumeValueError if a sample is NaN or infinite (the sample's side of the isovalue is undefined).
  */
 export function buildIndex(volume, dims) {
   checkVolume(volume, dims);
@@ -200,20 +209,28 @@ export function buildIndex(volume, dims) {
   // Reduce along x, then y, then z; each brick's sample span overlaps the next by one sample.
   const rowMin = new Float32Array(D * H * nbx);
   const rowMax = new Float32Array(D * H * nbx);
+  let poison = 0; // f * 0 is NaN exactly when f is NaN or infinite
   for (let r = 0; r < D * H; r++) {
     const v0 = r * W;
     for (let bx = 0; bx < nbx; bx++) {
       const end = Math.min(BRICK * bx + BRICK, W - 1);
       let lo = volume[v0 + BRICK * bx];
       let hi = lo;
+      poison += lo * 0;
       for (let i = BRICK * bx + 1; i <= end; i++) {
         const f = volume[v0 + i];
+        poison += f * 0;
         if (f < lo) lo = f;
         if (f > hi) hi = f;
       }
       rowMin[r * nbx + bx] = lo;
       rowMax[r * nbx + bx] = hi;
     }
+  }
+  if (poison !== 0) {
+    let bad = 0;
+    for (let v = 0; v < volume.length; v++) if (!Number.isFinite(volume[v])) bad++;
+    throw new VolumeValueError(`volume has ${bad} non-finite samples (NaN or infinite): replace them before extracting`);
   }
   const colMin = new Float32Array(D * nby * nbx);
   const colMax = new Float32Array(D * nby * nbx);
