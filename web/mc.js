@@ -565,7 +565,11 @@ function emitTriangles(buffers, from, to, ni, flat, wrapped, wrapFrom) {
     const offsets = e0 < wrapFrom ? flat : wrapped;
     const first = code * 16;
     const last = first + 3 * counts[code];
-    for (let q = first; q < last; q++) indices[ni++] = edgeIds[e0 + offsets[q]];
+    for (let q = first; q < last; q += 3, ni += 3) {
+      indices[ni] = edgeIds[e0 + offsets[q]];
+      indices[ni + 1] = edgeIds[e0 + offsets[q + 1]];
+      indices[ni + 2] = edgeIds[e0 + offsets[q + 2]];
+    }
   }
   return ni;
 }
