@@ -107,12 +107,21 @@ class LocalRunner:
             env=env, cwd=str(_REPO_ROOT))
 
     def start(self) -> None:
+        self._release_dead_holders()
         with self._lock:
             for n in range(self.n_workers):
                 self._procs[n] = self._spawn()
         self._thread = threading.Thread(target=self._supervise, name="illumgrid-supervisor",
                                         daemon=True)
         self._thread.start()
+
+    def _release_dead_holders(self) -> None:
+        """Requeue tasks held by workers of this machine that are gone (the server was killed)."""
+        store = Store(self.data_dir, lease_seconds=self.lease_seconds)
+        for name in store.holders():
+            host, _, pid = name.rpartition(":")
+            if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
+                store.release(name)
 
     def _supervise(self) -> None:
         store = Store(self.data_dir, lease_seconds=self.lease_seconds)
@@ -145,6 +154,16 @@ class LocalRunner:
                     p.wait()
                 store.release(worker_name(p.pid))
             self._procs = [None] * self.n_workers
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str | None = None,

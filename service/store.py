@@ -441,6 +441,12 @@ class Store:
                           " task requeued", r[1], now=now)
         return len(rows)
 
+    def holders(self) -> list[str]:
+        """Names of the workers holding a task now."""
+        with self._connect() as db:
+            return [r[0] for r in db.execute(
+                "SELECT DISTINCT worker FROM tasks WHERE state='running' AND worker IS NOT NULL")]
+
     def requeue_expired(self) -> int:
         """Requeue tasks whose lease ran out (at server start: their workers died with it)."""
         now = time.time()

@@ -119,7 +119,7 @@ def test_volume_download_is_the_normalised_npy_with_gzip_and_etag(shared_server)
 
 def test_cancel_stops_running_work_within_seconds(server):
     slow = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
-                transport={"samples": 400, "max_bounces": 8})
+                transport={"samples": 3000, "max_bounces": 8})  # ~3 s per level set
     with server.client() as c:
         created = submit(c, sphere_values(24), slow)
         job_id = created["id"]
@@ -128,10 +128,11 @@ def test_cancel_stops_running_work_within_seconds(server):
         r = c.delete(f"/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["state"] == "cancelled"
         t0 = time.monotonic()
-        while c.get("/stats").json()["tasks_running"] > 0 or \
-                c.get("/stats").json()["workers_alive"] < 2:
-            assert time.monotonic() - t0 < 10, "cancelled work still running after 10 s"
-            time.sleep(0.2)
+        while (stats := c.get("/stats").json())["tasks_running"] > 0 or stats["workers_alive"] < 2 \
+                or stats["worker_restarts"] < 2:
+            assert time.monotonic() - t0 < 5, f"cancelled work still running after 5 s: {stats}"
+            time.sleep(0.1)
+        assert level_events(c, job_id) == [], "the level sets should have been stopped mid-way"
         before = len(level_events(c, job_id))
         time.sleep(2.0)
         assert len(level_events(c, job_id)) == before, "a cancelled job's level sets kept finishing"
@@ -142,33 +143,9 @@ def test_cancel_stops_running_work_within_seconds(server):
     assert not (server.data_dir / "jobs" / job_id).exists()
 
 
-def test_server_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp_path):
-    data = tmp_path / "data"
-    settings = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
-                    transport={"samples": 48, "max_bounces": 6})
-    first = server_factory(data)
-    with first.client() as c:
-        job_id = submit(c, sphere_values(24), settings)["id"]
-        job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
-    first.stop(signal.SIGKILL)
-    assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
-    levels = data / "jobs" / job_id / "levels"
-    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
-    assert len(kept) >= 2
-
-    second = server_factory(data)
-    with second.client() as c:
-        wait_until(c, job_id, done)
-        events = level_events(c, job_id)
-        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
-    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
-    for name, mtime in kept.items():
-        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
-
-
 def test_worker_killed_mid_task_is_replaced_and_the_job_completes(server):
     settings = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 4, "range": [3.0, 10.0]},
-                    transport={"samples": 64, "max_bounces": 6})
+                    transport={"samples": 1000, "max_bounces": 6})  # ~1 s per level set
     with server.client() as c:
         job_id = submit(c, sphere_values(24), settings)["id"]
         wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)

@@ -1,0 +1,53 @@
+"""A server stopped mid-job (gracefully or with SIGKILL) resumes it on restart, keeping the level
+sets it had finished."""
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import TINY_SETTINGS, sphere_values
+from tests.test_service_jobs import done, level_events, submit, wait_until, worker_pids
+
+SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
+            transport={"samples": 600, "max_bounces": 6})  # ~0.2-1 s per level set
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp_path, sig):
+    data = tmp_path / "data"
+    first = server_factory(data)
+    with first.client() as c:
+        job_id = submit(c, sphere_values(24), SLOW)["id"]
+        job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
+    workers = worker_pids(first)
+    first.proc.send_signal(sig)
+    first.proc.wait(15)
+    assert job["progress"]["levels_done"] < 6, "the bake finished before the stop; make it slower"
+    deadline = time.monotonic() + 5
+    while any(alive(p) for p in workers):
+        assert time.monotonic() < deadline, "worker processes outlived their server by 5 s"
+        time.sleep(0.1)
+    first.stop()
+    levels = data / "jobs" / job_id / "levels"
+    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
+    assert len(kept) >= 2
+
+    second = server_factory(data)
+    with second.client() as c:
+        wait_until(c, job_id, done)
+        events = level_events(c, job_id)
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
+    for name, mtime in kept.items():
+        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
