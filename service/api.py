@@ -16,6 +16,7 @@ import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import unquote_to_bytes
 
 import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, Response
@@ -109,8 +110,16 @@ def get_job(job_id: str, store: Store = Depends(get_store)) -> JobRecord:
         raise ApiError(404, "unknown job id") from None
 
 
+TOKEN_COOKIE = "illumgrid_token"
+
+
 class BearerTokenGuard:
-    """ASGI middleware: refuse every request (static files and /openapi.json too) without the token."""
+    """ASGI middleware: refuse every request (static files and /openapi.json too) without the token.
+
+    The token comes as `Authorization: Bearer <token>`, or for a page opened in a browser as
+    `?token=<token>`; an answer to the latter sets an HttpOnly same-site cookie so the page's own
+    requests (module scripts, styles, workers) carry it too.
+    """
 
     def __init__(self, app, token: str):
         self.app = app
@@ -118,21 +127,40 @@ class BearerTokenGuard:
         self.token = token.encode()
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or self._allowed(scope):
+        if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        response = JSONResponse({"detail": "missing or wrong bearer token (Authorization: Bearer ...)"},
-                                status_code=401, headers={"WWW-Authenticate": "Bearer"})
-        await response(scope, receive, send)
+        how = self._authorised_by(scope)
+        if how is None:
+            response = JSONResponse(
+                {"detail": "missing or wrong bearer token (Authorization: Bearer ...)"},
+                status_code=401, headers={"WWW-Authenticate": "Bearer"})
+            return await response(scope, receive, send)
+        if how != "query":
+            return await self.app(scope, receive, send)
 
-    def _allowed(self, scope) -> bool:
+        async def send_with_cookie(message):
+            if message["type"] == "http.response.start":
+                cookie = (f"{TOKEN_COOKIE}={self.token.decode()}; Path=/; HttpOnly; SameSite=Strict")
+                message = dict(message, headers=[*message.get("headers", []),
+                                                  (b"set-cookie", cookie.encode())])
+            await send(message)
+
+        await self.app(scope, receive, send_with_cookie)
+
+    def _authorised_by(self, scope) -> str | None:
         for name, value in scope.get("headers", ()):
             if name == b"authorization" and secrets.compare_digest(value, self.expected):
-                return True
+                return "header"
+            if name == b"cookie":
+                for item in value.split(b";"):
+                    key, _, v = item.strip().partition(b"=")
+                    if key == TOKEN_COOKIE.encode() and secrets.compare_digest(v, self.token):
+                        return "cookie"
         for pair in scope.get("query_string", b"").split(b"&"):
             key, _, value = pair.partition(b"=")
-            if key == b"token" and secrets.compare_digest(value, self.token):
-                return True
-        return False
+            if key == b"token" and secrets.compare_digest(unquote_to_bytes(value), self.token):
+                return "query"
+        return None
 
 
 # ----------------------------------------------------------------------------- upload
