@@ -117,15 +117,17 @@ def cmd_bake(args) -> int:
 
 def cmd_demo_volume(args) -> int:
     from service.demos import DEMO_NAMES, make_demo
+    from service.volumes import write_volume
 
     if args.name not in DEMO_NAMES:
         raise CliError(f"unknown demo {args.name!r}; choose one of {', '.join(DEMO_NAMES)}")
-    volume = make_demo(args.name, size=args.size, seed=args.seed)
     out = Path(args.output)
-    if out.suffix != ".npy":
-        raise CliError("demo volumes are written as .npy (spacing 1): give an -o ending in .npy")
-    np.save(out, volume.values)
-    print(f"wrote {out}: {args.name}, {'x'.join(map(str, volume.shape_xyz))} (x, y, z)")
+    if not out.name.endswith((".npy", ".nrrd", ".nii", ".nii.gz")):
+        raise CliError("write demo volumes as .nrrd, .nii or .nii.gz (spacing kept) or .npy (values only)")
+    volume = make_demo(args.name, size=args.size, seed=args.seed)
+    write_volume(volume, out)
+    print(f"wrote {out}: {args.name}, {'x'.join(map(str, volume.shape_xyz))} (x, y, z), "
+          f"spacing {', '.join(f'{s:g}' for s in volume.spacing)}")
     return 0
 
 
