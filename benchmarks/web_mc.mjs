@@ -1,10 +1,13 @@
-// Time web/mc.js per isovalue on synthetic head-like volumes (node, single thread).
+// Time web/mc.js per isovalue on synthetic head-like volumes (node).
 //
-// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
+// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15] [workers=1]
 // The field is a ball whose shell is folded by a gyroid and roughened by a few random low
 // frequency waves, a stand-in for an MRI head's brain / skull surfaces. Prints the index build
-// time and the median (and min) extraction ms for three isovalues per size.
-import { buildIndex, extract } from '../web/mc.js';
+// time and the median (and min) extraction ms for three isovalues per size. With workers > 1 the
+// cell layers are split into that many z slabs, one worker thread each (the volume shared), and
+// the time is from posting the isovalue to holding every slab's mesh, copies included.
+import { Worker, isMainThread, parentPort, workerData } from 'node:worker_threads';
+import { BRICK, buildIndex, extract } from '../web/mc.js';
 import { seededRandom } from '../web/scene.js';
 
 export function headLikeVolume(n, seed = 1) {
@@ -40,9 +43,66 @@ function median(xs) {
   return s[Math.floor(s.length / 2)];
 }
 
-function main() {
+/** Cell-layer slabs [kStart, kEnd] splitting D - 1 layers in `count`, starts on brick layers. */
+function zSlabs(D, count) {
+  const cuts = Array.from({ length: count + 1 }, (_, p) =>
+    p === count ? D - 1 : BRICK * Math.round(((D - 1) * p) / count / BRICK));
+  return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
+}
+
+/** A worker thread's loop: extract its slab of the shared volume for every isovalue posted. */
+function serveSlab() {
+  const { shared, dims, slab } = workerData;
+  const volume = new Float32Array(shared);
+  const index = buildIndex(volume, dims);
+  let mesh;
+  parentPort.on('message', (iso) => {
+    mesh = extract(volume, dims, [1, 1, 1], [0, 0, 0], iso, index, mesh, slab);
+    const copies = [mesh.positions.slice(), mesh.normals.slice(), mesh.indices.slice()];
+    parentPort.postMessage({ triangles: mesh.triangleCount, vertices: mesh.vertexCount, copies },
+      copies.map((a) => a.buffer));
+  });
+  parentPort.postMessage('ready');
+}
+
+async function timeSlabWorkers(n, count, isovalues, repeats) {
+  const shared = new SharedArrayBuffer(4 * n * n * n);
+  new Float32Array(shared).set(headLikeVolume(n));
+  const workers = zSlabs(n, count).map((slab) =>
+    new Worker(new URL(import.meta.url), { workerData: { shared, dims: [n, n, n], slab } }));
+  const next = (w) => new Promise((resolve) => w.once('message', resolve));
+  await Promise.all(workers.map(next));
+  const round = async (iso) => {
+    const replies = workers.map(next);
+    workers.forEach((w) => w.postMessage(iso));
+    return Promise.all(replies);
+  };
+  for (const iso of isovalues) await round(iso); // warm up
+  for (const iso of isovalues) {
+    const times = [];
+    let replies;
+    for (let r = 0; r < repeats; r++) {
+      const t0 = performance.now();
+      replies = await round(iso);
+      times.push(performance.now() - t0);
+    }
+    const sum = (key) => replies.reduce((a, m) => a + m[key], 0);
+    console.log(`${String(n).padEnd(6)} ${String(count).padStart(7)}  ${iso.toFixed(2)}  ` +
+      `${median(times).toFixed(2).padStart(9)}  ${Math.min(...times).toFixed(2).padStart(6)}  ` +
+      `${String(sum('vertices')).padStart(8)}  ${String(sum('triangles')).padStart(9)}`);
+  }
+  await Promise.all(workers.map((w) => w.terminate()));
+}
+
+async function main() {
   const sizes = (process.argv[2] || '64,128,256').split(',').map(Number);
   const repeats = Number(process.argv[3] || 15);
+  const count = Number(process.argv[4] || 1);
+  if (count > 1) {
+    console.log('size   workers  iso   median_ms  min_ms  vertices  triangles');
+    for (const n of sizes) await timeSlabWorkers(n, count, [0.15, 0.3, 0.45], repeats);
+    return;
+  }
   const isovalues = [0.15, 0.3, 0.45];
   // cpu_ms (this thread's CPU time) is steadier than wall time on a shared, busy machine.
   console.log('size   index_ms  iso   median_ms  min_ms  cpu_ms  vertices  triangles');
@@ -79,4 +139,5 @@ function main() {
   }
 }
 
-if (import.meta.url === `file://${process.argv[1]}`) main();
+if (!isMainThread) serveSlab();
+else if (import.meta.url === `file://${process.argv[1]}`) main();

@@ -38,12 +38,12 @@ class Mesh:
     faces: np.ndarray
 
 
-def run_mc(volume: Volume, isovalues, tmp: Path) -> list[Mesh]:
+def run_mc(volume: Volume, isovalues, tmp: Path, slab=None) -> list[Mesh]:
     """Extract every isovalue of `volume` with web/mc.js (one node process, buffers reused)."""
     tmp.mkdir(parents=True, exist_ok=True)
     volume.values.tofile(tmp / "volume.f32")
     meta = {"dims": list(volume.shape_xyz), "spacing": list(volume.spacing), "origin": list(volume.origin),
-            "isovalues": [float(c) for c in isovalues]}
+            "isovalues": [float(c) for c in isovalues], "slab": slab}
     (tmp / "meta.json").write_text(json.dumps(meta))
     done = subprocess.run([NODE, str(CLI), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
                           capture_output=True, text=True, timeout=60)
@@ -308,6 +308,24 @@ def test_reused_buffers_give_the_same_mesh_as_a_fresh_extraction(tmp_path):
     np.testing.assert_array_equal(small.faces, again.faces)
 
 
+def test_z_slabs_together_give_the_whole_mesh(tmp_path):
+    # Two workers' slabs: same triangles and area; only the seam plane's vertices repeat.
+    v = volumes()["folded"]
+    d = v.values.shape[0]
+    (whole,) = run_mc(v, [0.5], tmp_path / "whole")
+    (low,) = run_mc(v, [0.5], tmp_path / "low", slab=[0, 28])
+    (high,) = run_mc(v, [0.5], tmp_path / "high", slab=[28, d - 1])
+    assert len(low.faces) + len(high.faces) == len(whole.faces)
+    both = np.concatenate([low.positions, high.positions])
+    seam_z = v.origin[2] + 28 * v.spacing[2]
+    on_seam = np.isclose(low.positions[:, 2], seam_z)
+    assert len(both) == len(whole.positions) + on_seam.sum() and on_seam.sum() > 0
+    np.testing.assert_array_equal(np.unique(both, axis=0), np.unique(whole.positions, axis=0))
+    merged = np.concatenate([low.faces, high.faces + len(low.positions)])
+    np.testing.assert_allclose(area_and_volume(both, merged), area_and_volume(whole.positions, whole.faces),
+                               rtol=1e-9)
+
+
 def test_isovalue_outside_the_data_range_gives_an_empty_mesh(tmp_path):
     v = volumes()["sphere"]
     for mesh in run_mc(v, [float(v.values.max()), float(v.values.max()) + 1, float(v.values.min()) - 1], tmp_path):
@@ -336,6 +354,7 @@ def test_mismatched_dims_and_non_finite_samples_raise_typed_errors():
       const idx = buildIndex(new Float32Array(27), [3, 3, 3]);
       tryIt(() => extract(new Float32Array(24), [2, 3, 4], [1, 1, 1], [0, 0, 0], 0, idx));
       tryIt(() => extract(new Float32Array(27), [3, 3, 3], [1, 0, 1], [0, 0, 0], 0, idx));
+      tryIt(() => extract(new Float32Array(27), [3, 3, 3], [1, 1, 1], [0, 0, 0], 0, idx, undefined, [1, 2]));
       const holed = new Float32Array(27);
       holed[13] = NaN;
       holed[5] = -Infinity;

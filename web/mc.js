@@ -315,6 +315,10 @@ function createBuffers() {
  * iso : number, the isovalue (same units as the volume)
  * index : the result of buildIndex(volume, dims)
  * out : optional, a previous result of extract; its buffers are reused and it is returned
+ * slab : optional [kStart, kEnd], the cell layers k in [kStart, kEnd) to extract (default
+ *   [0, D - 1]); kStart a multiple of BRICK. For workers that share a volume by z slabs: a slab
+ *   makes its own vertices on plane kEnd, so the next slab's mesh repeats them (same positions and
+ *   normals) instead of sharing them.
  *
  * Returns
  * -------
@@ -325,9 +329,9 @@ function createBuffers() {
  *
  * Raises
  * ------
- * VolumeShapeError if the volume, dims, spacing or index disagree.
+ * VolumeShapeError if the volume, dims, spacing, index or slab disagree.
  */
-export function extract(volume, dims, spacing, origin, iso, index, out) {
+export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
   checkVolume(volume, dims);
   const [W, H, D] = dims;
   if (!index || !index.dims || index.dims[0] !== W || index.dims[1] !== H || index.dims[2] !== D) {
@@ -339,6 +343,12 @@ export function extract(volume, dims, spacing, origin, iso, index, out) {
   if (!origin || origin.length !== 3 || !origin.every(Number.isFinite)) {
     throw new VolumeShapeError(`origin ${origin} must be 3 finite numbers`);
   }
+  const [kStart, kEnd] = slab || [0, D - 1];
+  if (!(Number.isInteger(kStart) && Number.isInteger(kEnd) && kStart % BRICK === 0 && kStart >= 0 &&
+        kStart <= kEnd && kEnd <= D - 1)) {
+    throw new VolumeShapeError(`slab ${slab} must be cell layers [kStart, kEnd] with kStart a multiple of ` +
+      `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
+  }
   const result = out || {};
   const buffers = result.buffers || createBuffers();
   result.buffers = buffers;
@@ -347,7 +357,7 @@ export function extract(volume, dims, spacing, origin, iso, index, out) {
   buffers.edgeIds = grow(buffers.edgeIds, ringLength);
 
   const pass = {
-    volume, W, H, D, WH: W * H, iso,
+    volume, W, H, D, WH: W * H, iso, kEnd,
     sx: spacing[0], sy: spacing[1], sz: spacing[2], ox: origin[0], oy: origin[1], oz: origin[2],
     hx: 0.5 / spacing[0], hy: 0.5 / spacing[1], hz: 0.5 / spacing[2], // central-difference factors
     nbx: index.bricks[0], nby: index.bricks[1], bmin: index.min, bmax: index.max,
@@ -361,13 +371,15 @@ export function extract(volume, dims, spacing, origin, iso, index, out) {
   let ni = 0;
   if (iso < index.hi && iso >= index.lo) {
     // Triangles of a layer need the vertices of the layer above: list one layer ahead.
-    for (let bz = 0; bz <= nbz; bz++) {
-      if (bz < nbz) {
+    const bzStart = kStart / BRICK;
+    const bzEnd = Math.ceil(kEnd / BRICK);
+    for (let bz = bzStart; bz <= bzEnd; bz++) {
+      if (bz < bzEnd) {
         layerStart[bz] = pass.nc;
         cutBrickLayer(pass, bz);
         layerStart[bz + 1] = pass.nc;
       }
-      if (bz > 0) ni = emitTriangles(buffers, layerStart[bz - 1], layerStart[bz], ni, flat, wrapped, wrapFrom);
+      if (bz > bzStart) ni = emitTriangles(buffers, layerStart[bz - 1], layerStart[bz], ni, flat, wrapped, wrapFrom);
     }
   }
   const nv = pass.nv;
@@ -401,17 +413,18 @@ function caseOffsets(W, planeStride, ringLength) {
 /**
  * Pass 1 over brick layer bz (cells with k in [4 bz, 4 bz + 4)): list the cut cells (case code and
  * edgeIds offset) and make the vertices of the edges they own: the three edges at their corner 0,
- * and for the volume's last cells also the edges on its far faces, which no cell has at corner 0.
+ * and for the last cells also the edges on the far faces (x = W-1, y = H-1, the slab's z = kEnd),
+ * which no cell of this extraction has at corner 0.
  */
 function cutBrickLayer(pass, bz) {
-  const { volume, W, H, D, WH, iso, nbx, nby, bmin, bmax, masks, buffers } = pass;
+  const { volume, W, H, WH, iso, nbx, nby, bmin, bmax, masks, buffers, kEnd } = pass;
   const planeStride = 3 * WH;
   const edgeIds = buffers.edgeIds;
   let { positions, normals, cellOffsets, cellCodes } = buffers;
   let nv = pass.nv;
   let nc = pass.nc;
   const z0 = BRICK * bz;
-  const z1 = Math.min(z0 + BRICK, D - 1);
+  const z1 = Math.min(z0 + BRICK, kEnd);
   const row = BRICK + 1; // masks hold one bit per sample of the brick's (z, y) sample rows
   for (let by = 0; by < nby; by++) {
     const y0 = BRICK * by;
@@ -467,7 +480,7 @@ function cutBrickLayer(pass, bz) {
             if (c0 !== ((code >> 1) & 1)) edgeIds[e0] = addVertex(pass, positions, normals, nv++, i, j, k, 0);
             if (c0 !== ((code >> 2) & 1)) edgeIds[e0 + 1] = addVertex(pass, positions, normals, nv++, i, j, k, 1);
             if (c0 !== ((code >> 4) & 1)) edgeIds[e0 + 2] = addVertex(pass, positions, normals, nv++, i, j, k, 2);
-            if (i === W - 2 || j === H - 2 || k === D - 2) {
+            if (i === W - 2 || j === H - 2 || k === kEnd - 1) {
               nv = addFarFaceVertices(pass, positions, normals, nv, i, j, k, code, e0, ringUp + (j * W + i) * 3);
             }
           }
@@ -479,13 +492,13 @@ function cutBrickLayer(pass, bz) {
   pass.nc = nc;
 }
 
-/** Vertices of a last cell's edges on the volume's far faces x = W-1, y = H-1, z = D-1. */
+/** Vertices of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end z = kEnd. */
 function addFarFaceVertices(pass, positions, normals, nv, i, j, k, code, e0, e1) {
-  const { W, H, D } = pass;
+  const { W, H } = pass;
   const edgeIds = pass.buffers.edgeIds;
   const lastI = i === W - 2;
   const lastJ = j === H - 2;
-  const lastK = k === D - 2;
+  const lastK = k === pass.kEnd - 1;
   const W3 = 3 * W;
   if (lastI && ((code >> 1) & 1) !== ((code >> 3) & 1)) edgeIds[e0 + 4] = addVertex(pass, positions, normals, nv++, i + 1, j, k, 1);
   if (lastI && ((code >> 1) & 1) !== ((code >> 5) & 1)) edgeIds[e0 + 5] = addVertex(pass, positions, normals, nv++, i + 1, j, k, 2);

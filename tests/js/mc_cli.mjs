@@ -2,7 +2,8 @@
 //
 // usage: node mc_cli.mjs VOLUME.f32 META.json OUTDIR
 //   VOLUME.f32  raw little-endian float32 samples, C-order (z, y, x)
-//   META.json   {"dims": [W, H, D], "spacing": [sx, sy, sz], "origin": [ox, oy, oz], "isovalues": [...]}
+//   META.json   {"dims": [W, H, D], "spacing": [sx, sy, sz], "origin": [ox, oy, oz], "isovalues": [...],
+//                "slab": optional [kStart, kEnd] cell layers}
 // writes OUTDIR/mesh_<n>.positions.f32, .normals.f32, .indices.u32 for isovalue n, and
 // OUTDIR/summary.json with the counts; each extraction reuses the previous one's buffers.
 import { readFileSync, writeFileSync } from 'node:fs';
@@ -17,7 +18,7 @@ const index = buildIndex(volume, meta.dims);
 const summary = [];
 let mesh;
 meta.isovalues.forEach((iso, n) => {
-  mesh = extract(volume, meta.dims, meta.spacing, meta.origin, iso, index, mesh);
+  mesh = extract(volume, meta.dims, meta.spacing, meta.origin, iso, index, mesh, meta.slab);
   const stem = join(outDir, `mesh_${n}`);
   writeFileSync(`${stem}.positions.f32`, mesh.positions);
   writeFileSync(`${stem}.normals.f32`, mesh.normals);
