@@ -93,6 +93,9 @@ def bench_upload(url: str, mb: int, tmp: Path) -> None:
 def bench_jobs(url: str, jobs: int) -> None:
     """Small jobs through 2 workers: wall time vs the time spent inside the bake."""
     with connect(url) as c:
+        warm = c.post("/jobs", files={"file": ("s.npy", npy(sphere(16)))},
+                      data={"settings": json.dumps(TINY)}).json()
+        wait_for(c, warm["id"], timeout=600, poll_seconds=0.1)  # workers have imported the bake
         t0 = time.perf_counter()
         ids = []
         for n in range(jobs):

@@ -387,7 +387,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
         lo, hi = float(volume.values.min()), float(volume.values.max())
         info = VolumeInfo(shape_zyx=volume.values.shape, spacing=volume.spacing, origin=volume.origin,
                           value_range=(lo, hi), filename=up.filename,
-                          content_hash=volume.content_hash())
+                          content_hash=plan.volume_hash)
         store.create_job(job_id, filename=up.filename, settings=settings.model_dump(mode="json"),
                          plan_hash=plan.hash, isovalues=list(plan.isovalues),
                          volume=info.model_dump(mode="json"))

@@ -68,7 +68,7 @@ class LocalRunner:
     """
 
     def __init__(self, data_dir: str | os.PathLike, *, workers: int = 2, lease_seconds: float = 15.0,
-                 poll_seconds: float = 0.25):
+                 poll_seconds: float = 0.1):
         if workers < 0:
             raise RunnerError(f"workers must be >= 0, got {workers}")
         self.data_dir = Path(data_dir)
@@ -249,7 +249,7 @@ def _watch_parent(parent: int) -> None:
 
 
 def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                poll_seconds: float = 0.25, stop: threading.Event | None = None) -> None:
+                poll_seconds: float = 0.1, stop: threading.Event | None = None) -> None:
     """Claim and run tasks until `stop` is set (forever in a worker process)."""
     store = Store(data_dir, lease_seconds=lease_seconds)
     me = worker_name(os.getpid())
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="an illumgrid worker process")
     ap.add_argument("--data-dir", required=True)
     ap.add_argument("--lease", type=float, default=15.0)
-    ap.add_argument("--poll", type=float, default=0.25)
+    ap.add_argument("--poll", type=float, default=0.1)
     ap.add_argument("--parent", type=int, help="exit when this process is no longer our parent")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))

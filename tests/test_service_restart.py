@@ -51,3 +51,24 @@ def test_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp
     assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
     for name, mtime in kept.items():
         assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+
+
+def test_a_task_that_raises_fails_its_job_with_the_reason(server_factory, tmp_path):
+    data = tmp_path / "data"
+    first = server_factory(data, workers=0)
+    with first.client() as c:
+        job_id = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
+    first.stop()
+    (data / "jobs" / job_id / "volume.npz").write_bytes(b"not a zip")  # the disk lost it
+
+    second = server_factory(data)
+    with second.client() as c:
+        deadline = time.monotonic() + 60
+        while (job := c.get(f"/jobs/{job_id}").json())["state"] != "failed":
+            assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
+            time.sleep(0.2)
+        assert "volume.npz" in job["error"] and "level set" in job["error"], job["error"]
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
+        events = [e["event"] for e in c.get(f"/jobs/{job_id}/log").json()["entries"]]
+        assert events[-1] == "failed"
+        assert c.get("/stats").json()["workers_alive"] == 2, "a failing task must not kill workers"
