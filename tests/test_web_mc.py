@@ -326,6 +326,29 @@ def test_z_slabs_together_give_the_whole_mesh(tmp_path):
                                rtol=1e-9)
 
 
+def test_buffers_reused_across_volumes_of_other_dims_give_fresh_results():
+    # Same row length W, other plane size: cached per-dims tables must not leak between volumes.
+    script = """
+      import { buildIndex, extract } from './web/mc.js';
+      const ball = (W, H, D) => {
+        const v = new Float32Array(W * H * D);
+        for (let k = 0; k < D; k++) for (let j = 0; j < H; j++) for (let i = 0; i < W; i++)
+          v[(k * H + j) * W + i] = 5 - Math.hypot(i - W / 2, j - H / 2, k - D / 2);
+        return v;
+      };
+      const a = ball(20, 11, 13), b = ball(20, 17, 14);
+      let mesh = extract(a, [20, 11, 13], [1, 1, 1], [0, 0, 0], 0.3, buildIndex(a, [20, 11, 13]));
+      mesh = extract(b, [20, 17, 14], [1, 1, 1], [0, 0, 0], 0.3, buildIndex(b, [20, 17, 14]), mesh);
+      const fresh = extract(b, [20, 17, 14], [1, 1, 1], [0, 0, 0], 0.3, buildIndex(b, [20, 17, 14]));
+      console.log(JSON.stringify([Array.from(mesh.indices), Array.from(fresh.indices),
+                                  Array.from(mesh.positions), Array.from(fresh.positions)]));
+    """
+    done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    reused, fresh, reused_p, fresh_p = json.loads(done.stdout)
+    assert len(fresh) > 100 and reused == fresh and reused_p == fresh_p
+
+
 def test_isovalue_outside_the_data_range_gives_an_empty_mesh(tmp_path):
     v = volumes()["sphere"]
     for mesh in run_mc(v, [float(v.values.max()), float(v.values.max()) + 1, float(v.values.min()) - 1], tmp_path):

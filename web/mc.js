@@ -299,7 +299,7 @@ function createBuffers() {
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
     cellOffsets: new Int32Array(0), // cut cells, in brick-layer order: edgeIds offset of corner 0
     cellCodes: new Uint8Array(0), // ... and case code
-    caseOffsets: null, // caseOffsets() for the last row length W
+    caseOffsets: null, // caseOffsets() for the last W and plane size
   };
 }
 
@@ -365,7 +365,10 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
   };
   const nbz = index.bricks[2];
   const layerStart = new Int32Array(nbz + 1);
-  if (!buffers.caseOffsets || buffers.caseOffsets.W !== W) buffers.caseOffsets = caseOffsets(W, planeStride, ringLength);
+  const cached = buffers.caseOffsets;
+  if (!cached || cached.W !== W || cached.planeStride !== planeStride) {
+    buffers.caseOffsets = caseOffsets(W, planeStride, ringLength);
+  }
   const { flat, wrapped } = buffers.caseOffsets;
   const wrapFrom = (RING_PLANES - 1) * planeStride; // cells in the ring's last plane reach plane 0
   let ni = 0;
@@ -407,7 +410,7 @@ function caseOffsets(W, planeStride, ringLength) {
     flat[q] = inPlane + up * planeStride;
     wrapped[q] = inPlane + up * (planeStride - ringLength);
   }
-  return { W, flat, wrapped };
+  return { W, planeStride, flat, wrapped };
 }
 
 /**
