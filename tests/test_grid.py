@@ -100,20 +100,23 @@ def test_bracket_blends_linearly_in_value_between_levels():
     assert np.allclose(conf[0, 0, [4, 6, 8, 15]], [1.0, 0.5, 1.0, 0.0], atol=1e-6), conf[0, 0]
 
 
-def test_unreached_grid_points_get_nearest_value_and_low_confidence():
+def test_unreached_grid_points_get_nearest_reached_value_and_zero_confidence():
     vol = ball(32)
     spec = grid_spec_for(vol, 32)
     ls = extract_level_set(vol, 0.9)  # a small sphere, radius about 4.4, in the middle
     pts = ls.vertices[representative_points(ls, spec)].astype(np.float64)
     values = {"total": field(pts), "indirect": 0.5 * field(pts)}
+    gp = spec.points()
     for method in ("bracket", "shepard"):
         out, conf = splat_to_grid(pts, values, np.zeros(len(pts), int), np.array([0.9]), vol, spec, method)
         assert set(out) == {"total", "indirect"} and out["total"].shape == spec.shape + (3,)
         assert conf[0, 0, 0] == 0.0 and conf.max() == 1.0 and conf.min() >= 0.0
-        corner = np.zeros((1, 3))
-        nearest = np.argmin(np.linalg.norm(pts - corner, axis=1))
-        assert np.allclose(out["total"][0, 0, 0], field(pts)[nearest], atol=1e-6)
-        assert np.allclose(out["indirect"][0, 0, 0], 0.5 * field(pts)[nearest], atol=1e-6)
+        reached = np.flatnonzero(conf.ravel() > 0)
+        d = np.linalg.norm(gp[reached], axis=1)  # distance to the corner grid point (0, 0, 0)
+        candidates = out["total"].reshape(-1, 3)[reached[np.isclose(d, d.min())]]
+        assert np.any(np.all(np.isclose(candidates, out["total"][0, 0, 0], atol=1e-6), axis=1)), \
+            f"{method}: the far corner should copy the nearest grid point that a sample reaches"
+        assert np.allclose(out["indirect"], 0.5 * out["total"], atol=1e-6)
 
 
 def test_no_samples_give_zero_confidence():

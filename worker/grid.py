@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
 from worker.volume import Volume
@@ -157,8 +158,10 @@ class IlluminationGrid:
 def confidence_from_distance(distance: np.ndarray, cell: float, full: float = 1.0, zero: float = 3.0) -> np.ndarray:
     """Confidence in [0, 1] of a grid value whose nearest sample lies ``distance`` away.
 
-    1 up to ``full`` grid cells, falling smoothly (smoothstep) to 0 at ``zero`` cells.
+    1 up to ``full`` grid cells, falling smoothly (smoothstep) to 0 at ``zero`` cells (at
+    least half a cell beyond ``full``); 0 at infinite distance.
     """
+    zero = max(zero, full + 0.5)
     t = np.clip((np.asarray(distance) / cell - full) / (zero - full), 0.0, 1.0)
     return (1.0 - t * t * (3.0 - 2.0 * t)).astype(np.float32)
 
@@ -197,16 +200,16 @@ def splat_to_grid(
     power : float
         Inverse-distance weight exponent ``w = 1 / d**power``.
     radius : float, optional
-        Only samples within this world distance are blended; default three grid cells
-        (where confidence reaches 0). A grid point with none in reach takes its nearest
-        sample's value.
+        Only samples within this world distance are blended; default three grid cells.
+        Confidence falls from 1 at one cell to 0 at ``radius``. A grid point with no sample
+        in reach gets confidence 0 and the value of the nearest grid point that has one.
 
     Returns
     -------
     values_grid : ndarray (D, H, W, C) float32, or dict of such
         Same form as ``values``.
     confidence : ndarray, float32, shape (D, H, W)
-        In [0, 1]: 1 within one cell of a sample, 0 beyond three (see
+        In [0, 1]: 1 within one cell of a sample, 0 at ``radius`` and beyond (see
         ``confidence_from_distance``); for ``bracket`` the value-blend of the two levels'.
 
     Raises
@@ -262,24 +265,37 @@ def _from_table(names, values, out):
 
 
 def _idw(tree: cKDTree, table: np.ndarray, queries: np.ndarray, k: int, power: float, radius: float):
-    """Inverse-distance weighted values (q, C) and nearest-sample distance (q,) at query points."""
+    """Inverse-distance weighted values (q, C) and nearest-sample distance (q,) at query points.
+
+    Queries with no sample within ``radius`` get value 0 and distance inf: an unbounded
+    query from far away costs tens of times a bounded one (see ``_fill_unreached``).
+    """
     k = min(k, tree.n)
     d, idx = tree.query(queries, k=k, distance_upper_bound=radius, workers=-1)
     d = d.reshape(len(queries), k)
     idx = idx.reshape(len(queries), k)
     reached = np.isfinite(d)
     # An exact hit dominates; unreached neighbours (index == tree.n) weigh nothing.
-    w = np.where(reached, 1.0 / np.maximum(d, 1e-12 * radius) ** power, 0.0)
-    safe_idx = np.where(reached, idx, 0)
+    w = np.where(reached, 1.0 / np.maximum(d, 1e-12) ** power, 0.0)
     wsum = w.sum(axis=1)
-    out = np.einsum("qk,qkc->qc", w, table[safe_idx]) / np.where(wsum > 0, wsum, 1.0)[:, None]
-    nearest = d[:, 0].copy()
-    lost = ~reached[:, 0]
-    if lost.any():  # nothing in reach: the nearest sample, however far
-        d1, i1 = tree.query(queries[lost], k=1, workers=-1)
-        out[lost] = table[i1]
-        nearest[lost] = d1
-    return out.astype(np.float32), nearest
+    out = np.einsum("qk,qkc->qc", w, table[np.where(reached, idx, 0)]) / np.where(wsum > 0, wsum, 1.0)[:, None]
+    return out.astype(np.float32), d[:, 0]
+
+
+def _fill_unreached(out: np.ndarray, reached: np.ndarray, spec: GridSpec) -> None:
+    """Give grid points with no sample in reach the value of the nearest grid point with one.
+
+    One Euclidean distance transform over the grid (world spacing) instead of a nearest-sample
+    query per far grid point. Left at 0 if no grid point has a sample in reach.
+    """
+    if reached.all() or not reached.any():
+        return
+    nearest = distance_transform_edt(
+        ~reached.reshape(spec.shape), sampling=spec.spacing[::-1], return_distances=False, return_indices=True
+    )
+    source = np.ravel_multi_index(tuple(nearest), spec.shape).ravel()
+    lost = ~reached
+    out[lost] = out[source[lost]]
 
 
 def _shepard(points, table, spec, k, power, radius):
@@ -289,7 +305,8 @@ def _shepard(points, table, spec, k, power, radius):
     for start in range(0, spec.size, _QUERY_CHUNK):
         sl = slice(start, min(start + _QUERY_CHUNK, spec.size))
         out[sl], nearest[sl] = _idw(tree, table, spec.points(np.arange(sl.start, sl.stop)), k, power, radius)
-    return out, confidence_from_distance(nearest, spec.cell)
+    _fill_unreached(out, np.isfinite(nearest), spec)
+    return out, confidence_from_distance(nearest, spec.cell, zero=radius / spec.cell)
 
 
 def _bracket(points, table, level_index, isovalues, volume, spec, k, power, radius):
@@ -307,21 +324,40 @@ def _bracket(points, table, level_index, isovalues, volume, spec, k, power, radi
     span = c[upper] - c[lower]
     t = np.where(span > 0, (f - c[lower]) / np.where(span > 0, span, 1.0), 0.0)
 
-    out = np.zeros((spec.size, table.shape[1]), np.float32)
-    conf = np.zeros(spec.size, np.float32)
-    for slot, level in enumerate(present):  # one KD-tree per level set
-        mine = level_index == level
-        tree = cKDTree(points[mine])
-        need = np.flatnonzero((lower == slot) | (upper == slot))
-        for start in range(0, need.size, _QUERY_CHUNK):
-            q = need[start : start + _QUERY_CHUNK]
-            # 1 - t from the level below, t from the one above; both when f sits on the level.
-            w = np.where(lower[q] == slot, 1.0 - t[q], 0.0) + np.where(upper[q] == slot, t[q], 0.0)
-            w = np.where(lower[q] == upper[q], 1.0, w).astype(np.float32)
-            val, nearest = _idw(tree, table[mine], spec.points(q), k, power, radius)
-            out[q] += w[:, None] * val
-            conf[q] += w * confidence_from_distance(nearest, spec.cell)
-    return out, conf
+    w_lo = np.where(lower == upper, 1.0, 1.0 - t).astype(np.float32)
+    w_hi = np.where(lower == upper, 0.0, t).astype(np.float32)
+
+    trees = [cKDTree(points[level_index == level]) for level in present]  # one per level set
+    tables = [table[level_index == level] for level in present]
+    val = {role: np.zeros((spec.size, table.shape[1]), np.float32) for role in ("lo", "hi")}
+    dist = {role: np.full(spec.size, np.inf) for role in ("lo", "hi")}
+    slots = {"lo": lower, "hi": upper}
+
+    def query(slot, q, bound):
+        for start in range(0, q.size, _QUERY_CHUNK):
+            part = q[start : start + _QUERY_CHUNK]
+            v, d = _idw(trees[slot], tables[slot], spec.points(part), k, power, bound)
+            for role in ("lo", "hi"):
+                mine = slots[role][part] == slot
+                val[role][part[mine]], dist[role][part[mine]] = v[mine], d[mine]
+
+    for slot in range(len(present)):
+        query(slot, np.flatnonzero((lower == slot) | (upper == slot)), radius)
+    # Between two level sets one of which is out of reach, still blend in value: look the far
+    # one up without a bound. Only these few points pay for an unbounded query.
+    one_missing = (lower != upper) & (np.isfinite(dist["lo"]) != np.isfinite(dist["hi"]))
+    for role in ("lo", "hi"):
+        for slot in range(len(present)):
+            q = np.flatnonzero(one_missing & ~np.isfinite(dist[role]) & (slots[role] == slot))
+            if q.size:
+                query_far = _idw(trees[slot], tables[slot], spec.points(q), 1, power, np.inf)
+                val[role][q], dist[role][q] = query_far
+
+    out = w_lo[:, None] * val["lo"] + w_hi[:, None] * val["hi"]
+    conf = sum(w * confidence_from_distance(dist[role], spec.cell, zero=radius / spec.cell)
+               for role, w in (("lo", w_lo), ("hi", w_hi)))
+    _fill_unreached(out, np.isfinite(dist["lo"]), spec)
+    return out, conf.astype(np.float32)
 
 
 def sample_grid(
