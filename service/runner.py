@@ -121,18 +121,31 @@ class LocalRunner:
         for name in store.holders():
             host, _, pid = name.rpartition(":")
             if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
-                store.release(name)
+                store.release(name, count_attempt=True)
 
     def _supervise(self) -> None:
         store = Store(self.data_dir, lease_seconds=self.lease_seconds)
-        while not self._stop.wait(0.5):
+        born = [time.monotonic()] * self.n_workers
+        quick_deaths = [0] * self.n_workers
+        due = [0.0] * self.n_workers
+        while not self._stop.wait(0.2):
+            now = time.monotonic()
             with self._lock:
                 for n, p in enumerate(self._procs):
-                    if p is not None and p.poll() is not None and not self._stop.is_set():
-                        # Its lease would expire anyway; releasing now saves the wait.
-                        store.release(worker_name(p.pid))
-                        self._procs[n] = self._spawn()
+                    if self._stop.is_set():
+                        break
+                    if p is not None and p.poll() is not None:
+                        # Its lease would expire anyway; requeueing now saves the wait. The claim
+                        # still counts, so a task that kills every worker ends as a failed job.
+                        store.release(worker_name(p.pid), count_attempt=True)
+                        quick_deaths[n] = quick_deaths[n] + 1 if now - born[n] < 3.0 else 0
+                        # A worker that cannot even start (broken install) is retried ever slower.
+                        due[n] = now + (min(30.0, 0.5 * 2 ** quick_deaths[n]) if quick_deaths[n] > 1 else 0.0)
+                        self._procs[n] = None
                         self._restarts += 1
+                    if self._procs[n] is None and now >= due[n]:
+                        self._procs[n] = self._spawn()
+                        born[n] = now
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop every worker (SIGTERM, then SIGKILL) and requeue what they held."""
@@ -152,7 +165,7 @@ class LocalRunner:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-                store.release(worker_name(p.pid))
+                store.release(worker_name(p.pid), count_attempt=False)
             self._procs = [None] * self.n_workers
 
 
@@ -284,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
     if args.parent:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
+    import service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease
+    import worker.bake  # noqa: F401
     worker_loop(args.data_dir, lease_seconds=args.lease, poll_seconds=args.poll)
     return 0
 

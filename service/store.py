@@ -428,16 +428,22 @@ class Store:
             if n:
                 self._fail_job(db, claim.job_id, f"{_task_name(claim.idx)} failed: {message}", now)
 
-    def release(self, worker: str) -> int:
-        """Requeue every task `worker` holds now (it is being stopped); returns how many."""
+    def release(self, worker: str, *, count_attempt: bool = False) -> int:
+        """Requeue every task `worker` holds now; returns how many.
+
+        `count_attempt=False` for a worker stopped on purpose (its claim is not held against the
+        task); True for one that died, so a task that kills every worker still fails its job.
+        """
         now = time.time()
         with self._write() as db:
             rows = db.execute("SELECT job_id, idx FROM tasks WHERE worker=? AND state='running'",
                               (worker,)).fetchall()
             for r in rows:
                 db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL,"
-                           " attempts=MAX(attempts-1, 0) WHERE job_id=? AND idx=?", (r[0], r[1]))
-                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: worker {worker} stopped,"
+                           " attempts=MAX(attempts-?, 0) WHERE job_id=? AND idx=?",
+                           (0 if count_attempt else 1, r[0], r[1]))
+                why = "died" if count_attempt else "stopped"
+                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: worker {worker} {why},"
                           " task requeued", r[1], now=now)
         return len(rows)
 

@@ -150,3 +150,19 @@ def test_jobs_list_newest_first_with_paging(tmp_path):
     ids = [add_job(store) for _ in range(5)]
     page, total = store.list_jobs(offset=1, limit=2)
     assert total == 5 and [r.id for r in page] == [ids[3], ids[2]]
+
+
+def test_released_claims_count_only_when_the_worker_died(tmp_path):
+    store = Store(tmp_path, max_attempts=2)
+    stopped, died = add_job(store, levels=1), add_job(store, levels=1)
+    for _ in range(3):  # graceful stops never use up the attempts
+        c = store.claim("w")
+        assert c.job_id == stopped
+        store.release("w", count_attempt=False)
+    store.cancel_job(stopped)
+    for _ in range(2):
+        assert store.claim("w").job_id == died
+        store.release("w", count_attempt=True)
+    assert store.claim("w") is None
+    assert store.get_job(died).state == JobState.failed
+    assert "died" in " ".join(e["message"] for e in store.log_entries(died))
