@@ -373,3 +373,74 @@ def test_screenshot_button_saves_a_png(viewer, tmp_path):
     # ILLUMGRID_VIEWER_PNG=docs/viewer.png keeps a picture of the whole page for the docs.
     if os.environ.get("ILLUMGRID_VIEWER_PNG"):
         page.screenshot(path=os.environ["ILLUMGRID_VIEWER_PNG"])
+
+
+# ------------------------------------------------------------------------------- progressive refinement
+
+
+def ball_radius(iso: float) -> float:
+    """World radius of the fake volume's level set at `iso` (f falls linearly with r)."""
+    lo, hi = volume_bounds()
+    return (1 - iso) * 0.3 * float(np.max(hi - lo))
+
+
+def direct_past_a_sphere(points, normal, light, Le, albedo, centre, radius, n=160):
+    """albedo/pi * E at `points` under the area light with a sphere in the way, by a fine
+    midpoint quadrature over the light (n*n points): the converged soft shadow."""
+    s = (np.arange(n) + 0.5) / n
+    ys = (np.asarray(light.corner) + s[:, None, None] * np.asarray(light.u)
+          + s[None, :, None] * np.asarray(light.v)).reshape(-1, 3)
+    d = ys[None] - points[:, None]
+    dist = np.linalg.norm(d, axis=-1)
+    wi = d / dist[..., None]
+    # the segment from the point to the light sample misses the sphere
+    oc = centre - points[:, None]
+    t = np.clip((oc * wi).sum(-1), 0, dist)
+    miss = np.linalg.norm(points[:, None] + t[..., None] * wi - centre, axis=-1) > radius
+    g = np.clip(wi @ normal, 0, None) * np.clip(-(wi @ np.asarray(light.normal)), 0, None) / dist ** 2
+    return albedo / np.pi * Le * light.area * (g * miss).mean(-1)
+
+
+@needs_mc
+def test_soft_shadow_converges_over_fresh_light_sets(viewer, fake_service):
+    page, _ = viewer
+    iso = 0.2
+    page.evaluate(f"window.illumgrid.setIsovalue({iso})")
+    scene = fake_service["scene"]
+    floor = scene.wall("floor")
+    # A line across the ball's shadow on the floor, through its umbra and penumbra.
+    pts = np.array(floor_points(fake_service, [(f, 0.5) for f in np.linspace(0.5, 0.95, 40)]))
+    normal = np.asarray(floor.normal)
+    lo, hi = volume_bounds()
+    expected = direct_past_a_sphere(pts, normal, scene.light, LIGHT_LE[0], 0.5, (lo + hi) / 2, ball_radius(iso))
+    read = lambda sets: np.array(page.evaluate(
+        "([p, n, k]) => Array.from(window.illumgrid.readDirectAt(p, n, {albedo: [0.5, 0.5, 0.5], transmission: [0, 0, 0]}, {sets: k, onSurface: false}))",
+        [pts.ravel().tolist(), np.tile(normal, len(pts)).tolist(), sets])).reshape(-1, 3)[:, 0]
+    one, many = read(1), read(32)
+    unshadowed = expected.max()
+    err_one = np.sqrt(np.mean((one - expected) ** 2)) / unshadowed
+    err_many = np.sqrt(np.mean((many - expected) ** 2)) / unshadowed
+    print(f"soft shadow RMS error / unshadowed: 1 set {err_one:.4f}, 32 sets {err_many:.4f}")
+    assert expected.min() < 0.2 * unshadowed < 0.9 * unshadowed < expected.max(), "line misses the penumbra"
+    assert err_many <= 0.02, f"32 light sets leave {err_many:.3%} RMS error in the penumbra"
+    assert err_many <= 0.6 * err_one, f"averaging light sets did not converge: {err_one:.4f} -> {err_many:.4f}"
+
+
+@needs_mc
+def test_resting_view_averages_light_sets_and_a_change_restarts(viewer):
+    page, _ = viewer
+    page.evaluate("window.illumgrid.setIsovalue(0.35)")
+    first = canvas_pixels(page).astype(int)
+    page.evaluate("window.illumgrid.converged()")
+    s = page.evaluate("window.illumgrid.state()")
+    assert not s["refining"] and s["framesAveraged"] >= 8, f"resting view stopped early: {s}"
+    assert s["samplesShown"] == s["framesAveraged"] * s["lightPoints"]
+    done = canvas_pixels(page).astype(int)
+    assert 0 < np.abs(done - first).mean() < 8, "the converged image should refine, not replace, the first"
+    page.evaluate("window.illumgrid.setCamera({azimuth: 0.2})")
+    moved = page.evaluate("window.illumgrid.state()")
+    assert moved["framesAveraged"] < s["framesAveraged"], "a camera change did not restart the average"
+    page.evaluate("window.illumgrid.setIsovalue(0.3)")
+    new_surface = page.evaluate("window.illumgrid.state()")
+    assert new_surface["framesAveraged"] < s["framesAveraged"], "a new surface did not restart the average"
+    page.evaluate("window.illumgrid.resetView()")

@@ -1,8 +1,11 @@
 // WebGL2 drawing: the isosurface, the Cornell box walls, the light, and live area-light shadows.
 //
-// Direct light is computed per fragment from N stratified points on the light rectangle; each
-// point has six depth faces (a cube map laid out in a 2D texture array, storing distance/far),
-// rendered progressively after each new mesh. All positions are world xyz.
+// Direct light is computed per fragment from a set of N stratified points on the light rectangle;
+// each point has six depth faces (a cube map laid out in a 2D texture array, storing
+// distance/far), rendered a few points per frame after each new mesh. While the view rests, the
+// frames of fresh sets (new jitter in every stratum, sub-pixel camera jitter) are averaged in
+// linear radiance (progressive refinement), so penumbrae and edges converge without banding; a new
+// surface, camera, size or setting restarts the average. All positions are world xyz.
 
 import { lookAt, multiply, perspective, sub, length, normalize, cross, add, scale } from './math.js';
 
@@ -14,10 +17,13 @@ export class WebGLUnavailableError extends Error {
 }
 
 export const MAX_LIGHT_POINTS = 16;
+/** Normal offset (texels of a shadow face) of shadow lookups on the isosurface, against acne. */
+export const SURFACE_OFFSET_TEXELS = 2;
 
 const SHADE_GLSL = `
 #define PI 3.14159265
 #define MAXL ${MAX_LIGHT_POINTS}
+#define SURFACE_OFFSET ${SURFACE_OFFSET_TEXELS.toFixed(2)}
 uniform highp sampler2DArrayShadow uShadow;
 uniform int uLightCount;
 uniform vec3 uLightPts[MAXL];
@@ -44,7 +50,9 @@ float visibility(int l, vec3 p) {
 
 // Lo from the area light at p: albedo/pi * E_front + transmission/pi * E_back, with a Phong
 // lobe (normalised, exponent shin, weight ks) seen from direction wo. n is the unit normal.
-vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, out vec3 spec) {
+// offTexels: normal offset of the shadow lookup in texels, against acne where p's own surface is
+// in the maps (the isosurface); 0 for receivers that cast no shadow (walls), where it only biases.
+vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, float offTexels, out vec3 spec) {
   float Ef = 0.0, Eb = 0.0, S = 0.0;
   for (int l = 0; l < MAXL; l++) {
     if (l >= uLightCount) break;
@@ -54,8 +62,7 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
     float cl = dot(uLightN, -wi);
     if (cl <= 0.0) continue;
     float cn = dot(n, wi);
-    // Offset along the normal toward the light side by about two texels, against acne.
-    float off = 2.0 * uShadowTexel * sqrt(d2);
+    float off = offTexels * uShadowTexel * sqrt(d2);
     float V = visibility(l, p + n * (cn >= 0.0 ? off : -off));
     float g = cl / d2 * V;
     if (cn >= 0.0) {
@@ -73,6 +80,7 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
 
 const TONE_GLSL = `
 uniform float uExposure;
+uniform bool uToneHere;   // tone map in this pass (no accumulation target) or leave linear
 vec3 aces(vec3 x) {
   return clamp((x * (2.51 * x + 0.03)) / (x * (2.43 * x + 0.59) + 0.14), 0.0, 1.0);
 }
@@ -124,7 +132,7 @@ void main() {
   vec3 n = normalize(vNormal);
   if (uKind != 0) {
     if (dot(n, wo) < 0.0) discard;   // walls and light are seen from inside the box only
-    if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : display(uLe); return; }
+    if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : (uToneHere ? display(uLe) : vec4(uLe, 1.0)); return; }
   } else if (dot(n, wo) < 0.0) {
     n = -n;                          // two-sided surface: shade the side we see
   }
@@ -143,17 +151,60 @@ void main() {
     vec3 tc = ((vWorld - uGridOrigin) / uGridSpacing + 0.5) / uGridDims;
     if (uMode == 1) {
       L = texture(uGridTotal, tc).rgb;
-      if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, spec); else spec = vec3(0.0);
+      if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, SURFACE_OFFSET, spec); else spec = vec3(0.0);
     } else {
-      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, spec);
+      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, SURFACE_OFFSET, spec);
     }
   } else {
     L = vColor;
-    if (uMode == 2) L += areaLight(vWorld, n, wo, albedo, trans, 0.0, 1.0, spec);
+    if (uMode == 2) L += areaLight(vWorld, n, wo, albedo, trans, 0.0, 1.0, 0.0, spec);
     spec = vec3(0.0);
   }
-  outColor = display(L + spec);
+  outColor = uToneHere ? display(L + spec) : vec4(L + spec, 1.0);
 }`;
+
+// Full-screen passes over the accumulation targets (no attributes: a triangle from gl_VertexID).
+const QUAD_VS = `#version 300 es
+void main() {
+  vec2 p = vec2(gl_VertexID == 1 ? 3.0 : -1.0, gl_VertexID == 2 ? 3.0 : -1.0);
+  gl_Position = vec4(p, 0.0, 1.0);
+}`;
+
+// The running mean: prev + (frame - prev) * weight, weight 1/(frames so far).
+const ACCUMULATE_FS = `#version 300 es
+precision highp float;
+uniform sampler2D uFrame, uPrev;
+uniform float uWeight;
+out vec4 outColor;
+void main() {
+  ivec2 p = ivec2(gl_FragCoord.xy);
+  outColor = mix(texelFetch(uPrev, p, 0), texelFetch(uFrame, p, 0), uWeight);
+}`;
+
+// rgb: mean linear radiance times coverage a (radiance for grid/hybrid, display colour for local).
+const PRESENT_FS = `#version 300 es
+precision highp float;
+${TONE_GLSL}
+uniform sampler2D uAccum;
+uniform bool uTone;
+uniform vec3 uBackground;
+out vec4 outColor;
+void main() {
+  vec4 a = texelFetch(uAccum, ivec2(gl_FragCoord.xy), 0);
+  vec3 c = a.a > 0.0 ? a.rgb / a.a : vec3(0.0);
+  vec3 d = uTone ? display(c).rgb : c;
+  outColor = vec4(mix(uBackground, d, clamp(a.a, 0.0, 1.0)), 1.0);
+}`;
+
+const BACKGROUND = [0.06, 0.06, 0.07];
+
+/** Radical inverse in base b: the Halton sequence for sub-pixel jitter. */
+function halton(i, b) {
+  let f = 1;
+  let r = 0;
+  for (; i > 0; i = Math.floor(i / b)) { f /= b; r += f * (i % b); }
+  return r;
+}
 
 const SHADOW_VS = `#version 300 es
 in vec3 aPos;
@@ -200,10 +251,11 @@ ${SHADE_GLSL}
 in vec3 vWorld;
 in vec3 vNormal;
 uniform vec3 uAlbedo, uTrans;
+uniform float uOffTexels;
 out vec4 outColor;
 void main() {
   vec3 spec;
-  outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, spec), 1.0);
+  outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, uOffTexels, spec), 1.0);
 }`;
 
 function compile(gl, vs, fs) {
@@ -274,33 +326,46 @@ class GpuMesh {
  * @param {HTMLCanvasElement} canvas
  * @param {object} data    the loaded job (see loader.interpretGridFile)
  * @param {object} scene   readScene() output
- * @param {number[][]} lightPoints  world xyz points on the light (at most MAX_LIGHT_POINTS)
- * @throws {WebGLUnavailableError} when WebGL2 or float render targets are missing
+ * @param {(k: number) => number[][]} lightSet  the k-th set of world xyz points on the light (at
+ *   most MAX_LIGHT_POINTS, stratified; a fresh jitter for every k)
+ * @param {{shadowSize?: number, maxFrames?: number}} [options]  shadow face size in texels; how
+ *   many light sets a resting view averages before it stops refining
+ * @throws {WebGLUnavailableError} when WebGL2 is missing
  */
 export class Renderer {
-  constructor(canvas, data, scene, lightPoints, { shadowSize = 256 } = {}) {
+  constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32 } = {}) {
     const gl = canvas.getContext('webgl2', { antialias: true, preserveDrawingBuffer: false });
     if (!gl) throw new WebGLUnavailableError('This browser has no WebGL2, which the viewer needs.');
     this.canvas = canvas;
     this.gl = gl;
     this.scene = scene;
     this.data = data;
-    this.lightPoints = lightPoints.slice(0, MAX_LIGHT_POINTS);
+    this.lightSet = (k) => lightSet(k).slice(0, MAX_LIGHT_POINTS);
+    this.setIndex = 0;
+    this.lightPoints = this.lightSet(0);
     this.shadowSize = shadowSize;
     this.pointsReady = 0;
+    this.maxFrames = maxFrames;
+    this.frames = 0;          // light sets averaged into the accumulation target
+    this.accumKey = null;     // what the average was taken of (camera, size, settings)
+    this.version = 0;         // bumped when the walls' colours change
     this.floatTargets = !!gl.getExtension('EXT_color_buffer_float');
 
     this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
     this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
+    if (this.floatTargets) {
+      this.accumulateProg = compile(gl, QUAD_VS, ACCUMULATE_FS);
+      this.presentProg = compile(gl, QUAD_VS, PRESENT_FS);
+      this.quadVao = gl.createVertexArray();
+    }
 
     this.gridTotal = this.#gridTexture(data.grid.total);
     this.gridIndirect = this.#gridTexture(data.grid.indirect);
 
-    const n = this.lightPoints.length;
     this.shadowTex = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.shadowTex);
-    gl.texStorage3D(gl.TEXTURE_2D_ARRAY, 1, gl.DEPTH_COMPONENT32F, shadowSize, shadowSize, Math.max(n, 1) * 6);
+    gl.texStorage3D(gl.TEXTURE_2D_ARRAY, 1, gl.DEPTH_COMPONENT32F, shadowSize, shadowSize, MAX_LIGHT_POINTS * 6);
     gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
     gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
     gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_WRAP_S, gl.CLAMP_TO_EDGE);
@@ -308,6 +373,7 @@ export class Renderer {
     gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_COMPARE_MODE, gl.COMPARE_REF_TO_TEXTURE);
     gl.texParameteri(gl.TEXTURE_2D_ARRAY, gl.TEXTURE_COMPARE_FUNC, gl.LEQUAL);
     this.shadowFbo = gl.createFramebuffer();
+    this.targets = null;
 
     this.surface = new GpuMesh(gl);
     this.walls = new GpuMesh(gl);
@@ -332,6 +398,41 @@ export class Renderer {
     gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
     for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
     return t;
+  }
+
+  /** Float colour targets at the canvas size: one frame (with depth) and two running means. */
+  #ensureTargets() {
+    const gl = this.gl;
+    const { width, height } = this.canvas;
+    if (this.targets && this.targets.width === width && this.targets.height === height) return this.targets;
+    if (this.targets) {
+      for (const t of this.targets.textures) gl.deleteTexture(t);
+      for (const f of this.targets.fbos) gl.deleteFramebuffer(f);
+      gl.deleteRenderbuffer(this.targets.depth);
+    }
+    const texture = (format) => {
+      const t = gl.createTexture();
+      gl.bindTexture(gl.TEXTURE_2D, t);
+      gl.texStorage2D(gl.TEXTURE_2D, 1, format, width, height);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+      gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+      return t;
+    };
+    const textures = [texture(gl.RGBA16F), texture(gl.RGBA32F), texture(gl.RGBA32F)];
+    const depth = gl.createRenderbuffer();
+    gl.bindRenderbuffer(gl.RENDERBUFFER, depth);
+    gl.renderbufferStorage(gl.RENDERBUFFER, gl.DEPTH_COMPONENT24, width, height);
+    const fbos = textures.map((t, i) => {
+      const f = gl.createFramebuffer();
+      gl.bindFramebuffer(gl.FRAMEBUFFER, f);
+      gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, t, 0);
+      if (i === 0) gl.framebufferRenderbuffer(gl.FRAMEBUFFER, gl.DEPTH_ATTACHMENT, gl.RENDERBUFFER, depth);
+      return f;
+    });
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    this.targets = { width, height, textures, fbos, depth, current: 1 };
+    this.frames = 0;
+    return this.targets;
   }
 
   #buildWalls() {
@@ -377,7 +478,15 @@ export class Renderer {
     this.surface.attribute(0, positions);
     this.surface.attribute(1, normals);
     this.surface.indices(indices);
-    this.pointsReady = 0;  // the shadows must be redrawn for the new surface
+    // New shadows from the first light set again, and a new average.
+    this.#useLightSet(0);
+    this.frames = 0;
+  }
+
+  #useLightSet(k) {
+    this.setIndex = k;
+    this.lightPoints = this.lightSet(k);
+    this.pointsReady = 0;
   }
 
   /** Wall radiance for isovalue `iso`: lerp between the two baked levels that bracket it. */
@@ -399,12 +508,25 @@ export class Renderer {
     for (let i = 0; i < n; i++) out[i] = a[i] + t * (b[i] - a[i]);
     this.walls.attribute(2, out, this.gl.DYNAMIC_DRAW);
     this.wallIso = iso;
+    this.version++;
   }
 
-  /** True while there are light points whose shadows are not yet drawn. */
-  refining() { return this.pointsReady < this.lightPoints.length; }
+  /** Light points averaged into the shown image so far (the current set's ready points while the
+   * first set is still being drawn). */
+  samplesShown() {
+    return this.frames ? this.frames * this.lightPoints.length : this.pointsReady;
+  }
 
-  /** Draw the shadow faces of up to `count` more light points. */
+  /** True while a resting view still has work: shadows to draw or light sets to average. */
+  refining() {
+    if (!this.floatTargets) return this.pointsReady < this.lightPoints.length;
+    return this.frames < this.maxFrames;
+  }
+
+  /** True once the shown image holds at least one whole light set. */
+  complete() { return this.floatTargets ? this.frames > 0 : this.pointsReady >= this.lightPoints.length; }
+
+  /** Draw the shadow faces of up to `count` more light points of the current set. */
   refineShadows(count) {
     const gl = this.gl;
     const end = Math.min(this.pointsReady + count, this.lightPoints.length);
@@ -442,7 +564,9 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.shadowTex);
     gl.uniform1i(u.uShadow, 0);
     gl.uniform1i(u.uLightCount, this.pointsReady);
-    gl.uniform3fv(u.uLightPts, new Float32Array(this.lightPoints.flat()));
+    const pts = new Float32Array(MAX_LIGHT_POINTS * 3);
+    pts.set(this.lightPoints.flat());
+    gl.uniform3fv(u.uLightPts, pts);
     gl.uniform3fv(u.uLightN, L.normal);
     gl.uniform3fv(u.uLe, L.radiance);
     gl.uniform1f(u.uLightArea, L.area);
@@ -450,8 +574,79 @@ export class Renderer {
     gl.uniform1f(u.uShadowTexel, 2 / this.shadowSize);
   }
 
-  /** Draw a frame with the camera {eye, target, up, fovy}. */
-  draw(camera) {
+  /**
+   * One frame of work: draw up to `pointsPerFrame` more shadow points, then, when the current
+   * light set is whole (or nothing is averaged yet), shade a frame and fold it into the running
+   * mean; show the mean. A camera, size or setting unlike the mean's restarts it.
+   * @param {{eye, target, up, fovy}} camera
+   * @param {number} [pointsPerFrame]  shadow points drawn per call (6 depth faces each)
+   */
+  step(camera, pointsPerFrame = 4) {
+    const key = JSON.stringify([camera, this.canvas.width, this.canvas.height, this.settings, this.version]);
+    if (key !== this.accumKey) { this.accumKey = key; this.frames = 0; }
+    if (!this.floatTargets) {
+      this.refineShadows(pointsPerFrame);
+      this.#shade(camera, null, [0, 0]);
+      return;
+    }
+    const t = this.#ensureTargets();
+    if (this.frames > 0 && this.pointsReady >= this.lightPoints.length && this.frames < this.maxFrames) {
+      this.#useLightSet(this.setIndex + 1);  // fresh stratified points for the next frame
+    }
+    this.refineShadows(pointsPerFrame);
+    const whole = this.pointsReady >= this.lightPoints.length;
+    if (this.frames < this.maxFrames && (whole || this.frames === 0)) {
+      // Sub-pixel jitter after the first frame: the mean antialiases edges as it converges.
+      const j = this.frames ? [halton(this.frames, 2) - 0.5, halton(this.frames, 3) - 0.5] : [0, 0];
+      this.#shade(camera, t.fbos[0], j);
+      const next = 3 - t.current;
+      const weight = whole ? 1 / (this.frames + 1) : 1;
+      this.#fullScreen(this.accumulateProg, t.fbos[next], (gl, u) => {
+        gl.activeTexture(gl.TEXTURE0);
+        gl.bindTexture(gl.TEXTURE_2D, t.textures[0]);
+        gl.uniform1i(u.uFrame, 0);
+        gl.activeTexture(gl.TEXTURE1);
+        gl.bindTexture(gl.TEXTURE_2D, t.textures[t.current]);
+        gl.uniform1i(u.uPrev, 1);
+        gl.uniform1f(u.uWeight, weight);
+      });
+      t.current = next;
+      if (whole) this.frames++;
+    }
+    this.present();
+  }
+
+  /** Show the running mean on the canvas (cheap: one full-screen pass). */
+  present() {
+    if (!this.floatTargets || !this.targets) return;
+    const t = this.targets;
+    this.#fullScreen(this.presentProg, null, (gl, u) => {
+      gl.activeTexture(gl.TEXTURE0);
+      gl.bindTexture(gl.TEXTURE_2D, t.textures[t.current]);
+      gl.uniform1i(u.uAccum, 0);
+      gl.uniform1i(u.uTone, this.settings.mode === 'local' ? 0 : 1);
+      gl.uniform1f(u.uExposure, this.settings.exposure);
+      gl.uniform3fv(u.uBackground, BACKGROUND);
+    });
+  }
+
+  #fullScreen(prog, fbo, bind) {
+    const gl = this.gl;
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+    gl.viewport(0, 0, this.canvas.width, this.canvas.height);
+    gl.disable(gl.DEPTH_TEST);
+    gl.disable(gl.BLEND);
+    gl.useProgram(prog.program);
+    bind(gl, prog.u);
+    gl.bindVertexArray(this.quadVao);
+    gl.drawArrays(gl.TRIANGLES, 0, 3);
+    gl.bindVertexArray(null);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  }
+
+  /** Draw the scene once with the camera, into `fbo` (linear, coverage in alpha) or the canvas
+   * (tone mapped) when fbo is null; `jitter` in pixels. */
+  #shade(camera, fbo, jitter) {
     const gl = this.gl;
     const canvas = this.canvas;
     const { lo, hi } = this.bounds();
@@ -461,14 +656,18 @@ export class Renderer {
     const far = dist + 2 * diag;
     const proj = perspective(camera.fovy, canvas.width / canvas.height, near, far);
     this.viewProj = multiply(proj, lookAt(camera.eye, camera.target, camera.up));
+    const vp = this.viewProj.slice();
+    const [jx, jy] = [2 * jitter[0] / canvas.width, 2 * jitter[1] / canvas.height];
+    for (let c = 0; c < 4; c++) { vp[c * 4] += jx * vp[c * 4 + 3]; vp[c * 4 + 1] += jy * vp[c * 4 + 3]; }
 
-    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
     gl.viewport(0, 0, canvas.width, canvas.height);
-    gl.clearColor(0.06, 0.06, 0.07, 1);
+    if (fbo) gl.clearColor(0, 0, 0, 0); else gl.clearColor(...BACKGROUND, 1);
     gl.clearDepth(1);
     gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
     gl.enable(gl.DEPTH_TEST);
     gl.disable(gl.CULL_FACE);
+    gl.disable(gl.BLEND);
 
     const { program, u } = this.sceneProg;
     const s = this.settings;
@@ -485,10 +684,11 @@ export class Renderer {
     gl.uniform3fv(u.uGridOrigin, g.origin);
     gl.uniform3fv(u.uGridSpacing, g.spacing);
     gl.uniform3fv(u.uGridDims, g.dims);
-    gl.uniformMatrix4fv(u.uViewProj, false, this.viewProj);
+    gl.uniformMatrix4fv(u.uViewProj, false, vp);
     gl.uniform3fv(u.uEye, camera.eye);
     gl.uniform1i(u.uMode, { local: 0, grid: 1, hybrid: 2 }[s.mode]);
     gl.uniform1i(u.uSpecular, s.specular ? 1 : 0);
+    gl.uniform1i(u.uToneHere, fbo ? 0 : 1);
     gl.uniform1f(u.uExposure, s.exposure);
     gl.uniform3fv(u.uAlbedo, m.albedo);
     gl.uniform3fv(u.uTrans, m.transmission);
@@ -503,19 +703,23 @@ export class Renderer {
       gl.uniform1i(u.uKind, 2);
       this.light.draw();
     }
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   }
 
   /**
-   * Live direct light (no specular) at world points, from all light points' shadows.
+   * Live direct light (no specular) at world points: the mean over `sets` light sets of the
+   * shaded area light with their shadows, as the resting view converges to.
    * @param {Float32Array} positions  n*3 world xyz
    * @param {Float32Array} normals    n*3 unit normals (the side to light)
    * @param {{albedo: number[], transmission: number[]}} material
+   * @param {{sets?: number, onSurface?: boolean}} [options]  light sets averaged (MAX_LIGHT_POINTS
+   *   points each; default as a resting view); whether the points lie on the isosurface (shadow
+   *   lookups offset along the normal, as the view does there) or on a wall (no offset)
    * @returns {Float32Array} n*3 radiance, W/(sr m^2)
    */
-  readDirectAt(positions, normals, material) {
+  readDirectAt(positions, normals, material, { sets = this.maxFrames, onSurface = true } = {}) {
     const gl = this.gl;
     if (!this.floatTargets) throw new WebGLUnavailableError('float render targets (EXT_color_buffer_float) are missing');
-    this.refineShadows(this.lightPoints.length);
     const n = positions.length / 3;
     const width = Math.min(n, 1024);
     const height = Math.ceil(n / width);
@@ -523,35 +727,45 @@ export class Renderer {
     gl.bindTexture(gl.TEXTURE_2D, tex);
     gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA32F, width, height);
     const fbo = gl.createFramebuffer();
-    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
-    gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
-    gl.drawBuffers([gl.COLOR_ATTACHMENT0]);
-    gl.viewport(0, 0, width, height);
-    gl.clearBufferfv(gl.COLOR, 0, [0, 0, 0, 0]);
-    gl.disable(gl.DEPTH_TEST);
-    gl.disable(gl.BLEND);
     const mesh = new GpuMesh(gl);
     mesh.attribute(0, positions);
     mesh.attribute(1, normals);
-    const { program, u } = this.probeProg;
-    gl.useProgram(program);
-    this.#bindLightUniforms(u);
-    gl.uniform2f(u.uTarget, width, height);
-    gl.uniform3fv(u.uAlbedo, material.albedo);
-    gl.uniform3fv(u.uTrans, material.transmission);
-    gl.bindVertexArray(mesh.vao);
-    gl.drawArrays(gl.POINTS, 0, n);
-    gl.bindVertexArray(null);
     const rgba = new Float32Array(width * height * 4);
-    gl.readPixels(0, 0, width, height, gl.RGBA, gl.FLOAT, rgba);
+    const sum = new Float64Array(n * 3);
+    // The shown set, if already averaged into the image, must not be averaged twice.
+    const shownSet = this.setIndex + (this.frames > 0 && this.pointsReady >= this.lightPoints.length ? 1 : 0);
+    for (let k = 0; k < sets; k++) {
+      this.#useLightSet(k);
+      this.refineShadows(this.lightPoints.length);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+      gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
+      gl.drawBuffers([gl.COLOR_ATTACHMENT0]);
+      gl.viewport(0, 0, width, height);
+      gl.clearBufferfv(gl.COLOR, 0, [0, 0, 0, 0]);
+      gl.disable(gl.DEPTH_TEST);
+      gl.disable(gl.BLEND);
+      const { program, u } = this.probeProg;
+      gl.useProgram(program);
+      this.#bindLightUniforms(u);
+      gl.uniform2f(u.uTarget, width, height);
+      gl.uniform3fv(u.uAlbedo, material.albedo);
+      gl.uniform3fv(u.uTrans, material.transmission);
+      gl.uniform1f(u.uOffTexels, onSurface ? SURFACE_OFFSET_TEXELS : 0);
+      gl.bindVertexArray(mesh.vao);
+      gl.drawArrays(gl.POINTS, 0, n);
+      gl.bindVertexArray(null);
+      gl.readPixels(0, 0, width, height, gl.RGBA, gl.FLOAT, rgba);
+      for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) sum[i * 3 + c] += rgba[i * 4 + c];
+    }
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     gl.deleteFramebuffer(fbo);
     gl.deleteTexture(tex);
     for (const b of mesh.buffers) if (b) gl.deleteBuffer(b);
     gl.deleteBuffer(mesh.ibo);
     gl.deleteVertexArray(mesh.vao);
+    this.#useLightSet(shownSet);  // its shadows are redrawn by the next frames
     const out = new Float32Array(n * 3);
-    for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) out[i * 3 + c] = rgba[i * 4 + c];
+    for (let i = 0; i < n * 3; i++) out[i] = sum[i] / sets;
     return out;
   }
 }

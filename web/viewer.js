@@ -84,7 +84,9 @@ function start(data) {
     })();
     scene = readScene(data.scene, box);
     const side = Math.round(Math.sqrt(MAX_LIGHT_POINTS));
-    renderer = new Renderer(canvas, data, scene, lightSamplePoints(scene.light, side, seededRandom(7)));
+    // Light set k: one jittered point per stratum, a generator of its own per set.
+    const lightSet = (k) => lightSamplePoints(scene.light, side, seededRandom(7 + 7919 * k));
+    renderer = new Renderer(canvas, data, scene, lightSet);
   } catch (e) {
     if (e instanceof WebGLUnavailableError) fail('WebGL2 is not available.', e.message);
     else fail('The viewer could not start.', String(e.message ?? e));
@@ -101,7 +103,8 @@ function start(data) {
   let dirty = true;
   let rafPending = false;
   let frameMs = 0;
-  const drawnWaiters = [];
+  const drawnWaiters = [];     // resolved once one whole light set is shown
+  const convergedWaiters = []; // resolved once the resting view has stopped refining
 
   const resize = () => {
     const dpr = window.devicePixelRatio || 1;
@@ -113,8 +116,7 @@ function start(data) {
   const drawNow = () => {
     resize();
     const t0 = performance.now();
-    if (renderer.refining()) renderer.refineShadows(4);
-    renderer.draw(camera.view());
+    renderer.step(camera.view());
     frameMs = performance.now() - t0;
   };
 
@@ -124,12 +126,15 @@ function start(data) {
     dirty = false;
     drawNow();
     setReadout('frame-ms', frameMs.toFixed(1));
-    setReadout('shadow-samples', `${renderer.pointsReady} / ${renderer.lightPoints.length}`);
+    setReadout('shadow-samples', String(renderer.samplesShown()));
     if (renderer.refining()) requestDraw();
     if (meshIso !== null) {
       document.body.dataset.ready = '1';
-      if (!renderer.refining()) {
+      if (renderer.complete()) {
         while (drawnWaiters.length) drawnWaiters.shift()();
+      }
+      if (!renderer.refining()) {
+        while (convergedWaiters.length) convergedWaiters.shift()();
       }
     }
   };
@@ -205,7 +210,7 @@ function start(data) {
     exposure: (ev) => { renderer.settings.exposure = base * 2 ** ev; requestDraw(); },
     resetView: () => { camera.reset(); requestDraw(); },
     screenshot: () => {
-      drawNow(); // the drawing buffer is only valid until the task ends: capture right after drawing
+      renderer.present(); // the drawing buffer is only valid until the task ends: capture right after drawing
       canvas.toBlob((blob) => {
         const a = document.createElement('a');
         a.href = URL.createObjectURL(blob);
@@ -220,6 +225,7 @@ function start(data) {
   requestDraw();
 
   const settled = () => new Promise((resolve) => { drawnWaiters.push(resolve); requestDraw(); });
+  const converged = () => new Promise((resolve) => { convergedWaiters.push(resolve); requestDraw(); });
 
   // A small hook for tests and scripts.
   window.illumgrid = {
@@ -263,16 +269,19 @@ function start(data) {
       });
     },
     /**
-     * Live direct light (all shadow samples, no specular) at world points.
+     * Live direct light (no specular) at world points, averaged over the light sets a resting
+     * view converges over: the area light reflected once, soft shadows of the surface included.
      * @param {number[]|Float32Array} positions  flat n*3 world xyz
      * @param {number[]|Float32Array} [normals]  flat n*3; default: -grad of the volume
      * @param {{albedo, transmission}} [material] default: the object's
+     * @param {{sets?: number, onSurface?: boolean}} [options]  light sets of MAX_LIGHT_POINTS
+     *   points (default: as the view); false onSurface for points on the walls
      * @returns {Float32Array} flat n*3 radiance W/(sr m^2)
      */
-    readDirectAt(positions, normals = null, material = null) {
+    readDirectAt(positions, normals = null, material = null, options = {}) {
       const p = Float32Array.from(positions);
       const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p);
-      const out = renderer.readDirectAt(p, n, material ?? scene.material);
+      const out = renderer.readDirectAt(p, n, material ?? scene.material, options ?? {});
       requestDraw();
       return out;
     },
@@ -280,10 +289,14 @@ function start(data) {
       return {
         isovalue: iso, meshIsovalue: meshIso, triangles, mode: renderer.settings.mode,
         pointsReady: renderer.pointsReady, lightPoints: renderer.lightPoints.length,
+        framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
       };
     },
+    /** Resolves once one whole light set is shown. */
     settled,
+    /** Resolves once the resting view has averaged all its light sets. */
+    converged,
   };
 }
 
