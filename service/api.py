@@ -9,6 +9,7 @@ Bearer <token>` (or `?token=` for pages opened in a browser).
 from __future__ import annotations
 
 import gzip
+import logging
 import os
 import secrets
 import shutil
@@ -47,6 +48,7 @@ from service.models import (
 from service.store import JobRecord, Store, UnknownJobError, is_job_id, new_job_id
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
+_log = logging.getLogger("illumgrid.service")
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
 _MAX_FIELD_BYTES = 1 << 20
 _DRAIN_BYTES = 64 << 20  # read (and drop) this much past the limit so the client sees the 413
@@ -346,6 +348,10 @@ def read_upload(up: Upload, config: ServiceConfig):
     except VolumeError as e:
         message = str(e).replace(path.name, up.filename or "the volume file")
         raise ApiError(_volume_error_status(e), message) from None
+    except Exception as e:  # noqa: BLE001 - a reader's unforeseen failure is still bad input
+        _log.exception("reading an upload failed")
+        message = f"{type(e).__name__}: {e}".replace(path.name, up.filename or "the volume file")
+        raise ApiError(422, f"cannot read the volume: {message}") from None
 
 
 def parse_settings(text: str | None):
@@ -370,8 +376,9 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     volume = read_upload(up, config)
     try:
         plan = plan_bake(volume, settings)
-    except (ValueError, ArithmeticError) as e:
-        raise ApiError(422, f"cannot plan a bake of this volume: {e}") from None
+    except Exception as e:  # noqa: BLE001 - the input made planning fail: say so, log the trace
+        _log.exception("planning a bake failed")
+        raise ApiError(422, f"cannot plan a bake of this volume: {type(e).__name__}: {e}") from None
     if not plan.isovalues:
         raise ApiError(422, "the plan has no isovalues: the volume has no level sets to bake")
     job_id = new_job_id()

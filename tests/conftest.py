@@ -6,13 +6,14 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+
+from service.client import ClientError, wait_healthy
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -100,20 +101,12 @@ def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
             start_new_session=True)
     server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
                            log_path=log_path, token=token, kwargs=kwargs)
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
-    deadline = time.monotonic() + timeout
-    while True:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}:\n{server.log_tail()}")
-        try:
-            if httpx.get(f"{server.url}/healthz", headers=headers, timeout=2.0).status_code == 200:
-                return server
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            server.stop(signal.SIGKILL)
-            raise RuntimeError(f"server did not answer /healthz in {timeout} s:\n{server.log_tail()}")
-        time.sleep(0.1)
+    try:
+        wait_healthy(server.url, proc, timeout=timeout, token=token)
+    except ClientError as e:
+        server.stop(signal.SIGKILL)
+        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
+    return server
 
 
 @pytest.fixture

@@ -1,6 +1,7 @@
 """The REST API over real HTTP: every bad input gets a 4xx naming the problem; the token guards all."""
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
@@ -167,3 +168,36 @@ def test_page_opened_with_token_query_lets_its_assets_load(server_factory):
     with s.client(token=None) as other:
         other.cookies.set("illumgrid_token", "wrong")
         assert other.get("/web/viewer.js").status_code == 401
+
+
+def write_formats(tmp_path, values_zyx: np.ndarray) -> dict[str, tuple]:
+    """The same volume (spacing 0.5, 1, 2 along x, y, z) as each upload format: name -> (bytes, fields)."""
+    import nibabel as nib
+    import nrrd
+
+    xyz = np.ascontiguousarray(values_zyx.transpose(2, 1, 0))
+    nrrd_path, nii_path = tmp_path / "v.nrrd", tmp_path / "v.nii.gz"
+    nrrd.write(str(nrrd_path), xyz, {"spacings": [0.5, 1.0, 2.0]})
+    nib.save(nib.Nifti1Image(xyz, np.diag([0.5, 1.0, 2.0, 1.0])), str(nii_path))
+    return {
+        "v.nrrd": (nrrd_path.read_bytes(), {}),
+        "v.nii.gz": (nii_path.read_bytes(), {}),
+        "v.raw": (values_zyx.astype(">f4").tobytes(),
+                  {"shape": "12,10,8", "dtype": "float32", "byte_order": "big", "spacing": "0.5,1,2"}),
+        "v.npy": (npy_bytes(values_zyx), {"spacing": "0.5,1,2"}),
+    }
+
+
+def test_every_upload_format_gives_the_same_normalised_volume(shared_server, tmp_path):
+    k, j, i = np.mgrid[0:8, 0:10, 0:12].astype(np.float32)
+    values = np.sqrt((0.5 * (i - 5.5)) ** 2 + (j - 4.5) ** 2 + (2 * (k - 3.5)) ** 2).astype(np.float32)
+    with shared_server.client() as c:
+        for name, (content, fields) in write_formats(tmp_path, values).items():
+            r = post(c, content, name, settings=TINY_SETTINGS, **fields)
+            assert r.status_code == 202, f"{name}: {r.text}"
+            job = c.get(r.json()["links"]["status"]).json()
+            assert job["volume"]["shape_zyx"] == [8, 10, 12], name
+            assert job["volume"]["spacing"] == [0.5, 1.0, 2.0], name
+            got = np.load(io.BytesIO(c.get(r.json()["links"]["volume"]).content))
+            np.testing.assert_allclose(got, values, rtol=1e-6, err_msg=name)
+            c.delete(f"/jobs/{job['id']}")
