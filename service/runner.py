@@ -62,7 +62,7 @@ class LocalRunner:
     workers : int
         Processes to keep running.
     lease_seconds : float
-        Lease of a claim; heartbeats come every third of it (at most every second).
+        Lease of a claim; heartbeats come every third of it (at most every half second).
     poll_seconds : float
         How often an idle worker asks for a task.
     """
@@ -267,7 +267,7 @@ def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
     store = Store(data_dir, lease_seconds=lease_seconds)
     me = worker_name(os.getpid())
     cache = _JobCache()
-    interval = min(1.0, lease_seconds / 3)
+    interval = min(0.5, lease_seconds / 3)
     stop = stop or threading.Event()
     while not stop.is_set():
         claim = store.claim(me)

@@ -119,7 +119,7 @@ def test_volume_download_is_the_normalised_npy_with_gzip_and_etag(shared_server)
 
 def test_cancel_stops_running_work_within_seconds(server):
     slow = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
-                transport={"samples": 3000, "max_bounces": 8})  # ~3 s per level set
+                transport={"samples": 20000, "max_bounces": 8})  # seconds per level set
     with server.client() as c:
         created = submit(c, sphere_values(24), slow)
         job_id = created["id"]
@@ -145,7 +145,7 @@ def test_cancel_stops_running_work_within_seconds(server):
 
 def test_worker_killed_mid_task_is_replaced_and_the_job_completes(server):
     settings = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 4, "range": [3.0, 10.0]},
-                    transport={"samples": 1000, "max_bounces": 6})  # ~1 s per level set
+                    transport={"samples": 5000, "max_bounces": 6})  # ~0.3-3 s per level set
     with server.client() as c:
         job_id = submit(c, sphere_values(24), settings)["id"]
         wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)

@@ -12,7 +12,7 @@ from tests.conftest import TINY_SETTINGS, sphere_values
 from tests.test_service_jobs import done, level_events, submit, wait_until, worker_pids
 
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
-            transport={"samples": 300, "max_bounces": 6})  # ~0.1-0.5 s per level set
+            transport={"samples": 2000, "max_bounces": 6})  # ~0.1-1 s per level set
 
 
 def alive(pid: int) -> bool:
