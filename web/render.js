@@ -17,13 +17,18 @@ export class WebGLUnavailableError extends Error {
 }
 
 export const MAX_LIGHT_POINTS = 16;
-/** Normal offset (texels of a shadow face) of shadow lookups on the isosurface, against acne. */
-export const SURFACE_OFFSET_TEXELS = 2;
+/** Guards of shadow lookups on the isosurface against acne, in texels of a shadow face at the
+ * point's distance: normal offset, depth bias, depth bias per unit slope (tan of the angle between
+ * normal and light), and the largest slope used. */
+export const ACNE = { normal: 0.25, bias: 1.0, slope: 1.0, maxSlope: 6.0 };
 
 const SHADE_GLSL = `
 #define PI 3.14159265
 #define MAXL ${MAX_LIGHT_POINTS}
-#define SURFACE_OFFSET ${SURFACE_OFFSET_TEXELS.toFixed(2)}
+#define ACNE_NORMAL_TEXELS ${ACNE.normal.toFixed(3)}
+#define ACNE_BIAS_TEXELS ${ACNE.bias.toFixed(3)}
+#define ACNE_SLOPE_TEXELS ${ACNE.slope.toFixed(3)}
+#define ACNE_MAX_SLOPE ${ACNE.maxSlope.toFixed(3)}
 uniform highp sampler2DArrayShadow uShadow;
 uniform int uLightCount;
 uniform vec3 uLightPts[MAXL];
@@ -33,8 +38,9 @@ uniform float uLightArea;
 uniform float uShadowFar;
 uniform float uShadowTexel;   // 2 / map size: a face texel's width at unit distance
 
-// Visibility of light point l from world point p (1 lit, 0 shadowed), filtered 2x2 by the sampler.
-float visibility(int l, vec3 p) {
+// Visibility of light point l from world point p (1 lit, 0 shadowed), filtered 2x2 by the sampler;
+// biasTexels moves the compared depth toward the light (in texels at p's distance).
+float visibility(int l, vec3 p, float biasTexels) {
   vec3 d = p - uLightPts[l];
   vec3 ad = abs(d);
   float major, u, v, s;
@@ -44,15 +50,17 @@ float visibility(int l, vec3 p) {
   else { axis = 2; major = ad.z; s = d.z; u = d.x; v = d.y; }
   int face = axis * 2 + (s > 0.0 ? 0 : 1);
   float dist = length(d);
-  float ref = (dist - 1.5 * uShadowTexel * dist) / uShadowFar;
+  float ref = (dist - biasTexels * uShadowTexel * dist) / uShadowFar;
   return texture(uShadow, vec4(0.5 * u / major + 0.5, 0.5 * v / major + 0.5, float(l * 6 + face), ref));
 }
 
 // Lo from the area light at p: albedo/pi * E_front + transmission/pi * E_back, with a Phong
 // lobe (normalised, exponent shin, weight ks) seen from direction wo. n is the unit normal.
-// offTexels: normal offset of the shadow lookup in texels, against acne where p's own surface is
-// in the maps (the isosurface); 0 for receivers that cast no shadow (walls), where it only biases.
-vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, float offTexels, out vec3 spec) {
+// acne: 1 where p's own surface is in the shadow maps (the isosurface), 0 for receivers that cast
+// no shadow (walls). Against acne the compared depth moves toward the light by a slope-scaled bias
+// (it ignores only occluders within a few texels of p) and p by a small normal offset (which moves
+// the whole shadow, so it is kept small: larger ones lit the contact shadows of nearby surfaces).
+vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, float acne, out vec3 spec) {
   float Ef = 0.0, Eb = 0.0, S = 0.0;
   for (int l = 0; l < MAXL; l++) {
     if (l >= uLightCount) break;
@@ -62,8 +70,11 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
     float cl = dot(uLightN, -wi);
     if (cl <= 0.0) continue;
     float cn = dot(n, wi);
-    float off = offTexels * uShadowTexel * sqrt(d2);
-    float V = visibility(l, p + n * (cn >= 0.0 ? off : -off));
+    float texel = uShadowTexel * sqrt(d2);
+    float acn = abs(cn);
+    float slope = min(sqrt(max(1.0 - acn * acn, 0.0)) / max(acn, 1e-3), ACNE_MAX_SLOPE);
+    float off = acne * ACNE_NORMAL_TEXELS * texel;
+    float V = visibility(l, p + n * (cn >= 0.0 ? off : -off), acne * (ACNE_BIAS_TEXELS + ACNE_SLOPE_TEXELS * slope));
     float g = cl / d2 * V;
     if (cn >= 0.0) {
       Ef += g * cn;
@@ -151,9 +162,9 @@ void main() {
     vec3 tc = ((vWorld - uGridOrigin) / uGridSpacing + 0.5) / uGridDims;
     if (uMode == 1) {
       L = texture(uGridTotal, tc).rgb;
-      if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, SURFACE_OFFSET, spec); else spec = vec3(0.0);
+      if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec); else spec = vec3(0.0);
     } else {
-      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, SURFACE_OFFSET, spec);
+      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
     }
   } else {
     L = vColor;
@@ -251,11 +262,11 @@ ${SHADE_GLSL}
 in vec3 vWorld;
 in vec3 vNormal;
 uniform vec3 uAlbedo, uTrans;
-uniform float uOffTexels;
+uniform float uAcne;
 out vec4 outColor;
 void main() {
   vec3 spec;
-  outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, uOffTexels, spec), 1.0);
+  outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, uAcne, spec), 1.0);
 }`;
 
 function compile(gl, vs, fs) {
@@ -750,7 +761,7 @@ export class Renderer {
       gl.uniform2f(u.uTarget, width, height);
       gl.uniform3fv(u.uAlbedo, material.albedo);
       gl.uniform3fv(u.uTrans, material.transmission);
-      gl.uniform1f(u.uOffTexels, onSurface ? SURFACE_OFFSET_TEXELS : 0);
+      gl.uniform1f(u.uAcne, onSurface ? 1 : 0);
       gl.bindVertexArray(mesh.vao);
       gl.drawArrays(gl.POINTS, 0, n);
       gl.bindVertexArray(null);

@@ -1,0 +1,137 @@
+"""The viewer's live direct light against the bake's ray-traced direct light, in headless Chromium.
+
+The same scene (a ball shading a bigger ball below it, a two-sided material that reflects and
+transmits) is rendered per vertex by `worker.bake.render_level_set` and loaded in the page; the
+page's `readDirectAt` at the tracer's vertices must agree with the tracer's `radiance_direct`: the
+area light reflected (or transmitted) once, soft shadows included, `albedo/pi * E_front +
+transmission/pi * E_back`.
+"""
+from __future__ import annotations
+
+import io
+import threading
+from http.server import ThreadingHTTPServer
+
+import numpy as np
+import pytest
+
+from tests.test_web_viewer import HAS_MC_WORKER, FakeService, browser, open_page  # noqa: F401  (fixture)
+from worker.bake import BakeSettings, render_level_set
+from worker.grid import GridSpec, IlluminationGrid
+from worker.gridfile import WallSamples, write_grid
+from worker.scene import SceneSettings, build_scene, wall_points
+from worker.transport import TransportSettings
+from worker.volume import Volume
+
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")]
+
+ISO = 0.5
+SAMPLES = 512          # light samples per vertex in each of the two reference runs
+MAX_REL_RMS = 0.03     # area-weighted relative RMS error, the reference's own noise removed
+SPACING = (1.0, 1.0, 1.0)
+ORIGIN = (-10.0, -10.0, 0.0)
+DIMS_ZYX = (30, 21, 21)
+
+
+def two_balls() -> np.ndarray:
+    """C-order (z, y, x) float32: f = 1 - r/R of the nearer of two balls (max of the two fields),
+    a small ball hovering over a big one so the big one's top lies in its soft shadow."""
+    z, y, x = np.meshgrid(*(np.arange(n) * s + o for n, s, o in zip(DIMS_ZYX, SPACING[::-1], ORIGIN[::-1])),
+                          indexing="ij")
+    ball = lambda cz, radius: 1 - np.sqrt(x ** 2 + y ** 2 + (z - cz) ** 2) / (2 * radius)
+    return np.maximum(ball(9.0, 7.0), ball(22.0, 3.5)).astype(np.float32)
+
+
+SETTINGS = BakeSettings(
+    scene=SceneSettings(albedo=(0.7, 0.7, 0.7), transmission=(0.25, 0.25, 0.25), light_radiance=(12.0, 12.0, 12.0)),
+    transport=TransportSettings(max_bounces=1),  # only the direct part is compared: keep paths short
+)
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """A third of the area of every triangle around each vertex (world units squared)."""
+    v = vertices[faces]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    return np.bincount(faces.ravel(), np.repeat(area / 3, 3), minlength=len(vertices))
+
+
+class DirectService(FakeService):
+    jobs: dict = {}
+    files: dict = {}
+
+
+@pytest.fixture(scope="module")
+def scene_page(browser, tmp_path_factory):  # noqa: F811
+    """The tracer's reference at every vertex and the page on the same scene, surface drawn."""
+    volume = Volume(two_balls(), SPACING, ORIGIN)
+    runs = [render_level_set(volume, ISO, SETTINGS, samples=SAMPLES, rng=np.random.default_rng(seed))
+            for seed in (1, 2)]
+    scene = build_scene(SETTINGS.scene, *volume.bounds())
+    tmp = tmp_path_factory.mktemp("direct")
+    mesh = wall_points(scene, 4)
+    lo, hi = (np.asarray(b) for b in volume.bounds())
+    dims = (6, 6, 8)
+    spec = GridSpec(dims_xyz=dims, origin=tuple(lo), spacing=tuple((hi - lo) / (np.asarray(dims) - 1)))
+    zero = np.zeros(dims[::-1] + (3,))
+    isovalues = np.array([ISO - 0.1, ISO, ISO + 0.1], np.float32)
+    walls = WallSamples(vertices=mesh.vertices, normals=mesh.normals, albedo=mesh.albedo, faces=mesh.faces,
+                        total=np.zeros((3,) + mesh.vertices.shape), indirect=np.zeros((3,) + mesh.vertices.shape))
+    write_grid(tmp / "grid.exr", IlluminationGrid.from_rgb(zero, zero, np.ones(dims[::-1]), spec), walls,
+               {"method": "test"}, isovalues=isovalues, scene_json=scene.to_json(), volume=volume)
+    buf = io.BytesIO()
+    np.save(buf, volume.values)
+    DirectService.jobs = {"balls": {"json": {"id": "balls", "state": "done", "progress": {}, "error": None},
+                                    "files": {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()}}}
+    server = ThreadingHTTPServer(("127.0.0.1", 0), DirectService)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    page, errors = open_page(browser, f"http://127.0.0.1:{server.server_port}/view/balls")
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
+    yield runs, page, errors
+    page.close()
+    server.shutdown()
+    server.server_close()
+
+
+def page_direct(page, vertices, normals, **options) -> np.ndarray:
+    got = page.evaluate("([p, n, o]) => Array.from(window.illumgrid.readDirectAt(p, n, null, o))",
+                        [vertices.ravel().tolist(), normals.ravel().tolist(), options])
+    return np.asarray(got, np.float64).reshape(-1, 3)
+
+
+def relative_rms(got, reference, noise_var, weights) -> float:
+    """sqrt(weighted mean squared error minus the reference's noise variance) / weighted RMS of
+    the reference."""
+    w = weights[:, None] / weights.sum()
+    mse = (w * (got - reference) ** 2).sum() - (w * noise_var).sum()
+    return float(np.sqrt(max(mse, 0.0) / (w * reference ** 2).sum()))
+
+
+def test_live_direct_light_matches_ray_traced_direct_light(scene_page):
+    (a, b), page, _ = scene_page
+    assert np.array_equal(a.vertices, b.vertices)
+    reference = 0.5 * (a.radiance_direct + b.radiance_direct).astype(np.float64)
+    noise_var = (a.radiance_direct - b.radiance_direct).astype(np.float64) ** 2 / 4  # of the mean of two
+    got = page_direct(page, a.vertices, a.normals)
+    weights = vertex_areas(a.vertices, a.faces)
+    err = relative_rms(got, reference, noise_var, weights)
+    err_plain = relative_rms(got, reference, noise_var, np.ones(len(weights)))
+    noise = np.sqrt((weights[:, None] * noise_var).sum() / (weights[:, None] * reference ** 2).sum())
+    bias = (weights[:, None] * (got - reference)).sum() / (weights[:, None] * reference).sum()
+    lit = reference.max(1) > 0.01 * reference.max()
+    light = page.evaluate("window.illumgrid.state().light")
+    # Vertices that see the light's centre only from behind: their direct light is transmitted.
+    behind = ((np.asarray(light["centre"]) - a.vertices) * a.normals).sum(1) < 0
+    tb = behind & lit
+    err_behind = relative_rms(got[tb], reference[tb], noise_var[tb], weights[tb])
+    bias_behind = (weights[tb, None] * (got[tb] - reference[tb])).sum() / (weights[tb, None] * reference[tb]).sum()
+    print(f"\nlive vs traced direct light on {len(weights)} vertices: relative RMS error {err:.4f} "
+          f"area-weighted, {err_plain:.4f} plain; reference noise {noise:.4f}; mean bias {bias:+.4f}; "
+          f"transmitted only ({tb.sum()} vertices) {err_behind:.4f}, bias {bias_behind:+.4f}")
+    assert lit.mean() > 0.2 and (~lit).mean() > 0.2, "the scene should have lit and unlit vertices"
+    assert tb.sum() > 20, "the scene should have vertices lit through the surface"
+    assert err <= MAX_REL_RMS, f"live direct light is {err:.2%} RMS off the tracer's (area-weighted)"
+    assert err_plain <= MAX_REL_RMS, f"live direct light is {err_plain:.2%} RMS off the tracer's (per vertex)"
+    # Few vertices, near the terminator: check the meaning (transmission/pi * E_back), not the noise.
+    assert abs(bias_behind) <= 0.1, f"transmitted direct light is {bias_behind:+.1%} off the tracer's on average"
