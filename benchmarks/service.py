@@ -86,8 +86,12 @@ def bench_upload(url: str, mb: int, tmp: Path) -> None:
         r = c.post("/jobs", files={"file": ("big.npy", f)}, data={"settings": json.dumps(settings)})
         dt = time.perf_counter() - t0
     assert r.status_code == 202, r.text
+    with connect(url) as c:
+        d = c.get(r.json()["links"]["log"]).json()["entries"][0]["data"]
     print(f"upload: {n}^3 float32 ({size / 2**20:.0f} MiB) accepted in {dt:.2f} s "
-          f"= {size / 2**20 / dt:.0f} MiB/s end to end (stream + validate + normalise + plan)")
+          f"= {size / 2**20 / dt:.0f} MiB/s end to end; server side: stream to disk "
+          f"{d['seconds_upload']:.2f} s ({size / 2**20 / d['seconds_upload']:.0f} MiB/s), read+validate "
+          f"{d['seconds_read']:.2f} s, plan {d['seconds_plan']:.2f} s, save {d['seconds_save']:.2f} s")
 
 
 def bench_jobs(url: str, jobs: int) -> None:

@@ -175,6 +175,7 @@ class Upload:
     filename: str = ""
     size: int = 0
     fields: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
 
 
 async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload:
@@ -372,8 +373,10 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     from service.volumes import save_normalised
     from worker.bake import plan_bake
 
+    t0 = time.perf_counter()
     settings = parse_settings(up.fields.get("settings"))
     volume = read_upload(up, config)
+    t_read = time.perf_counter() - t0
     try:
         plan = plan_bake(volume, settings)
     except Exception as e:  # noqa: BLE001 - the input made planning fail: say so, log the trace
@@ -381,6 +384,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
         raise ApiError(422, f"cannot plan a bake of this volume: {type(e).__name__}: {e}") from None
     if not plan.isovalues:
         raise ApiError(422, "the plan has no isovalues: the volume has no level sets to bake")
+    t_plan = time.perf_counter() - t0 - t_read
     job_id = new_job_id()
     files = store.files(job_id)
     files.root.mkdir(parents=True)
@@ -397,7 +401,11 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
                           content_hash=plan.volume_hash)
         store.create_job(job_id, filename=up.filename, settings=settings.model_dump(mode="json"),
                          plan_hash=plan.hash, isovalues=list(plan.isovalues),
-                         volume=info.model_dump(mode="json"))
+                         volume=info.model_dump(mode="json"),
+                         data={"upload_bytes": up.size, "seconds_upload": up.seconds,
+                               "seconds_read": t_read, "seconds_plan": t_plan,
+                               "seconds_save": time.perf_counter() - t0 - t_read - t_plan,
+                               "isovalue_method": plan.report.get("method")})
     except BaseException:
         shutil.rmtree(files.root, ignore_errors=True)
         raise
@@ -463,7 +471,9 @@ jobs = APIRouter(prefix="/jobs", tags=["jobs"], responses=_ERRORS)
            summary="Upload a volume and queue its bake")
 async def create_job(request: Request, response: Response, config: ServiceConfig = Depends(get_config),
                      store: Store = Depends(get_store)) -> JobCreated:
+    t0 = time.perf_counter()
     up = await receive_upload(request, store.incoming_path(), config.max_upload_bytes)
+    up.seconds = time.perf_counter() - t0
     try:
         created = await run_in_threadpool(prepare_job, store, up, config)
     finally:

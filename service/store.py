@@ -232,8 +232,11 @@ class Store:
 
     # ------------------------------------------------------------------ jobs
     def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
-                   isovalues: list[float], volume: dict) -> None:
-        """Insert a queued job with one task per level set and the assemble task."""
+                   isovalues: list[float], volume: dict, data: dict | None = None) -> None:
+        """Insert a queued job with one task per level set and the assemble task.
+
+        `data` (figures of the upload: sizes, seconds) goes into the job's "created" log line.
+        """
         n = len(isovalues)
         with self._write() as db:
             now = time.time()  # under the write lock, so `created` follows the insertion order
@@ -245,7 +248,8 @@ class Store:
             db.executemany("INSERT INTO tasks(job_id, idx, state) VALUES (?,?,'queued')",
                            [(job_id, k) for k in [*range(n), ASSEMBLE]])
             self._log(db, job_id, "created", f"job created: {n} level sets, plan {plan_hash}",
-                      data={"levels": n, "isovalues": [float(c) for c in isovalues]}, now=now)
+                      data=dict(data or {}, levels=n, isovalues=[float(c) for c in isovalues]),
+                      now=now)
 
     _JOB_SELECT = """
         SELECT j.*,
