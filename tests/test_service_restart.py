@@ -33,7 +33,9 @@ def test_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp
     workers = worker_pids(first)
     first.proc.send_signal(sig)
     first.proc.wait(15)
-    assert job["progress"]["levels_done"] < 6, "the bake finished before the stop; make it slower"
+    p = job["progress"]
+    assert p["levels_done"] < 6, "the bake finished before the stop; make it slower"
+    assert p["fraction"] == p["levels_done"] / 6 and p["eta_seconds"] > 0, p
     deadline = time.monotonic() + 5
     while any(alive(p) for p in workers):
         assert time.monotonic() < deadline, "worker processes outlived their server by 5 s"
