@@ -248,10 +248,11 @@ def main(argv: list[str] | None = None) -> int:
     from pydantic import ValidationError
 
     from service.volumes import VolumeError
+    from worker.bake import BakeError
 
     try:
         return args.func(args)
-    except (CliError, VolumeError) as e:
+    except (CliError, VolumeError, BakeError) as e:
         print(f"illumgrid {args.command}: {e}", file=sys.stderr)
         return 2
     except ValidationError as e:

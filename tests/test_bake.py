@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from worker.bake import BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
+from worker.bake import BakeError, BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
 from worker.gridfile import read_grid
 from worker.volume import Volume
 
@@ -65,6 +65,12 @@ def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked,
     poisoned.save(cached[0])
     _, resumed = bake(volume, SMALL, processes=1, cache_dir=tmp_path)
     assert resumed.grid.indirect[..., :3].max() > assembled.grid.indirect[..., :3].max() + 1.0
+
+
+def test_a_range_without_level_sets_is_refused_by_name():
+    settings = SMALL.model_copy(update={"isovalues": SMALL.isovalues.model_copy(update={"range": (5.0, 6.0)})})
+    with pytest.raises(BakeError, match="nothing to bake"):
+        plan_bake(two_blobs(), settings)
 
 
 def test_a_different_seed_or_setting_names_a_different_bake(baked):

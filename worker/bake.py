@@ -30,6 +30,10 @@ from worker.volume import Volume
 FORMAT_VERSION = 1
 
 
+class BakeError(ValueError):
+    """A bake that cannot be made as asked (for example: no level set in the chosen range)."""
+
+
 class GridSettings(BaseModel):
     """How samples become the illumination grid."""
 
@@ -105,6 +109,8 @@ def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
     t0 = time.perf_counter()
     choice = choose_isovalues(volume, settings.isovalues, default_delta=float(max(spec.spacing)))
     report = dict(choice.report, seconds=time.perf_counter() - t0)
+    if len(choice.isovalues) == 0:
+        raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
     scene = build_scene(settings.scene, *volume.bounds())
     return BakePlan(
         settings=settings,
