@@ -8,6 +8,7 @@
 // surface, camera, size or setting restarts the average. All positions are world xyz.
 
 import { lookAt, multiply, perspective, sub, length, normalize, cross, add, scale } from './math.js';
+import { denoiseWalls } from './walls.js';
 
 export class WebGLUnavailableError extends Error {
   constructor(message) {
@@ -454,6 +455,7 @@ export class Renderer {
     this.walls.attribute(3, w.albedo.length ? w.albedo : new Float32Array(w.vertexCount * 3).fill(0.7));
     this.walls.attribute(2, new Float32Array(w.vertexCount * 3), this.gl.DYNAMIC_DRAW);
     this.walls.indices(w.indices);
+    this.wallColours = denoiseWalls(w);
   }
 
   #buildLight() {
@@ -504,7 +506,7 @@ export class Renderer {
   setWallIsovalue(iso, isovalues) {
     const w = this.data.walls;
     if (!w || !w.vertexCount) return;
-    const src = this.settings.mode === 'grid' ? w.total : w.indirect;
+    const src = this.settings.mode === 'grid' ? this.wallColours.total : this.wallColours.indirect;
     const L = isovalues.length;
     let l = 0;
     let t = 0;
