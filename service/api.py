@@ -574,6 +574,12 @@ def view(rec: JobRecord = Depends(get_job), config: ServiceConfig = Depends(get_
     return _index(config)
 
 
+@viewer.get("/favicon.ico", include_in_schema=False)
+def favicon(config: ServiceConfig = Depends(get_config)):
+    icon = config.web_dir / "favicon.ico"
+    return FileResponse(icon) if icon.is_file() else Response(status_code=204)
+
+
 system = APIRouter(tags=["service"])
 
 
