@@ -1,0 +1,88 @@
+"""export_vti: the grid file as VTK ImageData, read back with VTK's own XML reader."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.export import ExportError, export_vti
+from worker.grid import GridSpec, IlluminationGrid
+from worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
+from worker.scene import SceneSettings, build_scene, wall_points
+from worker.volume import Volume
+
+DIMS_XYZ = (5, 4, 3)
+ORIGIN = (-1.5, 2.25, 10.0)
+SPACING = (0.5, 0.75, 1.25)
+
+
+@pytest.fixture(scope="module")
+def grid_file(tmp_path_factory):
+    """A small grid file with distinct random radiance at every point and channel."""
+    rng = np.random.default_rng(9)
+    W, H, D = DIMS_XYZ
+    spec = GridSpec(dims_xyz=DIMS_XYZ, origin=ORIGIN, spacing=SPACING)
+    total = rng.uniform(0, 4, (D, H, W, 3))
+    grid = IlluminationGrid.from_rgb(total, 0.3 * total, rng.uniform(0, 1, (D, H, W)), spec)
+    lo = np.asarray(ORIGIN)
+    hi = lo + (np.asarray(DIMS_XYZ) - 1) * SPACING
+    scene = build_scene(SceneSettings(), lo, hi)
+    mesh = wall_points(scene, 2)
+    L = 3
+    walls = WallSamples(vertices=mesh.vertices, normals=mesh.normals, albedo=mesh.albedo, faces=mesh.faces,
+                        total=np.ones((L,) + mesh.vertices.shape), indirect=np.ones((L,) + mesh.vertices.shape))
+    volume = Volume(rng.uniform(0, 1, (7, 6, 9)).astype(np.float32), (0.5, 0.6, 0.7), (-1.5, 2.25, 10.0))
+    path = tmp_path_factory.mktemp("export") / "grid.exr"
+    write_grid(path, grid, walls, {"method": "test"}, isovalues=np.array([0.2, 0.5, 0.7], np.float32),
+               scene_json=scene.to_json(), volume=volume)
+    return path
+
+
+def read_vti(path):
+    vtk = pytest.importorskip("vtk", reason="the vtk package (optional extra 'vtk') is needed to read .vti back")
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    reader = vtk.vtkXMLImageDataReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    image = reader.GetOutput()
+    assert reader.GetErrorCode() == 0 and image.GetNumberOfPoints() > 0, "VTK could not read the .vti"
+    pd, fd = image.GetPointData(), image.GetFieldData()
+    arrays = {pd.GetArrayName(i): vtk_to_numpy(pd.GetArray(i)) for i in range(pd.GetNumberOfArrays())}
+    fields = {fd.GetArrayName(i): vtk_to_numpy(fd.GetArray(i)) for i in range(fd.GetNumberOfArrays())}
+    return image, arrays, fields, pd
+
+
+def test_vti_read_by_vtk_has_the_grid_values_origin_and_spacing(grid_file, tmp_path):
+    out = export_vti(grid_file, tmp_path / "grid.vti")
+    image, arrays, fields, pd = read_vti(out)
+    g = read_grid(grid_file)
+    assert image.GetDimensions() == DIMS_XYZ
+    np.testing.assert_allclose(image.GetOrigin(), ORIGIN, rtol=1e-6, err_msg="world origin differs")
+    np.testing.assert_allclose(image.GetSpacing(), SPACING, rtol=1e-6, err_msg="spacing differs")
+    W, H, D = DIMS_XYZ
+    for name, src in (("total", g.grid.total), ("indirect", g.grid.indirect)):
+        assert arrays[name].dtype == np.float32 and arrays[name].shape == (W * H * D, 3)
+        np.testing.assert_array_equal(arrays[name].reshape(D, H, W, 3), src[..., :3],
+                                      err_msg=f"{name} radiance differs from the grid file's")
+    np.testing.assert_array_equal(arrays["confidence"].reshape(D, H, W), g.grid.total[..., 3])
+    assert pd.GetVectors().GetName() == "total"
+    np.testing.assert_allclose(fields["isovalues"], [0.2, 0.5, 0.7], rtol=1e-6)
+    np.testing.assert_array_equal(fields["volumeDims"], [9, 6, 7])
+    np.testing.assert_allclose(fields["volumeSpacing"], [0.5, 0.6, 0.7], rtol=1e-6)
+
+
+def test_vti_point_ijk_is_world_origin_plus_ijk_spacing(grid_file, tmp_path):
+    image, arrays, _, _ = read_vti(export_vti(grid_file, tmp_path / "grid.vti"))
+    g = read_grid(grid_file)
+    i, j, k = 3, 1, 2
+    pid = image.ComputePointId([i, j, k])
+    np.testing.assert_allclose(image.GetPoint(pid), np.asarray(ORIGIN) + np.array([i, j, k]) * SPACING, rtol=1e-6)
+    np.testing.assert_array_equal(arrays["total"][pid], g.grid.total[k, j, i, :3],
+                                  err_msg="VTK point (i, j, k) should hold grid[k, j, i]")
+
+
+def test_export_errors_are_typed(grid_file, tmp_path):
+    with pytest.raises(ExportError, match="does not exist"):
+        export_vti(grid_file, tmp_path / "no" / "such" / "grid.vti")
+    with pytest.raises(GridFileError):
+        export_vti(tmp_path / "missing.exr", tmp_path / "grid.vti")
