@@ -166,7 +166,9 @@ def cmd_serve(args) -> int:
 def cmd_submit(args) -> int:
     from service.client import submit
 
-    return submit(args.volume, server=args.server, wait=args.wait, settings_path=args.settings)
+    return submit(args.volume, server=args.server, wait=args.wait, settings_path=args.settings,
+                  shape=args.shape, dtype=args.dtype if args.shape else None,
+                  byte_order=args.byte_order if args.shape else None, spacing=args.spacing)
 
 
 def cmd_status(args) -> int:
@@ -222,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("submit", help="send a volume to a running service")
-    p.add_argument("volume")
+    _add_volume_args(p)
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--settings", help="JSON file of bake settings")
     p.add_argument("--wait", action="store_true", help="poll with a progress bar until done")
@@ -248,11 +250,12 @@ def main(argv: list[str] | None = None) -> int:
     from pydantic import ValidationError
 
     from service.volumes import VolumeError
+    from service.runner import RunnerError
     from worker.bake import BakeError
 
     try:
         return args.func(args)
-    except (CliError, VolumeError, BakeError) as e:
+    except (CliError, VolumeError, BakeError, RunnerError) as e:
         print(f"illumgrid {args.command}: {e}", file=sys.stderr)
         return 2
     except ValidationError as e:

@@ -1,6 +1,6 @@
 """Figures of the baking service: queue operations, upload speed, and the overhead per task.
 
-Run: `.venv/bin/python benchmarks/service.py [--upload-mb 64] [--jobs 10]`. Prints one line per
+Run: `.venv/bin/python benchmarks/service_throughput.py [--upload-mb 64] [--jobs 10]`. Prints one line per
 figure; starts its own servers on free loopback ports with temporary data folders.
 """
 from __future__ import annotations
