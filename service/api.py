@@ -2,17 +2,23 @@
 
 `create_app(config)` builds the FastAPI app (one router per resource: jobs, viewer, service);
 its lifespan requeues leases that expired while the server was down and starts the runner's
-worker processes. `serve(...)` runs it under uvicorn. Every bad input is answered with a 4xx and
-`{"detail": "..."}` naming the problem; with a token set, every route wants `Authorization:
-Bearer <token>` (or `?token=` for pages opened in a browser).
+worker processes, and a sweeper that expires finished jobs. `serve(...)` runs it under uvicorn,
+dropping clients that stall before their request head is complete. Every bad input is answered
+with a 4xx and `{"detail": "..."}` naming the problem; a locked database with 503 and a full disk
+with 507, both with a message; with a token set, every route wants `Authorization: Bearer <token>`
+(or `?token=` for pages opened in a browser). Result files are checked against the digest
+recorded when they were written before they are served (see `docs/reliability.md`).
 """
 from __future__ import annotations
 
+import asyncio
+import errno
 import gzip
 import logging
 import os
 import secrets
 import shutil
+import sqlite3
 import time
 from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
@@ -45,11 +51,21 @@ from service.models import (
     Stats,
     VolumeInfo,
 )
-from service.store import JobRecord, Store, UnknownJobError, is_job_id, new_job_id
+from service.store import (
+    ASSEMBLE,
+    JobRecord,
+    Store,
+    UnknownJobError,
+    file_digest,
+    is_job_id,
+    new_job_id,
+)
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 _log = logging.getLogger("illumgrid.service")
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
+DEFAULT_EXPIRE_AFTER_S = 7 * 86400.0
+_RETRY_AFTER_S = 2
 _MAX_FIELD_BYTES = 1 << 20
 _DRAIN_BYTES = 64 << 20  # read (and drop) this much past the limit so the client sees the 413
 _FILE_FIELDS = ("file", "volume")
@@ -77,6 +93,22 @@ class ServiceConfig:
         Dask scheduler address (not available yet).
     web_dir : Path
         The viewer's static files.
+    expire_after_s : float
+        Finished jobs (done, failed, cancelled) are deleted with their files this many seconds
+        after they finished.
+    sweep_interval_s : float
+        How often the sweeper looks for expired jobs and abandoned uploads.
+    upload_idle_timeout_s : float
+        An upload that sends nothing for this long is cut off (408).
+    upload_timeout_s : float
+        An upload that takes longer than this in all is cut off (408).
+    header_timeout_s : float
+        A connection whose request head is not complete this long after its first byte (or
+        after it opened) is closed (used by `serve`).
+    db_busy_timeout_s : float
+        How long a request waits for a database write lock held elsewhere before a 503.
+    disk_usage_ttl_s : float
+        `/stats` walks the data folder at most once per this many seconds.
     """
 
     data_dir: Path
@@ -86,10 +118,17 @@ class ServiceConfig:
     lease_seconds: float = 15.0
     scheduler: str | None = None
     web_dir: Path = field(default_factory=lambda: _REPO_ROOT / "web")
+    expire_after_s: float = DEFAULT_EXPIRE_AFTER_S
+    sweep_interval_s: float = 60.0
+    upload_idle_timeout_s: float = 30.0
+    upload_timeout_s: float = 3600.0
+    header_timeout_s: float = 10.0
+    db_busy_timeout_s: float = 5.0
+    disk_usage_ttl_s: float = 30.0
 
 
 class ApiError(HTTPException):
-    """A 4xx answer naming what was wrong with the request."""
+    """A 4xx (or 503) answer naming what was wrong with the request or the service."""
 
 
 # ----------------------------------------------------------------------------- dependencies
@@ -178,11 +217,14 @@ class Upload:
     seconds: float = 0.0
 
 
-async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload:
+async def receive_upload(request: Request, dest: Path, max_bytes: int, *,
+                         idle_timeout_s: float = 30.0, total_timeout_s: float = 3600.0) -> Upload:
     """Stream a multipart body to disk in chunks, the file part to `dest`, within `max_bytes`.
 
     Raises ApiError 413 as soon as the file part passes the limit (or the declared length does),
-    415 for a body that is not multipart, 400 for a malformed one.
+    415 for a body that is not multipart, 400 for a malformed one, 408 (and the connection is
+    closed) when no data came for `idle_timeout_s` or the whole body took over `total_timeout_s`.
+    A failed write (a full disk) leaves no file behind.
     """
     mime, params = parse_options_header(request.headers.get("content-type", ""))
     if mime != b"multipart/form-data" or not params.get(b"boundary"):
@@ -253,7 +295,7 @@ async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload
         "on_part_end": on_part_end})
     try:
         drained = 0
-        async for chunk in request.stream():
+        async for chunk in _timed_chunks(request, idle_timeout_s, total_timeout_s):
             if problems:
                 drained += len(chunk)
                 if drained > _DRAIN_BYTES:
@@ -264,6 +306,12 @@ async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload
             parser.finalize()
     except MultipartParseError as e:
         problems.append((400, f"malformed multipart body: {e}"))
+    except BaseException:
+        if out is not None:
+            out.close()
+            out = None
+        dest.unlink(missing_ok=True)
+        raise
     finally:
         if out is not None:
             out.close()
@@ -276,6 +324,24 @@ async def receive_upload(request: Request, dest: Path, max_bytes: int) -> Upload
         dest.unlink(missing_ok=True)
         raise ApiError(422, "the uploaded volume file is empty")
     return up
+
+
+async def _timed_chunks(request: Request, idle_timeout_s: float, total_timeout_s: float):
+    """The body's chunks; ApiError 408 (closing the connection) when the client stalls."""
+    chunks = request.stream().__aiter__()
+    deadline = time.monotonic() + total_timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        wait = min(idle_timeout_s, left)
+        try:
+            chunk = await asyncio.wait_for(chunks.__anext__(), timeout=max(wait, 0.0))
+        except StopAsyncIteration:
+            return
+        except (TimeoutError, asyncio.TimeoutError):
+            what = (f"no data for {idle_timeout_s:g} s" if wait < left
+                    else f"the body took over {total_timeout_s:g} s")
+            raise ApiError(408, f"upload cut off: {what}", headers={"connection": "close"}) from None
+        yield chunk
 
 
 def _display_name(name: str) -> str:
@@ -394,11 +460,12 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
         with open(tmp, "wb") as f:
             np.save(f, volume.values)
         os.replace(tmp, files.volume_npy)
-        files.plan_json.write_text(plan.to_json())
+        npy_digest = file_digest(files.volume_npy)
+        _write_atomic(files.plan_json, plan.to_json().encode())
         lo, hi = float(volume.values.min()), float(volume.values.max())
         info = VolumeInfo(shape_zyx=volume.values.shape, spacing=volume.spacing, origin=volume.origin,
                           value_range=(lo, hi), filename=up.filename,
-                          content_hash=plan.volume_hash)
+                          content_hash=plan.volume_hash, npy_sha256=npy_digest)
         store.create_job(job_id, filename=up.filename, settings=settings.model_dump(mode="json"),
                          plan_hash=plan.hash, isovalues=list(plan.isovalues),
                          volume=info.model_dump(mode="json"),
@@ -411,6 +478,15 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
         raise
     return JobCreated(id=job_id, state=JobState.queued, levels_total=len(plan.isovalues),
                       isovalues=list(plan.isovalues), links=links_of(job_id))
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------- views of jobs
@@ -448,8 +524,11 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
 
 # ----------------------------------------------------------------------------- routers
 
-_ERRORS = {400: {"model": ErrorBody}, 401: {"model": ErrorBody}, 404: {"model": ErrorBody},
-           413: {"model": ErrorBody}, 415: {"model": ErrorBody}, 422: {"model": ErrorBody}}
+_ERRORS = {401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 422: {"model": ErrorBody},
+           503: {"model": ErrorBody, "description": "the job database is busy; retry after a while"}}
+_UPLOAD_ERRORS = {400: {"model": ErrorBody}, 408: {"model": ErrorBody}, 413: {"model": ErrorBody},
+                  415: {"model": ErrorBody},
+                  507: {"model": ErrorBody, "description": "the server's disk is full"}}
 
 _UPLOAD_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
     "type": "object", "required": ["file"],
@@ -468,11 +547,13 @@ jobs = APIRouter(prefix="/jobs", tags=["jobs"], responses=_ERRORS)
 
 
 @jobs.post("", status_code=202, response_model=JobCreated, openapi_extra=_UPLOAD_BODY,
-           summary="Upload a volume and queue its bake")
+           responses=_UPLOAD_ERRORS, summary="Upload a volume and queue its bake")
 async def create_job(request: Request, response: Response, config: ServiceConfig = Depends(get_config),
                      store: Store = Depends(get_store)) -> JobCreated:
     t0 = time.perf_counter()
-    up = await receive_upload(request, store.incoming_path(), config.max_upload_bytes)
+    up = await receive_upload(request, store.incoming_path(), config.max_upload_bytes,
+                              idle_timeout_s=config.upload_idle_timeout_s,
+                              total_timeout_s=config.upload_timeout_s)
     up.seconds = time.perf_counter() - t0
     try:
         created = await run_in_threadpool(prepare_job, store, up, config)
@@ -512,11 +593,15 @@ def read_log(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store
 @jobs.get("/{job_id}/grid.exr", response_class=FileResponse, summary="The baked grid (OpenEXR)",
           responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
 def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
-    path = store.files(rec.id).grid_exr
-    if rec.state != JobState.done or not path.exists():
+    if rec.state != JobState.done:
         raise ApiError(409, f"the job is {rec.state.value}; its grid exists once it is done")
-    return FileResponse(path, media_type="image/x-exr", filename=f"{rec.id}.exr",
-                        headers={"etag": f'"{rec.plan_hash}"'})
+    if not store.verify_result(rec.id, ASSEMBLE):
+        # Never serve a damaged grid: rebuild it from the level results (checked in turn).
+        store.rebuild_grid(rec.id, "grid.exr is missing or fails its checksum")
+        raise ApiError(503, "the job's grid file was damaged on disk; it is being assembled again,"
+                       " retry once the job is done", headers={"retry-after": "5"})
+    return FileResponse(store.files(rec.id).grid_exr, media_type="image/x-exr",
+                        filename=f"{rec.id}.exr", headers={"etag": f'"{rec.plan_hash}"'})
 
 
 @jobs.get("/{job_id}/volume", response_class=FileResponse,
@@ -525,8 +610,7 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
 def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
                      store: Store = Depends(get_store)):
     files = store.files(rec.id)
-    if not files.volume_npy.exists():
-        raise ApiError(404, "the job's volume file is gone")
+    _check_volume_file(files, rec.volume.get("npy_sha256"))
     zipped = "gzip" in request.headers.get("accept-encoding", "").lower()
     etag = f'"{rec.volume.get("content_hash", rec.plan_hash)}{"-gz" if zipped else ""}"'
     headers = {"etag": etag, "vary": "Accept-Encoding",
@@ -541,6 +625,30 @@ def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
         headers["content-encoding"] = "gzip"
     return FileResponse(path, media_type="application/octet-stream", filename=f"{rec.id}.npy",
                         headers=headers)
+
+
+def _check_volume_file(files, digest: str | None) -> None:
+    """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
+    from service.volumes import VolumeError, load_normalised
+
+    try:
+        if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):
+            return
+    except OSError:
+        pass
+    _log.warning("%s is missing or fails its checksum; rewriting it", files.volume_npy)
+    try:
+        values = load_normalised(files.volume_npz).values
+    except VolumeError:
+        raise ApiError(404, "the job's volume file is gone or damaged and cannot be rebuilt") from None
+    tmp = files.root / f".volume.npy.{secrets.token_hex(4)}.tmp"
+    with open(tmp, "wb") as f:
+        np.save(f, values)
+    if digest is not None and file_digest(tmp) != digest:
+        tmp.unlink()
+        raise ApiError(404, "the job's volume file is damaged and its copy disagrees with it")
+    files.volume_npy_gz.unlink(missing_ok=True)
+    os.replace(tmp, files.volume_npy)
 
 
 def _gzipped(src: Path, dst: Path) -> Path:
@@ -588,13 +696,17 @@ def healthz() -> Health:
     return Health()
 
 
-@system.get("/stats", response_model=Stats, summary="Queue depth, workers, throughput, disk use")
-def stats(request: Request, store: Store = Depends(get_store)) -> Stats:
+@system.get("/stats", response_model=Stats, summary="Queue depth, workers, throughput, disk use",
+            responses={503: {"model": ErrorBody}})
+def stats(request: Request, store: Store = Depends(get_store),
+          config: ServiceConfig = Depends(get_config)) -> Stats:
     runner = request.app.state.runner
-    used = sum(p.stat().st_size for p in store.data_dir.rglob("*") if p.is_file())
+    used, age = store.disk_usage(config.disk_usage_ttl_s)
     return Stats(**store.queue_figures(), workers_configured=runner.workers_configured,
                  workers_alive=runner.workers_alive(), worker_restarts=runner.restarts,
-                 disk_bytes=used, disk_free_bytes=shutil.disk_usage(store.data_dir).free)
+                 disk_bytes=used, disk_bytes_age_seconds=age,
+                 disk_free_bytes=shutil.disk_usage(store.data_dir).free,
+                 expire_after_seconds=config.expire_after_s)
 
 
 # ----------------------------------------------------------------------------- the app
@@ -603,11 +715,36 @@ def _detail_of_validation(exc: RequestValidationError) -> str:
     return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
 
 
+def _is_disk_full(exc: BaseException) -> bool:
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    return isinstance(exc, sqlite3.OperationalError) and "full" in str(exc).lower()
+
+
+def sweep(store: Store, config: ServiceConfig) -> list[str]:
+    """One pass of the sweeper: expire finished jobs, drop abandoned uploads; the expired ids."""
+    expired = store.expire_finished(config.expire_after_s)
+    store.sweep_incoming(config.upload_timeout_s + 60.0)
+    if expired:
+        _log.info("expired %d finished jobs: %s", len(expired), ", ".join(expired))
+    return expired
+
+
+async def _sweeper(store: Store, config: ServiceConfig) -> None:
+    while True:
+        try:
+            await run_in_threadpool(sweep, store, config)
+        except (sqlite3.OperationalError, OSError):  # locked or full: try again next time
+            _log.exception("the sweeper's pass failed")
+        await asyncio.sleep(config.sweep_interval_s)
+
+
 def create_app(config: ServiceConfig, runner=None) -> FastAPI:
     """The service's app. `runner` defaults to `make_runner` of the config (started by the lifespan)."""
     from service.runner import make_runner
 
-    store = Store(config.data_dir, lease_seconds=config.lease_seconds)
+    store = Store(config.data_dir, lease_seconds=config.lease_seconds,
+                  busy_timeout_s=config.db_busy_timeout_s)
     runner = runner or make_runner(config.data_dir, workers=config.workers,
                                    scheduler=config.scheduler, lease_seconds=config.lease_seconds)
 
@@ -615,9 +752,11 @@ def create_app(config: ServiceConfig, runner=None) -> FastAPI:
     async def lifespan(app: FastAPI):
         store.requeue_expired()
         runner.start()
+        sweeper = asyncio.create_task(_sweeper(store, config))
         try:
             yield
         finally:
+            sweeper.cancel()
             await run_in_threadpool(runner.stop)
 
     app = FastAPI(title="illumgrid", version="0.1.0", lifespan=lifespan,
@@ -628,6 +767,21 @@ def create_app(config: ServiceConfig, runner=None) -> FastAPI:
     async def validation_error(request: Request, exc: RequestValidationError):
         return JSONResponse({"detail": _detail_of_validation(exc)}, status_code=422)
 
+    @app.exception_handler(sqlite3.OperationalError)
+    async def database_error(request: Request, exc: sqlite3.OperationalError):
+        if _is_disk_full(exc):
+            return _disk_full(exc)
+        _log.warning("database unavailable for %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse({"detail": f"the job database is unavailable ({exc}); retry in a few"
+                                       " seconds"}, status_code=503,
+                            headers={"retry-after": str(_RETRY_AFTER_S)})
+
+    @app.exception_handler(OSError)
+    async def os_error(request: Request, exc: OSError):
+        if not _is_disk_full(exc):
+            raise exc
+        return _disk_full(exc)
+
     app.include_router(jobs)
     app.include_router(viewer)
     app.include_router(system)
@@ -637,18 +791,77 @@ def create_app(config: ServiceConfig, runner=None) -> FastAPI:
     return app
 
 
+def _disk_full(exc: BaseException) -> JSONResponse:
+    _log.error("disk full: %s", exc)
+    return JSONResponse({"detail": f"the server's disk is full, nothing was stored ({exc})"},
+                        status_code=507)
+
+
+def header_guarded_protocol(header_timeout_s: float):
+    """uvicorn's HTTP protocol class, closing connections whose request head stalls.
+
+    uvicorn times out idle keep-alive connections but not a client that opens a connection, or
+    sends part of a request head, and then stalls; this one closes such a connection
+    `header_timeout_s` after it opened or after the first byte of the head.
+    """
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+    class HeaderGuardedProtocol(HttpToolsProtocol):
+        _head_timer = None
+
+        def _arm(self):
+            if self._head_timer is None:
+                self._head_timer = self.loop.call_later(header_timeout_s, self._head_timed_out)
+
+        def _disarm(self):
+            if self._head_timer is not None:
+                self._head_timer.cancel()
+                self._head_timer = None
+
+        def _head_timed_out(self):
+            self._head_timer = None
+            if not self.transport.is_closing():
+                _log.warning("closing a connection from %s: no complete request head in %g s",
+                             self.client, header_timeout_s)
+                self.transport.close()
+
+        def connection_made(self, transport):
+            super().connection_made(transport)
+            self._arm()
+
+        def data_received(self, data: bytes) -> None:
+            if self.cycle is None or self.cycle.response_complete:
+                self._arm()  # the start of a new request head
+            super().data_received(data)
+
+        def on_headers_complete(self) -> None:
+            self._disarm()
+            super().on_headers_complete()
+
+        def connection_lost(self, exc):
+            self._disarm()
+            super().connection_lost(exc)
+
+    return HeaderGuardedProtocol
+
+
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | os.PathLike = "data",
           workers: int = 2, token: str | None = None, scheduler: str | None = None, *,
           max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, lease_seconds: float = 15.0,
-          log_level: str = "info") -> None:
-    """Run the service under uvicorn until interrupted (the token defaults to $ILLUMGRID_TOKEN)."""
+          log_level: str = "info", **options) -> None:
+    """Run the service under uvicorn until interrupted (the token defaults to $ILLUMGRID_TOKEN).
+
+    `options` are further `ServiceConfig` fields (`expire_after_s`, `upload_idle_timeout_s`,
+    `header_timeout_s`, ...).
+    """
     import uvicorn
 
     config = ServiceConfig(data_dir=Path(data_dir), workers=workers,
                            token=token or os.environ.get("ILLUMGRID_TOKEN") or None,
                            max_upload_bytes=max_upload_bytes, lease_seconds=lease_seconds,
-                           scheduler=scheduler)
-    uvicorn.run(create_app(config), host=host, port=port, log_level=log_level)
+                           scheduler=scheduler, **options)
+    uvicorn.run(create_app(config), host=host, port=port, log_level=log_level,
+                http=header_guarded_protocol(config.header_timeout_s))
 
 
 def _main(argv: list[str] | None = None) -> None:
@@ -661,10 +874,11 @@ def _main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-upload-bytes", type=int, default=DEFAULT_MAX_UPLOAD_BYTES)
     ap.add_argument("--lease-seconds", type=float, default=15.0)
+    ap.add_argument("--expire-after-s", type=float, default=DEFAULT_EXPIRE_AFTER_S)
     ap.add_argument("--log-level", default="warning")
     a = ap.parse_args(argv)
     serve(a.host, a.port, a.data_dir, a.workers, max_upload_bytes=a.max_upload_bytes,
-          lease_seconds=a.lease_seconds, log_level=a.log_level)
+          lease_seconds=a.lease_seconds, log_level=a.log_level, expire_after_s=a.expire_after_s)
 
 
 if __name__ == "__main__":

@@ -58,6 +58,7 @@ class VolumeInfo(BaseModel):
     value_range: tuple[float, float]
     content_hash: str = Field(description="digest of values, spacing and origin (the volume's ETag)")
     filename: str = Field(description="the uploaded file's name, for display only")
+    npy_sha256: str | None = Field(None, description="SHA-256 of the served .npy file (checked before serving)")
 
 
 class Job(BaseModel):
@@ -129,8 +130,10 @@ class Stats(BaseModel):
     tasks_done_last_hour: int
     rays_last_hour: int
     rays_per_second_last_hour: float = Field(description="rays of the level sets done in the last hour / task seconds")
-    disk_bytes: int = Field(description="bytes under the data directory")
+    disk_bytes: int = Field(description="bytes under the data directory (measured at most every few seconds)")
+    disk_bytes_age_seconds: float = Field(0.0, description="how old the disk_bytes figure is")
     disk_free_bytes: int
+    expire_after_seconds: float = Field(description="finished jobs are deleted this long after they finished")
 
 
 class ErrorBody(BaseModel):

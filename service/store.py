@@ -5,7 +5,14 @@ plan (`idx` = level index k >= 0) plus one assemble task (`idx` = -1) that becom
 every level set is done. Workers claim a task with a lease (a deadline they keep pushing by
 heartbeats); a task whose lease ran out is claimable again, so a worker killed with SIGKILL only
 costs the lease. The database is the only source of truth; result files are written atomically
-before their task is marked done, so a done task always has its file.
+before their task is marked done, so a done task always has its file, and `complete` records
+the file's SHA-256 (`digest`): a result damaged on disk later is found by `verify_result` before it
+is served, and a damaged level result is recomputed before the grid is assembled from it.
+
+Finished jobs expire (`expire_finished`); disk use of the data folder is measured at most once per
+`max_age_s` (`disk_usage`). A write that finds the database locked by another process waits
+`busy_timeout_s` and then raises `sqlite3.OperationalError` ("database is locked"); the API turns
+that into 503.
 
 Scheduling: among the `FAIR_WINDOW` (2) oldest unfinished jobs with claimable work, a worker takes
 the job with the fewest tasks running now (ties: the older one), and in it the lowest level index.
@@ -14,6 +21,7 @@ on each of the two oldest jobs.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -59,6 +67,7 @@ CREATE TABLE IF NOT EXISTS tasks (
     finished REAL,
     seconds REAL,
     rays INTEGER,
+    digest TEXT,
     PRIMARY KEY (job_id, idx)
 );
 CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state, job_id);
@@ -73,7 +82,13 @@ CREATE TABLE IF NOT EXISTS log (
     data TEXT NOT NULL DEFAULT '{}'
 );
 CREATE INDEX IF NOT EXISTS log_job ON log(job_id, seq);
+CREATE INDEX IF NOT EXISTS jobs_finished ON jobs(state, finished);
 """
+# The WAL is checkpointed every this many pages and truncated back to this size: a bounded WAL
+# keeps needing no new disk space once it has grown, so a full disk still lets jobs be failed.
+_WAL_PAGES = 256
+_WAL_LIMIT_BYTES = 2 << 20
+FINISHED_STATES = ("done", "failed", "cancelled")
 
 
 class StoreError(RuntimeError):
@@ -82,6 +97,15 @@ class StoreError(RuntimeError):
 
 class UnknownJobError(StoreError, KeyError):
     """No job has this id."""
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (hex); raises OSError if it cannot be read."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def new_job_id() -> str:
@@ -174,20 +198,28 @@ class Store:
         How long a claim lasts without a heartbeat.
     max_attempts : int
         Claims of one task before its job fails (a task that kills its worker every time).
+    busy_timeout_s : float
+        How long a write waits for another process's write lock before it raises.
     """
 
     def __init__(self, data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                 max_attempts: int = 3):
+                 max_attempts: int = 3, busy_timeout_s: float = 30.0):
         self.data_dir = Path(data_dir)
         self.lease_seconds = float(lease_seconds)
         self.max_attempts = int(max_attempts)
+        self.busy_timeout_s = float(busy_timeout_s)
         (self.data_dir / "jobs").mkdir(parents=True, exist_ok=True)
         (self.data_dir / "incoming").mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "illumgrid.db"
         self._local = threading.local()
+        self._verified: dict[tuple, str] = {}  # (path, size, mtime_ns, inode) -> digest seen
+        self._disk = (0, -float("inf"))  # (bytes, monotonic time measured)
+        self._disk_lock = threading.Lock()
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(_SCHEMA)
+            if "digest" not in {r[1] for r in db.execute("PRAGMA table_info(tasks)")}:
+                db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
 
     # ------------------------------------------------------------------ plumbing
     @contextmanager
@@ -195,10 +227,12 @@ class Store:
         """This thread's connection, kept open: closing the last one would checkpoint the WAL."""
         db = getattr(self._local, "db", None)
         if db is None:
-            db = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
+            db = sqlite3.connect(self.db_path, timeout=self.busy_timeout_s, isolation_level=None)
             db.row_factory = sqlite3.Row
             db.execute("PRAGMA foreign_keys=ON")
             db.execute("PRAGMA synchronous=NORMAL")
+            db.execute(f"PRAGMA wal_autocheckpoint={_WAL_PAGES}")
+            db.execute(f"PRAGMA journal_size_limit={_WAL_LIMIT_BYTES}")
             self._local.db = db
         yield db
 
@@ -376,6 +410,8 @@ class Store:
                         WHERE t.job_id=:job AND {self._CLAIMABLE}
                         ORDER BY (t.idx < 0), t.idx LIMIT 1""", {"now": now, "job": job["id"]}).fetchone()
                 job_id, idx = job["id"], task["idx"]
+                if idx == ASSEMBLE and self._requeue_damaged_levels(db, job_id, now):
+                    continue
                 if task["state"] == "running":
                     self._log(db, job_id, "requeued", f"{_task_name(idx)}: lease of {task['worker']}"
                               " expired, task requeued", idx, now=now)
@@ -401,16 +437,18 @@ class Store:
 
     def complete(self, claim: Claim, *, seconds: float, rays: int = 0, message: str = "",
                  data: dict | None = None) -> bool:
-        """Mark the claimed task done (its result file is already in place).
+        """Mark the claimed task done (its result file is already in place) and record its digest.
 
         The assemble task finishes its job. Returns False (and changes nothing) if the claim had
         been lost meanwhile.
         """
+        result = self.result_path(claim.job_id, claim.idx)
+        digest = file_digest(result) if result.exists() else None
         now = time.time()
         with self._write() as db:
-            n = db.execute("UPDATE tasks SET state='done', finished=?, seconds=?, rays=?,"
+            n = db.execute("UPDATE tasks SET state='done', finished=?, seconds=?, rays=?, digest=?,"
                            " lease_until=NULL WHERE job_id=? AND idx=? AND worker=? AND state='running'",
-                           (now, seconds, rays, claim.job_id, claim.idx, claim.worker)).rowcount
+                           (now, seconds, rays, digest, claim.job_id, claim.idx, claim.worker)).rowcount
             if n == 0:
                 return False
             event = "assemble_done" if claim.is_assemble else "level_done"
@@ -450,6 +488,121 @@ class Store:
                 self._log(db, r[0], "requeued", f"{_task_name(r[1])}: worker {worker} {why},"
                           " task requeued", r[1], now=now)
         return len(rows)
+
+    # ------------------------------------------------------------------ result files
+    def result_path(self, job_id: str, idx: int) -> Path:
+        """The result file of task `idx` of a job: a level's `.npz`, or `grid.exr` for assemble."""
+        files = self.files(job_id)
+        return files.grid_exr if idx == ASSEMBLE else files.level_npz(idx)
+
+    def verify_result(self, job_id: str, idx: int) -> bool:
+        """Whether the done task's result file is whole: present and with the digest recorded.
+
+        A task done without a recorded digest (a database of before) passes if its file exists.
+        A digest is recomputed only when the file's size, mtime or inode changed since it last
+        matched, so serving a file many times hashes it once.
+        """
+        path = self.result_path(job_id, idx)
+        with self._connect() as db:
+            row = db.execute("SELECT digest FROM tasks WHERE job_id=? AND idx=? AND state='done'",
+                             (job_id, idx)).fetchone()
+        if row is None:
+            return False
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            return False
+        if row[0] is None:
+            return True
+        key = (str(path), st.st_size, st.st_mtime_ns, st.st_ino)
+        if self._verified.get(key) == row[0]:
+            return True
+        try:
+            ok = file_digest(path) == row[0]
+        except OSError:
+            return False
+        if ok:
+            self._verified[key] = row[0]
+        return ok
+
+    def _requeue_damaged_levels(self, db, job_id: str, now: float) -> int:
+        """Requeue done level sets whose result file is gone or fails its digest (before assembly)."""
+        rows = db.execute("SELECT idx, digest FROM tasks WHERE job_id=? AND idx>=0 AND state='done'"
+                          " AND digest IS NOT NULL", (job_id,)).fetchall()
+        damaged = []
+        for r in rows:
+            path = self.result_path(job_id, r[0])
+            try:
+                whole = file_digest(path) == r[1]
+            except OSError:
+                whole = False
+            if not whole:
+                path.unlink(missing_ok=True)
+                damaged.append(r[0])
+        for idx in damaged:
+            db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL, attempts=0,"
+                       " digest=NULL WHERE job_id=? AND idx=?", (job_id, idx))
+            self._log(db, job_id, "damaged", f"{_task_name(idx)}: result file missing or failing its"
+                      " checksum, recomputing it", idx, now=now)
+        return len(damaged)
+
+    def rebuild_grid(self, job_id: str, reason: str) -> bool:
+        """Requeue a done job's assemble task (its grid file is damaged); False if not done.
+
+        The job is running again until the grid is rewritten; damaged level results found on the
+        way are recomputed first (see `claim`).
+        """
+        now = time.time()
+        with self._write() as db:
+            n = db.execute("UPDATE jobs SET state='running', finished=NULL WHERE id=? AND state='done'",
+                           (job_id,)).rowcount
+            if n:
+                db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL,"
+                           " attempts=0, digest=NULL WHERE job_id=? AND idx=?", (job_id, ASSEMBLE))
+                self._log(db, job_id, "damaged", f"{reason}; assembling the grid again", ASSEMBLE,
+                          now=now)
+                # Under the write lock: no worker can hold this job's assemble task yet.
+                self.files(job_id).grid_exr.unlink(missing_ok=True)
+        return bool(n)
+
+    # ------------------------------------------------------------------ lifecycle
+    def expire_finished(self, older_than_s: float, now: float | None = None) -> list[str]:
+        """Delete jobs finished (done, failed, cancelled) over `older_than_s` seconds ago, and
+        their folders; returns their ids."""
+        cutoff = (now or time.time()) - float(older_than_s)
+        with self._write() as db:
+            ids = [r[0] for r in db.execute(
+                "SELECT id FROM jobs WHERE state IN ('done','failed','cancelled') AND finished < ?",
+                (cutoff,))]
+            db.executemany("DELETE FROM jobs WHERE id=?", [(i,) for i in ids])
+        for job_id in ids:
+            shutil.rmtree(self.files(job_id).root, ignore_errors=True)
+        self._disk = (self._disk[0], -float("inf"))
+        return ids
+
+    def sweep_incoming(self, older_than_s: float) -> int:
+        """Remove uploads in `incoming/` untouched for `older_than_s` s (their server died)."""
+        cutoff, n = time.time() - float(older_than_s), 0
+        for entry in os.scandir(self.data_dir / "incoming"):
+            try:
+                if entry.is_file() and entry.stat().st_mtime < cutoff:
+                    os.unlink(entry.path)
+                    n += 1
+            except FileNotFoundError:
+                pass
+        return n
+
+    def disk_usage(self, max_age_s: float = 30.0) -> tuple[int, float]:
+        """Bytes of the files under the data folder and the measurement's age in seconds.
+
+        The folder is walked at most once per `max_age_s`; other calls get the cached figure.
+        """
+        with self._disk_lock:
+            used, at = self._disk
+            if time.monotonic() - at > max_age_s:
+                used, at = _tree_bytes(self.data_dir), time.monotonic()
+                self._disk = (used, at)
+        return used, time.monotonic() - at
 
     def holders(self) -> list[str]:
         """Names of the workers holding a task now."""
@@ -498,6 +651,25 @@ class Store:
                     tasks_done_last_minute=minute, tasks_done_last_hour=hour[0],
                     rays_last_hour=int(hour[1]),
                     rays_per_second_last_hour=float(hour[1] / hour[2]) if hour[2] > 0 else 0.0)
+
+
+def _tree_bytes(root: Path) -> int:
+    """Bytes of the regular files under `root` (files vanishing meanwhile are skipped)."""
+    total, stack = 0, [str(root)]
+    while stack:
+        try:
+            entries = list(os.scandir(stack.pop()))
+        except (FileNotFoundError, NotADirectoryError):
+            continue
+        for e in entries:
+            try:
+                if e.is_dir(follow_symlinks=False):
+                    stack.append(e.path)
+                elif e.is_file(follow_symlinks=False):
+                    total += e.stat(follow_symlinks=False).st_size
+            except FileNotFoundError:
+                pass
+    return total
 
 
 def _task_name(idx: int) -> str:
