@@ -206,82 +206,93 @@ export function buildIndex(volume, dims) {
   const nbx = Math.ceil((W - 1) / BRICK);
   const nby = Math.ceil((H - 1) / BRICK);
   const nbz = Math.ceil((D - 1) / BRICK);
-  // Reduce along x, then y, then z; each brick's sample span overlaps the next by one sample.
-  const rowMin = new Float32Array(D * H * nbx);
-  const rowMax = new Float32Array(D * H * nbx);
-  let poison = 0; // f * 0 is NaN exactly when f is NaN or infinite
-  for (let r = 0; r < D * H; r++) {
-    const v0 = r * W;
-    for (let bx = 0; bx < nbx; bx++) {
-      const end = Math.min(BRICK * bx + BRICK, W - 1);
-      let lo = volume[v0 + BRICK * bx];
-      let hi = lo;
-      poison += lo * 0;
-      for (let i = BRICK * bx + 1; i <= end; i++) {
-        const f = volume[v0 + i];
-        poison += f * 0;
-        if (f < lo) lo = f;
-        if (f > hi) hi = f;
-      }
-      rowMin[r * nbx + bx] = lo;
-      rowMax[r * nbx + bx] = hi;
-    }
-  }
-  if (poison !== 0) {
-    let bad = 0;
-    for (let v = 0; v < volume.length; v++) if (!Number.isFinite(volume[v])) bad++;
-    throw new VolumeValueError(`volume has ${bad} non-finite samples (NaN or infinite): replace them before extracting`);
-  }
-  const colMin = new Float32Array(D * nby * nbx);
-  const colMax = new Float32Array(D * nby * nbx);
-  for (let k = 0; k < D; k++) {
-    for (let by = 0; by < nby; by++) {
-      const end = Math.min(BRICK * by + BRICK, H - 1);
-      const dst = (k * nby + by) * nbx;
-      colMin.set(rowMin.subarray((k * H + BRICK * by) * nbx, (k * H + BRICK * by + 1) * nbx), dst);
-      colMax.set(rowMax.subarray((k * H + BRICK * by) * nbx, (k * H + BRICK * by + 1) * nbx), dst);
-      for (let j = BRICK * by + 1; j <= end; j++) {
-        const src = (k * H + j) * nbx;
-        for (let bx = 0; bx < nbx; bx++) {
-          if (rowMin[src + bx] < colMin[dst + bx]) colMin[dst + bx] = rowMin[src + bx];
-          if (rowMax[src + bx] > colMax[dst + bx]) colMax[dst + bx] = rowMax[src + bx];
-        }
-      }
-    }
-  }
   const plane = nby * nbx;
-  const min = new Float32Array(nbz * plane);
-  const max = new Float32Array(nbz * plane);
-  for (let bz = 0; bz < nbz; bz++) {
-    const end = Math.min(BRICK * bz + BRICK, D - 1);
-    const dst = bz * plane;
-    min.set(colMin.subarray(BRICK * bz * plane, (BRICK * bz + 1) * plane), dst);
-    max.set(colMax.subarray(BRICK * bz * plane, (BRICK * bz + 1) * plane), dst);
-    for (let k = BRICK * bz + 1; k <= end; k++) {
-      const src = k * plane;
-      for (let b = 0; b < plane; b++) {
-        if (colMin[src + b] < min[dst + b]) min[dst + b] = colMin[src + b];
-        if (colMax[src + b] > max[dst + b]) max[dst + b] = colMax[src + b];
+  const min = new Float32Array(nbz * plane).fill(Infinity);
+  const max = new Float32Array(nbz * plane).fill(-Infinity);
+  // Per sample row, the min/max of each brick's x span; then folded into every brick whose y and z
+  // spans hold the row (rows on a brick boundary belong to two bricks along each axis).
+  // Math.min/max are branch-free (noisy data would mispredict compares) and carry NaN through.
+  const rowMin = new Float32Array(nbx);
+  const rowMax = new Float32Array(nbx);
+  for (let k = 0; k < D; k++) {
+    const bz1 = Math.min((k / BRICK) | 0, nbz - 1);
+    const bz0 = k % BRICK === 0 && k > 0 ? bz1 - 1 : bz1;
+    for (let j = 0; j < H; j++) {
+      const v0 = (k * H + j) * W;
+      for (let bx = 0; bx < nbx; bx++) {
+        const end = v0 + Math.min(BRICK * bx + BRICK, W - 1);
+        let lo = volume[v0 + BRICK * bx];
+        let hi = lo;
+        for (let v = v0 + BRICK * bx + 1; v <= end; v++) {
+          const f = volume[v];
+          lo = Math.min(lo, f);
+          hi = Math.max(hi, f);
+        }
+        rowMin[bx] = lo;
+        rowMax[bx] = hi;
+      }
+      const by1 = Math.min((j / BRICK) | 0, nby - 1);
+      const by0 = j % BRICK === 0 && j > 0 ? by1 - 1 : by1;
+      for (let bz = bz0; bz <= bz1; bz++) {
+        for (let by = by0; by <= by1; by++) {
+          const b0 = (bz * nby + by) * nbx;
+          for (let bx = 0; bx < nbx; bx++) {
+            min[b0 + bx] = Math.min(min[b0 + bx], rowMin[bx]);
+            max[b0 + bx] = Math.max(max[b0 + bx], rowMax[bx]);
+          }
+        }
       }
     }
   }
   let lo = Infinity;
   let hi = -Infinity;
   for (let b = 0; b < min.length; b++) {
-    if (min[b] < lo) lo = min[b];
-    if (max[b] > hi) hi = max[b];
+    lo = Math.min(lo, min[b]);
+    hi = Math.max(hi, max[b]);
+  }
+  if (!(Number.isFinite(lo) && Number.isFinite(hi))) {
+    let bad = 0;
+    for (let v = 0; v < volume.length; v++) if (!Number.isFinite(volume[v])) bad++;
+    throw new VolumeValueError(`volume has ${bad} non-finite samples (NaN or infinite): replace them before extracting`);
   }
   return { dims: [W, H, D], bricks: [nbx, nby, nbz], min, max, lo, hi };
 }
 
 // ---------------------------------------------------------------------------------------------
 // Extraction
+//
+// One pass over the cut bricks, in descending (z, y, x) order of bricks and of cells in a brick:
+// when a cell is reached, every cell that owns one of its edges (the owner of an edge is the cell
+// at its corner 0, which lies at a larger or equal i, j and k) has been visited, so the cell makes
+// the vertices of the three edges at its corner 0 and writes its triangles at once. No list of cut
+// cells, no second pass.
+//
+// The sign pass writes one bit per sample into the nibbles of a row word: sample x0 + s of row
+// (j, k) at bit 4 s. OR-ing the words of rows (j, k), (j + 1, k), (j, k + 1), (j + 1, k + 1) shifted
+// by 0, 1, 2, 3 puts the 8 corners of cell x0 + s in byte s of that word: `(word >>> 4 s) & 255` is
+// the cell's code in the "nibble" corner order p = 4 dx + dy + 2 dz (the case table is relabelled
+// once to match), two operations per cell instead of fourteen.
 
-// z planes of vertex ids kept at once: a brick layer reads 5 planes while the next one is built.
-const RING_PLANES = 12;
-// Upper bounds of what one brick adds: a vertex per edge of its (BRICK + 1)^3 samples, its cells.
+// z planes of vertex ids kept at once (a power of two: plane k lives at ring slot k & (RING - 1)).
+// A brick layer reads its 5 sample planes; the top one was written by the layer above.
+const RING_PLANES = 8;
+// Upper bounds of what one brick adds: a vertex per edge of its (BRICK + 1)^3 samples, 5
+// triangles per cell.
 const BRICK_VERTICES = 3 * (BRICK + 1) ** 3;
-const BRICK_CELLS = BRICK ** 3;
+const BRICK_INDICES = 15 * BRICK ** 3;
+const ROW = BRICK + 1; // sample rows per brick side
+
+// Nibble order p = 4 dx + dy + 2 dz to the table's corner order c = dx + 2 dy + 4 dz.
+const NIBBLE_CORNER = new Uint8Array(8);
+for (let c = 0; c < 8; c++) NIBBLE_CORNER[4 * (c & 1) + ((c >> 1) & 1) + 2 * ((c >> 2) & 1)] = c;
+/** For a nibble-order code, the table's code. */
+const TABLE_CODE = new Uint8Array(256);
+for (let p = 0; p < 256; p++) {
+  for (let b = 0; b < 8; b++) if ((p >> b) & 1) TABLE_CODE[p] |= 1 << NIBBLE_CORNER[b];
+}
+/** For a nibble-order code, 3 x its triangle count. */
+const CORNER_COUNT = new Uint8Array(256);
+for (let p = 0; p < 256; p++) CORNER_COUNT[p] = 3 * CASES.counts[TABLE_CODE[p]];
 
 function grow(array, needed) {
   if (array.length >= needed) return array;
@@ -297,8 +308,7 @@ function createBuffers() {
     normals: new Float32Array(0),
     indices: new Uint32Array(0),
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
-    cellOffsets: new Int32Array(0), // cut cells, in brick-layer order: edgeIds offset of corner 0
-    cellCodes: new Uint8Array(0), // ... and case code
+    rowBits: new Int32Array(ROW * ROW), // sign bits of a brick's sample rows, (k, j)
     caseOffsets: null, // caseOffsets() for the last W and plane size
   };
 }
@@ -316,7 +326,7 @@ function createBuffers() {
  * index : the result of buildIndex(volume, dims)
  * out : optional, a previous result of extract; its buffers are reused and it is returned
  * slab : optional [kStart, kEnd], the cell layers k in [kStart, kEnd) to extract (default
- *   [0, D - 1]); kStart a multiple of BRICK. For workers that share a volume by z slabs: a slab
+ *   [0, D - 1]); kStart a multiple of BRICK. For workers that split a volume by z slabs: a slab
  *   makes its own vertices on plane kEnd, so the next slab's mesh repeats them (same positions and
  *   normals) instead of sharing them.
  *
@@ -355,37 +365,21 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
   const planeStride = 3 * W * H;
   const ringLength = RING_PLANES * planeStride;
   buffers.edgeIds = grow(buffers.edgeIds, ringLength);
-
-  const pass = {
-    volume, W, H, D, WH: W * H, iso, kEnd,
-    sx: spacing[0], sy: spacing[1], sz: spacing[2], ox: origin[0], oy: origin[1], oz: origin[2],
-    hx: 0.5 / spacing[0], hy: 0.5 / spacing[1], hz: 0.5 / spacing[2], // central-difference factors
-    nbx: index.bricks[0], nby: index.bricks[1], bmin: index.min, bmax: index.max,
-    buffers, masks: new Int32Array((BRICK + 1) ** 2), gradients: new Float64Array(6), nv: 0, nc: 0,
-  };
-  const nbz = index.bricks[2];
-  const layerStart = new Int32Array(nbz + 1);
   const cached = buffers.caseOffsets;
   if (!cached || cached.W !== W || cached.planeStride !== planeStride) {
     buffers.caseOffsets = caseOffsets(W, planeStride, ringLength);
   }
-  const { flat, wrapped } = buffers.caseOffsets;
-  const wrapFrom = (RING_PLANES - 1) * planeStride; // cells in the ring's last plane reach plane 0
+  const pass = {
+    volume, W, H, D, WH: W * H, iso, kEnd,
+    sx: spacing[0], sy: spacing[1], sz: spacing[2], ox: origin[0], oy: origin[1], oz: origin[2],
+    hx: 0.5 / spacing[0], hy: 0.5 / spacing[1], hz: 0.5 / spacing[2], // central-difference factors
+    gradients: new Float64Array(6),
+  };
+  let nv = 0;
   let ni = 0;
-  if (iso < index.hi && iso >= index.lo) {
-    // Triangles of a layer need the vertices of the layer above: list one layer ahead.
-    const bzStart = kStart / BRICK;
-    const bzEnd = Math.ceil(kEnd / BRICK);
-    for (let bz = bzStart; bz <= bzEnd; bz++) {
-      if (bz < bzEnd) {
-        layerStart[bz] = pass.nc;
-        cutBrickLayer(pass, bz);
-        layerStart[bz + 1] = pass.nc;
-      }
-      if (bz > bzStart) ni = emitTriangles(buffers, layerStart[bz - 1], layerStart[bz], ni, flat, wrapped, wrapFrom);
-    }
+  if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
+    [nv, ni] = extractBricks(pass, index, buffers, kStart, kEnd);
   }
-  const nv = pass.nv;
   result.positions = buffers.positions.subarray(0, 3 * nv);
   result.normals = buffers.normals.subarray(0, 3 * nv);
   result.indices = buffers.indices.subarray(0, ni);
@@ -395,110 +389,193 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
 }
 
 /**
- * For every case's triangle corners (code * 16 + q), the offset in edgeIds of the cut edge from
- * the cell's corner-0 entry: `flat` where plane k + 1 follows plane k in the ring, `wrapped` where
- * plane k is the ring's last.
+ * For every nibble-order case's triangle corners (code * 16 + q), the offset in edgeIds of the
+ * cut edge from the cell's corner-0 entry: `flat` where plane k + 1 follows plane k in the ring,
+ * `wrapped` where plane k is the ring's last.
  */
 function caseOffsets(W, planeStride, ringLength) {
   const flat = new Int32Array(256 * 16);
   const wrapped = new Int32Array(256 * 16);
-  for (let q = 0; q < 256 * 16; q++) {
-    const e = CASES.edges[q];
-    const c = EDGE_OWNER[e];
-    const inPlane = (((c >> 1) & 1) * W + (c & 1)) * 3 + EDGE_AXIS[e];
-    const up = (c >> 2) & 1;
-    flat[q] = inPlane + up * planeStride;
-    wrapped[q] = inPlane + up * (planeStride - ringLength);
+  for (let p = 0; p < 256; p++) {
+    for (let q = 0; q < 16; q++) {
+      const e = CASES.edges[TABLE_CODE[p] * 16 + q];
+      const c = EDGE_OWNER[e];
+      const inPlane = (((c >> 1) & 1) * W + (c & 1)) * 3 + EDGE_AXIS[e];
+      const up = (c >> 2) & 1;
+      flat[p * 16 + q] = inPlane + up * planeStride;
+      wrapped[p * 16 + q] = inPlane + up * (planeStride - ringLength);
+    }
   }
   return { W, planeStride, flat, wrapped };
 }
 
 /**
- * Pass 1 over brick layer bz (cells with k in [4 bz, 4 bz + 4)): list the cut cells (case code and
- * edgeIds offset) and make the vertices of the edges they own: the three edges at their corner 0,
- * and for the last cells also the edges on the far faces (x = W-1, y = H-1, the slab's z = kEnd),
- * which no cell of this extraction has at corner 0.
+ * The one pass over the cut bricks of cell layers [kStart, kEnd): signs, vertices, triangles.
+ * Returns [vertex count, index count]; the buffers hold the mesh.
  */
-function cutBrickLayer(pass, bz) {
-  const { volume, W, H, WH, iso, nbx, nby, bmin, bmax, masks, buffers, kEnd } = pass;
+function extractBricks(pass, index, buffers, kStart, kEnd) {
+  const { volume, W, H, D, WH, iso, sx, sy, sz, ox, oy, oz, hx, hy, hz } = pass;
+  const [nbx, nby] = index.bricks;
+  const bmin = index.min;
+  const bmax = index.max;
   const planeStride = 3 * WH;
-  const edgeIds = buffers.edgeIds;
-  let { positions, normals, cellOffsets, cellCodes } = buffers;
-  let nv = pass.nv;
-  let nc = pass.nc;
-  const z0 = BRICK * bz;
-  const z1 = Math.min(z0 + BRICK, kEnd);
-  const row = BRICK + 1; // masks hold one bit per sample of the brick's (z, y) sample rows
-  for (let by = 0; by < nby; by++) {
-    const y0 = BRICK * by;
-    const y1 = Math.min(y0 + BRICK, H - 1);
-    for (let bx = 0; bx < nbx; bx++) {
-      const b = (bz * nby + by) * nbx + bx;
-      if (!(bmax[b] > iso && bmin[b] <= iso)) continue;
-      if (3 * (nv + BRICK_VERTICES) > positions.length) {
-        buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
-        buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
-      }
-      if (nc + BRICK_CELLS > cellCodes.length) {
-        buffers.cellCodes = cellCodes = grow(cellCodes, nc + BRICK_CELLS);
-        buffers.cellOffsets = cellOffsets = grow(cellOffsets, nc + BRICK_CELLS);
-      }
-      const x0 = BRICK * bx;
-      const x1 = Math.min(x0 + BRICK, W - 1);
-      const span = x1 - x0;
-      const full = (2 << span) - 1;
-      for (let k = z0; k <= z1; k++) {
-        for (let j = y0; j <= y1; j++) {
-          const v = (k * H + j) * W + x0;
-          let m;
-          if (span === BRICK) {
-            m = +(volume[v] > iso) | (+(volume[v + 1] > iso) << 1) | (+(volume[v + 2] > iso) << 2) |
-              (+(volume[v + 3] > iso) << 3) | (+(volume[v + 4] > iso) << 4);
-          } else {
-            m = 0;
-            for (let s = 0; s <= span; s++) m |= +(volume[v + s] > iso) << s;
-          }
-          masks[(k - z0) * row + j - y0] = m;
+  const { edgeIds, rowBits } = buffers;
+  const { flat, wrapped } = buffers.caseOffsets;
+  let { positions, normals, indices } = buffers;
+  let nv = 0;
+  let ni = 0;
+  for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
+    const z0 = BRICK * bz;
+    const z1 = Math.min(z0 + BRICK, kEnd);
+    for (let by = nby - 1; by >= 0; by--) {
+      const y0 = BRICK * by;
+      const y1 = Math.min(y0 + BRICK, H - 1);
+      for (let bx = nbx - 1; bx >= 0; bx--) {
+        const b = (bz * nby + by) * nbx + bx;
+        if (!(bmax[b] > iso && bmin[b] <= iso)) continue;
+        if (3 * (nv + BRICK_VERTICES) > positions.length) {
+          buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
+          buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
         }
-      }
-      for (let k = z0; k < z1; k++) {
-        const ring = (k % RING_PLANES) * planeStride;
-        const ringUp = ((k + 1) % RING_PLANES) * planeStride;
-        for (let j = y0; j < y1; j++) {
-          const r = (k - z0) * row + j - y0;
-          const m00 = masks[r];
-          const m10 = masks[r + 1];
-          const m01 = masks[r + row];
-          const m11 = masks[r + row + 1];
-          if ((m00 | m10 | m01 | m11) === 0 || (m00 & m10 & m01 & m11) === full) continue;
-          for (let i = x0; i < x1; i++) {
-            const s = i - x0;
-            const code = ((m00 >> s) & 3) | (((m10 >> s) & 3) << 2) | (((m01 >> s) & 3) << 4) |
-              (((m11 >> s) & 3) << 6);
-            if (code === 0 || code === 255) continue;
-            const e0 = ring + (j * W + i) * 3;
-            cellOffsets[nc] = e0;
-            cellCodes[nc++] = code;
-            const c0 = code & 1;
-            if (c0 !== ((code >> 1) & 1)) edgeIds[e0] = addVertex(pass, positions, normals, nv++, i, j, k, 0);
-            if (c0 !== ((code >> 2) & 1)) edgeIds[e0 + 1] = addVertex(pass, positions, normals, nv++, i, j, k, 1);
-            if (c0 !== ((code >> 4) & 1)) edgeIds[e0 + 2] = addVertex(pass, positions, normals, nv++, i, j, k, 2);
-            if (i === W - 2 || j === H - 2 || k === kEnd - 1) {
-              nv = addFarFaceVertices(pass, positions, normals, nv, i, j, k, code, e0, ringUp + (j * W + i) * 3);
+        if (ni + BRICK_INDICES > indices.length) buffers.indices = indices = grow(indices, ni + BRICK_INDICES);
+        const x0 = BRICK * bx;
+        const x1 = Math.min(x0 + BRICK, W - 1);
+        const span = x1 - x0;
+        // Sign pass: the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows.
+        for (let k = z0; k <= z1; k++) {
+          for (let j = y0; j <= y1; j++) {
+            const v = (k * H + j) * W + x0;
+            let bits;
+            if (span === BRICK) {
+              bits = (volume[v] > iso ? 1 : 0) | (volume[v + 1] > iso ? 0x10 : 0) | (volume[v + 2] > iso ? 0x100 : 0) |
+                (volume[v + 3] > iso ? 0x1000 : 0) | (volume[v + 4] > iso ? 0x10000 : 0);
+            } else {
+              bits = 0;
+              for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso ? 1 : 0) << (4 * s);
+            }
+            rowBits[(k - z0) * ROW + j - y0] = bits;
+          }
+        }
+        const full = (1 << (4 * span + 4)) - 1;
+        // Central differences need a sample either side of both ends of every edge the brick makes.
+        const interior = x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1;
+        const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
+        for (let k = z1 - 1; k >= z0; k--) {
+          const slot = k & (RING_PLANES - 1);
+          const ring = slot * planeStride;
+          const offsets = slot === RING_PLANES - 1 ? wrapped : flat;
+          for (let j = y1 - 1; j >= y0; j--) {
+            const r = (k - z0) * ROW + j - y0;
+            const word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
+            if (word === 0 || word === full) continue;
+            for (let i = x1 - 1; i >= x0; i--) {
+              const code = (word >>> (4 * (i - x0))) & 255;
+              if (code === 0 || code === 255) continue;
+              const e0 = ring + (j * W + i) * 3;
+              const cutX = (code ^ (code >> 4)) & 1;
+              const cutY = (code ^ (code >> 1)) & 1;
+              const cutZ = (code ^ (code >> 2)) & 1;
+              if (interior && (cutX | cutY | cutZ) !== 0) {
+                // Gradients by central differences (x 2 s, scaled by h below) at corner 0 and at
+                // the far end of each cut edge, interpolated to the vertex.
+                const v = (k * H + j) * W + i;
+                const f0 = volume[v];
+                const ax = volume[v + 1] - volume[v - 1];
+                const ay = volume[v + W] - volume[v - W];
+                const az = volume[v + WH] - volume[v - WH];
+                if (cutX) {
+                  const w = v + 1;
+                  const f1 = volume[w];
+                  const t = (iso - f0) / (f1 - f0);
+                  const p = 3 * nv;
+                  positions[p] = ox + (i + t) * sx;
+                  positions[p + 1] = oy + j * sy;
+                  positions[p + 2] = oz + k * sz;
+                  const gx = (ax + t * (volume[w + 1] - f0 - ax)) * hx;
+                  const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
+                  const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
+                  setNormal(normals, p, gx, gy, gz, 0, f1 > f0);
+                  edgeIds[e0] = nv++;
+                }
+                if (cutY) {
+                  const w = v + W;
+                  const f1 = volume[w];
+                  const t = (iso - f0) / (f1 - f0);
+                  const p = 3 * nv;
+                  positions[p] = ox + i * sx;
+                  positions[p + 1] = oy + (j + t) * sy;
+                  positions[p + 2] = oz + k * sz;
+                  const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+                  const gy = (ay + t * (volume[w + W] - f0 - ay)) * hy;
+                  const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
+                  setNormal(normals, p, gx, gy, gz, 1, f1 > f0);
+                  edgeIds[e0 + 1] = nv++;
+                }
+                if (cutZ) {
+                  const w = v + WH;
+                  const f1 = volume[w];
+                  const t = (iso - f0) / (f1 - f0);
+                  const p = 3 * nv;
+                  positions[p] = ox + i * sx;
+                  positions[p + 1] = oy + j * sy;
+                  positions[p + 2] = oz + (k + t) * sz;
+                  const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+                  const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
+                  const gz = (az + t * (volume[w + WH] - f0 - az)) * hz;
+                  setNormal(normals, p, gx, gy, gz, 2, f1 > f0);
+                  edgeIds[e0 + 2] = nv++;
+                }
+              } else if (!interior) {
+                if (cutX) edgeIds[e0] = addVertex(pass, positions, normals, nv++, i, j, k, 0);
+                if (cutY) edgeIds[e0 + 1] = addVertex(pass, positions, normals, nv++, i, j, k, 1);
+                if (cutZ) edgeIds[e0 + 2] = addVertex(pass, positions, normals, nv++, i, j, k, 2);
+              }
+              if (far && (i === W - 2 || j === H - 2 || k === kEnd - 1)) {
+                const e1 = (slot === RING_PLANES - 1 ? 0 : ring + planeStride) + (j * W + i) * 3;
+                nv = addFarFaceVertices(pass, edgeIds, positions, normals, nv, i, j, k, TABLE_CODE[code], e0, e1);
+              }
+              const first = code * 16;
+              const last = first + CORNER_COUNT[code];
+              for (let q = first; q < last; q += 3, ni += 3) {
+                indices[ni] = edgeIds[e0 + offsets[q]];
+                indices[ni + 1] = edgeIds[e0 + offsets[q + 1]];
+                indices[ni + 2] = edgeIds[e0 + offsets[q + 2]];
+              }
             }
           }
         }
       }
     }
   }
-  pass.nv = nv;
-  pass.nc = nc;
+  return [nv, ni];
 }
 
-/** Vertices of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end z = kEnd. */
-function addFarFaceVertices(pass, positions, normals, nv, i, j, k, code, e0, e1) {
+/**
+ * Unit normal along -grad f into normals[p..p+2]; where the gradient vanishes, the cut edge's
+ * own direction (axis 0 x, 1 y, 2 z) says which way f falls (`rising`: f grows along the axis).
+ */
+function setNormal(normals, p, gx, gy, gz, axis, rising) {
+  const len2 = gx * gx + gy * gy + gz * gz;
+  if (len2 > 0 && len2 < Infinity) {
+    const scale = -1 / Math.sqrt(len2);
+    normals[p] = gx * scale;
+    normals[p + 1] = gy * scale;
+    normals[p + 2] = gz * scale;
+  } else {
+    const s = rising ? -1 : 1;
+    normals[p] = axis === 0 ? s : 0;
+    normals[p + 1] = axis === 1 ? s : 0;
+    normals[p + 2] = axis === 2 ? s : 0;
+  }
+}
+
+/**
+ * Vertices of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end z = kEnd,
+ * which no cell of this extraction has at corner 0. `code` is in the table's corner order; e0 and
+ * e1 are the edgeIds entries of the cell's corners 0 and 4.
+ */
+function addFarFaceVertices(pass, edgeIds, positions, normals, nv, i, j, k, code, e0, e1) {
   const { W, H } = pass;
-  const edgeIds = pass.buffers.edgeIds;
   const lastI = i === W - 2;
   const lastJ = j === H - 2;
   const lastK = k === pass.kEnd - 1;
@@ -516,8 +593,9 @@ function addFarFaceVertices(pass, positions, normals, nv, i, j, k, code, e0, e1)
 }
 
 /**
- * Write vertex `n` on the cut edge from sample (i, j, k) along `axis` (0 x, 1 y, 2 z): its world
- * position, and its unit normal along -grad f (grad f in value per world unit); returns n.
+ * Write vertex `n` on the cut edge from sample (i, j, k) along `axis` (0 x, 1 y, 2 z), anywhere in
+ * the volume (one-sided differences at its border): its world position, and its unit normal along
+ * -grad f (grad f in value per world unit); returns n.
  */
 function addVertex(pass, positions, normals, n, i, j, k, axis) {
   const { volume, W, H, D, WH } = pass;
@@ -531,63 +609,12 @@ function addVertex(pass, positions, normals, n, i, j, k, axis) {
   positions[p] = pass.ox + (i + (axis === 0 ? t : 0)) * pass.sx;
   positions[p + 1] = pass.oy + (j + (axis === 1 ? t : 0)) * pass.sy;
   positions[p + 2] = pass.oz + (k + (axis === 2 ? t : 0)) * pass.sz;
-  const i1 = axis === 0 ? i + 1 : i;
-  const j1 = axis === 1 ? j + 1 : j;
-  const k1 = axis === 2 ? k + 1 : k;
-  let gx, gy, gz;
-  if (i > 0 && i1 < W - 1 && j > 0 && j1 < H - 1 && k > 0 && k1 < D - 1) {
-    // Central differences at both ends, interpolated to the vertex; 1/(2 s) applied below.
-    const ax = volume[v + 1] - volume[v - 1];
-    const ay = volume[v + W] - volume[v - W];
-    const az = volume[v + WH] - volume[v - WH];
-    gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * pass.hx;
-    gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * pass.hy;
-    gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * pass.hz;
-  } else {
-    const g = pass.gradients;
-    gradient(volume, W, H, D, pass.sx, pass.sy, pass.sz, i, j, k, v, g, 0);
-    gradient(volume, W, H, D, pass.sx, pass.sy, pass.sz, i1, j1, k1, w, g, 3);
-    gx = g[0] + t * (g[3] - g[0]);
-    gy = g[1] + t * (g[4] - g[1]);
-    gz = g[2] + t * (g[5] - g[2]);
-  }
-  const len = Math.sqrt(gx * gx + gy * gy + gz * gz);
-  if (len > 0 && len < Infinity) {
-    const scale = -1 / len;
-    normals[p] = gx * scale;
-    normals[p + 1] = gy * scale;
-    normals[p + 2] = gz * scale;
-  } else {
-    // A flat (or non-finite) neighbourhood: the cut edge itself says which way f falls.
-    const s = f1 > f0 ? -1 : 1;
-    normals[p] = axis === 0 ? s : 0;
-    normals[p + 1] = axis === 1 ? s : 0;
-    normals[p + 2] = axis === 2 ? s : 0;
-  }
+  const g = pass.gradients;
+  gradient(volume, W, H, D, pass.sx, pass.sy, pass.sz, i, j, k, v, g, 0);
+  gradient(volume, W, H, D, pass.sx, pass.sy, pass.sz, i + (axis === 0 ? 1 : 0), j + (axis === 1 ? 1 : 0),
+    k + (axis === 2 ? 1 : 0), w, g, 3);
+  setNormal(normals, p, g[0] + t * (g[3] - g[0]), g[1] + t * (g[4] - g[1]), g[2] + t * (g[5] - g[2]), axis, f1 > f0);
   return n;
-}
-
-/** Pass 2 over the cut cells [from, to): their triangles' vertex ids; returns the new index count. */
-function emitTriangles(buffers, from, to, ni, flat, wrapped, wrapFrom) {
-  const { cellCodes, cellOffsets, edgeIds } = buffers;
-  const counts = CASES.counts;
-  let needed = ni;
-  for (let c = from; c < to; c++) needed += 3 * counts[cellCodes[c]];
-  if (needed > buffers.indices.length) buffers.indices = grow(buffers.indices, needed);
-  const indices = buffers.indices;
-  for (let c = from; c < to; c++) {
-    const code = cellCodes[c];
-    const e0 = cellOffsets[c];
-    const offsets = e0 < wrapFrom ? flat : wrapped;
-    const first = code * 16;
-    const last = first + 3 * counts[code];
-    for (let q = first; q < last; q += 3, ni += 3) {
-      indices[ni] = edgeIds[e0 + offsets[q]];
-      indices[ni + 1] = edgeIds[e0 + offsets[q + 1]];
-      indices[ni + 2] = edgeIds[e0 + offsets[q + 2]];
-    }
-  }
-  return ni;
 }
 
 /**
