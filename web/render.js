@@ -629,6 +629,15 @@ export class Renderer {
     this.present();
   }
 
+  /** Drop the running mean: the next step shades it anew. */
+  restart() { this.frames = 0; }
+
+  /** Wait for the GPU to finish what was sent (for timings). */
+  finish() {
+    const px = new Uint8Array(4);
+    this.gl.readPixels(0, 0, 1, 1, this.gl.RGBA, this.gl.UNSIGNED_BYTE, px);  // stalls until done
+  }
+
   /** Show the running mean on the canvas (cheap: one full-screen pass). */
   present() {
     if (!this.floatTargets || !this.targets) return;

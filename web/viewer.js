@@ -8,6 +8,7 @@ import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 
 const canvas = document.getElementById('view');
+const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
 
 function fail(text, detail = '') {
   showStatus(text, { error: true, detail });
@@ -103,6 +104,7 @@ function start(data) {
   let dirty = true;
   let rafPending = false;
   let frameMs = 0;
+  const frameWaiters = [];     // resolved after the next frame
   const drawnWaiters = [];     // resolved once one whole light set is shown
   const convergedWaiters = []; // resolved once the resting view has stopped refining
 
@@ -116,7 +118,9 @@ function start(data) {
   const drawNow = () => {
     resize();
     const t0 = performance.now();
-    renderer.step(camera.view());
+    // Shadow points per frame: fewer for big meshes (6 depth faces each), so a frame stays short
+    // while sweeping; a resting view catches up over the next frames.
+    renderer.step(camera.view(), Math.max(1, Math.min(4, Math.floor(SHADOW_TRIANGLES_PER_FRAME / (6 * (triangles || 1))))));
     frameMs = performance.now() - t0;
   };
 
@@ -128,6 +132,7 @@ function start(data) {
     setReadout('frame-ms', frameMs.toFixed(1));
     setReadout('shadow-samples', String(renderer.samplesShown()));
     if (renderer.refining()) requestDraw();
+    while (frameWaiters.length) frameWaiters.shift()();
     if (meshIso !== null) {
       document.body.dataset.ready = '1';
       if (renderer.complete()) {
@@ -150,9 +155,12 @@ function start(data) {
   let wanted = iso;
   let nextId = 1;
   const isoWaiters = [];
+  const timing = { extractMs: null, uploadMs: null, roundTripMs: null };
+  let sentAt = 0;
   const extract = () => {
     if (!worker || inFlight || wanted === meshIso) return;
     inFlight = true;
+    sentAt = performance.now();
     worker.postMessage({ type: 'extract', iso: wanted, id: nextId++ });
   };
   const setIso = (c) => {
@@ -182,7 +190,9 @@ function start(data) {
         extract();
       } else if (m.type === 'mesh') {
         inFlight = false;
+        const t0 = performance.now();
         renderer.setSurface(m.positions, m.normals, m.indices);
+        Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         meshIso = m.iso;
         triangles = m.triangleCount;
         setReadout('extract-ms', Number(m.ms).toFixed(1));
@@ -226,18 +236,37 @@ function start(data) {
 
   const settled = () => new Promise((resolve) => { drawnWaiters.push(resolve); requestDraw(); });
   const converged = () => new Promise((resolve) => { convergedWaiters.push(resolve); requestDraw(); });
+  const nextFrame = () => new Promise((resolve) => { frameWaiters.push(resolve); requestDraw(); });
 
   // A small hook for tests and scripts.
   window.illumgrid = {
     isovalues: Array.from(isovalues),
-    /** Set the isovalue; resolves once its surface is drawn with all shadow samples. */
-    setIsovalue(c) {
+    /**
+     * Set the isovalue; resolves once its surface is drawn with one whole light set, or with
+     * `until: 'drawn'` after the first frame that shows it (as while sweeping).
+     */
+    setIsovalue(c, { until = 'settled' } = {}) {
       controls.setIsovalue(c);
       const done = new Promise((resolve) => {
         if (meshIso === c) resolve(); else isoWaiters.push({ iso: c, resolve });
       });
       setIso(c);
-      return done.then(settled);
+      return done.then(until === 'drawn' ? nextFrame : settled);
+    },
+    /**
+     * Mean time (ms) of `n` frames shaded from scratch at rest (shadows already drawn, none
+     * added), the GPU finished: the cost of one frame of the current mode.
+     */
+    timeFrames(n = 10) {
+      const view = camera.view();
+      renderer.step(view, 0);
+      renderer.finish();
+      const t0 = performance.now();
+      for (let i = 0; i < n; i++) { renderer.restart(); renderer.step(view, 0); }
+      renderer.finish();
+      const ms = (performance.now() - t0) / n;
+      requestDraw();
+      return ms;
     },
     setMode(m) {
       if (!['grid', 'hybrid', 'local'].includes(m)) throw new RangeError(`mode ${m} is not grid, hybrid or local`);
@@ -290,6 +319,7 @@ function start(data) {
         isovalue: iso, meshIsovalue: meshIso, triangles, mode: renderer.settings.mode,
         pointsReady: renderer.pointsReady, lightPoints: renderer.lightPoints.length,
         framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
+        canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
       };
     },
