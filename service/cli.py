@@ -148,6 +148,20 @@ def cmd_render_levelset(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from service.export import export_vti
+    from worker.gridfile import GridFileError
+
+    if not Path(args.grid).exists():
+        raise CliError(f"no such grid file: {args.grid}")
+    try:
+        out = export_vti(args.grid, args.vti)
+    except GridFileError as e:
+        raise CliError(str(e)) from None
+    print(f"wrote {out}")
+    return 0
+
+
 def cmd_settings(args) -> int:
     from worker.bake import BakeSettings
 
@@ -211,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paths per vertex (default 256)")
     p.add_argument("-o", "--output", required=True, help=".npz to write")
     p.set_defaults(func=cmd_render_levelset)
+
+    p = sub.add_parser("export", help="write a grid file as a VTK image for ParaView or PyVista")
+    p.add_argument("grid", help="grid file (.exr) from a bake")
+    p.add_argument("--vti", required=True, help="VTK ImageData file to write (.vti)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("settings", help="print the default bake settings as JSON")
     p.set_defaults(func=cmd_settings)
