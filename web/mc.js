@@ -308,7 +308,9 @@ function createBuffers() {
     normals: new Float32Array(0),
     indices: new Uint32Array(0),
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
-    rowBits: new Int32Array(ROW * ROW), // sign bits of a brick's sample rows, (k, j)
+    rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
+    cellWords: new Int32Array(BRICK * BRICK), // corner words of its cell rows, (k, j)
+    tasks: new Int32Array(BRICK_VERTICES + 3), // its vertices' edges, taskOf() | axis << 9
     caseOffsets: null, // caseOffsets() for the last W and plane size
   };
 }
@@ -390,37 +392,48 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
 
 /**
  * For every nibble-order case's triangle corners (code * 16 + q), the offset in edgeIds of the
- * cut edge from the cell's corner-0 entry: `flat` where plane k + 1 follows plane k in the ring,
- * `wrapped` where plane k is the ring's last.
+ * cut edge from the cell's corner-0 entry: entries [0, 4096) where plane k + 1 follows plane k in
+ * the ring, [4096, 8192) where plane k is the ring's last. Unused corners (q past the case's
+ * triangles) point at the cell's own x edge: writing them is harmless, and saves a branch.
  */
 function caseOffsets(W, planeStride, ringLength) {
-  const flat = new Int32Array(256 * 16);
-  const wrapped = new Int32Array(256 * 16);
+  const offsets = new Int32Array(2 * 256 * 16);
   for (let p = 0; p < 256; p++) {
-    for (let q = 0; q < 16; q++) {
+    for (let q = 0; q < CORNER_COUNT[p]; q++) {
       const e = CASES.edges[TABLE_CODE[p] * 16 + q];
       const c = EDGE_OWNER[e];
       const inPlane = (((c >> 1) & 1) * W + (c & 1)) * 3 + EDGE_AXIS[e];
       const up = (c >> 2) & 1;
-      flat[p * 16 + q] = inPlane + up * planeStride;
-      wrapped[p * 16 + q] = inPlane + up * (planeStride - ringLength);
+      offsets[p * 16 + q] = inPlane + up * planeStride;
+      offsets[4096 + p * 16 + q] = inPlane + up * (planeStride - ringLength);
     }
   }
-  return { W, planeStride, flat, wrapped };
+  return { W, planeStride, offsets };
 }
 
+// A vertex task: the cut edge's start sample relative to the brick's corner, and its axis.
+const TASK_Y = 1 << 9;
+const TASK_Z = 2 << 9;
+const taskOf = (li, lj, lk) => li | (lj << 3) | (lk << 6);
+
 /**
- * The one pass over the cut bricks of cell layers [kStart, kEnd): signs, vertices, triangles.
- * Returns [vertex count, index count]; the buffers hold the mesh.
+ * The one pass over the cut bricks of cell layers [kStart, kEnd); returns [vertex count, index
+ * count], the buffers hold the mesh. Per brick: (1) sign words of its sample rows; (2) a bit per
+ * cut cell, from the words, without a branch per cell; (3) for each cut cell, highest bit first:
+ * its case code, vertex ids for its cut corner-0 edges, its triangles; (4) the brick's vertices,
+ * in one loop free of data-dependent branches (positions and gradient normals).
  */
 function extractBricks(pass, index, buffers, kStart, kEnd) {
-  const { volume, W, H, D, WH, iso, sx, sy, sz, ox, oy, oz, hx, hy, hz } = pass;
+  const { volume, W, H, D, WH, iso, sx, sy, sz, ox, oy, oz } = pass;
   const [nbx, nby] = index.bricks;
   const bmin = index.min;
   const bmax = index.max;
   const planeStride = 3 * WH;
-  const { edgeIds, rowBits } = buffers;
-  const { flat, wrapped } = buffers.caseOffsets;
+  const W3 = 3 * W;
+  const { edgeIds, rowBits, cellWords, tasks } = buffers;
+  const { offsets } = buffers.caseOffsets;
+  const steps = new Int32Array([1, W, WH]); // sample index step along each axis
+  const along = new Float64Array([1, 0, 0, 0, 1, 0, 0, 0, 1]); // unit step of each axis, (axis, xyz)
   let { positions, normals, indices } = buffers;
   let nv = 0;
   let ni = 0;
@@ -437,117 +450,158 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
           buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
           buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
         }
-        if (ni + BRICK_INDICES > indices.length) buffers.indices = indices = grow(indices, ni + BRICK_INDICES);
+        if (ni + BRICK_INDICES + 16 > indices.length) buffers.indices = indices = grow(indices, ni + BRICK_INDICES + 16);
         const x0 = BRICK * bx;
         const x1 = Math.min(x0 + BRICK, W - 1);
         const span = x1 - x0;
-        // Sign pass: the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows.
+        const vBrick = (z0 * H + y0) * W + x0;
+        // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows.
         for (let k = z0; k <= z1; k++) {
           for (let j = y0; j <= y1; j++) {
             const v = (k * H + j) * W + x0;
             let bits;
             if (span === BRICK) {
-              bits = (volume[v] > iso ? 1 : 0) | (volume[v + 1] > iso ? 0x10 : 0) | (volume[v + 2] > iso ? 0x100 : 0) |
-                (volume[v + 3] > iso ? 0x1000 : 0) | (volume[v + 4] > iso ? 0x10000 : 0);
+              // Booleans in bitwise operators compile to set-on-compare; a ?: would branch, and
+              // noisy samples near the surface mispredict half the time.
+              bits = (volume[v] > iso) | ((volume[v + 1] > iso) << 4) | ((volume[v + 2] > iso) << 8) |
+                ((volume[v + 3] > iso) << 12) | ((volume[v + 4] > iso) << 16);
             } else {
               bits = 0;
-              for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso ? 1 : 0) << (4 * s);
+              for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso) << (4 * s);
             }
             rowBits[(k - z0) * ROW + j - y0] = bits;
           }
         }
-        const full = (1 << (4 * span + 4)) - 1;
-        // Central differences need a sample either side of both ends of every edge the brick makes.
-        const interior = x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1;
-        const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
-        for (let k = z1 - 1; k >= z0; k--) {
-          const slot = k & (RING_PLANES - 1);
-          const ring = slot * planeStride;
-          const offsets = slot === RING_PLANES - 1 ? wrapped : flat;
-          for (let j = y1 - 1; j >= y0; j--) {
-            const r = (k - z0) * ROW + j - y0;
+        // (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree.
+        const cellMask = (1 << (4 * span)) - 1;
+        let low = 0; // cut bits of cell layers 0, 1: bit 16 (lk & 1) + 4 lj + li
+        let high = 0; // ... of layers 2, 3
+        for (let lk = 0; lk < z1 - z0; lk++) {
+          for (let lj = 0; lj < y1 - y0; lj++) {
+            const r = lk * ROW + lj;
             const word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
-            if (word === 0 || word === full) continue;
-            for (let i = x1 - 1; i >= x0; i--) {
-              const code = (word >>> (4 * (i - x0))) & 255;
-              if (code === 0 || code === 255) continue;
-              const e0 = ring + (j * W + i) * 3;
-              const cutX = (code ^ (code >> 4)) & 1;
-              const cutY = (code ^ (code >> 1)) & 1;
-              const cutZ = (code ^ (code >> 2)) & 1;
-              if (interior && (cutX | cutY | cutZ) !== 0) {
-                // Gradients by central differences (x 2 s, scaled by h below) at corner 0 and at
-                // the far end of each cut edge, interpolated to the vertex.
-                const v = (k * H + j) * W + i;
-                const f0 = volume[v];
-                const ax = volume[v + 1] - volume[v - 1];
-                const ay = volume[v + W] - volume[v - W];
-                const az = volume[v + WH] - volume[v - WH];
-                if (cutX) {
-                  const w = v + 1;
-                  const f1 = volume[w];
-                  const t = (iso - f0) / (f1 - f0);
-                  const p = 3 * nv;
-                  positions[p] = ox + (i + t) * sx;
-                  positions[p + 1] = oy + j * sy;
-                  positions[p + 2] = oz + k * sz;
-                  const gx = (ax + t * (volume[w + 1] - f0 - ax)) * hx;
-                  const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
-                  const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
-                  setNormal(normals, p, gx, gy, gz, 0, f1 > f0);
-                  edgeIds[e0] = nv++;
-                }
-                if (cutY) {
-                  const w = v + W;
-                  const f1 = volume[w];
-                  const t = (iso - f0) / (f1 - f0);
-                  const p = 3 * nv;
-                  positions[p] = ox + i * sx;
-                  positions[p + 1] = oy + (j + t) * sy;
-                  positions[p + 2] = oz + k * sz;
-                  const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
-                  const gy = (ay + t * (volume[w + W] - f0 - ay)) * hy;
-                  const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
-                  setNormal(normals, p, gx, gy, gz, 1, f1 > f0);
-                  edgeIds[e0 + 1] = nv++;
-                }
-                if (cutZ) {
-                  const w = v + WH;
-                  const f1 = volume[w];
-                  const t = (iso - f0) / (f1 - f0);
-                  const p = 3 * nv;
-                  positions[p] = ox + i * sx;
-                  positions[p + 1] = oy + j * sy;
-                  positions[p + 2] = oz + (k + t) * sz;
-                  const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
-                  const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
-                  const gz = (az + t * (volume[w + WH] - f0 - az)) * hz;
-                  setNormal(normals, p, gx, gy, gz, 2, f1 > f0);
-                  edgeIds[e0 + 2] = nv++;
-                }
-              } else if (!interior) {
-                if (cutX) edgeIds[e0] = addVertex(pass, positions, normals, nv++, i, j, k, 0);
-                if (cutY) edgeIds[e0 + 1] = addVertex(pass, positions, normals, nv++, i, j, k, 1);
-                if (cutZ) edgeIds[e0 + 2] = addVertex(pass, positions, normals, nv++, i, j, k, 2);
-              }
-              if (far && (i === W - 2 || j === H - 2 || k === kEnd - 1)) {
-                const e1 = (slot === RING_PLANES - 1 ? 0 : ring + planeStride) + (j * W + i) * 3;
-                nv = addFarFaceVertices(pass, edgeIds, positions, normals, nv, i, j, k, TABLE_CODE[code], e0, e1);
-              }
-              const first = code * 16;
-              const last = first + CORNER_COUNT[code];
-              for (let q = first; q < last; q += 3, ni += 3) {
-                indices[ni] = edgeIds[e0 + offsets[q]];
-                indices[ni + 1] = edgeIds[e0 + offsets[q + 1]];
-                indices[ni + 2] = edgeIds[e0 + offsets[q + 2]];
-              }
+            cellWords[4 * lk + lj] = word;
+            let any = word | (word >>> 1);
+            any = (any | (any >>> 2)) & 0x11111;
+            let all = word & (word >>> 1);
+            all = all & (all >>> 2) & 0x11111;
+            const cut = (any | (any >>> 4)) & ~(all & (all >>> 4)) & cellMask & 0x1111;
+            const bits4 = (cut | (cut >>> 3) | (cut >>> 6) | (cut >>> 9)) & 0xF;
+            if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
+            else high |= bits4 << (16 * (lk - 2) + 4 * lj);
+          }
+        }
+        // (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges (written
+        // unconditionally, the count advanced by the cut bit), then their triangles.
+        const first = nv;
+        const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
+        for (let half = 1; half >= 0; half--) {
+          let m = half === 1 ? high : low;
+          while (m !== 0) {
+            const bit = 31 - Math.clz32(m);
+            m ^= 1 << bit;
+            const li = bit & 3;
+            const lj = (bit >> 2) & 3;
+            const lk = (bit >> 4) + 2 * half;
+            const code = (cellWords[4 * lk + lj] >>> (4 * li)) & 255;
+            const slot = (z0 + lk) & (RING_PLANES - 1);
+            const e0 = slot * planeStride + ((y0 + lj) * W + x0 + li) * 3;
+            const task = taskOf(li, lj, lk);
+            edgeIds[e0] = nv;
+            tasks[nv - first] = task;
+            nv += (code ^ (code >> 4)) & 1;
+            edgeIds[e0 + 1] = nv;
+            tasks[nv - first] = task | TASK_Y;
+            nv += (code ^ (code >> 1)) & 1;
+            edgeIds[e0 + 2] = nv;
+            tasks[nv - first] = task | TASK_Z;
+            nv += (code ^ (code >> 2)) & 1;
+            if (far && (x0 + li === W - 2 || y0 + lj === H - 2 || z0 + lk === kEnd - 1)) {
+              const e1 = e0 + (((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride; // corner 4's entry
+              nv = farFaceTasks(edgeIds, tasks, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
+                z0 + lk === kEnd - 1, TABLE_CODE[code], e0, e1, W3);
             }
+            // All 15 corners written, the count advanced by the case's: no loop exit to predict.
+            const o = ((slot + 1) >> 3) * 4096 + code * 16;
+            indices[ni] = edgeIds[e0 + offsets[o]];
+            indices[ni + 1] = edgeIds[e0 + offsets[o + 1]];
+            indices[ni + 2] = edgeIds[e0 + offsets[o + 2]];
+            indices[ni + 3] = edgeIds[e0 + offsets[o + 3]];
+            indices[ni + 4] = edgeIds[e0 + offsets[o + 4]];
+            indices[ni + 5] = edgeIds[e0 + offsets[o + 5]];
+            indices[ni + 6] = edgeIds[e0 + offsets[o + 6]];
+            indices[ni + 7] = edgeIds[e0 + offsets[o + 7]];
+            indices[ni + 8] = edgeIds[e0 + offsets[o + 8]];
+            indices[ni + 9] = edgeIds[e0 + offsets[o + 9]];
+            indices[ni + 10] = edgeIds[e0 + offsets[o + 10]];
+            indices[ni + 11] = edgeIds[e0 + offsets[o + 11]];
+            indices[ni + 12] = edgeIds[e0 + offsets[o + 12]];
+            indices[ni + 13] = edgeIds[e0 + offsets[o + 13]];
+            indices[ni + 14] = edgeIds[e0 + offsets[o + 14]];
+            ni += CORNER_COUNT[code];
+          }
+        }
+        // (4) The brick's vertices. Central differences need a sample either side of both ends
+        // of every edge; bricks on the volume's border take the general path.
+        if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+          for (let n = first; n < nv; n++) {
+            const task = tasks[n - first];
+            const li = task & 7;
+            const lj = (task >> 3) & 7;
+            const lk = (task >> 6) & 7;
+            const axis = task >> 9;
+            const v = vBrick + lk * WH + lj * W + li;
+            const w = v + steps[axis];
+            const f0 = volume[v];
+            const f1 = volume[w];
+            const t = (iso - f0) / (f1 - f0);
+            const p = 3 * n;
+            positions[p] = ox + (x0 + li + t * along[3 * axis]) * sx;
+            positions[p + 1] = oy + (y0 + lj + t * along[3 * axis + 1]) * sy;
+            positions[p + 2] = oz + (z0 + lk + t * along[3 * axis + 2]) * sz;
+            // Central differences (x 2 s; setNormal scales by 1 / 2 s) at both ends, interpolated.
+            const ax = volume[v + 1] - volume[v - 1];
+            const ay = volume[v + W] - volume[v - W];
+            const az = volume[v + WH] - volume[v - WH];
+            const gx = ax + t * (volume[w + 1] - volume[w - 1] - ax);
+            const gy = ay + t * (volume[w + W] - volume[w - W] - ay);
+            const gz = az + t * (volume[w + WH] - volume[w - WH] - az);
+            setNormal(normals, p, gx * pass.hx, gy * pass.hy, gz * pass.hz, axis, f1 > f0);
+          }
+        } else {
+          for (let n = first; n < nv; n++) {
+            const task = tasks[n - first];
+            addVertex(pass, positions, normals, n, x0 + (task & 7), y0 + ((task >> 3) & 7), z0 + ((task >> 6) & 7), task >> 9);
           }
         }
       }
     }
   }
   return [nv, ni];
+}
+
+/**
+ * Vertex ids and tasks of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end
+ * z = kEnd, which no cell of this extraction has at corner 0. `code` is in the table's corner
+ * order; e0 and e1 are the edgeIds entries of the cell's corners 0 and 4. Returns the vertex count.
+ */
+function farFaceTasks(edgeIds, tasks, nv, first, li, lj, lk, lastI, lastJ, lastK, code, e0, e1, W3) {
+  const add = (entry, task) => {
+    edgeIds[entry] = nv;
+    tasks[nv - first] = task;
+    nv++;
+  };
+  const cut = (a, b) => ((code >> a) & 1) !== ((code >> b) & 1);
+  if (lastI && cut(1, 3)) add(e0 + 4, taskOf(li + 1, lj, lk) | TASK_Y);
+  if (lastI && cut(1, 5)) add(e0 + 5, taskOf(li + 1, lj, lk) | TASK_Z);
+  if (lastJ && cut(2, 3)) add(e0 + W3, taskOf(li, lj + 1, lk));
+  if (lastJ && cut(2, 6)) add(e0 + W3 + 2, taskOf(li, lj + 1, lk) | TASK_Z);
+  if (lastK && cut(4, 5)) add(e1, taskOf(li, lj, lk + 1));
+  if (lastK && cut(4, 6)) add(e1 + 1, taskOf(li, lj, lk + 1) | TASK_Y);
+  if (lastI && lastJ && cut(3, 7)) add(e0 + W3 + 5, taskOf(li + 1, lj + 1, lk) | TASK_Z);
+  if (lastI && lastK && cut(5, 7)) add(e1 + 4, taskOf(li + 1, lj, lk + 1) | TASK_Y);
+  if (lastJ && lastK && cut(6, 7)) add(e1 + W3, taskOf(li, lj + 1, lk + 1));
+  return nv;
 }
 
 /**
@@ -567,29 +621,6 @@ function setNormal(normals, p, gx, gy, gz, axis, rising) {
     normals[p + 1] = axis === 1 ? s : 0;
     normals[p + 2] = axis === 2 ? s : 0;
   }
-}
-
-/**
- * Vertices of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end z = kEnd,
- * which no cell of this extraction has at corner 0. `code` is in the table's corner order; e0 and
- * e1 are the edgeIds entries of the cell's corners 0 and 4.
- */
-function addFarFaceVertices(pass, edgeIds, positions, normals, nv, i, j, k, code, e0, e1) {
-  const { W, H } = pass;
-  const lastI = i === W - 2;
-  const lastJ = j === H - 2;
-  const lastK = k === pass.kEnd - 1;
-  const W3 = 3 * W;
-  if (lastI && ((code >> 1) & 1) !== ((code >> 3) & 1)) edgeIds[e0 + 4] = addVertex(pass, positions, normals, nv++, i + 1, j, k, 1);
-  if (lastI && ((code >> 1) & 1) !== ((code >> 5) & 1)) edgeIds[e0 + 5] = addVertex(pass, positions, normals, nv++, i + 1, j, k, 2);
-  if (lastJ && ((code >> 2) & 1) !== ((code >> 3) & 1)) edgeIds[e0 + W3] = addVertex(pass, positions, normals, nv++, i, j + 1, k, 0);
-  if (lastJ && ((code >> 2) & 1) !== ((code >> 6) & 1)) edgeIds[e0 + W3 + 2] = addVertex(pass, positions, normals, nv++, i, j + 1, k, 2);
-  if (lastK && ((code >> 4) & 1) !== ((code >> 5) & 1)) edgeIds[e1] = addVertex(pass, positions, normals, nv++, i, j, k + 1, 0);
-  if (lastK && ((code >> 4) & 1) !== ((code >> 6) & 1)) edgeIds[e1 + 1] = addVertex(pass, positions, normals, nv++, i, j, k + 1, 1);
-  if (lastI && lastJ && ((code >> 3) & 1) !== ((code >> 7) & 1)) edgeIds[e0 + W3 + 5] = addVertex(pass, positions, normals, nv++, i + 1, j + 1, k, 2);
-  if (lastI && lastK && ((code >> 5) & 1) !== ((code >> 7) & 1)) edgeIds[e1 + 4] = addVertex(pass, positions, normals, nv++, i + 1, j, k + 1, 1);
-  if (lastJ && lastK && ((code >> 6) & 1) !== ((code >> 7) & 1)) edgeIds[e1 + W3] = addVertex(pass, positions, normals, nv++, i, j + 1, k + 1, 0);
-  return nv;
 }
 
 /**
