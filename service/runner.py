@@ -1,17 +1,19 @@
 """Who runs the tasks of the job store: worker processes that claim, compute and complete them.
 
-A `Runner` is the seam between the service and where the bake runs. `LocalRunner` (the only one
-now) keeps `workers` child processes alive, each running `worker_loop`: claim a task from the
-`Store`, heartbeat its lease from a thread, compute it (`illuminate_level` or `assemble` +
-`write_bake`), write the result atomically into the job folder and mark the task done. A worker
+A `Runner` is the seam between the service and where the bake runs. `LocalRunner` (the default)
+keeps `workers` child processes alive, each running `worker_loop`: claim a task from the `Store`,
+heartbeat its lease from a thread, compute it (`compute_task`: `illuminate_level`, or `assemble` +
+`write_bake`, writing the result atomically into the job folder) and mark the task done. A worker
 whose heartbeat is refused (the job was cancelled, or its lease was taken over) exits at once, so
-cancelled work stops within a heartbeat interval; the supervisor then starts a fresh worker. A
-Dask runner (`serve(scheduler=...)`) would implement the same `Runner` interface.
+cancelled work stops within a heartbeat interval; the supervisor then starts a fresh worker.
+`service.dask_runner.DaskRunner` (`serve(scheduler=...)`) runs the same `compute_task` on a Dask
+cluster instead.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -19,10 +21,11 @@ import sys
 import threading
 import time
 import traceback
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from service.store import Claim, Store
+from service.store import ASSEMBLE, Claim, JobFiles, Store
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -47,9 +50,27 @@ class Runner(Protocol):
     def restarts(self) -> int: ...
 
 
-def worker_name(pid: int) -> str:
-    """The name under which process `pid` holds leases."""
-    return f"{socket.gethostname()}:{pid}"
+def worker_name(pid: int, tag: str | None = None) -> str:
+    """The name under which process `pid` of this machine holds leases: `[tag@]host:pid`.
+
+    A process holding several tasks at once (the Dask runner) gives each claim its own `tag`, so
+    one task can be requeued without the others.
+    """
+    name = f"{socket.gethostname()}:{pid}"
+    return f"{tag}@{name}" if tag else name
+
+
+def release_dead_holders(store: Store) -> int:
+    """Requeue tasks held by processes of this machine that are gone (a killed server or worker).
+
+    Their claims count as attempts. Returns how many tasks were requeued.
+    """
+    n = 0
+    for name in store.holders():
+        host, _, pid = name.rpartition("@")[2].rpartition(":")
+        if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
+            n += store.release(name, count_attempt=True)
+    return n
 
 
 class LocalRunner:
@@ -107,21 +128,13 @@ class LocalRunner:
             env=env, cwd=str(_REPO_ROOT))
 
     def start(self) -> None:
-        self._release_dead_holders()
+        release_dead_holders(Store(self.data_dir, lease_seconds=self.lease_seconds))
         with self._lock:
             for n in range(self.n_workers):
                 self._procs[n] = self._spawn()
         self._thread = threading.Thread(target=self._supervise, name="illumgrid-supervisor",
                                         daemon=True)
         self._thread.start()
-
-    def _release_dead_holders(self) -> None:
-        """Requeue tasks held by workers of this machine that are gone (the server was killed)."""
-        store = Store(self.data_dir, lease_seconds=self.lease_seconds)
-        for name in store.holders():
-            host, _, pid = name.rpartition(":")
-            if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
-                store.release(name, count_attempt=True)
 
     def _supervise(self) -> None:
         store = Store(self.data_dir, lease_seconds=self.lease_seconds)
@@ -181,14 +194,122 @@ def _pid_alive(pid: int) -> bool:
 
 def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str | None = None,
                 lease_seconds: float = 15.0) -> Runner:
-    """The runner for `serve`: local worker processes, or (later) a Dask cluster at `scheduler`."""
+    """The runner for `serve`: local worker processes, or a Dask cluster.
+
+    Parameters
+    ----------
+    data_dir : path
+        The store's folder. With a Dask scheduler it must be on a file system every Dask worker
+        reads and writes at the same absolute path.
+    workers : int
+        Local worker processes; with `scheduler="local"`, the embedded cluster's worker processes.
+    scheduler : str or None
+        None: local worker processes (the default). `tcp://HOST:PORT`: the Dask scheduler whose
+        workers run the tasks. `"local"`: an embedded Dask `LocalCluster` of `workers` processes.
+    lease_seconds : float
+        Task lease in the store.
+    """
     if scheduler:
-        raise RunnerError(f"running tasks on a Dask scheduler ({scheduler}) is not available yet;"
-                          " leave --scheduler out to use local worker processes")
+        from service.dask_runner import DaskRunner
+
+        return DaskRunner(data_dir, scheduler, workers=workers, lease_seconds=lease_seconds)
     return LocalRunner(data_dir, workers=workers, lease_seconds=lease_seconds)
 
 
 # ----------------------------------------------------------------------------- the worker process
+
+class JobGoneError(FileNotFoundError):
+    """The job's folder is gone (the job was deleted): its task's result has nowhere to go."""
+
+
+@dataclass(frozen=True)
+class TaskOutcome:
+    """What a computed task reports to the store: `Store.complete(claim, **outcome.fields())`.
+
+    Attributes
+    ----------
+    seconds : float
+        Seconds the computation took (wall clock, in the process that ran it).
+    rays : int
+        Rays traced.
+    message : str
+        The job log's line for the task.
+    data : dict
+        Figures for the log line (points, rays, timings).
+    """
+
+    seconds: float
+    rays: int
+    message: str
+    data: dict = field(default_factory=dict)
+
+    def fields(self) -> dict:
+        return dict(seconds=self.seconds, rays=self.rays, message=self.message, data=self.data)
+
+
+def _atomic_tmp(path: Path) -> Path:
+    # Unique per call: two holders of one task (an orphan and its successor) may share a process.
+    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
+    """Compute task `idx` of a job (level set `idx`, or `ASSEMBLE`) and write its result file.
+
+    A pure function of the job folder's inputs: level set `k` is written to `files.level_npz(k)`,
+    the assemble task's grid to `files.grid_exr`, each atomically (temporary file, then rename),
+    so a reader sees the whole file or none. A level set whose file already exists (its previous
+    holder died before reporting) is read back, not recomputed.
+
+    Parameters
+    ----------
+    files : JobFiles
+        The job's folder; it must exist.
+    volume : worker.volume.Volume
+        The job's normalised volume (world xyz spacing and origin).
+    plan : worker.bake.BakePlan
+        The job's plan.
+    idx : int
+        Level index k >= 0, or `ASSEMBLE` (-1).
+
+    Raises
+    ------
+    JobGoneError
+        The job's folder is gone (deleted while the task ran).
+    """
+    from worker.bake import LevelResult, assemble, illuminate_level, write_bake
+
+    if not files.root.is_dir():
+        raise JobGoneError(f"the job folder {files.root} is gone")
+    t0 = time.perf_counter()
+    if idx == ASSEMBLE:
+        results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
+        assembled = assemble(volume, plan, results)
+        tmp = _atomic_tmp(files.grid_exr)
+        write_bake(tmp, volume, plan, assembled)
+        os.replace(tmp, files.grid_exr)
+        seconds = time.perf_counter() - t0
+        return TaskOutcome(seconds=seconds, rays=0,
+                           message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s",
+                           data={"points": assembled.meta.get("points", 0),
+                                 "rays_total": assembled.meta.get("rays", 0)})
+    path = files.level_npz(idx)
+    path.parent.mkdir(exist_ok=True)
+    if path.exists():
+        result = LevelResult.load(path)
+        note = " (result found on disk, reused)"
+    else:
+        result = illuminate_level(volume, plan, idx)
+        tmp = _atomic_tmp(path)
+        result.save(tmp)
+        os.replace(tmp, path)
+        note = ""
+    stats = dict(result.stats)
+    seconds = float(stats.get("seconds", time.perf_counter() - t0))
+    rays = int(stats.get("rays", 0))
+    return TaskOutcome(seconds=seconds, rays=rays, data=stats,
+                       message=f"level set {idx} (isovalue {result.isovalue:.6g}): "
+                               f"{stats.get('points', 0)} points, {rays} rays, {seconds:.2f} s{note}")
+
 
 class _JobCache:
     """The last job's volume and plan, kept between its tasks."""
@@ -212,39 +333,9 @@ class _JobCache:
 
 def run_task(store: Store, claim: Claim, cache: _JobCache) -> None:
     """Compute the claimed task, write its result file atomically and mark it done."""
-    from worker.bake import LevelResult, assemble, illuminate_level, write_bake
-
-    files = store.files(claim.job_id)
     volume, plan = cache.get(store, claim.job_id)
-    t0 = time.perf_counter()
-    if claim.is_assemble:
-        results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
-        assembled = assemble(volume, plan, results)
-        tmp = files.grid_exr.with_name(f".grid.{os.getpid()}.tmp.exr")
-        write_bake(tmp, volume, plan, assembled)
-        os.replace(tmp, files.grid_exr)
-        seconds = time.perf_counter() - t0
-        store.complete(claim, seconds=seconds, rays=0,
-                       message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s",
-                       data={"points": assembled.meta.get("points", 0),
-                             "rays_total": assembled.meta.get("rays", 0)})
-        return
-    path = files.level_npz(claim.idx)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.exists():
-        # A previous holder wrote it and died before marking it done: the file is whole (atomic).
-        result = LevelResult.load(path)
-        note = " (result found on disk, reused)"
-    else:
-        result = illuminate_level(volume, plan, claim.idx)
-        result.save(path)
-        note = ""
-    stats = dict(result.stats)
-    seconds = float(stats.get("seconds", time.perf_counter() - t0))
-    rays = int(stats.get("rays", 0))
-    store.complete(claim, seconds=seconds, rays=rays, data=stats,
-                   message=f"level set {claim.idx} (isovalue {result.isovalue:.6g}): "
-                           f"{stats.get('points', 0)} points, {rays} rays, {seconds:.2f} s{note}")
+    outcome = compute_task(store.files(claim.job_id), volume, plan, claim.idx)
+    store.complete(claim, **outcome.fields())
 
 
 def _heartbeat(store: Store, claim: Claim, done: threading.Event, interval: float) -> None:

@@ -1,0 +1,299 @@
+"""The service on a real Dask cluster (a `dask scheduler` and `dask worker`s on loopback): it bakes
+the same grid as local workers, survives a killed Dask worker and a killed server, and cancels
+its futures."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.client import ClientError, wait_healthy
+from service.runner import JobGoneError, RunnerError
+from tests.conftest import REPO_ROOT, TINY_SETTINGS, RunningServer, free_port, sphere_values
+from tests.test_service_jobs import done, exr_pixels, level_events, submit, wait_until
+
+DASK_CLI = Path(sys.executable).parent / "dask"
+needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),
+                                    reason=f"the dask command line ({DASK_CLI}) is not installed")
+
+# ~0.05-1.5 s per level set on this machine: a job is still running when we act on it.
+SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
+            transport={"samples": 800, "max_bounces": 6})
+
+
+def _env() -> dict:
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    env.pop("ILLUMGRID_TOKEN", None)
+    return env
+
+
+def _kill_session(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
+@pytest.fixture(scope="module")
+def scheduler(tmp_path_factory):
+    """A `dask scheduler` on a free loopback port and a client of it for inspecting its state."""
+    from distributed import Client
+
+    port = free_port()
+    log = tmp_path_factory.mktemp("dask") / "scheduler.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen([str(DASK_CLI), "scheduler", "--host", "127.0.0.1", "--port",
+                                 str(port), "--no-dashboard"], stdout=out, stderr=subprocess.STDOUT,
+                                env=_env(), start_new_session=True)
+    address = f"tcp://127.0.0.1:{port}"
+    try:
+        client = Client(address, timeout="30s")
+    except OSError as e:
+        _kill_session(proc)
+        raise RuntimeError(f"the dask scheduler did not start: {e}\n{log.read_text()[-2000:]}") from None
+    yield address, client
+    client.close()
+    _kill_session(proc)
+
+
+@pytest.fixture
+def dask_workers(scheduler, tmp_path):
+    """Start `dask worker` processes (1 process, 1 thread each) with `start()`; killed at the end."""
+    address, client = scheduler
+    started: list[subprocess.Popen] = []
+
+    def start() -> subprocess.Popen:
+        log = open(tmp_path / f"worker-{len(started)}.log", "wb")
+        proc = subprocess.Popen([str(DASK_CLI), "worker", address, "--nworkers", "1", "--nthreads",
+                                 "1", "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT,
+                                env=_env(), cwd=str(tmp_path), start_new_session=True)
+        log.close()
+        started.append(proc)
+        alive = sum(p.poll() is None for p in started)
+        client.wait_for_workers(alive, timeout=60)
+        return proc
+
+    yield start
+    for p in started:
+        _kill_session(p)
+    deadline = time.monotonic() + 10
+    while client.scheduler_info(n_workers=-1)["workers"] and time.monotonic() < deadline:
+        time.sleep(0.1)
+
+
+def start_dask_server(data_dir: Path, scheduler: str, *, workers: int = 2,
+                      lease_seconds: float = 3.0) -> RunningServer:
+    """`serve(scheduler=...)` in a subprocess (its own session); waits for /healthz."""
+    port = free_port()
+    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
+                  scheduler=scheduler, lease_seconds=lease_seconds, log_level="warning")
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log_path = data_dir.parent / f"server-{port}.log"
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+            cwd=str(REPO_ROOT), env=_env(), stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True)
+    server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
+                           log_path=log_path, kwargs=kwargs)
+    try:
+        wait_healthy(server.url, proc, timeout=60)
+    except ClientError as e:
+        server.stop(signal.SIGKILL)
+        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
+    return server
+
+
+@pytest.fixture
+def dask_server_factory(tmp_path):
+    started: list[RunningServer] = []
+
+    def factory(scheduler: str, data_dir: Path | None = None, **kw) -> RunningServer:
+        s = start_dask_server(data_dir or tmp_path / "data", scheduler, **kw)
+        started.append(s)
+        return s
+
+    yield factory
+    for s in started:
+        s.stop()
+
+
+def illumgrid_tasks_on(client) -> list[str]:
+    """Keys of illumgrid tasks the scheduler holds now."""
+    return client.run_on_scheduler(
+        lambda dask_scheduler: [str(k) for k in dask_scheduler.tasks if str(k).startswith("illumgrid-")])
+
+
+# ----------------------------------------------------------------------------- on a real cluster
+
+@needs_dask_cli
+def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, dask_server_factory,
+                                                 server_factory, tmp_path):
+    address, client = scheduler
+    dask_workers()
+    on_dask = dask_server_factory(address, tmp_path / "dask-data")
+    local = server_factory(tmp_path / "local-data", workers=1)
+    values = sphere_values(24)
+    grids = {}
+    for name, server in (("dask", on_dask), ("local", local)):
+        with server.client() as c:
+            created = submit(c, values, TINY_SETTINGS)
+            wait_until(c, created["id"], done)
+            r = c.get(created["links"]["grid"])
+            assert r.status_code == 200, r.text
+            (tmp_path / f"{name}.exr").write_bytes(r.content)
+            grids[name] = exr_pixels(tmp_path / f"{name}.exr")
+            if name == "dask":
+                log = c.get(created["links"]["log"]).json()["entries"]
+                holders = {e["data"]["worker"] for e in log if e["event"] == "level_done"}
+                assert all(h.startswith("dask-") for h in holders), holders
+    prefixes = client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.task_prefixes))
+    assert any(p.startswith("illumgrid") for p in prefixes), f"no illumgrid task reached Dask: {prefixes}"
+    assert grids["dask"].keys() == grids["local"].keys()
+    for channel, pixels in grids["local"].items():
+        np.testing.assert_array_equal(grids["dask"][channel], pixels,
+                                      err_msg=f"{channel} differs between Dask and local workers")
+
+
+@needs_dask_cli
+def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
+        scheduler, dask_workers, dask_server_factory):
+    address, _ = scheduler
+    first = dask_workers()
+    server = dask_server_factory(address)
+    with server.client() as c:
+        job_id = submit(c, sphere_values(24), SLOW)["id"]
+        job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 1)
+        _kill_session(first)  # SIGKILL to the worker and its nanny
+        assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
+        time.sleep(1.0)
+        assert c.get(f"/jobs/{job_id}").json()["state"] == "running"
+        dask_workers()
+        job = wait_until(c, job_id, done)
+        assert sorted(level_events(c, job_id)) == list(range(6)), "each level set done exactly once"
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+        assert c.get("/stats").json()["worker_restarts"] >= 1, "the lost Dask worker is counted"
+
+
+@needs_dask_cli
+def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones(
+        scheduler, dask_workers, dask_server_factory, tmp_path):
+    address, _ = scheduler
+    dask_workers()
+    data = tmp_path / "data"
+    first = dask_server_factory(address, data)
+    with first.client() as c:
+        job_id = submit(c, sphere_values(24), SLOW)["id"]
+        job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
+    first.stop(signal.SIGKILL)
+    assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
+    levels = data / "jobs" / job_id / "levels"
+    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
+    assert len(kept) >= 2
+
+    second = dask_server_factory(address, data)
+    with second.client() as c:
+        wait_until(c, job_id, done)
+        events = level_events(c, job_id)
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
+    for name, mtime in kept.items():
+        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+
+
+@needs_dask_cli
+def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers, dask_server_factory):
+    address, client = scheduler
+    dask_workers()
+    server = dask_server_factory(address)
+    settings = dict(SLOW, isovalues={"method": "uniform", "count": 8, "range": [3.0, 10.0]})
+    with server.client() as c:
+        job_id = submit(c, sphere_values(24), settings)["id"]
+        wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 1)
+        assert illumgrid_tasks_on(client), "the job has futures on the cluster while it runs"
+        r = c.delete(f"/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["state"] == "cancelled", r.text
+        deadline = time.monotonic() + 10
+        while (keys := illumgrid_tasks_on(client)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not keys, f"the scheduler still holds the cancelled job's tasks: {keys}"
+        levels = server.data_dir / "jobs" / job_id / "levels"
+        time.sleep(1.5)  # a level set that was already running finishes, nothing starts after it
+        written = len(list(levels.glob("level_*.npz")))
+        time.sleep(1.0)
+        assert len(list(levels.glob("level_*.npz"))) == written < 8
+        assert c.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
+
+
+@needs_dask_cli
+def test_an_embedded_local_cluster_bakes_a_job(dask_server_factory):
+    server = dask_server_factory("local", workers=2)
+    with server.client() as c:
+        job_id = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
+        wait_until(c, job_id, done)
+        stats = c.get("/stats").json()
+    assert stats["workers_configured"] == 2 and stats["workers_alive"] == 2, stats
+
+
+# ----------------------------------------------------------------------------- the task functions
+
+def _job_folder(tmp_path: Path):
+    from service.store import Store
+    from service.volumes import save_normalised
+    from worker.bake import BakeSettings, plan_bake
+    from worker.volume import Volume
+
+    volume = Volume(sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    plan = plan_bake(volume, BakeSettings.model_validate(TINY_SETTINGS))
+    files = Store(tmp_path / "data").files("A" * 16)
+    files.root.mkdir(parents=True)
+    save_normalised(volume, files.volume_npz)
+    return files, volume, plan
+
+
+def test_illuminate_task_writes_the_level_result_and_reuses_it(tmp_path):
+    from service.dask_runner import illuminate_task
+    from worker.bake import LevelResult, illuminate_level
+
+    files, volume, plan = _job_folder(tmp_path)
+    outcome = illuminate_task(str(files.root), plan.to_json(), 1)
+    written = LevelResult.load(files.level_npz(1))
+    expected = illuminate_level(volume, plan, 1)
+    np.testing.assert_array_equal(written.total, expected.total)
+    np.testing.assert_array_equal(written.wall_total, expected.wall_total)
+    assert outcome.rays == expected.stats["rays"] > 0 and "reused" not in outcome.message
+    mtime = files.level_npz(1).stat().st_mtime_ns
+    again = illuminate_task(str(files.root), plan.to_json(), 1)
+    assert "reused" in again.message and files.level_npz(1).stat().st_mtime_ns == mtime
+    assert not list(files.level_npz(1).parent.glob(".*")), "no temporary file is left behind"
+
+
+def test_a_task_of_a_deleted_job_writes_nothing(tmp_path):
+    import shutil
+
+    from service.dask_runner import illuminate_task
+
+    files, _, plan = _job_folder(tmp_path)
+    plan_json = plan.to_json()
+    illuminate_task(str(files.root), plan_json, 0)
+    shutil.rmtree(files.root)
+    with pytest.raises(JobGoneError):
+        illuminate_task(str(files.root), plan_json, 1)
+    assert not files.root.exists(), "the deleted job's folder was recreated"
+
+
+def test_scheduler_address_is_checked_before_serving():
+    from service.dask_runner import check_scheduler_address
+
+    with pytest.raises(RunnerError, match="tcp://HOST:PORT"):
+        check_scheduler_address("http://127.0.0.1")
+    with pytest.raises(RunnerError, match="no Dask scheduler answers"):
+        check_scheduler_address(f"tcp://127.0.0.1:{free_port()}", timeout=2.0)
