@@ -311,6 +311,10 @@ function createBuffers() {
     rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
     cellWords: new Int32Array(BRICK * BRICK), // corner words of its cell rows, (k, j)
     tasks: new Int32Array(BRICK_VERTICES + 3), // its vertices' edges, taskOf() | axis << 9
+    aboveStamp: new Int32Array(0), // sign words shared with the next brick down and forward
+    aboveRows: new Int32Array(0),
+    behindStamp: new Int32Array(0),
+    behindRows: new Int32Array(0),
     caseOffsets: null, // caseOffsets() for the last W and plane size
   };
 }
@@ -435,6 +439,19 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
   const steps = new Int32Array([1, W, WH]); // sample index step along each axis
   const along = new Float64Array([1, 0, 0, 0, 1, 0, 0, 0, 1]); // unit step of each axis, (axis, xyz)
   let { positions, normals, indices } = buffers;
+  // The bottom-plane words of the last cut brick of each (bx, by) column, with its bz; the
+  // front-row words of the last cut brick of each bx, with its bz * nby + by.
+  if (buffers.aboveStamp.length < nbx * nby) {
+    buffers.aboveStamp = new Int32Array(nbx * nby);
+    buffers.aboveRows = new Int32Array(nbx * nby * ROW);
+  }
+  if (buffers.behindStamp.length < nbx) {
+    buffers.behindStamp = new Int32Array(nbx);
+    buffers.behindRows = new Int32Array(nbx * ROW);
+  }
+  const { aboveStamp, aboveRows, behindStamp, behindRows } = buffers;
+  aboveStamp.fill(-1);
+  behindStamp.fill(-1);
   let nv = 0;
   let ni = 0;
   for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
@@ -455,10 +472,23 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
         const x1 = Math.min(x0 + BRICK, W - 1);
         const span = x1 - x0;
         const vBrick = (z0 * H + y0) * W + x0;
-        // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows.
-        for (let k = z0; k <= z1; k++) {
-          for (let j = y0; j <= y1; j++) {
-            const v = (k * H + j) * W + x0;
+        // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows. Its top plane is
+        // the bottom plane of the brick above, its back rows the front rows of the brick behind:
+        // where those were cut (visited just before, in descending order), their words are reused.
+        const column = by * nbx + bx;
+        const fromAbove = z1 === z0 + BRICK && aboveStamp[column] === bz + 1;
+        const fromBehind = y1 === y0 + BRICK && behindStamp[bx] === bz * nby + by + 1;
+        for (let lk = 0; lk <= z1 - z0; lk++) {
+          if (lk === BRICK && fromAbove) {
+            for (let lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
+            continue;
+          }
+          for (let lj = 0; lj <= y1 - y0; lj++) {
+            if (lj === BRICK && fromBehind) {
+              rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
+              continue;
+            }
+            const v = vBrick + lk * WH + lj * W;
             let bits;
             if (span === BRICK) {
               // Booleans in bitwise operators compile to set-on-compare; a ?: would branch, and
@@ -469,9 +499,13 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
               bits = 0;
               for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso) << (4 * s);
             }
-            rowBits[(k - z0) * ROW + j - y0] = bits;
+            rowBits[lk * ROW + lj] = bits;
           }
         }
+        aboveStamp[column] = bz;
+        for (let lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
+        behindStamp[bx] = bz * nby + by;
+        for (let lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
         // (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree.
         const cellMask = (1 << (4 * span)) - 1;
         let low = 0; // cut bits of cell layers 0, 1: bit 16 (lk & 1) + 4 lj + li
@@ -521,8 +555,10 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
               nv = farFaceTasks(edgeIds, tasks, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
                 z0 + lk === kEnd - 1, TABLE_CODE[code], e0, e1, W3);
             }
-            // All 15 corners written, the count advanced by the case's: no loop exit to predict.
+            // The first 9 corners written whatever the case (3 of 4 cut cells have at most 3
+            // triangles), the count advanced by the case's: no loop exit to predict.
             const o = ((slot + 1) >> 3) * 4096 + code * 16;
+            const count = CORNER_COUNT[code];
             indices[ni] = edgeIds[e0 + offsets[o]];
             indices[ni + 1] = edgeIds[e0 + offsets[o + 1]];
             indices[ni + 2] = edgeIds[e0 + offsets[o + 2]];
@@ -532,13 +568,8 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
             indices[ni + 6] = edgeIds[e0 + offsets[o + 6]];
             indices[ni + 7] = edgeIds[e0 + offsets[o + 7]];
             indices[ni + 8] = edgeIds[e0 + offsets[o + 8]];
-            indices[ni + 9] = edgeIds[e0 + offsets[o + 9]];
-            indices[ni + 10] = edgeIds[e0 + offsets[o + 10]];
-            indices[ni + 11] = edgeIds[e0 + offsets[o + 11]];
-            indices[ni + 12] = edgeIds[e0 + offsets[o + 12]];
-            indices[ni + 13] = edgeIds[e0 + offsets[o + 13]];
-            indices[ni + 14] = edgeIds[e0 + offsets[o + 14]];
-            ni += CORNER_COUNT[code];
+            for (let q = 9; q < count; q++) indices[ni + q] = edgeIds[e0 + offsets[o + q]];
+            ni += count;
           }
         }
         // (4) The brick's vertices. Central differences need a sample either side of both ends
