@@ -1,0 +1,247 @@
+"""Speed against accuracy: held-out error of what the viewer shows against bake time, per method.
+
+For each demo volume, references are traced at held-out isovalues (`worker.accuracy`, cached on
+disk); every configuration is baked (level results cached too), written to and read back from
+the grid file, shaded as the viewer does (`worker.shade`) and compared. Bake time is the time on
+2 processes: isovalue choice + (sum of the level sets' illumination seconds) / 2 + assembly,
+taken from the level results' own timings so that cached re-runs report the same figures.
+
+    .venv/bin/python benchmarks/speed_accuracy.py [--quick] [--demos head,fluid,...]
+
+writes docs/speed_accuracy.png (error against time, log-log, Pareto front per panel) and
+docs/speed_accuracy.csv (one row per configuration and mode).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.demos import make_demo
+from worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
+                             luminance, reference_level_set, shading_error)
+from worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
+from worker.gridfile import read_grid
+from worker.levelset import extract_level_set
+from worker.shade import shade_level_set
+
+ROOT = Path(__file__).resolve().parent.parent
+PROCESSES = 2
+
+# Illumination configurations (what the level sets' tracing depends on) ...
+LIGHT_FULL = {
+    "adaptive r64 s32": {},
+    "adaptive r32 s16": {"grid": {"resolution": 32}, "transport": {"samples": 16}},
+    "adaptive r32 s64": {"grid": {"resolution": 32}, "transport": {"samples": 64}},
+    "adaptive r64 s8": {"transport": {"samples": 8}},
+    "uniform24 r64 s16": {"isovalues": {"method": "uniform", "count": 24}, "transport": {"samples": 16}},
+    "adaptive15-50 r64 s32": {"isovalues": {"min_count": 15, "max_count": 50}},
+    "adaptive r128 s4": {"grid": {"resolution": 128}, "transport": {"samples": 4}},
+}
+LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
+                                          "uniform24 r64 s16")}
+LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
+               "adaptive r32 s4": {"grid": {"resolution": 32}, "transport": {"samples": 4}}}
+# ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing).
+ASSEMBLY = {
+    "bracket k16": ({"method": "bracket", "neighbours": 16}, "linear"),
+    "shepard k16": ({"method": "shepard", "neighbours": 16}, "linear"),
+}
+ASSEMBLY_EXTRA = {  # on the default illumination only
+    "bracket k4": ({"method": "bracket", "neighbours": 4}, "linear"),
+    "shepard k32 p1": ({"method": "shepard", "neighbours": 32, "power": 1.0}, "linear"),
+    "bracket k16 nearest": ({"method": "bracket", "neighbours": 16}, "nearest"),
+}
+COLOURS = {"grid": "tab:blue", "hybrid": "tab:orange", "local": "tab:gray", "ao": "tab:green"}
+
+
+def merged(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merged(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def light_plan(volume, overrides: dict):
+    """The plan of a configuration, and the canonical plan its level sets are traced with.
+
+    The canonical plan lists the isovalues explicitly and fixes the grid's interpolation fields,
+    so configurations that trace the same level sets share the cached level results.
+    """
+    settings = BakeSettings.model_validate(overrides)
+    plan = plan_bake(volume, settings)
+    canon = settings.model_copy(update={
+        "isovalues": settings.isovalues.model_copy(update={"method": "explicit", "values": list(plan.isovalues),
+                                                           "min_count": 1}),
+        "grid": settings.grid.model_copy(update={"method": "bracket", "neighbours": 16, "power": 2.0})})
+    return plan, dataclasses.replace(plan, settings=canon)
+
+
+def bake_seconds(plan, results, seconds_grid: float) -> float:
+    """Bake time on PROCESSES processes from the recorded per-level timings."""
+    return plan.report.get("seconds", 0.0) + sum(r.stats["seconds"] for r in results) / PROCESSES + seconds_grid
+
+
+def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
+             log) -> list[dict]:
+    volume = make_demo(name, size)
+    default_plan = plan_bake(volume, BakeSettings())
+    lo, hi = default_plan.report["range"]
+    refs = []
+    for c in held_out_isovalues(lo, hi):
+        ref = reference_level_set(volume, default_plan.scene, float(c), points=points,
+                                  cache_dir=cache / "references")
+        if ref is not None:
+            refs.append(ref)
+            log(f"  reference c={c:.4g}: {ref.samples} paths/vertex, stderr {ref.relative_stderr:.2%}")
+    level_sets = {r.isovalue: extract_level_set(volume, r.isovalue) for r in refs}
+    ref_stderr = float(np.sqrt(np.mean([r.relative_stderr ** 2 for r in refs])))
+    rows = []
+
+    def row(config, mode, seconds, errors, **kw):
+        e = np.array([x.rms for x in errors])
+        rows.append(dict(demo=name, size=size, config=config, mode=mode, seconds=seconds,
+                         error=float(np.sqrt(np.mean(e ** 2))), error_max=float(e.max()),
+                         p95=float(np.mean([x.p95 for x in errors])),
+                         bias=float(np.mean([x.bias for x in errors])),
+                         per_isovalue=" ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, errors)),
+                         reference_stderr=ref_stderr, load=round(os.getloadavg()[0], 1), **kw))
+        log(f"  {config:<34} {mode:<7} {seconds:8.1f} s  error {rows[-1]['error']:.2%}"
+            f" (max {rows[-1]['error_max']:.2%})")
+
+    # baselines: local lighting (headlight along the camera's forward axis) and vicinity shading
+    forward = np.asarray(default_plan.scene.forward)
+    albedo = default_plan.scene.object.albedo
+    pred = [luminance(headlight(r.normals, forward, albedo)) for r in refs]
+    a = fit_scale(pred, refs)
+    errs = [shading_error(a * headlight(r.normals, forward, albedo), r) for r in refs]
+    row("headlight (fitted scale)", "local", 0.1, errs, levels=0, points=0, samples=0)
+    t0, ao_rays, ao = time.perf_counter(), 64, []
+    for r in refs:
+        ao.append(ambient_occlusion(level_sets[r.isovalue], r.vertex_index, ao_rays,
+                                    np.random.default_rng(1)))
+    per_vertex = (time.perf_counter() - t0) / sum(len(r.vertex_index) for r in refs)
+    vertices = np.mean([r.meta["vertices"] for r in refs])
+    a = fit_scale(ao, refs)
+    tint = np.asarray(albedo) / luminance(np.asarray(albedo))
+    errs = [shading_error(a * o[:, None] * tint[None], r) for o, r in zip(ao, refs)]
+    # AO time: every vertex of as many level sets as the default bake has
+    row(f"ambient occlusion {ao_rays} rays (fitted)", "ao", per_vertex * vertices * len(default_plan.isovalues),
+        errs, levels=len(default_plan.isovalues), points=int(vertices), samples=ao_rays)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for lname, over in light.items():
+            plan, canon = light_plan(volume, over)
+            t0 = time.perf_counter()
+            results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
+            traced = time.perf_counter() - t0
+            assemblies = dict(ASSEMBLY, **(ASSEMBLY_EXTRA if extra and lname == "adaptive r64 s32" else {}))
+            if lname.startswith("adaptive15-50"):
+                assemblies = {"shepard k16": ASSEMBLY["shepard k16"]}  # the paper's own method
+            for aname, (grid_over, lookup) in assemblies.items():
+                settings = plan.settings.model_copy(update={"grid": plan.settings.grid.model_copy(update=grid_over)})
+                p = dataclasses.replace(canon, settings=settings)
+                t1 = time.perf_counter()
+                assembled = assemble(volume, p, results)
+                seconds = bake_seconds(plan, results, time.perf_counter() - t1)
+                f = Path(tmp) / "grid.exr"
+                write_bake(f, volume, p, assembled)
+                gf = read_grid(f)
+                for mode in ("grid", "hybrid"):
+                    errs = []
+                    for r in refs:
+                        s = shade_level_set(gf, volume, r.isovalue, mode, direct_samples=256,
+                                            rng=np.random.default_rng(2), vertex_index=r.vertex_index,
+                                            lookup=lookup)
+                        errs.append(shading_error(s.radiance, r, s.radiance_stderr))
+                    row(f"{lname} {aname}", mode, seconds, errs, levels=len(plan.isovalues),
+                        points=assembled.meta["points"], samples=plan.settings.transport.samples,
+                        traced_now_s=traced)
+    return rows
+
+
+def pareto(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point beats in both time and error, by time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], np.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def chart(rows: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    demos = list(dict.fromkeys(r["demo"] for r in rows))
+    fig, axes = plt.subplots(1, len(demos), figsize=(5.2 * len(demos), 4.6), squeeze=False)
+    for ax, demo in zip(axes[0], demos):
+        mine = [r for r in rows if r["demo"] == demo]
+        for mode in COLOURS:
+            sel = [r for r in mine if r["mode"] == mode]
+            if sel:
+                ax.scatter([r["seconds"] for r in sel], [max(r["error"], 1e-4) for r in sel],
+                           c=COLOURS[mode], label=mode, s=28, edgecolors="k", linewidths=0.4)
+        pts = [(r["seconds"], max(r["error"], 1e-4)) for r in mine]
+        front = pareto(pts)
+        ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=0.8, label="Pareto front")
+        for i in front:
+            ax.annotate(mine[i]["config"], pts[i], fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for goal in (0.05, 0.02):
+            ax.axhline(goal, color="r", lw=0.5, ls=":")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("bake time on 2 processes (s)")
+        ax.set_ylabel("held-out relative RMS error of luminance")
+        ax.set_title(f"{demo} {mine[0]['size']}^3 (ref. stderr {mine[0]['reference_stderr']:.2%})", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="small volumes, few configurations (minutes)")
+    ap.add_argument("--demos", default="head,fluid,neuron,pasta")
+    ap.add_argument("--head-size", type=int, default=100)
+    ap.add_argument("--size", type=int, default=48, help="size of the other demos")
+    ap.add_argument("--points", type=int, default=512, help="reference vertices per level set")
+    ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"))
+    args = ap.parse_args()
+    log = lambda s: print(s, flush=True)
+    log(f"load average {os.getloadavg()}")
+    rows = []
+    for name in args.demos.split(","):
+        size = (48 if args.quick else args.head_size) if name == "head" else (32 if args.quick else args.size)
+        light = LIGHT_QUICK if args.quick else (LIGHT_FULL if name == "head" else LIGHT_SMALL)
+        log(f"{name} {size}^3")
+        rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
+                         points=min(args.points, 128) if args.quick else args.points, log=log)
+        write(rows, Path(args.out + ("_quick" if args.quick else "")))
+    log(f"load average {os.getloadavg()}")
+
+
+def write(rows: list[dict], out: Path) -> None:
+    """The CSV and the chart of the rows so far."""
+    suffix = ""
+    with open(f"{out}{suffix}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+        w.writeheader()
+        w.writerows(rows)
+    chart(rows, Path(f"{out}{suffix}.png"))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,161 @@
+"""The error measure, the references and the viewer-side shading (worker.accuracy, worker.shade)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worker.accuracy import (AccuracyError, Reference, ambient_occlusion, fit_scale, headlight,
+                             luminance, reference_level_set, sample_vertices, shading_error,
+                             vertex_areas)
+from worker.bake import BakeSettings, bake, plan_bake, write_bake
+from worker.gridfile import read_grid
+from worker.levelset import extract_level_set
+from worker.shade import ShadeError, shade_level_set
+from worker.volume import Volume
+
+
+def ball(n=20, radius=0.3):
+    """f = 1 - r / radius over [-0.5, 0.5]^3 (world units): the unit-radius-0.3 ball is f > 0."""
+    x = (np.arange(n) - (n - 1) / 2) / (n - 1)
+    z, y, xx = np.meshgrid(x, x, x, indexing="ij")
+    r = np.sqrt(xx * xx + y * y + z * z)
+    h = 1.0 / (n - 1)
+    return Volume((1 - r / radius).astype(np.float32), (h, h, h), (-0.5, -0.5, -0.5))
+
+
+def fake_reference(Y, stderr, weight=None):
+    m = len(Y)
+    rgb = np.repeat(np.asarray(Y, np.float64)[:, None], 3, axis=1)
+    se = np.repeat(np.asarray(stderr, np.float64)[:, None], 3, axis=1)
+    return Reference(isovalue=0.0, vertex_index=np.arange(m),
+                     weight=np.ones(m) if weight is None else np.asarray(weight, np.float64),
+                     points=np.zeros((m, 3)), normals=np.zeros((m, 3)), radiance=rgb.astype(np.float32),
+                     direct=rgb.astype(np.float32), stderr=se.astype(np.float32), samples=1)
+
+
+def test_luminance_of_white_is_one_and_weights_are_rec709():
+    assert luminance(np.ones(3)) == pytest.approx(1.0)
+    assert luminance([0.0, 1.0, 0.0]) == pytest.approx(0.7152)
+
+
+def test_vertex_areas_sum_to_the_mesh_area_a_third_per_face():
+    v = np.array([[0, 0, 0], [2, 0, 0], [2, 3, 0], [0, 3, 0]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    a = vertex_areas(v, f)
+    assert a.sum() == pytest.approx(6.0)
+    assert a == pytest.approx([2.0, 1.0, 2.0, 1.0])  # vertices 0 and 2 touch both faces
+
+
+def test_error_is_relative_rms_and_bias_of_a_scaled_shading():
+    rng = np.random.default_rng(0)
+    ref = fake_reference(rng.uniform(0.5, 1.5, 400), np.zeros(400))
+    e = shading_error(1.1 * ref.radiance, ref)
+    assert e.rms == pytest.approx(0.1, rel=1e-4), f"10 % too bright should err 10 %, got {e.rms}"
+    assert e.bias == pytest.approx(0.1, rel=1e-3)
+    assert all(c == pytest.approx(0.1, rel=1e-4) for c in e.rms_rgb)
+    assert 0 < e.p95 <= e.max
+
+
+def test_reference_noise_is_subtracted_from_the_error():
+    rng = np.random.default_rng(1)
+    truth = rng.uniform(0.5, 1.5, 20000)
+    sigma = 0.05 * truth
+    ref = fake_reference(truth + rng.normal(0, 1, truth.size) * sigma, sigma)
+    exact = np.repeat(truth[:, None], 3, axis=1)
+    raw = np.sqrt(np.mean((truth - luminance(ref.radiance)) ** 2) / np.mean(luminance(ref.radiance) ** 2))
+    e = shading_error(exact, ref)
+    assert raw > 0.04, "the test's reference should be noisy"
+    assert e.rms < 0.01, f"an exact shading should err ~0 once the reference's noise is removed, got {e.rms}"
+
+
+def test_error_refuses_mismatched_rows():
+    ref = fake_reference(np.ones(4), np.zeros(4))
+    with pytest.raises(AccuracyError):
+        shading_error(np.ones((5, 3)), ref)
+
+
+def test_area_weighted_draw_estimates_the_area_weighted_mean():
+    rng = np.random.default_rng(2)
+    areas = rng.uniform(0.0, 1.0, 5000) ** 4
+    values = rng.uniform(0, 1, 5000)
+    idx, w = sample_vertices(areas, 20000, rng)
+    assert np.sum(w) == 20000
+    truth = np.sum(areas * values) / areas.sum()
+    assert np.sum(w * values[idx]) / np.sum(w) == pytest.approx(truth, abs=0.01)
+
+
+def test_fit_scale_recovers_a_known_factor():
+    ref = fake_reference(np.linspace(1, 2, 50), np.zeros(50))
+    assert fit_scale([luminance(ref.radiance) / 3.0], [ref]) == pytest.approx(3.0)
+
+
+def test_headlight_is_albedo_over_pi_times_the_cosine_either_side():
+    n = np.array([[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0]])
+    L = headlight(n, [0, 0, -2.0], (0.5, 0.5, 0.5))
+    assert L[:, 0] == pytest.approx([0.5 / np.pi, 0.5 / np.pi, 0.0])
+
+
+def test_convex_ball_is_unoccluded_and_a_cavity_is_closed():
+    ls = extract_level_set(ball(), 0.0)
+    idx = np.arange(0, len(ls.vertices), 7)
+    open_ = ambient_occlusion(ls, idx, 32, np.random.default_rng(0))
+    assert open_.min() > 0.95, "rays leaving a convex ball outward should escape"
+    # seen from inside (normals flipped) the sphere closes every ray
+    inside = type(ls)(ls.isovalue, ls.vertices, ls.faces, -ls.normals, ls.grad_mag)
+    assert ambient_occlusion(inside, idx, 32, np.random.default_rng(0)).max() < 0.05
+
+
+@pytest.fixture(scope="module")
+def ball_bake(tmp_path_factory):
+    volume = ball(20)
+    settings = BakeSettings.model_validate({"grid": {"resolution": 12}, "transport": {"samples": 16},
+                                            "wall_samples": 8, "wall_resolution": 2,
+                                            "isovalues": {"method": "uniform", "count": 5, "range": (-0.2, 0.6)}})
+    plan, assembled = bake(volume, settings, processes=1)
+    path = tmp_path_factory.mktemp("bake") / "grid.exr"
+    write_bake(path, volume, plan, assembled)
+    return volume, plan, read_grid(path)
+
+
+def test_reference_reaches_its_stderr_target_and_is_read_back_from_cache(ball_bake, tmp_path):
+    volume, plan, _ = ball_bake
+    kw = dict(points=64, target_stderr=0.02, pilot_samples=32, max_samples=4096, cache_dir=tmp_path)
+    ref = reference_level_set(volume, plan.scene, 0.1, **kw)
+    assert ref.relative_stderr <= 0.02 * 1.15, f"stderr {ref.relative_stderr} above the 2 % target"
+    again = reference_level_set(volume, plan.scene, 0.1, **kw)
+    assert np.array_equal(again.radiance, ref.radiance) and again.samples == ref.samples
+    other = reference_level_set(volume, plan.scene, 0.2, **kw)
+    assert len(list(tmp_path.rglob("*.npz"))) == 2, "each isovalue gets its own cache file"
+    assert not np.array_equal(other.points[:5], ref.points[:5])
+
+
+def test_hybrid_direct_light_matches_the_reference_direct(ball_bake, tmp_path):
+    volume, plan, gf = ball_bake
+    ref = reference_level_set(volume, plan.scene, 0.1, points=64, target_stderr=0.03, pilot_samples=32,
+                              max_samples=2048)
+    s = shade_level_set(gf, volume, 0.1, "hybrid", direct_samples=512, rng=np.random.default_rng(3),
+                        vertex_index=ref.vertex_index)
+    Yd, Yref = luminance(s.radiance_direct), luminance(ref.direct)
+    rel = np.sqrt(np.mean((Yd - Yref) ** 2) / np.mean(Yref ** 2))
+    assert rel < 0.1, f"traced direct light differs from the reference's by {rel:.1%}"
+    assert np.allclose(s.radiance, s.radiance_direct + s.radiance_indirect, atol=1e-6)
+
+
+def test_grid_mode_returns_the_grid_lookup_and_shading_errs_little_on_a_ball(ball_bake):
+    volume, plan, gf = ball_bake
+    c = float(np.mean(plan.isovalues[1:3]))  # between two baked isovalues
+    ref = reference_level_set(volume, plan.scene, c, points=128, target_stderr=0.02, pilot_samples=32,
+                              max_samples=4096)
+    for mode, bound in (("grid", 0.35), ("hybrid", 0.2)):
+        s = shade_level_set(gf, volume, c, mode, direct_samples=256, rng=np.random.default_rng(4),
+                            vertex_index=ref.vertex_index)
+        e = shading_error(s.radiance, ref, s.radiance_stderr)
+        assert e.rms < bound, f"{mode} errs {e.rms:.1%} on a lone ball (bound {bound:.0%})"
+
+
+def test_shade_rejects_unknown_mode_and_a_foreign_volume(ball_bake):
+    volume, _, gf = ball_bake
+    with pytest.raises(ShadeError):
+        shade_level_set(gf, volume, 0.1, "bogus", rng=np.random.default_rng(0))
+    with pytest.raises(ShadeError):
+        shade_level_set(gf, ball(16), 0.1, "grid", rng=np.random.default_rng(0))
