@@ -725,6 +725,7 @@ def sweep(store: Store, config: ServiceConfig) -> list[str]:
     """One pass of the sweeper: expire finished jobs, drop abandoned uploads; the expired ids."""
     expired = store.expire_finished(config.expire_after_s)
     store.sweep_incoming(config.upload_timeout_s + 60.0)
+    store.restore_reserve()
     if expired:
         _log.info("expired %d finished jobs: %s", len(expired), ", ".join(expired))
     return expired

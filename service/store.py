@@ -9,6 +9,10 @@ before their task is marked done, so a done task always has its file, and `compl
 the file's SHA-256 (`digest`): a result damaged on disk later is found by `verify_result` before it
 is served, and a damaged level result is recomputed before the grid is assembled from it.
 
+A full disk: the store keeps a reserve file (`reserve_bytes`) beside the database and gives it up
+when a write transaction finds the disk nearly full (or fails on a full disk), so the failure of whatever filled the
+disk can still be recorded; `restore_reserve` puts it back once there is room.
+
 Finished jobs expire (`expire_finished`); disk use of the data folder is measured at most once per
 `max_age_s` (`disk_usage`). A write that finds the database locked by another process waits
 `busy_timeout_s` and then raises `sqlite3.OperationalError` ("database is locked"); the API turns
@@ -89,6 +93,8 @@ CREATE INDEX IF NOT EXISTS jobs_finished ON jobs(state, finished);
 _WAL_PAGES = 256
 _WAL_LIMIT_BYTES = 2 << 20
 FINISHED_STATES = ("done", "failed", "cancelled")
+RESERVE_NAME = "reserve.bin"
+_LOW_FREE_BYTES = 256 << 10  # below this much free space a write gives up the reserve first
 
 
 class StoreError(RuntimeError):
@@ -200,14 +206,17 @@ class Store:
         Claims of one task before its job fails (a task that kills its worker every time).
     busy_timeout_s : float
         How long a write waits for another process's write lock before it raises.
+    reserve_bytes : int
+        Size of the reserve file given up for the database when the disk is nearly full.
     """
 
     def __init__(self, data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                 max_attempts: int = 3, busy_timeout_s: float = 30.0):
+                 max_attempts: int = 3, busy_timeout_s: float = 30.0, reserve_bytes: int = 1 << 20):
         self.data_dir = Path(data_dir)
         self.lease_seconds = float(lease_seconds)
         self.max_attempts = int(max_attempts)
         self.busy_timeout_s = float(busy_timeout_s)
+        self.reserve_bytes = int(reserve_bytes)
         (self.data_dir / "jobs").mkdir(parents=True, exist_ok=True)
         (self.data_dir / "incoming").mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / "illumgrid.db"
@@ -220,6 +229,7 @@ class Store:
             db.executescript(_SCHEMA)
             if "digest" not in {r[1] for r in db.execute("PRAGMA table_info(tasks)")}:
                 db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
+        self.restore_reserve()
 
     # ------------------------------------------------------------------ plumbing
     @contextmanager
@@ -239,20 +249,57 @@ class Store:
     @contextmanager
     def _write(self):
         """One write transaction, taking the write lock at its start."""
+        if self.reserve_bytes and shutil.disk_usage(self.data_dir).free < _LOW_FREE_BYTES:
+            self._release_reserve()
         with self._connect() as db:
             db.execute("BEGIN IMMEDIATE")
             try:
                 yield db
             except BaseException:
-                db.execute("ROLLBACK")
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
                 raise
-            db.execute("COMMIT")
+            try:
+                db.execute("COMMIT")
+            except sqlite3.OperationalError as e:
+                if "full" not in str(e) or not db.in_transaction or not self._release_reserve():
+                    if db.in_transaction:
+                        db.execute("ROLLBACK")
+                    raise
+                db.execute("COMMIT")  # with the reserve's room
 
     @staticmethod
     def _log(db, job_id: str, event: str, message: str, task: int | None = None,
              data: dict | None = None, now: float | None = None) -> None:
         db.execute("INSERT INTO log(job_id, time, event, task, message, data) VALUES (?,?,?,?,?,?)",
                    (job_id, now or time.time(), event, task, message, json.dumps(data or {})))
+
+    def _release_reserve(self) -> bool:
+        """Delete the reserve file; whether there was one."""
+        try:
+            os.unlink(self.data_dir / RESERVE_NAME)
+        except FileNotFoundError:
+            return False
+        return True
+
+    def restore_reserve(self) -> bool:
+        """Write the reserve file if it is missing and the disk has room (4x its size); whether
+        it is in place now."""
+        path = self.data_dir / RESERVE_NAME
+        if not self.reserve_bytes or path.exists():
+            return path.exists()
+        if shutil.disk_usage(self.data_dir).free < 4 * self.reserve_bytes:
+            return False
+        tmp = path.with_name(f".{RESERVE_NAME}.{secrets.token_hex(4)}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                f.write(bytes(self.reserve_bytes))  # zeros written, not a sparse file
+            os.replace(tmp, path)
+        except OSError:
+            return False
+        finally:
+            tmp.unlink(missing_ok=True)
+        return True
 
     def files(self, job_id: str) -> JobFiles:
         """The folder layout of job `job_id` (the id must have passed `is_job_id`)."""

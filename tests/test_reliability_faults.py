@@ -1,0 +1,241 @@
+"""Faults the service survives: a full disk, a database locked by another process, result files
+damaged on disk. (Workers and the server killed mid-job: tests/test_service_jobs.py and
+tests/test_service_restart.py.)"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.client import ClientError, wait_healthy
+from tests.conftest import REPO_ROOT, TINY_SETTINGS, RunningServer, free_port, npy_bytes, sphere_values
+from tests.test_service_jobs import done, exr_pixels, submit, wait_until
+
+
+def start_with(data_dir: Path, *, token: str | None = None, workers: int = 2,
+               lease_seconds: float = 3.0, log_dir: Path | None = None, **options) -> RunningServer:
+    """Like `tests.conftest.start_server`, passing further `ServiceConfig` fields to `serve`."""
+    port = free_port()
+    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers, token=token,
+                  lease_seconds=lease_seconds, log_level="warning", **options)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    log_path = (log_dir or data_dir.parent) / f"server-{port}.log"
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    env.pop("ILLUMGRID_TOKEN", None)
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+            cwd=str(REPO_ROOT), env=env, stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True)
+    server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
+                           log_path=log_path, token=token, kwargs=kwargs)
+    try:
+        wait_healthy(server.url, proc, timeout=60, token=token)
+    except ClientError as e:
+        server.stop(signal.SIGKILL)
+        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
+    return server
+
+
+@pytest.fixture
+def servers(tmp_path):
+    """`servers(data_dir, **options)` starts a server; all are stopped at the end."""
+    started: list[RunningServer] = []
+
+    def factory(data_dir: Path | None = None, **options) -> RunningServer:
+        s = start_with(data_dir or tmp_path / "data", log_dir=tmp_path, **options)
+        started.append(s)
+        return s
+
+    yield factory
+    for s in started:
+        s.stop()
+
+
+def expect(r, status: int, *words: str) -> dict:
+    assert r.status_code == status, f"expected {status}, got {r.status_code}: {r.text}"
+    body = r.json()
+    for w in words:
+        assert w.lower() in body["detail"].lower(), f"{w!r} not named in {body['detail']!r}"
+    return body
+
+
+# ----------------------------------------------------------------------------- a full disk
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """An 8 MiB tmpfs mounted at tmp_path/disk (skipped where mounting is not permitted)."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(where)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}")
+    yield where
+    subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def fill(disk: Path, leave_bytes: int) -> Path:
+    """A file taking all the free space of `disk` but `leave_bytes`."""
+    filler = disk / "filler"
+    size = shutil.disk_usage(disk).free - leave_bytes
+    with open(filler, "wb") as f:
+        for _ in range(size >> 16):
+            f.write(bytes(1 << 16))
+    return filler
+
+
+def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(small_disk, servers):
+    data = small_disk / "data"
+    big = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 1, "range": [28.0, 28.0]},
+               grid={"resolution": 96})  # a level result of ~1 MB
+    first = servers(data, workers=0)
+    with first.client() as c:
+        job_id = submit(c, sphere_values(64), big)["id"]
+    first.stop()
+    filler = fill(small_disk, leave_bytes=400 << 10)  # room for the database, not for the result
+
+    second = servers(data)
+    with second.client() as c:
+        deadline = time.monotonic() + 60
+        while (job := c.get(f"/jobs/{job_id}").json())["state"] != "failed":
+            assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
+            time.sleep(0.2)
+        assert "no space left" in job["error"].lower(), job["error"]
+        expect(c.get(f"/jobs/{job_id}/grid.exr"), 409)
+        # An upload that does not fit is refused with a message and leaves nothing behind.
+        expect(c.post("/jobs", files={"file": ("v.npy", npy_bytes(sphere_values(64)))},
+                      data={"settings": json.dumps(TINY_SETTINGS)}), 507, "disk is full")
+        assert not list((data / "incoming").iterdir()), "a refused upload left its part file"
+        assert c.get("/healthz").status_code == 200 and c.get("/jobs").status_code == 200
+        assert c.get("/stats").status_code == 200
+        filler.unlink()
+        # With room again the service works: the new job bakes and its grid is served.
+        again = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
+        wait_until(c, again, done, timeout=60)
+        assert c.get(f"/jobs/{again}/grid.exr").status_code == 200
+        # Whatever lies under a result's own name is whole (written to a temporary file first).
+        from worker.bake import LevelResult
+
+        for path in (data / "jobs" / job_id / "levels").glob("level_*.npz"):
+            LevelResult.load(path)
+
+
+# ----------------------------------------------------------------------------- a locked database
+
+LOCKER = """
+import sqlite3, sys, time
+db = sqlite3.connect(sys.argv[1], isolation_level=None)
+db.execute("BEGIN IMMEDIATE")
+print("locked", flush=True)
+time.sleep(float(sys.argv[2]))
+db.execute("ROLLBACK")
+"""
+
+
+def test_database_locked_by_another_process_is_503_with_a_message_never_500(servers, tmp_path):
+    s = servers(workers=0, db_busy_timeout_s=0.5)
+    with s.client() as c:
+        job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
+        locker = subprocess.Popen([sys.executable, "-c", LOCKER, str(s.data_dir / "illumgrid.db"), "4"],
+                                  stdout=subprocess.PIPE, text=True)
+        try:
+            assert locker.stdout.readline().strip() == "locked"
+            r = c.post("/jobs", files={"file": ("v.npy", npy_bytes(sphere_values(12)))},
+                       data={"settings": json.dumps(TINY_SETTINGS)})
+            expect(r, 503, "database", "locked")
+            assert int(r.headers["retry-after"]) > 0
+            expect(c.delete(f"/jobs/{job_id}"), 503, "locked")
+            # Reads go on: the WAL lets readers past a writer.
+            assert c.get(f"/jobs/{job_id}").json()["state"] == "queued"
+            assert c.get("/jobs").status_code == 200 and c.get("/stats").status_code == 200
+        finally:
+            locker.wait(10)
+        assert not list((s.data_dir / "incoming").iterdir())
+        assert [p.name for p in (s.data_dir / "jobs").iterdir()] == [job_id], \
+            "the refused upload left a job folder"
+        assert c.post("/jobs", files={"file": ("v.npy", npy_bytes(sphere_values(12)))},
+                      data={"settings": json.dumps(TINY_SETTINGS)}).status_code == 202
+        assert c.delete(f"/jobs/{job_id}").status_code == 200
+
+
+# ----------------------------------------------------------------------------- damaged results
+
+def garble(path: Path, at: float = 0.5) -> None:
+    """Flip a run of bytes in the middle of a file, keeping its size."""
+    data = bytearray(path.read_bytes())
+    k = int(len(data) * at)
+    data[k:k + 64] = bytes(b ^ 0x5A for b in data[k:k + 64])
+    path.write_bytes(bytes(data))
+
+
+def assert_same_grid(a: bytes, b: bytes, tmp_path: Path) -> None:
+    """Two grid files hold the same pixels (headers differ in their timings)."""
+    (tmp_path / "a.exr").write_bytes(a)
+    (tmp_path / "b.exr").write_bytes(b)
+    pa, pb = exr_pixels(tmp_path / "a.exr"), exr_pixels(tmp_path / "b.exr")
+    assert pa.keys() == pb.keys()
+    for name in pa:
+        np.testing.assert_array_equal(pa[name], pb[name], err_msg=f"rebuilt grid: {name} differs")
+
+
+def log_events(c, job_id: str) -> list[tuple[str, int | None]]:
+    return [(e["event"], e["task"]) for e in c.get(f"/jobs/{job_id}/log").json()["entries"]]
+
+
+def test_damaged_grid_is_not_served_but_assembled_again(server, tmp_path):
+    with server.client() as c:
+        job_id = submit(c, sphere_values(20), TINY_SETTINGS)["id"]
+        wait_until(c, job_id, done)
+        good = c.get(f"/jobs/{job_id}/grid.exr").content
+        grid = server.data_dir / "jobs" / job_id / "grid.exr"
+        with open(grid, "r+b") as f:
+            f.truncate(len(good) // 2)
+        r = c.get(f"/jobs/{job_id}/grid.exr")
+        expect(r, 503, "damaged")
+        assert "retry-after" in r.headers
+        wait_until(c, job_id, done, timeout=60)
+        assert_same_grid(c.get(f"/jobs/{job_id}/grid.exr").content, good, tmp_path)
+        events = log_events(c, job_id)
+    assert ("damaged", -1) in events and events.count(("assemble_done", -1)) == 2, events
+    assert events.count(("level_done", 0)) == 1, "intact level sets must not be recomputed"
+
+
+def test_garbled_level_result_is_recomputed_before_the_grid_is_assembled(server, tmp_path):
+    with server.client() as c:
+        job_id = submit(c, sphere_values(20), TINY_SETTINGS)["id"]
+        wait_until(c, job_id, done)
+        good = c.get(f"/jobs/{job_id}/grid.exr").content
+        root = server.data_dir / "jobs" / job_id
+        garble(root / "levels" / "level_0001.npz")
+        garble(root / "grid.exr")
+        expect(c.get(f"/jobs/{job_id}/grid.exr"), 503, "damaged")
+        wait_until(c, job_id, done, timeout=60)
+        assert_same_grid(c.get(f"/jobs/{job_id}/grid.exr").content, good, tmp_path)
+        events = log_events(c, job_id)
+    assert ("damaged", 1) in events, events
+    assert events.count(("level_done", 1)) == 2 and events.count(("level_done", 0)) == 1, events
+
+
+def test_damaged_volume_file_is_rewritten_from_its_copy_not_served(shared_server):
+    values = sphere_values(12)
+    with shared_server.client() as c:
+        created = submit(c, values, TINY_SETTINGS)
+        npy = shared_server.data_dir / "jobs" / created["id"] / "volume.npy"
+        garble(npy, at=0.9)
+        got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
+        assert got.status_code == 200, got.text
+        np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        npy.unlink()
+        got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
+        np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        c.delete(f"/jobs/{created['id']}")
