@@ -5,6 +5,7 @@ The worker (web/mc-worker.js) is also driven once in a real headless Chromium.
 """
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import shutil
@@ -405,51 +406,57 @@ class _QuietHandler(SimpleHTTPRequestHandler):
         return "text/javascript" if str(path).endswith((".js", ".mjs")) else super().guess_type(path)
 
 
-@pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
-def test_worker_protocol_in_headless_chromium(tmp_path):
+@contextlib.contextmanager
+def chromium_page():
+    """A headless Chromium page on a local server of web/ (same origin as the workers' scripts)."""
     from playwright.sync_api import sync_playwright
 
     handler = functools.partial(_QuietHandler, directory=str(REPO / "web"))
     server = ThreadingHTTPServer(("127.0.0.1", 0), handler)
     threading.Thread(target=server.serve_forever, daemon=True).start()
-    url = f"http://127.0.0.1:{server.server_port}"
-    v = volumes()["torus"]
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=[
                 "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
             page = browser.new_page()
-            page.goto(url + "/mc.js")  # same origin as the worker script
-            got = page.evaluate("""async ([values, dims, spacing, origin]) => {
-              const worker = new Worker('/mc-worker.js', { type: 'module' });
-              const replies = [];
-              const next = () => new Promise((resolve) => { worker.onmessage = (e) => resolve(e.data); });
-              let reply = next();
-              worker.postMessage({ type: 'extract', iso: 0, id: 0 });  // before any volume
-              replies.push(await reply);
-              const data = new Float32Array(values);
-              reply = next();
-              worker.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
-              replies.push(await reply);
-              const transferred = data.byteLength === 0;
-              const meshes = [];
-              for (const [id, iso] of [[1, 0.0], [2, 2.0], [3, 0.0]]) {
-                reply = next();
-                worker.postMessage({ type: 'extract', iso, id });
-                const m = await reply;
-                meshes.push({ type: m.type, id: m.id, iso: m.iso, ms: m.ms, vertexCount: m.vertexCount,
-                  triangleCount: m.triangleCount, kinds: [m.positions, m.normals, m.indices].map((a) => a.constructor.name),
-                  lengths: [m.positions.length, m.normals.length, m.indices.length],
-                  positions: Array.from(m.positions), indices: Array.from(m.indices) });
-              }
-              worker.terminate();
-              return { replies, transferred, meshes };
-            }""", [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing), list(v.origin)])
+            page.goto(f"http://127.0.0.1:{server.server_port}/mc.js")
+            yield page
             browser.close()
     finally:
         server.shutdown()
         server.server_close()
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_worker_protocol_in_headless_chromium(tmp_path):
+    v = volumes()["torus"]
+    with chromium_page() as page:
+        got = page.evaluate("""async ([values, dims, spacing, origin]) => {
+          const worker = new Worker('/mc-worker.js', { type: 'module' });
+          const replies = [];
+          const next = () => new Promise((resolve) => { worker.onmessage = (e) => resolve(e.data); });
+          let reply = next();
+          worker.postMessage({ type: 'extract', iso: 0, id: 0 });  // before any volume
+          replies.push(await reply);
+          const data = new Float32Array(values);
+          reply = next();
+          worker.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
+          replies.push(await reply);
+          const transferred = data.byteLength === 0;
+          const meshes = [];
+          for (const [id, iso] of [[1, 0.0], [2, 2.0], [3, 0.0]]) {
+            reply = next();
+            worker.postMessage({ type: 'extract', iso, id });
+            const m = await reply;
+            meshes.push({ type: m.type, id: m.id, iso: m.iso, ms: m.ms, vertexCount: m.vertexCount,
+              triangleCount: m.triangleCount, kinds: [m.positions, m.normals, m.indices].map((a) => a.constructor.name),
+              lengths: [m.positions.length, m.normals.length, m.indices.length],
+              positions: Array.from(m.positions), indices: Array.from(m.indices) });
+          }
+          worker.terminate();
+          return { replies, transferred, meshes };
+        }""", [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing), list(v.origin)])
     error, ready = got["replies"]
     assert error["type"] == "error" and error["id"] == 0 and "volume" in error["message"]
     assert ready["type"] == "ready" and ready["indexMs"] >= 0 and ready["dims"] == list(v.shape_xyz)
@@ -466,3 +473,91 @@ def test_worker_protocol_in_headless_chromium(tmp_path):
         np.testing.assert_array_equal(np.reshape(m["indices"], (-1, 3)), e.faces)
     # The third reply repeats the first: the worker's reused buffers left nothing behind.
     assert third["positions"] == first["positions"] and third["indices"] == first["indices"]
+
+
+POOL_SCRIPT = """async ([values, dims, spacing, origin, isovalues, workers]) => {
+  const { MeshPool } = await import('/mc-pool.js');
+  // Replies in arrival order, through addEventListener on the pool and onmessage on the worker.
+  const collect = (target, count, useListener) => new Promise((resolve) => {
+    const got = [];
+    const take = (e) => {
+      got.push(e.data);
+      if (got.length < count) return;
+      if (useListener) target.removeEventListener('message', take); else target.onmessage = null;
+      resolve(got);
+    };
+    if (useListener) target.addEventListener('message', take); else target.onmessage = take;
+  });
+  const single = new Worker('/mc-worker.js', { type: 'module' });
+  const pool = new MeshPool('/mc-worker.js', { workers });
+  const early = collect(pool, 1, true);
+  pool.postMessage({ type: 'extract', iso: 0, id: 'early' });  // before any volume
+  const before = await early;
+  const fromPool = collect(pool, 1 + isovalues.length, false);
+  const fromSingle = collect(single, 1 + isovalues.length, false);
+  const data = new Float32Array(values);
+  pool.postMessage({ type: 'volume', data, dims, spacing, origin });
+  single.postMessage({ type: 'volume', data: data.slice(), dims, spacing, origin });
+  isovalues.forEach((iso, id) => {  // posted at once: answered in order
+    pool.postMessage({ type: 'extract', iso, id });
+    single.postMessage({ type: 'extract', iso, id });
+  });
+  const flat = (m) => m.type !== 'mesh' ? m : { type: m.type, id: m.id, iso: m.iso, ms: m.ms, workerMs: m.workerMs,
+    vertexCount: m.vertexCount, triangleCount: m.triangleCount, positions: Array.from(m.positions),
+    normals: Array.from(m.normals), indices: Array.from(m.indices) };
+  const result = { before, pool: (await fromPool).map(flat), single: (await fromSingle).map(flat), size: pool.size };
+  pool.terminate();
+  single.terminate();
+  return result;
+}"""
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_mesh_pool_merges_slabs_into_the_single_workers_surface():
+    # Three slabs (two seams) of the folded volume: same triangles, area and enclosed volume as
+    # one worker; only the seams' vertices repeat, with the same normals.
+    v = volumes()["folded"]
+    isos = [0.5, -0.5, 1.5]
+    with chromium_page() as page:
+        got = page.evaluate(POOL_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
+                                          list(v.origin), isos, 3])
+    (early,) = got["before"]
+    assert early["type"] == "error" and early["id"] == "early" and "volume" in early["message"]
+    ready, *meshes = got["pool"]
+    single_ready, *singles = got["single"]
+    assert ready["type"] == "ready" and ready["workers"] == 3 and ready["dims"] == list(v.shape_xyz)
+    assert ready["range"] == single_ready["range"]
+    for iso, m, s in zip(isos, meshes, singles):
+        assert (m["type"], m["iso"]) == ("mesh", iso) and len(m["workerMs"]) == 3 and m["ms"] >= 0
+        assert m["triangleCount"] == s["triangleCount"] > 1000
+        pos = np.reshape(m["positions"], (-1, 3))
+        faces = np.reshape(m["indices"], (-1, 3)).astype(np.int64)
+        single_pos = np.reshape(s["positions"], (-1, 3))
+        single_faces = np.reshape(s["indices"], (-1, 3)).astype(np.int64)
+        assert faces.max() < len(pos) == m["vertexCount"]
+        np.testing.assert_allclose(area_and_volume(pos, faces), area_and_volume(single_pos, single_faces),
+                                   rtol=1e-6, err_msg=f"c={iso}: merged area/volume differ from one worker's")
+        # The same vertex set: the extra ones are repeats on the two seam planes.
+        extra = m["vertexCount"] - s["vertexCount"]
+        assert extra > 0
+        key = lambda p, n: {tuple(r) for r in np.round(np.hstack([p, n]), 4)}  # noqa: E731
+        normals = np.reshape(m["normals"], (-1, 3))
+        assert key(pos, normals) == key(single_pos, np.reshape(s["normals"], (-1, 3)))
+        # Triangles wind the same way: each slab's faces, mapped to the single mesh's vertices.
+        _, uses = edge_uses(faces)
+        assert np.all(uses <= 2)
+
+
+def test_z_slabs_of_the_pool_start_on_brick_layers_and_cover_the_volume():
+    script = """
+      import { zSlabs } from './web/mc-pool.js';
+      console.log(JSON.stringify([[57, 2], [57, 3], [256, 8], [20, 4], [3, 2], [129, 16]].map(([d, n]) => zSlabs(d, n))));
+    """
+    done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    for (d, n), slabs in zip([[57, 2], [57, 3], [256, 8], [20, 4], [3, 2], [129, 16]], json.loads(done.stdout)):
+        assert slabs[0][0] == 0 and slabs[-1][1] == d - 1, f"D={d}: {slabs} must cover [0, {d - 1}]"
+        assert all(a[1] == b[0] for a, b in zip(slabs, slabs[1:])), f"D={d}: {slabs} leave gaps"
+        assert all(k0 % 4 == 0 and k1 > k0 for k0, k1 in slabs) and 1 <= len(slabs) <= n
+        assert len(slabs) == 1 or min(k1 - k0 for k0, k1 in slabs) >= 16

@@ -7,7 +7,9 @@
  *                    origin: [ox, oy, oz]}
  *       The volume, C-order (z, y, x), dims/spacing/origin in xyz order and world units (transfer
  *       `data.buffer`: the worker keeps it). Builds the brick index once; a later 'volume' replaces
- *       the volume.
+ *       the volume. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
+ *       [kStart, kEnd) of this volume (kStart a multiple of 4; see extract() in mc.js), as the
+ *       workers of a MeshPool (mc-pool.js) do.
  *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max]}
  *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample.
  *
@@ -37,7 +39,8 @@ function onVolume(m) {
   const t0 = performance.now();
   const index = buildIndex(m.data, m.dims);
   const indexMs = performance.now() - t0;
-  volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index };
+  volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index,
+    slab: m.slab ? [...m.slab] : undefined };
   mesh = undefined;
   self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi] });
 }
@@ -46,7 +49,7 @@ function onExtract(m) {
   if (!volume) throw new Error("no volume yet: send {type: 'volume', ...} before 'extract'");
   const v = volume;
   const t0 = performance.now();
-  mesh = extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh);
+  mesh = extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
   const ms = performance.now() - t0;
   const positions = mesh.positions.slice();
   const normals = mesh.normals.slice();
