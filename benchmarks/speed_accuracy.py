@@ -40,12 +40,11 @@ PROCESSES = 2
 LIGHT_FULL = {
     "adaptive r64 s32": {},
     "adaptive r32 s16": {"grid": {"resolution": 32}, "transport": {"samples": 16}},
-    "adaptive r32 s64": {"grid": {"resolution": 32}, "transport": {"samples": 64}},
     "adaptive r64 s8": {"transport": {"samples": 8}},
     "uniform24 r64 s16": {"isovalues": {"method": "uniform", "count": 24}, "transport": {"samples": 16}},
     "adaptive15-50 r64 s32": {"isovalues": {"min_count": 15, "max_count": 50}},
-    "adaptive r128 s4": {"grid": {"resolution": 128}, "transport": {"samples": 4}},
 }
+LIGHT_HIRES = {"adaptive r128 s4": {"grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
                                           "uniform24 r64 s16")}
 LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
@@ -216,7 +215,8 @@ def main() -> None:
     ap.add_argument("--demos", default="head,fluid,neuron,pasta")
     ap.add_argument("--head-size", type=int, default=100)
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
-    ap.add_argument("--points", type=int, default=512, help="reference vertices per level set")
+    ap.add_argument("--points", type=int, default=256, help="reference vertices per level set")
+    ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"))
     args = ap.parse_args()
@@ -225,7 +225,7 @@ def main() -> None:
     rows = []
     for name in args.demos.split(","):
         size = (48 if args.quick else args.head_size) if name == "head" else (32 if args.quick else args.size)
-        light = LIGHT_QUICK if args.quick else (LIGHT_FULL if name == "head" else LIGHT_SMALL)
+        light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
         log(f"{name} {size}^3")
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
                          points=min(args.points, 128) if args.quick else args.points, log=log)

@@ -146,11 +146,13 @@ def test_grid_mode_returns_the_grid_lookup_and_shading_errs_little_on_a_ball(bal
     c = float(np.mean(plan.isovalues[1:3]))  # between two baked isovalues
     ref = reference_level_set(volume, plan.scene, c, points=128, target_stderr=0.02, pilot_samples=32,
                               max_samples=4096)
-    for mode, bound in (("grid", 0.35), ("hybrid", 0.2)):
+    errors = {}
+    for mode, bound in (("grid", 0.2), ("hybrid", 0.07)):  # measured: 13 % and 3 %
         s = shade_level_set(gf, volume, c, mode, direct_samples=256, rng=np.random.default_rng(4),
                             vertex_index=ref.vertex_index)
-        e = shading_error(s.radiance, ref, s.radiance_stderr)
-        assert e.rms < bound, f"{mode} errs {e.rms:.1%} on a lone ball (bound {bound:.0%})"
+        errors[mode] = e = shading_error(s.radiance, ref, s.radiance_stderr).rms
+        assert e < bound, f"{mode} errs {e:.1%} on a lone ball (bound {bound:.0%})"
+    assert errors["hybrid"] < errors["grid"], f"exact direct light should help: {errors}"
 
 
 def test_shade_rejects_unknown_mode_and_a_foreign_volume(ball_bake):
