@@ -222,8 +222,15 @@ def main() -> None:
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
     log(f"load average {os.getloadavg()}")
-    rows = []
-    for name in args.demos.split(","):
+    demos = args.demos.split(",")
+    previous = Path(args.out + ("_quick" if args.quick else "") + ".csv")
+    rows = []  # other demos' rows of an earlier run stay in the chart
+    if previous.exists():
+        with open(previous) as f:
+            rows = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
+                         reference_stderr=float(r["reference_stderr"]))
+                    for r in csv.DictReader(f) if r["demo"] not in demos]
+    for name in demos:
         size = (48 if args.quick else args.head_size) if name == "head" else (32 if args.quick else args.size)
         light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
         log(f"{name} {size}^3")

@@ -127,8 +127,8 @@ def test_plateaus_and_noise_end_adaptive_sampling_with_a_bounded_count_and_error
     c = float(np.median(choice.isovalues))
     c = c + 0.5 * np.min(np.abs(np.diff(choice.isovalues)))  # between baked values
     e = errors_at(volume, plan, gf, c, cache=tmp_path)
-    # measured: hybrid ~10 % on this noisy surface
-    assert e["hybrid"][0].rms < 0.2, f"noisy plateau: hybrid errs {e['hybrid'][0].rms:.1%}"
+    # measured: 9 isovalues; grid 20 %, hybrid 2.5 % on this noisy surface
+    assert e["hybrid"][0].rms < 0.06, f"noisy plateau: hybrid errs {e['hybrid'][0].rms:.1%}"
 
 
 def test_level_set_touching_the_light_has_bounded_outliers(tmp_path):
@@ -142,8 +142,8 @@ def test_level_set_touching_the_light_has_bounded_outliers(tmp_path):
     # A Lambertian surface reflects at most albedo * Le (its whole hemisphere is the light).
     assert gf.grid.total[..., :3].max() <= albedo * Le, f"grid max {gf.grid.total.max()} > {albedo * Le}"
     e = errors_at(volume, plan, gf, 0.05, cache=tmp_path)
-    # measured: grid 20-30 %, hybrid < 10 %
-    assert e["hybrid"][0].rms < 0.15, f"near the light hybrid errs {e['hybrid'][0].rms:.1%}"
+    # measured: grid max 6.4 (bound 12); errors grid 31 % (worst vertex 4.4x the mean), hybrid 2.4 %
+    assert e["hybrid"][0].rms < 0.06, f"near the light hybrid errs {e['hybrid'][0].rms:.1%}"
 
 
 def point_to_light_irradiance(scene, point, normal, n: int = 600) -> float:
