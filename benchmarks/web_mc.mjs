@@ -1,14 +1,32 @@
-// Time web/mc.js per isovalue on synthetic head-like volumes (node).
+// Time web/mc.js per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic field.
 //
-// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15] [workers=1]
-// The field is a ball whose shell is folded by a gyroid and roughened by a few random low
-// frequency waves, a stand-in for an MRI head's brain / skull surfaces. Prints the index build
-// time and the median (and min) extraction ms for three isovalues per size. With workers > 1 the
-// cell layers are split into that many z slabs, one worker thread each (the volume shared), and
-// the time is from posting the isovalue to holding every slab's mesh, copies included.
-import { Worker, isMainThread, parentPort, workerData } from 'node:worker_threads';
-import { BRICK, buildIndex, extract } from '../web/mc.js';
+// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
+//        node benchmarks/web_mc.mjs --chromium [sizes=128,256] [repeats=10] [workers=1,2]
+//
+// head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
+// step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
+// (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
+// is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
+//
+// Node mode prints, per volume, size and isovalue: triangles, vertices, the best CPU ms of
+// `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
+// median wall ms, and the index build (best CPU ms of 3).
+// Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue, from
+// posting {type: 'extract'} to holding the mesh, for one mc-worker.js and for MeshPool with each
+// worker count: best and median wall ms, and the worker's own extraction ms.
+import { execFileSync } from 'node:child_process';
+import { existsSync, mkdirSync, readFileSync, readdirSync, writeFileSync } from 'node:fs';
+import { createServer } from 'node:http';
+import { tmpdir } from 'node:os';
+import { dirname, join } from 'node:path';
+import { fileURLToPath, pathToFileURL } from 'node:url';
+import { buildIndex, extract } from '../web/mc.js';
 import { seededRandom } from '../web/scene.js';
+
+const REPO = join(dirname(fileURLToPath(import.meta.url)), '..');
+const CACHE = join(tmpdir(), 'illumgrid-web-mc');
+const HEAD_ISOVALUES = [50, 130, 170];
+const HEAVY_ISOVALUES = [0.15, 0.3, 0.45];
 
 export function headLikeVolume(n, seed = 1) {
   const random = seededRandom(seed);
@@ -38,106 +56,178 @@ export function headLikeVolume(n, seed = 1) {
   return volume;
 }
 
+/** The head demo at n^3 as a raw float32 file (written by Python once) and its frame. */
+function headFile(n) {
+  const path = join(CACHE, `head_${n}.f32`);
+  const metaPath = join(CACHE, `head_${n}.json`);
+  if (!existsSync(path) || !existsSync(metaPath)) {
+    mkdirSync(CACHE, { recursive: true });
+    const python = join(REPO, '.venv', 'bin', 'python');
+    execFileSync(python, ['-c', `
+import json, sys
+from service.demos import make_demo
+v = make_demo('head', size=${n})
+v.values.astype('<f4').tofile(sys.argv[1])
+json.dump({'dims': [${n}, ${n}, ${n}], 'spacing': list(v.spacing), 'origin': list(v.origin)}, open(sys.argv[2], 'w'))
+`, path, metaPath], { cwd: REPO, stdio: ['ignore', 'inherit', 'inherit'] });
+  }
+  return { path, ...JSON.parse(readFileSync(metaPath, 'utf8')) };
+}
+
+function headVolume(n) {
+  const file = headFile(n);
+  const bytes = readFileSync(file.path);
+  const data = new Float32Array(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength));
+  return { name: 'head', data, dims: file.dims, spacing: file.spacing, origin: file.origin, isovalues: HEAD_ISOVALUES };
+}
+
+function heavyVolume(n) {
+  return { name: 'heavy', data: headLikeVolume(n), dims: [n, n, n], spacing: [1, 1, 1], origin: [0, 0, 0], isovalues: HEAVY_ISOVALUES };
+}
+
 function median(xs) {
   const s = [...xs].sort((a, b) => a - b);
   return s[Math.floor(s.length / 2)];
 }
 
-/** Cell-layer slabs [kStart, kEnd] splitting D - 1 layers in `count`, starts on brick layers. */
-function zSlabs(D, count) {
-  const cuts = Array.from({ length: count + 1 }, (_, p) =>
-    p === count ? D - 1 : BRICK * Math.round(((D - 1) * p) / count / BRICK));
-  return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
+function cpuMs(f) {
+  const c0 = process.cpuUsage();
+  f();
+  const c = process.cpuUsage(c0);
+  return (c.user + c.system) / 1000;
 }
 
-/** A worker thread's loop: extract its slab of the shared volume for every isovalue posted. */
-function serveSlab() {
-  const { shared, dims, slab } = workerData;
-  const volume = new Float32Array(shared);
-  const index = buildIndex(volume, dims);
-  let mesh;
-  parentPort.on('message', (iso) => {
-    mesh = extract(volume, dims, [1, 1, 1], [0, 0, 0], iso, index, mesh, slab);
-    const copies = [mesh.positions.slice(), mesh.normals.slice(), mesh.indices.slice()];
-    parentPort.postMessage({ triangles: mesh.triangleCount, vertices: mesh.vertexCount, copies },
-      copies.map((a) => a.buffer));
-  });
-  parentPort.postMessage('ready');
-}
-
-async function timeSlabWorkers(n, count, isovalues, repeats) {
-  const shared = new SharedArrayBuffer(4 * n * n * n);
-  new Float32Array(shared).set(headLikeVolume(n));
-  const workers = zSlabs(n, count).map((slab) =>
-    new Worker(new URL(import.meta.url), { workerData: { shared, dims: [n, n, n], slab } }));
-  const next = (w) => new Promise((resolve) => w.once('message', resolve));
-  await Promise.all(workers.map(next));
-  const round = async (iso) => {
-    const replies = workers.map(next);
-    workers.forEach((w) => w.postMessage(iso));
-    return Promise.all(replies);
-  };
-  for (const iso of isovalues) await round(iso); // warm up
-  for (const iso of isovalues) {
-    const times = [];
-    let replies;
-    for (let r = 0; r < repeats; r++) {
-      const t0 = performance.now();
-      replies = await round(iso);
-      times.push(performance.now() - t0);
+function timeNode(sizes, repeats) {
+  console.log('volume size   iso  triangles  vertices  cpu_ms  wall_ms  index_ms');
+  for (const make of [headVolume, heavyVolume]) {
+    for (const n of sizes) {
+      const vol = make(n);
+      let index;
+      const builds = [0, 1, 2].map(() => cpuMs(() => { index = buildIndex(vol.data, vol.dims); }));
+      let mesh;
+      for (const iso of vol.isovalues) mesh = extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index, mesh); // warm up
+      for (const iso of vol.isovalues) {
+        const cpu = [];
+        const wall = [];
+        for (let r = 0; r < repeats; r++) {
+          const t0 = performance.now();
+          cpu.push(cpuMs(() => { mesh = extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index, mesh); }));
+          wall.push(performance.now() - t0);
+        }
+        console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
+          `${String(mesh.triangleCount).padStart(9)}  ${String(mesh.vertexCount).padStart(8)}  ` +
+          `${Math.min(...cpu).toFixed(2).padStart(6)}  ${median(wall).toFixed(2).padStart(7)}  ` +
+          `${Math.min(...builds).toFixed(1).padStart(8)}`);
+      }
     }
-    const sum = (key) => replies.reduce((a, m) => a + m[key], 0);
-    console.log(`${String(n).padEnd(6)} ${String(count).padStart(7)}  ${iso.toFixed(2)}  ` +
-      `${median(times).toFixed(2).padStart(9)}  ${Math.min(...times).toFixed(2).padStart(6)}  ` +
-      `${String(sum('vertices')).padStart(8)}  ${String(sum('triangles')).padStart(9)}`);
   }
-  await Promise.all(workers.map((w) => w.terminate()));
+}
+
+/** playwright's own JavaScript package, shipped inside the Python package in the .venv. */
+async function importPlaywright() {
+  const lib = join(REPO, '.venv', 'lib');
+  for (const python of readdirSync(lib)) {
+    const entry = join(lib, python, 'site-packages', 'playwright', 'driver', 'package', 'index.mjs');
+    if (existsSync(entry)) return import(pathToFileURL(entry).href);
+  }
+  throw new Error(`playwright's driver package not found under ${lib}`);
+}
+
+/** Serve web/ at /web/ and raw volumes at /vol/<name>. */
+function serve(volumes) {
+  const server = createServer((req, res) => {
+    const url = new URL(req.url, 'http://x');
+    if (url.pathname.startsWith('/vol/')) {
+      const body = volumes.get(url.pathname.slice(5));
+      if (!body) { res.writeHead(404).end(); return; }
+      res.writeHead(200, { 'content-type': 'application/octet-stream' }).end(Buffer.from(body.buffer, body.byteOffset, body.byteLength));
+      return;
+    }
+    const path = join(REPO, 'web', url.pathname.replace(/^\/web\//, '').replace(/\.\./g, ''));
+    if (!url.pathname.startsWith('/web/') || !existsSync(path)) { res.writeHead(404).end(); return; }
+    res.writeHead(200, { 'content-type': path.endsWith('.js') ? 'text/javascript' : 'text/plain' }).end(readFileSync(path));
+  });
+  return new Promise((resolve) => server.listen(0, '127.0.0.1', () => resolve(server)));
+}
+
+const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, workers]) => {
+  const data = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
+  let target;
+  if (workers === 0) target = new Worker('/web/mc-worker.js', { type: 'module' });
+  else target = new (await import('/web/mc-pool.js')).MeshPool('/web/mc-worker.js', { workers });
+  const next = () => new Promise((resolve) => { target.onmessage = (e) => resolve(e.data); });
+  let reply = next();
+  target.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
+  const ready = await reply;
+  const rows = [];
+  const round = async (iso) => {
+    reply = next();
+    const t0 = performance.now();
+    target.postMessage({ type: 'extract', iso, id: 0 });
+    const m = await reply;
+    return { wall: performance.now() - t0, ms: m.ms, workerMs: m.workerMs, triangles: m.triangleCount };
+  };
+  for (const iso of isovalues) { await round(iso); await round(iso); } // warm up
+  for (const iso of isovalues) {
+    const got = [];
+    for (let r = 0; r < repeats; r++) got.push(await round(iso));
+    rows.push({ iso, got });
+  }
+  target.terminate();
+  return { ready, rows, cores: navigator.hardwareConcurrency };
+};
+
+async function timeChromium(sizes, repeats, counts) {
+  const { chromium } = await importPlaywright();
+  const volumes = new Map();
+  const runs = [];
+  for (const make of [headVolume, heavyVolume]) {
+    for (const n of sizes) {
+      const vol = make(n);
+      volumes.set(`${vol.name}_${n}`, vol.data);
+      runs.push({ key: `${vol.name}_${n}`, n, vol });
+    }
+  }
+  const server = await serve(volumes);
+  const browser = await chromium.launch({
+    executablePath: '/usr/bin/chromium',
+    args: ['--headless', '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader'],
+  });
+  try {
+    const page = await browser.newPage();
+    const base = `http://127.0.0.1:${server.address().port}`;
+    await page.goto(`${base}/web/mc.js`);
+    console.log('volume size   iso  triangles  target    best_ms  median_ms  worker_ms');
+    for (const { key, n, vol } of runs) {
+      for (const workers of [0, ...counts]) {
+        const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
+          vol.isovalues, repeats, workers]);
+        const label = workers === 0 ? 'worker' : `pool${got.ready.workers}`;
+        for (const { iso, got: rounds } of got.rows) {
+          const wall = rounds.map((r) => r.wall);
+          const own = rounds.map((r) => (r.workerMs ? Math.max(...r.workerMs) : r.ms));
+          console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
+            `${String(rounds[0].triangles).padStart(9)}  ${label.padEnd(7)}  ${Math.min(...wall).toFixed(2).padStart(7)}  ` +
+            `${median(wall).toFixed(2).padStart(9)}  ${median(own).toFixed(2).padStart(9)}`);
+        }
+      }
+    }
+    console.log(`navigator.hardwareConcurrency = ${await page.evaluate(() => navigator.hardwareConcurrency)}`);
+  } finally {
+    await browser.close();
+    server.close();
+  }
 }
 
 async function main() {
-  const sizes = (process.argv[2] || '64,128,256').split(',').map(Number);
-  const repeats = Number(process.argv[3] || 15);
-  const count = Number(process.argv[4] || 1);
-  if (count > 1) {
-    console.log('size   workers  iso   median_ms  min_ms  vertices  triangles');
-    for (const n of sizes) await timeSlabWorkers(n, count, [0.15, 0.3, 0.45], repeats);
-    return;
-  }
-  const isovalues = [0.15, 0.3, 0.45];
-  // cpu_ms (this thread's CPU time) is steadier than wall time on a shared, busy machine.
-  console.log('size   index_ms  iso   median_ms  min_ms  cpu_ms  vertices  triangles');
-  for (const n of sizes) {
-    const volume = headLikeVolume(n);
-    const dims = [n, n, n];
-    const spacing = [1, 1, 1];
-    const origin = [0, 0, 0];
-    const builds = [];
-    let index;
-    for (let r = 0; r < 5; r++) {
-      const t0 = performance.now();
-      index = buildIndex(volume, dims);
-      builds.push(performance.now() - t0);
-    }
-    let mesh;
-    for (const iso of isovalues) mesh = extract(volume, dims, spacing, origin, iso, index, mesh); // warm up
-    for (const iso of isovalues) {
-      const times = [];
-      const cpu = [];
-      for (let r = 0; r < repeats; r++) {
-        const c0 = process.cpuUsage();
-        const t0 = performance.now();
-        mesh = extract(volume, dims, spacing, origin, iso, index, mesh);
-        times.push(performance.now() - t0);
-        const c = process.cpuUsage(c0);
-        cpu.push((c.user + c.system) / 1000);
-      }
-      console.log(`${String(n).padEnd(6)} ${median(builds).toFixed(1).padStart(8)}  ${iso.toFixed(2)}  ` +
-        `${median(times).toFixed(2).padStart(9)}  ${Math.min(...times).toFixed(2).padStart(6)}  ` +
-        `${median(cpu).toFixed(1).padStart(6)}  ` +
-        `${String(mesh.vertexCount).padStart(8)}  ${String(mesh.triangleCount).padStart(9)}`);
-    }
+  const args = process.argv.slice(2);
+  if (args[0] === '--chromium') {
+    const sizes = (args[1] || '128,256').split(',').map(Number);
+    const counts = (args[3] || '1,2').split(',').map(Number);
+    await timeChromium(sizes, Number(args[2] || 10), counts);
+  } else {
+    timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));
   }
 }
 
-if (!isMainThread) serveSlab();
-else if (import.meta.url === `file://${process.argv[1]}`) main();
+if (import.meta.url === `file://${process.argv[1]}`) main();
