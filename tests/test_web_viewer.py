@@ -162,7 +162,8 @@ def viewer(browser, fake_service):
     """The viewer on the finished fake job, its first surface drawn."""
     if not HAS_MC_WORKER:
         pytest.skip("web/mc-worker.js (surface extraction) is not there yet")
-    page, errors = open_page(browser, fake_service["url"] + "/view/done1")
+    # 8 light sets at rest (not 32) keep the tests short; the soft-shadow test asks for more itself.
+    page, errors = open_page(browser, fake_service["url"] + "/view/done1?frames=8")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate("window.illumgrid.settled()")
     yield page, errors
@@ -433,7 +434,7 @@ def test_resting_view_averages_light_sets_and_a_change_restarts(viewer):
     first = canvas_pixels(page).astype(int)
     page.evaluate("window.illumgrid.converged()")
     s = page.evaluate("window.illumgrid.state()")
-    assert not s["refining"] and s["framesAveraged"] >= 8, f"resting view stopped early: {s}"
+    assert not s["refining"] and s["framesAveraged"] == 8, f"resting view should average 8 light sets: {s}"
     assert s["samplesShown"] == s["framesAveraged"] * s["lightPoints"]
     done = canvas_pixels(page).astype(int)
     assert 0 < np.abs(done - first).mean() < 8, "the converged image should refine, not replace, the first"

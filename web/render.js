@@ -595,6 +595,7 @@ export class Renderer {
    * @param {number} [pointsPerFrame]  shadow points drawn per call (6 depth faces each)
    */
   step(camera, pointsPerFrame = 4) {
+    this.lastCamera = camera;
     const key = JSON.stringify([camera, this.canvas.width, this.canvas.height, this.settings, this.version]);
     if (key !== this.accumKey) { this.accumKey = key; this.frames = 0; }
     if (!this.floatTargets) {
@@ -640,7 +641,11 @@ export class Renderer {
 
   /** Show the running mean on the canvas (cheap: one full-screen pass). */
   present() {
-    if (!this.floatTargets || !this.targets) return;
+    if (!this.floatTargets) {
+      if (this.lastCamera) this.#shade(this.lastCamera, null, [0, 0]);
+      return;
+    }
+    if (!this.targets) return;
     const t = this.targets;
     this.#fullScreen(this.presentProg, null, (gl, u) => {
       gl.activeTexture(gl.TEXTURE0);

@@ -24,7 +24,7 @@ export function setNote(text) { $('note').textContent = text; }
  * Wire the panel's controls to handlers.
  * @param {{lo: number, hi: number, value: number}} range  the baked isovalue range
  * @param {object} on  {isovalue(c), mode(m), specular(b), walls(b), exposure(ev), resetView(), screenshot()}
- * @returns {{setIsovalue(c): void, setMode(m): void}}  update the controls from code
+ * @returns {{setIsovalue(c): void, setMode(m): void, setOptions(o): void}}  update the controls from code
  */
 export function bindControls(range, on) {
   $('panel').hidden = false;
@@ -77,7 +77,15 @@ export function bindControls(range, on) {
   });
   $('reset-view').addEventListener('click', () => on.resetView());
   $('screenshot').addEventListener('click', () => on.screenshot());
-  return { setIsovalue, setMode };
+  const setOptions = ({ specular, walls, exposureEv } = {}) => {
+    if (specular !== undefined) $('specular').checked = specular;
+    if (walls !== undefined) $('walls').checked = walls;
+    if (exposureEv !== undefined) {
+      exposure.value = String(exposureEv);
+      $('exposure-value').textContent = `${exposureEv > 0 ? '+' : ''}${exposureEv} EV`;
+    }
+  };
+  return { setIsovalue, setMode, setOptions };
 }
 
 /**

@@ -87,7 +87,9 @@ function start(data) {
     const side = Math.round(Math.sqrt(MAX_LIGHT_POINTS));
     // Light set k: one jittered point per stratum, a generator of its own per set.
     const lightSet = (k) => lightSamplePoints(scene.light, side, seededRandom(7 + 7919 * k));
-    renderer = new Renderer(canvas, data, scene, lightSet);
+    // ?frames=N: light sets a resting view averages (default 32, i.e. 512 light points).
+    const frames = Number(new URLSearchParams(window.location.search).get('frames')) || 32;
+    renderer = new Renderer(canvas, data, scene, lightSet, { maxFrames: Math.max(1, Math.min(frames, 1024)) });
   } catch (e) {
     if (e instanceof WebGLUnavailableError) fail('WebGL2 is not available.', e.message);
     else fail('The viewer could not start.', String(e.message ?? e));
@@ -276,6 +278,7 @@ function start(data) {
       return settled();
     },
     setOptions({ specular, walls, exposureEv } = {}) {
+      controls.setOptions({ specular, walls, exposureEv });
       if (specular !== undefined) renderer.settings.specular = specular;
       if (walls !== undefined) renderer.settings.walls = walls;
       if (exposureEv !== undefined) renderer.settings.exposure = base * 2 ** exposureEv;
