@@ -564,7 +564,7 @@ async def create_job(request: Request, response: Response, config: ServiceConfig
 
 
 @jobs.get("", response_model=JobList, summary="Jobs, newest first")
-def list_jobs(offset: int = Query(0, ge=0), limit: int = Query(50, ge=1, le=500),
+def list_jobs(offset: int = Query(0, ge=0, le=2**62), limit: int = Query(50, ge=1, le=500),
               store: Store = Depends(get_store)) -> JobList:
     records, total = store.list_jobs(offset, limit)
     now = time.time()
@@ -577,6 +577,7 @@ def read_job(rec: JobRecord = Depends(get_job)) -> Job:
 
 
 @jobs.delete("/{job_id}", status_code=200, response_model=Job | None,
+             responses={204: {"description": "the finished job and its files are deleted"}},
              summary="Cancel an unfinished job, or delete a finished one with its files (204)")
 def delete_job(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
     if rec.state in ACTIVE_STATES and store.cancel_job(rec.id):

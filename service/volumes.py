@@ -697,8 +697,10 @@ def _read_nrrd(fh: BinaryIO, name: str, limits: _Limits):
     nbytes = _check_declared(shape_xyz, dtype, name, limits)
     line_skip = int(header.get("line skip", header.get("lineskip", 0)))
     byte_skip = int(header.get("byte skip", header.get("byteskip", 0)))
-    for _ in range(max(line_skip, 0)):
-        fh.readline()
+    for n in range(max(line_skip, 0)):
+        if not fh.readline():  # a huge line skip must end at the end of the file, not loop on
+            raise VolumeSizeMismatchError(
+                f"{name}: truncated: the NRRD header skips {line_skip} lines, the file has {n}")
 
     if encoding == "raw":
         if byte_skip == -1:
