@@ -1,13 +1,21 @@
-"""Figures of the baking service: queue operations, upload speed, and the overhead per task.
+"""Figures of the baking service: queue operations, upload speed, the overhead per task, and the
+demo bake through the service (local workers and a Dask cluster) against the CLI's bake.
 
-Run: `.venv/bin/python benchmarks/service_throughput.py [--upload-mb 64] [--jobs 10]`. Prints one line per
-figure; starts its own servers on free loopback ports with temporary data folders.
+Run: `.venv/bin/python benchmarks/service_throughput.py [--upload-mb 64] [--jobs 10] [--demo head]
+[--size 64] [--samples 32] [--repeats 2]` (`--only bake` or `--only upload,store,jobs` for a part). Prints one
+line per figure, with the load average; starts its own servers, Dask schedulers and workers on
+free loopback ports with temporary data folders.
+
+Goals: the service's bake within 5 % of the CLI's `bake(processes=2)` of the same volume and
+settings; 2 workers at least 1.8x as fast as 1.
 """
 from __future__ import annotations
 
 import argparse
 import io
 import json
+import os
+import signal
 import socket
 import subprocess
 import sys
@@ -50,16 +58,71 @@ def bench_store(tasks: int, threads: int) -> None:
               f"= {tasks / dt:.0f} tasks/s ({1e3 * dt / tasks * threads:.2f} ms per claim+complete)")
 
 
-def start(data_dir: Path, workers: int) -> tuple[subprocess.Popen, str]:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    proc = subprocess.Popen([sys.executable, "-m", "service.api", "--port", str(port), "--data-dir",
-                             str(data_dir), "--workers", str(workers), "--max-upload-bytes",
-                             str(4 << 30)], cwd=str(ROOT))
+        return s.getsockname()[1]
+
+
+def load() -> str:
+    return "load average {:.1f} {:.1f} {:.1f}".format(*os.getloadavg())
+
+
+def start(data_dir: Path, workers: int, scheduler: str | None = None) -> tuple[subprocess.Popen, str]:
+    """`serve(...)` in a subprocess on a free port; returns it and its URL once healthy."""
+    port = free_port()
+    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
+                  scheduler=scheduler, max_upload_bytes=4 << 30, log_level="warning")
+    proc = subprocess.Popen([sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+                            cwd=str(ROOT))
     url = f"http://127.0.0.1:{port}"
     wait_healthy(url, proc)
     return proc, url
+
+
+def stop(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def start_dask(workers: int, tmp: Path) -> tuple[str, list[subprocess.Popen]]:
+    """A `dask scheduler` and `workers` `dask worker`s (1 process, 1 thread each) on loopback."""
+    from distributed import Client
+
+    dask = str(Path(sys.executable).parent / "dask")
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    log = open(tmp / f"dask-{port}.log", "wb")
+    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT,
+                              start_new_session=True)]
+    with Client(address, timeout="60s") as client:
+        for _ in range(workers):
+            procs.append(subprocess.Popen([dask, "worker", address, "--nworkers", "1", "--nthreads",
+                                           "1", "--no-dashboard"], stdout=log,
+                                          stderr=subprocess.STDOUT, cwd=str(tmp),
+                                          start_new_session=True))
+        client.wait_for_workers(workers, timeout=120)
+    log.close()
+    return address, procs
+
+
+def stop_dask(procs: list[subprocess.Popen]) -> None:
+    for p in reversed(procs):
+        try:
+            os.killpg(p.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    for p in reversed(procs):
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
 
 
 def npy(values: np.ndarray) -> bytes:
@@ -120,28 +183,142 @@ def bench_jobs(url: str, jobs: int) -> None:
           f"{1e3 * (2 * wall - inside) / tasks:.0f} ms")
 
 
+def warm(url: str) -> None:
+    """One tiny job, so every worker has imported the bake before a timing starts."""
+    with connect(url) as c:
+        ids = [c.post("/jobs", files={"file": ("s.npy", npy(sphere(16, 1 + 0.01 * n)))},
+                      data={"settings": json.dumps(TINY)}).json()["id"] for n in range(4)]
+        for i in ids:
+            wait_for(c, i, timeout=600, poll_seconds=0.1)
+
+
+def bake_through_service(url: str, path: Path, volume, settings: dict, tmp: Path) -> tuple[float, dict, Path]:
+    """Seconds from the first byte of the upload to seeing the job done; the job; its grid file."""
+    frame = {"spacing": ",".join(map(repr, volume.spacing)), "origin": ",".join(map(repr, volume.origin))}
+    with connect(url) as c, open(path, "rb") as f:
+        t0 = time.perf_counter()
+        r = c.post("/jobs", files={"file": (path.name, f)},
+                   data={"settings": json.dumps(settings), **frame})
+        assert r.status_code == 202, r.text
+        job = wait_for(c, r.json()["id"], timeout=3600, poll_seconds=0.05)
+        wall = time.perf_counter() - t0
+        assert job["state"] == "done", job
+        out = tmp / f"{job['id']}.exr"
+        out.write_bytes(c.get(job["links"]["grid"]).content)
+    return wall, job, out
+
+
+def same_grid(a: Path, b: Path) -> bool:
+    import OpenEXR
+
+    def pixels(p):
+        with OpenEXR.File(str(p)) as f:
+            return {f"{n}/{k}": np.array(ch.pixels) for n, part in enumerate(f.parts)
+                    for k, ch in part.channels.items()}
+
+    pa, pb = pixels(a), pixels(b)
+    return pa.keys() == pb.keys() and all(np.array_equal(pa[k], pb[k]) for k in pa)
+
+
+def cli_bake(volume, settings: dict, out: Path):
+    """`illumgrid bake`'s work in this process: bake(processes=2) and write the grid file."""
+    from worker.bake import BakeSettings, bake, write_bake
+
+    t0 = time.perf_counter()
+    plan, assembled = bake(volume, BakeSettings.model_validate(settings), processes=2)
+    write_bake(out, volume, plan, assembled)  # the service's time includes writing its file
+    return time.perf_counter() - t0, plan
+
+
+def service_bake(kind: str, workers: int, path: Path, volume, settings: dict, tmp: Path):
+    """A fresh server (and Dask cluster) with warmed workers; the timed bake through it."""
+    dask_procs, scheduler = [], None
+    if kind == "dask":
+        scheduler, dask_procs = start_dask(workers, tmp)
+    proc, url = start(tmp / f"data-{kind}{workers}-{time.monotonic_ns()}", workers=workers,
+                      scheduler=scheduler)
+    try:
+        warm(url)
+        return bake_through_service(url, path, volume, settings, tmp)
+    finally:
+        stop(proc)
+        stop_dask(dask_procs)
+
+
+def bench_bake(demo: str, size: int, samples: int, repeats: int, tmp: Path) -> None:
+    """The demo bake: CLI `bake(processes=2)` against the service on 1 and 2 local workers and on a
+    Dask cluster of 1 and 2 workers; same volume, settings and seed (so the same grid). The
+    configurations take turns, `repeats` rounds, so a change of the machine's load hits all."""
+    from service.demos import make_demo
+
+    volume = make_demo(demo, size=size)
+    settings = {"transport": {"samples": samples}, "grid": {"resolution": 32}, "wall_samples": 64}
+    path = tmp / f"{demo}.npy"
+    np.save(path, volume.values)
+    print(f"bake: demo {demo} {'x'.join(map(str, volume.shape_xyz))}, settings {json.dumps(settings)}")
+    configs = [("cli", 2), ("local", 2), ("local", 1), ("dask", 2), ("dask", 1)]
+    walls: dict[tuple[str, int], list[float]] = {c: [] for c in configs}
+    cli_exr = tmp / "cli.exr"
+    for r in range(repeats):
+        for kind, workers in configs:
+            if kind == "cli":
+                wall, plan = cli_bake(volume, settings, cli_exr)
+                print(f"bake[{r}]: CLI bake(processes=2) + write_bake: {wall:.2f} s for "
+                      f"{len(plan.isovalues)} level sets (pool start included; {load()})")
+            else:
+                wall, job, exr = service_bake(kind, workers, path, volume, settings, tmp)
+                t = job["timings"]
+                assert job["plan_hash"] == plan.hash, "the service planned another bake"
+                print(f"bake[{r}]: service on {workers} {kind} worker(s): {wall:.2f} s upload to done "
+                      f"(server: created to finished {t['finished'] - t['created']:.2f} s, in tasks "
+                      f"{t['task_seconds']:.2f} s); same grid as the CLI: {same_grid(exr, cli_exr)} "
+                      f"({load()})")
+            walls[(kind, workers)].append(wall)
+    best = {c: min(w) for c, w in walls.items()}
+    median = {c: float(np.median(w)) for c, w in walls.items()}
+    cli = ("cli", 2)
+    for kind in ("local", "dask"):
+        two, one = (kind, 2), (kind, 1)
+        print(f"bake: {kind} service, 2 workers: best {best[two]:.2f} s, median {median[two]:.2f} s "
+              f"against the CLI's best {best[cli]:.2f} s, median {median[cli]:.2f} s: overhead "
+              f"{100 * (best[two] / best[cli] - 1):+.1f} % (best), {100 * (median[two] / median[cli] - 1):+.1f} % "
+              f"(median) (goal <= 5 %)")
+        print(f"bake: {kind} service, 2 workers against 1: {best[one] / best[two]:.2f}x (best), "
+              f"{median[one] / median[two]:.2f}x (median) (goal >= 1.8x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--upload-mb", type=int, default=64)
     ap.add_argument("--jobs", type=int, default=10)
     ap.add_argument("--store-tasks", type=int, default=2000)
+    ap.add_argument("--demo", default="head")
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=2, help="rounds of the bake comparison")
+    ap.add_argument("--only", default="store,upload,jobs,bake", help="comma-separated parts to run")
     a = ap.parse_args()
-    bench_store(a.store_tasks, 1)
-    bench_store(a.store_tasks, 4)
+    parts = set(a.only.split(","))
+    print(f"machine: {os.cpu_count()} CPUs, {load()}")
+    if "store" in parts:
+        bench_store(a.store_tasks, 1)
+        bench_store(a.store_tasks, 4)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        proc, url = start(tmp / "data0", workers=0)
-        try:
-            bench_upload(url, a.upload_mb, tmp)
-        finally:
-            proc.terminate()
-            proc.wait()
-        proc, url = start(tmp / "data2", workers=2)
-        try:
-            bench_jobs(url, a.jobs)
-        finally:
-            proc.terminate()
-            proc.wait()
+        if "upload" in parts:
+            proc, url = start(tmp / "data0", workers=0)
+            try:
+                bench_upload(url, a.upload_mb, tmp)
+            finally:
+                stop(proc)
+        if "jobs" in parts:
+            proc, url = start(tmp / "data2", workers=2)
+            try:
+                bench_jobs(url, a.jobs)
+            finally:
+                stop(proc)
+        if "bake" in parts:
+            bench_bake(a.demo, a.size, a.samples, a.repeats, tmp)
 
 
 if __name__ == "__main__":

@@ -49,10 +49,13 @@ def scheduler(tmp_path_factory):
 
     port = free_port()
     log = tmp_path_factory.mktemp("dask") / "scheduler.log"
+    # Dask gives up on a task at the first death of its worker, so the runner's own resubmission
+    # (not Dask's retry) is what a killed worker exercises.
+    env = dict(_env(), DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
     with open(log, "wb") as out:
         proc = subprocess.Popen([str(DASK_CLI), "scheduler", "--host", "127.0.0.1", "--port",
                                  str(port), "--no-dashboard"], stdout=out, stderr=subprocess.STDOUT,
-                                env=_env(), start_new_session=True)
+                                env=env, start_new_session=True)
     address = f"tcp://127.0.0.1:{port}"
     try:
         client = Client(address, timeout="30s")
@@ -180,6 +183,10 @@ def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
         job = wait_until(c, job_id, done)
         assert sorted(level_events(c, job_id)) == list(range(6)), "each level set done exactly once"
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+        requeued = [e for e in c.get(f"/jobs/{job_id}/log").json()["entries"]
+                    if e["event"] == "requeued"]
+        assert requeued and all("died" in e["message"] for e in requeued), \
+            f"the task Dask gave up on (KilledWorker) is requeued and resubmitted: {requeued}"
         assert c.get("/stats").json()["worker_restarts"] >= 1, "the lost Dask worker is counted"
 
 
