@@ -1,0 +1,196 @@
+"""Load on loopback: many clients polling `GET /jobs/{id}` and a few uploading while the workers
+bake. Prints p50 / p99 latency of polls and uploads, 5xx count and jobs lost.
+
+    .venv/bin/python benchmarks/load.py --pollers 64 --uploaders 4 --uploads 5
+
+Without `--url` it starts a server (2 workers) on a temporary data folder and stops it after.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+# A bake of a fraction of a second: one level set, few paths, a coarse grid.
+SMALL = {"isovalues": {"method": "uniform", "count": 2, "range": [3.0, 4.0]},
+         "transport": {"samples": 2, "max_bounces": 2}, "grid": {"resolution": 6},
+         "wall_resolution": 2, "seed": 1}
+
+
+def sphere_npy(n: int, scale: float) -> bytes:
+    k, j, i = np.mgrid[0:n, 0:n, 0:n].astype(np.float32)
+    c = (n - 1) / 2
+    values = (np.sqrt((i - c) ** 2 + (j - c) ** 2 + (k - c) ** 2) * scale).astype(np.float32)
+    buf = io.BytesIO()
+    np.save(buf, values)
+    return buf.getvalue()
+
+
+@dataclass
+class LoadReport:
+    """What a load run saw. Latencies in seconds."""
+
+    poll_latency: list[float] = field(default_factory=list)
+    upload_latency: list[float] = field(default_factory=list)
+    statuses: dict[int, int] = field(default_factory=dict)
+    submitted: list[str] = field(default_factory=list)
+    lost: list[str] = field(default_factory=list)
+    not_done: list[str] = field(default_factory=list)
+    errors: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def server_errors(self) -> int:
+        return sum(n for code, n in self.statuses.items() if code >= 500)
+
+    def figures(self) -> dict:
+        def pct(xs, q):
+            return float(np.percentile(xs, q) * 1000) if xs else float("nan")
+
+        return {"polls": len(self.poll_latency), "poll_p50_ms": pct(self.poll_latency, 50),
+                "poll_p99_ms": pct(self.poll_latency, 99),
+                "polls_per_s": len(self.poll_latency) / self.seconds if self.seconds else 0.0,
+                "uploads": len(self.upload_latency), "upload_p50_ms": pct(self.upload_latency, 50),
+                "upload_p99_ms": pct(self.upload_latency, 99), "statuses": dict(sorted(self.statuses.items())),
+                "server_errors": self.server_errors, "jobs_submitted": len(self.submitted),
+                "jobs_lost": len(self.lost), "jobs_not_done": len(self.not_done),
+                "client_errors": len(self.errors), "seconds": self.seconds}
+
+
+async def run_load(url: str, *, pollers: int = 32, uploaders: int = 3, uploads_each: int = 3,
+                   token: str | None = None, finish_timeout_s: float = 120.0,
+                   seed: int = 0) -> LoadReport:
+    """Drive the server at `url`; return when every upload's job is finished (or timed out)."""
+    rng = random.Random(seed)
+    report = LoadReport()
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    limits = httpx.Limits(max_connections=pollers + uploaders + 4)
+    uploading = asyncio.Event()
+    t0 = time.perf_counter()
+
+    def count(code: int) -> None:
+        report.statuses[code] = report.statuses.get(code, 0) + 1
+
+    async with httpx.AsyncClient(base_url=url, headers=headers, timeout=60.0, limits=limits) as c:
+        async def upload(n: int) -> None:
+            for m in range(uploads_each):
+                body = sphere_npy(12, 1.0 + 0.01 * (n * uploads_each + m))
+                t = time.perf_counter()
+                try:
+                    r = await c.post("/jobs", files={"file": ("s.npy", body)},
+                                     data={"settings": json.dumps(SMALL)})
+                except httpx.HTTPError as e:
+                    report.errors.append(f"POST /jobs: {type(e).__name__}: {e}")
+                    continue
+                report.upload_latency.append(time.perf_counter() - t)
+                count(r.status_code)
+                if r.status_code == 202:
+                    report.submitted.append(r.json()["id"])
+
+        async def poll() -> None:
+            while not uploading.is_set() or report.submitted and not all_final.is_set():
+                if not report.submitted:
+                    await asyncio.sleep(0.01)
+                    continue
+                job_id = rng.choice(report.submitted)
+                t = time.perf_counter()
+                try:
+                    r = await c.get(f"/jobs/{job_id}")
+                except httpx.HTTPError as e:
+                    report.errors.append(f"GET /jobs/id: {type(e).__name__}: {e}")
+                    continue
+                report.poll_latency.append(time.perf_counter() - t)
+                count(r.status_code)
+                if r.status_code == 404:
+                    report.lost.append(job_id)
+
+        all_final = asyncio.Event()
+
+        async def watch() -> None:
+            await asyncio.gather(*[upload(n) for n in range(uploaders)])
+            uploading.set()
+            deadline = time.perf_counter() + finish_timeout_s
+            while time.perf_counter() < deadline:
+                r = await c.get("/jobs", params={"limit": 500})
+                states = {j["id"]: j["state"] for j in r.json()["jobs"]}
+                if all(states.get(i) in ("done", "failed", "cancelled") for i in report.submitted):
+                    break
+                await asyncio.sleep(0.25)
+            all_final.set()
+
+        await asyncio.gather(watch(), *[poll() for _ in range(pollers)])
+        report.seconds = time.perf_counter() - t0
+        for job_id in report.submitted:
+            r = await c.get(f"/jobs/{job_id}")
+            if r.status_code == 404:
+                report.lost.append(job_id)
+            elif r.json()["state"] != "done":
+                report.not_done.append(f"{job_id}: {r.json()['state']} {r.json().get('error')}")
+    report.lost = sorted(set(report.lost))
+    return report
+
+
+def _start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen:
+    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
+                  log_level="warning", lease_seconds=5.0)
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    env.pop("ILLUMGRID_TOKEN", None)
+    return subprocess.Popen([sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+                            cwd=str(REPO), env=env, start_new_session=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--url", help="a running server (default: start one)")
+    ap.add_argument("--token")
+    ap.add_argument("--pollers", type=int, default=64)
+    ap.add_argument("--uploaders", type=int, default=4)
+    ap.add_argument("--uploads", type=int, default=5, help="uploads per uploader")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args(argv)
+    from service.client import wait_healthy
+    from tests.conftest import free_port
+
+    proc = None
+    url = a.url
+    with tempfile.TemporaryDirectory() as tmp:
+        if url is None:
+            port = free_port()
+            proc = _start_server(Path(tmp) / "data", port, a.workers)
+            url = f"http://127.0.0.1:{port}"
+            wait_healthy(url, proc, timeout=60)
+        try:
+            report = asyncio.run(run_load(url, pollers=a.pollers, uploaders=a.uploaders,
+                                          uploads_each=a.uploads, token=a.token))
+        finally:
+            if proc is not None:
+                os.killpg(proc.pid, signal.SIGTERM)
+                proc.wait(30)
+    figures = report.figures()
+    print(f"load: {a.pollers} pollers, {a.uploaders} uploaders x {a.uploads}, {a.workers} workers")
+    for key, value in figures.items():
+        print(f"  {key:16s} {value:.1f}" if isinstance(value, float) else f"  {key:16s} {value}")
+    for line in (report.errors + report.not_done)[:10]:
+        print("  !", line)
+    return 0 if not (report.lost or report.server_errors or report.not_done) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""Data lifecycle: finished jobs expire with their files after `expire_after_s`, active ones stay;
+abandoned uploads are swept; disk use in /stats is a cached figure, not a walk per call."""
+from __future__ import annotations
+
+import os
+import time
+
+from service.models import JobState
+from service.store import RESERVE_NAME, Store
+from tests.conftest import TINY_SETTINGS, sphere_values
+from tests.test_reliability_faults import servers  # noqa: F401 - the fixture
+from tests.test_service_jobs import done, submit, wait_until
+from tests.test_service_store import add_job, finish
+
+
+def finish_job(store: Store, job_id: str) -> None:
+    while (claim := store.claim("w")) is not None:
+        assert claim.job_id == job_id
+        finish(store, claim)
+    assert store.job_state(job_id) == JobState.done
+
+
+def test_only_jobs_finished_longer_ago_than_the_expiry_are_removed_with_their_files(tmp_path):
+    store = Store(tmp_path)
+    finished = add_job(store, levels=1)
+    finish_job(store, finished)
+    cancelled = add_job(store, levels=1)
+    store.cancel_job(cancelled)
+    running = add_job(store, levels=1)
+    store.claim("w")
+    for job_id in (finished, cancelled, running):
+        store.files(job_id).root.mkdir(parents=True)
+        (store.files(job_id).root / "volume.npy").write_bytes(b"x" * 100)
+    assert store.expire_finished(3600) == [], "jobs finished just now expired"
+    expired = store.expire_finished(3600, now=time.time() + 3601)
+    assert sorted(expired) == sorted([finished, cancelled]), expired
+    assert store.job_state(running) == JobState.running
+    for job_id in (finished, cancelled):
+        assert not store.files(job_id).root.exists(), "an expired job's folder was left"
+    assert store.files(running).root.exists()
+
+
+def test_expiry_keeps_jobs_finished_within_the_window(tmp_path):
+    store = Store(tmp_path)
+    job_id = add_job(store, levels=1)
+    finish_job(store, job_id)
+    assert store.expire_finished(60) == []
+    assert store.get_job(job_id).state == JobState.done
+
+
+def test_abandoned_uploads_are_swept_and_recent_ones_kept(tmp_path):
+    store = Store(tmp_path)
+    old, new = store.incoming_path(), store.incoming_path()
+    old.write_bytes(b"x")
+    new.write_bytes(b"y")
+    os.utime(old, (time.time() - 7200, time.time() - 7200))
+    assert store.sweep_incoming(3600) == 1
+    assert not old.exists() and new.exists()
+
+
+def test_disk_use_is_measured_at_most_once_per_max_age(tmp_path):
+    store = Store(tmp_path, reserve_bytes=0)
+    first, _ = store.disk_usage(max_age_s=60)
+    (tmp_path / "jobs" / "big.bin").write_bytes(bytes(1 << 20))
+    cached, age = store.disk_usage(max_age_s=60)
+    assert cached == first and age >= 0, "a call within max_age must not walk the folder again"
+    fresh, age = store.disk_usage(max_age_s=0)
+    assert fresh >= first + (1 << 20) and age < 1
+
+
+def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path):
+    store = Store(tmp_path, reserve_bytes=64 << 10)
+    reserve = tmp_path / RESERVE_NAME
+    assert reserve.stat().st_size == 64 << 10
+    reserve.unlink()
+    assert store.restore_reserve() and reserve.exists()
+
+
+def test_server_sweeper_expires_finished_jobs_and_stats_shows_disk_use(servers):  # noqa: F811
+    s = servers(workers=1, expire_after_s=1.0, sweep_interval_s=0.3, disk_usage_ttl_s=0.0)
+    with s.client() as c:
+        job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
+        wait_until(c, job_id, done)
+        stats = c.get("/stats").json()
+        assert stats["disk_bytes"] > 0 and stats["expire_after_seconds"] == 1.0, stats
+        deadline = time.monotonic() + 10
+        while c.get(f"/jobs/{job_id}").status_code != 404:
+            assert time.monotonic() < deadline, "the finished job did not expire"
+            time.sleep(0.2)
+        assert not (s.data_dir / "jobs" / job_id).exists()
+        assert c.get("/stats").json()["jobs_by_state"]["done"] == 0
