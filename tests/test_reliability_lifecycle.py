@@ -77,12 +77,12 @@ def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_
 
 
 def test_server_sweeper_expires_finished_jobs_and_stats_shows_disk_use(servers):  # noqa: F811
-    s = servers(workers=1, expire_after_s=1.0, sweep_interval_s=0.3, disk_usage_ttl_s=0.0)
+    s = servers(workers=1, expire_after_s=3.0, sweep_interval_s=0.3, disk_usage_ttl_s=0.0)
     with s.client() as c:
         job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
         wait_until(c, job_id, done)
         stats = c.get("/stats").json()
-        assert stats["disk_bytes"] > 0 and stats["expire_after_seconds"] == 1.0, stats
+        assert stats["disk_bytes"] > 0 and stats["expire_after_seconds"] == 3.0, stats
         deadline = time.monotonic() + 10
         while c.get(f"/jobs/{job_id}").status_code != 404:
             assert time.monotonic() < deadline, "the finished job did not expire"
