@@ -38,7 +38,8 @@ class GridSettings(BaseModel):
     """How samples become the illumination grid."""
 
     model_config = ConfigDict(extra="forbid")
-    resolution: int = Field(64, ge=4, le=512, description="grid points along the volume's longest axis")
+    # 32 and 16 paths per point: the knee of the measured speed-accuracy front (docs/accuracy.md)
+    resolution: int = Field(32, ge=4, le=512, description="grid points along the volume's longest axis")
     method: Literal["bracket", "shepard"] = Field("bracket", description="scattered-data interpolation")
     neighbours: int = Field(16, ge=1, le=256, description="nearest samples blended per grid point")
     power: float = Field(2.0, gt=0, description="inverse-distance weighting exponent")
@@ -50,7 +51,7 @@ class BakeSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
     isovalues: IsovalueSettings = Field(default_factory=IsovalueSettings)
     scene: SceneSettings = Field(default_factory=SceneSettings)
-    transport: TransportSettings = Field(default_factory=TransportSettings)
+    transport: TransportSettings = Field(default_factory=lambda: TransportSettings(samples=16))
     grid: GridSettings = Field(default_factory=GridSettings)
     wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
     wall_samples: int = Field(256, ge=1, le=1 << 16, description="paths per wall vertex and level set")
