@@ -197,8 +197,11 @@ def chart(rows: list[dict], path: Path) -> None:
         pts = [(r["seconds"], max(r["error"], 1e-4)) for r in mine]
         front = pareto(pts)
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=0.8, label="Pareto front")
-        for i in front:
-            ax.annotate(mine[i]["config"], pts[i], fontsize=6, xytext=(3, 3), textcoords="offset points")
+        hybrid = [i for i, r in enumerate(mine) if r["mode"] == "hybrid"]
+        for n, j in enumerate(pareto([pts[i] for i in hybrid])):  # label the hybrid front, staggered
+            i = hybrid[j]
+            ax.annotate(mine[i]["config"], pts[i], fontsize=6, xytext=(4, -10 - 8 * (n % 3)),
+                        textcoords="offset points", color=COLOURS["hybrid"])
         for goal in (0.05, 0.02):
             ax.axhline(goal, color="r", lw=0.5, ls=":")
         ax.set_xscale("log")
@@ -219,10 +222,16 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set")
     ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
+    ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"))
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
+    if args.chart_only:
+        with open(args.out + ".csv") as f:
+            rows = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
+                         reference_stderr=float(r["reference_stderr"])) for r in csv.DictReader(f)]
+        return chart(rows, Path(args.out + ".png"))
     log(f"load average {os.getloadavg()}")
     demos = args.demos.split(",")
     previous = Path(args.out + ("_quick" if args.quick else "") + ".csv")
