@@ -173,7 +173,8 @@ def cmd_serve(args) -> int:
     from service.api import serve
 
     serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
-          scheduler=args.scheduler)
+          scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
+          expire_after_s=args.expire_after_days * 86400.0)
     return 0
 
 
@@ -239,7 +240,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--data-dir", default="data")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:8786) to run level sets on")
+    p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:8786) to run level sets on, "
+                   "or 'local' for an embedded 2-process cluster; --data-dir must then be a path "
+                   "every Dask worker reads and writes")
+    p.add_argument("--max-upload-mb", type=float, default=2048, help="largest accepted upload (default 2048)")
+    p.add_argument("--expire-after-days", type=float, default=7, help="finished jobs are deleted after this")
+    p.epilog = "Set ILLUMGRID_TOKEN to require a bearer token on every route."
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("submit", help="send a volume to a running service")

@@ -161,12 +161,16 @@ class LevelResult:
         """Write as `.npz`, atomically (temporary file, then rename)."""
         path = Path(path)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, index=self.index, isovalue=self.isovalue, stats=json.dumps(self.stats),
-                     **{k: getattr(self, k) for k in _ARRAYS})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        try:
+            with open(tmp, "wb") as f:
+                np.savez(f, index=self.index, isovalue=self.isovalue, stats=json.dumps(self.stats),
+                         **{k: getattr(self, k) for k in _ARRAYS})
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)  # a partial file would hold the last of a full disk
+            raise
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LevelResult":
