@@ -38,19 +38,23 @@ PROCESSES = 2
 
 # Illumination configurations (what the level sets' tracing depends on) ...
 LIGHT_FULL = {
-    "adaptive r64 s32": {"grid": {"resolution": 64}, "transport": {"samples": 32}},
-    "adaptive r32 s16": {"grid": {"resolution": 32}, "transport": {"samples": 16}},
-    "adaptive r64 s8": {"grid": {"resolution": 64}, "transport": {"samples": 8}},
+    # every configuration states its isovalues, grid and paths: the bake's defaults move
+    "adaptive r64 s32": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 64},
+                         "transport": {"samples": 32}},
+    "adaptive r32 s16": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 32},
+                         "transport": {"samples": 16}},
+    "adaptive r64 s8": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 64},
+                        "transport": {"samples": 8}},
     "uniform24 r64 s16": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
                           "transport": {"samples": 16}},
     "adaptive15-50 r64 s32": {"isovalues": {"min_count": 15, "max_count": 50}, "grid": {"resolution": 64},
                               "transport": {"samples": 32}},
 }
-LIGHT_HIRES = {"adaptive r128 s4": {"grid": {"resolution": 128}, "transport": {"samples": 4}}}
+LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
                                           "uniform24 r64 s16")}
 LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
-               "adaptive r32 s4": {"grid": {"resolution": 32}, "transport": {"samples": 4}}}
+               "adaptive r32 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 32}, "transport": {"samples": 4}}}
 # ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing).
 ASSEMBLY = {
     "bracket k16": ({"method": "bracket", "neighbours": 16}, "linear"),

@@ -38,8 +38,7 @@ class GridSettings(BaseModel):
     """How samples become the illumination grid."""
 
     model_config = ConfigDict(extra="forbid")
-    # 32 and 16 paths per point: the knee of the measured speed-accuracy front (docs/accuracy.md)
-    resolution: int = Field(32, ge=4, le=512, description="grid points along the volume's longest axis")
+    resolution: int = Field(64, ge=4, le=512, description="grid points along the volume's longest axis")
     method: Literal["bracket", "shepard"] = Field("bracket", description="scattered-data interpolation")
     neighbours: int = Field(16, ge=1, le=256, description="nearest samples blended per grid point")
     power: float = Field(2.0, gt=0, description="inverse-distance weighting exponent")
@@ -49,7 +48,10 @@ class BakeSettings(BaseModel):
     """Everything a bake depends on besides the volume; the same model for CLI and service."""
 
     model_config = ConfigDict(extra="forbid")
-    isovalues: IsovalueSettings = Field(default_factory=IsovalueSettings)
+    # Defaults: the measured speed-accuracy point "uniform24 r64 s16" (docs/accuracy.md): on the
+    # hybrid front of the head (13 %, against 12 % at twice the paths) and 12 % on the fluid,
+    # where 32 grid points (22 %) or 8 paths (17-21 %) fall far behind.
+    isovalues: IsovalueSettings = Field(default_factory=lambda: IsovalueSettings(method="uniform", count=24))
     scene: SceneSettings = Field(default_factory=SceneSettings)
     transport: TransportSettings = Field(default_factory=lambda: TransportSettings(samples=16))
     grid: GridSettings = Field(default_factory=GridSettings)
