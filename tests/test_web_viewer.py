@@ -445,3 +445,20 @@ def test_resting_view_averages_light_sets_and_a_change_restarts(viewer):
     new_surface = page.evaluate("window.illumgrid.state()")
     assert new_surface["framesAveraged"] < s["framesAveraged"], "a new surface did not restart the average"
     page.evaluate("window.illumgrid.resetView()")
+
+
+def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(browser, fake_service, viewer):
+    """?workers=2 extracts over two z slabs (what a 4+ core machine gets by default)."""
+    single, _ = viewer
+    page, errors = open_page(browser, fake_service["url"] + "/view/done1?frames=1&workers=2")
+    try:
+        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+        for iso in (0.3, 0.7):
+            page.evaluate(f"window.illumgrid.setIsovalue({iso})")
+            single.evaluate(f"window.illumgrid.setIsovalue({iso})")
+            pooled = page.evaluate("window.illumgrid.state().triangles")
+            alone = single.evaluate("window.illumgrid.state().triangles")
+            assert pooled == alone and pooled > 0, f"iso {iso}: {pooled} triangles pooled, {alone} alone"
+        assert not errors, errors
+    finally:
+        page.close()

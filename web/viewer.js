@@ -6,6 +6,7 @@ import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from '
 import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } from './ui.js';
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
+import { MeshPool, MAX_WORKERS } from './mc-pool.js';
 
 const canvas = document.getElementById('view');
 const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
@@ -173,7 +174,14 @@ function start(data) {
     extract();
   };
   try {
-    worker = new Worker('/web/mc-worker.js', { type: 'module' });
+    // Slabs over several workers pay off from 4 cores (measured: not on 2, where the copies and
+    // the merge cost more than the split saves); ?workers=N overrides.
+    const asked = Number(new URLSearchParams(location.search).get('workers'));
+    const cores = navigator.hardwareConcurrency || 1;
+    const count = asked > 0 ? asked : (cores >= 4 ? Math.min(cores - 1, MAX_WORKERS) : 1);
+    worker = count > 1
+      ? new MeshPool('/web/mc-worker.js', { workers: count })
+      : new Worker('/web/mc-worker.js', { type: 'module' });
   } catch (e) {
     worker = null;
   }
