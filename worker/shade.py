@@ -105,3 +105,4 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
         radiance_indirect=np.asarray(indirect, np.float32),
         radiance_stderr=np.nan_to_num(np.asarray(stderr, np.float32)),
         scene=gf.scene_json, rays=int(rays))
+
