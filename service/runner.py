@@ -8,14 +8,22 @@ whose heartbeat is refused (the job was cancelled, or its lease was taken over) 
 cancelled work stops within a heartbeat interval; the supervisor then starts a fresh worker.
 `service.dask_runner.DaskRunner` (`serve(scheduler=...)`) runs the same `compute_task` on a Dask
 cluster instead.
+
+The database can fail for a while (locked by another process past the busy timeout, a full disk):
+the supervisor, a worker's claim, its heartbeat and its reports to the store log the error, back
+off and try again. A worker whose heartbeat keeps failing until its lease has run out exits
+(`EXIT_LEASE_LOST`), since another worker may hold the task by then; its claim is handed back
+without counting against the task.
 """
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import secrets
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -23,11 +31,23 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Callable, Protocol
 
-from service.store import ASSEMBLE, Claim, JobFiles, Store
+from service.store import ASSEMBLE, Claim, JobFiles, Store, StoreError
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
+_log = logging.getLogger("illumgrid.runner")
+
+# What a store call raises while the database is unusable for a while (locked, disk full, I/O).
+STORE_ERRORS = (sqlite3.Error, StoreError, OSError)
+
+# Exit status of a worker that gave up its task because it could not renew the lease (EX_TEMPFAIL).
+EXIT_LEASE_LOST = 75
+
+
+def backoff_seconds(failures: int, first_s: float, most_s: float = 5.0) -> float:
+    """Wait before the next try after `failures` (>= 1) failures in a row: doubling, capped."""
+    return min(most_s, first_s * 2.0 ** (max(failures, 1) - 1))
 
 
 class RunnerError(RuntimeError):
@@ -86,16 +106,20 @@ class LocalRunner:
         Lease of a claim; heartbeats come every third of it (at most every half second).
     poll_seconds : float
         How often an idle worker asks for a task.
+    busy_timeout_s : float
+        How long a write of the supervisor or a worker waits for another process's lock on the
+        database before it fails (and is tried again later).
     """
 
     def __init__(self, data_dir: str | os.PathLike, *, workers: int = 2, lease_seconds: float = 15.0,
-                 poll_seconds: float = 0.1):
+                 poll_seconds: float = 0.1, busy_timeout_s: float = 30.0):
         if workers < 0:
             raise RunnerError(f"workers must be >= 0, got {workers}")
         self.data_dir = Path(data_dir)
         self.n_workers = int(workers)
         self.lease_seconds = float(lease_seconds)
         self.poll_seconds = float(poll_seconds)
+        self.busy_timeout_s = float(busy_timeout_s)
         self._procs: list[subprocess.Popen | None] = [None] * self.n_workers
         self._restarts = 0
         self._stop = threading.Event()
@@ -124,11 +148,15 @@ class LocalRunner:
         return subprocess.Popen(
             [sys.executable, "-m", "service.runner", "--data-dir", str(self.data_dir),
              "--lease", str(self.lease_seconds), "--poll", str(self.poll_seconds),
-             "--parent", str(os.getpid())],
+             "--busy-timeout", str(self.busy_timeout_s), "--parent", str(os.getpid())],
             env=env, cwd=str(_REPO_ROOT))
 
+    def _store(self) -> Store:
+        return Store(self.data_dir, lease_seconds=self.lease_seconds,
+                     busy_timeout_s=self.busy_timeout_s)
+
     def start(self) -> None:
-        release_dead_holders(Store(self.data_dir, lease_seconds=self.lease_seconds))
+        release_dead_holders(self._store())
         with self._lock:
             for n in range(self.n_workers):
                 self._procs[n] = self._spawn()
@@ -137,10 +165,13 @@ class LocalRunner:
         self._thread.start()
 
     def _supervise(self) -> None:
-        store = Store(self.data_dir, lease_seconds=self.lease_seconds)
+        """Restart dead workers and requeue their tasks, until `stop`; no store failure ends it."""
+        store: Store | None = None
         born = [time.monotonic()] * self.n_workers
         quick_deaths = [0] * self.n_workers
         due = [0.0] * self.n_workers
+        dead: dict[str, bool] = {}  # holder name of a dead worker -> whether its claim counts
+        failures, retry_at = 0, 0.0
         while not self._stop.wait(0.2):
             now = time.monotonic()
             with self._lock:
@@ -148,24 +179,45 @@ class LocalRunner:
                     if self._stop.is_set():
                         break
                     if p is not None and p.poll() is not None:
-                        # Its lease would expire anyway; requeueing now saves the wait. The claim
-                        # still counts, so a task that kills every worker ends as a failed job.
-                        store.release(worker_name(p.pid), count_attempt=True)
+                        # A claim lost to a worker that died counts, so a task that kills every
+                        # worker ends as a failed job; one given up for a lost lease does not.
+                        dead[worker_name(p.pid)] = p.returncode != EXIT_LEASE_LOST
                         quick_deaths[n] = quick_deaths[n] + 1 if now - born[n] < 3.0 else 0
                         # A worker that cannot even start (broken install) is retried ever slower.
                         due[n] = now + (min(30.0, 0.5 * 2 ** quick_deaths[n]) if quick_deaths[n] > 1 else 0.0)
                         self._procs[n] = None
                         self._restarts += 1
                     if self._procs[n] is None and now >= due[n]:
-                        self._procs[n] = self._spawn()
+                        try:
+                            self._procs[n] = self._spawn()
+                        except OSError as e:  # out of processes or memory: try again later
+                            _log.warning("could not start a worker (%s); trying again in 1 s", e)
+                            due[n] = now + 1.0
+                            continue
                         born[n] = now
+            if not dead or now < retry_at:
+                continue
+            # Their leases would expire anyway; requeueing now saves the wait. The workers are
+            # restarted above whether or not the database takes the requeue now.
+            try:
+                store = store or self._store()
+                for name in list(dead):
+                    store.release(name, count_attempt=dead[name])
+                    del dead[name]
+                failures = 0
+            except Exception as e:  # noqa: BLE001 - the supervisor must outlive any store failure
+                failures += 1
+                wait = backoff_seconds(failures, 0.25)
+                retry_at = now + wait
+                _log.warning("could not requeue the tasks of %d dead worker(s) (%s: %s); trying"
+                             " again in %.2f s", len(dead), type(e).__name__, e, wait)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop every worker (SIGTERM, then SIGKILL) and requeue what they held."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        store = Store(self.data_dir, lease_seconds=self.lease_seconds)
+        store = None
         with self._lock:
             procs = [p for p in self._procs if p is not None]
             for p in procs:
@@ -178,7 +230,11 @@ class LocalRunner:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-                store.release(worker_name(p.pid), count_attempt=False)
+                try:
+                    store = store or self._store()
+                    store.release(worker_name(p.pid), count_attempt=False)
+                except STORE_ERRORS as e:  # the next start requeues what dead holders held
+                    _log.warning("could not requeue the tasks of worker %s (%s)", p.pid, e)
             self._procs = [None] * self.n_workers
 
 
@@ -193,7 +249,7 @@ def _pid_alive(pid: int) -> bool:
 
 
 def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str | None = None,
-                lease_seconds: float = 15.0) -> Runner:
+                lease_seconds: float = 15.0, busy_timeout_s: float = 30.0) -> Runner:
     """The runner for `serve`: local worker processes, or a Dask cluster.
 
     Parameters
@@ -208,12 +264,16 @@ def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str
         workers run the tasks. `"local"`: an embedded Dask `LocalCluster` of `workers` processes.
     lease_seconds : float
         Task lease in the store.
+    busy_timeout_s : float
+        How long the local workers' writes wait for a lock on the database before they fail and
+        are tried again.
     """
     if scheduler:
         from service.dask_runner import DaskRunner
 
         return DaskRunner(data_dir, scheduler, workers=workers, lease_seconds=lease_seconds)
-    return LocalRunner(data_dir, workers=workers, lease_seconds=lease_seconds)
+    return LocalRunner(data_dir, workers=workers, lease_seconds=lease_seconds,
+                       busy_timeout_s=busy_timeout_s)
 
 
 # ----------------------------------------------------------------------------- the worker process
@@ -247,9 +307,17 @@ class TaskOutcome:
         return dict(seconds=self.seconds, rays=self.rays, message=self.message, data=self.data)
 
 
-def _atomic_tmp(path: Path) -> Path:
+def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
+    """`write(tmp)` to a temporary file beside `path`, then rename it to `path`; a failed write
+    (a full disk) leaves no temporary file behind."""
     # Unique per call: two holders of one task (an orphan and its successor) may share a process.
-    return path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
@@ -284,9 +352,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     if idx == ASSEMBLE:
         results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
         assembled = assemble(volume, plan, results)
-        tmp = _atomic_tmp(files.grid_exr)
-        write_bake(tmp, volume, plan, assembled)
-        os.replace(tmp, files.grid_exr)
+        _write_atomically(files.grid_exr, lambda tmp: write_bake(tmp, volume, plan, assembled))
         seconds = time.perf_counter() - t0
         return TaskOutcome(seconds=seconds, rays=0,
                            message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s",
@@ -299,9 +365,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
         note = " (result found on disk, reused)"
     else:
         result = illuminate_level(volume, plan, idx)
-        tmp = _atomic_tmp(path)
-        result.save(tmp)
-        os.replace(tmp, path)
+        _write_atomically(path, result.save)
         note = ""
     stats = dict(result.stats)
     seconds = float(stats.get("seconds", time.perf_counter() - t0))
@@ -331,18 +395,58 @@ class _JobCache:
         return self.volume, self.plan
 
 
-def run_task(store: Store, claim: Claim, cache: _JobCache) -> None:
-    """Compute the claimed task, write its result file atomically and mark it done."""
-    volume, plan = cache.get(store, claim.job_id)
-    outcome = compute_task(store.files(claim.job_id), volume, plan, claim.idx)
-    store.complete(claim, **outcome.fields())
+def run_task(store: Store, claim: Claim, cache: _JobCache, *, retry_s: float = 15.0) -> None:
+    """Compute the claimed task, write its result file atomically and mark it done.
+
+    The computation raising fails the task and its job. A store that cannot take the report is
+    tried again for `retry_s` seconds; after that the task is left to its lease, which runs out and
+    requeues it (a level result already on disk is reused, not recomputed).
+    """
+    try:
+        volume, plan = cache.get(store, claim.job_id)
+        outcome = compute_task(store.files(claim.job_id), volume, plan, claim.idx)
+    except Exception as e:  # noqa: BLE001 - any failure of the bake fails the job, not the worker
+        traceback.print_exc()
+        reason = f"{type(e).__name__}: {e}"
+        report, what = (lambda: store.fail(claim, reason)), "the failure"
+    else:
+        report, what = (lambda: store.complete(claim, **outcome.fields())), "the result"
+    deadline = time.monotonic() + retry_s
+    failures = 0
+    while True:
+        try:
+            report()
+            return
+        except STORE_ERRORS as e:
+            failures += 1
+            wait = backoff_seconds(failures, 0.1)
+            if time.monotonic() + wait > deadline:
+                _log.warning("could not record %s of %s (%s); its lease will run out and requeue it",
+                             what, claim, e)
+                return
+            _log.warning("recording %s of %s failed (%s); trying again in %.2f s", what, claim, e, wait)
+            time.sleep(wait)
 
 
-def _heartbeat(store: Store, claim: Claim, done: threading.Event, interval: float) -> None:
+def _heartbeat(store: Store, claim: Claim, done: threading.Event, interval: float,
+               lease_seconds: float) -> None:
+    renewed = time.monotonic()  # the lease runs at least lease_seconds from here
     while not done.wait(interval):
-        if not store.heartbeat(claim):
+        tried = time.monotonic()
+        try:
+            held = store.heartbeat(claim)
+        except STORE_ERRORS as e:
+            if time.monotonic() >= renewed + lease_seconds:
+                # The lease has run out: another worker may hold the task by now, so stop computing.
+                print(f"heartbeat of {claim} failed until its lease ran out ({e}); giving the task up",
+                      file=sys.stderr, flush=True)
+                os._exit(EXIT_LEASE_LOST)
+            _log.warning("heartbeat of %s failed (%s); trying again", claim, e)
+            continue
+        if not held:
             # Cancelled or taken over: stop the computation now; the supervisor starts a new worker.
             os._exit(0)
+        renewed = tried
 
 
 def _watch_parent(parent: int) -> None:
@@ -353,26 +457,39 @@ def _watch_parent(parent: int) -> None:
 
 
 def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                poll_seconds: float = 0.1, stop: threading.Event | None = None) -> None:
-    """Claim and run tasks until `stop` is set (forever in a worker process)."""
-    store = Store(data_dir, lease_seconds=lease_seconds)
+                poll_seconds: float = 0.1, busy_timeout_s: float = 30.0,
+                stop: threading.Event | None = None) -> None:
+    """Claim and run tasks until `stop` is set (forever in a worker process).
+
+    A worker process only: a heartbeat that fails until the lease runs out ends the process.
+    """
+    store = Store(data_dir, lease_seconds=lease_seconds, busy_timeout_s=busy_timeout_s)
     me = worker_name(os.getpid())
     cache = _JobCache()
     interval = min(0.5, lease_seconds / 3)
     stop = stop or threading.Event()
+    failures = 0
     while not stop.is_set():
-        claim = store.claim(me)
+        try:
+            claim = store.claim(me)
+        except STORE_ERRORS as e:
+            failures += 1
+            wait = backoff_seconds(failures, poll_seconds)
+            _log.warning("claiming a task failed (%s: %s); trying again in %.2f s",
+                         type(e).__name__, e, wait)
+            stop.wait(wait)
+            continue
+        failures = 0
         if claim is None:
             stop.wait(poll_seconds)
             continue
         done = threading.Event()
-        beat = threading.Thread(target=_heartbeat, args=(store, claim, done, interval), daemon=True)
+        beat = threading.Thread(target=_heartbeat, args=(store, claim, done, interval, lease_seconds),
+                                daemon=True)
         beat.start()
         try:
-            run_task(store, claim, cache)
-        except Exception as e:  # noqa: BLE001 - any failure of the bake fails the job, not the worker
-            traceback.print_exc()
-            store.fail(claim, f"{type(e).__name__}: {e}")
+            # Retried past the lease: while the database is down the heartbeat decides first.
+            run_task(store, claim, cache, retry_s=4 * lease_seconds)
         finally:
             done.set()
             beat.join()
@@ -383,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-dir", required=True)
     ap.add_argument("--lease", type=float, default=15.0)
     ap.add_argument("--poll", type=float, default=0.1)
+    ap.add_argument("--busy-timeout", type=float, default=30.0)
     ap.add_argument("--parent", type=int, help="exit when this process is no longer our parent")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
@@ -390,7 +508,8 @@ def main(argv: list[str] | None = None) -> int:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
     import service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease
     import worker.bake  # noqa: F401
-    worker_loop(args.data_dir, lease_seconds=args.lease, poll_seconds=args.poll)
+    worker_loop(args.data_dir, lease_seconds=args.lease, poll_seconds=args.poll,
+                busy_timeout_s=args.busy_timeout)
     return 0
 
 

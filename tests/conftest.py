@@ -82,16 +82,19 @@ class RunningServer:
 
 
 def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
-                 lease_seconds: float = 3.0, max_upload_bytes: int | None = None,
-                 timeout: float = 60.0) -> RunningServer:
-    """Start `serve(...)` in a subprocess (its own session) and wait for /healthz."""
+                 lease_seconds: float = 3.0, timeout: float = 60.0, log_dir: Path | None = None,
+                 **options) -> RunningServer:
+    """Start `serve(...)` in a subprocess (its own session) and wait for /healthz.
+
+    `options` go on to `serve` (`scheduler=`, `max_upload_bytes=`, further `ServiceConfig` fields
+    such as `expire_after_s=`). The log goes to `log_dir` (default: beside `data_dir`), out of a
+    data folder that may be a small disk.
+    """
     port = free_port()
     kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers, token=token,
-                  lease_seconds=lease_seconds, log_level="warning")
-    if max_upload_bytes is not None:
-        kwargs["max_upload_bytes"] = max_upload_bytes
+                  lease_seconds=lease_seconds, log_level="warning", **options)
     data_dir.mkdir(parents=True, exist_ok=True)
-    log_path = data_dir.parent / f"server-{port}.log"
+    log_path = (log_dir or data_dir.parent) / f"server-{port}.log"
     env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
     env.pop("ILLUMGRID_TOKEN", None)
     with open(log_path, "wb") as log:
@@ -109,12 +112,40 @@ def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
     return server
 
 
+def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
+                    job_id: str | None = None, queue: bool = False):
+    """A job's folder as the API leaves it: the normalised `sphere_values(n)` volume (unit spacing,
+    origin 0) and its plan; with `queue`, the job is also queued in the store.
+
+    Returns (files, volume, plan); the job's id is `files.root.name`.
+    """
+    from service.store import Store, new_job_id
+    from service.volumes import save_normalised
+    from worker.bake import BakeSettings, plan_bake
+    from worker.volume import Volume
+
+    volume = Volume(sphere_values(n), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    plan = plan_bake(volume, BakeSettings.model_validate(settings))
+    store = Store(data_dir)
+    job_id = job_id or new_job_id()
+    files = store.files(job_id)
+    files.root.mkdir(parents=True)
+    save_normalised(volume, files.volume_npz)
+    files.plan_json.write_text(plan.to_json())
+    if queue:
+        store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
+                         isovalues=list(plan.isovalues), volume={})
+    return files, volume, plan
+
+
 @pytest.fixture
 def server_factory(tmp_path):
-    """Start servers with `factory(data_dir=None, **kw)`; all are stopped at the end."""
+    """Start servers with `factory(data_dir=None, **kw)` (`kw` as `start_server` takes them); all
+    are stopped at the end. Logs go to tmp_path."""
     started: list[RunningServer] = []
 
     def factory(data_dir: Path | None = None, **kw) -> RunningServer:
+        kw.setdefault("log_dir", tmp_path)
         s = start_server(data_dir or tmp_path / "data", **kw)
         started.append(s)
         return s

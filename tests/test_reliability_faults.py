@@ -5,60 +5,29 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from service.client import ClientError, wait_healthy
-from tests.conftest import REPO_ROOT, TINY_SETTINGS, RunningServer, free_port, npy_bytes, sphere_values
+from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values, start_server
 from tests.test_service_jobs import done, exr_pixels, submit, wait_until
 
 
-def start_with(data_dir: Path, *, token: str | None = None, workers: int = 2,
-               lease_seconds: float = 3.0, log_dir: Path | None = None, **options) -> RunningServer:
-    """Like `tests.conftest.start_server`, passing further `ServiceConfig` fields to `serve`."""
-    port = free_port()
-    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers, token=token,
-                  lease_seconds=lease_seconds, log_level="warning", **options)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    log_path = (log_dir or data_dir.parent) / f"server-{port}.log"
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    env.pop("ILLUMGRID_TOKEN", None)
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
-            cwd=str(REPO_ROOT), env=env, stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True)
-    server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
-                           log_path=log_path, token=token, kwargs=kwargs)
-    try:
-        wait_healthy(server.url, proc, timeout=60, token=token)
-    except ClientError as e:
-        server.stop(signal.SIGKILL)
-        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
-    return server
+# Other test modules take the server starter and the `servers` fixture from here.
+start_with = start_server
 
 
 @pytest.fixture
-def servers(tmp_path):
-    """`servers(data_dir, **options)` starts a server; all are stopped at the end."""
-    started: list[RunningServer] = []
-
-    def factory(data_dir: Path | None = None, **options) -> RunningServer:
-        s = start_with(data_dir or tmp_path / "data", log_dir=tmp_path, **options)
-        started.append(s)
-        return s
-
-    yield factory
-    for s in started:
-        s.stop()
+def servers(server_factory):
+    """`servers(data_dir=None, **options)` starts a server (as `start_server`); all are stopped at
+    the end."""
+    return server_factory
 
 
 def expect(r, status: int, *words: str) -> dict:
@@ -111,6 +80,8 @@ def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(
             assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
             time.sleep(0.2)
         assert "no space left" in job["error"].lower(), job["error"]
+        left = list((data / "jobs" / job_id).rglob(".*"))
+        assert not left, f"the failed write left its temporary files: {left}"
         expect(c.get(f"/jobs/{job_id}/grid.exr"), 409)
         # An upload that does not fit is refused with a message and leaves nothing behind.
         expect(c.post("/jobs", files={"file": ("v.npy", npy_bytes(sphere_values(64)))},
@@ -142,14 +113,24 @@ db.execute("ROLLBACK")
 """
 
 
+@contextmanager
+def database_locked(db_path: Path, seconds: float):
+    """Another process holds the write lock of the database for `seconds` from entry; the block
+    runs while it does, and leaving it waits for the lock to end."""
+    locker = subprocess.Popen([sys.executable, "-c", LOCKER, str(db_path), str(seconds)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert locker.stdout.readline().strip() == "locked", "the locking process did not start"
+        yield
+    finally:
+        locker.wait(seconds + 10)
+
+
 def test_database_locked_by_another_process_is_503_with_a_message_never_500(servers, tmp_path):
     s = servers(workers=0, db_busy_timeout_s=0.5)
     with s.client() as c:
         job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
-        locker = subprocess.Popen([sys.executable, "-c", LOCKER, str(s.data_dir / "illumgrid.db"), "4"],
-                                  stdout=subprocess.PIPE, text=True)
-        try:
-            assert locker.stdout.readline().strip() == "locked"
+        with database_locked(s.data_dir / "illumgrid.db", 4):
             r = c.post("/jobs", files={"file": ("v.npy", npy_bytes(sphere_values(12)))},
                        data={"settings": json.dumps(TINY_SETTINGS)})
             expect(r, 503, "database", "locked")
@@ -158,8 +139,6 @@ def test_database_locked_by_another_process_is_503_with_a_message_never_500(serv
             # Reads go on: the WAL lets readers past a writer.
             assert c.get(f"/jobs/{job_id}").json()["state"] == "queued"
             assert c.get("/jobs").status_code == 200 and c.get("/stats").status_code == 200
-        finally:
-            locker.wait(10)
         assert not list((s.data_dir / "incoming").iterdir())
         assert [p.name for p in (s.data_dir / "jobs").iterdir()] == [job_id], \
             "the refused upload left a job folder"

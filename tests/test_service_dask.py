@@ -14,9 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.client import ClientError, wait_healthy
 from service.runner import JobGoneError, RunnerError
-from tests.conftest import REPO_ROOT, TINY_SETTINGS, RunningServer, free_port, sphere_values
+from tests.conftest import REPO_ROOT, TINY_SETTINGS, free_port, make_job_folder, sphere_values
 from tests.test_service_jobs import done, exr_pixels, level_events, submit, wait_until
 
 DASK_CLI = Path(sys.executable).parent / "dask"
@@ -92,43 +91,6 @@ def dask_workers(scheduler, tmp_path):
         time.sleep(0.1)
 
 
-def start_dask_server(data_dir: Path, scheduler: str, *, workers: int = 2,
-                      lease_seconds: float = 3.0) -> RunningServer:
-    """`serve(scheduler=...)` in a subprocess (its own session); waits for /healthz."""
-    port = free_port()
-    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
-                  scheduler=scheduler, lease_seconds=lease_seconds, log_level="warning")
-    data_dir.mkdir(parents=True, exist_ok=True)
-    log_path = data_dir.parent / f"server-{port}.log"
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
-            cwd=str(REPO_ROOT), env=_env(), stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True)
-    server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
-                           log_path=log_path, kwargs=kwargs)
-    try:
-        wait_healthy(server.url, proc, timeout=60)
-    except ClientError as e:
-        server.stop(signal.SIGKILL)
-        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
-    return server
-
-
-@pytest.fixture
-def dask_server_factory(tmp_path):
-    started: list[RunningServer] = []
-
-    def factory(scheduler: str, data_dir: Path | None = None, **kw) -> RunningServer:
-        s = start_dask_server(data_dir or tmp_path / "data", scheduler, **kw)
-        started.append(s)
-        return s
-
-    yield factory
-    for s in started:
-        s.stop()
-
-
 def illumgrid_tasks_on(client) -> list[str]:
     """Keys of illumgrid tasks the scheduler holds now."""
     return client.run_on_scheduler(
@@ -138,11 +100,10 @@ def illumgrid_tasks_on(client) -> list[str]:
 # ----------------------------------------------------------------------------- on a real cluster
 
 @needs_dask_cli
-def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, dask_server_factory,
-                                                 server_factory, tmp_path):
+def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, server_factory, tmp_path):
     address, client = scheduler
     dask_workers()
-    on_dask = dask_server_factory(address, tmp_path / "dask-data")
+    on_dask = server_factory(tmp_path / "dask-data", scheduler=address)
     local = server_factory(tmp_path / "local-data", workers=1)
     values = sphere_values(24)
     grids = {}
@@ -168,10 +129,10 @@ def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, dask_s
 
 @needs_dask_cli
 def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
-        scheduler, dask_workers, dask_server_factory):
+        scheduler, dask_workers, server_factory):
     address, _ = scheduler
     first = dask_workers()
-    server = dask_server_factory(address)
+    server = server_factory(scheduler=address)
     with server.client() as c:
         job_id = submit(c, sphere_values(24), SLOW)["id"]
         job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 1)
@@ -192,11 +153,11 @@ def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
 
 @needs_dask_cli
 def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones(
-        scheduler, dask_workers, dask_server_factory, tmp_path):
+        scheduler, dask_workers, server_factory, tmp_path):
     address, _ = scheduler
     dask_workers()
     data = tmp_path / "data"
-    first = dask_server_factory(address, data)
+    first = server_factory(data, scheduler=address)
     with first.client() as c:
         job_id = submit(c, sphere_values(24), SLOW)["id"]
         job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
@@ -206,7 +167,7 @@ def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones
     kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
     assert len(kept) >= 2
 
-    second = dask_server_factory(address, data)
+    second = server_factory(data, scheduler=address)
     with second.client() as c:
         wait_until(c, job_id, done)
         events = level_events(c, job_id)
@@ -217,10 +178,10 @@ def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones
 
 
 @needs_dask_cli
-def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers, dask_server_factory):
+def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers, server_factory):
     address, client = scheduler
     dask_workers()
-    server = dask_server_factory(address)
+    server = server_factory(scheduler=address)
     settings = dict(SLOW, isovalues={"method": "uniform", "count": 8, "range": [3.0, 10.0]})
     with server.client() as c:
         job_id = submit(c, sphere_values(24), settings)["id"]
@@ -241,8 +202,8 @@ def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers,
 
 
 @needs_dask_cli
-def test_an_embedded_local_cluster_bakes_a_job(dask_server_factory):
-    server = dask_server_factory("local", workers=2)
+def test_an_embedded_local_cluster_bakes_a_job(server_factory):
+    server = server_factory(scheduler="local", workers=2)
     with server.client() as c:
         job_id = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
         wait_until(c, job_id, done)
@@ -252,25 +213,11 @@ def test_an_embedded_local_cluster_bakes_a_job(dask_server_factory):
 
 # ----------------------------------------------------------------------------- the task functions
 
-def _job_folder(tmp_path: Path):
-    from service.store import Store
-    from service.volumes import save_normalised
-    from worker.bake import BakeSettings, plan_bake
-    from worker.volume import Volume
-
-    volume = Volume(sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    plan = plan_bake(volume, BakeSettings.model_validate(TINY_SETTINGS))
-    files = Store(tmp_path / "data").files("A" * 16)
-    files.root.mkdir(parents=True)
-    save_normalised(volume, files.volume_npz)
-    return files, volume, plan
-
-
 def test_illuminate_task_writes_the_level_result_and_reuses_it(tmp_path):
     from service.dask_runner import illuminate_task
     from worker.bake import LevelResult, illuminate_level
 
-    files, volume, plan = _job_folder(tmp_path)
+    files, volume, plan = make_job_folder(tmp_path / "data", job_id="A" * 16)
     outcome = illuminate_task(str(files.root), plan.to_json(), 1)
     written = LevelResult.load(files.level_npz(1))
     expected = illuminate_level(volume, plan, 1)
@@ -288,7 +235,7 @@ def test_a_task_of_a_deleted_job_writes_nothing(tmp_path):
 
     from service.dask_runner import illuminate_task
 
-    files, _, plan = _job_folder(tmp_path)
+    files, _, plan = make_job_folder(tmp_path / "data", job_id="A" * 16)
     plan_json = plan.to_json()
     illuminate_task(str(files.root), plan_json, 0)
     shutil.rmtree(files.root)
