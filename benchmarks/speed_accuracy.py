@@ -47,7 +47,7 @@ LIGHT_FULL = {
                         "transport": {"samples": 8}},
     "uniform24 r64 s16": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
                           "transport": {"samples": 16}},
-    "adaptive15-50 r64 s32": {"isovalues": {"min_count": 15, "max_count": 50}, "grid": {"resolution": 64},
+    "adaptive15-50 r64 s32": {"isovalues": {"method": "adaptive", "min_count": 15, "max_count": 50}, "grid": {"resolution": 64},
                               "transport": {"samples": 32}},
 }
 LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}

@@ -748,7 +748,8 @@ def create_app(config: ServiceConfig, runner=None) -> FastAPI:
     store = Store(config.data_dir, lease_seconds=config.lease_seconds,
                   busy_timeout_s=config.db_busy_timeout_s)
     runner = runner or make_runner(config.data_dir, workers=config.workers,
-                                   scheduler=config.scheduler, lease_seconds=config.lease_seconds)
+                                   scheduler=config.scheduler, lease_seconds=config.lease_seconds,
+                                   busy_timeout_s=config.db_busy_timeout_s)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -54,7 +54,8 @@ def _add_settings_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--samples", type=int, help="paths per illuminated point")
     p.add_argument("--grid", type=int, help="grid points along the longest axis")
     p.add_argument("--method", choices=["bracket", "shepard"], help="interpolation into the grid")
-    p.add_argument("--max-levels", type=int, help="most level sets to bake")
+    p.add_argument("--levels", "--max-levels", dest="max_levels", type=int,
+                   help="level sets to bake (uniform: the count; adaptive: the most)")
     p.add_argument("--seed", type=int, help="random seed")
 
 
@@ -78,6 +79,7 @@ def _settings(args):
     if getattr(args, "max_levels", None) is not None:
         iso = data.setdefault("isovalues", {})
         iso["max_count"] = args.max_levels
+        iso["count"] = args.max_levels
         iso.setdefault("min_count", min(args.max_levels, 8))
     if getattr(args, "seed", None) is not None:
         data["seed"] = args.seed

@@ -21,7 +21,7 @@ def two_blobs(n=20):
 SMALL = BakeSettings.model_validate({
     "transport": {"samples": 4},
     "grid": {"resolution": 12},
-    "isovalues": {"min_count": 3, "max_count": 5},
+    "isovalues": {"method": "uniform", "count": 4},
     "wall_resolution": 4,
     "wall_samples": 8,
 })

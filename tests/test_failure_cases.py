@@ -120,7 +120,7 @@ def test_plateaus_and_noise_end_adaptive_sampling_with_a_bounded_count_and_error
     f = np.clip(1 - r / 0.3, -1, 0.5)  # a flat plateau (zero gradient) over the ball's core
     f = f + np.random.default_rng(0).normal(0, 0.03, f.shape)  # and noise everywhere
     volume = unit_box_volume(f)
-    settings = IsovalueSettings(range=(-0.4, 0.45), max_count=24)
+    settings = IsovalueSettings(method="adaptive", range=(-0.4, 0.45), max_count=24)
     choice = choose_isovalues(volume, settings, default_delta=1 / 11)
     assert settings.min_count <= len(choice.isovalues) <= 24, choice.report
     plan, gf = baked(volume, choice.isovalues, 12, tmp=tmp_path)

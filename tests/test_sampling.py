@@ -32,7 +32,7 @@ def tenfold_ball(n=48):
 def test_adaptive_neighbours_never_further_apart_than_delta():
     vol = tenfold_ball()
     delta = 2.0
-    s = IsovalueSettings(delta=delta, range=(0.0, 0.99), min_count=2, max_count=200)
+    s = IsovalueSettings(method="adaptive", delta=delta, range=(0.0, 0.99), min_count=2, max_count=200)
     choice = choose_isovalues(vol, s)
     gaps = max_gap_between_neighbours(vol, choice.isovalues)
     assert gaps.max() <= delta * 1.05, f"neighbouring level sets {gaps.max():.2f} apart, delta {delta}"
@@ -44,7 +44,7 @@ def test_adaptive_neighbours_never_further_apart_than_delta():
 
 def test_adaptive_steps_shrink_where_gradient_is_large():
     vol = tenfold_ball()
-    c = choose_isovalues(vol, IsovalueSettings(delta=2.0, range=(0.0, 0.99), min_count=2, max_count=200)).isovalues
+    c = choose_isovalues(vol, IsovalueSettings(method="adaptive", delta=2.0, range=(0.0, 0.99), min_count=2, max_count=200)).isovalues
     steps = np.diff(c)
     # Low c is far out (large r), where f is steep: value steps there are larger than near the centre.
     assert steps[0] > 4 * steps[-1], f"value steps {steps[0]:.4f} at r=20 vs {steps[-1]:.4f} near r=2"
@@ -52,23 +52,23 @@ def test_adaptive_steps_shrink_where_gradient_is_large():
 
 def test_default_delta_is_used_when_settings_leave_it_out():
     vol = tenfold_ball()
-    few = choose_isovalues(vol, IsovalueSettings(range=(0.0, 0.99), max_count=200, min_count=1), default_delta=4.0)
-    many = choose_isovalues(vol, IsovalueSettings(range=(0.0, 0.99), max_count=200, min_count=1), default_delta=1.0)
+    few = choose_isovalues(vol, IsovalueSettings(method="adaptive", range=(0.0, 0.99), max_count=200, min_count=1), default_delta=4.0)
+    many = choose_isovalues(vol, IsovalueSettings(method="adaptive", range=(0.0, 0.99), max_count=200, min_count=1), default_delta=1.0)
     assert few.report["delta_requested"] == 4.0
     assert many.isovalues.size > 2 * few.isovalues.size
 
 
 def test_max_count_raises_delta_and_min_count_refines():
     vol = tenfold_ball(32)
-    dense = choose_isovalues(vol, IsovalueSettings(delta=0.05, min_count=4, max_count=12))
+    dense = choose_isovalues(vol, IsovalueSettings(method="adaptive", delta=0.05, min_count=4, max_count=12))
     assert 4 <= dense.isovalues.size <= 12 and dense.report["delta_used"] > 0.05, dense.report
-    sparse = choose_isovalues(vol, IsovalueSettings(delta=500.0, min_count=10, max_count=48))
+    sparse = choose_isovalues(vol, IsovalueSettings(method="adaptive", delta=500.0, min_count=10, max_count=48))
     assert 10 <= sparse.isovalues.size <= 48, sparse.report
     assert np.all(np.diff(sparse.isovalues) > 0)
 
 
 def test_constant_volume_gives_no_isovalues():
-    choice = choose_isovalues(Volume(np.full((8, 8, 8), 3.0)), IsovalueSettings())
+    choice = choose_isovalues(Volume(np.full((8, 8, 8), 3.0)), IsovalueSettings(method="adaptive"))
     assert choice.isovalues.size == 0 and "constant" in choice.report["reason"]
 
 
@@ -76,21 +76,21 @@ def test_plateaus_terminate_with_bounded_count():
     # Most of the volume sits on two plateaus (f = 0 and f = 5) with zero gradient.
     vol = radial_volume(32, lambda r: np.clip(12.0 - r, 0.0, 5.0))
     for k2 in (None, 0.0):
-        choice = choose_isovalues(vol, IsovalueSettings(k2=k2, delta=1.0))
+        choice = choose_isovalues(vol, IsovalueSettings(method="adaptive", k2=k2, delta=1.0))
         assert 8 <= choice.isovalues.size <= 48, choice.report
         assert np.all((choice.isovalues > 0) & (choice.isovalues < 5))
 
 
 def test_pure_noise_terminates_with_bounded_count():
     rng = np.random.default_rng(1)
-    choice = choose_isovalues(Volume(rng.normal(size=(24, 24, 24))), IsovalueSettings(delta=0.5))
+    choice = choose_isovalues(Volume(rng.normal(size=(24, 24, 24))), IsovalueSettings(method="adaptive", delta=0.5))
     assert 8 <= choice.isovalues.size <= 48, choice.report
 
 
 def test_one_flat_voxel_does_not_stall_the_loop():
     k, j, i = np.mgrid[:24, :24, :24].astype(np.float64)
     ramp = i * 1.0
-    s = IsovalueSettings(delta=2.0, min_count=1, max_count=200)
+    s = IsovalueSettings(method="adaptive", delta=2.0, min_count=1, max_count=200)
     clean = choose_isovalues(Volume(ramp), s).isovalues.size
     bad = ramp.copy()
     bad[10:13, 10:13, 10:13] = 11.0  # a small flat patch on the level sets 10..12
@@ -100,7 +100,7 @@ def test_one_flat_voxel_does_not_stall_the_loop():
 
 def test_empty_range_gives_no_isovalues():
     vol = tenfold_ball(16)
-    choice = choose_isovalues(vol, IsovalueSettings(range=(5.0, 6.0)))
+    choice = choose_isovalues(vol, IsovalueSettings(method="adaptive", range=(5.0, 6.0)))
     assert choice.isovalues.size == 0 and "range" in choice.report["reason"]
 
 
@@ -116,7 +116,7 @@ def test_integer_data_gets_no_more_than_its_distinct_values():
 def test_integer_ramp_isovalues_fall_between_values():
     k, j, i = np.mgrid[:16, :16, :16]
     vol = Volume((i + j).astype(np.float64))  # 31 distinct integers
-    choice = choose_isovalues(vol, IsovalueSettings(delta=0.2, max_count=100))
+    choice = choose_isovalues(vol, IsovalueSettings(method="adaptive", delta=0.2, max_count=100))
     assert choice.isovalues.size <= 30
     assert np.allclose(choice.isovalues % 1.0, 0.5), "isovalues of integer data sit midway between integers"
 

@@ -51,9 +51,9 @@ class BakeSettings(BaseModel):
     # Defaults: the measured speed-accuracy point "uniform24 r64 s16" (docs/accuracy.md): on the
     # hybrid front of the head (13 %, against 12 % at twice the paths) and 12 % on the fluid,
     # where 32 grid points (22 %) or 8 paths (17-21 %) fall far behind.
-    isovalues: IsovalueSettings = Field(default_factory=lambda: IsovalueSettings(method="uniform", count=24))
+    isovalues: IsovalueSettings = Field(default_factory=IsovalueSettings)
     scene: SceneSettings = Field(default_factory=SceneSettings)
-    transport: TransportSettings = Field(default_factory=lambda: TransportSettings(samples=16))
+    transport: TransportSettings = Field(default_factory=TransportSettings)
     grid: GridSettings = Field(default_factory=GridSettings)
     wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
     wall_samples: int = Field(256, ge=1, le=1 << 16, description="paths per wall vertex and level set")

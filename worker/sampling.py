@@ -54,13 +54,15 @@ class IsovalueSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    method: Literal["adaptive", "uniform", "explicit"] = "adaptive"
+    # Uniform 24 by default: adaptive sampling measured no better at equal count
+    # (docs/accuracy.md), and a fixed count bounds the bake's time.
+    method: Literal["adaptive", "uniform", "explicit"] = "uniform"
     delta: float | None = Field(default=None, gt=0)
     k2: float | None = Field(default=None, ge=0)
     min_count: int = Field(default=8, ge=1)
     max_count: int = Field(default=48, ge=1)
     range: tuple[float, float] | None = None
-    count: int = Field(default=16, ge=1)
+    count: int = Field(default=24, ge=1)
     values: list[float] | None = None
     gmin_percentile: float = Field(default=1.0, ge=0, le=100)
 

@@ -32,7 +32,7 @@ class TransportSettings(BaseModel):
     """How radiance is estimated."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
-    samples: int = Field(32, ge=1, le=1 << 16, description="paths per point")
+    samples: int = Field(16, ge=1, le=1 << 16, description="paths per point")
     max_bounces: int = Field(64, ge=1, le=1024, description="hard cap on path length")
     rr_start: int = Field(2, ge=0, description="bounces a path makes before Russian roulette may end it")
     eps: float = Field(1e-5, gt=0, lt=1e-2,
