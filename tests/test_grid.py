@@ -156,3 +156,21 @@ def test_sample_grid_nearest_picks_the_closest_texel_and_clamps():
     pts = np.c_[x, np.zeros(5), np.zeros(5)]
     assert np.array_equal(sample_grid(grid, spec, pts, "nearest"), [0, 0, 1, 3, 3])
     assert np.allclose(sample_grid(grid, spec, pts), [0, 0.49, 0.51, 2.5, 3])
+
+
+@pytest.mark.parametrize("method", ["bracket", "shepard"])
+def test_smoothing_averages_the_noise_of_neighbouring_samples(method):
+    """Monte Carlo noise at the samples: a one-cell smoothing distance averages the k nearest,
+    where plain Shepard hands each grid point its nearest sample's noise."""
+    volume = ball()
+    spec = grid_spec_for(volume, 24)
+    pts, lvl, iso = bake_field(volume, spec)
+    truth = field(pts)
+    noisy = truth * (1 + 0.5 * np.random.default_rng(4).standard_normal(truth.shape))
+    err = {}
+    for h in (0.0, 1.0):
+        grid, conf = splat_to_grid(pts, noisy, lvl, iso, volume, spec, method, k=16, smoothing=h * spec.cell)
+        reached = conf.reshape(-1) > 0.99
+        expected = field(spec.points())[reached]
+        err[h] = np.sqrt(np.mean((grid.reshape(-1, 3)[reached] - expected) ** 2))
+    assert err[1.0] < 0.7 * err[0.0], f"smoothing should average the noise: rms {err[0.0]:.4f} -> {err[1.0]:.4f}"

@@ -42,6 +42,8 @@ class GridSettings(BaseModel):
     method: Literal["bracket", "shepard"] = Field("bracket", description="scattered-data interpolation")
     neighbours: int = Field(16, ge=1, le=256, description="nearest samples blended per grid point")
     power: float = Field(2.0, gt=0, description="inverse-distance weighting exponent")
+    smoothing_cells: float = Field(1.0, ge=0, description="distance added to every sample's, in grid cells: "
+                                   "averages the nearest samples' noise (0: the paper's Shepard)")
 
 
 class BakeSettings(BaseModel):
@@ -242,14 +244,20 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
         raise ValueError(f"assemble needs {len(plan.isovalues)} level results, got {len(results)}")
     points = np.concatenate([r.points for r in results])
     level = np.concatenate([np.full(len(r.points), r.index, np.int32) for r in results])
-    values = np.concatenate(
-        [np.concatenate([r.total, r.indirect], axis=1) for r in results]).astype(np.float32)
     g = plan.settings.grid
-    splat, confidence = splat_to_grid(points, values, level, np.asarray(plan.isovalues), volume,
-                                      plan.grid, method=g.method, k=g.neighbours, power=g.power)
+    isovalues = np.asarray(plan.isovalues)
+
+    def splat(values: np.ndarray, smoothing: float):
+        return splat_to_grid(points, values.astype(np.float32), level, isovalues, volume, plan.grid,
+                             method=g.method, k=g.neighbours, power=g.power, smoothing=smoothing)
+
+    # Direct light keeps its shadows as sharp as the samples allow (no smoothing); the smooth
+    # indirect light is averaged over neighbouring samples, whose noise dominates its error.
+    sharp, confidence = splat(np.concatenate([r.emitted + r.direct for r in results]), 0.0)
+    indirect, _ = splat(np.concatenate([r.indirect for r in results]), g.smoothing_cells * plan.grid.cell)
     alpha = confidence[..., None]
-    grid = IlluminationGrid(total=np.concatenate([splat[..., 0:3], alpha], axis=-1),
-                            indirect=np.concatenate([splat[..., 3:6], alpha], axis=-1),
+    grid = IlluminationGrid(total=np.concatenate([sharp + indirect, alpha], axis=-1),
+                            indirect=np.concatenate([indirect, alpha], axis=-1),
                             spec=plan.grid)
     wm = wall_points(plan.scene, plan.settings.wall_resolution)
     walls = WallSamples(vertices=wm.vertices, normals=wm.normals, albedo=wm.albedo, faces=wm.faces,

@@ -178,6 +178,7 @@ def splat_to_grid(
     k: int = 8,
     power: float = 2.0,
     radius: float | None = None,
+    smoothing: float = 0.0,
 ) -> tuple[np.ndarray | dict[str, np.ndarray], np.ndarray]:
     """Interpolate radiance samples on level sets onto the grid points.
 
@@ -199,6 +200,10 @@ def splat_to_grid(
         Nearest samples per interpolation (per level set for ``bracket``).
     power : float
         Inverse-distance weight exponent ``w = 1 / d**power``.
+    smoothing : float
+        World distance ``h`` added to every sample distance, ``w = 1 / (d**2 + h**2)**(power/2)``.
+        With 0 (the paper's Shepard) the sample nearest a grid point dominates and its Monte
+        Carlo noise goes into the grid unaveraged; about one cell averages the ``k`` nearest.
     radius : float, optional
         Only samples within this world distance are blended; default three grid cells.
         Confidence falls from 1 at one cell to 0 at ``radius``. A grid point with no sample
@@ -233,9 +238,9 @@ def splat_to_grid(
         out = np.zeros((spec.size, table.shape[1]), np.float32)
         conf = np.zeros(spec.size, np.float32)
     elif method == "shepard":
-        out, conf = _shepard(points, table, spec, k, power, radius)
+        out, conf = _shepard(points, table, spec, k, power, radius, smoothing)
     elif method == "bracket":
-        out, conf = _bracket(points, table, level_index, isovalues, volume, spec, k, power, radius)
+        out, conf = _bracket(points, table, level_index, isovalues, volume, spec, k, power, radius, smoothing)
     else:
         raise GridError(f"unknown splat method {method!r}; use 'bracket' or 'shepard'")
     out = out.reshape(spec.shape + (table.shape[1],))
@@ -264,7 +269,8 @@ def _from_table(names, values, out):
     return {name: part for (name, _), part in zip(names, np.split(out, split, axis=-1))}
 
 
-def _idw(tree: cKDTree, table: np.ndarray, queries: np.ndarray, k: int, power: float, radius: float):
+def _idw(tree: cKDTree, table: np.ndarray, queries: np.ndarray, k: int, power: float, radius: float,
+         smoothing: float = 0.0):
     """Inverse-distance weighted values (q, C) and nearest-sample distance (q,) at query points.
 
     Queries with no sample within ``radius`` get value 0 and distance inf: an unbounded
@@ -275,8 +281,9 @@ def _idw(tree: cKDTree, table: np.ndarray, queries: np.ndarray, k: int, power: f
     d = d.reshape(len(queries), k)
     idx = idx.reshape(len(queries), k)
     reached = np.isfinite(d)
-    # An exact hit dominates; unreached neighbours (index == tree.n) weigh nothing.
-    w = np.where(reached, 1.0 / np.maximum(d, 1e-12) ** power, 0.0)
+    # Without smoothing an exact hit dominates; unreached neighbours (index == tree.n) weigh nothing.
+    d2 = np.where(reached, d, 0.0) ** 2 + smoothing * smoothing
+    w = np.where(reached, 1.0 / np.maximum(d2, 1e-24) ** (0.5 * power), 0.0)
     wsum = w.sum(axis=1)
     out = np.einsum("qk,qkc->qc", w, table[np.where(reached, idx, 0)]) / np.where(wsum > 0, wsum, 1.0)[:, None]
     return out.astype(np.float32), d[:, 0]
@@ -298,18 +305,19 @@ def _fill_unreached(out: np.ndarray, reached: np.ndarray, spec: GridSpec) -> Non
     out[lost] = out[source[lost]]
 
 
-def _shepard(points, table, spec, k, power, radius):
+def _shepard(points, table, spec, k, power, radius, smoothing):
     tree = cKDTree(points)
     out = np.empty((spec.size, table.shape[1]), np.float32)
     nearest = np.empty(spec.size)
     for start in range(0, spec.size, _QUERY_CHUNK):
         sl = slice(start, min(start + _QUERY_CHUNK, spec.size))
-        out[sl], nearest[sl] = _idw(tree, table, spec.points(np.arange(sl.start, sl.stop)), k, power, radius)
+        out[sl], nearest[sl] = _idw(tree, table, spec.points(np.arange(sl.start, sl.stop)), k, power, radius,
+                                    smoothing)
     _fill_unreached(out, np.isfinite(nearest), spec)
     return out, confidence_from_distance(nearest, spec.cell, zero=radius / spec.cell)
 
 
-def _bracket(points, table, level_index, isovalues, volume, spec, k, power, radius):
+def _bracket(points, table, level_index, isovalues, volume, spec, k, power, radius, smoothing):
     present = np.unique(level_index)  # levels with samples; empty level sets bracket nothing
     c = isovalues[present]
     order = np.argsort(c)
@@ -336,7 +344,7 @@ def _bracket(points, table, level_index, isovalues, volume, spec, k, power, radi
     def query(slot, q, bound):
         for start in range(0, q.size, _QUERY_CHUNK):
             part = q[start : start + _QUERY_CHUNK]
-            v, d = _idw(trees[slot], tables[slot], spec.points(part), k, power, bound)
+            v, d = _idw(trees[slot], tables[slot], spec.points(part), k, power, bound, smoothing)
             for role in ("lo", "hi"):
                 mine = slots[role][part] == slot
                 val[role][part[mine]], dist[role][part[mine]] = v[mine], d[mine]
