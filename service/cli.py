@@ -150,6 +150,25 @@ def cmd_render_levelset(args) -> int:
     return 0
 
 
+def cmd_shade(args) -> int:
+    from worker.gridfile import GridFileError, read_grid
+    from worker.shade import ShadeError, shade_level_set
+
+    if not Path(args.grid).exists():
+        raise CliError(f"no such grid file: {args.grid}")
+    volume = _load_volume(args)
+    try:
+        r = shade_level_set(read_grid(args.grid), volume, args.iso, args.mode,
+                            direct_samples=args.direct_samples, rng=np.random.default_rng(args.seed or 0))
+    except (GridFileError, ShadeError) as e:
+        raise CliError(str(e)) from None
+    if r is None:
+        raise CliError(f"the level set at isovalue {args.iso} is empty")
+    np.savez(args.output, **r.arrays())
+    print(f"wrote {args.output}: {len(r.vertices)} vertices shaded in {args.mode} mode")
+    return 0
+
+
 def cmd_export(args) -> int:
     from service.export import export_vti
     from worker.gridfile import GridFileError
@@ -228,6 +247,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paths per vertex (default 256)")
     p.add_argument("-o", "--output", required=True, help=".npz to write")
     p.set_defaults(func=cmd_render_levelset)
+
+    p = sub.add_parser("shade", help="what the viewer shows on one level set, from a baked grid")
+    p.add_argument("grid", help="grid file (.exr) from a bake")
+    _add_volume_args(p)
+    p.add_argument("--iso", type=float, required=True, help="isovalue (need not be a baked one)")
+    p.add_argument("--mode", choices=["grid", "hybrid"], default="hybrid",
+                   help="grid: the grid's total; hybrid: its indirect part plus traced direct light")
+    p.add_argument("--direct-samples", type=int, default=64, help="hybrid: light samples per vertex")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--output", required=True, help=".npz to write (same arrays as render-levelset)")
+    p.set_defaults(func=cmd_shade)
 
     p = sub.add_parser("export", help="write a grid file as a VTK image for ParaView or PyVista")
     p.add_argument("grid", help="grid file (.exr) from a bake")

@@ -130,3 +130,21 @@ def test_cli_reports_bad_input_in_one_line(tmp_path, args, message):
     r = _cli(*[a.format(vol=vol) for a in args])
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_cli_shade_writes_what_the_viewer_shows_with_the_reference_arrays(tmp_path):
+    vol = tmp_path / "v.npy"
+    np.save(vol, two_blobs(14).values)
+    grid = tmp_path / "g.exr"
+    assert _cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
+                "--processes", "1").returncode == 0
+    ref, shaded = tmp_path / "ref.npz", tmp_path / "shade.npz"
+    assert _cli("render-levelset", str(vol), "--iso", "0.5", "--paths", "4", "-o", str(ref)).returncode == 0
+    r = _cli("shade", str(grid), str(vol), "--iso", "0.5", "--mode", "hybrid", "-o", str(shaded))
+    assert r.returncode == 0, r.stderr
+    with np.load(ref) as a, np.load(shaded) as b:
+        assert set(a.files) == set(b.files)
+        np.testing.assert_allclose(a["vertices"], b["vertices"])
+        assert np.isfinite(b["radiance"]).all() and b["radiance"].max() > 0
+    bad = _cli("shade", str(tmp_path / "missing.exr"), str(vol), "--iso", "0.5", "-o", str(shaded))
+    assert bad.returncode == 2 and "no such grid file" in bad.stderr
