@@ -57,13 +57,17 @@ LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
                "adaptive r32 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 32}, "transport": {"samples": 4}}}
 # ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing).
 ASSEMBLY = {
-    "bracket k16": ({"method": "bracket", "neighbours": 16}, "linear"),
-    "shepard k16": ({"method": "shepard", "neighbours": 16}, "linear"),
+    "bracket k16": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0}, "linear"),
+    "shepard k16": ({"method": "shepard", "neighbours": 16, "smoothing_cells": 1.0}, "linear"),
+    # the paper's Shepard: plain inverse distance, the nearest sample dominates
+    "shepard k16 h0": ({"method": "shepard", "neighbours": 16, "smoothing_cells": 0.0}, "linear"),
 }
 ASSEMBLY_EXTRA = {  # on the default illumination only
-    "bracket k4": ({"method": "bracket", "neighbours": 4}, "linear"),
-    "shepard k32 p1": ({"method": "shepard", "neighbours": 32, "power": 1.0}, "linear"),
-    "bracket k16 nearest": ({"method": "bracket", "neighbours": 16}, "nearest"),
+    "bracket k4": ({"method": "bracket", "neighbours": 4, "smoothing_cells": 1.0}, "linear"),
+    "bracket k16 h0": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 0.0}, "linear"),
+    "bracket k32 h2": ({"method": "bracket", "neighbours": 32, "smoothing_cells": 2.0}, "linear"),
+    "shepard k32 p1": ({"method": "shepard", "neighbours": 32, "power": 1.0, "smoothing_cells": 1.0}, "linear"),
+    "bracket k16 nearest": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0}, "nearest"),
 }
 COLOURS = {"grid": "tab:blue", "hybrid": "tab:orange", "local": "tab:gray", "ao": "tab:green"}
 
@@ -150,7 +154,7 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
             traced = time.perf_counter() - t0
             assemblies = dict(ASSEMBLY, **(ASSEMBLY_EXTRA if extra and lname == "adaptive r64 s32" else {}))
             if lname.startswith("adaptive15-50"):
-                assemblies = {"shepard k16": ASSEMBLY["shepard k16"]}  # the paper's own method
+                assemblies = {"shepard k16 h0": ASSEMBLY["shepard k16 h0"]}  # the paper's own method
             for aname, (grid_over, lookup) in assemblies.items():
                 settings = plan.settings.model_copy(update={"grid": plan.settings.grid.model_copy(update=grid_over)})
                 p = dataclasses.replace(canon, settings=settings)
