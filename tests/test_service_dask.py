@@ -3,7 +3,6 @@ the same grid as local workers, survives a killed Dask worker and a killed serve
 its futures."""
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -16,7 +15,7 @@ import pytest
 
 from service.runner import JobGoneError, RunnerError
 from tests.conftest import REPO_ROOT, TINY_SETTINGS, free_port, make_job_folder, sphere_values
-from tests.test_service_jobs import done, exr_pixels, level_events, submit, wait_until
+from tests.test_service_jobs import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
 
 DASK_CLI = Path(sys.executable).parent / "dask"
 needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),
@@ -163,18 +162,10 @@ def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones
         job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 2)
     first.stop(signal.SIGKILL)
     assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
-    levels = data / "jobs" / job_id / "levels"
-    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
+    kept = finished_levels(data, job_id)
     assert len(kept) >= 2
 
-    second = server_factory(data, scheduler=address)
-    with second.client() as c:
-        wait_until(c, job_id, done)
-        events = level_events(c, job_id)
-        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
-    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
-    for name, mtime in kept.items():
-        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+    assert_completes_keeping(server_factory(data, scheduler=address), data, job_id, kept, levels=6)
 
 
 @needs_dask_cli

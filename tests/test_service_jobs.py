@@ -180,3 +180,20 @@ def test_twenty_concurrent_small_jobs_all_complete(server):
     by_age = sorted(jobs, key=lambda j: j["timings"]["created"])
     first_done = min(jobs, key=lambda j: j["timings"]["finished"])
     assert first_done["id"] in [j["id"] for j in by_age[:4]], "the oldest jobs are served first"
+
+
+def finished_levels(data: Path, job_id: str) -> dict:
+    """Level results already on disk, with their modification times (ns)."""
+    return {p.name: p.stat().st_mtime_ns for p in (data / "jobs" / job_id / "levels").glob("level_*.npz")}
+
+
+def assert_completes_keeping(server, data: Path, job_id: str, kept: dict, levels: int) -> None:
+    """The restarted `server` finishes the job, doing each level set once, leaving `kept` untouched."""
+    with server.client() as c:
+        wait_until(c, job_id, done)
+        events = level_events(c, job_id)
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+    assert sorted(events) == list(range(levels)), f"each level set done exactly once, got {events}"
+    now = finished_levels(data, job_id)
+    for name, mtime in kept.items():
+        assert now[name] == mtime, f"{name} was recomputed"

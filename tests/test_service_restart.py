@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_service_jobs import done, level_events, submit, wait_until, worker_pids
+from tests.test_service_jobs import assert_completes_keeping, finished_levels, submit, wait_until, worker_pids
 
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
             transport={"samples": 2000, "max_bounces": 6})  # ~0.1-1 s per level set
@@ -41,18 +41,10 @@ def test_restart_resumes_without_redoing_finished_level_sets(server_factory, tmp
         assert time.monotonic() < deadline, "worker processes outlived their server by 5 s"
         time.sleep(0.1)
     first.stop()
-    levels = data / "jobs" / job_id / "levels"
-    kept = {p.name: p.stat().st_mtime_ns for p in levels.glob("level_*.npz")}
+    kept = finished_levels(data, job_id)
     assert len(kept) >= 2
 
-    second = server_factory(data)
-    with second.client() as c:
-        wait_until(c, job_id, done)
-        events = level_events(c, job_id)
-        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
-    assert sorted(events) == list(range(6)), f"each level set done exactly once, got {events}"
-    for name, mtime in kept.items():
-        assert (levels / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+    assert_completes_keeping(server_factory(data), data, job_id, kept, levels=6)
 
 
 def test_a_task_that_raises_fails_its_job_with_the_reason(server_factory, tmp_path):
