@@ -15,19 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values, start_server
+from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
 from tests.test_service_jobs import done, exr_pixels, submit, wait_until
-
-
-# Other test modules take the server starter and the `servers` fixture from here.
-start_with = start_server
-
-
-@pytest.fixture
-def servers(server_factory):
-    """`servers(data_dir=None, **options)` starts a server (as `start_server`); all are stopped at
-    the end."""
-    return server_factory
 
 
 def expect(r, status: int, *words: str) -> dict:
@@ -63,17 +52,17 @@ def fill(disk: Path, leave_bytes: int) -> Path:
     return filler
 
 
-def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(small_disk, servers):
+def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(small_disk, server_factory):
     data = small_disk / "data"
     big = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 1, "range": [28.0, 28.0]},
                grid={"resolution": 96})  # a level result of ~1 MB
-    first = servers(data, workers=0)
+    first = server_factory(data, workers=0)
     with first.client() as c:
         job_id = submit(c, sphere_values(64), big)["id"]
     first.stop()
     filler = fill(small_disk, leave_bytes=400 << 10)  # room for the database, not for the result
 
-    second = servers(data)
+    second = server_factory(data)
     with second.client() as c:
         deadline = time.monotonic() + 60
         while (job := c.get(f"/jobs/{job_id}").json())["state"] != "failed":
@@ -126,8 +115,8 @@ def database_locked(db_path: Path, seconds: float):
         locker.wait(seconds + 10)
 
 
-def test_database_locked_by_another_process_is_503_with_a_message_never_500(servers, tmp_path):
-    s = servers(workers=0, db_busy_timeout_s=0.5)
+def test_database_locked_by_another_process_is_503_with_a_message_never_500(server_factory, tmp_path):
+    s = server_factory(workers=0, db_busy_timeout_s=0.5)
     with s.client() as c:
         job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
         with database_locked(s.data_dir / "illumgrid.db", 4):

@@ -8,7 +8,6 @@ import time
 from service.models import JobState
 from service.store import RESERVE_NAME, Store
 from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_reliability_faults import servers  # noqa: F401 - the fixture
 from tests.test_service_jobs import done, submit, wait_until
 from tests.test_service_store import add_job, finish
 
@@ -76,8 +75,8 @@ def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_
     assert store.restore_reserve() and reserve.exists()
 
 
-def test_server_sweeper_expires_finished_jobs_and_stats_shows_disk_use(servers):  # noqa: F811
-    s = servers(workers=1, expire_after_s=3.0, sweep_interval_s=0.3, disk_usage_ttl_s=0.0)
+def test_server_sweeper_expires_finished_jobs_and_stats_shows_disk_use(server_factory):
+    s = server_factory(workers=1, expire_after_s=3.0, sweep_interval_s=0.3, disk_usage_ttl_s=0.0)
     with s.client() as c:
         job_id = submit(c, sphere_values(12), TINY_SETTINGS)["id"]
         wait_until(c, job_id, done)

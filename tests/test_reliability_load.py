@@ -7,12 +7,11 @@ import asyncio
 import pytest
 
 from benchmarks.load import run_load
-from tests.test_reliability_faults import servers  # noqa: F401 - the fixture
 
 
 @pytest.mark.slow
-def test_no_job_lost_and_no_5xx_under_polling_and_uploads(servers):  # noqa: F811
-    s = servers()
+def test_no_job_lost_and_no_5xx_under_polling_and_uploads(server_factory):
+    s = server_factory()
     report = asyncio.run(run_load(s.url, pollers=24, uploaders=3, uploads_each=3,
                                   finish_timeout_s=90))
     figures = report.figures()

@@ -17,7 +17,7 @@ from schemathesis.checks import (
 )
 
 from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_reliability_faults import start_with
+from tests.conftest import start_server
 from tests.test_service_jobs import done, submit, wait_until
 
 EXAMPLES = 150  # per operation and way of generating: under a minute in all
@@ -27,7 +27,7 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 
 
 def test_every_route_keeps_its_schema(tmp_path):
-    s = start_with(tmp_path / "data", workers=1, max_upload_bytes=1 << 20, log_dir=tmp_path)
+    s = start_server(tmp_path / "data", workers=1, max_upload_bytes=1 << 20, log_dir=tmp_path)
     try:
         with s.client() as c:  # a finished job, so routes of a real id answer 200 too
             job_id = submit(c, sphere_values(10), TINY_SETTINGS)["id"]

@@ -6,15 +6,13 @@ from __future__ import annotations
 import select
 import socket
 import time
-from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.store import Store, UnknownJobError
-from tests.conftest import REPO_ROOT, TINY_SETTINGS, npy_bytes, sphere_values
-from tests.test_reliability_faults import servers  # noqa: F401 - the fixture
+from tests.conftest import REPO_ROOT, TINY_SETTINGS, sphere_values
 from tests.test_service_jobs import submit
 
 TOKEN = "s3cret-token"
@@ -31,8 +29,8 @@ def routes_of(spec: dict) -> list[tuple[str, str]]:
     return out
 
 
-def test_token_refuses_every_route_of_the_schema_and_every_static_file(servers):  # noqa: F811
-    s = servers(token=TOKEN, workers=0)
+def test_token_refuses_every_route_of_the_schema_and_every_static_file(server_factory):
+    s = server_factory(token=TOKEN, workers=0)
     with s.client() as c:
         spec = c.get("/openapi.json").json()
         job_id = submit(c, sphere_values(10), TINY_SETTINGS)["id"]
@@ -119,8 +117,8 @@ MULTIPART_HEAD = (b"POST /jobs HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/fo
                   b" filename=\"v.npy\"\r\n\r\n")
 
 
-def test_upload_that_stalls_is_cut_off_with_408_and_the_connection_closed(servers):  # noqa: F811
-    s = servers(workers=0, upload_idle_timeout_s=1.0)
+def test_upload_that_stalls_is_cut_off_with_408_and_the_connection_closed(server_factory):
+    s = server_factory(workers=0, upload_idle_timeout_s=1.0)
     sock = raw_connection(s.url)
     sock.sendall(MULTIPART_HEAD + b"\x93NUMPY")  # a few bytes of the file, then nothing
     got, seconds = read_until_closed(sock, 10)
@@ -132,8 +130,8 @@ def test_upload_that_stalls_is_cut_off_with_408_and_the_connection_closed(server
         assert c.get("/healthz").status_code == 200
 
 
-def test_upload_that_trickles_past_the_total_time_is_cut_off(servers):  # noqa: F811
-    s = servers(workers=0, upload_idle_timeout_s=1.0, upload_timeout_s=2.0)
+def test_upload_that_trickles_past_the_total_time_is_cut_off(server_factory):
+    s = server_factory(workers=0, upload_idle_timeout_s=1.0, upload_timeout_s=2.0)
     sock = raw_connection(s.url)
     sock.sendall(MULTIPART_HEAD)
     t0 = time.monotonic()
@@ -151,8 +149,8 @@ def test_upload_that_trickles_past_the_total_time_is_cut_off(servers):  # noqa: 
 
 @pytest.mark.parametrize("sent", [b"", b"GET /jobs HT", b"POST /jobs HTTP/1.1\r\nHost: x\r\n"],
                          ids=["nothing", "part-of-the-request-line", "part-of-the-headers"])
-def test_connection_whose_request_head_stalls_is_dropped(servers, sent):  # noqa: F811
-    s = servers(workers=0, header_timeout_s=1.0)
+def test_connection_whose_request_head_stalls_is_dropped(server_factory, sent):
+    s = server_factory(workers=0, header_timeout_s=1.0)
     sock = raw_connection(s.url)
     sock.sendall(sent)
     got, seconds = read_until_closed(sock, 10)
@@ -164,9 +162,9 @@ def test_connection_whose_request_head_stalls_is_dropped(servers, sent):  # noqa
             time.sleep(0.5)
 
 
-def test_upload_limit_is_enforced_while_streaming_an_endless_body(servers):  # noqa: F811
+def test_upload_limit_is_enforced_while_streaming_an_endless_body(server_factory):
     limit = 1 << 20
-    s = servers(workers=0, max_upload_bytes=limit)
+    s = server_factory(workers=0, max_upload_bytes=limit)
     sock = raw_connection(s.url)
     sock.sendall(b"POST /jobs HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=bb\r\n"
                  b"Transfer-Encoding: chunked\r\n\r\n")

@@ -219,13 +219,13 @@ def test_raw_with_fuzzed_layout_is_refused_or_read(shape, dtype, order, nbytes):
 # --- a gzip bomb over HTTP ---------------------------------------------------------------------
 
 def test_gzip_bomb_upload_is_refused_while_inflating(tmp_path):
-    from tests.test_reliability_faults import start_with
+    from tests.conftest import start_server
 
     comp = zlib.compressobj(9, zlib.DEFLATED, zlib.MAX_WBITS | 16)
     bomb = b"".join([comp.compress(bytes(1 << 20)) for _ in range(512)] + [comp.flush()])  # 512 MiB
     header = (b"NRRD0004\ntype: uint8\ndimension: 3\nsizes: 64 64 64\nencoding: gzip\n"
               b"byte skip: -1\n\n")
-    s = start_with(tmp_path / "data", workers=0, max_upload_bytes=4 << 20, log_dir=tmp_path)
+    s = start_server(tmp_path / "data", workers=0, max_upload_bytes=4 << 20, log_dir=tmp_path)
     try:
         with s.client() as c:
             r = c.post("/jobs", files={"file": ("bomb.nrrd", header + bomb)},
