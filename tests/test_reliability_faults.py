@@ -8,7 +8,6 @@ import json
 import shutil
 import subprocess
 import sys
-import time
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -16,7 +15,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
-from tests.test_service_jobs import done, exr_pixels, submit, wait_until
+from tests.test_service_jobs import done, exr_pixels, submit, wait_failed, wait_until
 
 
 def expect(r, status: int, *words: str) -> dict:
@@ -64,10 +63,7 @@ def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(
 
     second = server_factory(data)
     with second.client() as c:
-        deadline = time.monotonic() + 60
-        while (job := c.get(f"/jobs/{job_id}").json())["state"] != "failed":
-            assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
-            time.sleep(0.2)
+        job = wait_failed(c, job_id)
         assert "no space left" in job["error"].lower(), job["error"]
         left = list((data / "jobs" / job_id).rglob(".*"))
         assert not left, f"the failed write left its temporary files: {left}"

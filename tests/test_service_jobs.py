@@ -12,7 +12,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
 
@@ -35,6 +34,15 @@ def wait_until(client, job_id: str, pred, timeout: float = 120.0) -> dict:
         assert time.monotonic() < deadline, f"timed out; job is {job['state']}: {job}"
         assert not (job["state"] in FINAL and job["state"] != "done"), f"job ended badly: {job}"
         time.sleep(0.2)
+
+
+def wait_failed(client, job_id: str, timeout: float = 60.0) -> dict:
+    """Poll until the job has failed; it may only be queued or running before."""
+    deadline = time.monotonic() + timeout
+    while (job := client.get(f"/jobs/{job_id}").json())["state"] != "failed":
+        assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
+        time.sleep(0.2)
+    return job
 
 
 def done(job) -> bool:

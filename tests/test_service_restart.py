@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_service_jobs import assert_completes_keeping, finished_levels, submit, wait_until, worker_pids
+from tests.test_service_jobs import assert_completes_keeping, finished_levels, submit, wait_failed, wait_until, worker_pids
 
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
             transport={"samples": 2000, "max_bounces": 6})  # ~0.1-1 s per level set
@@ -57,10 +57,7 @@ def test_a_task_that_raises_fails_its_job_with_the_reason(server_factory, tmp_pa
 
     second = server_factory(data)
     with second.client() as c:
-        deadline = time.monotonic() + 60
-        while (job := c.get(f"/jobs/{job_id}").json())["state"] != "failed":
-            assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
-            time.sleep(0.2)
+        job = wait_failed(c, job_id)
         assert "volume.npz" in job["error"] and "level set" in job["error"], job["error"]
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
         events = [e["event"] for e in c.get(f"/jobs/{job_id}/log").json()["entries"]]
