@@ -90,7 +90,8 @@ def light_plan(volume, overrides: dict):
     canon = settings.model_copy(update={
         "isovalues": settings.isovalues.model_copy(update={"method": "explicit", "values": list(plan.isovalues),
                                                            "min_count": 1}),
-        "grid": settings.grid.model_copy(update={"method": "bracket", "neighbours": 16, "power": 2.0})})
+        "grid": settings.grid.model_copy(update={"method": "bracket", "neighbours": 16, "power": 2.0,
+                                                 "smoothing_cells": 1.0})})
     return plan, dataclasses.replace(plan, settings=canon)
 
 
