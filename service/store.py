@@ -621,9 +621,12 @@ class Store:
             ids = [r[0] for r in db.execute(
                 "SELECT id FROM jobs WHERE state IN ('done','failed','cancelled') AND finished < ?",
                 (cutoff,))]
-            db.executemany("DELETE FROM jobs WHERE id=?", [(i,) for i in ids])
+        # Files first, then the rows: a crash in between leaves a row the next sweep removes
+        # again, never a folder no row points to.
         for job_id in ids:
             shutil.rmtree(self.files(job_id).root, ignore_errors=True)
+        with self._write() as db:
+            db.executemany("DELETE FROM jobs WHERE id=?", [(i,) for i in ids])
         self._disk = (self._disk[0], -float("inf"))
         return ids
 
