@@ -755,6 +755,8 @@ def _nrrd_affine(header, name: str) -> np.ndarray:
             raise VolumeFormatError(
                 f"{name}: NRRD 'space directions' needs 3 vectors of 3 for a 3D volume, "
                 f"got {dirs.tolist()}")
+        if not np.all(np.isfinite(spatial)):
+            raise VolumeSpacingError(f"{name}: NRRD 'space directions' {dirs.tolist()} must be finite")
         affine[:3, :3] = spatial.T  # column a is the world step of voxel axis a
     elif "spacings" in header:
         sp = np.asarray(header["spacings"], dtype=np.float64)[:3]
@@ -765,8 +767,8 @@ def _nrrd_affine(header, name: str) -> np.ndarray:
         affine[:3, :3] = np.diag(sp)
     if "space origin" in header:
         o = np.asarray(header["space origin"], dtype=np.float64)
-        if o.shape != (3,):
-            raise VolumeFormatError(f"{name}: NRRD 'space origin' needs 3 values, got {o.tolist()}")
+        if o.shape != (3,) or not np.all(np.isfinite(o)):
+            raise VolumeFormatError(f"{name}: NRRD 'space origin' needs 3 finite values, got {o.tolist()}")
         affine[:3, 3] = o
     space = str(header.get("space", "right-anterior-superior")).lower()
     if space not in _NRRD_SPACE_TO_RAS:

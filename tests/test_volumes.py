@@ -557,3 +557,16 @@ def test_nifti_without_qform_or_sform_uses_pixdim_unflipped(tmp_path, values):
     path = tmp_path / "method1.nii"
     nib.save(img, str(path))
     assert_same_volume(read_volume(path), values, origin=(0, 0, 0))
+
+
+def test_nrrd_with_non_finite_space_fields_names_them(tmp_path):
+    data = np.arange(24, dtype=np.float32).tobytes()
+    for field, value, exc, words in (
+            ("space directions", "(nan,0,0) (0,1,0) (0,0,1)", VolumeSpacingError, "space directions"),
+            ("space origin", "(0,inf,0)", VolumeError, "space origin")):
+        other = "space origin: (0,0,0)" if field == "space directions" else "space directions: (1,0,0) (0,1,0) (0,0,1)"
+        header = (f"NRRD0004\ntype: float\ndimension: 3\nsizes: 2 3 4\nspace: right-anterior-superior\n"
+                  f"{field}: {value}\n{other}\nencoding: raw\nendian: little\n\n")
+        path = tmp_path / f"{field.replace(' ', '_')}.nrrd"
+        path.write_bytes(header.encode() + data)
+        raises(exc, words, path)
