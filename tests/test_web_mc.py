@@ -561,3 +561,122 @@ def test_z_slabs_of_the_pool_start_on_brick_layers_and_cover_the_volume():
         assert all(a[1] == b[0] for a, b in zip(slabs, slabs[1:])), f"D={d}: {slabs} leave gaps"
         assert all(k0 % 4 == 0 and k1 > k0 for k0, k1 in slabs) and 1 <= len(slabs) <= n
         assert len(slabs) == 1 or min(k1 - k0 for k0, k1 in slabs) >= 16
+
+
+RECYCLE_SCRIPT = """async ([values, dims, spacing, origin, isovalues, workers]) => {
+  const target = workers ? new (await import('/mc-pool.js')).MeshPool('/mc-worker.js', { workers })
+    : new Worker('/mc-worker.js', { type: 'module' });
+  const next = () => new Promise((resolve) => { target.onmessage = (e) => resolve(e.data); });
+  const data = new Float32Array(values);
+  let reply = next();
+  target.postMessage({ type: 'volume', data, dims, spacing, origin });
+  await reply;
+  const flat = (q) => ({ vertexCount: q.vertexCount, triangleCount: q.triangleCount, positions: Array.from(q.positions),
+    normals: Array.from(q.normals), indices: Array.from(q.indices), capacity: q.positions.buffer.byteLength / 4 });
+  const out = [];
+  for (const iso of isovalues) {
+    reply = next();
+    target.postMessage({ type: 'extract', iso, id: out.length });
+    const m = await reply;
+    const parts = m.parts ?? [m];
+    const row = { iso, parts: parts.map(flat), whole: flat(m) };
+    target.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
+    row.handedBack = parts.every((q) => q.positions.buffer.byteLength === 0 && q.indices.buffer.byteLength === 0);
+    out.push(row);
+  }
+  target.terminate();
+  return out;
+}"""
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+@pytest.mark.parametrize("workers", [0, 2])
+def test_recycled_buffers_give_the_same_meshes_and_parts_merge_to_the_whole(workers):
+    # The same isovalue before and after other, larger and smaller, meshes were written into the
+    # buffers handed back: equal meshes. A pool's parts index their own vertices and, offset by
+    # the vertices before them, are its merged mesh.
+    v = volumes()["folded"]
+    isos = [0.5, -0.5, 1.5, 0.5]
+    with chromium_page() as page:
+        rows = page.evaluate(RECYCLE_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
+                                              list(v.origin), isos, workers])
+    for r in rows:
+        assert r["handedBack"], "recycled buffers should be transferred back to the worker(s)"
+        assert len(r["parts"]) == (workers or 1)
+        w = r["whole"]
+        assert w["triangleCount"] == sum(p["triangleCount"] for p in r["parts"]) > 500
+        offset = 0
+        merged = []
+        for p in r["parts"]:
+            faces = np.reshape(p["indices"], (-1, 3))
+            assert faces.max() < p["vertexCount"] == len(p["positions"]) // 3 <= p["capacity"] // 3
+            merged.append(faces + offset)
+            offset += p["vertexCount"]
+        np.testing.assert_array_equal(np.concatenate(merged), np.reshape(w["indices"], (-1, 3)))
+        np.testing.assert_array_equal(np.concatenate([p["positions"] for p in r["parts"]]), w["positions"])
+    first, last = rows[0], rows[-1]
+    assert last["whole"]["positions"] == first["whole"]["positions"], "recycled buffers changed the mesh"
+    assert last["whole"]["normals"] == first["whole"]["normals"]
+    assert last["whole"]["indices"] == first["whole"]["indices"]
+
+
+GPU_PARTS_SCRIPT = """async () => {
+  const { GpuMesh } = await import('/render.js');
+  const canvas = document.createElement('canvas');
+  canvas.width = canvas.height = 64;
+  const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true });
+  const shader = (type, src) => { const s = gl.createShader(type); gl.shaderSource(s, src); gl.compileShader(s); return s; };
+  const prog = gl.createProgram();
+  gl.attachShader(prog, shader(gl.VERTEX_SHADER, `#version 300 es
+    layout(location = 0) in vec3 p; layout(location = 1) in vec3 n; out vec3 c;
+    void main() { c = n * 0.5 + 0.5; gl_Position = vec4(p, 1.0); }`));
+  gl.attachShader(prog, shader(gl.FRAGMENT_SHADER, `#version 300 es
+    precision mediump float; in vec3 c; out vec4 o; void main() { o = vec4(c, 1.0); }`));
+  gl.linkProgram(prog);
+  gl.useProgram(prog);
+  // A fan of triangles round the centre, each vertex's 'normal' a colour of its own.
+  const fan = (k0, k1) => {
+    const count = k1 - k0;
+    const positions = new Float32Array(3 * (count + 2));
+    const normals = new Float32Array(3 * (count + 2));
+    const indices = new Uint32Array(3 * count);
+    for (let q = 0; q <= count; q++) {
+      const a = (2 * Math.PI * (k0 + q)) / 12;
+      positions.set([0.9 * Math.cos(a), 0.9 * Math.sin(a), 0], 3 * q);
+      normals.set([Math.cos(3 * a), Math.sin(2 * a), Math.cos(a)], 3 * q);
+    }
+    normals.set([0.2, -0.4, 0.6], 3 * (count + 1)); // the centre, last
+    for (let q = 0; q < count; q++) indices.set([count + 1, q, q + 1], 3 * q);
+    return { positions, normals, indices };
+  };
+  const mesh = new GpuMesh(gl);
+  const image = (parts) => {
+    mesh.setParts(parts);
+    gl.clearColor(0, 0, 0, 1);
+    gl.clear(gl.COLOR_BUFFER_BIT);
+    mesh.draw();
+    const px = new Uint8Array(64 * 64 * 4);
+    gl.readPixels(0, 0, 64, 64, gl.RGBA, gl.UNSIGNED_BYTE, px);
+    return Array.from(px);
+  };
+  const whole = image([fan(0, 12)]);
+  const split = image([fan(0, 5), fan(5, 9), fan(9, 12)]);  // grows the buffers' use, then
+  const half = image([fan(0, 6)]);                           // a smaller mesh in the same buffers
+  const halfAlone = image([fan(0, 3), fan(3, 6)]);
+  return { whole, split, half, halfAlone, error: gl.getError() };
+}"""
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_gpu_mesh_draws_parts_as_the_one_mesh_they_make():
+    with chromium_page() as page:
+        got = page.evaluate(GPU_PARTS_SCRIPT)
+    assert got["error"] == 0
+    whole, split, half, half_alone = (np.reshape(got[k], (64, 64, 4)) for k in ("whole", "split", "half", "halfAlone"))
+    covered = (whole[..., :3] > 0).any(axis=2).mean()
+    assert 0.4 < covered < 0.8, f"the fan should cover about 2/3 of the canvas, covers {covered:.2f}"
+    np.testing.assert_array_equal(split, whole, err_msg="three parts drew otherwise than the one mesh")
+    np.testing.assert_array_equal(half_alone, half, err_msg="parts in reused buffers drew otherwise")
+    assert (half[..., :3] > 0).any(axis=2).mean() < 0.6 * covered, "the half fan should cover half as much"

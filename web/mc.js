@@ -310,7 +310,8 @@ function createBuffers() {
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
     rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
     cellWords: new Int32Array(BRICK * BRICK), // corner words of its cell rows, (k, j)
-    tasks: new Int32Array(BRICK_VERTICES + 3), // its vertices' edges, taskOf() | axis << 9
+    tasks: new Int32Array(3 * AXIS_TASKS), // its vertices' edges, per axis: taskOf() | (id - first) << 9
+    taskCounts: new Int32Array(3), // ends of the three lists, for farFaceTasks
     aboveStamp: new Int32Array(0), // sign words shared with the next brick down and forward
     aboveRows: new Int32Array(0),
     behindStamp: new Int32Array(0),
@@ -415,9 +416,10 @@ function caseOffsets(W, planeStride, ringLength) {
   return { W, planeStride, offsets };
 }
 
-// A vertex task: the cut edge's start sample relative to the brick's corner, and its axis.
-const TASK_Y = 1 << 9;
-const TASK_Z = 2 << 9;
+// A vertex task: the cut edge's start sample relative to the brick's corner (9 bits), and above
+// them the vertex id less the brick's first. A brick lists its x, y and z edges' tasks apart, at
+// [0, AXIS_TASKS), [AXIS_TASKS, 2 AXIS_TASKS), ..., so each axis gets a loop of its own.
+const AXIS_TASKS = 128; // >= (BRICK + 1)^3, the edges along one axis of a brick's samples
 const taskOf = (li, lj, lk) => li | (lj << 3) | (lk << 6);
 
 /**
@@ -425,7 +427,7 @@ const taskOf = (li, lj, lk) => li | (lj << 3) | (lk << 6);
  * count], the buffers hold the mesh. Per brick: (1) sign words of its sample rows; (2) a bit per
  * cut cell, from the words, without a branch per cell; (3) for each cut cell, highest bit first:
  * its case code, vertex ids for its cut corner-0 edges, its triangles; (4) the brick's vertices,
- * in one loop free of data-dependent branches (positions and gradient normals).
+ * in a loop per edge axis free of data-dependent branches (positions and gradient normals).
  */
 function extractBricks(pass, index, buffers, kStart, kEnd) {
   const { volume, W, H, D, WH, iso, sx, sy, sz, ox, oy, oz } = pass;
@@ -434,10 +436,9 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
   const bmax = index.max;
   const planeStride = 3 * WH;
   const W3 = 3 * W;
-  const { edgeIds, rowBits, cellWords, tasks } = buffers;
+  const { hx, hy, hz } = pass;
+  const { edgeIds, rowBits, cellWords, tasks, taskCounts } = buffers;
   const { offsets } = buffers.caseOffsets;
-  const steps = new Int32Array([1, W, WH]); // sample index step along each axis
-  const along = new Float64Array([1, 0, 0, 0, 1, 0, 0, 0, 1]); // unit step of each axis, (axis, xyz)
   let { positions, normals, indices } = buffers;
   // The bottom-plane words of the last cut brick of each (bx, by) column, with its bz; the
   // front-row words of the last cut brick of each bx, with its bz * nby + by.
@@ -528,6 +529,9 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
         // (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges (written
         // unconditionally, the count advanced by the cut bit), then their triangles.
         const first = nv;
+        let nx = 0; // ends of the brick's x, y and z task lists
+        let ny = AXIS_TASKS;
+        let nz = 2 * AXIS_TASKS;
         const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
         for (let half = 1; half >= 0; half--) {
           let m = half === 1 ? high : low;
@@ -542,18 +546,30 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
             const e0 = slot * planeStride + ((y0 + lj) * W + x0 + li) * 3;
             const task = taskOf(li, lj, lk);
             edgeIds[e0] = nv;
-            tasks[nv - first] = task;
-            nv += (code ^ (code >> 4)) & 1;
+            tasks[nx] = task | ((nv - first) << 9);
+            let cut = (code ^ (code >> 4)) & 1;
+            nv += cut;
+            nx += cut;
             edgeIds[e0 + 1] = nv;
-            tasks[nv - first] = task | TASK_Y;
-            nv += (code ^ (code >> 1)) & 1;
+            tasks[ny] = task | ((nv - first) << 9);
+            cut = (code ^ (code >> 1)) & 1;
+            nv += cut;
+            ny += cut;
             edgeIds[e0 + 2] = nv;
-            tasks[nv - first] = task | TASK_Z;
-            nv += (code ^ (code >> 2)) & 1;
+            tasks[nz] = task | ((nv - first) << 9);
+            cut = (code ^ (code >> 2)) & 1;
+            nv += cut;
+            nz += cut;
             if (far && (x0 + li === W - 2 || y0 + lj === H - 2 || z0 + lk === kEnd - 1)) {
               const e1 = e0 + (((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride; // corner 4's entry
-              nv = farFaceTasks(edgeIds, tasks, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
+              taskCounts[0] = nx;
+              taskCounts[1] = ny;
+              taskCounts[2] = nz;
+              nv = farFaceTasks(edgeIds, tasks, taskCounts, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
                 z0 + lk === kEnd - 1, TABLE_CODE[code], e0, e1, W3);
+              nx = taskCounts[0];
+              ny = taskCounts[1];
+              nz = taskCounts[2];
             }
             // The first 9 corners written whatever the case (3 of 4 cut cells have at most 3
             // triangles), the count advanced by the case's: no loop exit to predict.
@@ -572,37 +588,101 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
             ni += count;
           }
         }
-        // (4) The brick's vertices. Central differences need a sample either side of both ends
-        // of every edge; bricks on the volume's border take the general path.
+        // (4) The brick's vertices, one loop per edge axis. Central differences need a sample
+        // either side of both ends of every edge; bricks on the volume's border take the general
+        // path. The gradients are x 2 s (the h factors scale by 1 / 2 s), interpolated to the vertex.
         if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
-          for (let n = first; n < nv; n++) {
-            const task = tasks[n - first];
+          const px = ox + x0 * sx;
+          const py = oy + y0 * sy;
+          const pz = oz + z0 * sz;
+          for (let q = 0; q < nx; q++) {
+            const task = tasks[q];
             const li = task & 7;
             const lj = (task >> 3) & 7;
             const lk = (task >> 6) & 7;
-            const axis = task >> 9;
             const v = vBrick + lk * WH + lj * W + li;
-            const w = v + steps[axis];
+            const f0 = volume[v];
+            const f1 = volume[v + 1];
+            const t = (iso - f0) / (f1 - f0);
+            const p = 3 * (first + (task >> 9));
+            positions[p] = px + (li + t) * sx;
+            positions[p + 1] = py + lj * sy;
+            positions[p + 2] = pz + lk * sz;
+            const ax = f1 - volume[v - 1];
+            const ay = volume[v + W] - volume[v - W];
+            const az = volume[v + WH] - volume[v - WH];
+            const gx = (ax + t * (volume[v + 2] - f0 - ax)) * hx;
+            const gy = (ay + t * (volume[v + 1 + W] - volume[v + 1 - W] - ay)) * hy;
+            const gz = (az + t * (volume[v + 1 + WH] - volume[v + 1 - WH] - az)) * hz;
+            const len2 = gx * gx + gy * gy + gz * gz;
+            const scale = -1 / Math.sqrt(len2);
+            normals[p] = gx * scale;
+            normals[p + 1] = gy * scale;
+            normals[p + 2] = gz * scale;
+            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 0, f1 > f0);
+          }
+          for (let q = AXIS_TASKS; q < ny; q++) {
+            const task = tasks[q];
+            const li = task & 7;
+            const lj = (task >> 3) & 7;
+            const lk = (task >> 6) & 7;
+            const v = vBrick + lk * WH + lj * W + li;
+            const w = v + W;
             const f0 = volume[v];
             const f1 = volume[w];
             const t = (iso - f0) / (f1 - f0);
-            const p = 3 * n;
-            positions[p] = ox + (x0 + li + t * along[3 * axis]) * sx;
-            positions[p + 1] = oy + (y0 + lj + t * along[3 * axis + 1]) * sy;
-            positions[p + 2] = oz + (z0 + lk + t * along[3 * axis + 2]) * sz;
-            // Central differences (x 2 s; setNormal scales by 1 / 2 s) at both ends, interpolated.
+            const p = 3 * (first + (task >> 9));
+            positions[p] = px + li * sx;
+            positions[p + 1] = py + (lj + t) * sy;
+            positions[p + 2] = pz + lk * sz;
+            const ax = volume[v + 1] - volume[v - 1];
+            const ay = f1 - volume[v - W];
+            const az = volume[v + WH] - volume[v - WH];
+            const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+            const gy = (ay + t * (volume[w + W] - f0 - ay)) * hy;
+            const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
+            const len2 = gx * gx + gy * gy + gz * gz;
+            const scale = -1 / Math.sqrt(len2);
+            normals[p] = gx * scale;
+            normals[p + 1] = gy * scale;
+            normals[p + 2] = gz * scale;
+            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 1, f1 > f0);
+          }
+          for (let q = 2 * AXIS_TASKS; q < nz; q++) {
+            const task = tasks[q];
+            const li = task & 7;
+            const lj = (task >> 3) & 7;
+            const lk = (task >> 6) & 7;
+            const v = vBrick + lk * WH + lj * W + li;
+            const w = v + WH;
+            const f0 = volume[v];
+            const f1 = volume[w];
+            const t = (iso - f0) / (f1 - f0);
+            const p = 3 * (first + (task >> 9));
+            positions[p] = px + li * sx;
+            positions[p + 1] = py + lj * sy;
+            positions[p + 2] = pz + (lk + t) * sz;
             const ax = volume[v + 1] - volume[v - 1];
             const ay = volume[v + W] - volume[v - W];
-            const az = volume[v + WH] - volume[v - WH];
-            const gx = ax + t * (volume[w + 1] - volume[w - 1] - ax);
-            const gy = ay + t * (volume[w + W] - volume[w - W] - ay);
-            const gz = az + t * (volume[w + WH] - volume[w - WH] - az);
-            setNormal(normals, p, gx * pass.hx, gy * pass.hy, gz * pass.hz, axis, f1 > f0);
+            const az = f1 - volume[v - WH];
+            const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+            const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
+            const gz = (az + t * (volume[w + WH] - f0 - az)) * hz;
+            const len2 = gx * gx + gy * gy + gz * gz;
+            const scale = -1 / Math.sqrt(len2);
+            normals[p] = gx * scale;
+            normals[p + 1] = gy * scale;
+            normals[p + 2] = gz * scale;
+            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 2, f1 > f0);
           }
         } else {
-          for (let n = first; n < nv; n++) {
-            const task = tasks[n - first];
-            addVertex(pass, positions, normals, n, x0 + (task & 7), y0 + ((task >> 3) & 7), z0 + ((task >> 6) & 7), task >> 9);
+          const ends = [nx, ny, nz];
+          for (let axis = 0; axis < 3; axis++) {
+            for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+              const task = tasks[q];
+              addVertex(pass, positions, normals, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7),
+                z0 + ((task >> 6) & 7), axis);
+            }
           }
         }
       }
@@ -614,24 +694,25 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
 /**
  * Vertex ids and tasks of a last cell's edges on the far faces x = W-1, y = H-1 and the slab's end
  * z = kEnd, which no cell of this extraction has at corner 0. `code` is in the table's corner
- * order; e0 and e1 are the edgeIds entries of the cell's corners 0 and 4. Returns the vertex count.
+ * order; e0 and e1 are the edgeIds entries of the cell's corners 0 and 4; `ends` holds the ends of
+ * the brick's x, y and z task lists and is advanced. Returns the vertex count.
  */
-function farFaceTasks(edgeIds, tasks, nv, first, li, lj, lk, lastI, lastJ, lastK, code, e0, e1, W3) {
-  const add = (entry, task) => {
+function farFaceTasks(edgeIds, tasks, ends, nv, first, li, lj, lk, lastI, lastJ, lastK, code, e0, e1, W3) {
+  const add = (entry, axis, task) => {
     edgeIds[entry] = nv;
-    tasks[nv - first] = task;
+    tasks[ends[axis]++] = task | ((nv - first) << 9);
     nv++;
   };
   const cut = (a, b) => ((code >> a) & 1) !== ((code >> b) & 1);
-  if (lastI && cut(1, 3)) add(e0 + 4, taskOf(li + 1, lj, lk) | TASK_Y);
-  if (lastI && cut(1, 5)) add(e0 + 5, taskOf(li + 1, lj, lk) | TASK_Z);
-  if (lastJ && cut(2, 3)) add(e0 + W3, taskOf(li, lj + 1, lk));
-  if (lastJ && cut(2, 6)) add(e0 + W3 + 2, taskOf(li, lj + 1, lk) | TASK_Z);
-  if (lastK && cut(4, 5)) add(e1, taskOf(li, lj, lk + 1));
-  if (lastK && cut(4, 6)) add(e1 + 1, taskOf(li, lj, lk + 1) | TASK_Y);
-  if (lastI && lastJ && cut(3, 7)) add(e0 + W3 + 5, taskOf(li + 1, lj + 1, lk) | TASK_Z);
-  if (lastI && lastK && cut(5, 7)) add(e1 + 4, taskOf(li + 1, lj, lk + 1) | TASK_Y);
-  if (lastJ && lastK && cut(6, 7)) add(e1 + W3, taskOf(li, lj + 1, lk + 1));
+  if (lastI && cut(1, 3)) add(e0 + 4, 1, taskOf(li + 1, lj, lk));
+  if (lastI && cut(1, 5)) add(e0 + 5, 2, taskOf(li + 1, lj, lk));
+  if (lastJ && cut(2, 3)) add(e0 + W3, 0, taskOf(li, lj + 1, lk));
+  if (lastJ && cut(2, 6)) add(e0 + W3 + 2, 2, taskOf(li, lj + 1, lk));
+  if (lastK && cut(4, 5)) add(e1, 0, taskOf(li, lj, lk + 1));
+  if (lastK && cut(4, 6)) add(e1 + 1, 1, taskOf(li, lj, lk + 1));
+  if (lastI && lastJ && cut(3, 7)) add(e0 + W3 + 5, 2, taskOf(li + 1, lj + 1, lk));
+  if (lastI && lastK && cut(5, 7)) add(e1 + 4, 1, taskOf(li + 1, lj, lk + 1));
+  if (lastJ && lastK && cut(6, 7)) add(e1 + W3, 0, taskOf(li, lj + 1, lk + 1));
   return nv;
 }
 
