@@ -1,7 +1,7 @@
 // Time web/mc.js per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic field.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
-//        node benchmarks/web_mc.mjs --chromium [sizes=128,256] [repeats=10] [workers=1,2]
+//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [workers=2] [sweep=16]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
@@ -11,9 +11,11 @@
 // Node mode prints, per volume, size and isovalue: triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3).
-// Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue, from
-// posting {type: 'extract'} to holding the mesh, for one mc-worker.js and for MeshPool with each
-// worker count: best and median wall ms, and the worker's own extraction ms.
+// Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
+// viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (render.js's
+// GpuMesh) and handed back, for one mc-worker.js and for MeshPool with each worker count: best and
+// median wall ms, the upload's and the workers' own ms, a sweep's ms per isovalue, and the one
+// worker's round trip over each target's (measured in the same run).
 import { execFileSync } from 'node:child_process';
 import { existsSync, mkdirSync, readFileSync, readdirSync, writeFileSync } from 'node:fs';
 import { createServer } from 'node:http';
@@ -150,34 +152,52 @@ function serve(volumes) {
   return new Promise((resolve) => server.listen(0, '127.0.0.1', () => resolve(server)));
 }
 
-const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, workers]) => {
+const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, workers, sweep]) => {
   const data = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
   let target;
   if (workers === 0) target = new Worker('/web/mc-worker.js', { type: 'module' });
   else target = new (await import('/web/mc-pool.js')).MeshPool('/web/mc-worker.js', { workers });
+  // The viewer's own upload: render.js's GpuMesh, parts into reused buffers.
+  const { GpuMesh } = await import('/web/render.js');
+  const gl = document.createElement('canvas').getContext('webgl2');
+  const gpu = new GpuMesh(gl);
   const next = () => new Promise((resolve) => { target.onmessage = (e) => resolve(e.data); });
   let reply = next();
   target.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
   const ready = await reply;
-  const rows = [];
+  // One isovalue as the viewer does it: request, receive, upload (getError waits for the GPU
+  // process to take the buffers), hand the buffers back.
   const round = async (iso) => {
     reply = next();
     const t0 = performance.now();
     target.postMessage({ type: 'extract', iso, id: 0 });
     const m = await reply;
-    return { wall: performance.now() - t0, ms: m.ms, workerMs: m.workerMs, triangles: m.triangleCount };
+    const t1 = performance.now();
+    const parts = m.parts ?? [m];
+    gpu.setParts(parts);
+    gl.getError();
+    const t2 = performance.now();
+    target.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
+    return { wall: t2 - t0, upload: t2 - t1, own: m.workerMs ? Math.max(...m.workerMs) : m.ms, triangles: m.triangleCount };
   };
   for (const iso of isovalues) { await round(iso); await round(iso); } // warm up
+  const rows = [];
   for (const iso of isovalues) {
     const got = [];
     for (let r = 0; r < repeats; r++) got.push(await round(iso));
     rows.push({ iso, got });
   }
+  // A slider sweep from the first to the last isovalue, each a new surface.
+  const lo = isovalues[0];
+  const hi = isovalues[isovalues.length - 1];
+  const t0 = performance.now();
+  for (let s = 0; s < sweep; s++) await round(lo + ((hi - lo) * s) / (sweep - 1));
+  const sweepMs = (performance.now() - t0) / sweep;
   target.terminate();
-  return { ready, rows, cores: navigator.hardwareConcurrency };
+  return { ready, rows, sweepMs };
 };
 
-async function timeChromium(sizes, repeats, counts) {
+async function timeChromium(sizes, repeats, counts, sweep) {
   const { chromium } = await importPlaywright();
   const volumes = new Map();
   const runs = [];
@@ -197,22 +217,33 @@ async function timeChromium(sizes, repeats, counts) {
     const page = await browser.newPage();
     const base = `http://127.0.0.1:${server.address().port}`;
     await page.goto(`${base}/web/mc.js`);
-    console.log('volume size   iso  triangles  target    best_ms  median_ms  worker_ms');
+    console.log(`round trip: post extract -> mesh on the GPU (uploaded, getError), best and median of ${repeats};`);
+    console.log(`upload: its GPU part (median); worker: extraction in the worker(s), slowest slab (median);`);
+    console.log(`sweep: ms per isovalue over ${sweep} isovalues; x1: round trip of one worker / this one (medians)`);
+    console.log('volume size   iso  triangles  target   best_ms  median_ms  upload  worker  sweep_ms    x1');
     for (const { key, n, vol } of runs) {
+      const single = new Map();
+      let singleSweep;
       for (const workers of [0, ...counts]) {
         const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
-          vol.isovalues, repeats, workers]);
+          vol.isovalues, repeats, workers, sweep]);
         const label = workers === 0 ? 'worker' : `pool${got.ready.workers}`;
-        for (const { iso, got: rounds } of got.rows) {
-          const wall = rounds.map((r) => r.wall);
-          const own = rounds.map((r) => (r.workerMs ? Math.max(...r.workerMs) : r.ms));
+        if (workers === 0) singleSweep = got.sweepMs;
+        got.rows.forEach(({ iso, got: rounds }, q) => {
+          const wall = median(rounds.map((r) => r.wall));
+          if (workers === 0) single.set(iso, wall);
+          const sweepCol = q === 0 ? got.sweepMs.toFixed(2) : '';
+          const ratio = q === 0 ? `${(singleSweep / got.sweepMs).toFixed(2)}s ` : '';
           console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
-            `${String(rounds[0].triangles).padStart(9)}  ${label.padEnd(7)}  ${Math.min(...wall).toFixed(2).padStart(7)}  ` +
-            `${median(wall).toFixed(2).padStart(9)}  ${median(own).toFixed(2).padStart(9)}`);
-        }
+            `${String(rounds[0].triangles).padStart(9)}  ${label.padEnd(7)}  ${Math.min(...rounds.map((r) => r.wall)).toFixed(2).padStart(7)}  ` +
+            `${wall.toFixed(2).padStart(9)}  ${median(rounds.map((r) => r.upload)).toFixed(2).padStart(6)}  ` +
+            `${median(rounds.map((r) => r.own)).toFixed(2).padStart(6)}  ${sweepCol.padStart(8)}  ` +
+            `${(single.get(iso) / wall).toFixed(2).padStart(5)} ${ratio}`);
+        });
       }
     }
-    console.log(`navigator.hardwareConcurrency = ${await page.evaluate(() => navigator.hardwareConcurrency)}`);
+    console.log(`navigator.hardwareConcurrency = ${await page.evaluate(() => navigator.hardwareConcurrency)}; ` +
+      `"Ns" after x1: the sweep's ratio`);
   } finally {
     await browser.close();
     server.close();
@@ -222,9 +253,9 @@ async function timeChromium(sizes, repeats, counts) {
 async function main() {
   const args = process.argv.slice(2);
   if (args[0] === '--chromium') {
-    const sizes = (args[1] || '128,256').split(',').map(Number);
-    const counts = (args[3] || '1,2').split(',').map(Number);
-    await timeChromium(sizes, Number(args[2] || 10), counts);
+    const sizes = (args[1] || '64,128,256').split(',').map(Number);
+    const counts = (args[3] || '2').split(',').map(Number);
+    await timeChromium(sizes, Number(args[2] || 10), counts, Number(args[4] || 16));
   } else {
     timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));
   }

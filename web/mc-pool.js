@@ -16,15 +16,23 @@
  *       parallel); range: the whole volume's; workers: how many slabs serve this volume.
  *
  *   page -> pool  {type: 'extract', iso, id}
- *   pool -> page  {type: 'mesh', id, iso, positions, normals, indices, vertexCount, triangleCount,
- *                  ms, workerMs, mergeMs}
- *       One merged mesh (world xyz, normals along -grad f, counter-clockwise seen from outside),
- *       slab by slab from the lowest z, each slab's indices offset by the vertices before it.
+ *   pool -> page  {type: 'mesh', id, iso, parts, positions, normals, indices, vertexCount,
+ *                  triangleCount, ms, workerMs}
+ *       parts: each slab's mesh as its worker sent it, {positions, normals, indices, vertexCount,
+ *       triangleCount}, from the lowest z, each part's indices counting its own vertices (a page
+ *       can upload the parts as they are and draw each with its attributes offset to its first
+ *       vertex: no copy on the page's thread). positions / normals / indices: the parts merged
+ *       into one mesh (world xyz, normals along -grad f, counter-clockwise seen from outside),
+ *       each part's indices offset by the vertices before it; built on first access only.
  *       The vertices on a seam plane between two slabs appear twice (once per slab, same position
  *       up to the last bit and same normal), so the mesh is watertight in space but not
  *       topologically across a seam; triangle count, area and volume equal the single worker's.
- *       ms: from posting the request to the merged mesh (what a page waits); workerMs: each
- *       slab's extraction time; mergeMs: the merge's. Requests are answered one by one, in order.
+ *       ms: from posting the request to the reply (what a page waits); workerMs: each slab's
+ *       extraction time. Requests are answered one by one, in order.
+ *
+ *   page -> pool  {type: 'recycle', parts}
+ *       Optional, no reply: hands a reply's parts back (buffers transferred) once the page is done
+ *       with them; each goes back to its slab's worker (see 'recycle' in mc-worker.js).
  *
  *   pool -> page  {type: 'error', id, message, name}
  *       The first error any slab's worker answered for that request (or a request before any
@@ -127,6 +135,7 @@ export class MeshPool extends EventTarget {
     const m = message;
     if (m && m.type === 'volume') this._sendVolume(m);
     else if (m && m.type === 'extract') this._sendExtract(m);
+    else if (m && m.type === 'recycle') this._recycle(m);
     else this._emit({ type: 'error', id: m && m.id, message: `unknown message type ${m && m.type}`, name: 'Error' });
   }
 
@@ -178,6 +187,17 @@ export class MeshPool extends EventTarget {
     for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id });
   }
 
+  _recycle(m) {
+    const parts = m.parts || [];
+    parts.forEach((part, p) => {
+      if (p >= this._active || !part || !part.positions || !part.normals || !part.indices) return;
+      const { positions, normals, indices } = part;
+      const buffers = [positions.buffer, normals.buffer, indices.buffer];
+      if (buffers.some((b) => b.byteLength === 0)) return;
+      this._workers[p].postMessage({ type: 'recycle', positions, normals, indices }, buffers);
+    });
+  }
+
   _queue(request) {
     request.seq = this._seq++;
     request.answered = new Set();
@@ -218,13 +238,20 @@ export class MeshPool extends EventTarget {
   }
 
   _emitMesh(request) {
-    const t0 = performance.now();
-    const parts = request.parts;
-    const merged = mergeMeshes(parts);
-    const done = performance.now();
+    const parts = request.parts.map((m) => ({
+      positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount,
+      triangleCount: m.triangleCount,
+    }));
+    let merged = null;
+    const whole = () => (merged ||= mergeMeshes(parts));
     const reply = {
-      type: 'mesh', id: request.id, iso: request.iso, ...merged,
-      ms: done - request.t0, workerMs: parts.map((m) => m.ms), mergeMs: done - t0,
+      type: 'mesh', id: request.id, iso: request.iso, parts,
+      get positions() { return whole().positions; },
+      get normals() { return whole().normals; },
+      get indices() { return whole().indices; },
+      vertexCount: parts.reduce((n, m) => n + m.vertexCount, 0),
+      triangleCount: parts.reduce((n, m) => n + m.triangleCount, 0),
+      ms: performance.now() - request.t0, workerMs: request.parts.map((m) => m.ms),
     };
     this._emit(reply);
   }

@@ -18,9 +18,14 @@
  *                    normals: Float32Array (3n, unit, along -grad f, out of f > iso),
  *                    indices: Uint32Array (3m, counter-clockwise seen from outside),
  *                    vertexCount: n, triangleCount: m, ms}
- *       The arrays are fresh copies whose buffers are transferred (the worker keeps its own
- *       grow-only buffers for the next request); ms is the extraction time in milliseconds, copies
- *       excluded. Requests are answered one by one, in order.
+ *       The arrays are views from offset 0 of the worker's own output buffers, which are
+ *       transferred, not copied (`array.buffer` may be longer than the view); ms is the extraction
+ *       time in milliseconds. Requests are answered one by one, in order.
+ *
+ *   page -> worker  {type: 'recycle', positions, normals, indices}   (or {type: 'recycle', parts: [m]})
+ *       Optional, no reply: hands a mesh's arrays back once the page is done with them (uploaded to
+ *       the GPU), transferring their buffers, so the next extraction writes into them instead of
+ *       into freshly allocated memory.
  *
  *   worker -> page  {type: 'error', id, message, name}
  *       A message the worker could not serve (an 'extract' before any 'volume', a volume whose
@@ -29,7 +34,36 @@
 import { buildIndex, extract } from './mc.js';
 
 let volume = null; // {data, dims, spacing, origin, index}
-let mesh; // the last extraction's buffers, reused by the next
+let mesh; // the last extraction's result; its buffers are replaced after each reply
+let spare = null; // {positions, normals, indices} handed back by the page, for the next extraction
+let sentSizes = null; // lengths of the output buffers last transferred to the page
+
+/**
+ * Extractions of a small made-up volume (a rippled ball in a 40^3 box) when the worker starts, while the
+ * page is still fetching its volume: the engine compiles the hot loops before the first real
+ * request, which would otherwise take several times as long as the ones after it.
+ */
+function warmUp() {
+  const n = 40;
+  const field = new Float32Array(n * n * n);
+  for (let k = 0, v = 0; k < n; k++) {
+    for (let j = 0; j < n; j++) {
+      for (let i = 0; i < n; i++, v++) {
+        const x = i / (n - 1) - 0.5;
+        const y = j / (n - 1) - 0.5;
+        const z = k / (n - 1) - 0.5;
+        field[v] = 0.4 - Math.sqrt(x * x + y * y + z * z) + 0.05 * Math.sin(40 * x + 13 * y) * Math.cos(29 * z);
+      }
+    }
+  }
+  const dims = [n, n, n];
+  const index = buildIndex(field, dims);
+  let out;
+  // Some of the isovalues cut the volume's border, so the border bricks' path is compiled too.
+  const isovalues = [-0.15, 0, 0.05, 0.1];
+  for (let r = 0; r < WARM_UP_ROUNDS; r++) out = extract(field, dims, [1, 1, 1], [0, 0, 0], isovalues[r % 4], index, out);
+}
+const WARM_UP_ROUNDS = 12;
 
 function fail(id, error) {
   self.postMessage({ type: 'error', id, message: error.message ?? String(error), name: error.name ?? 'Error' });
@@ -42,29 +76,58 @@ function onVolume(m) {
   volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index,
     slab: m.slab ? [...m.slab] : undefined };
   mesh = undefined;
+  sentSizes = null;
   self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi] });
 }
 
 function onExtract(m) {
   if (!volume) throw new Error("no volume yet: send {type: 'volume', ...} before 'extract'");
   const v = volume;
+  if (sentSizes) replaceSentBuffers(mesh.buffers);
   const t0 = performance.now();
   mesh = extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
   const ms = performance.now() - t0;
-  const positions = mesh.positions.slice();
-  const normals = mesh.normals.slice();
-  const indices = mesh.indices.slice();
+  const { positions, normals, indices } = mesh;
+  const b = mesh.buffers;
+  const sent = [b.positions, b.normals, b.indices];
   self.postMessage({
     type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices,
     vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms,
-  }, [positions.buffer, normals.buffer, indices.buffer]);
+  }, sent.map((a) => a.buffer));
+  sentSizes = sent.map((a) => a.length);
 }
+
+/**
+ * Output buffers for the next extraction in place of the ones sent: the page's spares where it
+ * handed some back, or new ones as large as the last (the system allocates them lazily, so only
+ * the pages written cost).
+ */
+function replaceSentBuffers(b) {
+  const [np, nn, ni] = sentSizes;
+  b.positions = spare ? spare.positions : new Float32Array(np);
+  b.normals = spare ? spare.normals : new Float32Array(nn);
+  b.indices = spare ? spare.indices : new Uint32Array(ni);
+  spare = null;
+  sentSizes = null;
+}
+
+function onRecycle(m) {
+  const part = m.parts ? m.parts[0] : m;
+  const ok = part && part.positions instanceof Float32Array && part.normals instanceof Float32Array &&
+    part.indices instanceof Uint32Array && part.positions.buffer.byteLength === part.normals.buffer.byteLength;
+  if (!ok) return;
+  const whole = (a) => new a.constructor(a.buffer); // the views' whole buffers
+  spare = { positions: whole(part.positions), normals: whole(part.normals), indices: whole(part.indices) };
+}
+
+warmUp();
 
 self.onmessage = (event) => {
   const m = event.data;
   try {
     if (m && m.type === 'volume') onVolume(m);
     else if (m && m.type === 'extract') onExtract(m);
+    else if (m && m.type === 'recycle') onRecycle(m);
     else throw new Error(`unknown message type ${m && m.type}`);
   } catch (error) {
     fail(m && m.id, error);

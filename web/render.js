@@ -297,7 +297,7 @@ function compile(gl, vs, fs) {
 }
 
 /** A mesh in GPU buffers: attributes 0 position, 1 normal, 2 colour, 3 albedo; Uint32 indices. */
-class GpuMesh {
+export class GpuMesh {
   constructor(gl) {
     this.gl = gl;
     this.vao = gl.createVertexArray();
@@ -323,11 +323,67 @@ class GpuMesh {
     gl.bindVertexArray(null);
     this.count = data.length;
   }
+  /**
+   * Positions and normals (attributes 0, 1) and indices of a mesh in parts, each part's indices
+   * counting its own vertices (as slab workers send them): all parts go into one buffer per
+   * attribute with bufferSubData (no merge copy; the buffers are reused while the mesh fits),
+   * and each part is drawn with its attributes offset to its first vertex.
+   */
+  setParts(parts) {
+    const gl = this.gl;
+    let nv = 0;
+    let ni = 0;
+    for (const m of parts) {
+      nv += m.positions.length;
+      ni += m.indices.length;
+    }
+    if (!this.buffers[0]) this.buffers[0] = gl.createBuffer();
+    if (!this.buffers[1]) this.buffers[1] = gl.createBuffer();
+    const cap = this.partCapacity || (this.partCapacity = { v: 0, i: 0 });
+    gl.bindVertexArray(null);
+    if (4 * nv > cap.v) {
+      cap.v = Math.ceil(4 * nv * 1.25);
+      for (const b of [this.buffers[0], this.buffers[1]]) {
+        gl.bindBuffer(gl.ARRAY_BUFFER, b);
+        gl.bufferData(gl.ARRAY_BUFFER, cap.v, gl.STATIC_DRAW);
+      }
+    }
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
+    if (4 * ni > cap.i) {
+      cap.i = Math.ceil(4 * ni * 1.25);
+      gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, cap.i, gl.STATIC_DRAW);
+    }
+    this.vaos = this.vaos || [];
+    this.draws = [];
+    let v0 = 0;
+    let i0 = 0;
+    parts.forEach((m, p) => {
+      gl.bufferSubData(gl.ELEMENT_ARRAY_BUFFER, 4 * i0, m.indices);
+      if (!this.vaos[p]) this.vaos[p] = gl.createVertexArray();
+      gl.bindVertexArray(this.vaos[p]);
+      gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
+      for (const [slot, data] of [[0, m.positions], [1, m.normals]]) {
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 4 * v0, data);
+        gl.enableVertexAttribArray(slot);
+        gl.vertexAttribPointer(slot, 3, gl.FLOAT, false, 0, 4 * v0);
+      }
+      gl.bindVertexArray(null);
+      gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
+      this.draws.push([this.vaos[p], m.indices.length, 4 * i0]);
+      v0 += m.positions.length;
+      i0 += m.indices.length;
+    });
+    this.count = ni;
+  }
   draw() {
     if (!this.count) return;
     const gl = this.gl;
-    gl.bindVertexArray(this.vao);
-    gl.drawElements(gl.TRIANGLES, this.count, gl.UNSIGNED_INT, 0);
+    for (const [vao, count, offset] of this.draws || [[this.vao, this.count, 0]]) {
+      if (!count) continue;
+      gl.bindVertexArray(vao);
+      gl.drawElements(gl.TRIANGLES, count, gl.UNSIGNED_INT, offset);
+    }
     gl.bindVertexArray(null);
   }
 }
@@ -488,9 +544,12 @@ export class Renderer {
 
   /** Replace the isosurface mesh (world xyz positions and normals, Uint32 triangle indices). */
   setSurface(positions, normals, indices) {
-    this.surface.attribute(0, positions);
-    this.surface.attribute(1, normals);
-    this.surface.indices(indices);
+    this.setSurfaceParts([{ positions, normals, indices }]);
+  }
+
+  /** Replace the isosurface mesh by parts {positions, normals, indices}, each indexing its own vertices. */
+  setSurfaceParts(parts) {
+    this.surface.setParts(parts);
     // New shadows from the first light set again, and a new average.
     this.#useLightSet(0);
     this.frames = 0;

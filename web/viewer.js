@@ -201,8 +201,12 @@ function start(data) {
       } else if (m.type === 'mesh') {
         inFlight = false;
         const t0 = performance.now();
-        renderer.setSurface(m.positions, m.normals, m.indices);
+        const parts = m.parts ?? [m];
+        renderer.setSurfaceParts(parts);
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
+        // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
+        worker.postMessage({ type: 'recycle', parts },
+          parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
         meshIso = m.iso;
         triangles = m.triangleCount;
         setReadout('extract-ms', Number(m.ms).toFixed(1));
