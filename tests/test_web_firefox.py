@@ -159,3 +159,19 @@ def test_headless_firefox_without_webgl_says_so_plainly(tmp_path, baked_job):
         assert "WebGL2 is not available" in text, f"without WebGL2 the page says {text!r}"
         assert ff.evaluate("document.body.dataset.ready") is None, "page claims to be ready without WebGL2"
         assert not ff.errors(), f"console errors: {ff.errors()}"
+
+
+def test_a_pool_of_slab_workers_gives_the_single_workers_surface_in_firefox(firefox, baked_job):
+    """?workers=2 (what a 4+ core machine gets) splits extraction over module workers in z slabs."""
+    url, job_id = baked_job
+    isovalues = firefox.evaluate("window.illumgrid.isovalues")
+    probes = [0.8 * isovalues[0] + 0.2 * isovalues[-1], 0.3 * isovalues[0] + 0.7 * isovalues[-1]]
+    counts = {}
+    for workers in (1, 2):
+        firefox.navigate(f"{url}/view/{job_id}?token={TOKEN}&frames=1&workers={workers}")
+        firefox.wait_for("document.body.dataset.ready === '1'", timeout=60)
+        counts[workers] = [firefox.call("async (c) => { await window.illumgrid.setIsovalue(c); return window.illumgrid.state().triangles; }", c)
+                           for c in probes]
+    assert counts[1] == counts[2] and min(counts[1]) > 0, f"triangles per isovalue {probes}: {counts}"
+    assert counts[1][1] > counts[1][0], f"a bigger isovalue should give a bigger ball: {counts[1]}"
+    assert not firefox.errors(), f"console errors in Firefox: {firefox.errors()}"
