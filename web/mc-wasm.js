@@ -1,0 +1,210 @@
+/**
+ * Marching cubes in WebAssembly (web/wasm/mc.wasm, built from web/wasm/mc.c by web/wasm/build.sh):
+ * the contract of ./mc.js, `buildIndex` and `extract`, at several times its speed.
+ *
+ * Same frames, conventions and output as mc.js, which stays the reference and the fallback: a
+ * C-order Float32Array volume `values[k][j][i]` = (z, y, x) of dims `[W, H, D]`, spacing and origin
+ * in xyz order and world units; Float32 positions and unit normals (along -grad f, out of
+ * `f > iso`) in world xyz, Uint32 indices counter-clockwise seen from outside. The C code is the
+ * same algorithm step for step, in the same arithmetic (double, rounded to float32 at the store),
+ * so the mesh is mc.js's: the same vertices in the same order, the same triangles, the same bits.
+ *
+ * Importing this module loads and instantiates the wasm (top-level await: `fetch` in a browser,
+ * the file itself in node); an import that fails means no wasm here, and mc.js serves instead.
+ *
+ * Memory: one volume lives in the module's linear memory at a time, with its brick index. buildIndex
+ * copies the samples in; extract copies them in again only when called with another volume or
+ * index than the resident one (so alternating volumes costs a copy each switch, and the samples
+ * must not change after buildIndex, as mc.js's index would not see the change either). Each
+ * extraction copies its mesh out of linear memory into the grow-only buffers of `out`, plain
+ * ArrayBuffers a worker can transfer.
+ */
+import { BRICK, VolumeShapeError, VolumeValueError, caseTable } from './mc.js';
+
+export { BRICK, VolumeShapeError, VolumeValueError };
+
+/** Which engine this module is: the worker reports it with every mesh. */
+export const engine = 'wasm';
+
+async function wasmBytes(url) {
+  if (url.protocol === 'file:') {
+    const { readFile } = await import('node:fs/promises');
+    return readFile(url);
+  }
+  const response = await fetch(url);
+  if (!response.ok) throw new Error(`${url} answered ${response.status}`);
+  return response.arrayBuffer();
+}
+
+const { instance } = await WebAssembly.instantiate(await wasmBytes(new URL('./wasm/mc.wasm', import.meta.url)), {});
+const wasm = instance.exports;
+new Uint8Array(wasm.memory.buffer, wasm.mc_case_table(), 256).set(caseTable.counts);
+new Uint8Array(wasm.memory.buffer, wasm.mc_case_table() + 256, 256 * 16).set(caseTable.edges);
+wasm.mc_init();
+
+/** What sits in linear memory now: the volume (a Float32Array) and the index made for it. */
+const resident = { volume: null, index: null };
+
+/** A Float32Array view of linear memory (re-made after every call: memory.grow replaces the buffer). */
+const f32 = (pointer, length) => new Float32Array(wasm.memory.buffer, pointer, length);
+
+class WasmMemoryError extends RangeError {
+  constructor(message) {
+    super(message);
+    this.name = 'WasmMemoryError';
+  }
+}
+
+function checkVolume(volume, dims) {
+  if (!(volume instanceof Float32Array)) throw new VolumeShapeError('volume must be a Float32Array');
+  if (!dims || dims.length !== 3) throw new VolumeShapeError('dims must be [W, H, D]');
+  const [W, H, D] = dims;
+  for (const n of dims) {
+    if (!Number.isInteger(n) || n < 2) throw new VolumeShapeError(`dims ${dims} must be integers >= 2`);
+  }
+  if (volume.length !== W * H * D) {
+    throw new VolumeShapeError(`dims ${W}x${H}x${D} need ${W * H * D} samples, volume has ${volume.length}`);
+  }
+}
+
+/** Copy `volume` into linear memory (room for its brick index beside it); forgets the resident one. */
+function placeVolume(volume, dims) {
+  resident.volume = null;
+  resident.index = null;
+  const pointer = wasm.mc_volume(dims[0], dims[1], dims[2]);
+  if (pointer === 0) throw new WasmMemoryError(`no room in WebAssembly memory for a ${dims.join('x')} volume`);
+  f32(pointer, volume.length).set(volume);
+}
+
+/**
+ * Min and max of the samples of every brick of 4^3 cells, as buildIndex in mc.js (same result),
+ * computed in WebAssembly; the volume stays resident in linear memory for extract.
+ *
+ * Parameters
+ * ----------
+ * volume : Float32Array, length W*H*D, C-order (z, y, x)
+ * dims : [W, H, D] sample counts along x, y, z
+ *
+ * Returns
+ * -------
+ * { dims, bricks: [nbx, nby, nbz], min: Float32Array, max: Float32Array, lo, hi } (see mc.js)
+ *
+ * Raises
+ * ------
+ * VolumeShapeError if the buffer does not hold W*H*D float32 samples or a dim is below 2.
+ * VolumeValueError if a sample is NaN or infinite.
+ * WasmMemoryError (a RangeError) if linear memory cannot grow to hold the volume.
+ */
+export function buildIndex(volume, dims) {
+  checkVolume(volume, dims);
+  const [W, H, D] = dims;
+  placeVolume(volume, dims);
+  const bad = wasm.mc_index();
+  if (bad !== 0) {
+    throw new VolumeValueError(`volume has ${bad} non-finite samples (NaN or infinite): replace them before extracting`);
+  }
+  const bricks = [Math.ceil((W - 1) / BRICK), Math.ceil((H - 1) / BRICK), Math.ceil((D - 1) / BRICK)];
+  const n = bricks[0] * bricks[1] * bricks[2];
+  const index = {
+    dims: [W, H, D], bricks, min: f32(wasm.mc_brick_min(), n).slice(), max: f32(wasm.mc_brick_max(), n).slice(),
+    lo: wasm.mc_range_lo(), hi: wasm.mc_range_hi(),
+  };
+  resident.volume = volume;
+  resident.index = index;
+  return index;
+}
+
+/** Make `volume` and `index` the resident pair (a copy only when they are not already). */
+function ensureResident(volume, dims, index) {
+  if (resident.volume === volume && resident.index === index) return;
+  placeVolume(volume, dims);
+  const n = index.min.length;
+  f32(wasm.mc_brick_min(), n).set(index.min);
+  f32(wasm.mc_brick_max(), n).set(index.max);
+  resident.volume = volume;
+  resident.index = index;
+}
+
+const bits = new Int32Array(1);
+const asFloat = new Float32Array(bits.buffer);
+
+/** The largest float32 <= x: float compares against it agree with double compares against x. */
+function floatAtOrBelow(x) {
+  asFloat[0] = x;
+  if (asFloat[0] <= x) return asFloat[0];
+  if (asFloat[0] === 0) bits[0] = 0x80000001 | 0; // the negative float nearest zero
+  else bits[0] += asFloat[0] > 0 ? -1 : 1;
+  return asFloat[0];
+}
+
+function grow(array, needed) {
+  if (array.length >= needed) return array;
+  return new array.constructor(Math.max(needed, 2 * array.length, 1024));
+}
+
+/**
+ * Extract the isosurface `f = iso` as an indexed triangle mesh in world coordinates: extract in
+ * mc.js, computed in WebAssembly; same parameters, result and errors.
+ *
+ * Parameters
+ * ----------
+ * volume, dims, spacing, origin, iso, index, out, slab : as extract in mc.js (`index` from this
+ *   module's buildIndex or from mc.js's, for this volume).
+ *
+ * Returns
+ * -------
+ * { positions: Float32Array (3n, world xyz), normals: Float32Array (3n, unit, along -grad f),
+ *   indices: Uint32Array (3m, counter-clockwise seen from outside), vertexCount: n, triangleCount: m,
+ *   buffers }: views of `buffers` (plain, transferable ArrayBuffers), valid until the next
+ *   extraction into the same `out`.
+ *
+ * Raises
+ * ------
+ * VolumeShapeError if the volume, dims, spacing, index or slab disagree.
+ * WasmMemoryError (a RangeError) if linear memory cannot grow to hold the mesh.
+ */
+export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
+  checkVolume(volume, dims);
+  const [W, H, D] = dims;
+  if (!index || !index.dims || index.dims[0] !== W || index.dims[1] !== H || index.dims[2] !== D) {
+    throw new VolumeShapeError(`index was built for dims ${index && index.dims}, volume has ${dims}`);
+  }
+  if (!spacing || spacing.length !== 3 || !spacing.every((s) => s > 0 && s < Infinity)) {
+    throw new VolumeShapeError(`spacing ${spacing} must be 3 positive numbers`);
+  }
+  if (!origin || origin.length !== 3 || !origin.every(Number.isFinite)) {
+    throw new VolumeShapeError(`origin ${origin} must be 3 finite numbers`);
+  }
+  const [kStart, kEnd] = slab || [0, D - 1];
+  if (!(Number.isInteger(kStart) && Number.isInteger(kEnd) && kStart % BRICK === 0 && kStart >= 0 &&
+        kStart <= kEnd && kEnd <= D - 1)) {
+    throw new VolumeShapeError(`slab ${slab} must be cell layers [kStart, kEnd] with kStart a multiple of ` +
+      `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
+  }
+  const result = out || {};
+  const buffers = result.buffers ||
+    { positions: new Float32Array(0), normals: new Float32Array(0), indices: new Uint32Array(0) };
+  result.buffers = buffers;
+  let nv = 0;
+  let ni = 0;
+  if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
+    ensureResident(volume, dims, index);
+    const status = wasm.mc_extract(iso, floatAtOrBelow(iso), spacing[0], spacing[1], spacing[2],
+      origin[0], origin[1], origin[2], kStart, kEnd);
+    if (status !== 0) throw new WasmMemoryError(`no room in WebAssembly memory for the mesh of isovalue ${iso}`);
+    nv = wasm.mc_vertex_count();
+    ni = wasm.mc_index_count();
+    buffers.positions = grow(buffers.positions, 3 * nv);
+    buffers.normals = grow(buffers.normals, 3 * nv);
+    buffers.indices = grow(buffers.indices, ni);
+    buffers.positions.set(f32(wasm.mc_positions(), 3 * nv));
+    buffers.normals.set(f32(wasm.mc_normals(), 3 * nv));
+    buffers.indices.set(new Uint32Array(wasm.memory.buffer, wasm.mc_indices(), ni));
+  }
+  result.positions = buffers.positions.subarray(0, 3 * nv);
+  result.normals = buffers.normals.subarray(0, 3 * nv);
+  result.indices = buffers.indices.subarray(0, ni);
+  result.vertexCount = nv;
+  result.triangleCount = ni / 3;
+  return result;
+}

@@ -1,0 +1,599 @@
+/*
+ * Marching cubes for the viewer, in C for WebAssembly (wasm32, freestanding: no libc).
+ *
+ * The same algorithm as web/mc.js, step for step, so that the two give the same mesh: the same
+ * vertices in the same order, the same triangles, positions and normals equal to the last bit
+ * (both compute in double and round to float32 at the store). Read web/mc.js for the method:
+ * the 4^3 brick min/max index, the one descending pass over the cut bricks, nibble sign words,
+ * vertex ids in a ring of z planes, far-face edges, gradient normals along -grad f.
+ *
+ * Frames: the volume is C-order float32 values[k][j][i] = (z, y, x) of W x H x D samples; sample
+ * (k, j, i) sits at world origin + (i sx, j sy, k sz). Positions and normals are world xyz.
+ *
+ * The glue (web/mc-wasm.js) owns the calls: mc_init with mc.js's case table, mc_volume to place a
+ * volume in this module's memory, mc_index to build its brick index (or mc_brick_min/max to take
+ * one built elsewhere), mc_extract per isovalue, then mc_positions/normals/indices and the counts.
+ * Memory comes from a small block allocator over the linear memory, grown with memory.grow; the
+ * JS side must re-read `memory.buffer` after every call (growth replaces it).
+ */
+
+typedef unsigned int u32;
+typedef int i32;
+typedef unsigned char u8;
+typedef unsigned long size_t;
+
+#define EXPORT __attribute__((visibility("default")))
+
+#define BRICK 4
+#define ROW (BRICK + 1)
+#define RING_PLANES 8
+#define AXIS_TASKS 128
+#define BRICK_VERTICES (3 * ROW * ROW * ROW)
+#define BRICK_INDICES (15 * BRICK * BRICK * BRICK)
+
+/* ------------------------------------------------------------------------------------------ */
+/* Memory: a table of live blocks, sorted by address; first fit between them, else at the end. */
+
+extern u8 __heap_base;
+#define MAX_BLOCKS 64
+#define PAGE 65536u
+
+static struct { size_t at, size; } blocks[MAX_BLOCKS];
+static int nblocks;
+
+void *memcpy(void *dst, const void *src, size_t n) {
+  __builtin_memcpy(dst, src, n); /* memory.copy (bulk memory) */
+  return dst;
+}
+
+void *memset(void *dst, int c, size_t n) {
+  __builtin_memset(dst, c, n); /* memory.fill */
+  return dst;
+}
+
+/** A block of `size` bytes aligned to 16, or 0 when memory cannot grow that far. */
+EXPORT void *mc_alloc(size_t size) {
+  if (nblocks == MAX_BLOCKS) return 0;
+  size = (size + 15) & ~(size_t)15;
+  if (size == 0) size = 16;
+  size_t start = ((size_t)&__heap_base + 15) & ~(size_t)15;
+  int slot = 0;
+  for (; slot < nblocks; slot++) {
+    if (blocks[slot].at - start >= size) break;
+    start = blocks[slot].at + blocks[slot].size;
+  }
+  if (slot == nblocks) {
+    size_t have = __builtin_wasm_memory_size(0) * (size_t)PAGE;
+    if (start + size < start) return 0;
+    if (start + size > have) {
+      size_t pages = (start + size - have + PAGE - 1) / PAGE;
+      if (__builtin_wasm_memory_grow(0, pages) == (size_t)-1) return 0;
+    }
+  }
+  for (int s = nblocks; s > slot; s--) blocks[s] = blocks[s - 1];
+  blocks[slot].at = start;
+  blocks[slot].size = size;
+  nblocks++;
+  return (void *)start;
+}
+
+EXPORT void mc_free(void *p) {
+  for (int s = 0; s < nblocks; s++) {
+    if (blocks[s].at == (size_t)p) {
+      for (int t = s; t + 1 < nblocks; t++) blocks[t] = blocks[t + 1];
+      nblocks--;
+      return;
+    }
+  }
+}
+
+/** `p` (of `used` bytes kept) grown to hold `size` bytes; 0 (and p freed) when out of memory. */
+static void *grow_block(void *p, size_t used, size_t size) {
+  void *q = mc_alloc(size);
+  if (q && used) memcpy(q, p, used);
+  mc_free(p);
+  return q;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* The case table, from mc.js's (mc_init): edge e = 4 axis + n from its owner corner.          */
+
+static u8 EDGE_AXIS[12], EDGE_OWNER[12];
+static u8 CASE_TABLE[256 + 256 * 16]; /* mc.js's caseTable: counts, then edges */
+#define CASE_COUNTS CASE_TABLE
+#define CASE_EDGES (CASE_TABLE + 256)
+static u8 TABLE_CODE[256];   /* nibble-order code p = 4 dx + dy + 2 dz -> the table's code */
+static u8 CORNER_COUNT[256]; /* nibble-order code -> 3 x its triangle count */
+static i32 OFFSETS[2 * 256 * 16];
+static i32 offsetsW = -1, offsetsPlane = -1;
+
+/** Where mc_init reads the case table: 256 triangle counts, then 256 x 16 edge ids. */
+EXPORT u8 *mc_case_table(void) {
+  return CASE_TABLE;
+}
+
+EXPORT void mc_init(void) {
+  int e = 0;
+  for (int axis = 0; axis < 3; axis++) {
+    for (int c = 0; c < 8; c++) {
+      if (((c >> axis) & 1) == 0) {
+        EDGE_AXIS[e] = axis;
+        EDGE_OWNER[e] = c;
+        e++;
+      }
+    }
+  }
+  u8 nibbleCorner[8];
+  for (int c = 0; c < 8; c++) nibbleCorner[4 * (c & 1) + ((c >> 1) & 1) + 2 * ((c >> 2) & 1)] = c;
+  for (int p = 0; p < 256; p++) {
+    int code = 0;
+    for (int b = 0; b < 8; b++) if ((p >> b) & 1) code |= 1 << nibbleCorner[b];
+    TABLE_CODE[p] = code;
+    CORNER_COUNT[p] = 3 * CASE_COUNTS[code];
+  }
+  offsetsW = offsetsPlane = -1;
+}
+
+/* Offsets in edgeIds of every case's triangle corners from the cell's corner-0 entry (see
+ * caseOffsets in mc.js): [0, 4096) where plane k + 1 follows plane k in the ring, [4096, 8192)
+ * where plane k is the ring's last; unused corners point at the cell's own x edge. */
+static void case_offsets(i32 W, i32 planeStride, i32 ringLength) {
+  memset(OFFSETS, 0, sizeof OFFSETS);
+  for (int p = 0; p < 256; p++) {
+    for (int q = 0; q < CORNER_COUNT[p]; q++) {
+      int e = CASE_EDGES[TABLE_CODE[p] * 16 + q];
+      int c = EDGE_OWNER[e];
+      i32 inPlane = (((c >> 1) & 1) * W + (c & 1)) * 3 + EDGE_AXIS[e];
+      i32 up = (c >> 2) & 1;
+      OFFSETS[p * 16 + q] = inPlane + up * planeStride;
+      OFFSETS[4096 + p * 16 + q] = inPlane + up * (planeStride - ringLength);
+    }
+  }
+  offsetsW = W;
+  offsetsPlane = planeStride;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* The resident volume and its brick index                                                   */
+
+static float *volume;
+static i32 W, H, D, nbx, nby, nbz;
+static float *bmin, *bmax;
+static float rangeLo, rangeHi;
+
+static i32 ceil_div(i32 a, i32 b) { return (a + b - 1) / b; }
+
+/** Room for a W x H x D volume and its brick index; returns where to write the samples (0 if out of memory). */
+EXPORT float *mc_volume(i32 w, i32 h, i32 d) {
+  mc_free(volume);
+  mc_free(bmin);
+  mc_free(bmax);
+  volume = 0;
+  bmin = bmax = 0;
+  W = w;
+  H = h;
+  D = d;
+  nbx = ceil_div(W - 1, BRICK);
+  nby = ceil_div(H - 1, BRICK);
+  nbz = ceil_div(D - 1, BRICK);
+  size_t bricks = (size_t)nbx * nby * nbz;
+  volume = mc_alloc((size_t)W * H * D * 4);
+  bmin = mc_alloc(bricks * 4);
+  bmax = mc_alloc(bricks * 4);
+  if (!volume || !bmin || !bmax) return 0;
+  return volume;
+}
+
+EXPORT float *mc_brick_min(void) { return bmin; }
+EXPORT float *mc_brick_max(void) { return bmax; }
+EXPORT float mc_range_lo(void) { return rangeLo; }
+EXPORT float mc_range_hi(void) { return rangeHi; }
+
+static inline float fmin_(float a, float b) { return b < a ? b : a; }
+static inline float fmax_(float a, float b) { return b > a ? b : a; }
+
+/**
+ * The min/max of each brick's samples (as buildIndex in mc.js) and the volume's range; returns the
+ * number of non-finite samples (the index is then meaningless).
+ */
+EXPORT i32 mc_index(void) {
+  static float rowMin[1 << 14], rowMax[1 << 14];
+  if (nbx > (1 << 14)) return -1;
+  size_t n = (size_t)nbx * nby * nbz;
+  for (size_t b = 0; b < n; b++) {
+    bmin[b] = __builtin_inff();
+    bmax[b] = -__builtin_inff();
+  }
+  u32 bad = 0;
+  for (i32 k = 0; k < D; k++) {
+    i32 bz1 = k / BRICK < nbz - 1 ? k / BRICK : nbz - 1;
+    i32 bz0 = k % BRICK == 0 && k > 0 ? bz1 - 1 : bz1;
+    for (i32 j = 0; j < H; j++) {
+      const float *row = volume + ((size_t)k * H + j) * W;
+      for (i32 bx = 0; bx < nbx; bx++) {
+        i32 end = BRICK * bx + BRICK < W - 1 ? BRICK * bx + BRICK : W - 1;
+        float lo = row[BRICK * bx];
+        float hi = lo;
+        for (i32 v = BRICK * bx + 1; v <= end; v++) {
+          lo = fmin_(lo, row[v]);
+          hi = fmax_(hi, row[v]);
+        }
+        rowMin[bx] = lo;
+        rowMax[bx] = hi;
+      }
+      for (i32 i = 0; i < W; i++) {
+        u32 bits;
+        __builtin_memcpy(&bits, row + i, 4);
+        bad += (bits & 0x7f800000u) == 0x7f800000u; /* NaN or infinite */
+      }
+      i32 by1 = j / BRICK < nby - 1 ? j / BRICK : nby - 1;
+      i32 by0 = j % BRICK == 0 && j > 0 ? by1 - 1 : by1;
+      for (i32 bz = bz0; bz <= bz1; bz++) {
+        for (i32 by = by0; by <= by1; by++) {
+          float *mn = bmin + ((size_t)bz * nby + by) * nbx;
+          float *mx = bmax + ((size_t)bz * nby + by) * nbx;
+          for (i32 bx = 0; bx < nbx; bx++) {
+            mn[bx] = fmin_(mn[bx], rowMin[bx]);
+            mx[bx] = fmax_(mx[bx], rowMax[bx]);
+          }
+        }
+      }
+    }
+  }
+  float lo = __builtin_inff();
+  float hi = -__builtin_inff();
+  for (size_t b = 0; b < n; b++) {
+    lo = fmin_(lo, bmin[b]);
+    hi = fmax_(hi, bmax[b]);
+  }
+  rangeLo = lo;
+  rangeHi = hi;
+  return (i32)bad;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* Extraction                                                                                 */
+
+static float *positions, *normals;
+static u32 *indices;
+static size_t vertexCap, indexCap; /* in vertices, in indices */
+static u32 *edgeIds;
+static size_t edgeCap;
+static i32 *aboveStamp, *aboveRows, *behindStamp, *behindRows;
+static size_t aboveCap, behindCap;
+static u32 vertexCount, indexCount;
+
+EXPORT float *mc_positions(void) { return positions; }
+EXPORT float *mc_normals(void) { return normals; }
+EXPORT u32 *mc_indices(void) { return indices; }
+EXPORT u32 mc_vertex_count(void) { return vertexCount; }
+EXPORT u32 mc_index_count(void) { return indexCount; }
+
+struct pass {
+  double iso, sx, sy, sz, ox, oy, oz, hx, hy, hz;
+  i32 kEnd;
+};
+
+static inline u32 task_of(i32 li, i32 lj, i32 lk) { return li | (lj << 3) | (lk << 6); }
+
+/* Unit normal along -grad f into n[0..2]; where the gradient vanishes, the cut edge's own
+ * direction says which way f falls (`rising`: f grows along the axis). */
+static void set_normal(float *n, double gx, double gy, double gz, int axis, int rising) {
+  double len2 = gx * gx + gy * gy + gz * gz;
+  if (len2 > 0 && len2 < __builtin_inf()) {
+    double scale = -1 / __builtin_sqrt(len2);
+    n[0] = gx * scale;
+    n[1] = gy * scale;
+    n[2] = gz * scale;
+  } else {
+    float s = rising ? -1 : 1;
+    n[0] = axis == 0 ? s : 0;
+    n[1] = axis == 1 ? s : 0;
+    n[2] = axis == 2 ? s : 0;
+  }
+}
+
+/* Gradient at sample (i, j, k) in value per world unit: central inside, one-sided at the border. */
+static void gradient(const struct pass *P, i32 i, i32 j, i32 k, size_t v, double *g) {
+  size_t WH = (size_t)W * H;
+  const float *f = volume;
+  if (i > 0 && i < W - 1) g[0] = ((double)f[v + 1] - f[v - 1]) / (2 * P->sx);
+  else if (i == 0) g[0] = ((double)f[v + 1] - f[v]) / P->sx;
+  else g[0] = ((double)f[v] - f[v - 1]) / P->sx;
+  if (j > 0 && j < H - 1) g[1] = ((double)f[v + W] - f[v - W]) / (2 * P->sy);
+  else if (j == 0) g[1] = ((double)f[v + W] - f[v]) / P->sy;
+  else g[1] = ((double)f[v] - f[v - W]) / P->sy;
+  if (k > 0 && k < D - 1) g[2] = ((double)f[v + WH] - f[v - WH]) / (2 * P->sz);
+  else if (k == 0) g[2] = ((double)f[v + WH] - f[v]) / P->sz;
+  else g[2] = ((double)f[v] - f[v - WH]) / P->sz;
+}
+
+/* Vertex n on the cut edge from sample (i, j, k) along `axis`, anywhere in the volume. */
+static void add_vertex(const struct pass *P, u32 n, i32 i, i32 j, i32 k, int axis) {
+  size_t WH = (size_t)W * H;
+  size_t v = (size_t)k * WH + (size_t)j * W + i;
+  size_t step = axis == 0 ? 1 : axis == 1 ? (size_t)W : WH;
+  size_t w = v + step;
+  double f0 = volume[v];
+  double f1 = volume[w];
+  double t = (P->iso - f0) / (f1 - f0);
+  float *p = positions + 3 * (size_t)n;
+  p[0] = P->ox + (i + (axis == 0 ? t : 0)) * P->sx;
+  p[1] = P->oy + (j + (axis == 1 ? t : 0)) * P->sy;
+  p[2] = P->oz + (k + (axis == 2 ? t : 0)) * P->sz;
+  double g[6];
+  gradient(P, i, j, k, v, g);
+  gradient(P, i + (axis == 0), j + (axis == 1), k + (axis == 2), w, g + 3);
+  set_normal(normals + 3 * (size_t)n, g[0] + t * (g[3] - g[0]), g[1] + t * (g[4] - g[1]),
+             g[2] + t * (g[5] - g[2]), axis, f1 > f0);
+}
+
+/* Vertex ids and tasks of a last cell's edges on the far faces x = W-1, y = H-1 and z = kEnd
+ * (farFaceTasks in mc.js); `code` in the table's corner order. Returns the vertex count. */
+static u32 far_face_tasks(u32 *tasks, i32 *ends, u32 nv, u32 first, i32 li, i32 lj, i32 lk, int lastI,
+                          int lastJ, int lastK, int code, size_t e0, size_t e1, size_t W3) {
+#define CUT(a, b) ((((code) >> (a)) & 1) != (((code) >> (b)) & 1))
+#define ADD(entry, axis, task)                                   \
+  do {                                                           \
+    edgeIds[entry] = nv;                                         \
+    tasks[ends[axis]++] = (task) | ((nv - first) << 9);          \
+    nv++;                                                        \
+  } while (0)
+  if (lastI && CUT(1, 3)) ADD(e0 + 4, 1, task_of(li + 1, lj, lk));
+  if (lastI && CUT(1, 5)) ADD(e0 + 5, 2, task_of(li + 1, lj, lk));
+  if (lastJ && CUT(2, 3)) ADD(e0 + W3, 0, task_of(li, lj + 1, lk));
+  if (lastJ && CUT(2, 6)) ADD(e0 + W3 + 2, 2, task_of(li, lj + 1, lk));
+  if (lastK && CUT(4, 5)) ADD(e1, 0, task_of(li, lj, lk + 1));
+  if (lastK && CUT(4, 6)) ADD(e1 + 1, 1, task_of(li, lj, lk + 1));
+  if (lastI && lastJ && CUT(3, 7)) ADD(e0 + W3 + 5, 2, task_of(li + 1, lj + 1, lk));
+  if (lastI && lastK && CUT(5, 7)) ADD(e1 + 4, 1, task_of(li + 1, lj, lk + 1));
+  if (lastJ && lastK && CUT(6, 7)) ADD(e1 + W3, 0, task_of(li, lj + 1, lk + 1));
+#undef ADD
+#undef CUT
+  return nv;
+}
+
+/* Sign word of the sample row at v: bit 4 s set where sample v + s is inside (> iso). */
+static inline u32 row_bits(const float *f, float isoF, i32 span) {
+  if (span == BRICK) {
+    return (u32)(f[0] > isoF) | ((u32)(f[1] > isoF) << 4) | ((u32)(f[2] > isoF) << 8) |
+           ((u32)(f[3] > isoF) << 12) | ((u32)(f[4] > isoF) << 16);
+  }
+  u32 bits = 0;
+  for (i32 s = 0; s <= span; s++) bits |= (u32)(f[s] > isoF) << (4 * s);
+  return bits;
+}
+
+/* The interior vertex loop of one edge axis: central differences everywhere (see mc.js). */
+#define VERTEX_LOOP(AXIS, STEP, POS_X, POS_Y, POS_Z, AX, AY, AZ, GX, GY, GZ)                     \
+  for (i32 q = AXIS * AXIS_TASKS; q < end##AXIS; q++) {                                        \
+    u32 task = tasks[q];                                                                        \
+    i32 li = task & 7;                                                                          \
+    i32 lj = (task >> 3) & 7;                                                                   \
+    i32 lk = (task >> 6) & 7;                                                                   \
+    size_t v = vBrick + lk * WH + lj * (size_t)W + li;                                          \
+    size_t w = v + (STEP);                                                                      \
+    const float *f = volume;                                                                    \
+    double f0 = f[v];                                                                           \
+    double f1 = f[w];                                                                           \
+    double t = (P->iso - f0) / (f1 - f0);                                                       \
+    size_t p = 3 * (size_t)(first + (task >> 9));                                               \
+    positions[p] = POS_X;                                                                       \
+    positions[p + 1] = POS_Y;                                                                   \
+    positions[p + 2] = POS_Z;                                                                   \
+    double ax = AX, ay = AY, az = AZ;                                                           \
+    double gx = (GX) * hx;                                                                      \
+    double gy = (GY) * hy;                                                                      \
+    double gz = (GZ) * hz;                                                                      \
+    double len2 = gx * gx + gy * gy + gz * gz;                                                  \
+    double scale = -1 / __builtin_sqrt(len2);                                                   \
+    normals[p] = gx * scale;                                                                    \
+    normals[p + 1] = gy * scale;                                                                \
+    normals[p + 2] = gz * scale;                                                                \
+    if (!(len2 > 0 && len2 < __builtin_inf())) set_normal(normals + p, gx, gy, gz, AXIS, f1 > f0); \
+  }
+
+/**
+ * Extract the isosurface f = iso of the resident volume over cell layers [kStart, kEnd) (see
+ * extract in mc.js). `iso` in double; `isoF` the largest float32 <= iso, so that float compares
+ * `f > isoF` agree with double ones `f > iso`. Spacing and origin in world units, xyz.
+ * Returns 0, or -1 when memory ran out (the mesh is then incomplete).
+ */
+EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, double ox, double oy, double oz,
+                      i32 kStart, i32 kEnd) {
+  struct pass pass = {iso, sx, sy, sz, ox, oy, oz, 0.5 / sx, 0.5 / sy, 0.5 / sz, kEnd};
+  const struct pass *P = &pass;
+  const double hx = P->hx, hy = P->hy, hz = P->hz;
+  vertexCount = indexCount = 0;
+  const size_t WH = (size_t)W * H;
+  const i32 planeStride = 3 * W * H;
+  const size_t W3 = 3 * (size_t)W;
+  const i32 ringLength = RING_PLANES * planeStride;
+  if (edgeCap < (size_t)ringLength) {
+    edgeIds = grow_block(edgeIds, 0, (size_t)ringLength * 4);
+    edgeCap = edgeIds ? ringLength : 0;
+    if (!edgeIds) return -1;
+  }
+  if (offsetsW != W || offsetsPlane != planeStride) case_offsets(W, planeStride, ringLength);
+  if (aboveCap < (size_t)nbx * nby) {
+    mc_free(aboveStamp);
+    mc_free(aboveRows);
+    aboveStamp = mc_alloc((size_t)nbx * nby * 4);
+    aboveRows = mc_alloc((size_t)nbx * nby * ROW * 4);
+    aboveCap = aboveStamp && aboveRows ? (size_t)nbx * nby : 0;
+    if (!aboveCap) return -1;
+  }
+  if (behindCap < (size_t)nbx) {
+    mc_free(behindStamp);
+    mc_free(behindRows);
+    behindStamp = mc_alloc((size_t)nbx * 4);
+    behindRows = mc_alloc((size_t)nbx * ROW * 4);
+    behindCap = behindStamp && behindRows ? (size_t)nbx : 0;
+    if (!behindCap) return -1;
+  }
+  memset(aboveStamp, 0xff, (size_t)nbx * nby * 4);
+  memset(behindStamp, 0xff, (size_t)nbx * 4);
+  u32 rowBits[ROW * ROW];
+  u32 cellWords[BRICK * BRICK];
+  u32 tasks[3 * AXIS_TASKS];
+  u32 nv = 0;
+  size_t ni = 0;
+  for (i32 bz = ceil_div(kEnd, BRICK) - 1; bz >= kStart / BRICK; bz--) {
+    const i32 z0 = BRICK * bz;
+    const i32 z1 = z0 + BRICK < kEnd ? z0 + BRICK : kEnd;
+    for (i32 by = nby - 1; by >= 0; by--) {
+      const i32 y0 = BRICK * by;
+      const i32 y1 = y0 + BRICK < H - 1 ? y0 + BRICK : H - 1;
+      for (i32 bx = nbx - 1; bx >= 0; bx--) {
+        const size_t b = ((size_t)bz * nby + by) * nbx + bx;
+        if (!(bmax[b] > isoF && bmin[b] <= isoF)) continue;
+        if (nv + BRICK_VERTICES > vertexCap) {
+          size_t cap = 2 * vertexCap > nv + BRICK_VERTICES ? 2 * vertexCap : nv + BRICK_VERTICES;
+          if (cap < 1024) cap = 1024;
+          positions = grow_block(positions, 12 * (size_t)nv, 12 * cap);
+          normals = grow_block(normals, 12 * (size_t)nv, 12 * cap);
+          vertexCap = positions && normals ? cap : 0;
+          if (!vertexCap) return -1;
+        }
+        if (ni + BRICK_INDICES + 16 > indexCap) {
+          size_t cap = 2 * indexCap > ni + BRICK_INDICES + 16 ? 2 * indexCap : ni + BRICK_INDICES + 16;
+          if (cap < 1024) cap = 1024;
+          indices = grow_block(indices, 4 * ni, 4 * cap);
+          indexCap = indices ? cap : 0;
+          if (!indexCap) return -1;
+        }
+        const i32 x0 = BRICK * bx;
+        const i32 x1 = x0 + BRICK < W - 1 ? x0 + BRICK : W - 1;
+        const i32 span = x1 - x0;
+        const size_t vBrick = ((size_t)z0 * H + y0) * W + x0;
+        /* (1) Sign words of the brick's sample rows; the top plane and back rows come from the
+         * bricks above and behind where those were cut (visited just before). */
+        const size_t column = (size_t)by * nbx + bx;
+        const int fromAbove = z1 == z0 + BRICK && aboveStamp[column] == bz + 1;
+        const int fromBehind = y1 == y0 + BRICK && behindStamp[bx] == bz * nby + by + 1;
+        for (i32 lk = 0; lk <= z1 - z0; lk++) {
+          if (lk == BRICK && fromAbove) {
+            for (i32 lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
+            continue;
+          }
+          for (i32 lj = 0; lj <= y1 - y0; lj++) {
+            if (lj == BRICK && fromBehind) {
+              rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
+              continue;
+            }
+            rowBits[lk * ROW + lj] = row_bits(volume + vBrick + lk * WH + lj * (size_t)W, isoF, span);
+          }
+        }
+        aboveStamp[column] = bz;
+        for (i32 lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
+        behindStamp[bx] = bz * nby + by;
+        for (i32 lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
+        /* (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree. */
+        const u32 cellMask = (1u << (4 * span)) - 1;
+        u32 low = 0, high = 0;
+        for (i32 lk = 0; lk < z1 - z0; lk++) {
+          for (i32 lj = 0; lj < y1 - y0; lj++) {
+            const i32 r = lk * ROW + lj;
+            const u32 word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
+            cellWords[4 * lk + lj] = word;
+            u32 any = word | (word >> 1);
+            any = (any | (any >> 2)) & 0x11111;
+            u32 all = word & (word >> 1);
+            all = all & (all >> 2) & 0x11111;
+            const u32 cut = (any | (any >> 4)) & ~(all & (all >> 4)) & cellMask & 0x1111;
+            const u32 bits4 = (cut | (cut >> 3) | (cut >> 6) | (cut >> 9)) & 0xF;
+            if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
+            else high |= bits4 << (16 * (lk - 2) + 4 * lj);
+          }
+        }
+        /* (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges, then
+         * their triangles. */
+        const u32 first = nv;
+        i32 ends[3] = {0, AXIS_TASKS, 2 * AXIS_TASKS};
+        const int far = x1 == W - 1 || y1 == H - 1 || z1 == kEnd;
+        for (int half = 1; half >= 0; half--) {
+          u32 m = half == 1 ? high : low;
+          while (m != 0) {
+            const int bit = 31 - __builtin_clz(m);
+            m ^= 1u << bit;
+            const i32 li = bit & 3;
+            const i32 lj = (bit >> 2) & 3;
+            const i32 lk = (bit >> 4) + 2 * half;
+            const u32 code = (cellWords[4 * lk + lj] >> (4 * li)) & 255;
+            const i32 slot = (z0 + lk) & (RING_PLANES - 1);
+            const size_t e0 = (size_t)slot * planeStride + (((size_t)(y0 + lj)) * W + x0 + li) * 3;
+            const u32 task = task_of(li, lj, lk);
+            u32 cut;
+            edgeIds[e0] = nv;
+            tasks[ends[0]] = task | ((nv - first) << 9);
+            cut = (code ^ (code >> 4)) & 1;
+            nv += cut;
+            ends[0] += cut;
+            edgeIds[e0 + 1] = nv;
+            tasks[ends[1]] = task | ((nv - first) << 9);
+            cut = (code ^ (code >> 1)) & 1;
+            nv += cut;
+            ends[1] += cut;
+            edgeIds[e0 + 2] = nv;
+            tasks[ends[2]] = task | ((nv - first) << 9);
+            cut = (code ^ (code >> 2)) & 1;
+            nv += cut;
+            ends[2] += cut;
+            if (far && (x0 + li == W - 2 || y0 + lj == H - 2 || z0 + lk == kEnd - 1)) {
+              const size_t e1 = e0 + (size_t)((((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride);
+              nv = far_face_tasks(tasks, ends, nv, first, li, lj, lk, x0 + li == W - 2, y0 + lj == H - 2,
+                                  z0 + lk == kEnd - 1, TABLE_CODE[code], e0, e1, W3);
+            }
+            const i32 *o = OFFSETS + ((slot + 1) >> 3) * 4096 + code * 16;
+            const u32 *ids = edgeIds + e0;
+            const i32 count = CORNER_COUNT[code];
+            u32 *out = indices + ni;
+            out[0] = ids[o[0]];
+            out[1] = ids[o[1]];
+            out[2] = ids[o[2]];
+            out[3] = ids[o[3]];
+            out[4] = ids[o[4]];
+            out[5] = ids[o[5]];
+            out[6] = ids[o[6]];
+            out[7] = ids[o[7]];
+            out[8] = ids[o[8]];
+            for (i32 q = 9; q < count; q++) out[q] = ids[o[q]];
+            ni += count;
+          }
+        }
+        /* (4) The brick's vertices, one loop per edge axis; border bricks take the general path. */
+        const i32 end0 = ends[0], end1 = ends[1], end2 = ends[2];
+        if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+          const double px = ox + x0 * sx;
+          const double py = oy + y0 * sy;
+          const double pz = oz + z0 * sz;
+          VERTEX_LOOP(0, 1, px + (li + t) * sx, py + lj * sy, pz + lk * sz,
+                      f1 - f[v - 1], (double)f[v + W] - f[v - W], (double)f[v + WH] - f[v - WH],
+                      ax + t * ((double)f[v + 2] - f0 - ax),
+                      ay + t * ((double)f[v + 1 + W] - f[v + 1 - W] - ay),
+                      az + t * ((double)f[v + 1 + WH] - f[v + 1 - WH] - az))
+          VERTEX_LOOP(1, W, px + li * sx, py + (lj + t) * sy, pz + lk * sz,
+                      (double)f[v + 1] - f[v - 1], f1 - f[v - W], (double)f[v + WH] - f[v - WH],
+                      ax + t * ((double)f[w + 1] - f[w - 1] - ax),
+                      ay + t * ((double)f[w + W] - f0 - ay),
+                      az + t * ((double)f[w + WH] - f[w - WH] - az))
+          VERTEX_LOOP(2, WH, px + li * sx, py + lj * sy, pz + (lk + t) * sz,
+                      (double)f[v + 1] - f[v - 1], (double)f[v + W] - f[v - W], f1 - f[v - WH],
+                      ax + t * ((double)f[w + 1] - f[w - 1] - ax),
+                      ay + t * ((double)f[w + W] - f[w - W] - ay),
+                      az + t * ((double)f[w + WH] - f0 - az))
+        } else {
+          for (int axis = 0; axis < 3; axis++) {
+            for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+              const u32 task = tasks[q];
+              add_vertex(P, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7), z0 + ((task >> 6) & 7), axis);
+            }
+          }
+        }
+      }
+    }
+  }
+  vertexCount = nv;
+  indexCount = (u32)ni;
+  return 0;
+}
