@@ -1,4 +1,5 @@
-// Time web/mc.js per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic field.
+// Time marching cubes per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic
+// field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
 //        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [workers=2] [sweep=16]
@@ -8,21 +9,26 @@
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
 //
-// Node mode prints, per volume, size and isovalue: triangles, vertices, the best CPU ms of
+// Node mode prints, per volume, size, isovalue and engine: triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
-// median wall ms, and the index build (best CPU ms of 3).
+// median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
+// extraction (so a busy spell of the machine hits both), and js/wasm is the ratio of their best
+// CPU ms (and of their index builds).
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (render.js's
 // GpuMesh) and handed back, for one mc-worker.js and for MeshPool with each worker count: best and
 // median wall ms, the upload's and the workers' own ms, a sweep's ms per isovalue, and the one
-// worker's round trip over each target's (measured in the same run).
+// worker's round trip over each target's (measured in the same run). The worker's engine is wasm
+// where it loads; `js-worker` is the same worker made to use mc.js (its wasm import blocked by
+// the server), so the engines are compared in the same run.
 import { execFileSync } from 'node:child_process';
 import { existsSync, mkdirSync, readFileSync, readdirSync, writeFileSync } from 'node:fs';
 import { createServer } from 'node:http';
 import { tmpdir } from 'node:os';
 import { dirname, join } from 'node:path';
 import { fileURLToPath, pathToFileURL } from 'node:url';
-import { buildIndex, extract } from '../web/mc.js';
+import * as js from '../web/mc.js';
+import * as wasm from '../web/mc-wasm.js';
 import { seededRandom } from '../web/scene.js';
 
 const REPO = join(dirname(fileURLToPath(import.meta.url)), '..');
@@ -100,26 +106,42 @@ function cpuMs(f) {
 }
 
 function timeNode(sizes, repeats) {
-  console.log('volume size   iso  triangles  vertices  cpu_ms  wall_ms  index_ms');
+  const engines = [['js', js], ['wasm', wasm]];
+  console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/wasm  index js/wasm');
   for (const make of [headVolume, heavyVolume]) {
     for (const n of sizes) {
       const vol = make(n);
-      let index;
-      const builds = [0, 1, 2].map(() => cpuMs(() => { index = buildIndex(vol.data, vol.dims); }));
-      let mesh;
-      for (const iso of vol.isovalues) mesh = extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index, mesh); // warm up
+      const index = {};
+      const builds = { js: [], wasm: [] };
+      for (let r = 0; r < 3; r++) {
+        for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(vol.data, vol.dims); }));
+      }
+      const mesh = {};
+      const run = (name, e, iso) => {
+        mesh[name] = e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name]);
+      };
+      for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
-        const cpu = [];
-        const wall = [];
+        const cpu = { js: [], wasm: [] };
+        const wall = { js: [], wasm: [] };
         for (let r = 0; r < repeats; r++) {
-          const t0 = performance.now();
-          cpu.push(cpuMs(() => { mesh = extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index, mesh); }));
-          wall.push(performance.now() - t0);
+          for (const [name, e] of engines) {
+            const t0 = performance.now();
+            cpu[name].push(cpuMs(() => run(name, e, iso)));
+            wall[name].push(performance.now() - t0);
+          }
         }
-        console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
-          `${String(mesh.triangleCount).padStart(9)}  ${String(mesh.vertexCount).padStart(8)}  ` +
-          `${Math.min(...cpu).toFixed(2).padStart(6)}  ${median(wall).toFixed(2).padStart(7)}  ` +
-          `${Math.min(...builds).toFixed(1).padStart(8)}`);
+        if (mesh.js.triangleCount !== mesh.wasm.triangleCount || mesh.js.vertexCount !== mesh.wasm.vertexCount) {
+          throw new Error(`${vol.name} ${n} iso ${iso}: the engines' meshes differ in size`);
+        }
+        for (const [name] of engines) {
+          const ratio = name === 'wasm' ? (Math.min(...cpu.js) / Math.min(...cpu.wasm)).toFixed(2) : '';
+          const indexRatio = name === 'wasm' ? (Math.min(...builds.js) / Math.min(...builds.wasm)).toFixed(2) : '';
+          console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ${name.padEnd(6)}  ` +
+            `${String(mesh[name].triangleCount).padStart(9)}  ${String(mesh[name].vertexCount).padStart(8)}  ` +
+            `${Math.min(...cpu[name]).toFixed(2).padStart(6)}  ${median(wall[name]).toFixed(2).padStart(7)}  ` +
+            `${Math.min(...builds[name]).toFixed(1).padStart(8)}  ${ratio.padStart(7)}  ${indexRatio.padStart(13)}`);
+        }
       }
     }
   }
@@ -145,9 +167,13 @@ function serve(volumes) {
       res.writeHead(200, { 'content-type': 'application/octet-stream' }).end(Buffer.from(body.buffer, body.byteOffset, body.byteLength));
       return;
     }
-    const path = join(REPO, 'web', url.pathname.replace(/^\/web\//, '').replace(/\.\./g, ''));
-    if (!url.pathname.startsWith('/web/') || !existsSync(path)) { res.writeHead(404).end(); return; }
-    res.writeHead(200, { 'content-type': path.endsWith('.js') ? 'text/javascript' : 'text/plain' }).end(readFileSync(path));
+    // /nowasm/web/... serves web/ without its .wasm files: the worker there falls back to mc.js.
+    const noWasm = url.pathname.startsWith('/nowasm/');
+    const route = noWasm ? url.pathname.slice('/nowasm'.length) : url.pathname;
+    const path = join(REPO, 'web', route.replace(/^\/web\//, '').replace(/\.\./g, ''));
+    if (!route.startsWith('/web/') || !existsSync(path) || (noWasm && path.endsWith('.wasm'))) { res.writeHead(404).end(); return; }
+    const type = path.endsWith('.js') ? 'text/javascript' : path.endsWith('.wasm') ? 'application/wasm' : 'text/plain';
+    res.writeHead(200, { 'content-type': type }).end(readFileSync(path));
   });
   return new Promise((resolve) => server.listen(0, '127.0.0.1', () => resolve(server)));
 }
@@ -155,7 +181,8 @@ function serve(volumes) {
 const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, workers, sweep]) => {
   const data = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
   let target;
-  if (workers === 0) target = new Worker('/web/mc-worker.js', { type: 'module' });
+  // workers 0: one worker (wasm where it loads); -1: one worker kept to mc.js; n: a MeshPool of n.
+  if (workers <= 0) target = new Worker(workers < 0 ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' });
   else target = new (await import('/web/mc-pool.js')).MeshPool('/web/mc-worker.js', { workers });
   // The viewer's own upload: render.js's GpuMesh, parts into reused buffers.
   const { GpuMesh } = await import('/web/render.js');
@@ -219,15 +246,16 @@ async function timeChromium(sizes, repeats, counts, sweep) {
     await page.goto(`${base}/web/mc.js`);
     console.log(`round trip: post extract -> mesh on the GPU (uploaded, getError), best and median of ${repeats};`);
     console.log(`upload: its GPU part (median); worker: extraction in the worker(s), slowest slab (median);`);
-    console.log(`sweep: ms per isovalue over ${sweep} isovalues; x1: round trip of one worker / this one (medians)`);
+    console.log(`sweep: ms per isovalue over ${sweep} isovalues; x1: round trip of one worker / this one (medians);`);
+    console.log('wasm-wk / js-wk: one worker with the wasm engine / kept to mc.js; pool: MeshPool, its workers wasm');
     console.log('volume size   iso  triangles  target   best_ms  median_ms  upload  worker  sweep_ms    x1');
     for (const { key, n, vol } of runs) {
       const single = new Map();
       let singleSweep;
-      for (const workers of [0, ...counts]) {
+      for (const workers of [0, -1, ...counts]) {
         const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
           vol.isovalues, repeats, workers, sweep]);
-        const label = workers === 0 ? 'worker' : `pool${got.ready.workers}`;
+        const label = workers <= 0 ? `${got.ready.engine}-wk` : `pool${got.ready.workers}`;
         if (workers === 0) singleSweep = got.sweepMs;
         got.rows.forEach(({ iso, got: rounds }, q) => {
           const wall = median(rounds.map((r) => r.wall));

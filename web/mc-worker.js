@@ -1,5 +1,6 @@
 /**
- * Module Web Worker: marching cubes (./mc.js) off the page's thread.
+ * Module Web Worker: marching cubes off the page's thread, in WebAssembly (./mc-wasm.js) where the
+ * browser runs it, else in plain JavaScript (./mc.js); both give the same mesh.
  *
  * Start it with `new Worker('/web/mc-worker.js', { type: 'module' })`. Messages:
  *
@@ -10,14 +11,16 @@
  *       the volume. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
  *       [kStart, kEnd) of this volume (kStart a multiple of 4; see extract() in mc.js), as the
  *       workers of a MeshPool (mc-pool.js) do.
- *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max]}
- *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample.
+ *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max], engine}
+ *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample;
+ *       engine: 'wasm' (mc-wasm.js) or 'js' (mc.js), whichever extracts; with 'js', engineNote says
+ *       why the wasm engine did not load.
  *
  *   page -> worker  {type: 'extract', iso: number, id}
  *   worker -> page  {type: 'mesh', id, iso, positions: Float32Array (3n, world xyz),
  *                    normals: Float32Array (3n, unit, along -grad f, out of f > iso),
  *                    indices: Uint32Array (3m, counter-clockwise seen from outside),
- *                    vertexCount: n, triangleCount: m, ms}
+ *                    vertexCount: n, triangleCount: m, ms, engine}
  *       The arrays are views from offset 0 of the worker's own output buffers, which are
  *       transferred, not copied (`array.buffer` may be longer than the view); ms is the extraction
  *       time in milliseconds. Requests are answered one by one, in order.
@@ -31,7 +34,17 @@
  *       A message the worker could not serve (an 'extract' before any 'volume', a volume whose
  *       buffer does not fit its dims, an unknown type); id is the request's id where it had one.
  */
-import { buildIndex, extract } from './mc.js';
+import * as jsEngine from './mc.js';
+
+/**
+ * The engine: mc-wasm.js (its import instantiates the wasm, and fails where WebAssembly or the
+ * .wasm file is missing), else mc.js. Messages wait for it in order.
+ */
+let mc = jsEngine;
+let engine = 'js';
+let engineNote;
+const loaded = (typeof WebAssembly === 'object' ? import('./mc-wasm.js') : Promise.reject(new Error('no WebAssembly')))
+  .then((m) => { mc = m; engine = 'wasm'; }, (error) => { engineNote = `wasm engine unavailable: ${error.message ?? error}`; });
 
 let volume = null; // {data, dims, spacing, origin, index}
 let mesh; // the last extraction's result; its buffers are replaced after each reply
@@ -57,11 +70,11 @@ function warmUp() {
     }
   }
   const dims = [n, n, n];
-  const index = buildIndex(field, dims);
+  const index = mc.buildIndex(field, dims);
   let out;
   // Some of the isovalues cut the volume's border, so the border bricks' path is compiled too.
   const isovalues = [-0.15, 0, 0.05, 0.1];
-  for (let r = 0; r < WARM_UP_ROUNDS; r++) out = extract(field, dims, [1, 1, 1], [0, 0, 0], isovalues[r % 4], index, out);
+  for (let r = 0; r < WARM_UP_ROUNDS; r++) out = mc.extract(field, dims, [1, 1, 1], [0, 0, 0], isovalues[r % 4], index, out);
 }
 const WARM_UP_ROUNDS = 12;
 
@@ -71,13 +84,13 @@ function fail(id, error) {
 
 function onVolume(m) {
   const t0 = performance.now();
-  const index = buildIndex(m.data, m.dims);
+  const index = mc.buildIndex(m.data, m.dims);
   const indexMs = performance.now() - t0;
   volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index,
     slab: m.slab ? [...m.slab] : undefined };
   mesh = undefined;
   sentSizes = null;
-  self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi] });
+  self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi], engine, engineNote });
 }
 
 function onExtract(m) {
@@ -85,14 +98,14 @@ function onExtract(m) {
   const v = volume;
   if (sentSizes) replaceSentBuffers(mesh.buffers);
   const t0 = performance.now();
-  mesh = extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
+  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
   const ms = performance.now() - t0;
   const { positions, normals, indices } = mesh;
   const b = mesh.buffers;
   const sent = [b.positions, b.normals, b.indices];
   self.postMessage({
     type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices,
-    vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms,
+    vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms, engine,
   }, sent.map((a) => a.buffer));
   sentSizes = sent.map((a) => a.length);
 }
@@ -120,10 +133,7 @@ function onRecycle(m) {
   spare = { positions: whole(part.positions), normals: whole(part.normals), indices: whole(part.indices) };
 }
 
-warmUp();
-
-self.onmessage = (event) => {
-  const m = event.data;
+function onMessage(m) {
   try {
     if (m && m.type === 'volume') onVolume(m);
     else if (m && m.type === 'extract') onExtract(m);
@@ -132,4 +142,10 @@ self.onmessage = (event) => {
   } catch (error) {
     fail(m && m.id, error);
   }
+}
+
+// Messages that come while the engine loads are served, in order, once it has.
+let queue = loaded.then(warmUp).catch(() => {}); // a failed warm-up leaves the engine as it is
+self.onmessage = (event) => {
+  queue = queue.then(() => onMessage(event.data));
 };
