@@ -353,11 +353,22 @@ static u32 far_face_tasks(u32 *tasks, i32 *ends, u32 nv, u32 first, i32 li, i32 
   return nv;
 }
 
-/* Sign word of the sample row at v: bit 4 s set where sample v + s is inside (> iso). */
+typedef float f32x4 __attribute__((vector_size(16), aligned(4)));
+typedef int i32x4 __attribute__((vector_size(16)));
+
+/* Bits b0..b3 of a 4-bit mask moved to bits 0, 4, 8, 12. */
+static const u32 NIBBLES[16] = {
+    0x0000, 0x0001, 0x0010, 0x0011, 0x0100, 0x0101, 0x0110, 0x0111,
+    0x1000, 0x1001, 0x1010, 0x1011, 0x1100, 0x1101, 0x1110, 0x1111,
+};
+
+/* Sign word of the sample row at f: bit 4 s set where sample f[s] is inside (> iso). A full row
+ * compares its first four samples in one SIMD compare. */
 static inline u32 row_bits(const float *f, float isoF, i32 span) {
   if (span == BRICK) {
-    return (u32)(f[0] > isoF) | ((u32)(f[1] > isoF) << 4) | ((u32)(f[2] > isoF) << 8) |
-           ((u32)(f[3] > isoF) << 12) | ((u32)(f[4] > isoF) << 16);
+    const f32x4 row = *(const f32x4 *)f;
+    const i32x4 inside = row > (f32x4){isoF, isoF, isoF, isoF};
+    return NIBBLES[__builtin_wasm_bitmask_i32x4(inside)] | ((u32)(f[4] > isoF) << 16);
   }
   u32 bits = 0;
   for (i32 s = 0; s <= span; s++) bits |= (u32)(f[s] > isoF) << (4 * s);
