@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
 from worker.gridfile import WallSamples, write_grid
+from worker.levelcubes import LevelCubes, splat_level_cubes
 from worker.levelset import extract_level_set, representative_points
 from worker.sampling import IsovalueSettings, choose_isovalues
 from worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
@@ -44,6 +45,8 @@ class GridSettings(BaseModel):
     power: float = Field(2.0, gt=0, description="inverse-distance weighting exponent")
     smoothing_cells: float = Field(1.0, ge=0, description="distance added to every sample's, in grid cells: "
                                    "averages the nearest samples' noise (0: the paper's Shepard)")
+    level_resolution: int = Field(32, ge=0, le=128, description="points along the longest axis of each level "
+                                  "set's own ambient-cube grid of indirect light (hybrid mode); 0: none")
 
 
 class BakeSettings(BaseModel):
@@ -229,11 +232,13 @@ def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
 
 @dataclass(frozen=True)
 class Assembled:
-    """The finished bake: the grid, the walls' colour vectors and the file's metadata."""
+    """The finished bake: the grid, the walls' colour vectors, the file's metadata and the
+    per-level ambient cubes of indirect light (None when ``level_resolution`` is 0)."""
 
     grid: IlluminationGrid
     walls: WallSamples
     meta: dict
+    levels: LevelCubes | None = None
 
 
 def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Assembled:
@@ -259,6 +264,7 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
     grid = IlluminationGrid(total=np.concatenate([sharp + indirect, alpha], axis=-1),
                             indirect=np.concatenate([indirect, alpha], axis=-1),
                             spec=plan.grid)
+    levels = level_cubes(volume, plan, results)
     wm = wall_points(plan.scene, plan.settings.wall_resolution)
     walls = WallSamples(vertices=wm.vertices, normals=wm.normals, albedo=wm.albedo, faces=wm.faces,
                         total=np.stack([r.wall_total for r in results]).astype(np.float32),
@@ -276,13 +282,27 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
         "seconds_grid": seconds_grid,
         "levels": [r.stats for r in results],
     }
-    return Assembled(grid=grid, walls=walls, meta=meta)
+    return Assembled(grid=grid, walls=walls, meta=meta, levels=levels)
+
+
+def level_cubes(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> LevelCubes | None:
+    """Every level set's ambient cubes of indirect light on its own coarse grid (None if disabled)."""
+    g = plan.settings.grid
+    if g.level_resolution == 0:
+        return None
+    spec = grid_spec_for(volume, max(g.level_resolution, 2))
+    results = sorted(results, key=lambda r: r.index)
+    values = np.stack([splat_level_cubes(r.points, r.normals, r.indirect, spec, k=g.neighbours,
+                                         smoothing=g.smoothing_cells * spec.cell) for r in results])
+    return LevelCubes(values=values, spec=spec, isovalues=np.asarray(plan.isovalues),
+                      samples=np.array([len(r.points) for r in results]))
 
 
 def write_bake(path: str | os.PathLike, volume: Volume, plan: BakePlan, assembled: Assembled) -> None:
     """Write the assembled bake as the illumgrid OpenEXR file."""
     write_grid(path, assembled.grid, assembled.walls, dict(assembled.meta),
-               isovalues=plan.isovalues, scene_json=plan.scene.to_json(), volume=volume)
+               isovalues=plan.isovalues, scene_json=plan.scene.to_json(), volume=volume,
+               levels=assembled.levels)
 
 
 # ----------------------------------------------------------------------------- process pool

@@ -27,6 +27,14 @@ Header attributes: ``wallVertices``, ``wallNormals``, ``wallAlbedo`` [floatvecto
 xyz (albedo RGB), ``wallFaces`` [floatvector] m * 3 vertex indices (exact integers as float32,
 so n < 2**24).
 
+Part 2, optional, ``name`` = ``"levels"``: every baked level set's ambient cubes of indirect
+light (``worker.levelcubes``), what the hybrid viewer shows as indirect light. Width ``w``,
+height ``L * d * h`` for a ``(w, h, d)`` grid: row ``(l * d + k) * h + j`` holds grid row ``j``
+of z slice ``k`` of level ``l``. Channels (HALF) ``<bin>.R/G/B`` for the bins
+``px nx py ny pz nz`` (normals facing +x, -x, +y, -y, +z, -z): 18 channels. Header attributes:
+``levelDims`` [v3i] (w, h, d); ``levelOrigin``, ``levelSpacing`` [v3f] world xyz;
+``levelSamples`` [floatvector] L sample counts (a level with 0 brackets nothing).
+
 A file needs at least one isovalue and one wall vertex: EXR has no empty images or lists.
 """
 from __future__ import annotations
@@ -41,11 +49,13 @@ import numpy as np
 import OpenEXR
 
 from worker.grid import GridSpec, IlluminationGrid
+from worker.levelcubes import BIN_NAMES, LevelCubes
 from worker.volume import Volume
 
 VERSION = 1
 GRID_CHANNELS = tuple(f"{q}.{c}" for q in ("total", "indirect") for c in "RGBA")
 WALL_CHANNELS = tuple(f"{q}.{c}" for q in ("total", "indirect") for c in "RGB")
+LEVEL_CHANNELS = tuple(f"{b}.{c}" for b in BIN_NAMES for c in "RGB")
 HALF_MAX = 65504.0
 _EXACT_FLOAT32_INT = 1 << 24
 
@@ -107,6 +117,8 @@ class GridFile:
         Volume sample counts (W, H, D) = x, y, z.
     volume_origin, volume_spacing : tuple of 3 floats
         World xyz.
+    levels : LevelCubes or None
+        The per-level ambient cubes of indirect light, when the file has them.
     """
 
     grid: IlluminationGrid
@@ -117,6 +129,7 @@ class GridFile:
     volume_dims: tuple[int, int, int]
     volume_origin: tuple[float, float, float]
     volume_spacing: tuple[float, float, float]
+    levels: LevelCubes | None = None
 
 
 def write_grid(
@@ -128,6 +141,7 @@ def write_grid(
     isovalues=None,
     scene_json: str | None = None,
     volume: Volume | None = None,
+    levels: LevelCubes | None = None,
 ) -> Path:
     """Write the grid file atomically (a temporary file in the same folder, then ``os.replace``).
 
@@ -145,6 +159,8 @@ def write_grid(
     scene_json : str, optional
     volume : Volume, optional
         Together, the rest of the metadata (the volume gives its dims, origin and spacing).
+    levels : LevelCubes, optional
+        Written as the ``levels`` part; one level per isovalue.
 
     Returns
     -------
@@ -167,11 +183,11 @@ def write_grid(
     if missing:
         raise GridFileError(f"grid file metadata lacks {sorted(missing)}")
     isovalues = np.asarray(meta["isovalues"], dtype=np.float64).ravel()
-    n, m, levels = walls.vertices.shape[0], walls.faces.shape[0], walls.total.shape[0]
+    n, m, rows = walls.vertices.shape[0], walls.faces.shape[0], walls.total.shape[0]
     if isovalues.size == 0 or n == 0 or m == 0:
         raise GridFileError(f"a grid file needs isovalues, wall vertices and faces; got {isovalues.size}, {n}, {m}")
-    if levels != isovalues.size:
-        raise GridFileError(f"walls have {levels} rows for {isovalues.size} isovalues")
+    if rows != isovalues.size:
+        raise GridFileError(f"walls have {rows} rows for {isovalues.size} isovalues")
     if n >= _EXACT_FLOAT32_INT:
         raise GridFileError(f"{n} wall vertices: indices would not be exact as float32")
     for name, a in (("grid total", grid.total), ("grid indirect", grid.indirect), ("walls total", walls.total), ("walls indirect", walls.indirect)):
@@ -212,7 +228,10 @@ def write_grid(
         for q, array in (("total", walls.total), ("indirect", walls.indirect))
         for ci, c in enumerate("RGB")
     }
-    exr = OpenEXR.File([OpenEXR.Part(grid_header, grid_channels, "grid"), OpenEXR.Part(walls_header, wall_channels, "walls")])
+    parts = [OpenEXR.Part(grid_header, grid_channels, "grid"), OpenEXR.Part(walls_header, wall_channels, "walls")]
+    if levels is not None:
+        parts.append(_levels_part(levels, isovalues, common))
+    exr = OpenEXR.File(parts)
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -242,8 +261,8 @@ def read_grid(path: str | os.PathLike) -> GridFile:
         parts = {p.name(): p for p in exr.parts}
     except Exception as err:  # the bindings raise RuntimeError for any unreadable file
         raise GridFileError(f"{path} is not a readable OpenEXR file: {err}") from err
-    if set(parts) != {"grid", "walls"}:
-        raise GridFileError(f"{path} has parts {sorted(parts)}, expected 'grid' and 'walls'")
+    if set(parts) - {"levels"} != {"grid", "walls"}:
+        raise GridFileError(f"{path} has parts {sorted(parts)}, expected 'grid' and 'walls' (and 'levels')")
     gh, wh = parts["grid"].header, parts["walls"].header
     if gh.get("illumgridVersion") != VERSION:
         raise GridFileError(f"{path}: illumgridVersion {gh.get('illumgridVersion')!r}, expected {VERSION}")
@@ -292,7 +311,41 @@ def read_grid(path: str | os.PathLike) -> GridFile:
         volume_dims=tuple(int(v) for v in _vec(gh, "volumeDims", np.int32, path)),
         volume_origin=tuple(float(v) for v in _vec(gh, "volumeOrigin", np.float32, path)),
         volume_spacing=tuple(float(v) for v in _vec(gh, "volumeSpacing", np.float32, path)),
+        levels=_read_levels(parts["levels"], isovalues, path) if "levels" in parts else None,
     )
+
+
+def _levels_part(levels: LevelCubes, isovalues: np.ndarray, common: dict):
+    """The ``levels`` part of a file with these isovalues."""
+    if levels.isovalues.size != isovalues.size or not np.allclose(levels.isovalues, isovalues, rtol=1e-6, atol=0):
+        raise GridFileError(f"level cubes are for {levels.isovalues.size} isovalues, the file has {isovalues.size}")
+    if not np.all(np.isfinite(levels.values)):
+        raise GridFileError("level cubes hold non-finite values")
+    w, h, d = levels.spec.dims_xyz
+    stacked = np.clip(levels.values, -HALF_MAX, HALF_MAX).astype(np.float16).reshape(-1, w, 18)
+    header = {
+        **common,
+        "levelDims": np.asarray(levels.spec.dims_xyz, np.int32),
+        "levelOrigin": np.asarray(levels.spec.origin, np.float32),
+        "levelSpacing": np.asarray(levels.spec.spacing, np.float32),
+        "levelSamples": [float(n) for n in levels.samples],
+    }
+    channels = {name: np.ascontiguousarray(stacked[..., i]) for i, name in enumerate(LEVEL_CHANNELS)}
+    return OpenEXR.Part(header, channels, "levels")
+
+
+def _read_levels(part, isovalues: np.ndarray, path) -> LevelCubes:
+    h = part.header
+    w, hh, d = (int(v) for v in _vec(h, "levelDims", np.int32, path))
+    spec = GridSpec((w, hh, d), tuple(_vec(h, "levelOrigin", np.float32, path)),
+                    tuple(_vec(h, "levelSpacing", np.float32, path)))
+    samples = np.asarray(_list(h, "levelSamples", path), np.float64)
+    if samples.size != isovalues.size:
+        raise GridFileError(f"{path}: levelSamples has {samples.size} counts for {isovalues.size} isovalues")
+    px = _channels(part, LEVEL_CHANNELS, np.float16, (isovalues.size * d * hh, w), path)
+    values = np.stack([px[name] for name in LEVEL_CHANNELS], axis=-1).astype(np.float32)
+    return LevelCubes(values=values.reshape(isovalues.size, d, hh, w, 6, 3), spec=spec,
+                      isovalues=isovalues, samples=samples.astype(np.int64))
 
 
 def _vec(header: dict, name: str, dtype, path) -> np.ndarray:

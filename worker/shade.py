@@ -4,8 +4,10 @@ The viewer's view-independent radiance at a surface point x (world xyz, scene un
 
 - ``grid``:   ``L = total(x)``, the grid's total radiance, trilinear with texel centres on grid
   points and clamp-to-edge (``worker.grid.sample_grid``), as ``texture(uGridTotal, tc)`` does;
-- ``hybrid``: ``L = indirect(x) + Le + direct(x)``, the grid's indirect part plus the area light
-  reflected once, traced exactly at x (the viewer's live area-light term).
+- ``hybrid``: ``L = indirect(x, n) + Le + direct(x)``: the indirect light of the file's per-level
+  ambient cubes (``worker.levelcubes``: the two baked level sets bracketing the isovalue, binned
+  by the normal n), or of the grid where the file has none, plus the area light reflected once,
+  traced exactly at x (the viewer's live area-light term).
 
 `shade_level_set` returns the same arrays as `worker.bake.render_level_set`, so the two compare
 vertex for vertex (`worker.accuracy`).
@@ -19,6 +21,7 @@ import numpy as np
 
 from worker.bake import LevelSetRendering
 from worker.grid import sample_grid
+from worker.levelcubes import sample_level_cubes
 from worker.gridfile import GridFile, read_grid
 from worker.levelset import extract_level_set
 from worker.scene import Scene, scene_geometry
@@ -36,7 +39,8 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
                     mode: ShadeMode = "hybrid", *, direct_samples: int = 64,
                     rng: np.random.Generator, vertex_index: np.ndarray | None = None,
                     lookup: Literal["linear", "nearest"] = "linear",
-                    transport: TransportSettings | None = None) -> LevelSetRendering | None:
+                    transport: TransportSettings | None = None,
+                    indirect: Literal["auto", "grid", "levels"] = "auto") -> LevelSetRendering | None:
     """Shade the level set ``f = isovalue`` as the viewer does, from a baked grid.
 
     Parameters
@@ -62,6 +66,9 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
         Texture filter of the grid lookup.
     transport : TransportSettings, optional
         Offsets and batching of the direct-light estimate.
+    indirect : {"auto", "grid", "levels"}
+        Hybrid: where the indirect light comes from; ``auto`` is the per-level cubes when the
+        file has them (as the viewer does), else the grid.
 
     Returns
     -------
@@ -77,7 +84,11 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
     """
     if mode not in ("grid", "hybrid"):
         raise ShadeError(f"unknown shading mode {mode!r}; use 'grid' or 'hybrid'")
+    if indirect not in ("auto", "grid", "levels"):
+        raise ShadeError(f"unknown indirect source {indirect!r}; use 'auto', 'grid' or 'levels'")
     gf = grid_file if isinstance(grid_file, GridFile) else read_grid(grid_file)
+    if indirect == "levels" and gf.levels is None:
+        raise ShadeError("the grid file holds no per-level cubes of indirect light (baked with level_resolution 0)")
     if tuple(gf.volume_dims) != tuple(volume.shape_xyz):
         raise ShadeError(f"grid was baked from a {gf.volume_dims} volume, got {volume.shape_xyz}")
     level_set = extract_level_set(volume, isovalue)
@@ -86,11 +97,11 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
     index = np.arange(len(level_set.vertices)) if vertex_index is None else np.asarray(vertex_index)
     points, normals = level_set.vertices[index], level_set.normals[index]
     spec = gf.grid.spec
-    indirect = sample_grid(gf.grid.indirect[..., :3], spec, points, filter=lookup)
+    light = sample_grid(gf.grid.indirect[..., :3], spec, points, filter=lookup)  # indirect
     scene = Scene.from_json(gf.scene_json)
     if mode == "grid":
         total = sample_grid(gf.grid.total[..., :3], spec, points, filter=lookup)
-        direct, stderr, rays = total - indirect, np.zeros_like(total), 0
+        direct, stderr, rays = total - light, np.zeros_like(total), 0
     else:
         geometry = scene_geometry(scene, level_set.vertices, level_set.faces)
         # one bounce at most: `.direct` is next-event estimation at the points themselves
@@ -98,11 +109,13 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
         est = estimate_radiance(geometry, points, normals, scene.object_material(),
                                 samples=direct_samples, rng=rng, settings=settings)
         direct, stderr, rays = est.direct, est.direct_stderr, est.rays_traced
-        total = indirect + est.emitted + direct
+        if gf.levels is not None and indirect != "grid":
+            light = sample_level_cubes(gf.levels, isovalue, points, normals)
+        total = light + est.emitted + direct
     return LevelSetRendering(
         vertices=points, faces=level_set.faces, normals=normals,
         radiance=np.asarray(total, np.float32), radiance_direct=np.asarray(direct, np.float32),
-        radiance_indirect=np.asarray(indirect, np.float32),
+        radiance_indirect=np.asarray(light, np.float32),
         radiance_stderr=np.nan_to_num(np.asarray(stderr, np.float32)),
         scene=gf.scene_json, rays=int(rays))
 
