@@ -49,13 +49,21 @@ LIGHT_FULL = {
                           "transport": {"samples": 16}},
     "adaptive15-50 r64 s32": {"isovalues": {"method": "adaptive", "min_count": 15, "max_count": 50}, "grid": {"resolution": 64},
                               "transport": {"samples": 32}},
+    "uniform48 r64 s16": {"isovalues": {"method": "uniform", "count": 48}, "grid": {"resolution": 64},
+                          "transport": {"samples": 16}},
+    "uniform24 r64 s64": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
+                          "transport": {"samples": 64}},
+    "uniform24 r128 s32": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 128},
+                           "transport": {"samples": 32}},
 }
 LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
                                           "uniform24 r64 s16")}
 LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
                "adaptive r32 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 32}, "transport": {"samples": 4}}}
-# ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing).
+# ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing);
+# hybrid rows take their indirect light from the per-level cubes (level_resolution, default 32)
+# unless the assembly turns them off.
 ASSEMBLY = {
     "bracket k16": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0}, "linear"),
     "shepard k16": ({"method": "shepard", "neighbours": 16, "smoothing_cells": 1.0}, "linear"),
@@ -63,6 +71,12 @@ ASSEMBLY = {
     "shepard k16 h0": ({"method": "shepard", "neighbours": 16, "smoothing_cells": 0.0}, "linear"),
 }
 ASSEMBLY_EXTRA = {  # on the default illumination only
+    "bracket k16 no level cubes": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0,
+                                    "level_resolution": 0}, "linear"),
+    "bracket k16 level cubes 16": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0,
+                                    "level_resolution": 16}, "linear"),
+    "bracket k16 level cubes 64": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0,
+                                    "level_resolution": 64}, "linear"),
     "bracket k4": ({"method": "bracket", "neighbours": 4, "smoothing_cells": 1.0}, "linear"),
     "bracket k16 h0": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 0.0}, "linear"),
     "bracket k32 h2": ({"method": "bracket", "neighbours": 32, "smoothing_cells": 2.0}, "linear"),
@@ -91,7 +105,7 @@ def light_plan(volume, overrides: dict):
         "isovalues": settings.isovalues.model_copy(update={"method": "explicit", "values": list(plan.isovalues),
                                                            "min_count": 1}),
         "grid": settings.grid.model_copy(update={"method": "bracket", "neighbours": 16, "power": 2.0,
-                                                 "smoothing_cells": 1.0})})
+                                                 "smoothing_cells": 1.0})})  # level_resolution: not in light_hash
     return plan, dataclasses.replace(plan, settings=canon)
 
 
@@ -153,7 +167,7 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
             t0 = time.perf_counter()
             results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
             traced = time.perf_counter() - t0
-            assemblies = dict(ASSEMBLY, **(ASSEMBLY_EXTRA if extra and lname == "adaptive r64 s32" else {}))
+            assemblies = dict(ASSEMBLY, **(ASSEMBLY_EXTRA if extra and lname == "uniform24 r64 s16" else {}))
             if lname.startswith("adaptive15-50"):
                 assemblies = {"shepard k16 h0": ASSEMBLY["shepard k16 h0"]}  # the paper's own method
             for aname, (grid_over, lookup) in assemblies.items():

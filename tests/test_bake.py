@@ -57,8 +57,12 @@ def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked,
     assert plan2.hash == plan.hash
     np.testing.assert_array_equal(again.grid.total, assembled.grid.total)
     assert seen[-1] == (len(plan.isovalues), len(plan.isovalues))
-    cached = sorted((tmp_path / plan.hash).glob("level_*.npz"))
+    cached = sorted((tmp_path / plan.light_hash).glob("level_*.npz"))
     assert len(cached) == len(plan.isovalues)
+    # The per-level cubes' resolution only changes the assembly: the level results stay valid.
+    other = plan_bake(volume, BakeSettings.model_validate({**SMALL.model_dump(), "grid": {
+        **SMALL.grid.model_dump(), "level_resolution": SMALL.grid.level_resolution + 1}}))
+    assert other.hash != plan.hash and other.light_hash == plan.light_hash
     # A cached level set is reused, not recomputed: poison one and see it come back.
     r = LevelResult.load(cached[0])
     poisoned = LevelResult(**{**r.__dict__, "indirect": r.indirect + 7.0})

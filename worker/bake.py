@@ -46,7 +46,8 @@ class GridSettings(BaseModel):
     smoothing_cells: float = Field(1.0, ge=0, description="distance added to every sample's, in grid cells: "
                                    "averages the nearest samples' noise (0: the paper's Shepard)")
     level_resolution: int = Field(32, ge=0, le=128, description="points along the longest axis of each level "
-                                  "set's own ambient-cube grid of indirect light (hybrid mode); 0: none")
+                                  "set's own ambient-cube grid of indirect light (hybrid mode), at most "
+                                  "`resolution`; 0: none")
 
 
 class BakeSettings(BaseModel):
@@ -82,6 +83,17 @@ class BakePlan:
         h.update(f"illumgrid-bake-{FORMAT_VERSION}".encode())
         h.update(self.volume_hash.encode())
         h.update(self.settings.model_dump_json().encode())
+        h.update(json.dumps([float(c) for c in self.isovalues]).encode())
+        return h.hexdigest()[:32]
+
+    @property
+    def light_hash(self) -> str:
+        """The hash of what the level results depend on: the plan's, less the per-level cubes'
+        resolution (an assembly setting); names the level results' cache folder."""
+        h = hashlib.sha256()
+        h.update(f"illumgrid-bake-{FORMAT_VERSION}".encode())
+        h.update(self.volume_hash.encode())
+        h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
         return h.hexdigest()[:32]
 
@@ -290,7 +302,7 @@ def level_cubes(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> L
     g = plan.settings.grid
     if g.level_resolution == 0:
         return None
-    spec = grid_spec_for(volume, max(g.level_resolution, 2))
+    spec = grid_spec_for(volume, max(min(g.level_resolution, g.resolution), 2))  # never finer than the grid
     results = sorted(results, key=lambda r: r.index)
     values = np.stack([splat_level_cubes(r.points, r.normals, r.indirect, spec, k=g.neighbours,
                                          smoothing=g.smoothing_cells * spec.cell) for r in results])
@@ -326,11 +338,11 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
                    progress: Callable[[int, int], None] | None = None) -> list[LevelResult]:
     """Illuminate every level set of the plan on `processes` processes (1: in this process).
 
-    With `cache_dir`, results are kept as `cache_dir/<plan hash>/level_<k>.npz` and reused.
+    With `cache_dir`, results are kept as `cache_dir/<plan.light_hash>/level_<k>.npz` and reused.
     `progress(done, total)` is called after each level set.
     """
     n = len(plan.isovalues)
-    cache = Path(cache_dir) / plan.hash if cache_dir is not None else None
+    cache = Path(cache_dir) / plan.light_hash if cache_dir is not None else None
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
     results: dict[int, LevelResult] = {}
