@@ -11,7 +11,7 @@ import hashlib
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Literal
@@ -304,8 +304,13 @@ def level_cubes(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> L
         return None
     spec = grid_spec_for(volume, max(min(g.level_resolution, g.resolution), 2))  # never finer than the grid
     results = sorted(results, key=lambda r: r.index)
-    values = np.stack([splat_level_cubes(r.points, r.normals, r.indirect, spec, k=g.neighbours,
-                                         smoothing=g.smoothing_cells * spec.cell) for r in results])
+
+    def one(r: LevelResult) -> np.ndarray:
+        return splat_level_cubes(r.points, r.normals, r.indirect, spec, k=g.neighbours,
+                                 smoothing=g.smoothing_cells * spec.cell)
+
+    with ThreadPoolExecutor(max_workers=2) as pool:  # KD-tree queries and einsum release the GIL
+        values = np.stack(list(pool.map(one, results)))
     return LevelCubes(values=values, spec=spec, isovalues=np.asarray(plan.isovalues),
                       samples=np.array([len(r.points) for r in results]))
 
