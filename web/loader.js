@@ -91,13 +91,73 @@ function v3(h, name, fallback) {
   return Array.from(v);
 }
 
+/** The ambient-cube bins of the `levels` part, in file order: normals facing +x, -x, +y, -y, +z, -z. */
+export const LEVEL_BINS = ['px', 'nx', 'py', 'ny', 'pz', 'nz'];
+
+/**
+ * The `levels` part: every baked level set's ambient cubes of indirect light (worker/levelcubes.py).
+ * @param {object} part  parsed part, width w, height L*d*h, 18 HALF channels `<bin>.R/G/B`
+ * @param {number} levelCount  L, the file's isovalues
+ * @returns {{dims: number[], origin: number[], spacing: number[], samples: Float32Array,
+ *   count: number, data: Uint16Array}}  dims (w, h, d), origin and spacing world xyz; `data` the raw
+ *   half words in C order (L, 6, d, h, w, 3): level, bin (LEVEL_BINS), z, y, x, RGB, so one
+ *   level's bin is a contiguous (d, h, w) RGB block, as texSubImage3D takes it
+ * @throws {JobError} when the part disagrees with its header or the file's isovalues
+ */
+export function interpretLevels(part, levelCount) {
+  const h = part.header;
+  const dims = v3(h, 'levelDims');
+  const [w, hh, d] = dims;
+  const samples = Float32Array.from(h.levelSamples ?? []);
+  if (samples.length !== levelCount) {
+    throw new JobError('network', `levels part has ${samples.length} sample counts for ${levelCount} isovalues`);
+  }
+  if (part.width !== w || part.height !== levelCount * d * hh) {
+    throw new JobError('network', `levels part is ${part.width}x${part.height}, levelDims say ${w}x${levelCount * d * hh}`);
+  }
+  const n = w * hh * d;
+  const data = new Uint16Array(levelCount * 6 * n * 3);
+  LEVEL_BINS.forEach((bin, b) => ['R', 'G', 'B'].forEach((c, k) => {
+    const ch = part.channels[`${bin}.${c}`];
+    if (!ch || ch.type !== 'half') throw new JobError('network', `levels part has no HALF channel ${bin}.${c}`);
+    for (let l = 0; l < levelCount; l++) {
+      const src = ch.data.subarray(l * n, (l + 1) * n);
+      const o = (l * 6 + b) * n * 3 + k;
+      for (let p = 0; p < n; p++) data[o + 3 * p] = src[p];
+    }
+  }));
+  return { dims, origin: v3(h, 'levelOrigin'), spacing: v3(h, 'levelSpacing'), samples, count: levelCount, data };
+}
+
+/**
+ * The two baked levels with samples that bracket `isovalue` and the blend `t` of the upper, as
+ * worker/levelcubes.py `bracket_levels`: outside their range the end one with t = 0.
+ * @param {ArrayLike<number>} isovalues  ascending
+ * @param {ArrayLike<number>} samples  per level; levels with none bracket nothing
+ * @returns {{lo: number, hi: number, t: number} | null}  null when no level has samples
+ */
+export function bracketLevels(isovalues, samples, isovalue) {
+  const present = [];
+  for (let l = 0; l < samples.length; l++) if (samples[l] > 0) present.push(l);
+  if (!present.length) return null;
+  let hi = 0;  // the first present level whose isovalue is >= isovalue (searchsorted, side left)
+  while (hi < present.length && isovalues[present[hi]] < isovalue) hi++;
+  if (hi === 0) return { lo: present[0], hi: present[0], t: 0 };
+  if (hi === present.length) return { lo: present.at(-1), hi: present.at(-1), t: 0 };
+  const [lo, up] = [present[hi - 1], present[hi]];
+  const span = isovalues[up] - isovalues[lo];
+  return { lo, hi: up, t: span > 0 ? (isovalue - isovalues[lo]) / span : 0 };
+}
+
 /**
  * Turn the parsed grid.exr into the viewer's data.
- * @returns {{grid, walls, volumeMeta, isovalues: Float32Array, scene: object, bake: object}}
+ * @returns {{grid, walls, levels, volumeMeta, isovalues: Float32Array, scene: object, bake: object}}
+ *   `levels` is null for a file without the `levels` part (see interpretLevels)
  */
 export function interpretGridFile(parts) {
   const grid = parts.find((p) => p.name === 'grid') ?? parts[0];
   const walls = parts.find((p) => p.name === 'walls');
+  const levels = parts.find((p) => p.name === 'levels');
   const h = grid.header;
   const dims = v3(h, 'gridDims');
   const [W, H, D] = dims;
@@ -134,7 +194,9 @@ export function interpretGridFile(parts) {
     scene: parseJson(h.scene),
     bake: parseJson(h.bake),
     walls: null,
+    levels: null,
   };
+  if (levels) result.levels = interpretLevels(levels, result.isovalues.length);
   if (walls) {
     const wh = walls.header;
     const rgb = (prefix) => {

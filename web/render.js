@@ -9,6 +9,7 @@
 
 import { lookAt, multiply, perspective, sub, length, normalize, cross, add, scale } from './math.js';
 import { denoiseWalls } from './walls.js';
+import { bracketLevels } from './loader.js';
 
 export class WebGLUnavailableError extends Error {
   constructor(message) {
@@ -90,6 +91,48 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
 }
 `;
 
+// The hybrid view's indirect light at a surface point: the file's per-level ambient cubes
+// (worker/levelcubes.py) where it has them, else the grid's indirect part. The cubes of two baked
+// levels sit in two slots of one RGB16F 3D texture, w x h x (2 * 6 * (d + 2)): slot s, bin b is
+// the slab of z texels starting at (s * 6 + b) * (d + 2), one copy of its edge slice on either
+// side, so the trilinear filter never blends two bins (clamping z into the slab does the rest).
+const INDIRECT_GLSL = `
+uniform highp sampler3D uGridIndirect;
+uniform vec3 uGridOrigin, uGridSpacing, uGridDims;
+uniform bool uHasLevels;
+uniform highp sampler3D uLevels;
+uniform vec3 uLevelOrigin, uLevelSpacing, uLevelDims;
+uniform vec2 uLevelWeight;    // blend of the levels in slots 0 and 1, (1 - t, t) or (1, 0)
+
+// A(x, n) = sum_b u_b(n) V_b(x) of one slot at texel coordinate s (texel centres on grid points);
+// u holds u_b for the three bins n faces (the other three have u_b = 0 and are not fetched).
+vec3 ambientCube(int slot, vec3 s, vec3 n, vec3 u) {
+  float slab = uLevelDims.z + 2.0;
+  vec2 xy = (s.xy + 0.5) / uLevelDims.xy;                 // x, y: clamp to edge by the sampler
+  float z = clamp(s.z, 0.0, uLevelDims.z - 1.0) + 1.5;    // z: clamped inside the slab
+  vec3 L = vec3(0.0);
+  for (int a = 0; a < 3; a++) {
+    if (u[a] <= 0.0) continue;
+    int b = 2 * a + (n[a] >= 0.0 ? 0 : 1);
+    L += u[a] * texture(uLevels, vec3(xy, (float(slot * 6 + b) * slab + z) / (12.0 * slab))).rgb;
+  }
+  return L;
+}
+
+// p world xyz, n the level set's unit normal (out of f > iso, not turned toward the eye).
+vec3 indirectLight(vec3 p, vec3 n) {
+  if (!uHasLevels) return texture(uGridIndirect, ((p - uGridOrigin) / uGridSpacing + 0.5) / uGridDims).rgb;
+  vec3 u = n * n;                                          // max(0, n . a_b)^2 of the bins n faces
+  float su = u.x + u.y + u.z;
+  u = su > 0.0 ? u / su : u;
+  vec3 s = (p - uLevelOrigin) / uLevelSpacing;
+  vec3 L = vec3(0.0);
+  if (uLevelWeight.x > 0.0) L += uLevelWeight.x * ambientCube(0, s, n, u);
+  if (uLevelWeight.y > 0.0) L += uLevelWeight.y * ambientCube(1, s, n, u);
+  return L;
+}
+`;
+
 const TONE_GLSL = `
 uniform float uExposure;
 uniform bool uToneHere;   // tone map in this pass (no accumulation target) or leave linear
@@ -124,6 +167,7 @@ const SCENE_FS = `#version 300 es
 precision highp float;
 precision highp sampler3D;
 ${SHADE_GLSL}
+${INDIRECT_GLSL}
 ${TONE_GLSL}
 in vec3 vWorld;
 in vec3 vNormal;
@@ -134,14 +178,13 @@ uniform int uKind;
 uniform bool uSpecular;
 uniform vec3 uEye;
 uniform sampler3D uGridTotal;
-uniform sampler3D uGridIndirect;
-uniform vec3 uGridOrigin, uGridSpacing, uGridDims;
 uniform vec3 uAlbedo, uTrans;
 uniform float uKs, uShin;
 out vec4 outColor;
 void main() {
   vec3 wo = normalize(uEye - vWorld);
   vec3 n = normalize(vNormal);
+  vec3 nOut = n;                     // the mesh's own side, as the bake's normals
   if (uKind != 0) {
     if (dot(n, wo) < 0.0) discard;   // walls and light are seen from inside the box only
     if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : (uToneHere ? display(uLe) : vec4(uLe, 1.0)); return; }
@@ -165,7 +208,7 @@ void main() {
       L = texture(uGridTotal, tc).rgb;
       if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec); else spec = vec3(0.0);
     } else {
-      L = texture(uGridIndirect, tc).rgb + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
+      L = indirectLight(vWorld, nOut) + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
     }
   } else {
     L = vColor;
@@ -256,6 +299,15 @@ void main() {
   vWorld = aPos;
   vNormal = aNormal;
 }`;
+
+// The hybrid view's indirect light at arbitrary points (for readIndirectAt).
+const INDIRECT_PROBE_FS = `#version 300 es
+precision highp float;
+${INDIRECT_GLSL}
+in vec3 vWorld;
+in vec3 vNormal;
+out vec4 outColor;
+void main() { outColor = vec4(indirectLight(vWorld, normalize(vNormal)), 1.0); }`;
 
 const PROBE_FS = `#version 300 es
 precision highp float;
@@ -422,6 +474,7 @@ export class Renderer {
     this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
     this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
+    this.indirectProbeProg = compile(gl, PROBE_VS, INDIRECT_PROBE_FS);
     if (this.floatTargets) {
       this.accumulateProg = compile(gl, QUAD_VS, ACCUMULATE_FS);
       this.presentProg = compile(gl, QUAD_VS, PRESENT_FS);
@@ -430,6 +483,11 @@ export class Renderer {
 
     this.gridTotal = this.#gridTexture(data.grid.total);
     this.gridIndirect = this.#gridTexture(data.grid.indirect);
+    this.levelTex = this.#levelTexture(data.levels);
+    this.levelSlots = [-1, -1];      // the baked level whose cubes each slot holds
+    this.levelWeight = [0, 0];       // and its weight at the current isovalue
+    this.levelBracket = null;
+    this.levelUploads = 0;           // levels uploaded so far (a new bracket pair uploads what it lacks)
 
     this.shadowTex = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_2D_ARRAY, this.shadowTex);
@@ -466,6 +524,97 @@ export class Renderer {
     gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
     for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
     return t;
+  }
+
+  /** The 3D texture of two slots of ambient cubes (see INDIRECT_GLSL), or null without cubes. */
+  #levelTexture(levels) {
+    const gl = this.gl;
+    if (!levels) return null;
+    const [w, h, d] = levels.dims;
+    const depth = 12 * (d + 2);
+    const max = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
+    if (Math.max(w, h, depth) > max) {
+      console.warn(`ambient cubes need a ${w}x${h}x${depth} texture, over this GPU's ${max}: hybrid uses the grid's indirect light`);
+      return null;
+    }
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_3D, t);
+    gl.texStorage3D(gl.TEXTURE_3D, 1, gl.RGB16F, w, h, depth);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+    for (const a of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, a, gl.CLAMP_TO_EDGE);
+    return t;
+  }
+
+  /** Upload level `l`'s six bins into slot `slot`, each slab with its edge slices repeated. */
+  #uploadLevel(l, slot) {
+    const gl = this.gl;
+    const { dims: [w, h, d], data } = this.data.levels;
+    const slice = w * h * 3;
+    gl.bindTexture(gl.TEXTURE_3D, this.levelTex);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    for (let b = 0; b < 6; b++) {
+      const z0 = (slot * 6 + b) * (d + 2);
+      const src = (l * 6 + b) * d * slice;
+      gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, z0, w, h, 1, gl.RGB, gl.HALF_FLOAT, data, src);
+      gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, z0 + 1, w, h, d, gl.RGB, gl.HALF_FLOAT, data, src);
+      gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, z0 + d + 1, w, h, 1, gl.RGB, gl.HALF_FLOAT, data, src + (d - 1) * slice);
+    }
+    this.levelSlots[slot] = l;
+    this.levelUploads++;
+  }
+
+  /**
+   * The isovalue of the drawn surface, for its indirect light from the ambient cubes: the two
+   * baked levels that bracket it (bracketLevels) go into the texture's slots, a level already in
+   * one staying where it is, so only a new bracket pair uploads anything.
+   */
+  setLevelIsovalue(iso) {
+    const levels = this.data.levels;
+    if (!this.levelTex) return;
+    const br = bracketLevels(this.data.isovalues, levels.samples, iso);
+    if (!br) return;
+    const need = br.t === 0 || br.lo === br.hi ? [[br.lo, 1]] : [[br.lo, 1 - br.t], [br.hi, br.t]];
+    const free = [0, 1].filter((s) => !need.some(([l]) => this.levelSlots[s] === l));
+    const weight = [0, 0];
+    for (const [l, w] of need) {
+      let slot = this.levelSlots.indexOf(l);
+      if (slot < 0) this.#uploadLevel(l, slot = free.shift());
+      weight[slot] = w;
+    }
+    if (weight[0] !== this.levelWeight[0] || weight[1] !== this.levelWeight[1]) this.version++;
+    this.levelWeight = weight;
+    this.levelBracket = { ...br, isovalue: iso };
+  }
+
+  /** Where the hybrid indirect light comes from now: the cubes' bracket, or the grid. */
+  levelState() {
+    if (!this.levelTex) return { source: 'grid', hasLevels: !!this.data.levels };
+    return { source: 'levels', hasLevels: true, ...this.levelBracket, slots: [...this.levelSlots],
+             weights: [...this.levelWeight], uploads: this.levelUploads };
+  }
+
+  #bindIndirectUniforms(u) {
+    const gl = this.gl;
+    const g = this.data.grid;
+    gl.activeTexture(gl.TEXTURE2);
+    gl.bindTexture(gl.TEXTURE_3D, this.gridIndirect);
+    gl.uniform1i(u.uGridIndirect, 2);
+    gl.uniform3fv(u.uGridOrigin, g.origin);
+    gl.uniform3fv(u.uGridSpacing, g.spacing);
+    gl.uniform3fv(u.uGridDims, g.dims);
+    const has = !!this.levelTex && this.levelBracket !== null;
+    gl.uniform1i(u.uHasLevels, has ? 1 : 0);
+    gl.activeTexture(gl.TEXTURE3);
+    gl.bindTexture(gl.TEXTURE_3D, has ? this.levelTex : this.gridIndirect);  // a 3D texture either way
+    gl.uniform1i(u.uLevels, 3);
+    if (has) {
+      const lv = this.data.levels;
+      gl.uniform3fv(u.uLevelOrigin, lv.origin);
+      gl.uniform3fv(u.uLevelSpacing, lv.spacing);
+      gl.uniform3fv(u.uLevelDims, lv.dims);
+      gl.uniform2fv(u.uLevelWeight, this.levelWeight);
+    }
   }
 
   /** Float colour targets at the canvas size: one frame (with depth) and two running means. */
@@ -758,18 +907,12 @@ export class Renderer {
     const { program, u } = this.sceneProg;
     const s = this.settings;
     const m = this.scene.material;
-    const g = this.data.grid;
     gl.useProgram(program);
     this.#bindLightUniforms(u);
     gl.activeTexture(gl.TEXTURE1);
     gl.bindTexture(gl.TEXTURE_3D, this.gridTotal);
     gl.uniform1i(u.uGridTotal, 1);
-    gl.activeTexture(gl.TEXTURE2);
-    gl.bindTexture(gl.TEXTURE_3D, this.gridIndirect);
-    gl.uniform1i(u.uGridIndirect, 2);
-    gl.uniform3fv(u.uGridOrigin, g.origin);
-    gl.uniform3fv(u.uGridSpacing, g.spacing);
-    gl.uniform3fv(u.uGridDims, g.dims);
+    this.#bindIndirectUniforms(u);
     gl.uniformMatrix4fv(u.uViewProj, false, vp);
     gl.uniform3fv(u.uEye, camera.eye);
     gl.uniform1i(u.uMode, { local: 0, grid: 1, hybrid: 2 }[s.mode]);
@@ -804,11 +947,52 @@ export class Renderer {
    * @returns {Float32Array} n*3 radiance, W/(sr m^2)
    */
   readDirectAt(positions, normals, material, { sets = this.maxFrames, onSurface = true } = {}) {
+    // The shown set, if already averaged into the image, must not be averaged twice.
+    const shownSet = this.setIndex + (this.frames > 0 && this.pointsReady >= this.lightPoints.length ? 1 : 0);
+    const n = positions.length / 3;
+    const sum = new Float64Array(n * 3);
+    this.#probe(this.probeProg, positions, normals, sets, (gl, u, k) => {
+      this.#useLightSet(k);
+      this.refineShadows(this.lightPoints.length);
+      gl.useProgram(this.probeProg.program);
+      this.#bindLightUniforms(u);
+      gl.uniform3fv(u.uAlbedo, material.albedo);
+      gl.uniform3fv(u.uTrans, material.transmission);
+      gl.uniform1f(u.uAcne, onSurface ? 1 : 0);
+    }, (rgba) => {
+      for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) sum[i * 3 + c] += rgba[i * 4 + c];
+    });
+    this.#useLightSet(shownSet);  // its shadows are redrawn by the next frames
+    const out = new Float32Array(n * 3);
+    for (let i = 0; i < n * 3; i++) out[i] = sum[i] / sets;
+    return out;
+  }
+
+  /**
+   * The hybrid view's indirect light at world points, as the surface's shader computes it: the
+   * ambient cubes of the levels bracketing the drawn surface's isovalue (setLevelIsovalue), or the
+   * grid's indirect part for a file without them.
+   * @param {Float32Array} positions  n*3 world xyz
+   * @param {Float32Array} normals    n*3 unit normals, out of the region f > iso
+   * @returns {Float32Array} n*3 radiance, W/(sr m^2)
+   */
+  readIndirectAt(positions, normals) {
+    const n = positions.length / 3;
+    const out = new Float32Array(n * 3);
+    this.#probe(this.indirectProbeProg, positions, normals, 1, (gl, u) => this.#bindIndirectUniforms(u), (rgba) => {
+      for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) out[i * 3 + c] = rgba[i * 4 + c];
+    });
+    return out;
+  }
+
+  /** Shade world points (one per pixel of a float target) `passes` times with a PROBE_VS
+   * program; `bind(gl, uniforms, pass)` sets it up (the program is in use), `take(rgba)` reads. */
+  #probe(prog, positions, normals, passes, bind, take) {
     const gl = this.gl;
     if (!this.floatTargets) throw new WebGLUnavailableError('float render targets (EXT_color_buffer_float) are missing');
     const n = positions.length / 3;
-    const width = Math.min(n, 1024);
-    const height = Math.ceil(n / width);
+    const width = Math.max(1, Math.min(n, 1024));
+    const height = Math.max(1, Math.ceil(n / width));
     const tex = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_2D, tex);
     gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA32F, width, height);
@@ -817,12 +1001,9 @@ export class Renderer {
     mesh.attribute(0, positions);
     mesh.attribute(1, normals);
     const rgba = new Float32Array(width * height * 4);
-    const sum = new Float64Array(n * 3);
-    // The shown set, if already averaged into the image, must not be averaged twice.
-    const shownSet = this.setIndex + (this.frames > 0 && this.pointsReady >= this.lightPoints.length ? 1 : 0);
-    for (let k = 0; k < sets; k++) {
-      this.#useLightSet(k);
-      this.refineShadows(this.lightPoints.length);
+    for (let k = 0; k < passes; k++) {
+      gl.useProgram(prog.program);
+      bind(gl, prog.u, k);
       gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
       gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, tex, 0);
       gl.drawBuffers([gl.COLOR_ATTACHMENT0]);
@@ -830,18 +1011,13 @@ export class Renderer {
       gl.clearBufferfv(gl.COLOR, 0, [0, 0, 0, 0]);
       gl.disable(gl.DEPTH_TEST);
       gl.disable(gl.BLEND);
-      const { program, u } = this.probeProg;
-      gl.useProgram(program);
-      this.#bindLightUniforms(u);
-      gl.uniform2f(u.uTarget, width, height);
-      gl.uniform3fv(u.uAlbedo, material.albedo);
-      gl.uniform3fv(u.uTrans, material.transmission);
-      gl.uniform1f(u.uAcne, onSurface ? 1 : 0);
+      gl.useProgram(prog.program);
+      gl.uniform2f(prog.u.uTarget, width, height);
       gl.bindVertexArray(mesh.vao);
       gl.drawArrays(gl.POINTS, 0, n);
       gl.bindVertexArray(null);
       gl.readPixels(0, 0, width, height, gl.RGBA, gl.FLOAT, rgba);
-      for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) sum[i * 3 + c] += rgba[i * 4 + c];
+      take(rgba);
     }
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     gl.deleteFramebuffer(fbo);
@@ -849,10 +1025,6 @@ export class Renderer {
     for (const b of mesh.buffers) if (b) gl.deleteBuffer(b);
     gl.deleteBuffer(mesh.ibo);
     gl.deleteVertexArray(mesh.vao);
-    this.#useLightSet(shownSet);  // its shadows are redrawn by the next frames
-    const out = new Float32Array(n * 3);
-    for (let i = 0; i < n * 3; i++) out[i] = sum[i] / sets;
-    return out;
   }
 }
 

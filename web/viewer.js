@@ -202,6 +202,7 @@ function start(data) {
         inFlight = false;
         const t0 = performance.now();
         const parts = m.parts ?? [m];
+        renderer.setLevelIsovalue(m.iso);  // the indirect light of the surface drawn, not the slider's
         renderer.setSurfaceParts(parts);
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
@@ -246,6 +247,7 @@ function start(data) {
   });
   bindOrbit(canvas, camera, requestDraw);
   renderer.setWallIsovalue(iso, isovalues);
+  renderer.setLevelIsovalue(iso);
   requestDraw();
 
   const settled = () => new Promise((resolve) => { drawnWaiters.push(resolve); requestDraw(); });
@@ -329,6 +331,19 @@ function start(data) {
       requestDraw();
       return out;
     },
+    /**
+     * The hybrid view's indirect light at world points on the drawn surface, as its shader
+     * computes it: the ambient cubes of the baked levels bracketing the surface's isovalue, or
+     * the grid's indirect part for a file without them.
+     * @param {number[]|Float32Array} positions  flat n*3 world xyz
+     * @param {number[]|Float32Array} [normals]  flat n*3 unit, out of f > iso; default: -grad of the volume
+     * @returns {Float32Array} flat n*3 radiance W/(sr m^2)
+     */
+    readIndirectAt(positions, normals = null) {
+      const p = Float32Array.from(positions);
+      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p);
+      return renderer.readIndirectAt(p, n);
+    },
     state() {
       return {
         isovalue: iso, meshIsovalue: meshIso, triangles, mode: renderer.settings.mode,
@@ -336,6 +351,7 @@ function start(data) {
         framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
+        levels: renderer.levelState(),
       };
     },
     /** Resolves once one whole light set is shown. */
