@@ -159,7 +159,8 @@ def cmd_shade(args) -> int:
     volume = _load_volume(args)
     try:
         r = shade_level_set(read_grid(args.grid), volume, args.iso, args.mode,
-                            direct_samples=args.direct_samples, rng=np.random.default_rng(args.seed or 0))
+                            direct_samples=args.direct_samples, rng=np.random.default_rng(args.seed or 0),
+                            indirect=args.indirect)
     except (GridFileError, ShadeError) as e:
         raise CliError(str(e)) from None
     if r is None:
@@ -253,7 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_volume_args(p)
     p.add_argument("--iso", type=float, required=True, help="isovalue (need not be a baked one)")
     p.add_argument("--mode", choices=["grid", "hybrid"], default="hybrid",
-                   help="grid: the grid's total; hybrid: its indirect part plus traced direct light")
+                   help="grid: the grid's total; hybrid: indirect light plus traced direct light")
+    p.add_argument("--indirect", choices=["auto", "grid", "levels"], default="auto",
+                   help="hybrid: indirect light from the per-level cubes (auto: when the file has them) "
+                        "or from the grid")
     p.add_argument("--direct-samples", type=int, default=64, help="hybrid: light samples per vertex")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", required=True, help=".npz to write (same arrays as render-levelset)")

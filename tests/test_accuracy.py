@@ -161,3 +161,26 @@ def test_shade_rejects_unknown_mode_and_a_foreign_volume(ball_bake):
         shade_level_set(gf, volume, 0.1, "bogus", rng=np.random.default_rng(0))
     with pytest.raises(ShadeError):
         shade_level_set(gf, ball(16), 0.1, "grid", rng=np.random.default_rng(0))
+
+
+def test_hybrid_indirect_comes_from_the_level_cubes_when_the_file_has_them(ball_bake):
+    import dataclasses
+
+    from worker.levelcubes import sample_level_cubes
+
+    volume, plan, gf = ball_bake
+    c = float(np.mean(plan.isovalues[1:3]))
+    shade = lambda g, source: shade_level_set(g, volume, c, "hybrid", direct_samples=4,
+                                              rng=np.random.default_rng(5), indirect=source)
+    auto, levels, grid = shade(gf, "auto"), shade(gf, "levels"), shade(gf, "grid")
+    assert np.array_equal(auto.radiance_indirect, levels.radiance_indirect)
+    expected = sample_level_cubes(gf.levels, c, levels.vertices, levels.normals)
+    np.testing.assert_allclose(levels.radiance_indirect, expected, rtol=1e-6)
+    assert not np.allclose(grid.radiance_indirect, levels.radiance_indirect, rtol=1e-3), \
+        "the two sources of indirect light should differ"
+    plain = dataclasses.replace(gf, levels=None)  # a file baked with level_resolution 0
+    np.testing.assert_array_equal(shade(plain, "auto").radiance_indirect, grid.radiance_indirect)
+    with pytest.raises(ShadeError, match="no per-level cubes"):
+        shade(plain, "levels")
+    with pytest.raises(ShadeError, match="unknown indirect source"):
+        shade(gf, "bogus")
