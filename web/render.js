@@ -93,28 +93,29 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
 
 // The hybrid view's indirect light at a surface point: the file's per-level ambient cubes
 // (worker/levelcubes.py) where it has them, else the grid's indirect part. The cubes of two baked
-// levels sit in two slots of one RGB16F 3D texture, w x h x (2 * 6 * (d + 2)): slot s, bin b is
-// the slab of z texels starting at (s * 6 + b) * (d + 2), one copy of its edge slice on either
-// side, so the trilinear filter never blends two bins (clamping z into the slab does the rest).
+// levels sit in two slots, an RGB16F 3D texture each, w x h x 6 (d + 2) (204 texels deep at the
+// bake's default 32, within WebGL2's least 3D size of 256): bin b is the slab of z texels from
+// b (d + 2), one copy of its edge slice on either side, so the trilinear filter never blends two
+// bins (clamping z into the slab does the rest).
 const INDIRECT_GLSL = `
 uniform highp sampler3D uGridIndirect;
 uniform vec3 uGridOrigin, uGridSpacing, uGridDims;
 uniform bool uHasLevels;
-uniform highp sampler3D uLevels;
+uniform highp sampler3D uLevels0, uLevels1;
 uniform vec3 uLevelOrigin, uLevelSpacing, uLevelDims;
 uniform vec2 uLevelWeight;    // blend of the levels in slots 0 and 1, (1 - t, t) or (1, 0)
 
 // A(x, n) = sum_b u_b(n) V_b(x) of one slot at texel coordinate s (texel centres on grid points);
 // u holds u_b for the three bins n faces (the other three have u_b = 0 and are not fetched).
-vec3 ambientCube(int slot, vec3 s, vec3 n, vec3 u) {
+vec3 ambientCube(highp sampler3D cubes, vec3 s, vec3 n, vec3 u) {
   float slab = uLevelDims.z + 2.0;
   vec2 xy = (s.xy + 0.5) / uLevelDims.xy;                 // x, y: clamp to edge by the sampler
   float z = clamp(s.z, 0.0, uLevelDims.z - 1.0) + 1.5;    // z: clamped inside the slab
   vec3 L = vec3(0.0);
   for (int a = 0; a < 3; a++) {
     if (u[a] <= 0.0) continue;
-    int b = 2 * a + (n[a] >= 0.0 ? 0 : 1);
-    L += u[a] * texture(uLevels, vec3(xy, (float(slot * 6 + b) * slab + z) / (12.0 * slab))).rgb;
+    float b = float(2 * a + (n[a] >= 0.0 ? 0 : 1));
+    L += u[a] * texture(cubes, vec3(xy, (b * slab + z) / (6.0 * slab))).rgb;
   }
   return L;
 }
@@ -127,8 +128,8 @@ vec3 indirectLight(vec3 p, vec3 n) {
   u = su > 0.0 ? u / su : u;
   vec3 s = (p - uLevelOrigin) / uLevelSpacing;
   vec3 L = vec3(0.0);
-  if (uLevelWeight.x > 0.0) L += uLevelWeight.x * ambientCube(0, s, n, u);
-  if (uLevelWeight.y > 0.0) L += uLevelWeight.y * ambientCube(1, s, n, u);
+  if (uLevelWeight.x > 0.0) L += uLevelWeight.x * ambientCube(uLevels0, s, n, u);
+  if (uLevelWeight.y > 0.0) L += uLevelWeight.y * ambientCube(uLevels1, s, n, u);
   return L;
 }
 `;
@@ -483,7 +484,7 @@ export class Renderer {
 
     this.gridTotal = this.#gridTexture(data.grid.total);
     this.gridIndirect = this.#gridTexture(data.grid.indirect);
-    this.levelTex = this.#levelTexture(data.levels);
+    this.levelTex = this.#levelTextures(data.levels);   // one per slot, or null
     this.levelSlots = [-1, -1];      // the baked level whose cubes each slot holds
     this.levelWeight = [0, 0];       // and its weight at the current isovalue
     this.levelBracket = null;
@@ -526,24 +527,26 @@ export class Renderer {
     return t;
   }
 
-  /** The 3D texture of two slots of ambient cubes (see INDIRECT_GLSL), or null without cubes. */
-  #levelTexture(levels) {
+  /** The 3D textures of the two slots of ambient cubes (see INDIRECT_GLSL), or null without cubes. */
+  #levelTextures(levels) {
     const gl = this.gl;
     if (!levels) return null;
     const [w, h, d] = levels.dims;
-    const depth = 12 * (d + 2);
+    const depth = 6 * (d + 2);
     const max = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
     if (Math.max(w, h, depth) > max) {
       console.warn(`ambient cubes need a ${w}x${h}x${depth} texture, over this GPU's ${max}: hybrid uses the grid's indirect light`);
       return null;
     }
-    const t = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_3D, t);
-    gl.texStorage3D(gl.TEXTURE_3D, 1, gl.RGB16F, w, h, depth);
-    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
-    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
-    for (const a of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, a, gl.CLAMP_TO_EDGE);
-    return t;
+    return [0, 1].map(() => {
+      const t = gl.createTexture();
+      gl.bindTexture(gl.TEXTURE_3D, t);
+      gl.texStorage3D(gl.TEXTURE_3D, 1, gl.RGB16F, w, h, depth);
+      gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.LINEAR);
+      gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.LINEAR);
+      for (const a of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, a, gl.CLAMP_TO_EDGE);
+      return t;
+    });
   }
 
   /** Upload level `l`'s six bins into slot `slot`, each slab with its edge slices repeated. */
@@ -551,10 +554,10 @@ export class Renderer {
     const gl = this.gl;
     const { dims: [w, h, d], data } = this.data.levels;
     const slice = w * h * 3;
-    gl.bindTexture(gl.TEXTURE_3D, this.levelTex);
+    gl.bindTexture(gl.TEXTURE_3D, this.levelTex[slot]);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     for (let b = 0; b < 6; b++) {
-      const z0 = (slot * 6 + b) * (d + 2);
+      const z0 = b * (d + 2);
       const src = (l * 6 + b) * d * slice;
       gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, z0, w, h, 1, gl.RGB, gl.HALF_FLOAT, data, src);
       gl.texSubImage3D(gl.TEXTURE_3D, 0, 0, 0, z0 + 1, w, h, d, gl.RGB, gl.HALF_FLOAT, data, src);
@@ -577,9 +580,13 @@ export class Renderer {
     const need = br.t === 0 || br.lo === br.hi ? [[br.lo, 1]] : [[br.lo, 1 - br.t], [br.hi, br.t]];
     const free = [0, 1].filter((s) => !need.some(([l]) => this.levelSlots[s] === l));
     const weight = [0, 0];
+    const t0 = performance.now();
     for (const [l, w] of need) {
       let slot = this.levelSlots.indexOf(l);
-      if (slot < 0) this.#uploadLevel(l, slot = free.shift());
+      if (slot < 0) {
+        this.#uploadLevel(l, slot = free.shift());
+        this.levelUploadMs = performance.now() - t0;  // CPU side of the last bracket's uploads
+      }
       weight[slot] = w;
     }
     if (weight[0] !== this.levelWeight[0] || weight[1] !== this.levelWeight[1]) this.version++;
@@ -591,7 +598,7 @@ export class Renderer {
   levelState() {
     if (!this.levelTex) return { source: 'grid', hasLevels: !!this.data.levels };
     return { source: 'levels', hasLevels: true, ...this.levelBracket, slots: [...this.levelSlots],
-             weights: [...this.levelWeight], uploads: this.levelUploads };
+             weights: [...this.levelWeight], uploads: this.levelUploads, uploadMs: this.levelUploadMs ?? null };
   }
 
   #bindIndirectUniforms(u) {
@@ -605,9 +612,11 @@ export class Renderer {
     gl.uniform3fv(u.uGridDims, g.dims);
     const has = !!this.levelTex && this.levelBracket !== null;
     gl.uniform1i(u.uHasLevels, has ? 1 : 0);
-    gl.activeTexture(gl.TEXTURE3);
-    gl.bindTexture(gl.TEXTURE_3D, has ? this.levelTex : this.gridIndirect);  // a 3D texture either way
-    gl.uniform1i(u.uLevels, 3);
+    [0, 1].forEach((slot) => {
+      gl.activeTexture(gl.TEXTURE3 + slot);
+      gl.bindTexture(gl.TEXTURE_3D, has ? this.levelTex[slot] : this.gridIndirect);  // a 3D texture either way
+      gl.uniform1i(slot ? u.uLevels1 : u.uLevels0, 3 + slot);
+    });
     if (has) {
       const lv = this.data.levels;
       gl.uniform3fv(u.uLevelOrigin, lv.origin);
