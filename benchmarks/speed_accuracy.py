@@ -245,6 +245,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set")
     ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
+    ap.add_argument("--configs", default="", help="only these illumination configurations (comma list of names)")
     ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"))
@@ -267,6 +268,8 @@ def main() -> None:
     for name in demos:
         size = (48 if args.quick else args.head_size) if name == "head" else (32 if args.quick else args.size)
         light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
+        if args.configs:
+            light = {k: v for k, v in light.items() if k in args.configs.split(",")}
         log(f"{name} {size}^3")
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
                          points=min(args.points, 128) if args.quick else args.points, log=log)
