@@ -1,4 +1,5 @@
-"""web/mc-wasm.js, marching cubes in WebAssembly: the same mesh as web/mc.js, the committed build, the page.
+"""web/mc-wasm.js, marching cubes in WebAssembly: the same mesh as web/mc.js, the committed build, the
+worker and the pool in Chromium (the viewer page's engine: tests/test_web_viewer.py).
 
 Volumes are written with numpy; tests/js/mc_wasm_compare.mjs extracts them with both engines in one
 node process and writes both meshes back. The wasm engine computes as mc.js does (double, rounded to
@@ -7,13 +8,9 @@ float32 at the store), so the meshes are compared bit for bit, not within a tole
 from __future__ import annotations
 
 import functools
-import io
 import json
 import shutil
 import subprocess
-import tempfile
-import threading
-from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
@@ -264,63 +261,33 @@ def test_worker_in_chromium_extracts_with_wasm_and_gives_the_js_mesh(tmp_path):
     assert blocked["meshes"][0]["indices"] == got["meshes"][0]["indices"]
 
 
-# Every mesh message a page's workers send, with its engine: a Worker that listens to its own replies.
-RECORD_ENGINES = """
-  window.__meshEngines = [];
-  const PageWorker = window.Worker;
-  window.Worker = class extends PageWorker {
-    constructor(...args) {
-      super(...args);
-      this.addEventListener('message', (e) => {
-        if (e.data && e.data.type === 'mesh') window.__meshEngines.push(e.data.engine);
-      });
-    }
-  };
-"""
+POOL_ENGINE_SCRIPT = """async ([values, dims, spacing, origin, iso]) => {
+  const { MeshPool } = await import('/mc-pool.js');
+  const pool = new MeshPool('/mc-worker.js', { workers: 2 });
+  const next = () => new Promise((resolve) => { pool.onmessage = (e) => resolve(e.data); });
+  let reply = next();
+  pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin });
+  const ready = await reply;
+  reply = next();
+  pool.postMessage({ type: 'extract', iso, id: 1 });
+  const m = await reply;
+  pool.terminate();
+  return { ready, mesh: { type: m.type, engine: m.engine, parts: m.parts.length, indices: Array.from(m.indices) } };
+}"""
 
 
 @pytest.mark.browser
 @needs_chromium
-def test_viewer_page_extracts_with_wasm_and_reaches_data_ready():
-    from playwright.sync_api import sync_playwright
-
-    from tests import test_web_viewer as tv
-
-    class Service(tv.FakeService):
-        """The viewer test's fake service, also serving web/'s subfolders (web/wasm/mc.wasm)."""
-
-        def do_GET(self):
-            path = self.path.split("?")[0]
-            if path.startswith("/web/wasm/") and (tv.WEB / path[len("/web/"):]).is_file():
-                return self.send(200, (tv.WEB / path[len("/web/"):]).read_bytes(), "application/wasm")
-            return super().do_GET()
-
-    with tempfile.TemporaryDirectory() as d:
-        tv.write_job_exr(Path(d) / "grid.exr")
-        buf = io.BytesIO()
-        np.save(buf, tv.ball_volume())
-        Service.jobs = {"done1": {"json": {"id": "done1", "state": "done", "progress": {
-            "done": 4, "total": 4, "fraction": 1.0, "eta_s": 0}, "error": None},
-            "files": {"grid.exr": (Path(d) / "grid.exr").read_bytes(), "volume": buf.getvalue()}}}
-    Service.files = {}
-    server = ThreadingHTTPServer(("127.0.0.1", 0), Service)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    try:
-        with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=tv.CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": 640, "height": 480})
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.add_init_script(RECORD_ENGINES)
-            page.goto(f"http://127.0.0.1:{server.server_port}/view/done1?frames=4&workers=1")
-            page.wait_for_selector("body[data-ready='1']", timeout=60_000)
-            page.wait_for_function("window.__meshEngines.length > 0", timeout=30_000)
-            engines = page.evaluate("window.__meshEngines")
-            triangles = page.evaluate("window.illumgrid.state().triangles")
-            browser.close()
-    finally:
-        server.shutdown()
-        server.server_close()
-    assert not errors, errors
-    assert engines and set(engines) == {"wasm"}, f"mesh messages came from engines {engines}"
-    assert triangles > 100
+def test_mesh_pool_passes_its_workers_engine_through():
+    v = volumes()["torus"]
+    args = [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing), list(v.origin), 0.0]
+    with chromium_page() as page:
+        got = page.evaluate(POOL_ENGINE_SCRIPT, args)
+        page.route("**/mc.wasm", lambda route: route.fulfill(status=404, body="gone"))
+        blocked = page.evaluate(POOL_ENGINE_SCRIPT, args)
+    assert got["ready"]["workers"] == 2, f"the torus should be split over 2 slabs: {got['ready']}"
+    assert got["ready"]["engine"] == "wasm" and got["ready"].get("engineNote") is None, got["ready"]
+    assert (got["mesh"]["type"], got["mesh"]["engine"], got["mesh"]["parts"]) == ("mesh", "wasm", 2)
+    assert blocked["ready"]["engine"] == "js" and "wasm" in blocked["ready"]["engineNote"], blocked["ready"]
+    assert blocked["mesh"]["engine"] == "js"
+    assert blocked["mesh"]["indices"] == got["mesh"]["indices"], "the pool's js and wasm meshes differ"

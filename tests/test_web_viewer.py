@@ -1,8 +1,8 @@
 """The browser viewer (web/) in a real headless Chromium: EXR reading, drawing, shadows, job states.
 
-A small HTTP server in this file serves web/ and fake jobs under the service's routes
-(`/view/{id}`, `/web/*`, `/jobs/{id}`, `/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's
-grid.exr is written by worker/gridfile.py around a scene built by worker/scene.py.
+A small HTTP server in this file serves web/ (subfolders included, so the wasm engine loads as
+users get it) and fake jobs under the service's routes (`/view/{id}`, `/web/*`, `/jobs/{id}`,
+`/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's grid.exr is written by worker/gridfile.py around a scene built by worker/scene.py.
 """
 from __future__ import annotations
 
@@ -75,6 +75,16 @@ def write_job_exr(path: Path) -> dict:
     return {"scene": scene, "walls": walls}
 
 
+WEB_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".wasm": "application/wasm"}
+
+
+def web_file(parts: list[str]) -> Path | None:
+    """The file under web/ (subfolders included: web/wasm/mc.wasm) a URL's path parts after
+    /web/ name, or None for one outside web/ or missing."""
+    file = WEB.joinpath(*parts).resolve()
+    return file if file.is_file() and file.is_relative_to(WEB.resolve()) else None
+
+
 class FakeService(BaseHTTPRequestHandler):
     """The service's routes for the page, over fixed files and job states."""
 
@@ -96,10 +106,10 @@ class FakeService(BaseHTTPRequestHandler):
         parts = [p for p in path.split("/") if p]
         if len(parts) == 2 and parts[0] == "view":
             return self.send(200, (WEB / "index.html").read_bytes(), "text/html")
-        if len(parts) == 2 and parts[0] == "web" and (WEB / parts[1]).is_file():
-            ctype = {"js": "text/javascript", "css": "text/css", "html": "text/html"}.get(
-                parts[1].rsplit(".", 1)[-1], "application/octet-stream")
-            return self.send(200, (WEB / parts[1]).read_bytes(), ctype)
+        if len(parts) >= 2 and parts[0] == "web":
+            file = web_file(parts[1:])
+            if file is not None:
+                return self.send(200, file.read_bytes(), WEB_TYPES.get(file.suffix, "application/octet-stream"))
         if parts and parts[0] == "files" and path in self.files:
             return self.send(200, self.files[path], "application/octet-stream")
         if len(parts) >= 2 and parts[0] == "jobs" and parts[1] in self.jobs:
@@ -148,11 +158,29 @@ def browser():
         b.close()
 
 
+# Every mesh message a page's workers send, with its engine: a Worker that listens to its own replies.
+RECORD_ENGINES = """
+  window.__meshEngines = [];
+  const PageWorker = window.Worker;
+  window.Worker = class extends PageWorker {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener('message', (e) => {
+        if (e.data && e.data.type === 'mesh') window.__meshEngines.push(e.data.engine);
+      });
+    }
+  };
+"""
+
+
 def open_page(browser, url: str):
+    """A page on `url` collecting console errors; `window.__meshEngines` lists the engine of each
+    mesh its marching-cubes workers send."""
     page = browser.new_page(viewport={"width": 800, "height": 560})
     errors: list[str] = []
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: errors.append(str(e)))
+    page.add_init_script(RECORD_ENGINES)
     page.goto(url)
     return page, errors
 
@@ -264,8 +292,10 @@ def test_job_state_is_shown(browser, fake_service, job, expected):
 
 
 @needs_mc
-def test_canvas_shows_a_lit_surface(viewer):
+def test_canvas_shows_a_lit_surface_extracted_with_wasm(viewer):
     page, _ = viewer
+    engines = page.evaluate("window.__meshEngines")
+    assert engines and set(engines) == {"wasm"}, f"the page's meshes came from engines {engines}, not wasm"
     img = canvas_pixels(page).astype(float)
     assert page.evaluate("window.illumgrid.state().triangles") > 100
     assert img.std() > 20, "canvas looks blank (almost uniform)"
@@ -459,6 +489,8 @@ def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(brows
             pooled = page.evaluate("window.illumgrid.state().triangles")
             alone = single.evaluate("window.illumgrid.state().triangles")
             assert pooled == alone and pooled > 0, f"iso {iso}: {pooled} triangles pooled, {alone} alone"
+        engines = page.evaluate("window.__meshEngines")
+        assert engines and set(engines) == {"wasm"}, f"the pool's slab meshes came from engines {engines}"
         assert not errors, errors
     finally:
         page.close()

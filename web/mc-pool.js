@@ -11,13 +11,15 @@
  *       gets a copy of its slab's samples only, with BRICK planes below it and one above (so its
  *       gradients are central differences, as in the whole volume): the volume is copied once in
  *       all, `data` itself is left as it was (a transfer list is accepted and ignored).
- *   pool -> page  {type: 'ready', indexMs, dims, range: [min, max], workers}
+ *   pool -> page  {type: 'ready', indexMs, dims, range: [min, max], workers, engine, engineNote}
  *       When every slab's worker is ready. indexMs: the slowest worker's index time (they build in
- *       parallel); range: the whole volume's; workers: how many slabs serve this volume.
+ *       parallel); range: the whole volume's; workers: how many slabs serve this volume; engine:
+ *       the workers' engine ('wasm' or 'js', see mc-worker.js; 'mixed' if they differ) and
+ *       engineNote the first worker's note on why wasm did not load (undefined with 'wasm').
  *
  *   page -> pool  {type: 'extract', iso, id}
  *   pool -> page  {type: 'mesh', id, iso, parts, positions, normals, indices, vertexCount,
- *                  triangleCount, ms, workerMs}
+ *                  triangleCount, ms, workerMs, engine}
  *       parts: each slab's mesh as its worker sent it, {positions, normals, indices, vertexCount,
  *       triangleCount}, from the lowest z, each part's indices counting its own vertices (a page
  *       can upload the parts as they are and draw each with its attributes offset to its first
@@ -28,7 +30,8 @@
  *       up to the last bit and same normal), so the mesh is watertight in space but not
  *       topologically across a seam; triangle count, area and volume equal the single worker's.
  *       ms: from posting the request to the reply (what a page waits); workerMs: each slab's
- *       extraction time. Requests are answered one by one, in order.
+ *       extraction time; engine: as in 'ready', from the slabs' replies. Requests are answered
+ *       one by one, in order.
  *
  *   page -> pool  {type: 'recycle', parts}
  *       Optional, no reply: hands a reply's parts back (buffers transferred) once the page is done
@@ -37,6 +40,10 @@
  *   pool -> page  {type: 'error', id, message, name}
  *       The first error any slab's worker answered for that request (or a request before any
  *       volume).
+ *
+ * `pool.slabs = [[kStart, kEnd], ...]` (brick-aligned, covering [0, D - 1], at most `size`) sets
+ * the slabs of the volumes posted after it in place of zSlabs' equal extents (null: zSlabs again);
+ * posting a volume they do not fit throws a RangeError.
  *
  * `onmessage`, `onerror`, addEventListener / removeEventListener('message' | 'error') and
  * terminate() behave as on a Worker. Workers that fail to load raise 'error' on the pool.
@@ -74,6 +81,21 @@ export function zSlabs(D, count) {
   return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
 }
 
+/**
+ * `slabs` as given, if they are cell-layer slabs [kStart, kEnd) covering [0, D - 1] in order, each
+ * kStart a multiple of BRICK, at most `count` of them.
+ *
+ * Raises
+ * ------
+ * RangeError otherwise.
+ */
+function checkedSlabs(slabs, D, count) {
+  const ok = slabs.length >= 1 && slabs.length <= count && slabs[0][0] === 0 && slabs[slabs.length - 1][1] === D - 1 &&
+    slabs.every(([k0, k1], p) => k0 % BRICK === 0 && k1 > k0 && (p === 0 || slabs[p - 1][1] === k0));
+  if (!ok) throw new RangeError(`slabs ${JSON.stringify(slabs)} must cover cell layers [0, ${D - 1}] in at most ${count} brick-aligned pieces`);
+  return slabs.map(([k0, k1]) => [k0, k1]);
+}
+
 export class MeshPool extends EventTarget {
   /**
    * Parameters
@@ -92,6 +114,8 @@ export class MeshPool extends EventTarget {
     this._active = 0; // workers serving the current volume
     this._dims = null;
     this._seq = 0;
+    /** Cell-layer slabs [[kStart, kEnd], ...] for the next volumes in place of zSlabs' (null: zSlabs). */
+    this.slabs = null;
     for (let p = 0; p < count; p++) {
       const worker = new Worker(url, { type: 'module' });
       worker.onmessage = (event) => this._reply(p, event.data);
@@ -159,7 +183,7 @@ export class MeshPool extends EventTarget {
     }
     const [W, H, D] = dims;
     const WH = W * H;
-    const slabs = zSlabs(D, this._workers.length);
+    const slabs = this.slabs ? checkedSlabs(this.slabs, D, this._workers.length) : zSlabs(D, this._workers.length);
     this._active = slabs.length;
     this._dims = [W, H, D];
     this._queue({ kind: 'volume', id: m.id, left: slabs.length, workers: slabs.map((_, p) => p) });
@@ -229,7 +253,7 @@ export class MeshPool extends EventTarget {
         this._emit({
           type: 'ready', indexMs: Math.max(...parts.map((r) => r.indexMs)), dims: [...this._dims],
           range: [Math.min(...parts.map((r) => r.range[0])), Math.max(...parts.map((r) => r.range[1]))],
-          workers: parts.length,
+          workers: parts.length, ...engineOf(parts),
         });
       } else {
         this._emitMesh(request);
@@ -252,9 +276,18 @@ export class MeshPool extends EventTarget {
       vertexCount: parts.reduce((n, m) => n + m.vertexCount, 0),
       triangleCount: parts.reduce((n, m) => n + m.triangleCount, 0),
       ms: performance.now() - request.t0, workerMs: request.parts.map((m) => m.ms),
+      engine: engineOf(request.parts).engine,
     };
     this._emit(reply);
   }
+}
+
+/** {engine, engineNote} of the slabs' workers' replies: their common engine, else 'mixed'. */
+function engineOf(replies) {
+  const engines = new Set(replies.map((r) => r.engine));
+  const engine = engines.size === 1 ? replies[0].engine : 'mixed';
+  const note = replies.find((r) => r.engineNote !== undefined);
+  return { engine, engineNote: note ? note.engineNote : undefined };
 }
 
 /**
