@@ -40,6 +40,16 @@ TINY_SETTINGS = {"isovalues": {"method": "uniform", "count": 3, "range": [4.0, 9
                  "wall_resolution": 2, "seed": 7}
 
 
+def bake_tiny_job(client: httpx.Client, n: int = 24) -> str:
+    """Post `sphere_values(n)` with TINY_SETTINGS through `client` and wait until the job is done
+    (asserting it is accepted and does not fail); returns its id."""
+    from tests.test_service_jobs import done, submit, wait_until
+
+    job_id = submit(client, sphere_values(n), TINY_SETTINGS)["id"]
+    wait_until(client, job_id, done)
+    return job_id
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -1,29 +1,20 @@
 """The real service feeds the real viewer: a baked job opens in headless Chromium, token included."""
 from __future__ import annotations
 
-import json
-
 import pytest
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.conftest import bake_tiny_job
+from tests.test_web_viewer import CHROMIUM_ARGS
 
 pytestmark = pytest.mark.browser
-
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
 
 def test_viewer_opens_a_baked_job_through_the_token_guard(server_factory):
     from playwright.sync_api import sync_playwright
 
-    from tests.test_service_jobs import done, wait_until
-
     s = server_factory(token="view-token")
     with s.client() as c:
-        r = c.post("/jobs", files={"file": ("ball.npy", npy_bytes(sphere_values(24)))},
-                   data={"settings": json.dumps(TINY_SETTINGS)})
-        assert r.status_code == 202, r.text
-        job_id = r.json()["id"]
-        wait_until(c, job_id, done)
+        job_id = bake_tiny_job(c)
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)

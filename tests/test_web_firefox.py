@@ -7,20 +7,20 @@ and there the page must say so plainly. See tests/firefox_bidi.py for why BiDi a
 from __future__ import annotations
 
 import io
-import json
+import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values, start_server
+from tests.conftest import bake_tiny_job, start_server
 from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
+from tests.test_web_viewer import CHROMIUM_ARGS
 
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(FIREFOX is None, reason="firefox-esr is not installed (bin/setup installs it as root)")]
 
 CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 TOKEN = "firefox-token"
 VIEWPORT = (800, 560)
 
@@ -28,16 +28,10 @@ VIEWPORT = (800, 560)
 @pytest.fixture(scope="module")
 def baked_job(tmp_path_factory):
     """(server url, job id) of a job the real service baked from a 24^3 ball."""
-    from tests.test_service_jobs import done, wait_until
-
     server = start_server(tmp_path_factory.mktemp("ffsvc") / "data", token=TOKEN)
     try:
         with server.client() as c:
-            r = c.post("/jobs", files={"file": ("ball.npy", npy_bytes(sphere_values(24)))},
-                       data={"settings": json.dumps(TINY_SETTINGS)})
-            assert r.status_code == 202, r.text
-            job_id = r.json()["id"]
-            wait_until(c, job_id, done)
+            job_id = bake_tiny_job(c)
         yield server.url, job_id
     finally:
         server.stop()
@@ -106,6 +100,12 @@ def test_dragging_the_isovalue_slider_changes_triangles_in_firefox(firefox):
     assert int(after) > int(before[1]), f"isovalue {before[0]} -> {value}: triangles {before[1]} -> {after}"
     shown = float(firefox.evaluate("document.getElementById('isovalue-value').textContent"))
     assert shown == pytest.approx(value, abs=1e-3), f"readout says {shown}, slider is at {value}"
+    # Firefox's performance.now() steps by 1 ms: a short frame or extraction may read 0.0, but
+    # never a negative, NaN or missing figure.
+    for readout in ("extract-ms", "frame-ms"):
+        text = firefox.evaluate(f"document.getElementById('{readout}').textContent")
+        ms = float(text)
+        assert math.isfinite(ms) and ms >= 0, f"#{readout} reads {text!r} in Firefox"
 
 
 def test_firefox_and_chromium_draw_the_same_converged_picture(firefox, baked_job):
