@@ -24,7 +24,7 @@
 import { execFileSync } from 'node:child_process';
 import { existsSync, mkdirSync, readFileSync, readdirSync, writeFileSync } from 'node:fs';
 import { createServer } from 'node:http';
-import { tmpdir } from 'node:os';
+import { loadavg, tmpdir } from 'node:os';
 import { dirname, join } from 'node:path';
 import { fileURLToPath, pathToFileURL } from 'node:url';
 import * as js from '../web/mc.js';
@@ -178,53 +178,102 @@ function serve(volumes) {
   return new Promise((resolve) => server.listen(0, '127.0.0.1', () => resolve(server)));
 }
 
-const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, workers, sweep]) => {
-  const data = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
-  let target;
-  // workers 0: one worker (wasm where it loads); -1: one worker kept to mc.js; n: a MeshPool of n.
-  if (workers <= 0) target = new Worker(workers < 0 ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' });
-  else target = new (await import('/web/mc-pool.js')).MeshPool('/web/mc-worker.js', { workers });
-  // The viewer's own upload: render.js's GpuMesh, parts into reused buffers.
+/**
+ * In the page: the targets (one worker or a MeshPool each) on the same volume, timed in turns,
+ * round by round, so a busy spell of the machine hits them all. Targets: 'wasm' (one
+ * mc-worker.js, wasm engine), 'js' (one worker kept to mc.js), 'poolN' (MeshPool of N wasm
+ * workers, z slabs of equal extent), 'poolNb' (MeshPool of N whose slabs split the active bricks
+ * of each isovalue evenly: the volume re-sent per isovalue, outside the timings, to measure what
+ * such balancing could gain at best).
+ */
+const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, targets, sweep, sweeps]) => {
+  const volume = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
+  const { MeshPool } = await import('/web/mc-pool.js');
   const { GpuMesh } = await import('/web/render.js');
+  const { buildIndex } = await import('/web/mc.js');
   const gl = document.createElement('canvas').getContext('webgl2');
-  const gpu = new GpuMesh(gl);
-  const next = () => new Promise((resolve) => { target.onmessage = (e) => resolve(e.data); });
-  let reply = next();
-  target.postMessage({ type: 'volume', data, dims, spacing, origin }, [data.buffer]);
-  const ready = await reply;
+  const BRICK = 4;
+  const index = buildIndex(volume, dims);
+  /** Cell-layer cuts (multiples of BRICK) giving each of `n` slabs as many of iso's active bricks. */
+  const balancedSlabs = (iso, n) => {
+    const [nbx, nby, nbz] = index.bricks;
+    const per = new Float64Array(nbz);
+    for (let b = 0; b < nbx * nby * nbz; b++) if (index.min[b] <= iso && index.max[b] > iso) per[Math.floor(b / (nbx * nby))]++;
+    const total = per.reduce((a, c) => a + c, 0);
+    const cuts = [0];
+    let sum = 0;
+    for (let bz = 0; bz < nbz && cuts.length < n; bz++) {
+      const share = (total * cuts.length) / n;
+      // Cut below or above this brick layer, whichever leaves the share nearer even.
+      if (sum + per[bz] >= share && BRICK * (bz + 1) < dims[2] - 1) {
+        cuts.push(BRICK * (share - sum < sum + per[bz] - share && bz > 0 ? bz : bz + 1));
+      }
+      sum += per[bz];
+    }
+    cuts.push(dims[2] - 1);
+    return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
+  };
+  const make = (name) => {
+    const m = /^pool(\d+)(b?)$/.exec(name);
+    const worker = !m ? new Worker(name === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
+      : new MeshPool('/web/mc-worker.js', { workers: Number(m[1]) });
+    return { name, worker, balanced: !!(m && m[2]), workers: m ? Number(m[1]) : 1, gpu: new GpuMesh(gl), rounds: [], first: null };
+  };
+  const ts = targets.map(make);
+  const ask = (t, message, transfer = []) => new Promise((resolve) => {
+    t.worker.onmessage = (e) => resolve(e.data);
+    t.worker.postMessage(message, transfer);
+  });
+  const load = async (t, iso) => {
+    const data = volume.slice();
+    const message = { type: 'volume', data, dims, spacing, origin };
+    if (t.balanced) t.worker.slabs = balancedSlabs(iso, t.workers);
+    return ask(t, message, [data.buffer]);
+  };
   // One isovalue as the viewer does it: request, receive, upload (getError waits for the GPU
   // process to take the buffers), hand the buffers back.
-  const round = async (iso) => {
-    reply = next();
+  const round = async (t, iso) => {
     const t0 = performance.now();
-    target.postMessage({ type: 'extract', iso, id: 0 });
-    const m = await reply;
+    const m = await ask(t, { type: 'extract', iso, id: 0 });
     const t1 = performance.now();
     const parts = m.parts ?? [m];
-    gpu.setParts(parts);
+    t.gpu.setParts(parts);
     gl.getError();
     const t2 = performance.now();
-    target.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
-    return { wall: t2 - t0, upload: t2 - t1, own: m.workerMs ? Math.max(...m.workerMs) : m.ms, triangles: m.triangleCount };
+    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
+    return { wall: t2 - t0, upload: t2 - t1, own: m.workerMs ?? [m.ms], triangles: m.triangleCount, engine: m.engine };
   };
-  for (const iso of isovalues) { await round(iso); await round(iso); } // warm up
+  const ready = {};
+  for (const t of ts) {
+    ready[t.name] = await load(t, isovalues[0]);
+    t.first = await round(t, isovalues[0]); // the first extraction of the real volume (warm-up on a small one only)
+  }
+  for (const t of ts) for (const iso of isovalues) { await round(t, iso); await round(t, iso); } // warm up
   const rows = [];
   for (const iso of isovalues) {
-    const got = [];
-    for (let r = 0; r < repeats; r++) got.push(await round(iso));
+    for (const t of ts) if (t.balanced) { await load(t, iso); await round(t, iso); }
+    const got = Object.fromEntries(ts.map((t) => [t.name, []]));
+    for (let r = 0; r < repeats; r++) for (const t of ts) got[t.name].push(await round(t, iso));
     rows.push({ iso, got });
   }
-  // A slider sweep from the first to the last isovalue, each a new surface.
+  // Slider sweeps from the first to the last isovalue, each a new surface, targets in turns.
   const lo = isovalues[0];
   const hi = isovalues[isovalues.length - 1];
-  const t0 = performance.now();
-  for (let s = 0; s < sweep; s++) await round(lo + ((hi - lo) * s) / (sweep - 1));
-  const sweepMs = (performance.now() - t0) / sweep;
-  target.terminate();
-  return { ready, rows, sweepMs };
+  const sweepMs = Object.fromEntries(ts.map((t) => [t.name, []]));
+  for (let q = 0; q < sweeps; q++) {
+    for (const t of ts) {
+      if (t.balanced) continue; // its slabs fit one isovalue only
+      const t0 = performance.now();
+      for (let s = 0; s < sweep; s++) await round(t, lo + ((hi - lo) * s) / (sweep - 1));
+      sweepMs[t.name].push((performance.now() - t0) / sweep);
+    }
+  }
+  const first = Object.fromEntries(ts.map((t) => [t.name, t.first.wall]));
+  for (const t of ts) t.worker.terminate();
+  return { ready, rows, sweepMs, first };
 };
 
-async function timeChromium(sizes, repeats, counts, sweep) {
+async function timeChromium(sizes, repeats, targets, sweep, sweeps) {
   const { chromium } = await importPlaywright();
   const volumes = new Map();
   const runs = [];
@@ -235,6 +284,7 @@ async function timeChromium(sizes, repeats, counts, sweep) {
       runs.push({ key: `${vol.name}_${n}`, n, vol });
     }
   }
+  const load0 = loadavg().map((x) => x.toFixed(2)).join(' '); // other work on the machine shows in the figures
   const server = await serve(volumes);
   const browser = await chromium.launch({
     executablePath: '/usr/bin/chromium',
@@ -244,34 +294,34 @@ async function timeChromium(sizes, repeats, counts, sweep) {
     const page = await browser.newPage();
     const base = `http://127.0.0.1:${server.address().port}`;
     await page.goto(`${base}/web/mc.js`);
+    console.log(`targets ${targets.join(', ')}, timed in turns round by round in one page;`);
     console.log(`round trip: post extract -> mesh on the GPU (uploaded, getError), best and median of ${repeats};`);
-    console.log(`upload: its GPU part (median); worker: extraction in the worker(s), slowest slab (median);`);
-    console.log(`sweep: ms per isovalue over ${sweep} isovalues; x1: round trip of one worker / this one (medians);`);
-    console.log('wasm-wk / js-wk: one worker with the wasm engine / kept to mc.js; pool: MeshPool, its workers wasm');
-    console.log('volume size   iso  triangles  target   best_ms  median_ms  upload  worker  sweep_ms    x1');
+    console.log('upload: its GPU part (median); slabs: each slab\'s extraction in its worker (medians);');
+    console.log(`sweep: ms per isovalue over ${sweep} isovalues, median of ${sweeps} sweeps; x1: the first target's median / this one's;`);
+    console.log('first: the first extraction of the volume (ms, round trip)');
+    console.log('volume size   iso  triangles  target   engine  best_ms  median_ms  upload  slabs_ms         sweep_ms  first    x1');
+    const pad = (x, n, d = 2) => (x === undefined ? '' : typeof x === 'number' ? x.toFixed(d) : String(x)).padStart(n);
     for (const { key, n, vol } of runs) {
-      const single = new Map();
-      let singleSweep;
-      for (const workers of [0, -1, ...counts]) {
-        const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
-          vol.isovalues, repeats, workers, sweep]);
-        const label = workers <= 0 ? `${got.ready.engine}-wk` : `pool${got.ready.workers}`;
-        if (workers === 0) singleSweep = got.sweepMs;
-        got.rows.forEach(({ iso, got: rounds }, q) => {
+      const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
+        vol.isovalues, repeats, targets, sweep, sweeps]);
+      const baseline = targets[0];
+      for (const { iso, got: byTarget } of got.rows) {
+        for (const [q, name] of targets.entries()) {
+          const rounds = byTarget[name];
           const wall = median(rounds.map((r) => r.wall));
-          if (workers === 0) single.set(iso, wall);
-          const sweepCol = q === 0 ? got.sweepMs.toFixed(2) : '';
-          const ratio = q === 0 ? `${(singleSweep / got.sweepMs).toFixed(2)}s ` : '';
+          const slabs = rounds[0].own.map((_, p) => median(rounds.map((r) => r.own[p])).toFixed(2)).join('/');
+          const sweepMs = iso === vol.isovalues[0] && got.sweepMs[name].length ? median(got.sweepMs[name]) : undefined;
+          const firstMs = iso === vol.isovalues[0] ? got.first[name] : undefined;
+          const ratio = median(byTarget[baseline].map((r) => r.wall)) / wall;
           console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
-            `${String(rounds[0].triangles).padStart(9)}  ${label.padEnd(7)}  ${Math.min(...rounds.map((r) => r.wall)).toFixed(2).padStart(7)}  ` +
-            `${wall.toFixed(2).padStart(9)}  ${median(rounds.map((r) => r.upload)).toFixed(2).padStart(6)}  ` +
-            `${median(rounds.map((r) => r.own)).toFixed(2).padStart(6)}  ${sweepCol.padStart(8)}  ` +
-            `${(single.get(iso) / wall).toFixed(2).padStart(5)} ${ratio}`);
-        });
+            `${String(rounds[0].triangles).padStart(9)}  ${name.padEnd(7)}  ${rounds[0].engine.padEnd(6)}  ` +
+            `${pad(Math.min(...rounds.map((r) => r.wall)), 7)}  ${pad(wall, 9)}  ${pad(median(rounds.map((r) => r.upload)), 6)}  ` +
+            `${slabs.padEnd(15)}  ${pad(sweepMs, 8)}  ${pad(firstMs, 6, 1)}  ${pad(ratio, 5)}` + (q === 0 ? '' : ''));
+        }
       }
     }
     console.log(`navigator.hardwareConcurrency = ${await page.evaluate(() => navigator.hardwareConcurrency)}; ` +
-      `"Ns" after x1: the sweep's ratio`);
+      `load average at the start ${load0}, at the end ${loadavg().map((x) => x.toFixed(2)).join(' ')}`);
   } finally {
     await browser.close();
     server.close();
@@ -282,8 +332,8 @@ async function main() {
   const args = process.argv.slice(2);
   if (args[0] === '--chromium') {
     const sizes = (args[1] || '64,128,256').split(',').map(Number);
-    const counts = (args[3] || '2').split(',').map(Number);
-    await timeChromium(sizes, Number(args[2] || 10), counts, Number(args[4] || 16));
+    const targets = (args[3] || 'wasm,pool2').split(',');
+    await timeChromium(sizes, Number(args[2] || 10), targets, Number(args[4] || 16), Number(args[5] || 3));
   } else {
     timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));
   }
