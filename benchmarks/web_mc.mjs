@@ -2,7 +2,7 @@
 // field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
-//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [workers=2] [sweep=16]
+//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2] [sweep=16] [sweeps=3]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
@@ -16,11 +16,13 @@
 // CPU ms (and of their index builds).
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (render.js's
-// GpuMesh) and handed back, for one mc-worker.js and for MeshPool with each worker count: best and
-// median wall ms, the upload's and the workers' own ms, a sweep's ms per isovalue, and the one
-// worker's round trip over each target's (measured in the same run). The worker's engine is wasm
-// where it loads; `js-worker` is the same worker made to use mc.js (its wasm import blocked by
-// the server), so the engines are compared in the same run.
+// GpuMesh) and handed back, for each target on the same volume in one page, the targets taking
+// turns round by round: 'wasm' (one mc-worker.js, wasm engine), 'js' (the same worker kept to
+// mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N
+// with slabs re-cut per isovalue to split its active bricks evenly, outside the timings: what
+// such balancing could gain at best). Prints best and median wall ms, the upload's and each slab's
+// own ms, a sweep's ms per isovalue, the first extraction of the volume, the first target's round
+// trip over each one's, and the load average (other work on a 2-core machine shows in the figures).
 import { execFileSync } from 'node:child_process';
 import { existsSync, mkdirSync, readFileSync, readdirSync, writeFileSync } from 'node:fs';
 import { createServer } from 'node:http';

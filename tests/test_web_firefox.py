@@ -162,7 +162,7 @@ def test_headless_firefox_without_webgl_says_so_plainly(tmp_path, baked_job):
 
 
 def test_a_pool_of_slab_workers_gives_the_single_workers_surface_in_firefox(firefox, baked_job):
-    """?workers=2 (what a 4+ core machine gets) splits extraction over module workers in z slabs."""
+    """?workers=2 splits extraction over module workers in z slabs, as a pool does by default on more cores."""
     url, job_id = baked_job
     isovalues = firefox.evaluate("window.illumgrid.isovalues")
     probes = [0.8 * isovalues[0] + 0.2 * isovalues[-1], 0.3 * isovalues[0] + 0.7 * isovalues[-1]]

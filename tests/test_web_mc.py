@@ -680,3 +680,42 @@ def test_gpu_mesh_draws_parts_as_the_one_mesh_they_make():
     np.testing.assert_array_equal(split, whole, err_msg="three parts drew otherwise than the one mesh")
     np.testing.assert_array_equal(half_alone, half, err_msg="parts in reused buffers drew otherwise")
     assert (half[..., :3] > 0).any(axis=2).mean() < 0.6 * covered, "the half fan should cover half as much"
+
+
+EXPLICIT_SLABS_SCRIPT = """async ([values, dims, spacing, origin, iso, slabs]) => {
+  const { MeshPool } = await import('/mc-pool.js');
+  const pool = new MeshPool('/mc-worker.js', { workers: 2 });
+  const next = () => new Promise((resolve) => { pool.onmessage = (e) => resolve(e.data); });
+  const run = async (cuts) => {
+    pool.slabs = cuts;
+    let reply = next();
+    pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin });
+    const ready = await reply;
+    reply = next();
+    pool.postMessage({ type: 'extract', iso, id: 1 });
+    const m = await reply;
+    return { workers: ready.workers, triangles: m.parts.map((q) => q.triangleCount) };
+  };
+  const even = await run(null);
+  const given = await run(slabs);
+  let refused = null;
+  try { pool.slabs = [[0, 10], [10, dims[2] - 1]]; pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin }); }
+  catch (e) { refused = e.name; }
+  pool.terminate();
+  return { even, given, refused };
+}"""
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_mesh_pool_cuts_the_slabs_it_is_given_and_refuses_unaligned_ones():
+    v = volumes()["folded"]
+    D = v.values.shape[0]
+    with chromium_page() as page:
+        got = page.evaluate(EXPLICIT_SLABS_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
+                                                    list(v.origin), 0.5, [[0, 12], [12, D - 1]]])
+    assert got["even"]["workers"] == got["given"]["workers"] == 2
+    assert sum(got["given"]["triangles"]) == sum(got["even"]["triangles"]) > 1000
+    assert got["given"]["triangles"][0] < got["even"]["triangles"][0], \
+        f"a slab of 12 layers should hold fewer triangles than half the volume: {got}"
+    assert got["refused"] == "RangeError", "slabs starting off a brick layer should be refused"

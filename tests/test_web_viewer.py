@@ -478,7 +478,7 @@ def test_resting_view_averages_light_sets_and_a_change_restarts(viewer):
 
 
 def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(browser, fake_service, viewer):
-    """?workers=2 extracts over two z slabs (what a 4+ core machine gets by default)."""
+    """?workers=2 extracts over two z slabs, as a pool of slab workers does by default on more cores."""
     single, _ = viewer
     page, errors = open_page(browser, fake_service["url"] + "/view/done1?frames=1&workers=2")
     try:
