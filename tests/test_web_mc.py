@@ -682,28 +682,39 @@ def test_gpu_mesh_draws_parts_as_the_one_mesh_they_make():
     assert (half[..., :3] > 0).any(axis=2).mean() < 0.6 * covered, "the half fan should cover half as much"
 
 
-EXPLICIT_SLABS_SCRIPT = """async ([values, dims, spacing, origin, iso, slabs]) => {
+# A MeshPool of 2 on one volume, once per entry of `cuts` (pool.slabs: null for zSlabs'), one
+# isovalue each; then, with `bad` cuts, the error posting a volume throws (null if none).
+POOL_RUNS_SCRIPT = """async ([values, dims, spacing, origin, iso, cuts, bad]) => {
   const { MeshPool } = await import('/mc-pool.js');
   const pool = new MeshPool('/mc-worker.js', { workers: 2 });
   const next = () => new Promise((resolve) => { pool.onmessage = (e) => resolve(e.data); });
-  const run = async (cuts) => {
-    pool.slabs = cuts;
+  const runs = [];
+  for (const slabs of cuts) {
+    pool.slabs = slabs;
     let reply = next();
     pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin });
     const ready = await reply;
     reply = next();
     pool.postMessage({ type: 'extract', iso, id: 1 });
     const m = await reply;
-    return { workers: ready.workers, triangles: m.parts.map((q) => q.triangleCount) };
-  };
-  const even = await run(null);
-  const given = await run(slabs);
+    runs.push({ ready, type: m.type, engine: m.engine, triangles: m.parts.map((q) => q.triangleCount),
+      indices: Array.from(m.indices) });
+  }
   let refused = null;
-  try { pool.slabs = [[0, 10], [10, dims[2] - 1]]; pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin }); }
-  catch (e) { refused = e.name; }
+  if (bad) {
+    pool.slabs = bad;
+    try { pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin }); }
+    catch (e) { refused = e.name; }
+  }
   pool.terminate();
-  return { even, given, refused };
+  return { runs, refused };
 }"""
+
+
+def pool_runs(page, volume: Volume, iso: float, cuts, bad=None) -> dict:
+    """POOL_RUNS_SCRIPT on `volume` in `page`: {'runs': [...], 'refused': error name or None}."""
+    return page.evaluate(POOL_RUNS_SCRIPT, [volume.values.ravel().tolist(), list(volume.shape_xyz),
+                                            list(volume.spacing), list(volume.origin), iso, cuts, bad])
 
 
 @pytest.mark.browser
@@ -712,10 +723,10 @@ def test_mesh_pool_cuts_the_slabs_it_is_given_and_refuses_unaligned_ones():
     v = volumes()["folded"]
     D = v.values.shape[0]
     with chromium_page() as page:
-        got = page.evaluate(EXPLICIT_SLABS_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
-                                                    list(v.origin), 0.5, [[0, 12], [12, D - 1]]])
-    assert got["even"]["workers"] == got["given"]["workers"] == 2
-    assert sum(got["given"]["triangles"]) == sum(got["even"]["triangles"]) > 1000
-    assert got["given"]["triangles"][0] < got["even"]["triangles"][0], \
+        got = pool_runs(page, v, 0.5, [None, [[0, 12], [12, D - 1]]], bad=[[0, 10], [10, D - 1]])
+    even, given = got["runs"]
+    assert even["ready"]["workers"] == given["ready"]["workers"] == 2
+    assert sum(given["triangles"]) == sum(even["triangles"]) > 1000
+    assert given["triangles"][0] < even["triangles"][0], \
         f"a slab of 12 layers should hold fewer triangles than half the volume: {got}"
     assert got["refused"] == "RangeError", "slabs starting off a brick layer should be refused"

@@ -18,7 +18,8 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from tests.test_web_mc import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, Mesh, area_and_volume, centre,
-                               chromium_page, exact_sample_near, isovalues_for, skimage_mesh, volumes, world_grid)
+                               chromium_page, exact_sample_near, isovalues_for, pool_runs, skimage_mesh, volumes,
+                               world_grid)
 from worker.volume import Volume
 
 REPO = Path(__file__).resolve().parent.parent
@@ -261,33 +262,17 @@ def test_worker_in_chromium_extracts_with_wasm_and_gives_the_js_mesh(tmp_path):
     assert blocked["meshes"][0]["indices"] == got["meshes"][0]["indices"]
 
 
-POOL_ENGINE_SCRIPT = """async ([values, dims, spacing, origin, iso]) => {
-  const { MeshPool } = await import('/mc-pool.js');
-  const pool = new MeshPool('/mc-worker.js', { workers: 2 });
-  const next = () => new Promise((resolve) => { pool.onmessage = (e) => resolve(e.data); });
-  let reply = next();
-  pool.postMessage({ type: 'volume', data: new Float32Array(values), dims, spacing, origin });
-  const ready = await reply;
-  reply = next();
-  pool.postMessage({ type: 'extract', iso, id: 1 });
-  const m = await reply;
-  pool.terminate();
-  return { ready, mesh: { type: m.type, engine: m.engine, parts: m.parts.length, indices: Array.from(m.indices) } };
-}"""
-
-
 @pytest.mark.browser
 @needs_chromium
 def test_mesh_pool_passes_its_workers_engine_through():
     v = volumes()["torus"]
-    args = [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing), list(v.origin), 0.0]
     with chromium_page() as page:
-        got = page.evaluate(POOL_ENGINE_SCRIPT, args)
+        (got,) = pool_runs(page, v, 0.0, [None])["runs"]
         page.route("**/mc.wasm", lambda route: route.fulfill(status=404, body="gone"))
-        blocked = page.evaluate(POOL_ENGINE_SCRIPT, args)
+        (blocked,) = pool_runs(page, v, 0.0, [None])["runs"]
     assert got["ready"]["workers"] == 2, f"the torus should be split over 2 slabs: {got['ready']}"
     assert got["ready"]["engine"] == "wasm" and got["ready"].get("engineNote") is None, got["ready"]
-    assert (got["mesh"]["type"], got["mesh"]["engine"], got["mesh"]["parts"]) == ("mesh", "wasm", 2)
+    assert (got["type"], got["engine"], len(got["triangles"])) == ("mesh", "wasm", 2)
     assert blocked["ready"]["engine"] == "js" and "wasm" in blocked["ready"]["engineNote"], blocked["ready"]
-    assert blocked["mesh"]["engine"] == "js"
-    assert blocked["mesh"]["indices"] == got["mesh"]["indices"], "the pool's js and wasm meshes differ"
+    assert blocked["engine"] == "js"
+    assert blocked["indices"] == got["indices"], "the pool's js and wasm meshes differ"

@@ -2,7 +2,8 @@
 
 A small HTTP server in this file serves web/ (subfolders included, so the wasm engine loads as
 users get it) and fake jobs under the service's routes (`/view/{id}`, `/web/*`, `/jobs/{id}`,
-`/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's grid.exr is written by worker/gridfile.py around a scene built by worker/scene.py.
+`/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's grid.exr is written by worker/gridfile.py
+around a scene built by worker/scene.py.
 """
 from __future__ import annotations
 
