@@ -55,6 +55,19 @@ async function main() {
   start(data);
 }
 
+/**
+ * A function that takes a time in ms and returns the mean of the last `n` it took: browsers whose
+ * performance.now() steps by 1 ms (Firefox) time a short frame as 0 or 1, their mean as it is.
+ */
+function recentMean(n) {
+  const last = [];
+  return (ms) => {
+    last.push(ms);
+    if (last.length > n) last.shift();
+    return last.reduce((a, b) => a + b, 0) / last.length;
+  };
+}
+
 function exposureBase(data) {
   // Put the walls' (or grid's) mean luminance near the middle of the tone curve.
   const src = data.walls?.total ?? null;
@@ -107,6 +120,8 @@ function start(data) {
   let dirty = true;
   let rafPending = false;
   let frameMs = 0;
+  const meanFrameMs = recentMean(16);
+  const meanExtractMs = recentMean(8);
   const frameWaiters = [];     // resolved after the next frame
   const drawnWaiters = [];     // resolved once one whole light set is shown
   const convergedWaiters = []; // resolved once the resting view has stopped refining
@@ -132,7 +147,7 @@ function start(data) {
     if (!dirty) return;
     dirty = false;
     drawNow();
-    setReadout('frame-ms', frameMs.toFixed(1));
+    setReadout('frame-ms', meanFrameMs(frameMs).toFixed(1));
     setReadout('shadow-samples', String(renderer.samplesShown()));
     if (renderer.refining()) requestDraw();
     while (frameWaiters.length) frameWaiters.shift()();
@@ -174,11 +189,11 @@ function start(data) {
     extract();
   };
   try {
-    // Slabs over several workers pay off from 4 cores (measured: not on 2, where the copies and
-    // the merge cost more than the split saves); ?workers=N overrides.
+    // Slabs over several workers pay off from 2 cores (measured on 2: a pool of 2 wasm workers
+    // sweeps the head at 128^3 and 256^3 1.3-1.5x faster than one); ?workers=N overrides.
     const asked = Number(new URLSearchParams(location.search).get('workers'));
     const cores = navigator.hardwareConcurrency || 1;
-    const count = asked > 0 ? asked : (cores >= 4 ? Math.min(cores - 1, MAX_WORKERS) : 1);
+    const count = asked > 0 ? asked : (cores >= 2 ? Math.min(Math.max(2, cores - 1), MAX_WORKERS) : 1);
     worker = count > 1
       ? new MeshPool('/web/mc-worker.js', { workers: count })
       : new Worker('/web/mc-worker.js', { type: 'module' });
@@ -210,7 +225,7 @@ function start(data) {
           parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
         meshIso = m.iso;
         triangles = m.triangleCount;
-        setReadout('extract-ms', Number(m.ms).toFixed(1));
+        setReadout('extract-ms', meanExtractMs(Number(m.ms)).toFixed(1));
         setReadout('triangles', String(triangles));
         requestDraw();
         for (let i = isoWaiters.length - 1; i >= 0; i--) {
