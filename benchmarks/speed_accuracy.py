@@ -51,6 +51,8 @@ LIGHT_FULL = {
                               "transport": {"samples": 32}},
     "uniform48 r64 s16": {"isovalues": {"method": "uniform", "count": 48}, "grid": {"resolution": 64},
                           "transport": {"samples": 16}},
+    "uniform24 r64 s32": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
+                          "transport": {"samples": 32}},
     "uniform24 r64 s64": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
                           "transport": {"samples": 64}},
     "uniform24 r128 s32": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 128},
@@ -58,7 +60,7 @@ LIGHT_FULL = {
 }
 LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
-                                          "uniform24 r64 s16")}
+                                          "uniform24 r64 s16", "uniform24 r64 s32")}
 LIGHT_QUICK = {"adaptive r32 s16": LIGHT_FULL["adaptive r32 s16"],
                "adaptive r32 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 32}, "transport": {"samples": 4}}}
 # ... and ways of turning one illumination into a grid and looking it up (cheap: no tracing);
