@@ -39,25 +39,35 @@ class Mesh:
     faces: np.ndarray
 
 
-def run_mc(volume: Volume, isovalues, tmp: Path, slab=None) -> list[Mesh]:
-    """Extract every isovalue of `volume` with web/mc.js (one node process, buffers reused)."""
+def run_node(script: Path, volume: Volume, isovalues, tmp: Path, slab=None):
+    """Write `volume` and its frame to `tmp`, run `script` (node) on them; its summary.json."""
     tmp.mkdir(parents=True, exist_ok=True)
     volume.values.tofile(tmp / "volume.f32")
     meta = {"dims": list(volume.shape_xyz), "spacing": list(volume.spacing), "origin": list(volume.origin),
             "isovalues": [float(c) for c in isovalues], "slab": slab}
     (tmp / "meta.json").write_text(json.dumps(meta))
-    done = subprocess.run([NODE, str(CLI), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
+    done = subprocess.run([NODE, str(script), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
                           capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, f"mc_cli.mjs failed:\n{done.stderr}"
-    summary = json.loads((tmp / "summary.json").read_text())
+    assert done.returncode == 0, f"{script.name} failed:\n{done.stderr}"
+    return json.loads((tmp / "summary.json").read_text())
+
+
+def read_meshes(summary: list[dict], stems) -> list[Mesh]:
+    """The meshes a node script wrote as `<stem>.positions.f32`, `.normals.f32`, `.indices.u32`."""
     meshes = []
-    for n, s in enumerate(summary):
-        p = np.fromfile(tmp / f"mesh_{n}.positions.f32", np.float32).reshape(-1, 3)
-        nn = np.fromfile(tmp / f"mesh_{n}.normals.f32", np.float32).reshape(-1, 3)
-        f = np.fromfile(tmp / f"mesh_{n}.indices.u32", np.uint32).reshape(-1, 3).astype(np.int64)
+    for s, stem in zip(summary, stems):
+        p = np.fromfile(f"{stem}.positions.f32", np.float32).reshape(-1, 3)
+        nn = np.fromfile(f"{stem}.normals.f32", np.float32).reshape(-1, 3)
+        f = np.fromfile(f"{stem}.indices.u32", np.uint32).reshape(-1, 3).astype(np.int64)
         assert len(p) == s["vertexCount"] and len(f) == s["triangleCount"]
         meshes.append(Mesh(p, nn, f))
     return meshes
+
+
+def run_mc(volume: Volume, isovalues, tmp: Path, slab=None) -> list[Mesh]:
+    """Extract every isovalue of `volume` with web/mc.js (one node process, buffers reused)."""
+    summary = run_node(CLI, volume, isovalues, tmp, slab)
+    return read_meshes(summary, [tmp / f"mesh_{n}" for n in range(len(summary))])
 
 
 def area_and_volume(positions: np.ndarray, faces: np.ndarray) -> tuple[float, float]:

@@ -18,7 +18,8 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from tests.test_web_mc import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, Mesh, area_and_volume, centre,
-                               chromium_page, exact_sample_near, isovalues_for, pool_runs, skimage_mesh, volumes,
+                               chromium_page, exact_sample_near, isovalues_for, pool_runs, read_meshes, run_node,
+                               skimage_mesh, volumes,
                                world_grid)
 from worker.volume import Volume
 
@@ -32,28 +33,12 @@ pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not ins
 
 def run_both(volume: Volume, isovalues, tmp: Path, slab=None) -> dict:
     """Extract every isovalue with both engines; {'js': [Mesh], 'wasm': [Mesh], 'summary': ...}."""
-    tmp.mkdir(parents=True, exist_ok=True)
-    volume.values.tofile(tmp / "volume.f32")
-    meta = {"dims": list(volume.shape_xyz), "spacing": list(volume.spacing), "origin": list(volume.origin),
-            "isovalues": [float(c) for c in isovalues], "slab": slab}
-    (tmp / "meta.json").write_text(json.dumps(meta))
-    done = subprocess.run([NODE, str(COMPARE), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, f"mc_wasm_compare.mjs failed:\n{done.stderr}"
-    summary = json.loads((tmp / "summary.json").read_text())
+    summary = run_node(COMPARE, volume, isovalues, tmp, slab)
     out = {"summary": summary}
     for engine in ("js", "wasm"):
-        if "error" in summary[engine]:
-            continue
-        meshes = []
-        for n, s in enumerate(summary[engine]["meshes"]):
-            stem = tmp / f"{engine}_{n}"
-            p = np.fromfile(f"{stem}.positions.f32", np.float32).reshape(-1, 3)
-            nn = np.fromfile(f"{stem}.normals.f32", np.float32).reshape(-1, 3)
-            f = np.fromfile(f"{stem}.indices.u32", np.uint32).reshape(-1, 3).astype(np.int64)
-            assert (len(p), len(f)) == (s["vertexCount"], s["triangleCount"])
-            meshes.append(Mesh(p, nn, f))
-        out[engine] = meshes
+        if "error" not in summary[engine]:
+            meshes = summary[engine]["meshes"]
+            out[engine] = read_meshes(meshes, [tmp / f"{engine}_{n}" for n in range(len(meshes))])
     return out
 
 

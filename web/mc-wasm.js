@@ -19,7 +19,7 @@
  * extraction copies its mesh out of linear memory into the grow-only buffers of `out`, plain
  * ArrayBuffers a worker can transfer.
  */
-import { BRICK, VolumeShapeError, VolumeValueError, caseTable } from './mc.js';
+import { BRICK, VolumeShapeError, VolumeValueError, caseTable, checkExtract, checkVolume } from './mc.js';
 
 export { BRICK, VolumeShapeError, VolumeValueError };
 
@@ -52,18 +52,6 @@ class WasmMemoryError extends RangeError {
   constructor(message) {
     super(message);
     this.name = 'WasmMemoryError';
-  }
-}
-
-function checkVolume(volume, dims) {
-  if (!(volume instanceof Float32Array)) throw new VolumeShapeError('volume must be a Float32Array');
-  if (!dims || dims.length !== 3) throw new VolumeShapeError('dims must be [W, H, D]');
-  const [W, H, D] = dims;
-  for (const n of dims) {
-    if (!Number.isInteger(n) || n < 2) throw new VolumeShapeError(`dims ${dims} must be integers >= 2`);
-  }
-  if (volume.length !== W * H * D) {
-    throw new VolumeShapeError(`dims ${W}x${H}x${D} need ${W * H * D} samples, volume has ${volume.length}`);
   }
 }
 
@@ -164,23 +152,7 @@ function grow(array, needed) {
  * WasmMemoryError (a RangeError) if linear memory cannot grow to hold the mesh.
  */
 export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
-  checkVolume(volume, dims);
-  const [W, H, D] = dims;
-  if (!index || !index.dims || index.dims[0] !== W || index.dims[1] !== H || index.dims[2] !== D) {
-    throw new VolumeShapeError(`index was built for dims ${index && index.dims}, volume has ${dims}`);
-  }
-  if (!spacing || spacing.length !== 3 || !spacing.every((s) => s > 0 && s < Infinity)) {
-    throw new VolumeShapeError(`spacing ${spacing} must be 3 positive numbers`);
-  }
-  if (!origin || origin.length !== 3 || !origin.every(Number.isFinite)) {
-    throw new VolumeShapeError(`origin ${origin} must be 3 finite numbers`);
-  }
-  const [kStart, kEnd] = slab || [0, D - 1];
-  if (!(Number.isInteger(kStart) && Number.isInteger(kEnd) && kStart % BRICK === 0 && kStart >= 0 &&
-        kStart <= kEnd && kEnd <= D - 1)) {
-    throw new VolumeShapeError(`slab ${slab} must be cell layers [kStart, kEnd] with kStart a multiple of ` +
-      `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
-  }
+  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab);
   const result = out || {};
   const buffers = result.buffers ||
     { positions: new Float32Array(0), normals: new Float32Array(0), indices: new Uint32Array(0) };

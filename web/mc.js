@@ -169,7 +169,8 @@ export const caseTable = CASES;
 // ---------------------------------------------------------------------------------------------
 // The brick index
 
-function checkVolume(volume, dims) {
+/** Throws VolumeShapeError unless `volume` is a Float32Array of W*H*D samples, each dim >= 2. */
+export function checkVolume(volume, dims) {
   if (!(volume instanceof Float32Array)) throw new VolumeShapeError('volume must be a Float32Array');
   if (!dims || dims.length !== 3) throw new VolumeShapeError('dims must be [W, H, D]');
   const [W, H, D] = dims;
@@ -321,6 +322,31 @@ function createBuffers() {
 }
 
 /**
+ * The checks `extract` makes of its arguments (shared by the wasm engine, web/mc-wasm.js).
+ * Returns the slab's cell layers [kStart, kEnd]; throws VolumeShapeError or VolumeValueError.
+ */
+export function checkExtract(volume, dims, spacing, origin, index, slab) {
+  checkVolume(volume, dims);
+  const [W, H, D] = dims;
+  if (!index || !index.dims || index.dims[0] !== W || index.dims[1] !== H || index.dims[2] !== D) {
+    throw new VolumeShapeError(`index was built for dims ${index && index.dims}, volume has ${dims}`);
+  }
+  if (!spacing || spacing.length !== 3 || !spacing.every((s) => s > 0 && s < Infinity)) {
+    throw new VolumeShapeError(`spacing ${spacing} must be 3 positive numbers`);
+  }
+  if (!origin || origin.length !== 3 || !origin.every(Number.isFinite)) {
+    throw new VolumeShapeError(`origin ${origin} must be 3 finite numbers`);
+  }
+  const [kStart, kEnd] = slab || [0, D - 1];
+  if (!(Number.isInteger(kStart) && Number.isInteger(kEnd) && kStart % BRICK === 0 && kStart >= 0 &&
+        kStart <= kEnd && kEnd <= D - 1)) {
+    throw new VolumeShapeError(`slab ${slab} must be cell layers [kStart, kEnd] with kStart a multiple of ` +
+      `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
+  }
+  return [kStart, kEnd];
+}
+
+/**
  * Extract the isosurface `f = iso` as an indexed triangle mesh in world coordinates.
  *
  * Parameters
@@ -349,23 +375,8 @@ function createBuffers() {
  * VolumeShapeError if the volume, dims, spacing, index or slab disagree.
  */
 export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
-  checkVolume(volume, dims);
+  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab);
   const [W, H, D] = dims;
-  if (!index || !index.dims || index.dims[0] !== W || index.dims[1] !== H || index.dims[2] !== D) {
-    throw new VolumeShapeError(`index was built for dims ${index && index.dims}, volume has ${dims}`);
-  }
-  if (!spacing || spacing.length !== 3 || !spacing.every((s) => s > 0 && s < Infinity)) {
-    throw new VolumeShapeError(`spacing ${spacing} must be 3 positive numbers`);
-  }
-  if (!origin || origin.length !== 3 || !origin.every(Number.isFinite)) {
-    throw new VolumeShapeError(`origin ${origin} must be 3 finite numbers`);
-  }
-  const [kStart, kEnd] = slab || [0, D - 1];
-  if (!(Number.isInteger(kStart) && Number.isInteger(kEnd) && kStart % BRICK === 0 && kStart >= 0 &&
-        kStart <= kEnd && kEnd <= D - 1)) {
-    throw new VolumeShapeError(`slab ${slab} must be cell layers [kStart, kEnd] with kStart a multiple of ` +
-      `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
-  }
   const result = out || {};
   const buffers = result.buffers || createBuffers();
   result.buffers = buffers;
