@@ -205,14 +205,26 @@ def pareto(points: list[tuple[float, float]]) -> list[int]:
     return front
 
 
+DEFAULT_CONFIG = "uniform24 r64 s16 bracket k16"  # what BakeSettings() bakes
+
+
 def chart(rows: list[dict], path: Path) -> None:
+    """Error against bake time, one panel per demo (2 columns), Pareto front dashed.
+
+    The hybrid front's points are numbered on the plot and named in a box beside them; the
+    default configuration is ringed.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     demos = list(dict.fromkeys(r["demo"] for r in rows))
-    fig, axes = plt.subplots(1, len(demos), figsize=(5.2 * len(demos), 4.6), squeeze=False)
-    for ax, demo in zip(axes[0], demos):
+    ncol = min(2, len(demos))
+    nrow = -(-len(demos) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(7.2 * ncol, 5.2 * nrow), squeeze=False)
+    for ax in axes.flat[len(demos):]:
+        ax.set_visible(False)
+    for ax, demo in zip(axes.flat, demos):
         mine = [r for r in rows if r["demo"] == demo]
         for mode in COLOURS:
             sel = [r for r in mine if r["mode"] == mode]
@@ -222,21 +234,31 @@ def chart(rows: list[dict], path: Path) -> None:
         pts = [(r["seconds"], max(r["error"], 1e-4)) for r in mine]
         front = pareto(pts)
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=0.8, label="Pareto front")
+        default = [i for i, r in enumerate(mine) if r["config"] == DEFAULT_CONFIG and r["mode"] == "hybrid"]
+        if default:
+            ax.scatter([pts[default[0]][0]], [pts[default[0]][1]], s=160, facecolors="none",
+                       edgecolors="r", linewidths=1.2, label="default (hybrid)")
         hybrid = [i for i, r in enumerate(mine) if r["mode"] == "hybrid"]
-        for n, j in enumerate(pareto([pts[i] for i in hybrid])):  # label the hybrid front, staggered
+        names = []
+        for n, j in enumerate(pareto([pts[i] for i in hybrid]), start=1):
             i = hybrid[j]
-            ax.annotate(mine[i]["config"], pts[i], fontsize=6, xytext=(4, -10 - 8 * (n % 3)),
-                        textcoords="offset points", color=COLOURS["hybrid"])
+            ax.annotate(str(n), pts[i], fontsize=7, xytext=(3, 3), textcoords="offset points",
+                        color="k")
+            names.append(f"{n}: {mine[i]['config']}  {pts[i][0]:.0f} s  {pts[i][1]:.1%}")
+        ax.text(0.16, 0.98, "hybrid front\n" + "\n".join(names), transform=ax.transAxes, fontsize=6,
+                va="top", ha="left", family="monospace",
+                bbox=dict(facecolor="white", alpha=0.8, edgecolor="0.8"))
         for goal in (0.05, 0.02):
             ax.axhline(goal, color="r", lw=0.5, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("bake time on 2 processes (s)")
         ax.set_ylabel("held-out relative RMS error of luminance")
-        ax.set_title(f"{demo} {mine[0]['size']}^3 (ref. stderr {mine[0]['reference_stderr']:.2%})", fontsize=9)
-        ax.legend(fontsize=7)
+        ax.set_title(f"{demo} {mine[0]['size']}^3 (ref. stderr {mine[0]['reference_stderr']:.2%}; goals 5 %, 2 % dotted)",
+                     fontsize=9)
+        ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    fig.savefig(path, dpi=120)
 
 
 def main() -> None:
