@@ -19,7 +19,7 @@
  * extraction copies its mesh out of linear memory into the grow-only buffers of `out`, plain
  * ArrayBuffers a worker can transfer.
  */
-import { BRICK, VolumeShapeError, VolumeValueError, caseTable, checkExtract, checkVolume } from './mc.js';
+import { BRICK, VolumeShapeError, VolumeValueError, caseTable, checkExtract, checkVolume, meshResult } from './mc.js';
 
 export { BRICK, VolumeShapeError, VolumeValueError };
 
@@ -173,10 +173,5 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
     buffers.normals.set(f32(wasm.mc_normals(), 3 * nv));
     buffers.indices.set(new Uint32Array(wasm.memory.buffer, wasm.mc_indices(), ni));
   }
-  result.positions = buffers.positions.subarray(0, 3 * nv);
-  result.normals = buffers.normals.subarray(0, 3 * nv);
-  result.indices = buffers.indices.subarray(0, ni);
-  result.vertexCount = nv;
-  result.triangleCount = ni / 3;
-  return result;
+  return meshResult(result, buffers, nv, ni);
 }

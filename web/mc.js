@@ -398,6 +398,14 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
   if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
     [nv, ni] = extractBricks(pass, index, buffers, kStart, kEnd);
   }
+  return meshResult(result, buffers, nv, ni);
+}
+
+/**
+ * Point `result` at the first `nv` vertices and `ni` indices of `buffers` (views, no copies).
+ * Shared by both engines' extract().
+ */
+export function meshResult(result, buffers, nv, ni) {
   result.positions = buffers.positions.subarray(0, 3 * nv);
   result.normals = buffers.normals.subarray(0, 3 * nv);
   result.indices = buffers.indices.subarray(0, ni);
