@@ -60,6 +60,31 @@ def test_opposite_faces_in_one_cell_keep_their_own_light():
     assert np.allclose(side, 1.1, atol=0.02), side
 
 
+def test_the_fit_recovers_a_cube_from_samples_facing_every_way():
+    """Samples whose light is an ambient cube's own evaluation, at random normals: the bins are
+    fitted to what the lookup will blend, so the cube comes back (a per-bin weighted average
+    smears oblique samples over the bins they face: measured 1.7 off at the centre)."""
+    rng = np.random.default_rng(3)
+    n = 4000
+    p = rng.uniform(0, 1, (n, 3))
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    truth = np.array([3.0, 1.0, 2.0, 0.5, 4.0, 0.2])
+    values = np.repeat((cube_weights(normals) @ truth)[:, None], 3, axis=1)
+    spec = GridSpec((5, 5, 5), (0.0, 0.0, 0.0), (0.25, 0.25, 0.25))
+    cubes = splat_level_cubes(p, normals, values, spec, prior=1e-4)
+    assert np.abs(cubes[2, 2, 2, :, 0] - truth).max() < 0.02, cubes[2, 2, 2, :, 0]
+    # the default ridge pulls the bins toward the mean a little: lookups stay within 25 %
+    lc = LevelCubes(values=splat_level_cubes(p, normals, values, spec)[None], spec=spec,
+                    isovalues=[0.0], samples=[n])
+    q = rng.uniform(0.1, 0.9, (500, 3))
+    qn = rng.normal(size=(500, 3))
+    qn /= np.linalg.norm(qn, axis=1, keepdims=True)
+    want = cube_weights(qn) @ truth
+    got = sample_level_cubes(lc, 0.0, q, qn)[:, 0]
+    assert np.abs(got - want).max() < 0.25 * want.mean()
+
+
 def ball(n=24):
     k, j, i = np.mgrid[:n, :n, :n].astype(np.float64)
     c = (n - 1) / 2

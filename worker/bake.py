@@ -306,7 +306,7 @@ def level_cubes(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> L
     results = sorted(results, key=lambda r: r.index)
 
     def one(r: LevelResult) -> np.ndarray:
-        return splat_level_cubes(r.points, r.normals, r.indirect, spec, k=g.neighbours,
+        return splat_level_cubes(r.points, r.normals, r.indirect, spec,  # its own k: a 6-bin fit
                                  smoothing=g.smoothing_cells * spec.cell)
 
     with ThreadPoolExecutor(max_workers=2) as pool:  # KD-tree queries and einsum release the GIL

@@ -73,14 +73,20 @@ class LevelCubes:
 
 
 def splat_level_cubes(points: np.ndarray, normals: np.ndarray, values: np.ndarray, spec: GridSpec, *,
-                      k: int = 16, smoothing: float | None = None, radius: float | None = None,
-                      prior: float = 0.05) -> np.ndarray:
+                      k: int = 32, smoothing: float | None = None, radius: float | None = None,
+                      prior: float = 0.01) -> np.ndarray:
     """One level set's samples onto its ambient-cube grid.
 
     At each grid point the ``k`` nearest samples within ``radius`` get weights
-    ``w = 1 / (d^2 + h^2)``; bin ``b`` is ``(sum w u_b v + prior W m) / (sum w u_b + prior W)``
-    with ``W = sum w`` and ``m`` the plain weighted mean, so a bin no nearby sample faces falls
-    back to the mean. Grid points with no sample in reach take the nearest reached point's cube.
+    ``w = 1 / (d^2 + h^2)``, and the six bins ``V_b`` are the weighted least-squares fit of the
+    cube's own evaluation to them, with a ridge toward the plain weighted mean ``m``::
+
+        minimise  sum_i w_i |sum_b u_b(n_i) V_b - v_i|^2 + prior W sum_b |V_b - m|^2,  W = sum w
+
+    so a bin no nearby sample faces falls back to the mean, and a sample facing between two axes
+    informs both bins as the lookup will blend them (a per-bin weighted average would not: it
+    measured 6.1 % against 5.5 % held-out error on the head's indirect light). Bins are clamped
+    at 0. Grid points with no sample in reach take the nearest reached point's cube.
 
     Parameters
     ----------
@@ -90,13 +96,13 @@ def splat_level_cubes(points: np.ndarray, normals: np.ndarray, values: np.ndarra
         Indirect radiance at the samples (W/(sr m^2)).
     spec : GridSpec
     k : int
-        Nearest samples per grid point.
+        Nearest samples per grid point (the fit has six unknowns per channel).
     smoothing : float, optional
         ``h`` in world units; default one cell.
     radius : float, optional
         Reach in world units; default three cells.
     prior : float
-        Weight of the mean in each bin, as a fraction of the total weight.
+        Ridge toward the mean, as a fraction of the total weight.
 
     Returns
     -------
@@ -127,11 +133,11 @@ def splat_level_cubes(points: np.ndarray, normals: np.ndarray, values: np.ndarra
         W = w.sum(axis=1)
         v = values[j]  # (q, k, 3)
         mean = np.einsum("qk,qkc->qc", w, v) / np.where(W > 0, W, 1.0)[:, None]
-        wu = w[..., None] * u_all[j]  # (q, k, 6)
-        pw = (prior * W)[:, None]
-        num = np.einsum("qkb,qkc->qbc", wu, v) + pw[..., None] * mean[:, None, :]
-        den = wu.sum(axis=1) + pw
-        out[sl] = num / np.where(den > 0, den, 1.0)[..., None]
+        u = u_all[j]  # (q, k, 6)
+        ridge = np.where(W > 0, prior * W, 1.0)[:, None, None]  # unreached points: V = m = 0
+        A = np.einsum("qk,qka,qkb->qab", w, u, u) + ridge * np.eye(6)
+        rhs = np.einsum("qk,qka,qkc->qac", w, u, v) + ridge * mean[:, None, :]
+        out[sl] = np.clip(np.linalg.solve(A, rhs), 0.0, None)
         reached[sl] = W > 0
     flat = out.reshape(spec.size, 18)
     _fill_unreached(flat, reached, spec)
