@@ -39,12 +39,13 @@ class Mesh:
     faces: np.ndarray
 
 
-def run_node(script: Path, volume: Volume, isovalues, tmp: Path, slab=None):
-    """Write `volume` and its frame to `tmp`, run `script` (node) on them; its summary.json."""
+def run_node(script: Path, volume: Volume, isovalues, tmp: Path, slab=None, **meta_extra):
+    """Write `volume` and its frame to `tmp`, run `script` (node) on them; its summary.json.
+    `meta_extra` goes into the script's META.json beside the frame (e.g. sampleBase)."""
     tmp.mkdir(parents=True, exist_ok=True)
     volume.values.tofile(tmp / "volume.f32")
     meta = {"dims": list(volume.shape_xyz), "spacing": list(volume.spacing), "origin": list(volume.origin),
-            "isovalues": [float(c) for c in isovalues], "slab": slab}
+            "isovalues": [float(c) for c in isovalues], "slab": slab, **meta_extra}
     (tmp / "meta.json").write_text(json.dumps(meta))
     done = subprocess.run([NODE, str(script), str(tmp / "volume.f32"), str(tmp / "meta.json"), str(tmp)],
                           capture_output=True, text=True, timeout=60)

@@ -31,9 +31,11 @@ CLANG = shutil.which("clang")
 pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not installed")
 
 
-def run_both(volume: Volume, isovalues, tmp: Path, slab=None) -> dict:
-    """Extract every isovalue with both engines; {'js': [Mesh], 'wasm': [Mesh], 'summary': ...}."""
-    summary = run_node(COMPARE, volume, isovalues, tmp, slab)
+def run_both(volume: Volume, isovalues, tmp: Path, slab=None, sample_base=0) -> dict:
+    """Extract every isovalue with both engines; {'js': [Mesh], 'wasm': [Mesh], 'summary': ...}.
+    Each extraction is also made in edge mode (sampleBase `sample_base`): `<engine>_<n>.edges.u32`
+    and `.edge_indices.u32` under `tmp`."""
+    summary = run_node(COMPARE, volume, isovalues, tmp, slab, sampleBase=sample_base)
     out = {"summary": summary}
     for engine in ("js", "wasm"):
         if "error" not in summary[engine]:
@@ -95,6 +97,70 @@ def test_surfaces_cut_by_the_border_thin_volumes_and_plateaus_match_js(tmp_path)
         got = run_both(volume, isos, tmp_path / str(k))
         assert_same_meshes(got, what)
         assert all(len(m.faces) > 0 for m in got["wasm"]), f"{what}: an empty mesh tests nothing"
+
+
+def edge_positions(volume: Volume, edges: np.ndarray, sample_base: int, c: float):
+    """World xyz of the vertices named by edge ids 3 (sample_base + s) + axis, placed where the
+    volume, linear along each edge, equals c (in double); and whether every edge is cut."""
+    W, H, _ = volume.shape_xyz
+    s = edges.astype(np.int64) // 3 - sample_base
+    axis = edges.astype(np.int64) % 3
+    f = volume.values.ravel().astype(np.float64)
+    step = np.array([1, W, W * H])[axis]
+    f0, f1 = f[s], f[s + step]
+    ijk = np.stack([s % W, (s // W) % H, s // (W * H)], axis=1).astype(np.float64)
+    ijk[np.arange(len(s)), axis] += (c - f0) / (f1 - f0)
+    return np.asarray(volume.origin) + ijk * np.asarray(volume.spacing), bool(np.all((f0 > c) != (f1 > c)))
+
+
+@pytest.mark.parametrize("case", ["folded", "cut by the border", "slab"])
+def test_edge_mode_names_the_cut_edge_of_every_vertex_of_the_mesh(tmp_path, case):
+    # Edge mode gives each vertex as its cut edge (for the GPU to place): both engines the same
+    # ids, the full mesh's triangles, and ids that put every vertex where the full mesh has it.
+    v = volumes()["sphere"] if case == "cut by the border" else volumes()["folded"]
+    if case == "cut by the border":
+        v = Volume(v.values + 8, v.spacing, v.origin)
+    slab = [8, 20] if case == "slab" else None
+    base = 5 * v.shape_xyz[0] * v.shape_xyz[1] if case == "slab" else 0
+    isos = [0.0, 4.0] if case == "cut by the border" else [0.5, -0.5]
+    got = run_both(v, isos, tmp_path, slab=slab, sample_base=base)
+    for n, (c, full) in enumerate(zip(isos, got["js"])):
+        read = lambda engine, part: np.fromfile(tmp_path / f"{engine}_{n}.{part}.u32", np.uint32)  # noqa: E731
+        edges, faces = read("js", "edges"), read("js", "edge_indices").reshape(-1, 3)
+        np.testing.assert_array_equal(read("wasm", "edges"), edges, err_msg=f"{case} c={c}: the engines' edge ids differ")
+        np.testing.assert_array_equal(read("wasm", "edge_indices").reshape(-1, 3), faces)
+        np.testing.assert_array_equal(faces, full.faces, err_msg=f"{case} c={c}: edge mode changed the triangles")
+        summary = got["summary"]["wasm"]["meshes"][n]["edgeMode"]
+        assert summary == {"vertexCount": len(full.positions), "positions": 0} and len(edges) > 100
+        positions, all_cut = edge_positions(v, edges, base, c)
+        assert all_cut, f"{case} c={c}: an edge id names an edge the surface does not cut"
+        np.testing.assert_allclose(positions, full.positions, rtol=0, atol=1e-5 * float(np.max(v.spacing)))
+
+
+def test_edge_ids_that_would_pass_32_bits_are_refused():
+    script = """
+      import * as js from './web/mc.js';
+      import * as wasm from './web/mc-wasm.js';
+      const volume = new Float32Array(27).map((_, i) => i);
+      const out = [];
+      for (const e of [js, wasm]) {
+        const idx = e.buildIndex(volume, [3, 3, 3]);
+        const top = Math.floor(2 ** 32 / 3) - 27;  // the largest base whose ids all fit 32 bits
+        for (const sampleBase of [top, top + 1, -1, 0.5]) {
+          try {
+            const m = e.extract(volume, [3, 3, 3], [1, 1, 1], [0, 0, 0], 13.5, idx, undefined, undefined, { edges: true, sampleBase });
+            out.push(m.edges.every((id) => id >= 3 * top && id < 2 ** 32) && m.vertexCount > 0 ? 'ok' : 'wrapped ids');
+          } catch (err) { out.push(err.name + ': ' + err.message); }
+        }
+      }
+      console.log(JSON.stringify(out));
+    """
+    done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    results = json.loads(done.stdout)
+    for engine in (results[:4], results[4:]):
+        assert engine[0] == "ok", engine[0]
+        assert all(r.startswith("VolumeShapeError") and "sampleBase" in r for r in engine[1:]), engine
 
 
 def test_z_slabs_match_js_slabs(tmp_path):

@@ -17,11 +17,13 @@
  *       the workers' engine ('wasm' or 'js', see mc-worker.js; 'mixed' if they differ) and
  *       engineNote the first worker's note on why wasm did not load (undefined with 'wasm').
  *
- *   page -> pool  {type: 'extract', iso, id}
+ *   page -> pool  {type: 'extract', iso, id, edges?}
  *   pool -> page  {type: 'mesh', id, iso, parts, positions, normals, indices, vertexCount,
  *                  triangleCount, ms, workerMs, engine}
  *       parts: each slab's mesh as its worker sent it, {positions, normals, indices, vertexCount,
- *       triangleCount}, from the lowest z, each part's indices counting its own vertices (a page
+ *       triangleCount}, with `edges` in edge mode (each slab's edge ids count the samples of the
+ *       whole volume: the pool gives each worker its slab's `sampleBase`, see mc-worker.js),
+ *       from the lowest z, each part's indices counting its own vertices (a page
  *       can upload the parts as they are and draw each with its attributes offset to its first
  *       vertex: no copy on the page's thread). positions / normals / indices: the parts merged
  *       into one mesh (world xyz, normals along -grad f, counter-clockwise seen from outside),
@@ -194,7 +196,7 @@ export class MeshPool extends EventTarget {
       const part = data.slice(s0 * WH, (s1 + 1) * WH);
       this._workers[p].postMessage({
         type: 'volume', data: part, dims: [W, H, s1 - s0 + 1], spacing,
-        origin: [origin[0], origin[1], origin[2] + s0 * spacing[2]], slab: [k0 - s0, k1 - s0],
+        origin: [origin[0], origin[1], origin[2] + s0 * spacing[2]], slab: [k0 - s0, k1 - s0], sampleBase: s0 * WH,
       }, [part.buffer]);
     });
   }
@@ -208,17 +210,18 @@ export class MeshPool extends EventTarget {
     }
     const workers = Array.from({ length: this._active }, (_, p) => p);
     this._queue({ kind: 'extract', id: m.id, iso: m.iso, left: workers.length, workers, parts: [], t0: performance.now() });
-    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id });
+    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id, edges: !!m.edges });
   }
 
   _recycle(m) {
     const parts = m.parts || [];
     parts.forEach((part, p) => {
-      if (p >= this._active || !part || !part.positions || !part.normals || !part.indices) return;
-      const { positions, normals, indices } = part;
-      const buffers = [positions.buffer, normals.buffer, indices.buffer];
-      if (buffers.some((b) => b.byteLength === 0)) return;
-      this._workers[p].postMessage({ type: 'recycle', positions, normals, indices }, buffers);
+      if (p >= this._active || !part) return;
+      const arrays = {};
+      for (const name of ['positions', 'normals', 'edges', 'indices']) {
+        if (part[name] && part[name].buffer.byteLength > 0) arrays[name] = part[name];
+      }
+      this._workers[p].postMessage({ type: 'recycle', ...arrays }, Object.values(arrays).map((a) => a.buffer));
     });
   }
 
@@ -264,7 +267,7 @@ export class MeshPool extends EventTarget {
   _emitMesh(request) {
     const parts = request.parts.map((m) => ({
       positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount,
-      triangleCount: m.triangleCount,
+      triangleCount: m.triangleCount, ...(m.edges ? { edges: m.edges } : {}),
     }));
     let merged = null;
     const whole = () => (merged ||= mergeMeshes(parts));
@@ -273,6 +276,7 @@ export class MeshPool extends EventTarget {
       get positions() { return whole().positions; },
       get normals() { return whole().normals; },
       get indices() { return whole().indices; },
+      get edges() { return whole().edges; },
       vertexCount: parts.reduce((n, m) => n + m.vertexCount, 0),
       triangleCount: parts.reduce((n, m) => n + m.triangleCount, 0),
       ms: performance.now() - request.t0, workerMs: request.parts.map((m) => m.ms),
@@ -291,40 +295,47 @@ function engineOf(replies) {
 }
 
 /**
- * One mesh from the slabs' meshes, in order: positions and normals concatenated, each part's
- * indices offset by the vertex count before it.
+ * One mesh from the slabs' meshes, in order: positions, normals and edges (in edge mode)
+ * concatenated, each part's indices offset by the vertex count before it.
  *
  * Parameters
  * ----------
- * parts : array of {positions: Float32Array (3n), normals: Float32Array (3n), indices: Uint32Array (3m)}
+ * parts : array of {positions: Float32Array (3n), normals: Float32Array (3n), indices: Uint32Array (3m),
+ *   vertexCount: n, edges?: Uint32Array (n)}
  *
  * Returns
  * -------
- * {positions, normals, indices, vertexCount, triangleCount}
+ * {positions, normals, indices, vertexCount, triangleCount, edges (in edge mode)}
  */
 export function mergeMeshes(parts) {
+  const edgeMode = parts.every((m) => m.edges);
   if (parts.length === 1) {
     const [m] = parts;
-    return { positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount, triangleCount: m.triangleCount };
+    return { positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount, triangleCount: m.triangleCount,
+      ...(edgeMode ? { edges: m.edges } : {}) };
   }
   let nv = 0;
   let ni = 0;
   for (const m of parts) {
-    nv += m.positions.length / 3;
+    nv += m.vertexCount;
     ni += m.indices.length;
   }
-  const positions = new Float32Array(3 * nv);
-  const normals = new Float32Array(3 * nv);
+  const positions = new Float32Array(edgeMode ? 0 : 3 * nv);
+  const normals = new Float32Array(edgeMode ? 0 : 3 * nv);
+  const edges = edgeMode ? new Uint32Array(nv) : undefined;
   const indices = new Uint32Array(ni);
   let v = 0;
   let i = 0;
   for (const m of parts) {
-    positions.set(m.positions, 3 * v);
-    normals.set(m.normals, 3 * v);
+    if (edgeMode) edges.set(m.edges, v);
+    else {
+      positions.set(m.positions, 3 * v);
+      normals.set(m.normals, 3 * v);
+    }
     const src = m.indices;
     for (let q = 0; q < src.length; q++) indices[i + q] = src[q] + v;
-    v += m.positions.length / 3;
+    v += m.vertexCount;
     i += src.length;
   }
-  return { positions, normals, indices, vertexCount: nv, triangleCount: ni / 3 };
+  return { positions, normals, indices, vertexCount: nv, triangleCount: ni / 3, ...(edgeMode ? { edges } : {}) };
 }

@@ -10,25 +10,29 @@
  *       `data.buffer`: the worker keeps it). Builds the brick index once; a later 'volume' replaces
  *       the volume. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
  *       [kStart, kEnd) of this volume (kStart a multiple of 4; see extract() in mc.js), as the
- *       workers of a MeshPool (mc-pool.js) do.
+ *       workers of a MeshPool (mc-pool.js) do; optional `sampleBase`: the samples before this
+ *       volume's first in the page's whole volume (a slab's offset, for edge ids).
  *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max], engine}
  *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample;
  *       engine: 'wasm' (mc-wasm.js) or 'js' (mc.js), whichever extracts; with 'js', engineNote says
  *       why the wasm engine did not load.
  *
- *   page -> worker  {type: 'extract', iso: number, id}
+ *   page -> worker  {type: 'extract', iso: number, id, edges?: boolean}
  *   worker -> page  {type: 'mesh', id, iso, positions: Float32Array (3n, world xyz),
  *                    normals: Float32Array (3n, unit, along -grad f, out of f > iso),
  *                    indices: Uint32Array (3m, counter-clockwise seen from outside),
  *                    vertexCount: n, triangleCount: m, ms, engine}
+ *       With `edges`, the mesh comes as `edges: Uint32Array (n)`, each vertex's cut edge
+ *       3 (sampleBase + sample) + axis (see extract in mc.js), and empty positions and normals:
+ *       for a page that places the vertices on the GPU from its own copy of the volume.
  *       The arrays are views from offset 0 of the worker's own output buffers, which are
  *       transferred, not copied (`array.buffer` may be longer than the view); ms is the extraction
  *       time in milliseconds. Requests are answered one by one, in order.
  *
- *   page -> worker  {type: 'recycle', positions, normals, indices}   (or {type: 'recycle', parts: [m]})
+ *   page -> worker  {type: 'recycle', positions, normals, edges, indices}   (or {type: 'recycle', parts: [m]})
  *       Optional, no reply: hands a mesh's arrays back once the page is done with them (uploaded to
  *       the GPU), transferring their buffers, so the next extraction writes into them instead of
- *       into freshly allocated memory.
+ *       into freshly allocated memory (any of the arrays may be left out).
  *
  *   worker -> page  {type: 'error', id, message, name}
  *       A message the worker could not serve (an 'extract' before any 'volume', a volume whose
@@ -48,8 +52,10 @@ const loaded = (typeof WebAssembly === 'object' ? import('./mc-wasm.js') : Promi
 
 let volume = null; // {data, dims, spacing, origin, index}
 let mesh; // the last extraction's result; its buffers are replaced after each reply
-let spare = null; // {positions, normals, indices} handed back by the page, for the next extraction
-let sentSizes = null; // lengths of the output buffers last transferred to the page
+/** A mesh's arrays by name, and their types. */
+const ARRAYS = { positions: Float32Array, normals: Float32Array, edges: Uint32Array, indices: Uint32Array };
+let spare = {}; // arrays handed back by the page, by name, for the next extractions
+let sentSizes = null; // {name: length} of the output buffers last transferred to the page
 
 /**
  * Extractions of a small made-up volume (a rippled ball in a 40^3 box) when the worker starts, while the
@@ -87,7 +93,7 @@ function onVolume(m) {
   const index = mc.buildIndex(m.data, m.dims);
   const indexMs = performance.now() - t0;
   volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index,
-    slab: m.slab ? [...m.slab] : undefined };
+    slab: m.slab ? [...m.slab] : undefined, sampleBase: m.sampleBase ?? 0 };
   mesh = undefined;
   sentSizes = null;
   self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi], engine, engineNote });
@@ -98,16 +104,18 @@ function onExtract(m) {
   const v = volume;
   if (sentSizes) replaceSentBuffers(mesh.buffers);
   const t0 = performance.now();
-  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
+  const edges = !!m.edges;
+  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab, { edges, sampleBase: v.sampleBase });
   const ms = performance.now() - t0;
   const { positions, normals, indices } = mesh;
   const b = mesh.buffers;
-  const sent = [b.positions, b.normals, b.indices];
+  // Only the arrays this mesh uses travel; the others stay for the next extraction.
+  const names = edges ? ['edges', 'indices'] : ['positions', 'normals', 'indices'];
   self.postMessage({
-    type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices,
+    type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices, ...(edges ? { edges: mesh.edges } : {}),
     vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms, engine,
-  }, sent.map((a) => a.buffer));
-  sentSizes = sent.map((a) => a.length);
+  }, names.map((name) => b[name].buffer));
+  sentSizes = Object.fromEntries(names.map((name) => [name, b[name].length]));
 }
 
 /**
@@ -116,21 +124,20 @@ function onExtract(m) {
  * the pages written cost).
  */
 function replaceSentBuffers(b) {
-  const [np, nn, ni] = sentSizes;
-  b.positions = spare ? spare.positions : new Float32Array(np);
-  b.normals = spare ? spare.normals : new Float32Array(nn);
-  b.indices = spare ? spare.indices : new Uint32Array(ni);
-  spare = null;
+  for (const [name, length] of Object.entries(sentSizes)) {
+    b[name] = spare[name] || new ARRAYS[name](length);
+    delete spare[name];
+  }
   sentSizes = null;
 }
 
 function onRecycle(m) {
   const part = m.parts ? m.parts[0] : m;
-  const ok = part && part.positions instanceof Float32Array && part.normals instanceof Float32Array &&
-    part.indices instanceof Uint32Array && part.positions.buffer.byteLength === part.normals.buffer.byteLength;
-  if (!ok) return;
-  const whole = (a) => new a.constructor(a.buffer); // the views' whole buffers
-  spare = { positions: whole(part.positions), normals: whole(part.normals), indices: whole(part.indices) };
+  if (!part) return;
+  for (const [name, type] of Object.entries(ARRAYS)) {
+    const a = part[name];
+    if (a instanceof type && a.buffer.byteLength > 0) spare[name] = new type(a.buffer); // the view's whole buffer
+  }
 }
 
 function onMessage(m) {

@@ -145,6 +145,57 @@ vec4 display(vec3 L) {
 }
 `;
 
+// An isosurface vertex placed on the GPU from its cut edge (mc.js's edge mode): the attribute
+// aEdge = 3 s + axis names the edge from sample s (C-order index i + W (j + H k)) to its neighbour
+// along axis; the vertex sits where the volume, linear along the edge, crosses uIso, and its normal
+// is mc.js's: central differences (one-sided at the border) at the edge's two samples, per world
+// unit, interpolated to the vertex and negated (along -grad f; where the gradient vanishes, the
+// edge's direction, against the side where f rises). The volume is an R32F 3D texture, texel (i, j, k)
+// = sample (i, j, k), read with texelFetch only (no filtering: exact samples). World xyz.
+const EDGE_VERTEX_GLSL = `
+uniform highp sampler3D uVolume;
+uniform ivec3 uVolDims;
+uniform vec3 uVolOrigin, uVolSpacing;
+uniform float uIso;
+in uint aEdge;
+vec3 aPos;
+vec3 aNormal;
+float sampleAt(ivec3 p) { return texelFetch(uVolume, p, 0).r; }
+vec3 gradientAt(ivec3 p) {
+  ivec3 hi = min(p + 1, uVolDims - 1), lo = max(p - 1, 0);
+  vec3 d = vec3(sampleAt(ivec3(hi.x, p.y, p.z)) - sampleAt(ivec3(lo.x, p.y, p.z)),
+                sampleAt(ivec3(p.x, hi.y, p.z)) - sampleAt(ivec3(p.x, lo.y, p.z)),
+                sampleAt(ivec3(p.x, p.y, hi.z)) - sampleAt(ivec3(p.x, p.y, lo.z)));
+  return d / (vec3(hi - lo) * uVolSpacing);
+}
+void edgeVertex(bool withNormal) {
+  uint s = aEdge / 3u;
+  int axis = int(aEdge - 3u * s);
+  uint W = uint(uVolDims.x), H = uint(uVolDims.y);
+  ivec3 p0 = ivec3(int(s % W), int((s / W) % H), int(s / (W * H)));
+  ivec3 step = ivec3(axis == 0 ? 1 : 0, axis == 1 ? 1 : 0, axis == 2 ? 1 : 0);
+  float f0 = sampleAt(p0), f1 = sampleAt(p0 + step);
+  float t = (uIso - f0) / (f1 - f0);
+  aPos = uVolOrigin + (vec3(p0) + t * vec3(step)) * uVolSpacing;
+  aNormal = vec3(0.0);
+  if (withNormal) {
+    vec3 g = mix(gradientAt(p0), gradientAt(p0 + step), t);
+    float len2 = dot(g, g);
+    aNormal = len2 > 0.0 ? -g * inversesqrt(len2) : (f1 > f0 ? -1.0 : 1.0) * vec3(step);
+  }
+}
+`;
+
+/**
+ * A vertex shader that reads `in vec3 aPos` (and `in vec3 aNormal` where `normals`) made to take
+ * them from an edge id instead (EDGE_VERTEX_GLSL), for isosurfaces sent in edge mode.
+ */
+function edgeVertexShader(vs, normals) {
+  const declared = normals ? 'in vec3 aPos;\nin vec3 aNormal;\n' : 'in vec3 aPos;\n';
+  if (!vs.includes(declared) || !vs.includes('void main() {\n')) throw new Error('vertex shader without aPos/aNormal inputs');
+  return vs.replace(declared, EDGE_VERTEX_GLSL).replace('void main() {\n', `void main() {\n  edgeVertex(${normals});\n`);
+}
+
 const SCENE_VS = `#version 300 es
 in vec3 aPos;
 in vec3 aNormal;
@@ -338,6 +389,7 @@ function compile(gl, vs, fs) {
   gl.bindAttribLocation(p, 1, 'aNormal');
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
+  gl.bindAttribLocation(p, 4, 'aEdge');
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
   const n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
@@ -377,28 +429,30 @@ export class GpuMesh {
     this.count = data.length;
   }
   /**
-   * Positions and normals (attributes 0, 1) and indices of a mesh in parts, each part's indices
-   * counting its own vertices (as slab workers send them): all parts go into one buffer per
-   * attribute with bufferSubData (no merge copy; the buffers are reused while the mesh fits),
-   * and each part is drawn with its attributes offset to its first vertex.
+   * A mesh in parts, each part's indices counting its own vertices (as slab workers send them):
+   * positions and normals (attributes 0, 1), or in edge mode (parts with `edges`) the Uint32 edge
+   * ids (attribute 4, integer; see EDGE_VERTEX_GLSL), and indices. All parts go into one buffer
+   * per attribute with bufferSubData (no merge copy; the buffers are reused while the mesh fits),
+   * and each part is drawn with its attributes offset to its first vertex. `edgeMode` tells which.
    */
   setParts(parts) {
     const gl = this.gl;
+    this.edgeMode = parts.length > 0 && parts.every((m) => m.edges);
+    const attributes = this.edgeMode ? [[4, 'edges', 1]] : [[0, 'positions', 3], [1, 'normals', 3]];
     let nv = 0;
     let ni = 0;
     for (const m of parts) {
-      nv += m.positions.length;
+      nv += m.vertexCount ?? m.positions.length / 3;
       ni += m.indices.length;
     }
-    if (!this.buffers[0]) this.buffers[0] = gl.createBuffer();
-    if (!this.buffers[1]) this.buffers[1] = gl.createBuffer();
-    const cap = this.partCapacity || (this.partCapacity = { v: 0, i: 0 });
+    const cap = this.partCapacity || (this.partCapacity = { i: 0 }); // bytes, per buffer slot
     gl.bindVertexArray(null);
-    if (4 * nv > cap.v) {
-      cap.v = Math.ceil(4 * nv * 1.25);
-      for (const b of [this.buffers[0], this.buffers[1]]) {
-        gl.bindBuffer(gl.ARRAY_BUFFER, b);
-        gl.bufferData(gl.ARRAY_BUFFER, cap.v, gl.STATIC_DRAW);
+    for (const [slot, , size] of attributes) {
+      if (!this.buffers[slot]) this.buffers[slot] = gl.createBuffer();
+      if (4 * size * nv > (cap[slot] ?? 0)) {
+        cap[slot] = Math.ceil(4 * size * nv * 1.25);
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
+        gl.bufferData(gl.ARRAY_BUFFER, cap[slot], gl.STATIC_DRAW);
       }
     }
     gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
@@ -415,16 +469,18 @@ export class GpuMesh {
       if (!this.vaos[p]) this.vaos[p] = gl.createVertexArray();
       gl.bindVertexArray(this.vaos[p]);
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
-      for (const [slot, data] of [[0, m.positions], [1, m.normals]]) {
+      for (const slot of [0, 1, 4]) gl.disableVertexAttribArray(slot);
+      for (const [slot, name, size] of attributes) {
         gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
-        gl.bufferSubData(gl.ARRAY_BUFFER, 4 * v0, data);
+        gl.bufferSubData(gl.ARRAY_BUFFER, 4 * size * v0, m[name]);
         gl.enableVertexAttribArray(slot);
-        gl.vertexAttribPointer(slot, 3, gl.FLOAT, false, 0, 4 * v0);
+        if (slot === 4) gl.vertexAttribIPointer(slot, 1, gl.UNSIGNED_INT, 0, 4 * v0);
+        else gl.vertexAttribPointer(slot, size, gl.FLOAT, false, 0, 4 * size * v0);
       }
       gl.bindVertexArray(null);
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
       this.draws.push([this.vaos[p], m.indices.length, 4 * i0]);
-      v0 += m.positions.length;
+      v0 += m.vertexCount ?? m.positions.length / 3;
       i0 += m.indices.length;
     });
     this.count = ni;
@@ -474,6 +530,14 @@ export class Renderer {
 
     this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
+    /** The volume as an R32F 3D texture, for surfaces in edge mode; null where it does not fit. */
+    this.volumeTex = this.#volumeTexture(data.volume);
+    /** Whether this renderer takes surfaces in edge mode (the GPU places their vertices). */
+    this.edgeVertices = !!this.volumeTex;
+    if (this.volumeTex) {
+      this.edgeSceneProg = compile(gl, edgeVertexShader(SCENE_VS, true), SCENE_FS);
+      this.edgeShadowProg = compile(gl, edgeVertexShader(SHADOW_VS, false), SHADOW_FS);
+    }
     this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
     this.indirectProbeProg = compile(gl, PROBE_VS, INDIRECT_PROBE_FS);
     if (this.floatTargets) {
@@ -512,6 +576,51 @@ export class Renderer {
     this.shadowFar = 2 * length(sub(hi, lo));
     this.shadowNear = 1e-3 * this.shadowFar;
     this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
+  }
+
+  /** The volume's samples as an R32F 3D texture (texel (i, j, k) = sample), or null where its
+   * dims pass MAX_3D_TEXTURE_SIZE or the GPU is out of memory for it. */
+  #volumeTexture(volume) {
+    const gl = this.gl;
+    if (!volume || !volume.data) return null;
+    const [W, H, D] = volume.dims;
+    const max = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
+    if (Math.max(W, H, D) > max) {
+      console.warn(`the volume (${W}x${H}x${D}) is over this GPU's 3D texture size ${max}: surface vertices are placed on the CPU`);
+      return null;
+    }
+    while (gl.getError() !== gl.NO_ERROR) { /* clear earlier errors */ }
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_3D, t);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texImage3D(gl.TEXTURE_3D, 0, gl.R32F, W, H, D, 0, gl.RED, gl.FLOAT, volume.data);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+    for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
+    if (gl.getError() !== gl.NO_ERROR) {
+      console.warn('no room on the GPU for the volume texture: surface vertices are placed on the CPU');
+      gl.deleteTexture(t);
+      return null;
+    }
+    return t;
+  }
+
+  /** The program that draws the surface as it is now: `plain`, or `edge` for an edge-mode mesh. */
+  #surfaceProgram(plain, edge) {
+    return this.surface.edgeMode ? edge : plain;
+  }
+
+  /** Volume texture (unit 5), its frame and the surface's isovalue, for EDGE_VERTEX_GLSL. */
+  #bindEdgeUniforms(u) {
+    const gl = this.gl;
+    const v = this.data.volume;
+    gl.activeTexture(gl.TEXTURE5);
+    gl.bindTexture(gl.TEXTURE_3D, this.volumeTex);
+    gl.uniform1i(u.uVolume, 5);
+    gl.uniform3i(u.uVolDims, v.dims[0], v.dims[1], v.dims[2]);
+    gl.uniform3fv(u.uVolOrigin, v.origin);
+    gl.uniform3fv(u.uVolSpacing, v.spacing);
+    gl.uniform1f(u.uIso, this.surfaceIso);
   }
 
   #gridTexture(rgbaHalf) {
@@ -705,9 +814,16 @@ export class Renderer {
     this.setSurfaceParts([{ positions, normals, indices }]);
   }
 
-  /** Replace the isosurface mesh by parts {positions, normals, indices}, each indexing its own vertices. */
-  setSurfaceParts(parts) {
+  /**
+   * Replace the isosurface mesh by parts {positions, normals, indices} or, where `edgeVertices`
+   * is true, in edge mode {edges, indices, vertexCount} (mc.js's extract with {edges: true}, edge
+   * ids counting the samples of data.volume), each indexing its own vertices; `iso` is the
+   * isovalue they were extracted at (needed in edge mode).
+   */
+  setSurfaceParts(parts, iso) {
+    if (parts.some((m) => m.edges) && !this.volumeTex) throw new Error('edge-mode meshes need the volume texture (edgeVertices is false)');
     this.surface.setParts(parts);
+    this.surfaceIso = iso;
     // New shadows from the first light set again, and a new average.
     this.#useLightSet(0);
     this.frames = 0;
@@ -761,8 +877,9 @@ export class Renderer {
     const gl = this.gl;
     const end = Math.min(this.pointsReady + count, this.lightPoints.length);
     if (end <= this.pointsReady) return;
-    const { program, u } = this.shadowProg;
+    const { program, u } = this.#surfaceProgram(this.shadowProg, this.edgeShadowProg);
     gl.useProgram(program);
+    if (this.surface.edgeMode) this.#bindEdgeUniforms(u);
     gl.bindFramebuffer(gl.FRAMEBUFFER, this.shadowFbo);
     gl.drawBuffers([gl.NONE]);
     gl.readBuffer(gl.NONE);
@@ -913,29 +1030,35 @@ export class Renderer {
     gl.disable(gl.CULL_FACE);
     gl.disable(gl.BLEND);
 
-    const { program, u } = this.sceneProg;
     const s = this.settings;
     const m = this.scene.material;
-    gl.useProgram(program);
-    this.#bindLightUniforms(u);
-    gl.activeTexture(gl.TEXTURE1);
-    gl.bindTexture(gl.TEXTURE_3D, this.gridTotal);
-    gl.uniform1i(u.uGridTotal, 1);
-    this.#bindIndirectUniforms(u);
-    gl.uniformMatrix4fv(u.uViewProj, false, vp);
-    gl.uniform3fv(u.uEye, camera.eye);
-    gl.uniform1i(u.uMode, { local: 0, grid: 1, hybrid: 2 }[s.mode]);
-    gl.uniform1i(u.uSpecular, s.specular ? 1 : 0);
-    gl.uniform1i(u.uToneHere, fbo ? 0 : 1);
-    gl.uniform1f(u.uExposure, s.exposure);
-    gl.uniform3fv(u.uAlbedo, m.albedo);
-    gl.uniform3fv(u.uTrans, m.transmission);
-    gl.uniform1f(u.uKs, m.specular);
-    gl.uniform1f(u.uShin, m.shininess);
+    const use = ({ program, u }) => {
+      gl.useProgram(program);
+      this.#bindLightUniforms(u);
+      gl.activeTexture(gl.TEXTURE1);
+      gl.bindTexture(gl.TEXTURE_3D, this.gridTotal);
+      gl.uniform1i(u.uGridTotal, 1);
+      this.#bindIndirectUniforms(u);
+      gl.uniformMatrix4fv(u.uViewProj, false, vp);
+      gl.uniform3fv(u.uEye, camera.eye);
+      gl.uniform1i(u.uMode, { local: 0, grid: 1, hybrid: 2 }[s.mode]);
+      gl.uniform1i(u.uSpecular, s.specular ? 1 : 0);
+      gl.uniform1i(u.uToneHere, fbo ? 0 : 1);
+      gl.uniform1f(u.uExposure, s.exposure);
+      gl.uniform3fv(u.uAlbedo, m.albedo);
+      gl.uniform3fv(u.uTrans, m.transmission);
+      gl.uniform1f(u.uKs, m.specular);
+      gl.uniform1f(u.uShin, m.shininess);
+      return u;
+    };
 
-    gl.uniform1i(u.uKind, 0);
+    const surfaceProg = this.#surfaceProgram(this.sceneProg, this.edgeSceneProg);
+    const su = use(surfaceProg);
+    if (this.surface.edgeMode) this.#bindEdgeUniforms(su);
+    gl.uniform1i(su.uKind, 0);
     this.surface.draw();
     if (s.walls) {
+      const u = surfaceProg === this.sceneProg ? this.sceneProg.u : use(this.sceneProg);
       gl.uniform1i(u.uKind, 1);
       this.walls.draw();
       gl.uniform1i(u.uKind, 2);

@@ -174,12 +174,16 @@ function start(data) {
   let nextId = 1;
   const isoWaiters = [];
   const timing = { extractMs: null, uploadMs: null, roundTripMs: null };
+  // Vertices placed on the GPU from their edge ids where the volume fits a texture (the workers
+  // then skip positions and normals: about 1.5x faster extraction, a sixth of the vertex bytes);
+  // ?vertices=cpu keeps them on the CPU.
+  const edgeVertices = renderer.edgeVertices && new URLSearchParams(location.search).get('vertices') !== 'cpu';
   let sentAt = 0;
   const extract = () => {
     if (!worker || inFlight || wanted === meshIso) return;
     inFlight = true;
     sentAt = performance.now();
-    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++ });
+    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, edges: edgeVertices });
   };
   const setIso = (c) => {
     iso = c;
@@ -218,11 +222,11 @@ function start(data) {
         const t0 = performance.now();
         const parts = m.parts ?? [m];
         renderer.setLevelIsovalue(m.iso);  // the indirect light of the surface drawn, not the slider's
-        renderer.setSurfaceParts(parts);
+        renderer.setSurfaceParts(parts, m.iso);
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
         worker.postMessage({ type: 'recycle', parts },
-          parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
+          parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices].filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer)));
         meshIso = m.iso;
         triangles = m.triangleCount;
         setReadout('extract-ms', meanExtractMs(Number(m.ms)).toFixed(1));
@@ -366,7 +370,7 @@ function start(data) {
         framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
-        levels: renderer.levelState(),
+        levels: renderer.levelState(), vertices: edgeVertices ? 'gpu' : 'cpu',
       };
     },
     /** Resolves once one whole light set is shown. */

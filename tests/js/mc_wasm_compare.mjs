@@ -3,9 +3,10 @@
 // usage: node mc_wasm_compare.mjs VOLUME.f32 META.json OUTDIR
 //   VOLUME.f32  raw little-endian float32 samples, C-order (z, y, x)
 //   META.json   {"dims": [W, H, D], "spacing": [sx, sy, sz], "origin": [ox, oy, oz], "isovalues": [...],
-//                "slab": optional [kStart, kEnd] cell layers}
+//                "slab": optional [kStart, kEnd] cell layers, "sampleBase": optional edge-id offset}
 // writes OUTDIR/<engine>_<n>.positions.f32, .normals.f32, .indices.u32 for engine js and wasm and
-// isovalue n, and OUTDIR/summary.json: per engine, the counts per isovalue, the index's lo/hi and
+// isovalue n, the same extraction in edge mode ({edges: true, sampleBase}) as .edges.u32 and
+// .edge_indices.u32 (into the same buffers, so the modes take turns in them), and OUTDIR/summary.json: per engine, the counts per isovalue, the index's lo/hi and
 // whether both engines' brick indices are equal, or the error each engine raised
 // ({name, message}). Each engine's extractions reuse its previous one's buffers.
 import { readFileSync, writeFileSync } from 'node:fs';
@@ -31,7 +32,12 @@ for (const [name, engine] of [['js', js], ['wasm', wasm]]) {
       writeFileSync(`${stem}.positions.f32`, mesh.positions);
       writeFileSync(`${stem}.normals.f32`, mesh.normals);
       writeFileSync(`${stem}.indices.u32`, mesh.indices);
-      meshes.push({ iso, vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount });
+      const counts = { vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount };
+      mesh = engine.extract(volume, meta.dims, meta.spacing, meta.origin, iso, index, mesh, meta.slab,
+        { edges: true, sampleBase: meta.sampleBase ?? 0 });
+      writeFileSync(`${stem}.edges.u32`, mesh.edges);
+      writeFileSync(`${stem}.edge_indices.u32`, mesh.indices);
+      meshes.push({ iso, ...counts, edgeMode: { vertexCount: mesh.vertexCount, positions: mesh.positions.length } });
     });
     summary[name] = { meshes, lo: index.lo, hi: index.hi };
   } catch (e) {
