@@ -105,6 +105,8 @@ class FakeService(BaseHTTPRequestHandler):
     def do_GET(self):
         path = self.path.split("?")[0]
         parts = [p for p in path.split("/") if p]
+        if path == "/favicon.ico":  # as the service: no content where web/ has no icon
+            return self.send(204, b"", "image/x-icon")
         if len(parts) == 2 and parts[0] == "view":
             return self.send(200, (WEB / "index.html").read_bytes(), "text/html")
         if len(parts) >= 2 and parts[0] == "web":
@@ -495,3 +497,36 @@ def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(brows
         assert not errors, errors
     finally:
         page.close()
+
+
+def test_vertices_placed_on_the_gpu_draw_the_cpu_vertices_picture(browser, fake_service):
+    """The default surface (edge ids from a pool of 2 slab workers, vertices and normals placed on
+    the GPU from the volume texture) against ?vertices=cpu (positions and normals from one worker):
+    the same triangles and, in every lighting mode, the same picture."""
+    pages = {}
+    try:
+        for name, query in (("gpu", "workers=2"), ("cpu", "workers=1&vertices=cpu")):
+            page, errors = open_page(browser, fake_service["url"] + f"/view/done1?frames=1&{query}")
+            page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+            pages[name] = (page, errors)
+        assert {n: p.evaluate("window.illumgrid.state().vertices") for n, (p, _) in pages.items()} == \
+            {"gpu": "gpu", "cpu": "cpu"}
+        for iso in (0.3, 0.6):
+            images = {}
+            for name, (page, _) in pages.items():
+                page.evaluate(f"window.illumgrid.setIsovalue({iso})")
+                for mode in ("local", "hybrid"):
+                    page.evaluate(f"window.illumgrid.setMode('{mode}')")
+                    images[name, mode] = canvas_pixels(page).astype(int)
+                images[name, "triangles"] = page.evaluate("window.illumgrid.state().triangles")
+            assert images["gpu", "triangles"] == images["cpu", "triangles"] > 0
+            for mode in ("local", "hybrid"):
+                a, b = images["gpu", mode], images["cpu", mode]
+                assert np.abs(a - images["cpu", "local" if mode == "hybrid" else "hybrid"]).mean() > 5
+                off = (np.abs(a - b).max(axis=2) > 12).mean()
+                assert off < 0.002, f"iso {iso}, {mode}: {off:.2%} of pixels differ between GPU and CPU vertices"
+        for name, (_, errors) in pages.items():
+            assert not errors, f"{name}: {errors}"
+    finally:
+        for page, _ in pages.values():
+            page.close()

@@ -196,6 +196,122 @@ function edgeVertexShader(vs, normals) {
   return vs.replace(declared, EDGE_VERTEX_GLSL).replace('void main() {\n', `void main() {\n  edgeVertex(${normals});\n`);
 }
 
+/**
+ * The volume's samples as an R32F 3D texture (texel (i, j, k) = sample), or null where its dims
+ * pass MAX_3D_TEXTURE_SIZE or the GPU has no room for it (with a console warning).
+ * @param {{data: Float32Array, dims: number[]}} volume  C-order (z, y, x) samples, dims [W, H, D]
+ */
+export function volumeTexture(gl, volume) {
+  if (!volume || !volume.data) return null;
+  const [W, H, D] = volume.dims;
+  const max = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
+  if (Math.max(W, H, D) > max) {
+    console.warn(`the volume (${W}x${H}x${D}) is over this GPU's 3D texture size ${max}: surface vertices are placed on the CPU`);
+    return null;
+  }
+  while (gl.getError() !== gl.NO_ERROR) { /* clear earlier errors */ }
+  const t = gl.createTexture();
+  gl.bindTexture(gl.TEXTURE_3D, t);
+  gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+  gl.texImage3D(gl.TEXTURE_3D, 0, gl.R32F, W, H, D, 0, gl.RED, gl.FLOAT, volume.data);
+  gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+  gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+  for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
+  if (gl.getError() !== gl.NO_ERROR) {
+    console.warn('no room on the GPU for the volume texture: surface vertices are placed on the CPU');
+    gl.deleteTexture(t);
+    return null;
+  }
+  return t;
+}
+
+/** The uniforms of EDGE_VERTEX_GLSL: the volume texture (unit 5), its frame, the isovalue. */
+function bindEdgeUniforms(gl, u, texture, volume, iso) {
+  gl.activeTexture(gl.TEXTURE5);
+  gl.bindTexture(gl.TEXTURE_3D, texture);
+  gl.uniform1i(u.uVolume, 5);
+  gl.uniform3i(u.uVolDims, volume.dims[0], volume.dims[1], volume.dims[2]);
+  gl.uniform3fv(u.uVolOrigin, volume.origin);
+  gl.uniform3fv(u.uVolSpacing, volume.spacing);
+  gl.uniform1f(u.uIso, iso);
+}
+
+// Edge-mode vertices captured by transform feedback (placeEdgeVertices).
+const CAPTURE_VS = `#version 300 es
+in vec3 aPos;
+in vec3 aNormal;
+out vec3 vPos;
+out vec3 vNormal;
+void main() {
+  vPos = aPos;
+  vNormal = aNormal;
+  gl_Position = vec4(0.0, 0.0, 0.0, 1.0);
+}`;
+
+const CAPTURE_FS = `#version 300 es
+precision highp float;
+out vec4 outColor;
+void main() { outColor = vec4(0.0); }`;
+
+/**
+ * Where this GPU puts edge-mode vertices: EDGE_VERTEX_GLSL run over `edges`, read back by
+ * transform feedback (to check a GPU's placement against mc.js's positions and normals).
+ * @param {WebGL2RenderingContext} gl
+ * @param {{data: Float32Array, dims: number[], spacing: number[], origin: number[]}} volume
+ * @param {Uint32Array} edges  edge ids of mc.js's edge mode (sampleBase 0 for this volume)
+ * @param {number} iso  the isovalue they were extracted at
+ * @returns {{positions: Float32Array, normals: Float32Array}} n*3 each, world xyz; normals unit
+ * @throws {Error} where the volume does not fit a texture
+ */
+export function placeEdgeVertices(gl, volume, edges, iso) {
+  const texture = volumeTexture(gl, volume);
+  if (!texture) throw new Error('the volume does not fit a 3D texture on this GPU');
+  const prog = compile(gl, edgeVertexShader(CAPTURE_VS, true), CAPTURE_FS, ['vPos', 'vNormal']);
+  const n = edges.length;
+  const vao = gl.createVertexArray();
+  const input = gl.createBuffer();
+  const output = gl.createBuffer();
+  gl.bindVertexArray(vao);
+  gl.bindBuffer(gl.ARRAY_BUFFER, input);
+  gl.bufferData(gl.ARRAY_BUFFER, edges, gl.STATIC_DRAW);
+  gl.enableVertexAttribArray(4);
+  gl.vertexAttribIPointer(4, 1, gl.UNSIGNED_INT, 0, 0);
+  gl.bindBuffer(gl.TRANSFORM_FEEDBACK_BUFFER, output);
+  gl.bufferData(gl.TRANSFORM_FEEDBACK_BUFFER, 24 * Math.max(n, 1), gl.STREAM_READ);
+  gl.bindBuffer(gl.TRANSFORM_FEEDBACK_BUFFER, null);
+  gl.useProgram(prog.program);
+  bindEdgeUniforms(gl, prog.u, texture, volume, iso);
+  const feedback = gl.createTransformFeedback();
+  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, feedback);
+  gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, output);
+  gl.enable(gl.RASTERIZER_DISCARD);
+  gl.beginTransformFeedback(gl.POINTS);
+  gl.drawArrays(gl.POINTS, 0, n);
+  gl.endTransformFeedback();
+  gl.disable(gl.RASTERIZER_DISCARD);
+  gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, null);
+  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
+  gl.bindVertexArray(null);
+  const interleaved = new Float32Array(6 * n);
+  gl.bindBuffer(gl.COPY_READ_BUFFER, output);
+  gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, interleaved);
+  gl.bindBuffer(gl.COPY_READ_BUFFER, null);
+  for (const b of [input, output]) gl.deleteBuffer(b);
+  gl.deleteTransformFeedback(feedback);
+  gl.deleteVertexArray(vao);
+  gl.deleteTexture(texture);
+  gl.deleteProgram(prog.program);
+  const positions = new Float32Array(3 * n);
+  const normals = new Float32Array(3 * n);
+  for (let v = 0; v < n; v++) {
+    for (let c = 0; c < 3; c++) {
+      positions[3 * v + c] = interleaved[6 * v + c];
+      normals[3 * v + c] = interleaved[6 * v + 3 + c];
+    }
+  }
+  return { positions, normals };
+}
+
 const SCENE_VS = `#version 300 es
 in vec3 aPos;
 in vec3 aNormal;
@@ -374,7 +490,9 @@ void main() {
   outColor = vec4(areaLight(vWorld, normalize(vNormal), vec3(0.0, 0.0, 1.0), uAlbedo, uTrans, 0.0, 1.0, uAcne, spec), 1.0);
 }`;
 
-function compile(gl, vs, fs) {
+/** A linked program of `vs` and `fs` and its uniforms' locations; `varyings` are captured by
+ * transform feedback (interleaved) where given. */
+function compile(gl, vs, fs, varyings) {
   const make = (type, src) => {
     const s = gl.createShader(type);
     gl.shaderSource(s, src);
@@ -390,6 +508,7 @@ function compile(gl, vs, fs) {
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
   gl.bindAttribLocation(p, 4, 'aEdge');
+  if (varyings) gl.transformFeedbackVaryings(p, varyings, gl.INTERLEAVED_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
   const n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
@@ -531,7 +650,7 @@ export class Renderer {
     this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
     /** The volume as an R32F 3D texture, for surfaces in edge mode; null where it does not fit. */
-    this.volumeTex = this.#volumeTexture(data.volume);
+    this.volumeTex = volumeTexture(gl, data.volume);
     /** Whether this renderer takes surfaces in edge mode (the GPU places their vertices). */
     this.edgeVertices = !!this.volumeTex;
     if (this.volumeTex) {
@@ -578,49 +697,13 @@ export class Renderer {
     this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
   }
 
-  /** The volume's samples as an R32F 3D texture (texel (i, j, k) = sample), or null where its
-   * dims pass MAX_3D_TEXTURE_SIZE or the GPU is out of memory for it. */
-  #volumeTexture(volume) {
-    const gl = this.gl;
-    if (!volume || !volume.data) return null;
-    const [W, H, D] = volume.dims;
-    const max = gl.getParameter(gl.MAX_3D_TEXTURE_SIZE);
-    if (Math.max(W, H, D) > max) {
-      console.warn(`the volume (${W}x${H}x${D}) is over this GPU's 3D texture size ${max}: surface vertices are placed on the CPU`);
-      return null;
-    }
-    while (gl.getError() !== gl.NO_ERROR) { /* clear earlier errors */ }
-    const t = gl.createTexture();
-    gl.bindTexture(gl.TEXTURE_3D, t);
-    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-    gl.texImage3D(gl.TEXTURE_3D, 0, gl.R32F, W, H, D, 0, gl.RED, gl.FLOAT, volume.data);
-    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
-    gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
-    for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
-    if (gl.getError() !== gl.NO_ERROR) {
-      console.warn('no room on the GPU for the volume texture: surface vertices are placed on the CPU');
-      gl.deleteTexture(t);
-      return null;
-    }
-    return t;
-  }
-
   /** The program that draws the surface as it is now: `plain`, or `edge` for an edge-mode mesh. */
   #surfaceProgram(plain, edge) {
     return this.surface.edgeMode ? edge : plain;
   }
 
-  /** Volume texture (unit 5), its frame and the surface's isovalue, for EDGE_VERTEX_GLSL. */
   #bindEdgeUniforms(u) {
-    const gl = this.gl;
-    const v = this.data.volume;
-    gl.activeTexture(gl.TEXTURE5);
-    gl.bindTexture(gl.TEXTURE_3D, this.volumeTex);
-    gl.uniform1i(u.uVolume, 5);
-    gl.uniform3i(u.uVolDims, v.dims[0], v.dims[1], v.dims[2]);
-    gl.uniform3fv(u.uVolOrigin, v.origin);
-    gl.uniform3fv(u.uVolSpacing, v.spacing);
-    gl.uniform1f(u.uIso, this.surfaceIso);
+    bindEdgeUniforms(this.gl, u, this.volumeTex, this.data.volume, this.surfaceIso);
   }
 
   #gridTexture(rgbaHalf) {
