@@ -2,14 +2,15 @@
 // field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
-//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2] [sweep=16] [sweeps=3]
+//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,wasme,pool2e] [sweep=16] [sweeps=3]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
 //
-// Node mode prints, per volume, size, isovalue and engine: triangles, vertices, the best CPU ms of
+// Node mode prints, per volume, size, isovalue and engine (js, wasm, and 'wasm-e': wasm in edge
+// mode, vertices as edge ids, as the viewer asks where the GPU places them): triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
 // extraction (so a busy spell of the machine hits both), and js/wasm is the ratio of their best
@@ -20,7 +21,9 @@
 // turns round by round: 'wasm' (one mc-worker.js, wasm engine), 'js' (the same worker kept to
 // mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N
 // with slabs re-cut per isovalue to split its active bricks evenly, outside the timings: what
-// such balancing could gain at best). Prints best and median wall ms, the upload's and each slab's
+// such balancing could gain at best), and any of these with a trailing 'e' (e.g. 'pool2e'): the
+// same in edge mode, vertices as edge ids for the GPU to place (as the viewer does where the
+// volume fits a texture; the GPU's own placement runs per frame, not in this round trip). Prints best and median wall ms, the upload's and each slab's
 // own ms, a sweep's ms per isovalue, the first extraction of the volume, the first target's round
 // trip over each one's, and the load average (other work on a 2-core machine shows in the figures).
 import { execFileSync } from 'node:child_process';
@@ -108,24 +111,25 @@ function cpuMs(f) {
 }
 
 function timeNode(sizes, repeats) {
-  const engines = [['js', js], ['wasm', wasm]];
+  const engines = [['js', js], ['wasm', wasm], ['wasm-e', wasm]];
   console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/wasm  index js/wasm');
   for (const make of [headVolume, heavyVolume]) {
     for (const n of sizes) {
       const vol = make(n);
       const index = {};
-      const builds = { js: [], wasm: [] };
+      const builds = { js: [], wasm: [], 'wasm-e': [] };
       for (let r = 0; r < 3; r++) {
         for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(vol.data, vol.dims); }));
       }
       const mesh = {};
       const run = (name, e, iso) => {
-        mesh[name] = e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name]);
+        mesh[name] = e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name], undefined,
+          { edges: name === 'wasm-e' });
       };
       for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
-        const cpu = { js: [], wasm: [] };
-        const wall = { js: [], wasm: [] };
+        const cpu = { js: [], wasm: [], 'wasm-e': [] };
+        const wall = { js: [], wasm: [], 'wasm-e': [] };
         for (let r = 0; r < repeats; r++) {
           for (const [name, e] of engines) {
             const t0 = performance.now();
@@ -133,12 +137,12 @@ function timeNode(sizes, repeats) {
             wall[name].push(performance.now() - t0);
           }
         }
-        if (mesh.js.triangleCount !== mesh.wasm.triangleCount || mesh.js.vertexCount !== mesh.wasm.vertexCount) {
+        if (engines.some(([name]) => mesh[name].triangleCount !== mesh.js.triangleCount || mesh[name].vertexCount !== mesh.js.vertexCount)) {
           throw new Error(`${vol.name} ${n} iso ${iso}: the engines' meshes differ in size`);
         }
         for (const [name] of engines) {
-          const ratio = name === 'wasm' ? (Math.min(...cpu.js) / Math.min(...cpu.wasm)).toFixed(2) : '';
-          const indexRatio = name === 'wasm' ? (Math.min(...builds.js) / Math.min(...builds.wasm)).toFixed(2) : '';
+          const ratio = name !== 'js' ? (Math.min(...cpu.js) / Math.min(...cpu[name])).toFixed(2) : '';
+          const indexRatio = name !== 'js' ? (Math.min(...builds.js) / Math.min(...builds[name])).toFixed(2) : '';
           console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ${name.padEnd(6)}  ` +
             `${String(mesh[name].triangleCount).padStart(9)}  ${String(mesh[name].vertexCount).padStart(8)}  ` +
             `${Math.min(...cpu[name]).toFixed(2).padStart(6)}  ${median(wall[name]).toFixed(2).padStart(7)}  ` +
@@ -216,10 +220,12 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
     return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
   };
   const make = (name) => {
-    const m = /^pool(\d+)(b?)$/.exec(name);
-    const worker = !m ? new Worker(name === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
-      : new MeshPool('/web/mc-worker.js', { workers: Number(m[1]) });
-    return { name, worker, balanced: !!(m && m[2]), workers: m ? Number(m[1]) : 1, gpu: new GpuMesh(gl), rounds: [], first: null };
+    const [, kind, workers, balanced, edges] = /^(wasm|js|pool(\d+))(b?)(e?)$/.exec(name) || [];
+    if (!kind) throw new Error(`unknown target ${name}`);
+    const worker = !workers ? new Worker(kind === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
+      : new MeshPool('/web/mc-worker.js', { workers: Number(workers) });
+    return { name, worker, balanced: !!balanced, edges: !!edges, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
+      rounds: [], first: null };
   };
   const ts = targets.map(make);
   const ask = (t, message, transfer = []) => new Promise((resolve) => {
@@ -236,13 +242,14 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
   // process to take the buffers), hand the buffers back.
   const round = async (t, iso) => {
     const t0 = performance.now();
-    const m = await ask(t, { type: 'extract', iso, id: 0 });
+    const m = await ask(t, { type: 'extract', iso, id: 0, edges: t.edges });
     const t1 = performance.now();
     const parts = m.parts ?? [m];
     t.gpu.setParts(parts);
     gl.getError();
     const t2 = performance.now();
-    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions.buffer, q.normals.buffer, q.indices.buffer]));
+    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices])
+      .filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer));
     return { wall: t2 - t0, upload: t2 - t1, own: m.workerMs ?? [m.ms], triangles: m.triangleCount, engine: m.engine };
   };
   const ready = {};
@@ -334,7 +341,7 @@ async function main() {
   const args = process.argv.slice(2);
   if (args[0] === '--chromium') {
     const sizes = (args[1] || '64,128,256').split(',').map(Number);
-    const targets = (args[3] || 'wasm,pool2').split(',');
+    const targets = (args[3] || 'wasm,pool2,wasme,pool2e').split(',');
     await timeChromium(sizes, Number(args[2] || 10), targets, Number(args[4] || 16), Number(args[5] || 3));
   } else {
     timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));
