@@ -787,3 +787,65 @@ def test_the_gpu_places_edge_mode_vertices_and_normals_where_mc_js_puts_them():
                 angle = np.arccos(np.clip(np.sum(gpu_n * cpu_n, axis=1), -1, 1))
                 assert np.allclose(np.linalg.norm(gpu_n, axis=1), 1, atol=1e-5)
                 assert angle.max() < 1e-3, f"{what} c={c}: a GPU normal is {angle.max():.2e} rad off"
+
+
+CELL_TRIANGLES_SCRIPT = """async ([values, dims, spacing, origin, isovalues, slabs]) => {
+  const { buildIndex, extract } = await import('/mc.js');
+  const wasm = await import('/mc-wasm.js');
+  const { CellTriangles, GpuMesh, volumeTexture } = await import('/render.js');
+  const gl = document.createElement('canvas').getContext('webgl2');
+  const data = new Float32Array(values);
+  const volume = { data, dims, spacing, origin };
+  const index = buildIndex(data, dims);
+  const maker = new CellTriangles(gl, volume, volumeTexture(gl, volume));
+  const mesh = new GpuMesh(gl);
+  const WH = dims[0] * dims[1];
+  return isovalues.map((iso) => {
+    const full = extract(data, dims, spacing, origin, iso, index);
+    // The cells of each z slab, as a pool's workers find them (own copies, counted from sampleBase 0).
+    const parts = slabs.map(([k0, k1]) => {
+      const c = wasm.extractCells(data, dims, iso, index, undefined, [k0, k1]);
+      return { cells: c.cells.slice(), cases: c.cases.slice(), counts: Array.from(c.counts), triangleCount: c.triangleCount };
+    });
+    maker.fill(mesh, parts, iso);
+    const gpu = mesh.readTriangleList();
+    return { positions: Array.from(full.positions), normals: Array.from(full.normals), indices: Array.from(full.indices),
+             gpuPositions: Array.from(gpu.positions), gpuNormals: Array.from(gpu.normals),
+             triangles: parts.reduce((n, p) => n + p.triangleCount, 0), error: gl.getError() };
+  });
+}"""
+
+
+@pytest.mark.browser
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_the_gpu_makes_the_triangles_of_cut_cells_as_mc_js_makes_them():
+    # render.js's CellTriangles (the viewer's default): cut cells of two z slabs -> triangles by
+    # transform feedback, read back; every one of mc.js's triangles, with its winding, vertices
+    # and normals, and nothing else; also where the surface is cut by the volume's border.
+    from scipy.spatial import cKDTree
+
+    s = volumes()["sphere"]
+    cases = {"folded": (volumes()["folded"], [0.5, -0.5]),
+             "cut by the border": (Volume(s.values + 8, s.spacing, s.origin), [4.0])}
+    with chromium_page() as page:
+        for what, (v, isos) in cases.items():
+            d = v.values.shape[0]
+            got = page.evaluate(CELL_TRIANGLES_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
+                                                        list(v.origin), isos, [[0, 12], [12, d - 1]]])
+            for c, r in zip(isos, got):
+                assert r["error"] == 0, f"{what} c={c}: GL error {r['error']}"
+                pos = np.reshape(r["positions"], (-1, 3))
+                nrm = np.reshape(r["normals"], (-1, 3))
+                faces = np.reshape(r["indices"], (-1, 3))
+                cpu_tris, cpu_nrm = pos[faces], nrm[faces]              # (m, 3 corners, xyz)
+                gpu_tris = np.reshape(r["gpuPositions"], (-1, 3, 3))
+                gpu_nrm = np.reshape(r["gpuNormals"], (-1, 3, 3))
+                assert len(gpu_tris) == len(cpu_tris) == r["triangles"] > 100, f"{what} c={c}: triangle counts"
+                # Each GPU triangle is the CPU triangle of the same centroid, corner for corner.
+                dist, match = cKDTree(cpu_tris.mean(axis=1)).query(gpu_tris.mean(axis=1))
+                cell = max(v.spacing)
+                assert dist.max() < 1e-5 * cell, f"{what} c={c}: a GPU triangle is not one of mc.js's"
+                assert len(np.unique(match)) == len(match), f"{what} c={c}: GPU triangles repeat"
+                np.testing.assert_allclose(gpu_tris, cpu_tris[match], rtol=0, atol=1e-5 * cell)
+                cos = np.sum(gpu_nrm * cpu_nrm[match], axis=2)
+                assert cos.min() > 1 - 1e-6, f"{what} c={c}: GPU normals differ (min cos {cos.min()})"

@@ -137,6 +137,50 @@ def test_edge_mode_names_the_cut_edge_of_every_vertex_of_the_mesh(tmp_path, case
         np.testing.assert_allclose(positions, full.positions, rtol=0, atol=1e-5 * float(np.max(v.spacing)))
 
 
+def cut_cells(volume: Volume, c: float, k_range) -> dict[int, int]:
+    """{corner-0 sample index: case code} of every cell with k in k_range that f = c cuts (numpy)."""
+    f = volume.values > c                                   # (z, y, x), inside
+    code = np.zeros(np.subtract(f.shape, 1), np.int64)
+    for corner in range(8):
+        dx, dy, dz = corner & 1, (corner >> 1) & 1, (corner >> 2) & 1
+        code |= f[dz:f.shape[0] - 1 + dz, dy:f.shape[1] - 1 + dy, dx:f.shape[2] - 1 + dx].astype(np.int64) << corner
+    W, H, _ = volume.shape_xyz
+    k, j, i = np.nonzero((code != 0) & (code != 255))
+    keep = (k >= k_range[0]) & (k < k_range[1])
+    k, j, i = k[keep], j[keep], i[keep]
+    return dict(zip(((k * H + j) * W + i).tolist(), code[k, j, i].tolist()))
+
+
+@pytest.mark.parametrize("case", ["folded", "cut by the border", "slab"])
+def test_cut_cells_are_every_cut_cell_with_its_case_by_triangle_count(tmp_path, case):
+    # extractCells (the viewer's default: the GPU makes the triangles): both engines the same
+    # lists; the cells are exactly those the isovalue cuts (numpy), each with its case code, in
+    # buckets of 1..5 triangles that add up to the full mesh's triangle count.
+    v = volumes()["sphere"] if case == "cut by the border" else volumes()["folded"]
+    if case == "cut by the border":
+        v = Volume(v.values + 8, v.spacing, v.origin)
+    d = v.values.shape[0]
+    slab = [8, 20] if case == "slab" else None
+    base = 5 * v.shape_xyz[0] * v.shape_xyz[1] if case == "slab" else 0
+    isos = [0.0, 4.0] if case == "cut by the border" else [0.5, -0.5]
+    got = run_both(v, isos, tmp_path, slab=slab, sample_base=base)
+    for n, (c, full) in enumerate(zip(isos, got["js"])):
+        read = lambda engine, part, t: np.fromfile(tmp_path / f"{engine}_{n}.{part}", t)  # noqa: E731
+        cells, cases = read("js", "cells.u32", np.uint32), read("js", "cases.u8", np.uint8)
+        np.testing.assert_array_equal(read("wasm", "cells.u32", np.uint32), cells, err_msg=f"{case} c={c}: cells differ")
+        np.testing.assert_array_equal(read("wasm", "cases.u8", np.uint8), cases)
+        summary = {e: got["summary"][e]["meshes"][n]["cells"] for e in ("js", "wasm")}
+        assert summary["js"] == summary["wasm"]
+        counts = summary["js"]["counts"]
+        assert summary["js"]["triangleCount"] == len(full.faces) == sum((t + 1) * k for t, k in enumerate(counts))
+        expected = cut_cells(v, c, slab or [0, d - 1])
+        assert len(cells) == len(expected) > 100
+        assert dict(zip((cells.astype(np.int64) - base).tolist(), cases.tolist())) == expected
+        # Bucket t - 1 holds the cells whose case makes t triangles, buckets in order.
+        per_cell = np.asarray(got["summary"]["caseCounts"])[cases]
+        np.testing.assert_array_equal(per_cell, np.repeat(np.arange(1, 6), counts))
+
+
 def test_edge_ids_that_would_pass_32_bits_are_refused():
     script = """
       import * as js from './web/mc.js';

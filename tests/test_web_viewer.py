@@ -499,18 +499,19 @@ def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(brows
         page.close()
 
 
-def test_vertices_placed_on_the_gpu_draw_the_cpu_vertices_picture(browser, fake_service):
-    """The default surface (edge ids from a pool of 2 slab workers, vertices and normals placed on
-    the GPU from the volume texture) against ?vertices=cpu (positions and normals from one worker):
-    the same triangles and, in every lighting mode, the same picture."""
+def test_surfaces_made_on_the_gpu_draw_the_cpu_meshs_picture(browser, fake_service):
+    """The default surface (cut cells from a pool of 2 slab workers, triangles made on the GPU from
+    the volume texture), ?vertices=edges (an indexed mesh of edge ids, vertices placed on the GPU)
+    and ?vertices=cpu (positions and normals from one worker): the same triangles and, lit
+    locally or with GI, the same picture."""
     pages = {}
     try:
-        for name, query in (("gpu", "workers=2"), ("cpu", "workers=1&vertices=cpu")):
+        for name, query in (("cells", "workers=2"), ("edges", "workers=2&vertices=edges"), ("cpu", "workers=1&vertices=cpu")):
             page, errors = open_page(browser, fake_service["url"] + f"/view/done1?frames=1&{query}")
             page.wait_for_selector("body[data-ready='1']", timeout=60_000)
             pages[name] = (page, errors)
         assert {n: p.evaluate("window.illumgrid.state().vertices") for n, (p, _) in pages.items()} == \
-            {"gpu": "gpu", "cpu": "cpu"}
+            {n: n for n in pages}
         for iso in (0.3, 0.6):
             images = {}
             for name, (page, _) in pages.items():
@@ -519,12 +520,12 @@ def test_vertices_placed_on_the_gpu_draw_the_cpu_vertices_picture(browser, fake_
                     page.evaluate(f"window.illumgrid.setMode('{mode}')")
                     images[name, mode] = canvas_pixels(page).astype(int)
                 images[name, "triangles"] = page.evaluate("window.illumgrid.state().triangles")
-            assert images["gpu", "triangles"] == images["cpu", "triangles"] > 0
-            for mode in ("local", "hybrid"):
-                a, b = images["gpu", mode], images["cpu", mode]
-                assert np.abs(a - images["cpu", "local" if mode == "hybrid" else "hybrid"]).mean() > 5
-                off = (np.abs(a - b).max(axis=2) > 12).mean()
-                assert off < 0.002, f"iso {iso}, {mode}: {off:.2%} of pixels differ between GPU and CPU vertices"
+            assert images["cells", "triangles"] == images["edges", "triangles"] == images["cpu", "triangles"] > 0
+            assert np.abs(images["cpu", "hybrid"] - images["cpu", "local"]).mean() > 5
+            for name in ("cells", "edges"):
+                for mode in ("local", "hybrid"):
+                    off = (np.abs(images[name, mode] - images["cpu", mode]).max(axis=2) > 12).mean()
+                    assert off < 0.002, f"iso {iso}, {mode}: {off:.2%} of pixels differ between {name} and CPU vertices"
         for name, (_, errors) in pages.items():
             assert not errors, f"{name}: {errors}"
     finally:

@@ -17,12 +17,13 @@
  *       the workers' engine ('wasm' or 'js', see mc-worker.js; 'mixed' if they differ) and
  *       engineNote the first worker's note on why wasm did not load (undefined with 'wasm').
  *
- *   page -> pool  {type: 'extract', iso, id, edges?}
+ *   page -> pool  {type: 'extract', iso, id, edges?, cells?}
  *   pool -> page  {type: 'mesh', id, iso, parts, positions, normals, indices, vertexCount,
  *                  triangleCount, ms, workerMs, engine}
  *       parts: each slab's mesh as its worker sent it, {positions, normals, indices, vertexCount,
  *       triangleCount}, with `edges` in edge mode (each slab's edge ids count the samples of the
- *       whole volume: the pool gives each worker its slab's `sampleBase`, see mc-worker.js),
+ *       whole volume: the pool gives each worker its slab's `sampleBase`, see mc-worker.js), or
+ *       with `cells` {cells, cases, counts, cellCount, triangleCount} (the same, for cells),
  *       from the lowest z, each part's indices counting its own vertices (a page
  *       can upload the parts as they are and draw each with its attributes offset to its first
  *       vertex: no copy on the page's thread). positions / normals / indices: the parts merged
@@ -210,7 +211,7 @@ export class MeshPool extends EventTarget {
     }
     const workers = Array.from({ length: this._active }, (_, p) => p);
     this._queue({ kind: 'extract', id: m.id, iso: m.iso, left: workers.length, workers, parts: [], t0: performance.now() });
-    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id, edges: !!m.edges });
+    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id, edges: !!m.edges, cells: !!m.cells });
   }
 
   _recycle(m) {
@@ -218,7 +219,7 @@ export class MeshPool extends EventTarget {
     parts.forEach((part, p) => {
       if (p >= this._active || !part) return;
       const arrays = {};
-      for (const name of ['positions', 'normals', 'edges', 'indices']) {
+      for (const name of ['positions', 'normals', 'edges', 'indices', 'cells', 'cases']) {
         if (part[name] && part[name].buffer.byteLength > 0) arrays[name] = part[name];
       }
       this._workers[p].postMessage({ type: 'recycle', ...arrays }, Object.values(arrays).map((a) => a.buffer));
@@ -268,6 +269,7 @@ export class MeshPool extends EventTarget {
     const parts = request.parts.map((m) => ({
       positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount,
       triangleCount: m.triangleCount, ...(m.edges ? { edges: m.edges } : {}),
+      ...(m.cells ? { cells: m.cells, cases: m.cases, counts: m.counts, cellCount: m.cellCount } : {}),
     }));
     let merged = null;
     const whole = () => (merged ||= mergeMeshes(parts));

@@ -19,9 +19,11 @@
  * extraction copies its mesh out of linear memory into the grow-only buffers of `out`, plain
  * ArrayBuffers a worker can transfer.
  */
-import { BRICK, VolumeShapeError, VolumeValueError, caseTable, checkExtract, checkVolume, meshResult } from './mc.js';
+import {
+  BRICK, CELL_BUCKETS, VolumeShapeError, VolumeValueError, caseTable, cellsResult, checkExtract, checkVolume, meshResult,
+} from './mc.js';
 
-export { BRICK, VolumeShapeError, VolumeValueError };
+export { BRICK, CELL_BUCKETS, VolumeShapeError, VolumeValueError };
 
 /** Which engine this module is: the worker reports it with every mesh. */
 export const engine = 'wasm';
@@ -181,4 +183,29 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab, op
     buffers.indices.set(new Uint32Array(wasm.memory.buffer, wasm.mc_indices(), ni));
   }
   return meshResult(result, buffers, nv, ni, edgeMode);
+}
+
+/**
+ * The cut cells of the isosurface `f = iso` by triangle count, for the GPU: extractCells in
+ * mc.js, computed in WebAssembly; same parameters, result (the same lists) and errors.
+ *
+ * Raises
+ * ------
+ * VolumeShapeError as mc.js; WasmMemoryError (a RangeError) if linear memory cannot grow.
+ */
+export function extractCells(volume, dims, iso, index, out, slab, options) {
+  const [kStart, kEnd] = checkExtract(volume, dims, [1, 1, 1], [0, 0, 0], index, slab, options);
+  const result = out || {};
+  result.buffers = result.buffers || {};
+  const counts = new Int32Array(CELL_BUCKETS);
+  if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
+    ensureResident(volume, dims, index);
+    if (wasm.mc_cells(floatAtOrBelow(iso), kStart, kEnd, options?.sampleBase ?? 0) !== 0) {
+      throw new WasmMemoryError(`no room in WebAssembly memory for the cells of isovalue ${iso}`);
+    }
+    for (let t = 0; t < CELL_BUCKETS; t++) counts[t] = wasm.mc_bucket_count(t);
+  }
+  const buffer = () => wasm.memory.buffer;
+  return cellsResult(result, counts, (t) => new Uint32Array(buffer(), wasm.mc_bucket_cells(t), counts[t]),
+    (t) => new Uint8Array(buffer(), wasm.mc_bucket_cases(t), counts[t]));
 }

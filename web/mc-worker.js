@@ -25,11 +25,17 @@
  *       With `edges`, the mesh comes as `edges: Uint32Array (n)`, each vertex's cut edge
  *       3 (sampleBase + sample) + axis (see extract in mc.js), and empty positions and normals:
  *       for a page that places the vertices on the GPU from its own copy of the volume.
+ *
+ *   page -> worker  {type: 'extract', iso: number, id, cells: true}
+ *   worker -> page  {type: 'mesh', id, iso, cells: Uint32Array (n), cases: Uint8Array (n),
+ *                    counts: [5 numbers], cellCount: n, triangleCount: m, vertexCount: 0, ms, engine}
+ *       Only the cut cells, by triangle count (extractCells in mc.js; cells count the samples
+ *       from sampleBase), for a page that makes the triangles on the GPU.
  *       The arrays are views from offset 0 of the worker's own output buffers, which are
  *       transferred, not copied (`array.buffer` may be longer than the view); ms is the extraction
  *       time in milliseconds. Requests are answered one by one, in order.
  *
- *   page -> worker  {type: 'recycle', positions, normals, edges, indices}   (or {type: 'recycle', parts: [m]})
+ *   page -> worker  {type: 'recycle', positions, normals, edges, indices, cells, cases}   (or {type: 'recycle', parts: [m]})
  *       Optional, no reply: hands a mesh's arrays back once the page is done with them (uploaded to
  *       the GPU), transferring their buffers, so the next extraction writes into them instead of
  *       into freshly allocated memory (any of the arrays may be left out).
@@ -53,7 +59,11 @@ const loaded = (typeof WebAssembly === 'object' ? import('./mc-wasm.js') : Promi
 let volume = null; // {data, dims, spacing, origin, index}
 let mesh; // the last extraction's result; its buffers are replaced after each reply
 /** A mesh's arrays by name, and their types. */
-const ARRAYS = { positions: Float32Array, normals: Float32Array, edges: Uint32Array, indices: Uint32Array };
+const ARRAYS = {
+  positions: Float32Array, normals: Float32Array, edges: Uint32Array, indices: Uint32Array, cells: Uint32Array, cases: Uint8Array,
+};
+let cellsOut; // the last extractCells result; its buffers.all arrays are replaced after each reply
+let cellsSent = null; // {cells, cases} lengths of the cell arrays last transferred
 let spare = {}; // arrays handed back by the page, by name, for the next extractions
 let sentSizes = null; // {name: length} of the output buffers last transferred to the page
 
@@ -96,11 +106,17 @@ function onVolume(m) {
     slab: m.slab ? [...m.slab] : undefined, sampleBase: m.sampleBase ?? 0 };
   mesh = undefined;
   sentSizes = null;
+  cellsOut = undefined;
+  cellsSent = null;
   self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi], engine, engineNote });
 }
 
 function onExtract(m) {
   if (!volume) throw new Error("no volume yet: send {type: 'volume', ...} before 'extract'");
+  if (m.cells) {
+    onExtractCells(m);
+    return;
+  }
   const v = volume;
   if (sentSizes) replaceSentBuffers(mesh.buffers);
   const t0 = performance.now();
@@ -116,6 +132,27 @@ function onExtract(m) {
     vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms, engine,
   }, names.map((name) => b[name].buffer));
   sentSizes = Object.fromEntries(names.map((name) => [name, b[name].length]));
+}
+
+function onExtractCells(m) {
+  const v = volume;
+  if (cellsSent) {
+    const all = cellsOut.buffers.all;
+    for (const name of ['cells', 'cases']) {
+      all[name] = spare[name] || new ARRAYS[name](cellsSent[name]);
+      delete spare[name];
+    }
+    cellsSent = null;
+  }
+  const t0 = performance.now();
+  cellsOut = mc.extractCells(v.data, v.dims, m.iso, v.index, cellsOut, v.slab, { sampleBase: v.sampleBase });
+  const ms = performance.now() - t0;
+  const all = cellsOut.buffers.all;
+  self.postMessage({
+    type: 'mesh', id: m.id, iso: m.iso, cells: cellsOut.cells, cases: cellsOut.cases, counts: Array.from(cellsOut.counts),
+    cellCount: cellsOut.cellCount, triangleCount: cellsOut.triangleCount, vertexCount: 0, ms, engine,
+  }, [all.cells.buffer, all.cases.buffer]);
+  cellsSent = { cells: all.cells.length, cases: all.cases.length };
 }
 
 /**

@@ -415,6 +415,114 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab, op
   return meshResult(result, buffers, nv, ni, pass.edgeMode);
 }
 
+/** A cut cell makes 1 to CELL_BUCKETS triangles; extractCells lists the cells by that count. */
+export const CELL_BUCKETS = 5;
+
+/**
+ * The cut cells of the isosurface `f = iso`, for a GPU to make the triangles of (render.js's
+ * CELL_TRIANGLES_GLSL): each cell as the C-order index of its corner-0 sample (i + W (j + H k),
+ * plus `sampleBase`), and its case code (bit c set where corner c, at offset (c & 1, (c >> 1) & 1,
+ * (c >> 2) & 1), is inside, f > iso), the cells listed by their triangle count t = 1..5
+ * (caseTable.counts), bucket after bucket. Cells in the order extract() visits them (bricks
+ * and cells highest (k, j, i) first), so web/mc-wasm.js gives the same lists.
+ *
+ * Parameters
+ * ----------
+ * volume, dims, iso, index, slab : as extract()
+ * out : optional, a previous result of extractCells; its buffers are reused and it is returned
+ * options : optional {sampleBase: number} as extract()'s (3 (sampleBase + W H D) <= 2^32)
+ *
+ * Returns
+ * -------
+ * { cells: Uint32Array (n), cases: Uint8Array (n), counts: Int32Array (CELL_BUCKETS), cells with
+ *   1..5 triangles, cellCount: n, triangleCount, buffers }; views valid until the next
+ *   extraction into the same `out`.
+ *
+ * Raises
+ * ------
+ * VolumeShapeError if the volume, dims, index, slab or sampleBase disagree.
+ */
+export function extractCells(volume, dims, iso, index, out, slab, options) {
+  const [kStart, kEnd] = checkExtract(volume, dims, [1, 1, 1], [0, 0, 0], index, slab, options);
+  const [W, H] = dims;
+  const WH = W * H;
+  const sampleBase = options?.sampleBase ?? 0;
+  const result = out || {};
+  const buffers = result.buffers || { cells: [], cases: [] };
+  result.buffers = buffers;
+  const counts = new Int32Array(CELL_BUCKETS);
+  const lists = Array.from({ length: CELL_BUCKETS }, (_, t) => ({
+    cells: buffers.cells[t] || new Uint32Array(1024), cases: buffers.cases[t] || new Uint8Array(1024),
+  }));
+  if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
+    const [nbx, nby] = index.bricks;
+    const corner = [0, 1, W, W + 1, WH, WH + 1, WH + W, WH + W + 1]; // sample offsets of corners 0..7
+    for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
+      const z0 = BRICK * bz;
+      const z1 = Math.min(z0 + BRICK, kEnd);
+      for (let by = nby - 1; by >= 0; by--) {
+        const y0 = BRICK * by;
+        const y1 = Math.min(y0 + BRICK, H - 1);
+        for (let bx = nbx - 1; bx >= 0; bx--) {
+          const b = (bz * nby + by) * nbx + bx;
+          if (!(index.max[b] > iso && index.min[b] <= iso)) continue;
+          const x0 = BRICK * bx;
+          const x1 = Math.min(x0 + BRICK, W - 1);
+          for (let k = z1 - 1; k >= z0; k--) {
+            for (let j = y1 - 1; j >= y0; j--) {
+              for (let i = x1 - 1; i >= x0; i--) {
+                const v = (k * H + j) * W + i;
+                let code = 0;
+                for (let c = 0; c < 8; c++) code |= (volume[v + corner[c]] > iso) << c;
+                if (code === 0 || code === 255) continue;
+                const t = CASES.counts[code] - 1;
+                const list = lists[t];
+                if (counts[t] === list.cells.length) {
+                  list.cells = grow(list.cells, counts[t] + 1);
+                  list.cases = grow(list.cases, counts[t] + 1);
+                }
+                list.cells[counts[t]] = sampleBase + v;
+                list.cases[counts[t]] = code;
+                counts[t]++;
+              }
+            }
+          }
+        }
+      }
+    }
+  }
+  buffers.cells = lists.map((l) => l.cells);
+  buffers.cases = lists.map((l) => l.cases);
+  return cellsResult(result, counts, (t) => lists[t].cells.subarray(0, counts[t]), (t) => lists[t].cases.subarray(0, counts[t]));
+}
+
+/**
+ * Fill `result` with the buckets' cells and cases, one after the other, from `cellsOf(t)` and
+ * `casesOf(t)` (t = 0..CELL_BUCKETS-1, `counts[t]` each), into its grow-only `buffers.all` pair.
+ * Shared by both engines' extractCells().
+ */
+export function cellsResult(result, counts, cellsOf, casesOf) {
+  const n = counts.reduce((a, c) => a + c, 0);
+  const all = result.buffers.all || { cells: new Uint32Array(0), cases: new Uint8Array(0) };
+  if (all.cells.length < n) all.cells = new Uint32Array(Math.max(n, 2 * all.cells.length, 1024));
+  if (all.cases.length < n) all.cases = new Uint8Array(Math.max(n, 2 * all.cases.length, 1024));
+  result.buffers.all = all;
+  let at = 0;
+  let triangles = 0;
+  for (let t = 0; t < CELL_BUCKETS; t++) {
+    all.cells.set(cellsOf(t), at);
+    all.cases.set(casesOf(t), at);
+    at += counts[t];
+    triangles += (t + 1) * counts[t];
+  }
+  result.cells = all.cells.subarray(0, n);
+  result.cases = all.cases.subarray(0, n);
+  result.counts = counts;
+  result.cellCount = n;
+  result.triangleCount = triangles;
+  return result;
+}
+
 /**
  * Point `result` at the first `nv` vertices and `ni` indices of `buffers` (views, no copies):
  * positions and normals, or with `edgeMode` edges (and empty positions and normals). Shared by

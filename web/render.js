@@ -10,6 +10,7 @@
 import { lookAt, multiply, perspective, sub, length, normalize, cross, add, scale } from './math.js';
 import { denoiseWalls } from './walls.js';
 import { bracketLevels } from './loader.js';
+import { CELL_BUCKETS, caseTable } from './mc.js';
 
 export class WebGLUnavailableError extends Error {
   constructor(message) {
@@ -145,22 +146,22 @@ vec4 display(vec3 L) {
 }
 `;
 
-// An isosurface vertex placed on the GPU from its cut edge (mc.js's edge mode): the attribute
-// aEdge = 3 s + axis names the edge from sample s (C-order index i + W (j + H k)) to its neighbour
-// along axis; the vertex sits where the volume, linear along the edge, crosses uIso, and its normal
-// is mc.js's: central differences (one-sided at the border) at the edge's two samples, per world
-// unit, interpolated to the vertex and negated (along -grad f; where the gradient vanishes, the
-// edge's direction, against the side where f rises). The volume is an R32F 3D texture, texel (i, j, k)
-// = sample (i, j, k), read with texelFetch only (no filtering: exact samples). World xyz.
-const EDGE_VERTEX_GLSL = `
+// The volume on the GPU: an R32F 3D texture, texel (i, j, k) = sample (i, j, k), read with
+// texelFetch only (no filtering: exact samples), and isosurface vertices placed from it. A vertex
+// on the edge from sample p0 along axis sits where the volume, linear along the edge, crosses
+// uIso; its normal is mc.js's: central differences (one-sided at the border) at the edge's two
+// samples, per world unit, interpolated to the vertex and negated (along -grad f; where the
+// gradient vanishes, the edge's direction, against the side where f rises). World xyz.
+const VOLUME_GLSL = `
 uniform highp sampler3D uVolume;
 uniform ivec3 uVolDims;
 uniform vec3 uVolOrigin, uVolSpacing;
 uniform float uIso;
-in uint aEdge;
-vec3 aPos;
-vec3 aNormal;
 float sampleAt(ivec3 p) { return texelFetch(uVolume, p, 0).r; }
+ivec3 sampleCoords(uint s) {
+  uint W = uint(uVolDims.x), H = uint(uVolDims.y);
+  return ivec3(int(s % W), int((s / W) % H), int(s / (W * H)));
+}
 vec3 gradientAt(ivec3 p) {
   ivec3 hi = min(p + 1, uVolDims - 1), lo = max(p - 1, 0);
   vec3 d = vec3(sampleAt(ivec3(hi.x, p.y, p.z)) - sampleAt(ivec3(lo.x, p.y, p.z)),
@@ -168,23 +169,50 @@ vec3 gradientAt(ivec3 p) {
                 sampleAt(ivec3(p.x, p.y, hi.z)) - sampleAt(ivec3(p.x, p.y, lo.z)));
   return d / (vec3(hi - lo) * uVolSpacing);
 }
-void edgeVertex(bool withNormal) {
-  uint s = aEdge / 3u;
-  int axis = int(aEdge - 3u * s);
-  uint W = uint(uVolDims.x), H = uint(uVolDims.y);
-  ivec3 p0 = ivec3(int(s % W), int((s / W) % H), int(s / (W * H)));
+void placeOnEdge(ivec3 p0, int axis, bool withNormal, out vec3 pos, out vec3 normal) {
   ivec3 step = ivec3(axis == 0 ? 1 : 0, axis == 1 ? 1 : 0, axis == 2 ? 1 : 0);
   float f0 = sampleAt(p0), f1 = sampleAt(p0 + step);
   float t = (uIso - f0) / (f1 - f0);
-  aPos = uVolOrigin + (vec3(p0) + t * vec3(step)) * uVolSpacing;
-  aNormal = vec3(0.0);
+  pos = uVolOrigin + (vec3(p0) + t * vec3(step)) * uVolSpacing;
+  normal = vec3(0.0);
   if (withNormal) {
     vec3 g = mix(gradientAt(p0), gradientAt(p0 + step), t);
     float len2 = dot(g, g);
-    aNormal = len2 > 0.0 ? -g * inversesqrt(len2) : (f1 > f0 ? -1.0 : 1.0) * vec3(step);
+    normal = len2 > 0.0 ? -g * inversesqrt(len2) : (f1 > f0 ? -1.0 : 1.0) * vec3(step);
   }
 }
 `;
+
+// An isosurface vertex given as its cut edge (mc.js's edge mode): aEdge = 3 s + axis names the
+// edge from sample s (C-order index i + W (j + H k)) to its neighbour along axis.
+const EDGE_VERTEX_GLSL = `${VOLUME_GLSL}
+in uint aEdge;
+vec3 aPos;
+vec3 aNormal;
+void edgeVertex(bool withNormal) {
+  uint s = aEdge / 3u;
+  placeOnEdge(sampleCoords(s), int(aEdge - 3u * s), withNormal, aPos, aNormal);
+}
+`;
+
+// The triangles of cut cells (mc.js's extractCells), one instance per cell, drawn as points into
+// transform feedback: vertex q of a cell whose case makes t triangles (q < 3 t) lies on the case
+// table's edge e = 4 axis + n of corner q, from the cell's corner whose other two offsets are n's
+// bits (mc.js's EDGE_OWNER). aCell: the cell's corner-0 sample; aCase: its case code.
+const CELL_TRIANGLES_VS = `#version 300 es
+${VOLUME_GLSL}
+uniform highp usampler2D uCaseEdges;  // R8UI, 16 x 256: texel (q, code) = the edge of corner q
+in uint aCell;
+in uint aCase;
+out vec3 vPos;
+out vec3 vNormal;
+void main() {
+  int e = int(texelFetch(uCaseEdges, ivec2(gl_VertexID, int(aCase)), 0).r);
+  int axis = e / 4, n = e - 4 * axis;
+  ivec3 off = axis == 0 ? ivec3(0, n & 1, n >> 1) : axis == 1 ? ivec3(n & 1, 0, n >> 1) : ivec3(n & 1, n >> 1, 0);
+  placeOnEdge(sampleCoords(aCell) + off, axis, true, vPos, vNormal);
+  gl_Position = vec4(0.0, 0.0, 0.0, 1.0);
+}`;
 
 /**
  * A vertex shader that reads `in vec3 aPos` (and `in vec3 aNormal` where `normals`) made to take
@@ -310,6 +338,110 @@ export function placeEdgeVertices(gl, volume, edges, iso) {
     }
   }
   return { positions, normals };
+}
+
+/**
+ * Isosurface triangles made on the GPU from cut cells (mc.js's extractCells, the viewer's default
+ * where the volume fits a texture): the CPU only finds the cut cells; CELL_TRIANGLES_VS places the
+ * vertices and normals from the volume texture, captured by transform feedback into a GpuMesh's
+ * position and normal buffers as a triangle list (3 vertices a triangle, no index).
+ */
+export class CellTriangles {
+  /**
+   * @param {WebGL2RenderingContext} gl
+   * @param {{dims: number[], spacing: number[], origin: number[]}} volume  its frame (world xyz)
+   * @param {WebGLTexture} texture  the volume's samples (volumeTexture)
+   */
+  constructor(gl, volume, texture) {
+    this.gl = gl;
+    this.volume = volume;
+    this.texture = texture;
+    this.prog = compile(gl, CELL_TRIANGLES_VS, CAPTURE_FS, ['vPos', 'vNormal'], true);
+    this.caseEdges = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, this.caseEdges);
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
+    gl.texImage2D(gl.TEXTURE_2D, 0, gl.R8UI, 16, 256, 0, gl.RED_INTEGER, gl.UNSIGNED_BYTE, caseTable.edges);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+    this.vao = gl.createVertexArray();
+    this.cellBuffer = gl.createBuffer();
+    this.caseBuffer = gl.createBuffer();
+    this.capacity = 0; // cells the input buffers hold
+    this.feedback = gl.createTransformFeedback();
+  }
+
+  /**
+   * Make the triangles of `parts` at isovalue `iso` in `mesh` (its buffers 0 and 1, drawn as a
+   * triangle list from then on).
+   * @param {GpuMesh} mesh
+   * @param {Array<{cells: Uint32Array, cases: Uint8Array, counts: ArrayLike<number>}>} parts  each
+   *   extractCells' lists (cells counting this volume's samples), buckets of 1..5 triangles
+   * @param {number} iso
+   */
+  fill(mesh, parts, iso) {
+    const gl = this.gl;
+    let cells = 0;
+    let triangles = 0;
+    for (const m of parts) {
+      cells += m.cells.length;
+      for (let t = 0; t < CELL_BUCKETS; t++) triangles += (t + 1) * m.counts[t];
+    }
+    gl.bindVertexArray(null);
+    if (cells > this.capacity) {
+      this.capacity = Math.ceil(cells * 1.25);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
+      gl.bufferData(gl.ARRAY_BUFFER, 4 * this.capacity, gl.STREAM_DRAW);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
+      gl.bufferData(gl.ARRAY_BUFFER, this.capacity, gl.STREAM_DRAW);
+    }
+    const draws = []; // [first cell, cells, triangles each]
+    let at = 0;
+    for (const m of parts) {
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
+      gl.bufferSubData(gl.ARRAY_BUFFER, 4 * at, m.cells);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
+      gl.bufferSubData(gl.ARRAY_BUFFER, at, m.cases);
+      let first = at;
+      for (let t = 0; t < CELL_BUCKETS; t++) {
+        if (m.counts[t] > 0) draws.push([first, m.counts[t], t + 1]);
+        first += m.counts[t];
+      }
+      at += m.cells.length;
+    }
+    gl.bindBuffer(gl.ARRAY_BUFFER, null);
+    const [positions, normals] = mesh.triangleList(triangles);
+    if (triangles === 0) return;
+    const { program, u } = this.prog;
+    gl.useProgram(program);
+    bindEdgeUniforms(gl, u, this.texture, this.volume, iso);
+    gl.activeTexture(gl.TEXTURE6);
+    gl.bindTexture(gl.TEXTURE_2D, this.caseEdges);
+    gl.uniform1i(u.uCaseEdges, 6);
+    gl.bindVertexArray(this.vao);
+    gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, this.feedback);
+    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, positions);
+    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 1, normals);
+    gl.enable(gl.RASTERIZER_DISCARD);
+    gl.beginTransformFeedback(gl.POINTS);
+    for (const [first, count, t] of draws) {
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
+      gl.enableVertexAttribArray(5);
+      gl.vertexAttribIPointer(5, 1, gl.UNSIGNED_INT, 0, 4 * first);
+      gl.vertexAttribDivisor(5, 1);
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
+      gl.enableVertexAttribArray(6);
+      gl.vertexAttribIPointer(6, 1, gl.UNSIGNED_BYTE, 0, first);
+      gl.vertexAttribDivisor(6, 1);
+      gl.drawArraysInstanced(gl.POINTS, 0, 3 * t, count);
+    }
+    gl.endTransformFeedback();
+    gl.disable(gl.RASTERIZER_DISCARD);
+    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, null);
+    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 1, null);
+    gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
+    gl.bindBuffer(gl.ARRAY_BUFFER, null);
+    gl.bindVertexArray(null);
+  }
 }
 
 const SCENE_VS = `#version 300 es
@@ -491,8 +623,8 @@ void main() {
 }`;
 
 /** A linked program of `vs` and `fs` and its uniforms' locations; `varyings` are captured by
- * transform feedback (interleaved) where given. */
-function compile(gl, vs, fs, varyings) {
+ * transform feedback where given (interleaved, or into a buffer each where `separate`). */
+function compile(gl, vs, fs, varyings, separate = false) {
   const make = (type, src) => {
     const s = gl.createShader(type);
     gl.shaderSource(s, src);
@@ -508,7 +640,9 @@ function compile(gl, vs, fs, varyings) {
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
   gl.bindAttribLocation(p, 4, 'aEdge');
-  if (varyings) gl.transformFeedbackVaryings(p, varyings, gl.INTERLEAVED_ATTRIBS);
+  gl.bindAttribLocation(p, 5, 'aCell');
+  gl.bindAttribLocation(p, 6, 'aCase');
+  if (varyings) gl.transformFeedbackVaryings(p, varyings, separate ? gl.SEPARATE_ATTRIBS : gl.INTERLEAVED_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
   const n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
@@ -557,6 +691,7 @@ export class GpuMesh {
   setParts(parts) {
     const gl = this.gl;
     this.edgeMode = parts.length > 0 && parts.every((m) => m.edges);
+    this.listCount = 0;
     const attributes = this.edgeMode ? [[4, 'edges', 1]] : [[0, 'positions', 3], [1, 'normals', 3]];
     let nv = 0;
     let ni = 0;
@@ -604,9 +739,61 @@ export class GpuMesh {
     });
     this.count = ni;
   }
-  draw() {
-    if (!this.count) return;
+  /**
+   * Make this a non-indexed triangle list of `triangles` triangles, its positions and normals
+   * (attributes 0, 1) to be written by the GPU (CellTriangles); returns those two buffers.
+   */
+  triangleList(triangles) {
     const gl = this.gl;
+    const bytes = 36 * triangles;
+    const cap = this.partCapacity || (this.partCapacity = { i: 0 });
+    for (const slot of [0, 1]) {
+      if (!this.buffers[slot]) this.buffers[slot] = gl.createBuffer();
+      if (bytes > (cap[slot] ?? 0)) {
+        cap[slot] = Math.ceil(bytes * 1.25);
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
+        gl.bufferData(gl.ARRAY_BUFFER, cap[slot], gl.DYNAMIC_COPY);
+      }
+    }
+    if (!this.listVao) {
+      this.listVao = gl.createVertexArray();
+      gl.bindVertexArray(this.listVao);
+      for (const slot of [0, 1]) {
+        gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
+        gl.enableVertexAttribArray(slot);
+        gl.vertexAttribPointer(slot, 3, gl.FLOAT, false, 0, 0);
+      }
+      gl.bindVertexArray(null);
+    }
+    gl.bindBuffer(gl.ARRAY_BUFFER, null);
+    this.edgeMode = false;
+    this.listCount = 3 * triangles;
+    this.count = 0;
+    this.draws = [];
+    return [this.buffers[0], this.buffers[1]];
+  }
+
+  /** A triangle list's positions and normals read back from the GPU (n*9 floats each). */
+  readTriangleList() {
+    const gl = this.gl;
+    const out = [0, 1].map(() => new Float32Array(3 * (this.listCount || 0)));
+    [0, 1].forEach((slot) => {
+      gl.bindBuffer(gl.COPY_READ_BUFFER, this.buffers[slot]);
+      gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, out[slot]);
+    });
+    gl.bindBuffer(gl.COPY_READ_BUFFER, null);
+    return { positions: out[0], normals: out[1] };
+  }
+
+  draw() {
+    const gl = this.gl;
+    if (this.listCount) {
+      gl.bindVertexArray(this.listVao);
+      gl.drawArrays(gl.TRIANGLES, 0, this.listCount);
+      gl.bindVertexArray(null);
+      return;
+    }
+    if (!this.count) return;
     for (const [vao, count, offset] of this.draws || [[this.vao, this.count, 0]]) {
       if (!count) continue;
       gl.bindVertexArray(vao);
@@ -651,11 +838,13 @@ export class Renderer {
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
     /** The volume as an R32F 3D texture, for surfaces in edge mode; null where it does not fit. */
     this.volumeTex = volumeTexture(gl, data.volume);
-    /** Whether this renderer takes surfaces in edge mode (the GPU places their vertices). */
-    this.edgeVertices = !!this.volumeTex;
+    /** Whether this renderer takes surfaces as cut cells or in edge mode (the GPU makes their
+     * triangles or places their vertices from the volume texture). */
+    this.gpuVertices = !!this.volumeTex;
     if (this.volumeTex) {
       this.edgeSceneProg = compile(gl, edgeVertexShader(SCENE_VS, true), SCENE_FS);
       this.edgeShadowProg = compile(gl, edgeVertexShader(SHADOW_VS, false), SHADOW_FS);
+      this.cellTriangles = new CellTriangles(gl, data.volume, this.volumeTex);
     }
     this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
     this.indirectProbeProg = compile(gl, PROBE_VS, INDIRECT_PROBE_FS);
@@ -898,14 +1087,17 @@ export class Renderer {
   }
 
   /**
-   * Replace the isosurface mesh by parts {positions, normals, indices} or, where `edgeVertices`
-   * is true, in edge mode {edges, indices, vertexCount} (mc.js's extract with {edges: true}, edge
-   * ids counting the samples of data.volume), each indexing its own vertices; `iso` is the
-   * isovalue they were extracted at (needed in edge mode).
+   * Replace the isosurface mesh by parts, each indexing its own vertices: {positions, normals,
+   * indices}, or where `gpuVertices` is true, in edge mode {edges, indices, vertexCount}
+   * (mc.js's extract with {edges: true}) or as cut cells {cells, cases, counts} (mc.js's
+   * extractCells), these two counting the samples of data.volume. `iso` is the isovalue they
+   * were extracted at (needed by both GPU forms).
    */
   setSurfaceParts(parts, iso) {
-    if (parts.some((m) => m.edges) && !this.volumeTex) throw new Error('edge-mode meshes need the volume texture (edgeVertices is false)');
-    this.surface.setParts(parts);
+    const gpu = parts.some((m) => m.edges || m.cells);
+    if (gpu && !this.volumeTex) throw new Error('edge-mode meshes and cut cells need the volume texture (gpuVertices is false)');
+    if (parts.length > 0 && parts.every((m) => m.cells)) this.cellTriangles.fill(this.surface, parts, iso);
+    else this.surface.setParts(parts);
     this.surfaceIso = iso;
     // New shadows from the first light set again, and a new average.
     this.#useLightSet(0);

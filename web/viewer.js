@@ -174,16 +174,18 @@ function start(data) {
   let nextId = 1;
   const isoWaiters = [];
   const timing = { extractMs: null, uploadMs: null, roundTripMs: null };
-  // Vertices placed on the GPU from their edge ids where the volume fits a texture (the workers
-  // then skip positions and normals: about 1.5x faster extraction, a sixth of the vertex bytes);
-  // ?vertices=cpu keeps them on the CPU.
-  const edgeVertices = renderer.edgeVertices && new URLSearchParams(location.search).get('vertices') !== 'cpu';
+  // Where the volume fits a texture the GPU makes the surface: by default the workers find only
+  // the cut cells and the GPU makes their triangles ('cells'); ?vertices=edges has the workers
+  // make the indexed mesh with each vertex as its edge's id, placed on the GPU; ?vertices=cpu
+  // (and where the volume does not fit) has them make positions and normals.
+  const askedVertices = new URLSearchParams(location.search).get('vertices');
+  const vertices = !renderer.gpuVertices ? 'cpu' : ['cpu', 'edges'].includes(askedVertices) ? askedVertices : 'cells';
   let sentAt = 0;
   const extract = () => {
     if (!worker || inFlight || wanted === meshIso) return;
     inFlight = true;
     sentAt = performance.now();
-    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, edges: edgeVertices });
+    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, edges: vertices === 'edges', cells: vertices === 'cells' });
   };
   const setIso = (c) => {
     iso = c;
@@ -226,7 +228,8 @@ function start(data) {
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
         worker.postMessage({ type: 'recycle', parts },
-          parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices].filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer)));
+          parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices, q.cells, q.cases]
+            .filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer)));
         meshIso = m.iso;
         triangles = m.triangleCount;
         setReadout('extract-ms', meanExtractMs(Number(m.ms)).toFixed(1));
@@ -370,7 +373,7 @@ function start(data) {
         framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
-        levels: renderer.levelState(), vertices: edgeVertices ? 'gpu' : 'cpu',
+        levels: renderer.levelState(), vertices,
       };
     },
     /** Resolves once one whole light set is shown. */

@@ -6,9 +6,11 @@
 //                "slab": optional [kStart, kEnd] cell layers, "sampleBase": optional edge-id offset}
 // writes OUTDIR/<engine>_<n>.positions.f32, .normals.f32, .indices.u32 for engine js and wasm and
 // isovalue n, the same extraction in edge mode ({edges: true, sampleBase}) as .edges.u32 and
-// .edge_indices.u32 (into the same buffers, so the modes take turns in them), and OUTDIR/summary.json: per engine, the counts per isovalue, the index's lo/hi and
-// whether both engines' brick indices are equal, or the error each engine raised
-// ({name, message}). Each engine's extractions reuse its previous one's buffers.
+// .edge_indices.u32 (into the same buffers, so the modes take turns in them), its cut cells
+// (extractCells, same sampleBase) as .cells.u32 and .cases.u8, and OUTDIR/summary.json: per
+// engine, the counts per isovalue, the index's lo/hi and whether both engines' brick indices are
+// equal, or the error each engine raised ({name, message}); and caseCounts, the case table's
+// triangles per code. Each engine's extractions reuse its previous one's buffers.
 import { readFileSync, writeFileSync } from 'node:fs';
 import { join } from 'node:path';
 import * as js from '../../web/mc.js';
@@ -26,6 +28,7 @@ for (const [name, engine] of [['js', js], ['wasm', wasm]]) {
     indices[name] = index;
     const meshes = [];
     let mesh;
+    let cells;
     meta.isovalues.forEach((iso, n) => {
       mesh = engine.extract(volume, meta.dims, meta.spacing, meta.origin, iso, index, mesh, meta.slab);
       const stem = join(outDir, `${name}_${n}`);
@@ -37,7 +40,11 @@ for (const [name, engine] of [['js', js], ['wasm', wasm]]) {
         { edges: true, sampleBase: meta.sampleBase ?? 0 });
       writeFileSync(`${stem}.edges.u32`, mesh.edges);
       writeFileSync(`${stem}.edge_indices.u32`, mesh.indices);
-      meshes.push({ iso, ...counts, edgeMode: { vertexCount: mesh.vertexCount, positions: mesh.positions.length } });
+      cells = engine.extractCells(volume, meta.dims, iso, index, cells, meta.slab, { sampleBase: meta.sampleBase ?? 0 });
+      writeFileSync(`${stem}.cells.u32`, cells.cells);
+      writeFileSync(`${stem}.cases.u8`, cells.cases);
+      meshes.push({ iso, ...counts, edgeMode: { vertexCount: mesh.vertexCount, positions: mesh.positions.length },
+        cells: { counts: Array.from(cells.counts), cellCount: cells.cellCount, triangleCount: cells.triangleCount } });
     });
     summary[name] = { meshes, lo: index.lo, hi: index.hi };
   } catch (e) {
@@ -49,4 +56,5 @@ if (indices.js && indices.wasm) {
   summary.sameIndex = same(indices.js.min, indices.wasm.min) && same(indices.js.max, indices.wasm.max) &&
     same(indices.js.bricks, indices.wasm.bricks);
 }
+summary.caseCounts = Array.from(js.caseTable.counts); // triangles per case code
 writeFileSync(join(outDir, 'summary.json'), JSON.stringify(summary));

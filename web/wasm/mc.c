@@ -406,6 +406,84 @@ static inline u32 row_bits(const float *f, float isoF, i32 span) {
     if (!(len2 > 0 && len2 < __builtin_inf())) set_normal(normals + p, gx, gy, gz, AXIS, f1 > f0); \
   }
 
+/* Room for the sign words shared between neighbouring bricks (see brick_cut_cells), cleared;
+ * -1 when memory ran out. */
+static i32 prepare_neighbours(void) {
+  if (aboveCap < (size_t)nbx * nby) {
+    mc_free(aboveStamp);
+    mc_free(aboveRows);
+    aboveStamp = mc_alloc((size_t)nbx * nby * 4);
+    aboveRows = mc_alloc((size_t)nbx * nby * ROW * 4);
+    aboveCap = aboveStamp && aboveRows ? (size_t)nbx * nby : 0;
+    if (!aboveCap) return -1;
+  }
+  if (behindCap < (size_t)nbx) {
+    mc_free(behindStamp);
+    mc_free(behindRows);
+    behindStamp = mc_alloc((size_t)nbx * 4);
+    behindRows = mc_alloc((size_t)nbx * ROW * 4);
+    behindCap = behindStamp && behindRows ? (size_t)nbx : 0;
+    if (!behindCap) return -1;
+  }
+  memset(aboveStamp, 0xff, (size_t)nbx * nby * 4);
+  memset(behindStamp, 0xff, (size_t)nbx * 4);
+  return 0;
+}
+
+/*
+ * Steps (1) and (2) of a cut brick (see mc.js): the sign words of its sample rows (its top plane
+ * and back rows from the bricks above and behind where those were cut, visited just before in
+ * the descending order), its cell rows' corner words into cellWords, and a bit per cut cell:
+ * *lowOut for cell layers 0 and 1 (bit 16 (lk & 1) + 4 lj + li), *highOut for layers 2 and 3.
+ */
+static inline void brick_cut_cells(i32 bx, i32 by, i32 bz, i32 y0, i32 y1, i32 z0, i32 z1, i32 span,
+                                   size_t vBrick, float isoF, u32 *rowBits, u32 *cellWords, u32 *lowOut,
+                                   u32 *highOut) {
+  const size_t WH = (size_t)W * H;
+  /* (1) Sign words of the brick's sample rows; the top plane and back rows come from the
+   * bricks above and behind where those were cut (visited just before). */
+  const size_t column = (size_t)by * nbx + bx;
+  const int fromAbove = z1 == z0 + BRICK && aboveStamp[column] == bz + 1;
+  const int fromBehind = y1 == y0 + BRICK && behindStamp[bx] == bz * nby + by + 1;
+  for (i32 lk = 0; lk <= z1 - z0; lk++) {
+    if (lk == BRICK && fromAbove) {
+      for (i32 lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
+      continue;
+    }
+    for (i32 lj = 0; lj <= y1 - y0; lj++) {
+      if (lj == BRICK && fromBehind) {
+        rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
+        continue;
+      }
+      rowBits[lk * ROW + lj] = row_bits(volume + vBrick + lk * WH + lj * (size_t)W, isoF, span);
+    }
+  }
+  aboveStamp[column] = bz;
+  for (i32 lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
+  behindStamp[bx] = bz * nby + by;
+  for (i32 lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
+  /* (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree. */
+  const u32 cellMask = (1u << (4 * span)) - 1;
+  u32 low = 0, high = 0;
+  for (i32 lk = 0; lk < z1 - z0; lk++) {
+    for (i32 lj = 0; lj < y1 - y0; lj++) {
+      const i32 r = lk * ROW + lj;
+      const u32 word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
+      cellWords[4 * lk + lj] = word;
+      u32 any = word | (word >> 1);
+      any = (any | (any >> 2)) & 0x11111;
+      u32 all = word & (word >> 1);
+      all = all & (all >> 2) & 0x11111;
+      const u32 cut = (any | (any >> 4)) & ~(all & (all >> 4)) & cellMask & 0x1111;
+      const u32 bits4 = (cut | (cut >> 3) | (cut >> 6) | (cut >> 9)) & 0xF;
+      if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
+      else high |= bits4 << (16 * (lk - 2) + 4 * lj);
+    }
+  }
+  *lowOut = low;
+  *highOut = high;
+}
+
 /**
  * Extract the isosurface f = iso of the resident volume over cell layers [kStart, kEnd) (see
  * extract in mc.js). `iso` in double; `isoF` the largest float32 <= iso, so that float compares
@@ -430,24 +508,7 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
     if (!edgeIds) return -1;
   }
   if (offsetsW != W || offsetsPlane != planeStride) case_offsets(W, planeStride, ringLength);
-  if (aboveCap < (size_t)nbx * nby) {
-    mc_free(aboveStamp);
-    mc_free(aboveRows);
-    aboveStamp = mc_alloc((size_t)nbx * nby * 4);
-    aboveRows = mc_alloc((size_t)nbx * nby * ROW * 4);
-    aboveCap = aboveStamp && aboveRows ? (size_t)nbx * nby : 0;
-    if (!aboveCap) return -1;
-  }
-  if (behindCap < (size_t)nbx) {
-    mc_free(behindStamp);
-    mc_free(behindRows);
-    behindStamp = mc_alloc((size_t)nbx * 4);
-    behindRows = mc_alloc((size_t)nbx * ROW * 4);
-    behindCap = behindStamp && behindRows ? (size_t)nbx : 0;
-    if (!behindCap) return -1;
-  }
-  memset(aboveStamp, 0xff, (size_t)nbx * nby * 4);
-  memset(behindStamp, 0xff, (size_t)nbx * 4);
+  if (prepare_neighbours() != 0) return -1;
   u32 rowBits[ROW * ROW];
   u32 cellWords[BRICK * BRICK];
   u32 tasks[3 * AXIS_TASKS];
@@ -488,46 +549,8 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
         const i32 x1 = x0 + BRICK < W - 1 ? x0 + BRICK : W - 1;
         const i32 span = x1 - x0;
         const size_t vBrick = ((size_t)z0 * H + y0) * W + x0;
-        /* (1) Sign words of the brick's sample rows; the top plane and back rows come from the
-         * bricks above and behind where those were cut (visited just before). */
-        const size_t column = (size_t)by * nbx + bx;
-        const int fromAbove = z1 == z0 + BRICK && aboveStamp[column] == bz + 1;
-        const int fromBehind = y1 == y0 + BRICK && behindStamp[bx] == bz * nby + by + 1;
-        for (i32 lk = 0; lk <= z1 - z0; lk++) {
-          if (lk == BRICK && fromAbove) {
-            for (i32 lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
-            continue;
-          }
-          for (i32 lj = 0; lj <= y1 - y0; lj++) {
-            if (lj == BRICK && fromBehind) {
-              rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
-              continue;
-            }
-            rowBits[lk * ROW + lj] = row_bits(volume + vBrick + lk * WH + lj * (size_t)W, isoF, span);
-          }
-        }
-        aboveStamp[column] = bz;
-        for (i32 lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
-        behindStamp[bx] = bz * nby + by;
-        for (i32 lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
-        /* (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree. */
-        const u32 cellMask = (1u << (4 * span)) - 1;
-        u32 low = 0, high = 0;
-        for (i32 lk = 0; lk < z1 - z0; lk++) {
-          for (i32 lj = 0; lj < y1 - y0; lj++) {
-            const i32 r = lk * ROW + lj;
-            const u32 word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
-            cellWords[4 * lk + lj] = word;
-            u32 any = word | (word >> 1);
-            any = (any | (any >> 2)) & 0x11111;
-            u32 all = word & (word >> 1);
-            all = all & (all >> 2) & 0x11111;
-            const u32 cut = (any | (any >> 4)) & ~(all & (all >> 4)) & cellMask & 0x1111;
-            const u32 bits4 = (cut | (cut >> 3) | (cut >> 6) | (cut >> 9)) & 0xF;
-            if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
-            else high |= bits4 << (16 * (lk - 2) + 4 * lj);
-          }
-        }
+        u32 low, high;
+        brick_cut_cells(bx, by, bz, y0, y1, z0, z1, span, vBrick, isoF, rowBits, cellWords, &low, &high);
         /* (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges, then
          * their triangles. */
         const u32 first = nv;
@@ -626,5 +649,75 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
   }
   vertexCount = nv;
   indexCount = (u32)ni;
+  return 0;
+}
+
+/* ------------------------------------------------------------------------------------------ */
+/* Cut cells only, for extraction on the GPU                                                  */
+
+#define BUCKETS 5 /* a cut cell makes 1 to 5 triangles */
+static u32 *bucketCells[BUCKETS];
+static u8 *bucketCases[BUCKETS];
+static size_t bucketCap[BUCKETS];
+static u32 bucketCount[BUCKETS];
+
+EXPORT u32 *mc_bucket_cells(i32 t) { return bucketCells[t]; }
+EXPORT u8 *mc_bucket_cases(i32 t) { return bucketCases[t]; }
+EXPORT u32 mc_bucket_count(i32 t) { return bucketCount[t]; }
+
+/**
+ * The cut cells of the isosurface f = iso over cell layers [kStart, kEnd) (see extractCells in
+ * mc.js), in BUCKETS lists by their triangle count t (bucket t - 1): each cell as the index of its
+ * corner-0 sample plus sampleBase, and its case code in the case table's corner order. Same
+ * visiting order as mc_extract (bricks and cells highest (k, j, i) first). `isoF` as in
+ * mc_extract. Returns 0, or -1 when memory ran out.
+ */
+EXPORT i32 mc_cells(float isoF, i32 kStart, i32 kEnd, u32 sampleBase) {
+  const size_t WH = (size_t)W * H;
+  for (int t = 0; t < BUCKETS; t++) bucketCount[t] = 0;
+  if (prepare_neighbours() != 0) return -1;
+  u32 rowBits[ROW * ROW];
+  u32 cellWords[BRICK * BRICK];
+  for (i32 bz = ceil_div(kEnd, BRICK) - 1; bz >= kStart / BRICK; bz--) {
+    const i32 z0 = BRICK * bz;
+    const i32 z1 = z0 + BRICK < kEnd ? z0 + BRICK : kEnd;
+    for (i32 by = nby - 1; by >= 0; by--) {
+      const i32 y0 = BRICK * by;
+      const i32 y1 = y0 + BRICK < H - 1 ? y0 + BRICK : H - 1;
+      for (i32 bx = nbx - 1; bx >= 0; bx--) {
+        const size_t b = ((size_t)bz * nby + by) * nbx + bx;
+        if (!(bmax[b] > isoF && bmin[b] <= isoF)) continue;
+        for (int t = 0; t < BUCKETS; t++) {
+          if (bucketCount[t] + BRICK * BRICK * BRICK <= bucketCap[t]) continue;
+          size_t cap = 2 * bucketCap[t] > 1024 ? 2 * bucketCap[t] : 1024;
+          bucketCells[t] = grow_block(bucketCells[t], 4 * (size_t)bucketCount[t], 4 * cap);
+          bucketCases[t] = grow_block(bucketCases[t], bucketCount[t], cap);
+          bucketCap[t] = bucketCells[t] && bucketCases[t] ? cap : 0;
+          if (!bucketCap[t]) return -1;
+        }
+        const i32 x0 = BRICK * bx;
+        const i32 x1 = x0 + BRICK < W - 1 ? x0 + BRICK : W - 1;
+        const size_t vBrick = ((size_t)z0 * H + y0) * W + x0;
+        u32 low, high;
+        brick_cut_cells(bx, by, bz, y0, y1, z0, z1, x1 - x0, vBrick, isoF, rowBits, cellWords, &low, &high);
+        const u32 base = sampleBase + (u32)vBrick;
+        for (int half = 1; half >= 0; half--) {
+          u32 m = half == 1 ? high : low;
+          while (m != 0) {
+            const int bit = 31 - __builtin_clz(m);
+            m ^= 1u << bit;
+            const i32 li = bit & 3;
+            const i32 lj = (bit >> 2) & 3;
+            const i32 lk = (bit >> 4) + 2 * half;
+            const u32 code = TABLE_CODE[(cellWords[4 * lk + lj] >> (4 * li)) & 255];
+            const int t = CASE_COUNTS[code] - 1;
+            const u32 n = bucketCount[t]++;
+            bucketCells[t][n] = base + li + lj * (u32)W + lk * (u32)WH;
+            bucketCases[t][n] = code;
+          }
+        }
+      }
+    }
+  }
   return 0;
 }
