@@ -2,7 +2,7 @@
 // field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
-//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,wasme,pool2e] [sweep=16] [sweeps=3]
+//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2e,pool2c] [sweep=16] [sweeps=3]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
@@ -22,8 +22,11 @@
 // mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N
 // with slabs re-cut per isovalue to split its active bricks evenly, outside the timings: what
 // such balancing could gain at best), and any of these with a trailing 'e' (e.g. 'pool2e'): the
-// same in edge mode, vertices as edge ids for the GPU to place (as the viewer does where the
-// volume fits a texture; the GPU's own placement runs per frame, not in this round trip). Prints best and median wall ms, the upload's and each slab's
+// same in edge mode, vertices as edge ids for the GPU to place (its placement runs per frame, not
+// in this round trip), or 'c' (e.g. 'pool2c', the viewer's default): cut cells only, their
+// triangles made on the GPU (CellTriangles) after the round trip, which ends once the cells are
+// uploaded and the drawing issued; 'make' is then the wait for those triangles (a one-float
+// readback), here made by SwiftShader on these same two CPU cores, not by a GPU. Prints best and median wall ms, the upload's and each slab's
 // own ms, a sweep's ms per isovalue, the first extraction of the volume, the first target's round
 // trip over each one's, and the load average (other work on a 2-core machine shows in the figures).
 import { execFileSync } from 'node:child_process';
@@ -195,10 +198,13 @@ function serve(volumes) {
 const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, targets, sweep, sweeps]) => {
   const volume = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
   const { MeshPool } = await import('/web/mc-pool.js');
-  const { GpuMesh } = await import('/web/render.js');
+  const { CellTriangles, GpuMesh, volumeTexture } = await import('/web/render.js');
   const { buildIndex } = await import('/web/mc.js');
   const gl = document.createElement('canvas').getContext('webgl2');
   const BRICK = 4;
+  const needsCells = targets.some((name) => name.endsWith('c'));
+  const cellTriangles = needsCells ? new CellTriangles(gl, { dims, spacing, origin }, volumeTexture(gl, { data: volume, dims })) : null;
+  const probe = new Float32Array(1);
   const index = buildIndex(volume, dims);
   /** Cell-layer cuts (multiples of BRICK) giving each of `n` slabs as many of iso's active bricks. */
   const balancedSlabs = (iso, n) => {
@@ -220,11 +226,13 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
     return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
   };
   const make = (name) => {
-    const [, kind, workers, balanced, edges] = /^(wasm|js|pool(\d+))(b?)(e?)$/.exec(name) || [];
+    const [, kind, workers, balanced, form] = /^(wasm|js|pool(\d+))(b?)([ec]?)$/.exec(name) || [];
     if (!kind) throw new Error(`unknown target ${name}`);
+    const edges = form === 'e';
+    const cells = form === 'c';
     const worker = !workers ? new Worker(kind === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
       : new MeshPool('/web/mc-worker.js', { workers: Number(workers) });
-    return { name, worker, balanced: !!balanced, edges: !!edges, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
+    return { name, worker, balanced: !!balanced, edges, cells, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
       rounds: [], first: null };
   };
   const ts = targets.map(make);
@@ -242,15 +250,23 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
   // process to take the buffers), hand the buffers back.
   const round = async (t, iso) => {
     const t0 = performance.now();
-    const m = await ask(t, { type: 'extract', iso, id: 0, edges: t.edges });
+    const m = await ask(t, { type: 'extract', iso, id: 0, edges: t.edges, cells: t.cells });
     const t1 = performance.now();
     const parts = m.parts ?? [m];
-    t.gpu.setParts(parts);
+    if (t.cells) cellTriangles.fill(t.gpu, parts, iso);
+    else t.gpu.setParts(parts);
     gl.getError();
     const t2 = performance.now();
-    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices])
+    let make = 0;
+    if (t.cells) { // wait for the triangles themselves (a readback of one float), made by SwiftShader here
+      gl.bindBuffer(gl.COPY_READ_BUFFER, t.gpu.buffers[0]);
+      gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, probe);
+      gl.bindBuffer(gl.COPY_READ_BUFFER, null);
+      make = performance.now() - t2;
+    }
+    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices, q.cells, q.cases])
       .filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer));
-    return { wall: t2 - t0, upload: t2 - t1, own: m.workerMs ?? [m.ms], triangles: m.triangleCount, engine: m.engine };
+    return { wall: t2 - t0, upload: t2 - t1, make, own: m.workerMs ?? [m.ms], triangles: m.triangleCount, engine: m.engine };
   };
   const ready = {};
   for (const t of ts) {
@@ -308,14 +324,15 @@ async function timeChromium(sizes, repeats, targets, sweep, sweeps) {
     console.log('upload: its GPU part (median); slabs: each slab\'s extraction in its worker (medians);');
     console.log(`sweep: ms per isovalue over ${sweep} isovalues, median of ${sweeps} sweeps; x1: the first target's median / this one's;`);
     console.log('first: the first extraction of the volume (ms, round trip)');
-    console.log('volume size   iso  triangles  target   engine  best_ms  median_ms  upload  slabs_ms         sweep_ms  first    x1');
+    console.log("make: cut-cell targets' wait for their triangles after the round trip (median; SwiftShader, not a GPU)");
+    console.log('volume size   iso  triangles  target   engine  best_ms  median_ms  upload  slabs_ms         sweep_ms  first    x1    make');
     const pad = (x, n, d = 2) => (x === undefined ? '' : typeof x === 'number' ? x.toFixed(d) : String(x)).padStart(n);
     for (const { key, n, vol } of runs) {
       const got = await page.evaluate(PAGE_TIMING, [`${base}/vol/${key}`, vol.dims, vol.spacing, vol.origin,
         vol.isovalues, repeats, targets, sweep, sweeps]);
       const baseline = targets[0];
       for (const { iso, got: byTarget } of got.rows) {
-        for (const [q, name] of targets.entries()) {
+        for (const name of targets) {
           const rounds = byTarget[name];
           const wall = median(rounds.map((r) => r.wall));
           const slabs = rounds[0].own.map((_, p) => median(rounds.map((r) => r.own[p])).toFixed(2)).join('/');
@@ -325,7 +342,8 @@ async function timeChromium(sizes, repeats, targets, sweep, sweeps) {
           console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ` +
             `${String(rounds[0].triangles).padStart(9)}  ${name.padEnd(7)}  ${rounds[0].engine.padEnd(6)}  ` +
             `${pad(Math.min(...rounds.map((r) => r.wall)), 7)}  ${pad(wall, 9)}  ${pad(median(rounds.map((r) => r.upload)), 6)}  ` +
-            `${slabs.padEnd(15)}  ${pad(sweepMs, 8)}  ${pad(firstMs, 6, 1)}  ${pad(ratio, 5)}` + (q === 0 ? '' : ''));
+            `${slabs.padEnd(15)}  ${pad(sweepMs, 8)}  ${pad(firstMs, 6, 1)}  ${pad(ratio, 5)}  ` +
+            `${rounds[0].make ? pad(median(rounds.map((r) => r.make)), 6, 1) : ''}`);
         }
       }
     }
@@ -341,7 +359,7 @@ async function main() {
   const args = process.argv.slice(2);
   if (args[0] === '--chromium') {
     const sizes = (args[1] || '64,128,256').split(',').map(Number);
-    const targets = (args[3] || 'wasm,pool2,wasme,pool2e').split(',');
+    const targets = (args[3] || 'wasm,pool2,pool2e,pool2c').split(',');
     await timeChromium(sizes, Number(args[2] || 10), targets, Number(args[4] || 16), Number(args[5] || 3));
   } else {
     timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));

@@ -500,18 +500,21 @@ def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(brows
 
 
 def test_surfaces_made_on_the_gpu_draw_the_cpu_meshs_picture(browser, fake_service):
-    """The default surface (cut cells from a pool of 2 slab workers, triangles made on the GPU from
-    the volume texture), ?vertices=edges (an indexed mesh of edge ids, vertices placed on the GPU)
-    and ?vertices=cpu (positions and normals from one worker): the same triangles and, lit
-    locally or with GI, the same picture."""
+    """Cut cells from a pool of 2 slab workers, triangles made on the GPU from the volume texture
+    (the default on a GPU), an indexed mesh of edge ids with vertices placed on the GPU, and
+    positions and normals from one worker (the default on SwiftShader, a CPU rasteriser): the
+    same triangles and, lit locally or with GI, the same picture."""
     pages = {}
     try:
-        for name, query in (("cells", "workers=2"), ("edges", "workers=2&vertices=edges"), ("cpu", "workers=1&vertices=cpu")):
+        for name, query in (("cells", "workers=2&vertices=cells"), ("edges", "workers=2&vertices=edges"),
+                            ("cpu", "workers=1")):
             page, errors = open_page(browser, fake_service["url"] + f"/view/done1?frames=1&{query}")
             page.wait_for_selector("body[data-ready='1']", timeout=60_000)
             pages[name] = (page, errors)
         assert {n: p.evaluate("window.illumgrid.state().vertices") for n, (p, _) in pages.items()} == \
             {n: n for n in pages}
+        state = pages["cpu"][0].evaluate("window.illumgrid.state()")
+        assert state["softwareGpu"] and "SwiftShader" in state["gpu"], state["gpu"]  # hence 'cpu' by default
         for iso in (0.3, 0.6):
             images = {}
             for name, (page, _) in pages.items():

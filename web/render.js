@@ -224,6 +224,15 @@ function edgeVertexShader(vs, normals) {
   return vs.replace(declared, EDGE_VERTEX_GLSL).replace('void main() {\n', `void main() {\n  edgeVertex(${normals});\n`);
 }
 
+/** This context's renderer as the browser names it (the unmasked name where it tells it). */
+export function rendererName(gl) {
+  const info = gl.getExtension('WEBGL_debug_renderer_info');
+  return String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+}
+
+/** Renderers that rasterise on the CPU (where work moved to the "GPU" lands on the CPU again). */
+const SOFTWARE_RENDERERS = /swiftshader|llvmpipe|softpipe|lavapipe|software|basic render/i;
+
 /**
  * The volume's samples as an R32F 3D texture (texel (i, j, k) = sample), or null where its dims
  * pass MAX_3D_TEXTURE_SIZE or the GPU has no room for it (with a console warning).
@@ -841,6 +850,9 @@ export class Renderer {
     /** Whether this renderer takes surfaces as cut cells or in edge mode (the GPU makes their
      * triangles or places their vertices from the volume texture). */
     this.gpuVertices = !!this.volumeTex;
+    /** The renderer's name, and whether it rasterises on the CPU (SwiftShader, llvmpipe, ...). */
+    this.gpuName = rendererName(gl);
+    this.softwareGpu = SOFTWARE_RENDERERS.test(this.gpuName);
     if (this.volumeTex) {
       this.edgeSceneProg = compile(gl, edgeVertexShader(SCENE_VS, true), SCENE_FS);
       this.edgeShadowProg = compile(gl, edgeVertexShader(SHADOW_VS, false), SHADOW_FS);

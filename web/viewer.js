@@ -174,12 +174,15 @@ function start(data) {
   let nextId = 1;
   const isoWaiters = [];
   const timing = { extractMs: null, uploadMs: null, roundTripMs: null };
-  // Where the volume fits a texture the GPU makes the surface: by default the workers find only
-  // the cut cells and the GPU makes their triangles ('cells'); ?vertices=edges has the workers
-  // make the indexed mesh with each vertex as its edge's id, placed on the GPU; ?vertices=cpu
-  // (and where the volume does not fit) has them make positions and normals.
+  // On a GPU, where the volume fits a texture, the GPU makes the surface: the workers find only
+  // the cut cells and the GPU makes their triangles ('cells': a round trip about 5x shorter than
+  // positions and normals from one worker, docs/viewer.md). A renderer that rasterises on the
+  // CPU (SwiftShader, llvmpipe) would do that work on the CPU again, far slower (seconds), so
+  // there the workers make positions and normals ('cpu'). ?vertices=cells|edges|cpu overrides
+  // ('edges': an indexed mesh of edge ids, vertices placed on the GPU).
   const askedVertices = new URLSearchParams(location.search).get('vertices');
-  const vertices = !renderer.gpuVertices ? 'cpu' : ['cpu', 'edges'].includes(askedVertices) ? askedVertices : 'cells';
+  const vertices = !renderer.gpuVertices ? 'cpu'
+    : ['cells', 'edges', 'cpu'].includes(askedVertices) ? askedVertices : renderer.softwareGpu ? 'cpu' : 'cells';
   let sentAt = 0;
   const extract = () => {
     if (!worker || inFlight || wanted === meshIso) return;
@@ -373,7 +376,7 @@ function start(data) {
         framesAveraged: renderer.frames, samplesShown: renderer.samplesShown(), refining: renderer.refining(),
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
-        levels: renderer.levelState(), vertices,
+        levels: renderer.levelState(), vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
       };
     },
     /** Resolves once one whole light set is shown. */
