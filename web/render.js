@@ -195,22 +195,31 @@ void edgeVertex(bool withNormal) {
 }
 `;
 
-// The triangles of cut cells (mc.js's extractCells), one instance per cell, drawn as points into
-// transform feedback: vertex q of a cell whose case makes t triangles (q < 3 t) lies on the case
-// table's edge e = 4 axis + n of corner q, from the cell's corner whose other two offsets are n's
-// bits (mc.js's EDGE_OWNER). aCell: the cell's corner-0 sample; aCase: its case code.
+// The triangles of cut cells (mc.js's extractCells), drawn as points into transform feedback, a
+// draw per bucket of cells with uTriangles triangles each: vertex gl_VertexID is corner q of cell
+// uFirst + gl_VertexID / (3 uTriangles) of the cell textures (row-major, CELL_ROW wide), and lies
+// on the case table's edge e = 4 axis + n of corner q, from the cell's corner whose other two
+// offsets are n's bits (mc.js's EDGE_OWNER). uCells: each cell's corner-0 sample; uCodes: its
+// case code.
+const CELL_ROW = 2048;
 const CELL_TRIANGLES_VS = `#version 300 es
 ${VOLUME_GLSL}
 uniform highp usampler2D uCaseEdges;  // R8UI, 16 x 256: texel (q, code) = the edge of corner q
-in uint aCell;
-in uint aCase;
+uniform highp usampler2D uCells;      // R32UI, ${CELL_ROW} wide
+uniform highp usampler2D uCodes;      // R8UI, the same layout
+uniform int uFirst, uTriangles;
 out vec3 vPos;
 out vec3 vNormal;
 void main() {
-  int e = int(texelFetch(uCaseEdges, ivec2(gl_VertexID, int(aCase)), 0).r);
+  uint per = 3u * uint(uTriangles);
+  uint c = uint(uFirst) + uint(gl_VertexID) / per;
+  int q = int(uint(gl_VertexID) % per);
+  ivec2 at = ivec2(int(c % ${CELL_ROW}u), int(c / ${CELL_ROW}u));
+  uint cell = texelFetch(uCells, at, 0).r;
+  int e = int(texelFetch(uCaseEdges, ivec2(q, int(texelFetch(uCodes, at, 0).r)), 0).r);
   int axis = e / 4, n = e - 4 * axis;
   ivec3 off = axis == 0 ? ivec3(0, n & 1, n >> 1) : axis == 1 ? ivec3(n & 1, 0, n >> 1) : ivec3(n & 1, n >> 1, 0);
-  placeOnEdge(sampleCoords(aCell) + off, axis, true, vPos, vNormal);
+  placeOnEdge(sampleCoords(cell) + off, axis, true, vPos, vNormal);
   gl_Position = vec4(0.0, 0.0, 0.0, 1.0);
 }`;
 
@@ -372,10 +381,11 @@ export class CellTriangles {
     gl.texImage2D(gl.TEXTURE_2D, 0, gl.R8UI, 16, 256, 0, gl.RED_INTEGER, gl.UNSIGNED_BYTE, caseTable.edges);
     gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
     gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
-    this.vao = gl.createVertexArray();
-    this.cellBuffer = gl.createBuffer();
-    this.caseBuffer = gl.createBuffer();
-    this.capacity = 0; // cells the input buffers hold
+    this.vao = gl.createVertexArray(); // no attributes: the vertices pull their cells from textures
+    this.cellTex = gl.createTexture();
+    this.codeTex = gl.createTexture();
+    this.rows = 0; // rows the cell textures hold
+    this.maxRows = gl.getParameter(gl.MAX_TEXTURE_SIZE);
     this.feedback = gl.createTransformFeedback();
   }
 
@@ -395,37 +405,49 @@ export class CellTriangles {
       cells += m.cells.length;
       for (let t = 0; t < CELL_BUCKETS; t++) triangles += (t + 1) * m.counts[t];
     }
-    gl.bindVertexArray(null);
-    if (cells > this.capacity) {
-      this.capacity = Math.ceil(cells * 1.25);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
-      gl.bufferData(gl.ARRAY_BUFFER, 4 * this.capacity, gl.STREAM_DRAW);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
-      gl.bufferData(gl.ARRAY_BUFFER, this.capacity, gl.STREAM_DRAW);
+    // Each part from a row of its own: whole rows, then the rest of its last.
+    const rows = parts.reduce((r, m) => r + Math.ceil(m.cells.length / CELL_ROW), 0);
+    if (rows > this.maxRows) throw new RangeError(`${cells} cut cells are more than this GPU's textures hold`);
+    if (rows > this.rows) {
+      this.rows = Math.min(this.maxRows, Math.max(rows, Math.ceil(this.rows * 1.25), 1));
+      for (const [tex, format] of [[this.cellTex, gl.R32UI], [this.codeTex, gl.R8UI]]) {
+        gl.bindTexture(gl.TEXTURE_2D, tex);
+        gl.texImage2D(gl.TEXTURE_2D, 0, format, CELL_ROW, this.rows, 0, gl.RED_INTEGER,
+          format === gl.R32UI ? gl.UNSIGNED_INT : gl.UNSIGNED_BYTE, null);
+        gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+        gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
+      }
     }
+    gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
     const draws = []; // [first cell, cells, triangles each]
-    let at = 0;
+    let row = 0;
     for (const m of parts) {
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
-      gl.bufferSubData(gl.ARRAY_BUFFER, 4 * at, m.cells);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
-      gl.bufferSubData(gl.ARRAY_BUFFER, at, m.cases);
-      let first = at;
+      const n = m.cells.length;
+      const whole = Math.floor(n / CELL_ROW);
+      for (const [tex, data, type] of [[this.cellTex, m.cells, gl.UNSIGNED_INT], [this.codeTex, m.cases, gl.UNSIGNED_BYTE]]) {
+        gl.bindTexture(gl.TEXTURE_2D, tex);
+        if (whole) gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, row, CELL_ROW, whole, gl.RED_INTEGER, type, data, 0);
+        if (n > whole * CELL_ROW) {
+          gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, row + whole, n - whole * CELL_ROW, 1, gl.RED_INTEGER, type, data, whole * CELL_ROW);
+        }
+      }
+      let first = row * CELL_ROW;
       for (let t = 0; t < CELL_BUCKETS; t++) {
         if (m.counts[t] > 0) draws.push([first, m.counts[t], t + 1]);
         first += m.counts[t];
       }
-      at += m.cells.length;
+      row += Math.ceil(n / CELL_ROW);
     }
-    gl.bindBuffer(gl.ARRAY_BUFFER, null);
     const [positions, normals] = mesh.triangleList(triangles);
     if (triangles === 0) return;
     const { program, u } = this.prog;
     gl.useProgram(program);
     bindEdgeUniforms(gl, u, this.texture, this.volume, iso);
-    gl.activeTexture(gl.TEXTURE6);
-    gl.bindTexture(gl.TEXTURE_2D, this.caseEdges);
-    gl.uniform1i(u.uCaseEdges, 6);
+    [[this.caseEdges, u.uCaseEdges], [this.cellTex, u.uCells], [this.codeTex, u.uCodes]].forEach(([tex, at], k) => {
+      gl.activeTexture(gl.TEXTURE6 + k);
+      gl.bindTexture(gl.TEXTURE_2D, tex);
+      gl.uniform1i(at, 6 + k);
+    });
     gl.bindVertexArray(this.vao);
     gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, this.feedback);
     gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, positions);
@@ -433,22 +455,15 @@ export class CellTriangles {
     gl.enable(gl.RASTERIZER_DISCARD);
     gl.beginTransformFeedback(gl.POINTS);
     for (const [first, count, t] of draws) {
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.cellBuffer);
-      gl.enableVertexAttribArray(5);
-      gl.vertexAttribIPointer(5, 1, gl.UNSIGNED_INT, 0, 4 * first);
-      gl.vertexAttribDivisor(5, 1);
-      gl.bindBuffer(gl.ARRAY_BUFFER, this.caseBuffer);
-      gl.enableVertexAttribArray(6);
-      gl.vertexAttribIPointer(6, 1, gl.UNSIGNED_BYTE, 0, first);
-      gl.vertexAttribDivisor(6, 1);
-      gl.drawArraysInstanced(gl.POINTS, 0, 3 * t, count);
+      gl.uniform1i(u.uFirst, first);
+      gl.uniform1i(u.uTriangles, t);
+      gl.drawArrays(gl.POINTS, 0, 3 * t * count);
     }
     gl.endTransformFeedback();
     gl.disable(gl.RASTERIZER_DISCARD);
     gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, null);
     gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 1, null);
     gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
-    gl.bindBuffer(gl.ARRAY_BUFFER, null);
     gl.bindVertexArray(null);
   }
 }
@@ -649,8 +664,6 @@ function compile(gl, vs, fs, varyings, separate = false) {
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
   gl.bindAttribLocation(p, 4, 'aEdge');
-  gl.bindAttribLocation(p, 5, 'aCell');
-  gl.bindAttribLocation(p, 6, 'aCase');
   if (varyings) gl.transformFeedbackVaryings(p, varyings, separate ? gl.SEPARATE_ATTRIBS : gl.INTERLEAVED_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
