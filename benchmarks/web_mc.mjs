@@ -9,8 +9,9 @@
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
 //
-// Node mode prints, per volume, size, isovalue and engine (js, wasm, and 'wasm-e': wasm in edge
-// mode, vertices as edge ids, as the viewer asks where the GPU places them): triangles, vertices, the best CPU ms of
+// Node mode prints, per volume, size, isovalue and engine (js, wasm, 'wasm-e': wasm in edge mode,
+// vertices as edge ids, and 'wasm-c': wasm's cut cells only, extractCells, whose triangles the GPU
+// makes; its vertices column is the cut cells): triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
 // extraction (so a busy spell of the machine hits both), and js/wasm is the ratio of their best
@@ -114,25 +115,25 @@ function cpuMs(f) {
 }
 
 function timeNode(sizes, repeats) {
-  const engines = [['js', js], ['wasm', wasm], ['wasm-e', wasm]];
+  const engines = [['js', js], ['wasm', wasm], ['wasm-e', wasm], ['wasm-c', wasm]];
   console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/wasm  index js/wasm');
   for (const make of [headVolume, heavyVolume]) {
     for (const n of sizes) {
       const vol = make(n);
       const index = {};
-      const builds = { js: [], wasm: [], 'wasm-e': [] };
+      const builds = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
       for (let r = 0; r < 3; r++) {
         for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(vol.data, vol.dims); }));
       }
       const mesh = {};
       const run = (name, e, iso) => {
-        mesh[name] = e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name], undefined,
-          { edges: name === 'wasm-e' });
+        mesh[name] = name === 'wasm-c' ? e.extractCells(vol.data, vol.dims, iso, index[name], mesh[name])
+          : e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name], undefined, { edges: name === 'wasm-e' });
       };
       for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
-        const cpu = { js: [], wasm: [], 'wasm-e': [] };
-        const wall = { js: [], wasm: [], 'wasm-e': [] };
+        const cpu = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
+        const wall = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
         for (let r = 0; r < repeats; r++) {
           for (const [name, e] of engines) {
             const t0 = performance.now();
@@ -140,14 +141,15 @@ function timeNode(sizes, repeats) {
             wall[name].push(performance.now() - t0);
           }
         }
-        if (engines.some(([name]) => mesh[name].triangleCount !== mesh.js.triangleCount || mesh[name].vertexCount !== mesh.js.vertexCount)) {
+        if (engines.some(([name]) => mesh[name].triangleCount !== mesh.js.triangleCount ||
+            (name !== 'wasm-c' && mesh[name].vertexCount !== mesh.js.vertexCount))) {
           throw new Error(`${vol.name} ${n} iso ${iso}: the engines' meshes differ in size`);
         }
         for (const [name] of engines) {
           const ratio = name !== 'js' ? (Math.min(...cpu.js) / Math.min(...cpu[name])).toFixed(2) : '';
           const indexRatio = name !== 'js' ? (Math.min(...builds.js) / Math.min(...builds[name])).toFixed(2) : '';
           console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ${name.padEnd(6)}  ` +
-            `${String(mesh[name].triangleCount).padStart(9)}  ${String(mesh[name].vertexCount).padStart(8)}  ` +
+            `${String(mesh[name].triangleCount).padStart(9)}  ${String(mesh[name].vertexCount ?? mesh[name].cellCount).padStart(8)}  ` +
             `${Math.min(...cpu[name]).toFixed(2).padStart(6)}  ${median(wall[name]).toFixed(2).padStart(7)}  ` +
             `${Math.min(...builds[name]).toFixed(1).padStart(8)}  ${ratio.padStart(7)}  ${indexRatio.padStart(13)}`);
         }

@@ -181,7 +181,7 @@ function start(data) {
   // there the workers make positions and normals ('cpu'). ?vertices=cells|edges|cpu overrides
   // ('edges': an indexed mesh of edge ids, vertices placed on the GPU).
   const askedVertices = new URLSearchParams(location.search).get('vertices');
-  const vertices = !renderer.gpuVertices ? 'cpu'
+  let vertices = !renderer.gpuVertices ? 'cpu'
     : ['cells', 'edges', 'cpu'].includes(askedVertices) ? askedVertices : renderer.softwareGpu ? 'cpu' : 'cells';
   let sentAt = 0;
   const extract = () => {
@@ -227,7 +227,16 @@ function start(data) {
         const t0 = performance.now();
         const parts = m.parts ?? [m];
         renderer.setLevelIsovalue(m.iso);  // the indirect light of the surface drawn, not the slider's
-        renderer.setSurfaceParts(parts, m.iso);
+        try {
+          renderer.setSurfaceParts(parts, m.iso);
+        } catch (error) {
+          if (vertices === 'cpu') throw error;
+          // More cut cells than this GPU's textures hold: the workers make the vertices from now on.
+          console.warn(`${error.message}: surface vertices are made on the CPU from now on`);
+          vertices = 'cpu';
+          extract();
+          return;
+        }
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
         worker.postMessage({ type: 'recycle', parts },
