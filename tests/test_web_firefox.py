@@ -175,3 +175,29 @@ def test_a_pool_of_slab_workers_gives_the_single_workers_surface_in_firefox(fire
     assert counts[1] == counts[2] and min(counts[1]) > 0, f"triangles per isovalue {probes}: {counts}"
     assert counts[1][1] > counts[1][0], f"a bigger isovalue should give a bigger ball: {counts[1]}"
     assert not firefox.errors(), f"console errors in Firefox: {firefox.errors()}"
+
+
+def test_surfaces_made_on_the_gpu_draw_the_cpu_surface_in_firefox(firefox, baked_job):
+    """?vertices=cells (cut cells, triangles made by transform feedback) and ?vertices=edges (edge
+    ids placed by the vertex shaders) in Firefox's WebGL2: the CPU mesh's triangles and pictures,
+    lit locally and with GI."""
+    url, job_id = baked_job
+    isovalues = firefox.evaluate("window.illumgrid.isovalues")
+    c = 0.5 * (isovalues[0] + isovalues[-1])
+    seen = {}
+    for vertices in ("cpu", "cells", "edges"):
+        firefox.navigate(f"{url}/view/{job_id}?token={TOKEN}&frames=1&workers=2&vertices={vertices}")
+        firefox.wait_for("document.body.dataset.ready === '1'", timeout=60)
+        firefox.call("async (c) => { await window.illumgrid.setIsovalue(c); await window.illumgrid.setMode('local'); }", c)
+        state = firefox.evaluate("window.illumgrid.state()")
+        assert state["vertices"] == vertices
+        local = canvas_pixels(firefox).astype(int)
+        firefox.call("async () => { await window.illumgrid.setMode('hybrid'); }")
+        seen[vertices] = (state["triangles"], np.concatenate([local, canvas_pixels(firefox).astype(int)], axis=1))
+        assert not firefox.errors(), f"{vertices}: console errors in Firefox: {firefox.errors()}"
+    (n_cpu, cpu), *gpu = seen.values()
+    assert n_cpu > 0
+    for vertices, (n, image) in zip(("cells", "edges"), gpu):
+        assert n == n_cpu, f"{vertices}: {n} triangles, the CPU mesh {n_cpu}"
+        off = (np.abs(image - cpu).max(axis=2) > 12).mean()
+        assert off < 0.002, f"{vertices}: {off:.2%} of pixels differ from the CPU surface's"
