@@ -10,12 +10,12 @@
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
 //
 // Node mode prints, per volume, size, isovalue and engine (js, wasm, 'wasm-e': wasm in edge mode,
-// vertices as edge ids, and 'wasm-c': wasm's cut cells only, extractCells, whose triangles the GPU
-// makes; its vertices column is the cut cells): triangles, vertices, the best CPU ms of
+// vertices as edge ids, and 'js-c', 'wasm-c': the cut cells only, extractCells, whose triangles the
+// GPU makes; their vertices column is the cut cells): triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
-// extraction (so a busy spell of the machine hits both), and js/wasm is the ratio of their best
-// CPU ms (and of their index builds).
+// extraction (so a busy spell of the machine hits them all), and js/this is the ratio of js's best
+// CPU ms to each other engine's (and of their index builds).
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (render.js's
 // GpuMesh) and handed back, for each target on the same volume in one page, the targets taking
@@ -115,25 +115,25 @@ function cpuMs(f) {
 }
 
 function timeNode(sizes, repeats) {
-  const engines = [['js', js], ['wasm', wasm], ['wasm-e', wasm], ['wasm-c', wasm]];
-  console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/wasm  index js/wasm');
+  const engines = [['js', js], ['js-c', js], ['wasm', wasm], ['wasm-e', wasm], ['wasm-c', wasm]];
+  console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/this  index js/this');
   for (const make of [headVolume, heavyVolume]) {
     for (const n of sizes) {
       const vol = make(n);
       const index = {};
-      const builds = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
+      const builds = Object.fromEntries(engines.map(([name]) => [name, []]));
       for (let r = 0; r < 3; r++) {
         for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(vol.data, vol.dims); }));
       }
       const mesh = {};
       const run = (name, e, iso) => {
-        mesh[name] = name === 'wasm-c' ? e.extractCells(vol.data, vol.dims, iso, index[name], mesh[name])
+        mesh[name] = name.endsWith('-c') ? e.extractCells(vol.data, vol.dims, iso, index[name], mesh[name])
           : e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name], undefined, { edges: name === 'wasm-e' });
       };
       for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
-        const cpu = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
-        const wall = { js: [], wasm: [], 'wasm-e': [], 'wasm-c': [] };
+        const cpu = Object.fromEntries(engines.map(([name]) => [name, []]));
+        const wall = Object.fromEntries(engines.map(([name]) => [name, []]));
         for (let r = 0; r < repeats; r++) {
           for (const [name, e] of engines) {
             const t0 = performance.now();
@@ -142,7 +142,7 @@ function timeNode(sizes, repeats) {
           }
         }
         if (engines.some(([name]) => mesh[name].triangleCount !== mesh.js.triangleCount ||
-            (name !== 'wasm-c' && mesh[name].vertexCount !== mesh.js.vertexCount))) {
+            (!name.endsWith('-c') && mesh[name].vertexCount !== mesh.js.vertexCount))) {
           throw new Error(`${vol.name} ${n} iso ${iso}: the engines' meshes differ in size`);
         }
         for (const [name] of engines) {

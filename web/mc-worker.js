@@ -68,9 +68,10 @@ let spare = {}; // arrays handed back by the page, by name, for the next extract
 let sentSizes = null; // {name: length} of the output buffers last transferred to the page
 
 /**
- * Extractions of a small made-up volume (a rippled ball in a 40^3 box) when the worker starts, while the
- * page is still fetching its volume: the engine compiles the hot loops before the first real
- * request, which would otherwise take several times as long as the ones after it.
+ * Extractions (meshes and cut cells) of a small made-up volume (a rippled ball in a 40^3 box)
+ * when the worker starts, while the page is still fetching its volume: the engine compiles the
+ * hot loops before the first real request, which would otherwise take several times as long as
+ * the ones after it.
  */
 function warmUp() {
   const n = 40;
@@ -90,7 +91,11 @@ function warmUp() {
   let out;
   // Some of the isovalues cut the volume's border, so the border bricks' path is compiled too.
   const isovalues = [-0.15, 0, 0.05, 0.1];
-  for (let r = 0; r < WARM_UP_ROUNDS; r++) out = mc.extract(field, dims, [1, 1, 1], [0, 0, 0], isovalues[r % 4], index, out);
+  let cells;
+  for (let r = 0; r < WARM_UP_ROUNDS; r++) {
+    out = mc.extract(field, dims, [1, 1, 1], [0, 0, 0], isovalues[r % 4], index, out);
+    cells = mc.extractCells(field, dims, isovalues[r % 4], index, cells);
+  }
 }
 const WARM_UP_ROUNDS = 12;
 

@@ -312,6 +312,7 @@ function createBuffers() {
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
     rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
     cellWords: new Int32Array(BRICK * BRICK), // corner words of its cell rows, (k, j)
+    cut: new Int32Array(2), // its cut cells' bits (brickCutCells)
     tasks: new Int32Array(3 * AXIS_TASKS), // its vertices' edges, per axis: taskOf() | (id - first) << 9
     taskCounts: new Int32Array(3), // ends of the three lists, for farFaceTasks
     aboveStamp: new Int32Array(0), // sign words shared with the next brick down and forward
@@ -448,7 +449,7 @@ export function extractCells(volume, dims, iso, index, out, slab, options) {
   const WH = W * H;
   const sampleBase = options?.sampleBase ?? 0;
   const result = out || {};
-  const buffers = result.buffers || { cells: [], cases: [] };
+  const buffers = result.buffers || { cells: [], cases: [], scratch: createBuffers() };
   result.buffers = buffers;
   const counts = new Int32Array(CELL_BUCKETS);
   const lists = Array.from({ length: CELL_BUCKETS }, (_, t) => ({
@@ -456,7 +457,9 @@ export function extractCells(volume, dims, iso, index, out, slab, options) {
   }));
   if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
     const [nbx, nby] = index.bricks;
-    const corner = [0, 1, W, W + 1, WH, WH + 1, WH + W, WH + W + 1]; // sample offsets of corners 0..7
+    const scratch = buffers.scratch;
+    prepareNeighbours(scratch, nbx, nby);
+    const { cellWords, cut } = scratch;
     for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
       const z0 = BRICK * bz;
       const z1 = Math.min(z0 + BRICK, kEnd);
@@ -467,24 +470,26 @@ export function extractCells(volume, dims, iso, index, out, slab, options) {
           const b = (bz * nby + by) * nbx + bx;
           if (!(index.max[b] > iso && index.min[b] <= iso)) continue;
           const x0 = BRICK * bx;
-          const x1 = Math.min(x0 + BRICK, W - 1);
-          for (let k = z1 - 1; k >= z0; k--) {
-            for (let j = y1 - 1; j >= y0; j--) {
-              for (let i = x1 - 1; i >= x0; i--) {
-                const v = (k * H + j) * W + i;
-                let code = 0;
-                for (let c = 0; c < 8; c++) code |= (volume[v + corner[c]] > iso) << c;
-                if (code === 0 || code === 255) continue;
-                const t = CASES.counts[code] - 1;
-                const list = lists[t];
-                if (counts[t] === list.cells.length) {
-                  list.cells = grow(list.cells, counts[t] + 1);
-                  list.cases = grow(list.cases, counts[t] + 1);
-                }
-                list.cells[counts[t]] = sampleBase + v;
-                list.cases[counts[t]] = code;
-                counts[t]++;
+          const vBrick = (z0 * H + y0) * W + x0;
+          brickCutCells(volume, W, WH, iso, scratch, nbx, nby, bx, by, bz, y0, y1, z0, z1, Math.min(x0 + BRICK, W - 1) - x0, vBrick);
+          for (let half = 1; half >= 0; half--) {
+            let m = cut[half];
+            while (m !== 0) {
+              const bit = 31 - Math.clz32(m);
+              m ^= 1 << bit;
+              const li = bit & 3;
+              const lj = (bit >> 2) & 3;
+              const lk = (bit >> 4) + 2 * half;
+              const code = TABLE_CODE[(cellWords[4 * lk + lj] >>> (4 * li)) & 255];
+              const t = CASES.counts[code] - 1;
+              const list = lists[t];
+              if (counts[t] === list.cells.length) {
+                list.cells = grow(list.cells, counts[t] + 1);
+                list.cases = grow(list.cases, counts[t] + 1);
               }
+              list.cells[counts[t]] = sampleBase + vBrick + li + lj * W + lk * WH;
+              list.cases[counts[t]] = code;
+              counts[t]++;
             }
           }
         }
@@ -585,19 +590,7 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
   const { offsets } = buffers.caseOffsets;
   let { positions, normals, edges, indices } = buffers;
   const { edgeMode, sampleBase } = pass;
-  // The bottom-plane words of the last cut brick of each (bx, by) column, with its bz; the
-  // front-row words of the last cut brick of each bx, with its bz * nby + by.
-  if (buffers.aboveStamp.length < nbx * nby) {
-    buffers.aboveStamp = new Int32Array(nbx * nby);
-    buffers.aboveRows = new Int32Array(nbx * nby * ROW);
-  }
-  if (buffers.behindStamp.length < nbx) {
-    buffers.behindStamp = new Int32Array(nbx);
-    buffers.behindRows = new Int32Array(nbx * ROW);
-  }
-  const { aboveStamp, aboveRows, behindStamp, behindRows } = buffers;
-  aboveStamp.fill(-1);
-  behindStamp.fill(-1);
+  prepareNeighbours(buffers, nbx, nby);
   let nv = 0;
   let ni = 0;
   for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
@@ -620,59 +613,9 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
         const x1 = Math.min(x0 + BRICK, W - 1);
         const span = x1 - x0;
         const vBrick = (z0 * H + y0) * W + x0;
-        // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows. Its top plane is
-        // the bottom plane of the brick above, its back rows the front rows of the brick behind:
-        // where those were cut (visited just before, in descending order), their words are reused.
-        const column = by * nbx + bx;
-        const fromAbove = z1 === z0 + BRICK && aboveStamp[column] === bz + 1;
-        const fromBehind = y1 === y0 + BRICK && behindStamp[bx] === bz * nby + by + 1;
-        for (let lk = 0; lk <= z1 - z0; lk++) {
-          if (lk === BRICK && fromAbove) {
-            for (let lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
-            continue;
-          }
-          for (let lj = 0; lj <= y1 - y0; lj++) {
-            if (lj === BRICK && fromBehind) {
-              rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
-              continue;
-            }
-            const v = vBrick + lk * WH + lj * W;
-            let bits;
-            if (span === BRICK) {
-              // Booleans in bitwise operators compile to set-on-compare; a ?: would branch, and
-              // noisy samples near the surface mispredict half the time.
-              bits = (volume[v] > iso) | ((volume[v + 1] > iso) << 4) | ((volume[v + 2] > iso) << 8) |
-                ((volume[v + 3] > iso) << 12) | ((volume[v + 4] > iso) << 16);
-            } else {
-              bits = 0;
-              for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso) << (4 * s);
-            }
-            rowBits[lk * ROW + lj] = bits;
-          }
-        }
-        aboveStamp[column] = bz;
-        for (let lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
-        behindStamp[bx] = bz * nby + by;
-        for (let lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
-        // (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree.
-        const cellMask = (1 << (4 * span)) - 1;
-        let low = 0; // cut bits of cell layers 0, 1: bit 16 (lk & 1) + 4 lj + li
-        let high = 0; // ... of layers 2, 3
-        for (let lk = 0; lk < z1 - z0; lk++) {
-          for (let lj = 0; lj < y1 - y0; lj++) {
-            const r = lk * ROW + lj;
-            const word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
-            cellWords[4 * lk + lj] = word;
-            let any = word | (word >>> 1);
-            any = (any | (any >>> 2)) & 0x11111;
-            let all = word & (word >>> 1);
-            all = all & (all >>> 2) & 0x11111;
-            const cut = (any | (any >>> 4)) & ~(all & (all >>> 4)) & cellMask & 0x1111;
-            const bits4 = (cut | (cut >>> 3) | (cut >>> 6) | (cut >>> 9)) & 0xF;
-            if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
-            else high |= bits4 << (16 * (lk - 2) + 4 * lj);
-          }
-        }
+        brickCutCells(volume, W, WH, iso, buffers, nbx, nby, bx, by, bz, y0, y1, z0, z1, span, vBrick);
+        const low = buffers.cut[0];
+        const high = buffers.cut[1];
         // (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges (written
         // unconditionally, the count advanced by the cut bit), then their triangles.
         const first = nv;
@@ -846,6 +789,90 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
     }
   }
   return [nv, ni];
+}
+
+/**
+ * Room in `buffers` for the sign words shared between neighbouring bricks, cleared: the
+ * bottom-plane words of the last cut brick of each (bx, by) column, with its bz; the front-row
+ * words of the last cut brick of each bx, with its bz * nby + by.
+ */
+function prepareNeighbours(buffers, nbx, nby) {
+  if (buffers.aboveStamp.length < nbx * nby) {
+    buffers.aboveStamp = new Int32Array(nbx * nby);
+    buffers.aboveRows = new Int32Array(nbx * nby * ROW);
+  }
+  if (buffers.behindStamp.length < nbx) {
+    buffers.behindStamp = new Int32Array(nbx);
+    buffers.behindRows = new Int32Array(nbx * ROW);
+  }
+  buffers.aboveStamp.fill(-1);
+  buffers.behindStamp.fill(-1);
+}
+
+/**
+ * Steps (1) and (2) of a cut brick (see extractBricks): the sign words of its sample rows into
+ * buffers.rowBits, its cell rows' corner words into buffers.cellWords, and its cut cells as bits
+ * into buffers.cut: [0] for cell layers 0 and 1 (bit 16 (lk & 1) + 4 lj + li), [1] for 2 and 3.
+ * Bricks must come in extractBricks' descending order (the words of the bricks above and behind
+ * are reused).
+ */
+function brickCutCells(volume, W, WH, iso, buffers, nbx, nby, bx, by, bz, y0, y1, z0, z1, span, vBrick) {
+  const { rowBits, cellWords, aboveStamp, aboveRows, behindStamp, behindRows } = buffers;
+  // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows. Its top plane is
+  // the bottom plane of the brick above, its back rows the front rows of the brick behind:
+  // where those were cut (visited just before, in descending order), their words are reused.
+  const column = by * nbx + bx;
+  const fromAbove = z1 === z0 + BRICK && aboveStamp[column] === bz + 1;
+  const fromBehind = y1 === y0 + BRICK && behindStamp[bx] === bz * nby + by + 1;
+  for (let lk = 0; lk <= z1 - z0; lk++) {
+    if (lk === BRICK && fromAbove) {
+      for (let lj = 0; lj <= BRICK; lj++) rowBits[BRICK * ROW + lj] = aboveRows[column * ROW + lj];
+      continue;
+    }
+    for (let lj = 0; lj <= y1 - y0; lj++) {
+      if (lj === BRICK && fromBehind) {
+        rowBits[lk * ROW + BRICK] = behindRows[bx * ROW + lk];
+        continue;
+      }
+      const v = vBrick + lk * WH + lj * W;
+      let bits;
+      if (span === BRICK) {
+        // Booleans in bitwise operators compile to set-on-compare; a ?: would branch, and
+        // noisy samples near the surface mispredict half the time.
+        bits = (volume[v] > iso) | ((volume[v + 1] > iso) << 4) | ((volume[v + 2] > iso) << 8) |
+          ((volume[v + 3] > iso) << 12) | ((volume[v + 4] > iso) << 16);
+      } else {
+        bits = 0;
+        for (let s = 0; s <= span; s++) bits |= (volume[v + s] > iso) << (4 * s);
+      }
+      rowBits[lk * ROW + lj] = bits;
+    }
+  }
+  aboveStamp[column] = bz;
+  for (let lj = 0; lj <= y1 - y0; lj++) aboveRows[column * ROW + lj] = rowBits[lj];
+  behindStamp[bx] = bz * nby + by;
+  for (let lk = 0; lk <= z1 - z0; lk++) behindRows[bx * ROW + lk] = rowBits[lk * ROW];
+  // (2) Cut cells: a cell is cut unless its 8 corners (nibbles s and s + 1) agree.
+  const cellMask = (1 << (4 * span)) - 1;
+  let low = 0; // cut bits of cell layers 0, 1: bit 16 (lk & 1) + 4 lj + li
+  let high = 0; // ... of layers 2, 3
+  for (let lk = 0; lk < z1 - z0; lk++) {
+    for (let lj = 0; lj < y1 - y0; lj++) {
+      const r = lk * ROW + lj;
+      const word = rowBits[r] | (rowBits[r + 1] << 1) | (rowBits[r + ROW] << 2) | (rowBits[r + ROW + 1] << 3);
+      cellWords[4 * lk + lj] = word;
+      let any = word | (word >>> 1);
+      any = (any | (any >>> 2)) & 0x11111;
+      let all = word & (word >>> 1);
+      all = all & (all >>> 2) & 0x11111;
+      const cut = (any | (any >>> 4)) & ~(all & (all >>> 4)) & cellMask & 0x1111;
+      const bits4 = (cut | (cut >>> 3) | (cut >>> 6) | (cut >>> 9)) & 0xF;
+      if (lk < 2) low |= bits4 << (16 * lk + 4 * lj);
+      else high |= bits4 << (16 * (lk - 2) + 4 * lj);
+    }
+  }
+  buffers.cut[0] = low;
+  buffers.cut[1] = high;
 }
 
 /**
