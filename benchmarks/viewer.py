@@ -11,7 +11,9 @@ by a tiny local server (the browser tests' fake service), with a made-up flat gr
 - frame time of a view shaded from scratch with GI (hybrid: grid indirect + live direct light
   with shadows of one light set) and with local lighting, and their ratio.
 
-Run: `.venv/bin/python benchmarks/viewer.py [--sizes 64 128 256] [--sweep 16]`.
+Run: `.venv/bin/python benchmarks/viewer.py [--sizes 64 128 256] [--sweep 16] [--vertices cells|edges|cpu]
+[--browser-args ...]`; on a machine with a GPU, `--browser-args --headless=new --use-angle=vulkan` (or
+the platform's ANGLE backend) times the GPU's own work: the surface's triangle pass and the frames.
 """
 from __future__ import annotations
 
@@ -87,6 +89,8 @@ def measure(browser, url: str, isovalues: np.ndarray, sweep: int) -> dict:
         out[f"frame_ms_{mode}"] = page.evaluate(f"{ig}.timeFrames(5)")
     s = page.evaluate(f"{ig}.state()")
     out["canvas"] = s["canvas"]
+    out["gpu"] = s["gpu"]
+    out["vertices"] = s["vertices"]
     out["light_points"] = s["lightPoints"]
     page.close()
     return out
@@ -96,6 +100,11 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256])
     ap.add_argument("--sweep", type=int, default=16, help="isovalues in the timed sweep")
+    ap.add_argument("--vertices", choices=["cells", "edges", "cpu"], default=None,
+                    help="where the surface is made (the page's ?vertices=; default: the page's own choice, "
+                         "cells on a GPU, cpu on a CPU rasteriser such as SwiftShader)")
+    ap.add_argument("--browser-args", nargs="*", default=None,
+                    help="Chromium flags in place of the SwiftShader ones (e.g. to run on a real GPU)")
     args = ap.parse_args(argv)
     from playwright.sync_api import sync_playwright
     import tempfile
@@ -112,15 +121,17 @@ def main(argv=None) -> None:
         threading.Thread(target=server.serve_forever, daemon=True).start()
         rows = []
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium",
+                                        args=CHROMIUM_ARGS if args.browser_args is None else args.browser_args)
             for n in args.sizes:
-                r = measure(browser, f"http://127.0.0.1:{server.server_port}/view/head{n}", isos[n], args.sweep)
+                query = f"?vertices={args.vertices}" if args.vertices else ""
+                r = measure(browser, f"http://127.0.0.1:{server.server_port}/view/head{n}{query}", isos[n], args.sweep)
                 rows.append((n, r))
                 print(f"size {n}^3 measured", file=sys.stderr, flush=True)
             browser.close()
         server.shutdown()
 
-    print("Viewer in headless Chromium (SwiftShader WebGL2, CPU), head demo; times in ms")
+    print(f"Viewer in headless Chromium ({rows[0][1]['gpu']}), surface made: {rows[0][1]['vertices']}; head demo; times in ms")
     print(f"canvas {rows[0][1]['canvas'][0]}x{rows[0][1]['canvas'][1]} px, {rows[0][1]['light_points']} light "
           f"points per set, sweep of {args.sweep} isovalues\n")
     head = f"{'size':>6} {'isovalue':>9} {'triangles':>10} {'extract':>8} {'round trip':>11} {'upload':>8}"
