@@ -313,6 +313,8 @@ function createBuffers() {
     rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
     cellWords: new Int32Array(BRICK * BRICK), // corner words of its cell rows, (k, j)
     cut: new Int32Array(2), // its cut cells' bits (brickCutCells)
+    box: new Int32Array(BOX_LENGTH), // the brick at hand (brickAt)
+    cutList: new Int32Array(0), // the bricks the isovalue cuts, in visiting order (listCutBricks)
     tasks: new Int32Array(3 * AXIS_TASKS), // its vertices' edges, per axis: taskOf() | (id - first) << 9
     taskCounts: new Int32Array(3), // ends of the three lists, for farFaceTasks
     aboveStamp: new Int32Array(0), // sign words shared with the next brick down and forward
@@ -459,39 +461,30 @@ export function extractCells(volume, dims, iso, index, out, slab, options) {
     const [nbx, nby] = index.bricks;
     const scratch = buffers.scratch;
     prepareNeighbours(scratch, nbx, nby);
-    const { cellWords, cut } = scratch;
-    for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
-      const z0 = BRICK * bz;
-      const z1 = Math.min(z0 + BRICK, kEnd);
-      for (let by = nby - 1; by >= 0; by--) {
-        const y0 = BRICK * by;
-        const y1 = Math.min(y0 + BRICK, H - 1);
-        for (let bx = nbx - 1; bx >= 0; bx--) {
-          const b = (bz * nby + by) * nbx + bx;
-          if (!(index.max[b] > iso && index.min[b] <= iso)) continue;
-          const x0 = BRICK * bx;
-          const vBrick = (z0 * H + y0) * W + x0;
-          brickCutCells(volume, W, WH, iso, scratch, nbx, nby, bx, by, bz, y0, y1, z0, z1, Math.min(x0 + BRICK, W - 1) - x0, vBrick);
-          for (let half = 1; half >= 0; half--) {
-            let m = cut[half];
-            while (m !== 0) {
-              const bit = 31 - Math.clz32(m);
-              m ^= 1 << bit;
-              const li = bit & 3;
-              const lj = (bit >> 2) & 3;
-              const lk = (bit >> 4) + 2 * half;
-              const code = TABLE_CODE[(cellWords[4 * lk + lj] >>> (4 * li)) & 255];
-              const t = CASES.counts[code] - 1;
-              const list = lists[t];
-              if (counts[t] === list.cells.length) {
-                list.cells = grow(list.cells, counts[t] + 1);
-                list.cases = grow(list.cases, counts[t] + 1);
-              }
-              list.cells[counts[t]] = sampleBase + vBrick + li + lj * W + lk * WH;
-              list.cases[counts[t]] = code;
-              counts[t]++;
-            }
+    const { cellWords, cut, box } = scratch;
+    const bricks = listCutBricks(index, iso, kStart, kEnd, scratch);
+    for (let q = 0; q < bricks; q++) {
+      brickAt(scratch.cutList[q], index, W, H, kEnd, box);
+      const vBrick = box[BOX_V];
+      brickCutCells(volume, W, WH, iso, scratch, nbx, nby);
+      for (let half = 1; half >= 0; half--) {
+        let m = cut[half];
+        while (m !== 0) {
+          const bit = 31 - Math.clz32(m);
+          m ^= 1 << bit;
+          const li = bit & 3;
+          const lj = (bit >> 2) & 3;
+          const lk = (bit >> 4) + 2 * half;
+          const code = TABLE_CODE[(cellWords[4 * lk + lj] >>> (4 * li)) & 255];
+          const t = CASES.counts[code] - 1;
+          const list = lists[t];
+          if (counts[t] === list.cells.length) {
+            list.cells = grow(list.cells, counts[t] + 1);
+            list.cases = grow(list.cases, counts[t] + 1);
           }
+          list.cells[counts[t]] = sampleBase + vBrick + li + lj * W + lk * WH;
+          list.cases[counts[t]] = code;
+          counts[t]++;
         }
       }
     }
@@ -581,214 +574,244 @@ const taskOf = (li, lj, lk) => li | (lj << 3) | (lk << 6);
 function extractBricks(pass, index, buffers, kStart, kEnd) {
   const { volume, W, H, D, WH, iso, sx, sy, sz, ox, oy, oz } = pass;
   const [nbx, nby] = index.bricks;
-  const bmin = index.min;
-  const bmax = index.max;
   const planeStride = 3 * WH;
   const W3 = 3 * W;
   const { hx, hy, hz } = pass;
-  const { edgeIds, rowBits, cellWords, tasks, taskCounts } = buffers;
+  const { edgeIds, cellWords, tasks, taskCounts } = buffers;
   const { offsets } = buffers.caseOffsets;
   let { positions, normals, edges, indices } = buffers;
   const { edgeMode, sampleBase } = pass;
   prepareNeighbours(buffers, nbx, nby);
   let nv = 0;
   let ni = 0;
-  for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
-    const z0 = BRICK * bz;
-    const z1 = Math.min(z0 + BRICK, kEnd);
-    for (let by = nby - 1; by >= 0; by--) {
-      const y0 = BRICK * by;
-      const y1 = Math.min(y0 + BRICK, H - 1);
-      for (let bx = nbx - 1; bx >= 0; bx--) {
-        const b = (bz * nby + by) * nbx + bx;
-        if (!(bmax[b] > iso && bmin[b] <= iso)) continue;
-        if (edgeMode) {
-          if (nv + BRICK_VERTICES > edges.length) buffers.edges = edges = grow(edges, nv + BRICK_VERTICES);
-        } else if (3 * (nv + BRICK_VERTICES) > Math.min(positions.length, normals.length)) {
-          buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
-          buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
+  const { box } = buffers;
+  const bricks = listCutBricks(index, iso, kStart, kEnd, buffers);
+  for (let q = 0; q < bricks; q++) {
+    brickAt(buffers.cutList[q], index, W, H, kEnd, box);
+    const x0 = box[BOX_X0], x1 = box[BOX_X1], y0 = box[BOX_Y0], y1 = box[BOX_Y1], z0 = box[BOX_Z0], z1 = box[BOX_Z1];
+    if (edgeMode) {
+      if (nv + BRICK_VERTICES > edges.length) buffers.edges = edges = grow(edges, nv + BRICK_VERTICES);
+    } else if (3 * (nv + BRICK_VERTICES) > Math.min(positions.length, normals.length)) {
+      buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
+      buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
+    }
+    if (ni + BRICK_INDICES + 16 > indices.length) buffers.indices = indices = grow(indices, ni + BRICK_INDICES + 16);
+    const vBrick = box[BOX_V];
+    brickCutCells(volume, W, WH, iso, buffers, nbx, nby);
+    const low = buffers.cut[0];
+    const high = buffers.cut[1];
+    // (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges (written
+    // unconditionally, the count advanced by the cut bit), then their triangles.
+    const first = nv;
+    let nx = 0; // ends of the brick's x, y and z task lists
+    let ny = AXIS_TASKS;
+    let nz = 2 * AXIS_TASKS;
+    const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
+    for (let half = 1; half >= 0; half--) {
+      let m = half === 1 ? high : low;
+      while (m !== 0) {
+        const bit = 31 - Math.clz32(m);
+        m ^= 1 << bit;
+        const li = bit & 3;
+        const lj = (bit >> 2) & 3;
+        const lk = (bit >> 4) + 2 * half;
+        const code = (cellWords[4 * lk + lj] >>> (4 * li)) & 255;
+        const slot = (z0 + lk) & (RING_PLANES - 1);
+        const e0 = slot * planeStride + ((y0 + lj) * W + x0 + li) * 3;
+        const task = taskOf(li, lj, lk);
+        edgeIds[e0] = nv;
+        tasks[nx] = task | ((nv - first) << 9);
+        let cut = (code ^ (code >> 4)) & 1;
+        nv += cut;
+        nx += cut;
+        edgeIds[e0 + 1] = nv;
+        tasks[ny] = task | ((nv - first) << 9);
+        cut = (code ^ (code >> 1)) & 1;
+        nv += cut;
+        ny += cut;
+        edgeIds[e0 + 2] = nv;
+        tasks[nz] = task | ((nv - first) << 9);
+        cut = (code ^ (code >> 2)) & 1;
+        nv += cut;
+        nz += cut;
+        if (far && (x0 + li === W - 2 || y0 + lj === H - 2 || z0 + lk === kEnd - 1)) {
+          const e1 = e0 + (((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride; // corner 4's entry
+          taskCounts[0] = nx;
+          taskCounts[1] = ny;
+          taskCounts[2] = nz;
+          nv = farFaceTasks(edgeIds, tasks, taskCounts, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
+            z0 + lk === kEnd - 1, TABLE_CODE[code], e0, e1, W3);
+          nx = taskCounts[0];
+          ny = taskCounts[1];
+          nz = taskCounts[2];
         }
-        if (ni + BRICK_INDICES + 16 > indices.length) buffers.indices = indices = grow(indices, ni + BRICK_INDICES + 16);
-        const x0 = BRICK * bx;
-        const x1 = Math.min(x0 + BRICK, W - 1);
-        const span = x1 - x0;
-        const vBrick = (z0 * H + y0) * W + x0;
-        brickCutCells(volume, W, WH, iso, buffers, nbx, nby, bx, by, bz, y0, y1, z0, z1, span, vBrick);
-        const low = buffers.cut[0];
-        const high = buffers.cut[1];
-        // (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges (written
-        // unconditionally, the count advanced by the cut bit), then their triangles.
-        const first = nv;
-        let nx = 0; // ends of the brick's x, y and z task lists
-        let ny = AXIS_TASKS;
-        let nz = 2 * AXIS_TASKS;
-        const far = x1 === W - 1 || y1 === H - 1 || z1 === kEnd;
-        for (let half = 1; half >= 0; half--) {
-          let m = half === 1 ? high : low;
-          while (m !== 0) {
-            const bit = 31 - Math.clz32(m);
-            m ^= 1 << bit;
-            const li = bit & 3;
-            const lj = (bit >> 2) & 3;
-            const lk = (bit >> 4) + 2 * half;
-            const code = (cellWords[4 * lk + lj] >>> (4 * li)) & 255;
-            const slot = (z0 + lk) & (RING_PLANES - 1);
-            const e0 = slot * planeStride + ((y0 + lj) * W + x0 + li) * 3;
-            const task = taskOf(li, lj, lk);
-            edgeIds[e0] = nv;
-            tasks[nx] = task | ((nv - first) << 9);
-            let cut = (code ^ (code >> 4)) & 1;
-            nv += cut;
-            nx += cut;
-            edgeIds[e0 + 1] = nv;
-            tasks[ny] = task | ((nv - first) << 9);
-            cut = (code ^ (code >> 1)) & 1;
-            nv += cut;
-            ny += cut;
-            edgeIds[e0 + 2] = nv;
-            tasks[nz] = task | ((nv - first) << 9);
-            cut = (code ^ (code >> 2)) & 1;
-            nv += cut;
-            nz += cut;
-            if (far && (x0 + li === W - 2 || y0 + lj === H - 2 || z0 + lk === kEnd - 1)) {
-              const e1 = e0 + (((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride; // corner 4's entry
-              taskCounts[0] = nx;
-              taskCounts[1] = ny;
-              taskCounts[2] = nz;
-              nv = farFaceTasks(edgeIds, tasks, taskCounts, nv, first, li, lj, lk, x0 + li === W - 2, y0 + lj === H - 2,
-                z0 + lk === kEnd - 1, TABLE_CODE[code], e0, e1, W3);
-              nx = taskCounts[0];
-              ny = taskCounts[1];
-              nz = taskCounts[2];
-            }
-            // The first 9 corners written whatever the case (3 of 4 cut cells have at most 3
-            // triangles), the count advanced by the case's: no loop exit to predict.
-            const o = ((slot + 1) >> 3) * 4096 + code * 16;
-            const count = CORNER_COUNT[code];
-            indices[ni] = edgeIds[e0 + offsets[o]];
-            indices[ni + 1] = edgeIds[e0 + offsets[o + 1]];
-            indices[ni + 2] = edgeIds[e0 + offsets[o + 2]];
-            indices[ni + 3] = edgeIds[e0 + offsets[o + 3]];
-            indices[ni + 4] = edgeIds[e0 + offsets[o + 4]];
-            indices[ni + 5] = edgeIds[e0 + offsets[o + 5]];
-            indices[ni + 6] = edgeIds[e0 + offsets[o + 6]];
-            indices[ni + 7] = edgeIds[e0 + offsets[o + 7]];
-            indices[ni + 8] = edgeIds[e0 + offsets[o + 8]];
-            for (let q = 9; q < count; q++) indices[ni + q] = edgeIds[e0 + offsets[o + q]];
-            ni += count;
-          }
+        // The first 9 corners written whatever the case (3 of 4 cut cells have at most 3
+        // triangles), the count advanced by the case's: no loop exit to predict.
+        const o = ((slot + 1) >> 3) * 4096 + code * 16;
+        const count = CORNER_COUNT[code];
+        indices[ni] = edgeIds[e0 + offsets[o]];
+        indices[ni + 1] = edgeIds[e0 + offsets[o + 1]];
+        indices[ni + 2] = edgeIds[e0 + offsets[o + 2]];
+        indices[ni + 3] = edgeIds[e0 + offsets[o + 3]];
+        indices[ni + 4] = edgeIds[e0 + offsets[o + 4]];
+        indices[ni + 5] = edgeIds[e0 + offsets[o + 5]];
+        indices[ni + 6] = edgeIds[e0 + offsets[o + 6]];
+        indices[ni + 7] = edgeIds[e0 + offsets[o + 7]];
+        indices[ni + 8] = edgeIds[e0 + offsets[o + 8]];
+        for (let q = 9; q < count; q++) indices[ni + q] = edgeIds[e0 + offsets[o + q]];
+        ni += count;
+      }
+    }
+    // (4) The brick's vertices, one loop per edge axis. Central differences need a sample
+    // either side of both ends of every edge; bricks on the volume's border take the general
+    // path. The gradients are x 2 s (the h factors scale by 1 / 2 s), interpolated to the vertex.
+    // In edge mode a vertex is just its edge's id.
+    if (edgeMode) {
+      const ends = [nx, ny, nz];
+      const base = sampleBase + vBrick;
+      for (let axis = 0; axis < 3; axis++) {
+        for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+          const task = tasks[q];
+          edges[first + (task >> 9)] = 3 * (base + (task & 7) + ((task >> 3) & 7) * W + ((task >> 6) & 7) * WH) + axis;
         }
-        // (4) The brick's vertices, one loop per edge axis. Central differences need a sample
-        // either side of both ends of every edge; bricks on the volume's border take the general
-        // path. The gradients are x 2 s (the h factors scale by 1 / 2 s), interpolated to the vertex.
-        // In edge mode a vertex is just its edge's id.
-        if (edgeMode) {
-          const ends = [nx, ny, nz];
-          const base = sampleBase + vBrick;
-          for (let axis = 0; axis < 3; axis++) {
-            for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-              const task = tasks[q];
-              edges[first + (task >> 9)] = 3 * (base + (task & 7) + ((task >> 3) & 7) * W + ((task >> 6) & 7) * WH) + axis;
-            }
-          }
-        } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
-          const px = ox + x0 * sx;
-          const py = oy + y0 * sy;
-          const pz = oz + z0 * sz;
-          for (let q = 0; q < nx; q++) {
-            const task = tasks[q];
-            const li = task & 7;
-            const lj = (task >> 3) & 7;
-            const lk = (task >> 6) & 7;
-            const v = vBrick + lk * WH + lj * W + li;
-            const f0 = volume[v];
-            const f1 = volume[v + 1];
-            const t = (iso - f0) / (f1 - f0);
-            const p = 3 * (first + (task >> 9));
-            positions[p] = px + (li + t) * sx;
-            positions[p + 1] = py + lj * sy;
-            positions[p + 2] = pz + lk * sz;
-            const ax = f1 - volume[v - 1];
-            const ay = volume[v + W] - volume[v - W];
-            const az = volume[v + WH] - volume[v - WH];
-            const gx = (ax + t * (volume[v + 2] - f0 - ax)) * hx;
-            const gy = (ay + t * (volume[v + 1 + W] - volume[v + 1 - W] - ay)) * hy;
-            const gz = (az + t * (volume[v + 1 + WH] - volume[v + 1 - WH] - az)) * hz;
-            const len2 = gx * gx + gy * gy + gz * gz;
-            const scale = -1 / Math.sqrt(len2);
-            normals[p] = gx * scale;
-            normals[p + 1] = gy * scale;
-            normals[p + 2] = gz * scale;
-            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 0, f1 > f0);
-          }
-          for (let q = AXIS_TASKS; q < ny; q++) {
-            const task = tasks[q];
-            const li = task & 7;
-            const lj = (task >> 3) & 7;
-            const lk = (task >> 6) & 7;
-            const v = vBrick + lk * WH + lj * W + li;
-            const w = v + W;
-            const f0 = volume[v];
-            const f1 = volume[w];
-            const t = (iso - f0) / (f1 - f0);
-            const p = 3 * (first + (task >> 9));
-            positions[p] = px + li * sx;
-            positions[p + 1] = py + (lj + t) * sy;
-            positions[p + 2] = pz + lk * sz;
-            const ax = volume[v + 1] - volume[v - 1];
-            const ay = f1 - volume[v - W];
-            const az = volume[v + WH] - volume[v - WH];
-            const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
-            const gy = (ay + t * (volume[w + W] - f0 - ay)) * hy;
-            const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
-            const len2 = gx * gx + gy * gy + gz * gz;
-            const scale = -1 / Math.sqrt(len2);
-            normals[p] = gx * scale;
-            normals[p + 1] = gy * scale;
-            normals[p + 2] = gz * scale;
-            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 1, f1 > f0);
-          }
-          for (let q = 2 * AXIS_TASKS; q < nz; q++) {
-            const task = tasks[q];
-            const li = task & 7;
-            const lj = (task >> 3) & 7;
-            const lk = (task >> 6) & 7;
-            const v = vBrick + lk * WH + lj * W + li;
-            const w = v + WH;
-            const f0 = volume[v];
-            const f1 = volume[w];
-            const t = (iso - f0) / (f1 - f0);
-            const p = 3 * (first + (task >> 9));
-            positions[p] = px + li * sx;
-            positions[p + 1] = py + lj * sy;
-            positions[p + 2] = pz + (lk + t) * sz;
-            const ax = volume[v + 1] - volume[v - 1];
-            const ay = volume[v + W] - volume[v - W];
-            const az = f1 - volume[v - WH];
-            const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
-            const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
-            const gz = (az + t * (volume[w + WH] - f0 - az)) * hz;
-            const len2 = gx * gx + gy * gy + gz * gz;
-            const scale = -1 / Math.sqrt(len2);
-            normals[p] = gx * scale;
-            normals[p + 1] = gy * scale;
-            normals[p + 2] = gz * scale;
-            if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 2, f1 > f0);
-          }
-        } else {
-          const ends = [nx, ny, nz];
-          for (let axis = 0; axis < 3; axis++) {
-            for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-              const task = tasks[q];
-              addVertex(pass, positions, normals, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7),
-                z0 + ((task >> 6) & 7), axis);
-            }
-          }
+      }
+    } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+      const px = ox + x0 * sx;
+      const py = oy + y0 * sy;
+      const pz = oz + z0 * sz;
+      for (let q = 0; q < nx; q++) {
+        const task = tasks[q];
+        const li = task & 7;
+        const lj = (task >> 3) & 7;
+        const lk = (task >> 6) & 7;
+        const v = vBrick + lk * WH + lj * W + li;
+        const f0 = volume[v];
+        const f1 = volume[v + 1];
+        const t = (iso - f0) / (f1 - f0);
+        const p = 3 * (first + (task >> 9));
+        positions[p] = px + (li + t) * sx;
+        positions[p + 1] = py + lj * sy;
+        positions[p + 2] = pz + lk * sz;
+        const ax = f1 - volume[v - 1];
+        const ay = volume[v + W] - volume[v - W];
+        const az = volume[v + WH] - volume[v - WH];
+        const gx = (ax + t * (volume[v + 2] - f0 - ax)) * hx;
+        const gy = (ay + t * (volume[v + 1 + W] - volume[v + 1 - W] - ay)) * hy;
+        const gz = (az + t * (volume[v + 1 + WH] - volume[v + 1 - WH] - az)) * hz;
+        const len2 = gx * gx + gy * gy + gz * gz;
+        const scale = -1 / Math.sqrt(len2);
+        normals[p] = gx * scale;
+        normals[p + 1] = gy * scale;
+        normals[p + 2] = gz * scale;
+        if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 0, f1 > f0);
+      }
+      for (let q = AXIS_TASKS; q < ny; q++) {
+        const task = tasks[q];
+        const li = task & 7;
+        const lj = (task >> 3) & 7;
+        const lk = (task >> 6) & 7;
+        const v = vBrick + lk * WH + lj * W + li;
+        const w = v + W;
+        const f0 = volume[v];
+        const f1 = volume[w];
+        const t = (iso - f0) / (f1 - f0);
+        const p = 3 * (first + (task >> 9));
+        positions[p] = px + li * sx;
+        positions[p + 1] = py + (lj + t) * sy;
+        positions[p + 2] = pz + lk * sz;
+        const ax = volume[v + 1] - volume[v - 1];
+        const ay = f1 - volume[v - W];
+        const az = volume[v + WH] - volume[v - WH];
+        const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+        const gy = (ay + t * (volume[w + W] - f0 - ay)) * hy;
+        const gz = (az + t * (volume[w + WH] - volume[w - WH] - az)) * hz;
+        const len2 = gx * gx + gy * gy + gz * gz;
+        const scale = -1 / Math.sqrt(len2);
+        normals[p] = gx * scale;
+        normals[p + 1] = gy * scale;
+        normals[p + 2] = gz * scale;
+        if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 1, f1 > f0);
+      }
+      for (let q = 2 * AXIS_TASKS; q < nz; q++) {
+        const task = tasks[q];
+        const li = task & 7;
+        const lj = (task >> 3) & 7;
+        const lk = (task >> 6) & 7;
+        const v = vBrick + lk * WH + lj * W + li;
+        const w = v + WH;
+        const f0 = volume[v];
+        const f1 = volume[w];
+        const t = (iso - f0) / (f1 - f0);
+        const p = 3 * (first + (task >> 9));
+        positions[p] = px + li * sx;
+        positions[p + 1] = py + lj * sy;
+        positions[p + 2] = pz + (lk + t) * sz;
+        const ax = volume[v + 1] - volume[v - 1];
+        const ay = volume[v + W] - volume[v - W];
+        const az = f1 - volume[v - WH];
+        const gx = (ax + t * (volume[w + 1] - volume[w - 1] - ax)) * hx;
+        const gy = (ay + t * (volume[w + W] - volume[w - W] - ay)) * hy;
+        const gz = (az + t * (volume[w + WH] - f0 - az)) * hz;
+        const len2 = gx * gx + gy * gy + gz * gz;
+        const scale = -1 / Math.sqrt(len2);
+        normals[p] = gx * scale;
+        normals[p + 1] = gy * scale;
+        normals[p + 2] = gz * scale;
+        if (!(len2 > 0 && len2 < Infinity)) setNormal(normals, p, gx, gy, gz, 2, f1 > f0);
+      }
+    } else {
+      const ends = [nx, ny, nz];
+      for (let axis = 0; axis < 3; axis++) {
+        for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+          const task = tasks[q];
+          addVertex(pass, positions, normals, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7),
+            z0 + ((task >> 6) & 7), axis);
         }
       }
     }
   }
   return [nv, ni];
+}
+
+// A brick in an Int32Array (brickAt): its numbers along x, y, z, the sample ranges of its cells
+// [x0, x1] x [y0, y1] x [z0, z1], and the C-order index of its first sample.
+const [BOX_BX, BOX_BY, BOX_BZ, BOX_X0, BOX_X1, BOX_Y0, BOX_Y1, BOX_Z0, BOX_Z1, BOX_V, BOX_LENGTH] = Array.from({ length: 11 }, (_, i) => i);
+
+/**
+ * The bricks of cell layers [kStart, kEnd) that `iso` cuts (min <= iso < max), highest (bz, by,
+ * bx) first (the order brickCutCells needs), into buffers.cutList; returns their count.
+ */
+function listCutBricks(index, iso, kStart, kEnd, buffers) {
+  const [nbx, nby, nbz] = index.bricks;
+  if (buffers.cutList.length < nbx * nby * nbz) buffers.cutList = new Int32Array(nbx * nby * nbz);
+  const list = buffers.cutList;
+  const { min, max } = index;
+  let n = 0;
+  for (let bz = Math.ceil(kEnd / BRICK) - 1; bz >= kStart / BRICK; bz--) {
+    for (let b = (bz + 1) * nby * nbx - 1; b >= bz * nby * nbx; b--) {
+      list[n] = b;
+      n += (max[b] > iso && min[b] <= iso) ? 1 : 0;
+    }
+  }
+  return n;
+}
+
+/** Brick number `b` of the index's volume (dims W x H), its cells cut off at layer kEnd, into `box`. */
+function brickAt(b, index, W, H, kEnd, box) {
+  const [nbx, nby] = index.bricks;
+  const bx = b % nbx;
+  const by = Math.floor(b / nbx) % nby;
+  const bz = Math.floor(b / (nbx * nby));
+  box[BOX_BX] = bx;
+  box[BOX_BY] = by;
+  box[BOX_BZ] = bz;
+  box[BOX_X0] = BRICK * bx;
+  box[BOX_X1] = Math.min(BRICK * bx + BRICK, W - 1);
+  box[BOX_Y0] = BRICK * by;
+  box[BOX_Y1] = Math.min(BRICK * by + BRICK, H - 1);
+  box[BOX_Z0] = BRICK * bz;
+  box[BOX_Z1] = Math.min(BRICK * bz + BRICK, kEnd);
+  box[BOX_V] = (BRICK * bz * H + BRICK * by) * W + BRICK * bx;
 }
 
 /**
@@ -810,14 +833,17 @@ function prepareNeighbours(buffers, nbx, nby) {
 }
 
 /**
- * Steps (1) and (2) of a cut brick (see extractBricks): the sign words of its sample rows into
+ * Steps (1) and (2) of the cut brick in buffers.box (brickAt; see extractBricks): the sign words of its sample rows into
  * buffers.rowBits, its cell rows' corner words into buffers.cellWords, and its cut cells as bits
  * into buffers.cut: [0] for cell layers 0 and 1 (bit 16 (lk & 1) + 4 lj + li), [1] for 2 and 3.
  * Bricks must come in extractBricks' descending order (the words of the bricks above and behind
  * are reused).
  */
-function brickCutCells(volume, W, WH, iso, buffers, nbx, nby, bx, by, bz, y0, y1, z0, z1, span, vBrick) {
-  const { rowBits, cellWords, aboveStamp, aboveRows, behindStamp, behindRows } = buffers;
+function brickCutCells(volume, W, WH, iso, buffers, nbx, nby) {
+  const { rowBits, cellWords, aboveStamp, aboveRows, behindStamp, behindRows, box } = buffers;
+  const bx = box[BOX_BX], by = box[BOX_BY], bz = box[BOX_BZ], y0 = box[BOX_Y0], y1 = box[BOX_Y1], z0 = box[BOX_Z0], z1 = box[BOX_Z1];
+  const span = box[BOX_X1] - box[BOX_X0];
+  const vBrick = box[BOX_V];
   // (1) Sign words of the brick's (z1 - z0 + 1) x (y1 - y0 + 1) sample rows. Its top plane is
   // the bottom plane of the brick above, its back rows the front rows of the brick behind:
   // where those were cut (visited just before, in descending order), their words are reused.

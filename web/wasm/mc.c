@@ -20,6 +20,7 @@
 typedef unsigned int u32;
 typedef int i32;
 typedef unsigned char u8;
+typedef unsigned long long u64;
 typedef unsigned long size_t;
 
 #define EXPORT __attribute__((visibility("default")))
@@ -430,16 +431,62 @@ static i32 prepare_neighbours(void) {
   return 0;
 }
 
+/* A brick: its numbers along x, y, z, the sample ranges of its cells [x0, x1] x [y0, y1] x
+ * [z0, z1] (x1 - x0 cells along x, ...), and the C-order index of its first sample. */
+struct brick {
+  i32 bx, by, bz, x0, x1, y0, y1, z0, z1;
+  size_t v;
+};
+
+static u32 *cutList; /* the bricks cut by the isovalue of the extraction in progress */
+static size_t cutCap;
+
+/* The bricks of cell layers [kStart, kEnd) that isoF cuts (min <= isoF < max), highest (bz, by,
+ * bx) first, the order brick_cut_cells needs, into cutList; their count, or -1 when memory ran out. */
+static i32 list_cut_bricks(float isoF, i32 kStart, i32 kEnd) {
+  const size_t total = (size_t)nbx * nby * nbz;
+  if (cutCap < total) {
+    cutList = grow_block(cutList, 0, 4 * total);
+    cutCap = cutList ? total : 0;
+    if (!cutList) return -1;
+  }
+  i32 n = 0;
+  for (i32 bz = ceil_div(kEnd, BRICK) - 1; bz >= kStart / BRICK; bz--) {
+    for (size_t b = ((size_t)bz + 1) * nby * nbx; b-- > (size_t)bz * nby * nbx;) {
+      cutList[n] = (u32)b;
+      n += bmax[b] > isoF && bmin[b] <= isoF;
+    }
+  }
+  return n;
+}
+
+/* Brick number b of the volume, its cells cut off at cell layer kEnd. */
+static inline struct brick brick_at(u32 b, i32 kEnd) {
+  struct brick k;
+  k.bx = (i32)(b % (u32)nbx);
+  k.by = (i32)(b / (u32)nbx % (u32)nby);
+  k.bz = (i32)(b / ((u32)nbx * (u32)nby));
+  k.x0 = BRICK * k.bx;
+  k.x1 = k.x0 + BRICK < W - 1 ? k.x0 + BRICK : W - 1;
+  k.y0 = BRICK * k.by;
+  k.y1 = k.y0 + BRICK < H - 1 ? k.y0 + BRICK : H - 1;
+  k.z0 = BRICK * k.bz;
+  k.z1 = k.z0 + BRICK < kEnd ? k.z0 + BRICK : kEnd;
+  k.v = ((size_t)k.z0 * H + k.y0) * W + k.x0;
+  return k;
+}
+
 /*
  * Steps (1) and (2) of a cut brick (see mc.js): the sign words of its sample rows (its top plane
  * and back rows from the bricks above and behind where those were cut, visited just before in
- * the descending order), its cell rows' corner words into cellWords, and a bit per cut cell:
- * *lowOut for cell layers 0 and 1 (bit 16 (lk & 1) + 4 lj + li), *highOut for layers 2 and 3.
+ * the descending order), its cell rows' corner words into cellWords; returns a bit per cut cell,
+ * bit 16 lk + 4 lj + li.
  */
-static inline void brick_cut_cells(i32 bx, i32 by, i32 bz, i32 y0, i32 y1, i32 z0, i32 z1, i32 span,
-                                   size_t vBrick, float isoF, u32 *rowBits, u32 *cellWords, u32 *lowOut,
-                                   u32 *highOut) {
+static inline u64 brick_cut_cells(const struct brick *k, float isoF, u32 *rowBits, u32 *cellWords) {
   const size_t WH = (size_t)W * H;
+  const i32 bx = k->bx, by = k->by, bz = k->bz, y0 = k->y0, y1 = k->y1, z0 = k->z0, z1 = k->z1;
+  const i32 span = k->x1 - k->x0;
+  const size_t vBrick = k->v;
   /* (1) Sign words of the brick's sample rows; the top plane and back rows come from the
    * bricks above and behind where those were cut (visited just before). */
   const size_t column = (size_t)by * nbx + bx;
@@ -480,8 +527,7 @@ static inline void brick_cut_cells(i32 bx, i32 by, i32 bz, i32 y0, i32 y1, i32 z
       else high |= bits4 << (16 * (lk - 2) + 4 * lj);
     }
   }
-  *lowOut = low;
-  *highOut = high;
+  return (u64)high << 32 | low;
 }
 
 /**
@@ -514,135 +560,120 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
   u32 tasks[3 * AXIS_TASKS];
   u32 nv = 0;
   size_t ni = 0;
-  for (i32 bz = ceil_div(kEnd, BRICK) - 1; bz >= kStart / BRICK; bz--) {
-    const i32 z0 = BRICK * bz;
-    const i32 z1 = z0 + BRICK < kEnd ? z0 + BRICK : kEnd;
-    for (i32 by = nby - 1; by >= 0; by--) {
-      const i32 y0 = BRICK * by;
-      const i32 y1 = y0 + BRICK < H - 1 ? y0 + BRICK : H - 1;
-      for (i32 bx = nbx - 1; bx >= 0; bx--) {
-        const size_t b = ((size_t)bz * nby + by) * nbx + bx;
-        if (!(bmax[b] > isoF && bmin[b] <= isoF)) continue;
-        if (nv + BRICK_VERTICES > (edgeMode ? edgeCapV : vertexCap)) {
-          size_t have = edgeMode ? edgeCapV : vertexCap;
-          size_t cap = 2 * have > nv + BRICK_VERTICES ? 2 * have : nv + BRICK_VERTICES;
-          if (cap < 1024) cap = 1024;
-          if (edgeMode) {
-            edges = grow_block(edges, 4 * (size_t)nv, 4 * cap);
-            edgeCapV = edges ? cap : 0;
-            if (!edgeCapV) return -1;
-          } else {
-            positions = grow_block(positions, 12 * (size_t)nv, 12 * cap);
-            normals = grow_block(normals, 12 * (size_t)nv, 12 * cap);
-            vertexCap = positions && normals ? cap : 0;
-            if (!vertexCap) return -1;
-          }
+  const i32 bricks = list_cut_bricks(isoF, kStart, kEnd);
+  if (bricks < 0) return -1;
+  for (i32 q = 0; q < bricks; q++) {
+    const struct brick k = brick_at(cutList[q], kEnd);
+    const i32 x0 = k.x0, x1 = k.x1, y0 = k.y0, y1 = k.y1, z0 = k.z0, z1 = k.z1;
+    if (nv + BRICK_VERTICES > (edgeMode ? edgeCapV : vertexCap)) {
+      size_t have = edgeMode ? edgeCapV : vertexCap;
+      size_t cap = 2 * have > nv + BRICK_VERTICES ? 2 * have : nv + BRICK_VERTICES;
+      if (cap < 1024) cap = 1024;
+      if (edgeMode) {
+        edges = grow_block(edges, 4 * (size_t)nv, 4 * cap);
+        edgeCapV = edges ? cap : 0;
+        if (!edgeCapV) return -1;
+      } else {
+        positions = grow_block(positions, 12 * (size_t)nv, 12 * cap);
+        normals = grow_block(normals, 12 * (size_t)nv, 12 * cap);
+        vertexCap = positions && normals ? cap : 0;
+        if (!vertexCap) return -1;
+      }
+    }
+    if (ni + BRICK_INDICES + 16 > indexCap) {
+      size_t cap = 2 * indexCap > ni + BRICK_INDICES + 16 ? 2 * indexCap : ni + BRICK_INDICES + 16;
+      if (cap < 1024) cap = 1024;
+      indices = grow_block(indices, 4 * ni, 4 * cap);
+      indexCap = indices ? cap : 0;
+      if (!indexCap) return -1;
+    }
+    const size_t vBrick = k.v;
+    const u64 cut = brick_cut_cells(&k, isoF, rowBits, cellWords);
+    /* (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges, then
+     * their triangles. */
+    const u32 first = nv;
+    i32 ends[3] = {0, AXIS_TASKS, 2 * AXIS_TASKS};
+    const int far = x1 == W - 1 || y1 == H - 1 || z1 == kEnd;
+    for (u64 m = cut; m != 0;) {
+      const int bit = 63 - __builtin_clzll(m);
+      m ^= 1ull << bit;
+      const i32 li = bit & 3, lj = (bit >> 2) & 3, lk = bit >> 4;
+      const u32 code = (cellWords[4 * lk + lj] >> (4 * li)) & 255;
+      const i32 slot = (z0 + lk) & (RING_PLANES - 1);
+      const size_t e0 = (size_t)slot * planeStride + (((size_t)(y0 + lj)) * W + x0 + li) * 3;
+      const u32 task = task_of(li, lj, lk);
+      u32 cut;
+      edgeIds[e0] = nv;
+      tasks[ends[0]] = task | ((nv - first) << 9);
+      cut = (code ^ (code >> 4)) & 1;
+      nv += cut;
+      ends[0] += cut;
+      edgeIds[e0 + 1] = nv;
+      tasks[ends[1]] = task | ((nv - first) << 9);
+      cut = (code ^ (code >> 1)) & 1;
+      nv += cut;
+      ends[1] += cut;
+      edgeIds[e0 + 2] = nv;
+      tasks[ends[2]] = task | ((nv - first) << 9);
+      cut = (code ^ (code >> 2)) & 1;
+      nv += cut;
+      ends[2] += cut;
+      if (far && (x0 + li == W - 2 || y0 + lj == H - 2 || z0 + lk == kEnd - 1)) {
+        const size_t e1 = e0 + (size_t)((((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride);
+        nv = far_face_tasks(tasks, ends, nv, first, li, lj, lk, x0 + li == W - 2, y0 + lj == H - 2,
+                            z0 + lk == kEnd - 1, TABLE_CODE[code], e0, e1, W3);
+      }
+      const i32 *o = OFFSETS + ((slot + 1) >> 3) * 4096 + code * 16;
+      const u32 *ids = edgeIds + e0;
+      const i32 count = CORNER_COUNT[code];
+      u32 *out = indices + ni;
+      out[0] = ids[o[0]];
+      out[1] = ids[o[1]];
+      out[2] = ids[o[2]];
+      out[3] = ids[o[3]];
+      out[4] = ids[o[4]];
+      out[5] = ids[o[5]];
+      out[6] = ids[o[6]];
+      out[7] = ids[o[7]];
+      out[8] = ids[o[8]];
+      for (i32 q = 9; q < count; q++) out[q] = ids[o[q]];
+      ni += count;
+    }
+    /* (4) The brick's vertices, one loop per edge axis; border bricks take the general path. */
+    const i32 end0 = ends[0], end1 = ends[1], end2 = ends[2];
+    if (edgeMode) {
+      const u32 base = sampleBase + (u32)vBrick;
+      for (int axis = 0; axis < 3; axis++) {
+        for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+          const u32 task = tasks[q];
+          const u32 v = base + (task & 7) + ((task >> 3) & 7) * (u32)W + ((task >> 6) & 7) * (u32)WH;
+          edges[first + (task >> 9)] = 3 * v + axis;
         }
-        if (ni + BRICK_INDICES + 16 > indexCap) {
-          size_t cap = 2 * indexCap > ni + BRICK_INDICES + 16 ? 2 * indexCap : ni + BRICK_INDICES + 16;
-          if (cap < 1024) cap = 1024;
-          indices = grow_block(indices, 4 * ni, 4 * cap);
-          indexCap = indices ? cap : 0;
-          if (!indexCap) return -1;
-        }
-        const i32 x0 = BRICK * bx;
-        const i32 x1 = x0 + BRICK < W - 1 ? x0 + BRICK : W - 1;
-        const i32 span = x1 - x0;
-        const size_t vBrick = ((size_t)z0 * H + y0) * W + x0;
-        u32 low, high;
-        brick_cut_cells(bx, by, bz, y0, y1, z0, z1, span, vBrick, isoF, rowBits, cellWords, &low, &high);
-        /* (3) The cut cells, highest (k, j, i) first: ids for their cut corner-0 edges, then
-         * their triangles. */
-        const u32 first = nv;
-        i32 ends[3] = {0, AXIS_TASKS, 2 * AXIS_TASKS};
-        const int far = x1 == W - 1 || y1 == H - 1 || z1 == kEnd;
-        for (int half = 1; half >= 0; half--) {
-          u32 m = half == 1 ? high : low;
-          while (m != 0) {
-            const int bit = 31 - __builtin_clz(m);
-            m ^= 1u << bit;
-            const i32 li = bit & 3;
-            const i32 lj = (bit >> 2) & 3;
-            const i32 lk = (bit >> 4) + 2 * half;
-            const u32 code = (cellWords[4 * lk + lj] >> (4 * li)) & 255;
-            const i32 slot = (z0 + lk) & (RING_PLANES - 1);
-            const size_t e0 = (size_t)slot * planeStride + (((size_t)(y0 + lj)) * W + x0 + li) * 3;
-            const u32 task = task_of(li, lj, lk);
-            u32 cut;
-            edgeIds[e0] = nv;
-            tasks[ends[0]] = task | ((nv - first) << 9);
-            cut = (code ^ (code >> 4)) & 1;
-            nv += cut;
-            ends[0] += cut;
-            edgeIds[e0 + 1] = nv;
-            tasks[ends[1]] = task | ((nv - first) << 9);
-            cut = (code ^ (code >> 1)) & 1;
-            nv += cut;
-            ends[1] += cut;
-            edgeIds[e0 + 2] = nv;
-            tasks[ends[2]] = task | ((nv - first) << 9);
-            cut = (code ^ (code >> 2)) & 1;
-            nv += cut;
-            ends[2] += cut;
-            if (far && (x0 + li == W - 2 || y0 + lj == H - 2 || z0 + lk == kEnd - 1)) {
-              const size_t e1 = e0 + (size_t)((((slot + 1) & (RING_PLANES - 1)) - slot) * planeStride);
-              nv = far_face_tasks(tasks, ends, nv, first, li, lj, lk, x0 + li == W - 2, y0 + lj == H - 2,
-                                  z0 + lk == kEnd - 1, TABLE_CODE[code], e0, e1, W3);
-            }
-            const i32 *o = OFFSETS + ((slot + 1) >> 3) * 4096 + code * 16;
-            const u32 *ids = edgeIds + e0;
-            const i32 count = CORNER_COUNT[code];
-            u32 *out = indices + ni;
-            out[0] = ids[o[0]];
-            out[1] = ids[o[1]];
-            out[2] = ids[o[2]];
-            out[3] = ids[o[3]];
-            out[4] = ids[o[4]];
-            out[5] = ids[o[5]];
-            out[6] = ids[o[6]];
-            out[7] = ids[o[7]];
-            out[8] = ids[o[8]];
-            for (i32 q = 9; q < count; q++) out[q] = ids[o[q]];
-            ni += count;
-          }
-        }
-        /* (4) The brick's vertices, one loop per edge axis; border bricks take the general path. */
-        const i32 end0 = ends[0], end1 = ends[1], end2 = ends[2];
-        if (edgeMode) {
-          const u32 base = sampleBase + (u32)vBrick;
-          for (int axis = 0; axis < 3; axis++) {
-            for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-              const u32 task = tasks[q];
-              const u32 v = base + (task & 7) + ((task >> 3) & 7) * (u32)W + ((task >> 6) & 7) * (u32)WH;
-              edges[first + (task >> 9)] = 3 * v + axis;
-            }
-          }
-        } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
-          const double px = ox + x0 * sx;
-          const double py = oy + y0 * sy;
-          const double pz = oz + z0 * sz;
-          VERTEX_LOOP(0, 1, px + (li + t) * sx, py + lj * sy, pz + lk * sz,
-                      f1 - f[v - 1], (double)f[v + W] - f[v - W], (double)f[v + WH] - f[v - WH],
-                      ax + t * ((double)f[v + 2] - f0 - ax),
-                      ay + t * ((double)f[v + 1 + W] - f[v + 1 - W] - ay),
-                      az + t * ((double)f[v + 1 + WH] - f[v + 1 - WH] - az))
-          VERTEX_LOOP(1, W, px + li * sx, py + (lj + t) * sy, pz + lk * sz,
-                      (double)f[v + 1] - f[v - 1], f1 - f[v - W], (double)f[v + WH] - f[v - WH],
-                      ax + t * ((double)f[w + 1] - f[w - 1] - ax),
-                      ay + t * ((double)f[w + W] - f0 - ay),
-                      az + t * ((double)f[w + WH] - f[w - WH] - az))
-          VERTEX_LOOP(2, WH, px + li * sx, py + lj * sy, pz + (lk + t) * sz,
-                      (double)f[v + 1] - f[v - 1], (double)f[v + W] - f[v - W], f1 - f[v - WH],
-                      ax + t * ((double)f[w + 1] - f[w - 1] - ax),
-                      ay + t * ((double)f[w + W] - f[w - W] - ay),
-                      az + t * ((double)f[w + WH] - f0 - az))
-        } else {
-          for (int axis = 0; axis < 3; axis++) {
-            for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-              const u32 task = tasks[q];
-              add_vertex(P, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7), z0 + ((task >> 6) & 7), axis);
-            }
-          }
+      }
+    } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+      const double px = ox + x0 * sx;
+      const double py = oy + y0 * sy;
+      const double pz = oz + z0 * sz;
+      VERTEX_LOOP(0, 1, px + (li + t) * sx, py + lj * sy, pz + lk * sz,
+                  f1 - f[v - 1], (double)f[v + W] - f[v - W], (double)f[v + WH] - f[v - WH],
+                  ax + t * ((double)f[v + 2] - f0 - ax),
+                  ay + t * ((double)f[v + 1 + W] - f[v + 1 - W] - ay),
+                  az + t * ((double)f[v + 1 + WH] - f[v + 1 - WH] - az))
+      VERTEX_LOOP(1, W, px + li * sx, py + (lj + t) * sy, pz + lk * sz,
+                  (double)f[v + 1] - f[v - 1], f1 - f[v - W], (double)f[v + WH] - f[v - WH],
+                  ax + t * ((double)f[w + 1] - f[w - 1] - ax),
+                  ay + t * ((double)f[w + W] - f0 - ay),
+                  az + t * ((double)f[w + WH] - f[w - WH] - az))
+      VERTEX_LOOP(2, WH, px + li * sx, py + lj * sy, pz + (lk + t) * sz,
+                  (double)f[v + 1] - f[v - 1], (double)f[v + W] - f[v - W], f1 - f[v - WH],
+                  ax + t * ((double)f[w + 1] - f[w - 1] - ax),
+                  ay + t * ((double)f[w + W] - f[w - W] - ay),
+                  az + t * ((double)f[w + WH] - f0 - az))
+    } else {
+      for (int axis = 0; axis < 3; axis++) {
+        for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
+          const u32 task = tasks[q];
+          add_vertex(P, first + (task >> 9), x0 + (task & 7), y0 + ((task >> 3) & 7), z0 + ((task >> 6) & 7), axis);
         }
       }
     }
@@ -678,45 +709,29 @@ EXPORT i32 mc_cells(float isoF, i32 kStart, i32 kEnd, u32 sampleBase) {
   if (prepare_neighbours() != 0) return -1;
   u32 rowBits[ROW * ROW];
   u32 cellWords[BRICK * BRICK];
-  for (i32 bz = ceil_div(kEnd, BRICK) - 1; bz >= kStart / BRICK; bz--) {
-    const i32 z0 = BRICK * bz;
-    const i32 z1 = z0 + BRICK < kEnd ? z0 + BRICK : kEnd;
-    for (i32 by = nby - 1; by >= 0; by--) {
-      const i32 y0 = BRICK * by;
-      const i32 y1 = y0 + BRICK < H - 1 ? y0 + BRICK : H - 1;
-      for (i32 bx = nbx - 1; bx >= 0; bx--) {
-        const size_t b = ((size_t)bz * nby + by) * nbx + bx;
-        if (!(bmax[b] > isoF && bmin[b] <= isoF)) continue;
-        for (int t = 0; t < BUCKETS; t++) {
-          if (bucketCount[t] + BRICK * BRICK * BRICK <= bucketCap[t]) continue;
-          size_t cap = 2 * bucketCap[t] > 1024 ? 2 * bucketCap[t] : 1024;
-          bucketCells[t] = grow_block(bucketCells[t], 4 * (size_t)bucketCount[t], 4 * cap);
-          bucketCases[t] = grow_block(bucketCases[t], bucketCount[t], cap);
-          bucketCap[t] = bucketCells[t] && bucketCases[t] ? cap : 0;
-          if (!bucketCap[t]) return -1;
-        }
-        const i32 x0 = BRICK * bx;
-        const i32 x1 = x0 + BRICK < W - 1 ? x0 + BRICK : W - 1;
-        const size_t vBrick = ((size_t)z0 * H + y0) * W + x0;
-        u32 low, high;
-        brick_cut_cells(bx, by, bz, y0, y1, z0, z1, x1 - x0, vBrick, isoF, rowBits, cellWords, &low, &high);
-        const u32 base = sampleBase + (u32)vBrick;
-        for (int half = 1; half >= 0; half--) {
-          u32 m = half == 1 ? high : low;
-          while (m != 0) {
-            const int bit = 31 - __builtin_clz(m);
-            m ^= 1u << bit;
-            const i32 li = bit & 3;
-            const i32 lj = (bit >> 2) & 3;
-            const i32 lk = (bit >> 4) + 2 * half;
-            const u32 code = TABLE_CODE[(cellWords[4 * lk + lj] >> (4 * li)) & 255];
-            const int t = CASE_COUNTS[code] - 1;
-            const u32 n = bucketCount[t]++;
-            bucketCells[t][n] = base + li + lj * (u32)W + lk * (u32)WH;
-            bucketCases[t][n] = code;
-          }
-        }
-      }
+  const i32 bricks = list_cut_bricks(isoF, kStart, kEnd);
+  if (bricks < 0) return -1;
+  for (i32 q = 0; q < bricks; q++) {
+    const struct brick k = brick_at(cutList[q], kEnd);
+    for (int t = 0; t < BUCKETS; t++) {
+      if (bucketCount[t] + BRICK * BRICK * BRICK <= bucketCap[t]) continue;
+      size_t cap = 2 * bucketCap[t] > 1024 ? 2 * bucketCap[t] : 1024;
+      bucketCells[t] = grow_block(bucketCells[t], 4 * (size_t)bucketCount[t], 4 * cap);
+      bucketCases[t] = grow_block(bucketCases[t], bucketCount[t], cap);
+      bucketCap[t] = bucketCells[t] && bucketCases[t] ? cap : 0;
+      if (!bucketCap[t]) return -1;
+    }
+    const u64 cut = brick_cut_cells(&k, isoF, rowBits, cellWords);
+    const u32 base = sampleBase + (u32)k.v;
+    for (u64 m = cut; m != 0;) {
+      const int bit = 63 - __builtin_clzll(m);
+      m ^= 1ull << bit;
+      const i32 li = bit & 3, lj = (bit >> 2) & 3, lk = bit >> 4;
+      const u32 code = TABLE_CODE[(cellWords[4 * lk + lj] >> (4 * li)) & 255];
+      const int t = CASE_COUNTS[code] - 1;
+      const u32 n = bucketCount[t]++;
+      bucketCells[t][n] = base + li + lj * (u32)W + lk * (u32)WH;
+      bucketCases[t][n] = code;
     }
   }
   return 0;
