@@ -199,7 +199,7 @@ function serve(volumes) {
  */
 const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, targets, sweep, sweeps]) => {
   const volume = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
-  const { MeshPool } = await import('/web/mc-pool.js');
+  const { MeshPool, meshBuffers } = await import('/web/mc-pool.js');
   const { CellTriangles, GpuMesh, volumeTexture } = await import('/web/render.js');
   const { buildIndex } = await import('/web/mc.js');
   const gl = document.createElement('canvas').getContext('webgl2');
@@ -266,8 +266,7 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
       gl.bindBuffer(gl.COPY_READ_BUFFER, null);
       make = performance.now() - t2;
     }
-    t.worker.postMessage({ type: 'recycle', parts }, parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices, q.cells, q.cases])
-      .filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer));
+    t.worker.postMessage({ type: 'recycle', parts }, meshBuffers(parts));
     return { wall: t2 - t0, upload: t2 - t1, make, own: m.workerMs ?? [m.ms], triangles: m.triangleCount, engine: m.engine };
   };
   const ready = {};

@@ -52,6 +52,17 @@
  * terminate() behave as on a Worker. Workers that fail to load raise 'error' on the pool.
  */
 
+/** The arrays a mesh reply of mc-worker.js may carry (see its 'mesh' and 'recycle' messages). */
+const MESH_ARRAYS = ['positions', 'normals', 'edges', 'indices', 'cells', 'cases'];
+
+/**
+ * The buffers of the arrays of meshes (worker replies or a pool reply's parts) worth
+ * transferring back with 'recycle': the non-empty ones.
+ */
+export function meshBuffers(parts) {
+  return parts.flatMap((m) => MESH_ARRAYS.filter((name) => m[name]?.buffer.byteLength > 0).map((name) => m[name].buffer));
+}
+
 /** Cells per brick side of mc.js (slabs start on brick layers). */
 const BRICK = 4;
 /** At most this many workers, whatever the machine reports. */
@@ -218,11 +229,8 @@ export class MeshPool extends EventTarget {
     const parts = m.parts || [];
     parts.forEach((part, p) => {
       if (p >= this._active || !part) return;
-      const arrays = {};
-      for (const name of ['positions', 'normals', 'edges', 'indices', 'cells', 'cases']) {
-        if (part[name] && part[name].buffer.byteLength > 0) arrays[name] = part[name];
-      }
-      this._workers[p].postMessage({ type: 'recycle', ...arrays }, Object.values(arrays).map((a) => a.buffer));
+      const arrays = Object.fromEntries(MESH_ARRAYS.filter((name) => part[name]?.buffer.byteLength > 0).map((name) => [name, part[name]]));
+      this._workers[p].postMessage({ type: 'recycle', ...arrays }, meshBuffers([part]));
     });
   }
 

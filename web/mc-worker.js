@@ -123,7 +123,10 @@ function onExtract(m) {
     return;
   }
   const v = volume;
-  if (sentSizes) replaceSentBuffers(mesh.buffers);
+  if (sentSizes) {
+    replaceSentBuffers(mesh.buffers, sentSizes);
+    sentSizes = null;
+  }
   const t0 = performance.now();
   const edges = !!m.edges;
   mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab, { edges, sampleBase: v.sampleBase });
@@ -142,11 +145,7 @@ function onExtract(m) {
 function onExtractCells(m) {
   const v = volume;
   if (cellsSent) {
-    const all = cellsOut.buffers.all;
-    for (const name of ['cells', 'cases']) {
-      all[name] = spare[name] || new ARRAYS[name](cellsSent[name]);
-      delete spare[name];
-    }
+    replaceSentBuffers(cellsOut.buffers.all, cellsSent);
     cellsSent = null;
   }
   const t0 = performance.now();
@@ -161,16 +160,15 @@ function onExtractCells(m) {
 }
 
 /**
- * Output buffers for the next extraction in place of the ones sent: the page's spares where it
- * handed some back, or new ones as large as the last (the system allocates them lazily, so only
+ * Output buffers in `b` for the next extraction in place of the ones sent (`sizes`: their
+ * lengths by name): the page's spares where it handed some back, or new ones as large as the last (the system allocates them lazily, so only
  * the pages written cost).
  */
-function replaceSentBuffers(b) {
-  for (const [name, length] of Object.entries(sentSizes)) {
+function replaceSentBuffers(b, sizes) {
+  for (const [name, length] of Object.entries(sizes)) {
     b[name] = spare[name] || new ARRAYS[name](length);
     delete spare[name];
   }
-  sentSizes = null;
 }
 
 function onRecycle(m) {

@@ -300,6 +300,31 @@ out vec4 outColor;
 void main() { outColor = vec4(0.0); }`;
 
 /**
+ * Run `draw()` (point draws of a program whose varyings are captured) with transform feedback
+ * `feedback` writing varying i into `outputs[i]`, nothing rasterised; unbinds all after.
+ */
+function capture(gl, feedback, outputs, draw) {
+  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, feedback);
+  outputs.forEach((buffer, i) => gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, i, buffer));
+  gl.enable(gl.RASTERIZER_DISCARD);
+  gl.beginTransformFeedback(gl.POINTS);
+  draw();
+  gl.endTransformFeedback();
+  gl.disable(gl.RASTERIZER_DISCARD);
+  outputs.forEach((_, i) => gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, i, null));
+  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
+}
+
+/** A buffer's first `length` floats, read back from the GPU. */
+function readFloats(gl, buffer, length) {
+  const out = new Float32Array(length);
+  gl.bindBuffer(gl.COPY_READ_BUFFER, buffer);
+  gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, out);
+  gl.bindBuffer(gl.COPY_READ_BUFFER, null);
+  return out;
+}
+
+/**
  * Where this GPU puts edge-mode vertices: EDGE_VERTEX_GLSL run over `edges`, read back by
  * transform feedback (to check a GPU's placement against mc.js's positions and normals).
  * @param {WebGL2RenderingContext} gl
@@ -316,45 +341,29 @@ export function placeEdgeVertices(gl, volume, edges, iso) {
   const n = edges.length;
   const vao = gl.createVertexArray();
   const input = gl.createBuffer();
-  const output = gl.createBuffer();
   gl.bindVertexArray(vao);
   gl.bindBuffer(gl.ARRAY_BUFFER, input);
   gl.bufferData(gl.ARRAY_BUFFER, edges, gl.STATIC_DRAW);
   gl.enableVertexAttribArray(4);
   gl.vertexAttribIPointer(4, 1, gl.UNSIGNED_INT, 0, 0);
-  gl.bindBuffer(gl.TRANSFORM_FEEDBACK_BUFFER, output);
-  gl.bufferData(gl.TRANSFORM_FEEDBACK_BUFFER, 24 * Math.max(n, 1), gl.STREAM_READ);
-  gl.bindBuffer(gl.TRANSFORM_FEEDBACK_BUFFER, null);
+  const outputs = [0, 1].map(() => {
+    const b = gl.createBuffer();
+    gl.bindBuffer(gl.ARRAY_BUFFER, b);
+    gl.bufferData(gl.ARRAY_BUFFER, 12 * Math.max(n, 1), gl.STREAM_READ);
+    return b;
+  });
+  gl.bindBuffer(gl.ARRAY_BUFFER, null);
   gl.useProgram(prog.program);
   bindEdgeUniforms(gl, prog.u, texture, volume, iso);
   const feedback = gl.createTransformFeedback();
-  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, feedback);
-  gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, output);
-  gl.enable(gl.RASTERIZER_DISCARD);
-  gl.beginTransformFeedback(gl.POINTS);
-  gl.drawArrays(gl.POINTS, 0, n);
-  gl.endTransformFeedback();
-  gl.disable(gl.RASTERIZER_DISCARD);
-  gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, null);
-  gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
+  capture(gl, feedback, outputs, () => gl.drawArrays(gl.POINTS, 0, n));
   gl.bindVertexArray(null);
-  const interleaved = new Float32Array(6 * n);
-  gl.bindBuffer(gl.COPY_READ_BUFFER, output);
-  gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, interleaved);
-  gl.bindBuffer(gl.COPY_READ_BUFFER, null);
-  for (const b of [input, output]) gl.deleteBuffer(b);
+  const [positions, normals] = outputs.map((b) => readFloats(gl, b, 3 * n));
+  for (const b of [input, ...outputs]) gl.deleteBuffer(b);
   gl.deleteTransformFeedback(feedback);
   gl.deleteVertexArray(vao);
   gl.deleteTexture(texture);
   gl.deleteProgram(prog.program);
-  const positions = new Float32Array(3 * n);
-  const normals = new Float32Array(3 * n);
-  for (let v = 0; v < n; v++) {
-    for (let c = 0; c < 3; c++) {
-      positions[3 * v + c] = interleaved[6 * v + c];
-      normals[3 * v + c] = interleaved[6 * v + 3 + c];
-    }
-  }
   return { positions, normals };
 }
 
@@ -374,7 +383,7 @@ export class CellTriangles {
     this.gl = gl;
     this.volume = volume;
     this.texture = texture;
-    this.prog = compile(gl, CELL_TRIANGLES_VS, CAPTURE_FS, ['vPos', 'vNormal'], true);
+    this.prog = compile(gl, CELL_TRIANGLES_VS, CAPTURE_FS, ['vPos', 'vNormal']);
     this.caseEdges = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_2D, this.caseEdges);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
@@ -449,21 +458,13 @@ export class CellTriangles {
       gl.uniform1i(at, 6 + k);
     });
     gl.bindVertexArray(this.vao);
-    gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, this.feedback);
-    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, positions);
-    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 1, normals);
-    gl.enable(gl.RASTERIZER_DISCARD);
-    gl.beginTransformFeedback(gl.POINTS);
-    for (const [first, count, t] of draws) {
-      gl.uniform1i(u.uFirst, first);
-      gl.uniform1i(u.uTriangles, t);
-      gl.drawArrays(gl.POINTS, 0, 3 * t * count);
-    }
-    gl.endTransformFeedback();
-    gl.disable(gl.RASTERIZER_DISCARD);
-    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 0, null);
-    gl.bindBufferBase(gl.TRANSFORM_FEEDBACK_BUFFER, 1, null);
-    gl.bindTransformFeedback(gl.TRANSFORM_FEEDBACK, null);
+    capture(gl, this.feedback, [positions, normals], () => {
+      for (const [first, count, t] of draws) {
+        gl.uniform1i(u.uFirst, first);
+        gl.uniform1i(u.uTriangles, t);
+        gl.drawArrays(gl.POINTS, 0, 3 * t * count);
+      }
+    });
     gl.bindVertexArray(null);
   }
 }
@@ -647,8 +648,8 @@ void main() {
 }`;
 
 /** A linked program of `vs` and `fs` and its uniforms' locations; `varyings` are captured by
- * transform feedback where given (interleaved, or into a buffer each where `separate`). */
-function compile(gl, vs, fs, varyings, separate = false) {
+ * transform feedback where given, each into a buffer of its own. */
+function compile(gl, vs, fs, varyings) {
   const make = (type, src) => {
     const s = gl.createShader(type);
     gl.shaderSource(s, src);
@@ -664,7 +665,7 @@ function compile(gl, vs, fs, varyings, separate = false) {
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
   gl.bindAttribLocation(p, 4, 'aEdge');
-  if (varyings) gl.transformFeedbackVaryings(p, varyings, separate ? gl.SEPARATE_ATTRIBS : gl.INTERLEAVED_ATTRIBS);
+  if (varyings) gl.transformFeedbackVaryings(p, varyings, gl.SEPARATE_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
   const n = gl.getProgramParameter(p, gl.ACTIVE_UNIFORMS);
@@ -797,14 +798,8 @@ export class GpuMesh {
 
   /** A triangle list's positions and normals read back from the GPU (n*9 floats each). */
   readTriangleList() {
-    const gl = this.gl;
-    const out = [0, 1].map(() => new Float32Array(3 * (this.listCount || 0)));
-    [0, 1].forEach((slot) => {
-      gl.bindBuffer(gl.COPY_READ_BUFFER, this.buffers[slot]);
-      gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, out[slot]);
-    });
-    gl.bindBuffer(gl.COPY_READ_BUFFER, null);
-    return { positions: out[0], normals: out[1] };
+    const [positions, normals] = [0, 1].map((slot) => readFloats(this.gl, this.buffers[slot], 3 * (this.listCount || 0)));
+    return { positions, normals };
   }
 
   draw() {

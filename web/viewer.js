@@ -6,7 +6,7 @@ import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from '
 import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } from './ui.js';
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
-import { MeshPool, MAX_WORKERS } from './mc-pool.js';
+import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
 
 const canvas = document.getElementById('view');
 const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
@@ -230,7 +230,7 @@ function start(data) {
         try {
           renderer.setSurfaceParts(parts, m.iso);
         } catch (error) {
-          if (vertices === 'cpu') throw error;
+          if (vertices === 'cpu' || !(error instanceof RangeError)) throw error;
           // More cut cells than this GPU's textures hold: the workers make the vertices from now on.
           console.warn(`${error.message}: surface vertices are made on the CPU from now on`);
           vertices = 'cpu';
@@ -239,9 +239,7 @@ function start(data) {
         }
         Object.assign(timing, { extractMs: m.ms, uploadMs: performance.now() - t0, roundTripMs: t0 - sentAt });
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
-        worker.postMessage({ type: 'recycle', parts },
-          parts.flatMap((q) => [q.positions, q.normals, q.edges, q.indices, q.cells, q.cases]
-            .filter((a) => a && a.buffer.byteLength > 0).map((a) => a.buffer)));
+        worker.postMessage({ type: 'recycle', parts }, meshBuffers(parts));
         meshIso = m.iso;
         triangles = m.triangleCount;
         setReadout('extract-ms', meanExtractMs(Number(m.ms)).toFixed(1));
