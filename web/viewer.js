@@ -7,6 +7,7 @@ import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } 
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
+import { readFrame } from './frame.js';
 
 const canvas = document.getElementById('view');
 const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
@@ -385,6 +386,15 @@ function start(data) {
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
         levels: renderer.levelState(), vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
       };
+    },
+    /**
+     * The view as linear radiance before exposure and tone mapping, the mean of the frames
+     * averaged so far (await converged() first for the resting view): see web/frame.js; rgb and
+     * coverage as plain arrays, rows top to bottom.
+     */
+    readFrame() {
+      const f = readFrame(renderer);
+      return { ...f, rgb: Array.from(f.rgb), coverage: Array.from(f.coverage) };
     },
     /** Resolves once one whole light set is shown. */
     settled,

@@ -255,7 +255,23 @@ class ShadingError:
                 "bias": self.bias, "reference_stderr": self.reference_stderr}
 
 
-def _relative_rms(x, ref, noise2, w) -> float:
+def relative_rms(x, ref, noise2, w) -> float:
+    """The module docstring's noise-corrected relative RMS of `x` against `ref`.
+
+    Parameters
+    ----------
+    x, ref : ndarray, shape (n,)
+        A shading and its reference (luminance or one channel), same units.
+    noise2 : ndarray, shape (n,)
+        Expected squared error from noise alone (the variances of both estimates), subtracted.
+    w : ndarray, shape (n,)
+        Weights (vertex areas, draw counts, or 1 per pixel).
+
+    Returns
+    -------
+    float
+        ``sqrt(max(0, sum w (x - ref)^2 - sum w noise2) / sum w ref^2)``.
+    """
     num = np.sum(w * (x - ref) ** 2) - np.sum(w * noise2)
     return float(np.sqrt(max(0.0, num) / max(np.sum(w * ref * ref), 1e-300)))
 
@@ -288,8 +304,8 @@ def shading_error(radiance: np.ndarray, reference: Reference,
     ref, ref_se, w = reference.radiance.astype(np.float64), reference.stderr.astype(np.float64), reference.weight
     Y, Yref = luminance(radiance), luminance(ref)
     noise2 = luminance_stderr(ref_se) ** 2 + luminance_stderr(se) ** 2
-    rms = _relative_rms(Y, Yref, noise2, w)
-    rgb = tuple(_relative_rms(radiance[:, c], ref[:, c], ref_se[:, c] ** 2 + se[:, c] ** 2, w)
+    rms = relative_rms(Y, Yref, noise2, w)
+    rgb = tuple(relative_rms(radiance[:, c], ref[:, c], ref_se[:, c] ** 2 + se[:, c] ** 2, w)
                 for c in range(3))
     mean = max(float(np.sum(w * Yref) / np.sum(w)), 1e-300)
     rel = np.abs(Y - Yref) / mean
