@@ -36,7 +36,7 @@ from worker.transport import TransportSettings, _cosine_direction, estimate_radi
 from worker.volume import Volume
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
-REFERENCE_VERSION = 1
+REFERENCE_VERSION = 2  # 2: the light transport fixes of LIGHT_VERSION 2
 
 
 class AccuracyError(ValueError):

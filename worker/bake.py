@@ -29,6 +29,9 @@ from worker.transport import TransportSettings, estimate_radiance
 from worker.volume import Volume
 
 FORMAT_VERSION = 1
+# Bumped whenever the traced radiance of the same plan changes (2: the ceiling's hole left open
+# for the light, wall vertices lit from inside their wall); part of the plan's hashes.
+LIGHT_VERSION = 2
 
 
 class BakeError(ValueError):
@@ -80,7 +83,7 @@ class BakePlan:
     @property
     def hash(self) -> str:
         h = hashlib.sha256()
-        h.update(f"illumgrid-bake-{FORMAT_VERSION}".encode())
+        h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
         h.update(self.volume_hash.encode())
         h.update(self.settings.model_dump_json().encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
@@ -91,7 +94,7 @@ class BakePlan:
         """The hash of what the level results depend on: the plan's, less the per-level cubes'
         resolution (an assembly setting); names the level results' cache folder."""
         h = hashlib.sha256()
-        h.update(f"illumgrid-bake-{FORMAT_VERSION}".encode())
+        h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
         h.update(self.volume_hash.encode())
         h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
@@ -222,7 +225,7 @@ def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
     obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
                             samples=transport.samples, rng=rng, settings=transport)
     walls = wall_points(plan.scene, plan.settings.wall_resolution)
-    wall = estimate_radiance(geometry, walls.vertices, walls.normals, walls.material(),
+    wall = estimate_radiance(geometry, walls.points, walls.normals, walls.material(),
                              samples=plan.settings.wall_samples, rng=rng, settings=transport)
     stats = {
         "isovalue": c,

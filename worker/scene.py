@@ -407,7 +407,14 @@ def _snap(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def _ring_triangles(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
-    """8 triangles filling a quad `outer` minus the quad `inner` (same corner order)."""
+    """8 triangles filling a quad `outer` minus the quad `inner` inside it.
+
+    Each outer corner is joined to the inner corner nearest it, so the two quads may list their
+    corners in either order (the light's edges run the other way round from the ceiling's);
+    joined in mismatched order the triangles would cross each other and cover the hole.
+    """
+    d = np.linalg.norm(np.asarray(outer)[:, None] - np.asarray(inner)[None], axis=2)
+    inner = np.asarray(inner)[np.argmin(d, axis=1)]
     tris = []
     for i in range(4):
         j = (i + 1) % 4
@@ -486,10 +493,14 @@ class WallMesh:
     """A tessellation of the 5 walls whose radiance is baked per level set (world xyz).
 
     vertices, normals (into the box), albedo: (n, 3) float32; faces: (m, 3) int32;
-    wall: (n,) int32 index into `names`.
+    wall: (n,) int32 index into `names`. `points` are where the vertices' radiance is estimated:
+    the vertices moved `WALL_INSET` of the wall's edges inside their own wall, so a vertex on an
+    edge or a corner takes the limit from inside its wall (not the neighbouring wall's plane,
+    which its rays would start on).
     """
 
     vertices: np.ndarray
+    points: np.ndarray
     faces: np.ndarray
     normals: np.ndarray
     albedo: np.ndarray
@@ -500,6 +511,9 @@ class WallMesh:
         """The walls' material per vertex, for `estimate_radiance`."""
         zero = np.zeros(3, np.float32)
         return SurfaceMaterial(albedo=self.albedo, transmission=zero, Le=zero)
+
+
+WALL_INSET = 1e-4  # fraction of a wall's edge; its direct light changes by ~1e-4 over it
 
 
 def wall_points(scene: Scene, resolution: int = 16) -> WallMesh:
@@ -513,9 +527,11 @@ def wall_points(scene: Scene, resolution: int = 16) -> WallMesh:
     i, j = np.meshgrid(np.arange(resolution), np.arange(resolution), indexing="ij")
     a, b, c, d = i * r1 + j, (i + 1) * r1 + j, (i + 1) * r1 + j + 1, i * r1 + j + 1
     cell = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    verts, faces, normals, albedo, wall = [], [], [], [], []
+    inside = lambda a: np.clip(a, WALL_INSET, 1 - WALL_INSET)
+    verts, points, faces, normals, albedo, wall = [], [], [], [], [], []
     for k, w in enumerate(scene.walls):
         p = np.asarray(w.corner) + ss * np.asarray(w.u) + tt * np.asarray(w.v)
+        points.append(np.asarray(w.corner) + inside(ss) * np.asarray(w.u) + inside(tt) * np.asarray(w.v))
         n = np.asarray(w.normal)
         # wind faces counter-clockwise seen from inside the box
         f = cell if np.dot(np.cross(w.u, w.v), n) > 0 else cell[:, ::-1]
@@ -525,5 +541,5 @@ def wall_points(scene: Scene, resolution: int = 16) -> WallMesh:
         albedo.append(np.broadcast_to(np.asarray(w.albedo), p.shape))
         wall.append(np.full(len(p), k))
     cat = lambda x, t: np.ascontiguousarray(np.concatenate(x), dtype=t)
-    return WallMesh(cat(verts, np.float32), cat(faces, np.int32), cat(normals, np.float32),
+    return WallMesh(cat(verts, np.float32), cat(points, np.float32), cat(faces, np.int32), cat(normals, np.float32),
                     cat(albedo, np.float32), cat(wall, np.int32), tuple(w.name for w in scene.walls))
