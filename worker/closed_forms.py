@@ -173,7 +173,8 @@ def one_bounce_quadrature(points: np.ndarray, normals: np.ndarray, *, plate_corn
 @dataclass(frozen=True)
 class SphericalCavity:
     """A closed diffuse sphere (radius `radius`, centre 0, world xyz) lit by a small square light
-    of side `light_side` at height `light_height`, emitting downward with radiance `light_radiance`.
+    of side `light_side` at height `light_height` (the centre: far from every wall point, so its
+    quad hides under 1e-4 of any point's view), emitting downward with radiance `light_radiance`.
 
     The wall is tessellated as an icosphere of the given subdivisions (vertices on the sphere); the
     light's quad is black on both sides and occludes.
@@ -182,7 +183,7 @@ class SphericalCavity:
     radius: float = 1.0
     albedo: tuple[float, float, float] = (0.8, 0.5, 0.25)
     light_side: float = 0.02
-    light_height: float = 0.9
+    light_height: float = 0.0
     light_radiance: float = 1000.0
     subdivisions: int = 5
 

@@ -1,0 +1,206 @@
+"""The path tracer against closed forms it shares no code with (`worker.closed_forms`).
+
+Each check compares a noise-corrected deviation with a tolerance: a bias larger than the
+tolerance fails whatever the noise, and the sample counts keep the noise well below it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from worker.closed_forms import (ClosedFormError, SphericalCavity, emitter_irradiance,
+                                 gauss_legendre_rectangle, one_bounce_quadrature, polygon_irradiance,
+                                 rectangle_irradiance)
+from worker.radiosity import RadiosityError, solve_box
+from worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, build_scene, icosphere,
+                          scene_geometry, wall_points)
+from worker.transport import estimate_radiance
+
+
+def relative_bias(estimate: np.ndarray, stderr: np.ndarray, expected: np.ndarray) -> tuple[float, float]:
+    """Relative deviation of the mean estimate from the mean expected value, and its standard error."""
+    n = len(estimate)
+    bias = estimate.mean() / expected.mean() - 1
+    sigma = np.sqrt(np.sum(np.square(stderr))) / n / expected.mean()
+    return float(bias), float(sigma)
+
+
+def noise_corrected_rms(estimate: np.ndarray, stderr: np.ndarray, expected: np.ndarray) -> float:
+    """Per-point relative RMS deviation with the estimate's own noise variance subtracted."""
+    excess = np.mean(np.square(estimate - expected) - np.square(stderr))
+    return float(np.sqrt(max(excess, 0.0)) / np.sqrt(np.mean(np.square(expected))))
+
+
+# ----------------------------------------------------------------------------- the closed forms
+
+
+def test_polygon_formula_matches_brute_force_quadrature():
+    corner, u, v = np.array([0.2, -0.3, 1.0]), np.array([0.7, 0.1, 0.0]), np.array([0.0, 0.5, 0.2])
+    x = np.array([[0.1, 0.05, 0.0], [0.5, 0.2, -0.3]])
+    n = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 0.9]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    nodes, w = gauss_legendre_rectangle(corner, u, v, panels=8, order=16)
+    m = np.cross(u, v) / np.linalg.norm(np.cross(u, v))
+    for xi, ni in zip(x, n):
+        d = nodes - xi
+        r = np.linalg.norm(d, axis=1)
+        brute = np.sum(w * (d @ ni) * np.abs(d @ m) / r ** 4)
+        got = polygon_irradiance(xi[None], ni[None], np.stack([corner, corner + u, corner + u + v, corner + v]))[0]
+        assert got == pytest.approx(brute, rel=1e-7), (got, brute)
+
+
+def test_polygon_formula_refuses_a_polygon_below_the_horizon():
+    quad = np.array([[-1, -1, 1], [1, -1, 1], [1, 1, -1], [-1, 1, -1]], float)
+    with pytest.raises(ClosedFormError, match="horizon"):
+        polygon_irradiance(np.zeros((1, 3)), np.array([[0, 0, 1.0]]), quad)
+
+
+def test_points_in_the_lights_plane_or_behind_it_get_no_light():
+    corner, u, v, down = (0, 0, 1.0), (1.0, 0, 0), (0, 1.0, 0), (0, 0, -1.0)
+    x = np.array([[0.5, 0.5, 1.0], [0.5, 0.5, 1.5], [2.0, 0.5, 1.0]])
+    assert np.all(rectangle_irradiance(x, np.tile([0, 0, -1.0], (3, 1)), corner, u, v, down) == 0)
+
+
+# ----------------------------------------------------------------------------- multi-bounce
+
+
+def test_spherical_cavity_direct_and_every_bounce_match_the_closed_form():
+    cavity = SphericalCavity()
+    tri = icosphere((0, 0, 0), cavity.radius, cavity.subdivisions)
+    corner, u, v, _ = cavity.light()
+    light = AreaLight.rect(corner, u, v, (cavity.light_radiance,) * 3)
+    geometry = SceneGeometry.from_parts({"wall": (tri, Material(albedo=cavity.albedo))}, light=light)
+    rng = np.random.default_rng(7)
+    t = tri[rng.choice(len(tri), 1000, replace=False)].astype(np.float64)
+    points = t.mean(axis=1)
+    normals = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    normals *= np.sign(np.einsum("ij,ij->i", normals, -points))[:, None]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    est = estimate_radiance(geometry, points, normals, Material(albedo=cavity.albedo), samples=512, rng=rng)
+    direct, indirect = cavity.direct(points, normals), cavity.indirect(tri)
+    lit = direct[:, 0] > 0
+    for c in range(3):
+        bias, sigma = relative_bias(est.direct[lit, c], est.direct_stderr[lit, c], direct[lit, c])
+        assert abs(bias) <= 0.003 + 3 * sigma and sigma < 0.001, f"channel {c}: direct {bias:+.3%} +- {sigma:.3%}"
+        bias, sigma = relative_bias(est.indirect[:, c], est.indirect_stderr[:, c], np.full(len(points), indirect[c]))
+        assert abs(bias) <= 0.005 + 3 * sigma and sigma < 0.002, f"channel {c}: indirect {bias:+.3%} +- {sigma:.3%}"
+        # uniform at every point, not only on average: bounce directions drawn by the cosine
+        spread = noise_corrected_rms(est.indirect[:, c], est.indirect_stderr[:, c], np.full(len(points), indirect[c]))
+        assert spread < 0.01, f"channel {c}: indirect varies by {spread:.2%} over the cavity"
+
+
+def test_one_bounce_off_a_plate_matches_the_quadrature():
+    plate = dict(plate_corner=(-1.0, -1.0, 0.0), plate_u=(2.0, 0.0, 0.0), plate_v=(0.0, 2.0, 0.0))
+    light = AreaLight.rect((-0.25, -0.25, 1.5), (0.0, 0.5, 0.0), (0.5, 0.0, 0.0), (20.0, 20.0, 20.0))
+    rho_plate, rho_point = 0.6, 0.8
+    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
+    geometry = SceneGeometry.from_parts({"plate": (tris, Material(albedo=(rho_plate,) * 3))}, light=light)
+    points = np.array([[0.0, 0.0, 0.5], [0.3, -0.2, 0.4], [-0.2, 0.1, 0.8], [0.1, 0.2, 0.3]])
+    normals = np.array([[0, 0, -1.0], [0.1, 0.1, -1.0], [-0.2, 0.0, -1.0], [0.0, 0.15, -1.0]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    args = dict(plate, plate_albedo=rho_plate, light_corner=light.corner, light_u=light.u, light_v=light.v,
+                light_normal=light.normal, light_radiance=20.0)
+    E = one_bounce_quadrature(points, normals, **args)
+    assert np.allclose(E, one_bounce_quadrature(points, normals, **args, panels=12, order=24), rtol=1e-6)
+    est = estimate_radiance(geometry, points, normals, Material(albedo=(rho_point,) * 3), samples=40000,
+                            rng=np.random.default_rng(3))
+    expected = rho_point / np.pi * E
+    assert np.all(est.direct == 0), "the points face away from the light"
+    z = (est.indirect[:, 1] - expected) / est.indirect_stderr[:, 1]
+    rel = est.indirect[:, 1] / expected - 1
+    assert np.all(np.abs(z) < 4) and np.all(np.abs(rel) < 0.005 + 4 * est.indirect_stderr[:, 1] / expected), \
+        f"one bounce: relative {rel}, z {z}"
+
+
+def test_translucent_plate_transmits_the_light_by_its_transmittance():
+    light = AreaLight.rect((-0.3, -0.3, 1.0), (0.0, 0.6, 0.0), (0.6, 0.0, 0.0), (10.0, 10.0, 10.0))
+    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
+    slab = Material(albedo=(0.5, 0.4, 0.3), transmission=(0.3, 0.2, 0.1))
+    geometry = SceneGeometry.from_parts({"slab": (tris, slab)}, light=light)
+    xy = np.random.default_rng(0).uniform(-0.9, 0.9, (200, 2))
+    points = np.c_[xy, np.zeros(200)]
+    up = np.tile([0.0, 0.0, 1.0], (200, 1))
+    E = 10.0 * rectangle_irradiance(points, up, light.corner, light.u, light.v, light.normal)
+    for normals, coefficient in ((up, slab.albedo), (-up, slab.transmission)):
+        est = estimate_radiance(geometry, points, normals, slab, samples=256, rng=np.random.default_rng(1))
+        assert np.all(est.indirect == 0), "a lone plane sees nothing but the light"
+        for c in range(3):
+            expected = coefficient[c] / np.pi * E
+            bias, sigma = relative_bias(est.direct[:, c], est.direct_stderr[:, c], expected)
+            assert abs(bias) <= 0.003 + 3 * sigma, f"channel {c}, normal {normals[0]}: {bias:+.3%} +- {sigma:.3%}"
+
+
+def test_emissive_sphere_lights_points_as_its_polyhedron_does():
+    Le = np.array([8.0, 0.8, 0.4])
+    tri = icosphere((0.0, 0.0, 0.0), 0.5, 3)
+    geometry = SceneGeometry.from_parts({"emitter": (tri, Material(Le=tuple(Le)))})
+    rng = np.random.default_rng(5)
+    direction = rng.normal(size=(60, 3))
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    points = direction * rng.uniform(1.2, 3.0, (60, 1))
+    tilt = rng.normal(size=(60, 3)) * 0.15
+    normals = -direction + tilt - np.einsum("ij,ij->i", tilt, direction)[:, None] * direction
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    rho = 0.7
+    est = estimate_radiance(geometry, points, normals, Material(albedo=(rho,) * 3), samples=2048, rng=rng)
+    expected = rho / np.pi * emitter_irradiance(points, normals, tri)[:, None] * Le
+    for c in range(3):
+        bias, sigma = relative_bias(est.indirect[:, c], est.indirect_stderr[:, c], expected[:, c])
+        assert abs(bias) <= 0.005 + 3 * sigma, f"channel {c}: {bias:+.3%} +- {sigma:.3%}"
+
+
+# ----------------------------------------------------------------------------- the empty box
+
+
+def test_every_wall_vertex_of_the_empty_box_gets_the_lights_direct_light():
+    scene = build_scene(SceneSettings(), (0, 0, 0), (1, 1, 1))
+    walls = wall_points(scene, 8)
+    est = estimate_radiance(scene_geometry(scene, None, None), walls.points, walls.normals, walls.material(),
+                            samples=2048, rng=np.random.default_rng(11))
+    light = scene.light
+    E = light.radiance[1] * rectangle_irradiance(walls.vertices, walls.normals, light.corner, light.u, light.v,
+                                                 light.normal)
+    expected = walls.albedo[:, 1] / np.pi * E
+    got, sigma = est.direct[:, 1], est.direct_stderr[:, 1]
+    lit = expected > 1e-3 * expected.max()
+    z = (got[lit] - expected[lit]) / sigma[lit]
+    assert np.abs(z).max() < 5, f"a wall vertex is {np.abs(z).max():.1f} standard errors off its direct light"
+    assert np.all(got[~lit] <= 2e-3 * expected.max()), "a vertex the light cannot see is lit"
+    s = np.linspace(0, 1, 9)
+    on_edge = np.tile(np.add.outer(np.isin(s, (0, 1)), np.isin(s, (0, 1))).ravel(), 5)
+    for name, group in (("edge and corner", lit & on_edge), ("inner", lit & ~on_edge)):
+        bias, err = relative_bias(got[group], sigma[group], expected[group])
+        assert abs(bias) <= 0.01 + 3 * err, f"{name} vertices: direct light {bias:+.2%} +- {err:.2%}"
+
+
+def test_ceiling_leaves_the_lights_hole_open():
+    scene = build_scene(SceneSettings(), (0, 0, 0), (2, 1, 1.5))
+    geometry = scene_geometry(scene, None, None)
+    t = geometry.triangles[geometry.material == geometry.materials.index("ceiling")].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum()
+    ceiling = scene.wall("ceiling")
+    expected = np.linalg.norm(np.cross(ceiling.u, ceiling.v)) - scene.light.area
+    assert area == pytest.approx(expected, rel=1e-6), "the ceiling's triangles overlap or leave gaps"
+
+
+def test_empty_box_indirect_light_matches_radiosity():
+    """A coarse radiosity solution (10 patches per wall) against the tracer on the floor and the back
+    wall: the discretisation leaves ~0.5 %; a ceiling that covered the light was 3-4 % bright."""
+    scene = build_scene(SceneSettings(light_size=0.2), (0, 0, 0), (1, 1, 1))
+    walls = wall_points(scene, 4)
+    s = np.linspace(0, 1, 5)
+    inner = np.tile(np.outer((s > 0) & (s < 1), (s > 0) & (s < 1)).ravel(), 5)
+    keep = inner & np.isin(walls.wall, [walls.names.index("floor"), walls.names.index("back")])
+    solution = solve_box(scene, patches=10)
+    _, indirect = solution.radiance(walls.points[keep], walls.wall[keep])
+    material = walls.material()
+    est = estimate_radiance(scene_geometry(scene, None, None), walls.points[keep], walls.normals[keep],
+                            type(material)(material.albedo[keep], material.transmission, material.Le),
+                            samples=8192, rng=np.random.default_rng(2))
+    bias, sigma = relative_bias(est.indirect[:, 1], est.indirect_stderr[:, 1], indirect[:, 1])
+    assert abs(bias) <= 0.015 + 3 * sigma, f"indirect light {bias:+.2%} +- {sigma:.2%} of radiosity"
+
+
+def test_radiosity_refuses_patches_that_cut_the_light():
+    with pytest.raises(RadiosityError, match="light"):
+        solve_box(build_scene(SceneSettings(), (0, 0, 0), (1, 1, 1)), patches=10)
