@@ -100,6 +100,7 @@ def render_image(scene: Scene, level_set: LevelSet | None, camera: PinholeCamera
     material = np.where(prim >= 0, geometry.material.take(np.maximum(prim, 0)), -1)
     table = geometry.materials
     light = table.index("light")
+    material[(material == table.index("ceiling")) & on_light(scene, x)] = light
     L[material == light] = scene.light.radiance
     normals = _shading_normals(geometry, scene, level_set, prim, x, d)
     for m in np.unique(material[(material >= 0) & (material != light)]):
@@ -163,6 +164,19 @@ def first_drawn_hit(geometry: SceneGeometry, scene: Scene, origins: np.ndarray,
         todo = todo[~keep]
         o[todo] = x[~keep] + eps * directions[todo]
     return prim, points
+
+
+def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
+    """Whether points (n, 3) of the light's plane lie on the light quad, world xyz.
+
+    The page draws the quad just in front of the ceiling, so wherever the ceiling is seen
+    inside the light's rectangle the light is what shows, whichever coplanar triangle the
+    tracer reports first.
+    """
+    corner, u, v = (np.asarray(a, np.float64) for a in (scene.light.corner, scene.light.u, scene.light.v))
+    q = np.asarray(points, np.float64) - corner
+    s, t = q @ u / (u @ u), q @ v / (v @ v)
+    return (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
 
 
 def _shading_normals(geometry: SceneGeometry, scene: Scene, level_set: LevelSet | None,
