@@ -27,11 +27,11 @@ import numpy as np
 
 from service.demos import make_demo
 from worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
-                             luminance, reference_level_set, shading_error)
+                             luminance, reference_level_set, reference_walls, shading_error)
 from worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from worker.gridfile import read_grid
 from worker.levelset import extract_level_set
-from worker.shade import shade_level_set
+from worker.shade import shade_level_set, shade_walls
 
 ROOT = Path(__file__).resolve().parent.parent
 PROCESSES = 2
@@ -117,7 +117,7 @@ def bake_seconds(plan, results, seconds_grid: float) -> float:
 
 
 def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
-             log) -> list[dict]:
+             log, wall_points: int = 512) -> list[dict]:
     volume = make_demo(name, size)
     default_plan = plan_bake(volume, BakeSettings())
     lo, hi = default_plan.report["range"]
@@ -128,20 +128,26 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
         if ref is not None:
             refs.append(ref)
             log(f"  reference c={c:.4g}: {ref.samples} paths/vertex, stderr {ref.relative_stderr:.2%}")
+    wall_refs = {r.isovalue: reference_walls(volume, default_plan.scene, r.isovalue, points=wall_points,
+                                             cache_dir=cache / "references") for r in refs}
     level_sets = {r.isovalue: extract_level_set(volume, r.isovalue) for r in refs}
     ref_stderr = float(np.sqrt(np.mean([r.relative_stderr ** 2 for r in refs])))
     rows = []
 
-    def row(config, mode, seconds, errors, **kw):
+    def row(config, mode, seconds, errors, wall_errors=(), **kw):
         e = np.array([x.rms for x in errors])
+        w = np.array([x.rms for x in wall_errors])
+        kw["wall_error"] = float(np.sqrt(np.mean(w ** 2))) if len(w) else ""
+        kw["wall_bias"] = float(np.mean([x.bias for x in wall_errors])) if len(w) else ""
         rows.append(dict(demo=name, size=size, config=config, mode=mode, seconds=seconds,
                          error=float(np.sqrt(np.mean(e ** 2))), error_max=float(e.max()),
                          p95=float(np.mean([x.p95 for x in errors])),
                          bias=float(np.mean([x.bias for x in errors])),
                          per_isovalue=" ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, errors)),
                          reference_stderr=ref_stderr, load=round(os.getloadavg()[0], 1), **kw))
+        walls = f", walls {rows[-1]['wall_error']:.2%}" if len(w) else ""
         log(f"  {config:<34} {mode:<7} {seconds:8.1f} s  error {rows[-1]['error']:.2%}"
-            f" (max {rows[-1]['error_max']:.2%})")
+            f" (max {rows[-1]['error_max']:.2%}){walls}")
 
     # baselines: local lighting (headlight along the camera's forward axis) and vicinity shading
     forward = np.asarray(default_plan.scene.forward)
@@ -182,13 +188,17 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
                 write_bake(f, volume, p, assembled)
                 gf = read_grid(f)
                 for mode in ("grid", "hybrid"):
-                    errs = []
+                    errs, wall_errs = [], []
                     for r in refs:
                         s = shade_level_set(gf, volume, r.isovalue, mode, direct_samples=256,
                                             rng=np.random.default_rng(2), vertex_index=r.vertex_index,
                                             lookup=lookup)
                         errs.append(shading_error(s.radiance, r, s.radiance_stderr))
-                    row(f"{lname} {aname}", mode, seconds, errs, levels=len(plan.isovalues),
+                        wref = wall_refs[r.isovalue]
+                        L, se = shade_walls(gf, volume, r.isovalue, wref, mode, direct_samples=256,
+                                            rng=np.random.default_rng(3))
+                        wall_errs.append(shading_error(L, wref, se))
+                    row(f"{lname} {aname}", mode, seconds, errs, wall_errs, levels=len(plan.isovalues),
                         points=assembled.meta["points"], samples=plan.settings.transport.samples,
                         traced_now_s=traced)
     return rows
@@ -231,6 +241,11 @@ def chart(rows: list[dict], path: Path) -> None:
             if sel:
                 ax.scatter([r["seconds"] for r in sel], [max(r["error"], 1e-4) for r in sel],
                            c=COLOURS[mode], label=mode, s=28, edgecolors="k", linewidths=0.4)
+        walls = [r for r in mine if r["mode"] in ("grid", "hybrid") and r.get("wall_error") not in ("", None)]
+        if walls:
+            ax.scatter([r["seconds"] for r in walls], [max(float(r["wall_error"]), 1e-4) for r in walls],
+                       facecolors="none", edgecolors=[COLOURS[r["mode"]] for r in walls], marker="s", s=22,
+                       linewidths=0.8, label="walls (grid, hybrid)")
         pts = [(r["seconds"], max(r["error"], 1e-4)) for r in mine]
         front = pareto(pts)
         ax.plot([pts[i][0] for i in front], [pts[i][1] for i in front], "k--", lw=0.8, label="Pareto front")
@@ -253,7 +268,7 @@ def chart(rows: list[dict], path: Path) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("bake time on 2 processes (s)")
-        ax.set_ylabel("held-out relative RMS error of luminance")
+        ax.set_ylabel("held-out relative RMS error of luminance\n(object: filled; walls: open squares)")
         ax.set_title(f"{demo} {mine[0]['size']}^3 (ref. stderr {mine[0]['reference_stderr']:.2%}; goals 5 %, 2 % dotted)",
                      fontsize=9)
         ax.legend(fontsize=7, loc="lower left")

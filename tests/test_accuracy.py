@@ -184,3 +184,56 @@ def test_hybrid_indirect_comes_from_the_level_cubes_when_the_file_has_them(ball_
         shade(plain, "levels")
     with pytest.raises(ShadeError, match="unknown indirect source"):
         shade(gf, "bogus")
+
+
+# ----------------------------------------------------------------------------- the walls
+
+
+def test_wall_interpolation_is_the_rasterisers_barycentric_mix():
+    from worker.scene import SceneSettings, build_scene, wall_points
+    from worker.shade import interpolate_walls, wall_colours_at
+    scene = build_scene(SceneSettings(), (0, 0, 0), (1, 1, 1))
+    mesh = wall_points(scene, 4)
+    linear = np.c_[mesh.vertices @ [1.0, 2.0, -0.5], mesh.vertices @ [0.3, 0.0, 1.0], np.ones(len(mesh.vertices))]
+    rng = np.random.default_rng(0)
+    wall, st = rng.integers(0, 5, 300), rng.random((300, 2))
+    x = np.array([np.add(np.add(scene.walls[k].corner, s * np.asarray(scene.walls[k].u)), t * np.asarray(scene.walls[k].v))
+                  for k, (s, t) in zip(wall, st)])
+    got = interpolate_walls(linear, wall, st)
+    assert np.allclose(got[:, 0], x @ [1.0, 2.0, -0.5], atol=1e-5), "a linear colour must be read back exactly"
+    assert np.allclose(got[:, 2], 1.0)
+    levels = np.stack([linear, 3 * linear])
+    assert np.allclose(wall_colours_at(levels, np.array([0.0, 1.0]), 0.25), 1.5 * linear)
+    assert np.allclose(wall_colours_at(levels, np.array([0.0, 1.0]), 7.0), 3 * linear), "clamped past the last level"
+
+
+def test_wall_error_is_small_for_the_bake_and_sees_walls_that_are_off(tmp_path):
+    import dataclasses
+    from worker.accuracy import reference_walls
+    from worker.shade import shade_walls
+    volume = ball(20)
+    settings = BakeSettings.model_validate({"grid": {"resolution": 12}, "transport": {"samples": 8},
+                                            "wall_samples": 1024, "wall_resolution": 6,
+                                            "isovalues": {"method": "uniform", "count": 3, "range": (-0.2, 0.6)}})
+    plan, assembled = bake(volume, settings, processes=1)
+    path = tmp_path / "grid.exr"
+    write_bake(path, volume, plan, assembled)
+    gf = read_grid(path)
+    c = float(plan.isovalues[1])
+    ref = reference_walls(volume, plan.scene, c, points=200, target_stderr=0.02, pilot_samples=256,
+                          max_samples=4096, cache_dir=tmp_path)
+    assert len(ref.points) >= 150 and np.all(np.isin(ref.meta["wall"], range(5)))
+    again = reference_walls(volume, plan.scene, c, points=200, target_stderr=0.02, pilot_samples=256,
+                            max_samples=4096, cache_dir=tmp_path)
+    assert np.array_equal(again.radiance, ref.radiance), "read back from the cache"
+    errors = {}
+    for mode in ("grid", "hybrid"):
+        L, se = shade_walls(gf, volume, c, ref, mode, direct_samples=256, rng=np.random.default_rng(1))
+        errors[mode] = shading_error(L, ref, se).rms
+        # grid mode also interpolates the direct light's falloff over 6 cells a wall
+        assert errors[mode] < {"grid": 0.1, "hybrid": 0.07}[mode], f"{mode}: walls err {errors[mode]:.1%} at a baked isovalue"
+    brighter = dataclasses.replace(gf.walls, indirect=1.5 * gf.walls.indirect)
+    L, se = shade_walls(dataclasses.replace(gf, walls=brighter), volume, c, ref, "hybrid", direct_samples=256,
+                        rng=np.random.default_rng(1))
+    off = shading_error(L, ref, se)
+    assert off.rms > errors["hybrid"] + 0.05 and off.bias > 0.05, f"walls 50 % too bright indirectly err only {off.rms:.1%}"

@@ -31,7 +31,7 @@ import numpy as np
 
 from worker.levelset import LevelSet, extract_level_set
 from worker.rays import RayScene, offset
-from worker.scene import Scene, scene_geometry
+from worker.scene import WALL_INSET, Scene, SurfaceMaterial, scene_geometry
 from worker.transport import TransportSettings, _cosine_direction, estimate_radiance
 from worker.volume import Volume
 
@@ -198,14 +198,32 @@ def reference_level_set(volume: Volume, scene: Scene, isovalue: float, *, points
     if level_set is None:
         return None
     t0 = time.perf_counter()
-    rng = np.random.default_rng([seed, int(np.float64(isovalue).view(np.int64) & 0x7FFFFFFF)])
+    rng = _reference_rng(seed, isovalue)
     index, weight = sample_vertices(vertex_areas(level_set.vertices, level_set.faces), points, rng)
     geometry = scene_geometry(scene, level_set.vertices, level_set.faces)
     p, n = level_set.vertices[index], level_set.normals[index]
+    ref = _converged_reference(geometry, isovalue, p, n, scene.object_material(), index, weight,
+                               target_stderr=target_stderr, pilot_samples=pilot_samples,
+                               max_samples=max_samples, rng=rng, transport=transport, t0=t0,
+                               meta={"vertices": int(len(level_set.vertices)),
+                                     "area": float(vertex_areas(level_set.vertices, level_set.faces).sum())})
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        ref.save(path)
+    return ref
+
+
+def _reference_rng(seed: int, isovalue: float) -> np.random.Generator:
+    return np.random.default_rng([seed, int(np.float64(isovalue).view(np.int64) & 0x7FFFFFFF)])
+
+
+def _converged_reference(geometry, isovalue, p, n, material, index, weight, *, target_stderr,
+                         pilot_samples, max_samples, rng, transport, t0, meta) -> Reference:
+    """Trace points `p` (normals `n`) in two passes: a pilot measures the noise, the second
+    brings the relative RMS standard error of luminance to `target_stderr` (capped)."""
 
     def trace(samples: int):
-        est = estimate_radiance(geometry, p, n, scene.object_material(), samples=samples, rng=rng,
-                                settings=transport)
+        est = estimate_radiance(geometry, p, n, material, samples=samples, rng=rng, settings=transport)
         se = np.sqrt(est.direct_stderr.astype(np.float64) ** 2 + est.indirect_stderr ** 2)
         return samples, est.total.astype(np.float64), est.direct.astype(np.float64), se
 
@@ -221,12 +239,89 @@ def reference_level_set(volume: Volume, scene: Scene, isovalue: float, *, points
     radiance = sum(k * L for k, L, _, _ in passes) / N
     direct = sum(k * D for k, _, D, _ in passes) / N
     stderr = np.sqrt(sum((k * se) ** 2 for k, _, _, se in passes)) / N
-    ref = Reference(isovalue=float(isovalue), vertex_index=index, weight=weight,
-                    points=p, normals=n, radiance=radiance.astype(np.float32),
-                    direct=direct.astype(np.float32), stderr=stderr.astype(np.float32),
-                    samples=int(N), seconds=time.perf_counter() - t0,
-                    meta={"vertices": int(len(level_set.vertices)),
-                          "area": float(vertex_areas(level_set.vertices, level_set.faces).sum())})
+    return Reference(isovalue=float(isovalue), vertex_index=index, weight=weight,
+                     points=p, normals=n, radiance=radiance.astype(np.float32),
+                     direct=direct.astype(np.float32), stderr=stderr.astype(np.float32),
+                     samples=int(N), seconds=time.perf_counter() - t0, meta=meta)
+
+
+def wall_sample_points(scene: Scene, count: int, rng: np.random.Generator) -> WallPoints:
+    """About `count` points spread uniformly by area over the five walls (stratified per wall),
+    off the light's quad and off the walls' edges.
+
+    Returns
+    -------
+    WallPoints
+        World xyz points, inward normals, albedo, wall index and the (s, t) wall coordinates.
+    """
+    areas = np.array([np.linalg.norm(np.cross(w.u, w.v)) for w in scene.walls])
+    light = scene.light
+    lc, lu, lv = (np.asarray(a, np.float64) for a in (light.corner, light.u, light.v))
+    out = []
+    for k, w in enumerate(scene.walls):
+        side = max(1, int(round(np.sqrt(count * areas[k] / areas.sum()))))
+        i, j = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+        st = (np.stack([i.ravel(), j.ravel()], 1) + rng.random((side * side, 2))) / side
+        st = np.clip(st, WALL_INSET, 1 - WALL_INSET)
+        x = np.asarray(w.corner) + st[:, :1] * np.asarray(w.u) + st[:, 1:] * np.asarray(w.v)
+        if w.name == "ceiling":
+            d = x - lc
+            a, b = d @ lu / (lu @ lu), d @ lv / (lv @ lv)
+            off_light = ~((a > 0) & (a < 1) & (b > 0) & (b < 1))
+            x, st = x[off_light], st[off_light]
+        out.append((x, st, np.full(len(x), k)))
+    x = np.concatenate([o[0] for o in out])
+    wall = np.concatenate([o[2] for o in out]).astype(np.int32)
+    normals = np.asarray([scene.walls[k].normal for k in wall], np.float64)
+    albedo = np.asarray([scene.walls[k].albedo for k in wall], np.float64)
+    return WallPoints(points=x, normals=normals, albedo=albedo, wall=wall,
+                      st=np.concatenate([o[1] for o in out]))
+
+
+@dataclass(frozen=True, eq=False)
+class WallPoints:
+    """Points on the walls: world xyz `points`, inward `normals`, `albedo` (n, 3); `wall` (n,)
+    index into ``scene.walls``; `st` (n, 2) coordinates along the wall's u and v, in [0, 1]."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    albedo: np.ndarray
+    wall: np.ndarray
+    st: np.ndarray
+
+
+def reference_walls(volume: Volume, scene: Scene, isovalue: float, *, points: int = 1024,
+                    target_stderr: float = 0.005, pilot_samples: int = 256,
+                    max_samples: int = 1 << 14, seed: int = 0,
+                    transport: TransportSettings | None = None,
+                    cache_dir: str | os.PathLike | None = None) -> Reference:
+    """The traced reference of the five walls with the level set ``f = isovalue`` in the box.
+
+    Points spread uniformly by area over the walls (`wall_sample_points`), so equal weights give
+    area-weighted averages; traced as `reference_level_set` traces vertices, cached alike. The
+    returned `Reference` has ``vertex_index`` 0..m-1 and ``meta["wall"]``, ``meta["st"]`` (lists).
+    """
+    transport = transport or TransportSettings()
+    path = None
+    if cache_dir is not None:
+        key = reference_key(volume, scene, isovalue, points=points, target_stderr=target_stderr,
+                            max_samples=max_samples, seed=seed, transport=transport)
+        path = Path(cache_dir) / key.replace("/c", "/walls_c")
+        if path.exists():
+            return Reference.load(path)
+    t0 = time.perf_counter()
+    rng = _reference_rng(seed, isovalue)
+    wp = wall_sample_points(scene, points, rng)
+    level_set = extract_level_set(volume, isovalue)
+    geometry = (scene_geometry(scene, None, None) if level_set is None
+                else scene_geometry(scene, level_set.vertices, level_set.faces))
+    zero = np.zeros(3, np.float32)
+    material = SurfaceMaterial(albedo=wp.albedo.astype(np.float32), transmission=zero, Le=zero)
+    ref = _converged_reference(geometry, isovalue, wp.points, wp.normals, material, np.arange(len(wp.points)),
+                               np.ones(len(wp.points)), target_stderr=target_stderr,
+                               pilot_samples=pilot_samples, max_samples=max_samples, rng=rng,
+                               transport=transport, t0=t0,
+                               meta={"wall": wp.wall.tolist(), "st": wp.st.tolist()})
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         ref.save(path)

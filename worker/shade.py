@@ -24,7 +24,7 @@ from worker.grid import sample_grid
 from worker.levelcubes import sample_level_cubes
 from worker.gridfile import GridFile, read_grid
 from worker.levelset import extract_level_set
-from worker.scene import Scene, scene_geometry
+from worker.scene import Scene, SurfaceMaterial, scene_geometry
 from worker.transport import TransportSettings, estimate_radiance
 from worker.volume import Volume
 
@@ -119,3 +119,72 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
         radiance_stderr=np.nan_to_num(np.asarray(stderr, np.float32)),
         scene=gf.scene_json, rays=int(rays))
 
+
+
+def wall_colours_at(walls_total: np.ndarray, isovalues: np.ndarray, isovalue: float) -> np.ndarray:
+    """The walls' vertex colours (n, 3) at `isovalue`, as the viewer mixes them: linear between
+    the two baked levels around it, clamped at the ends. `walls_total` is (L, n, 3)."""
+    iso = np.asarray(isovalues, np.float64)
+    L = len(iso)
+    if L == 1:
+        return walls_total[0].astype(np.float64)
+    l = int(np.clip(np.searchsorted(iso, isovalue) - 1, 0, L - 2))
+    span = iso[l + 1] - iso[l] or 1.0
+    t = float(np.clip((isovalue - iso[l]) / span, 0.0, 1.0))
+    return (1 - t) * walls_total[l].astype(np.float64) + t * walls_total[l + 1].astype(np.float64)
+
+
+def interpolate_walls(colours: np.ndarray, wall: np.ndarray, st: np.ndarray) -> np.ndarray:
+    """Vertex colours (n_v, 3) of `worker.scene.wall_points`' mesh, read at wall coordinates
+    `st` (m, 2) of walls `wall` (m,) as the rasteriser does: barycentric in the cell's triangle
+    (cells split along the diagonal from (i, j) to (i+1, j+1))."""
+    per_wall = len(colours) // 5
+    r1 = int(round(np.sqrt(per_wall)))
+    if r1 * r1 * 5 != len(colours):
+        raise ShadeError(f"{len(colours)} wall vertices are not five square grids")
+    res = r1 - 1
+    g = np.clip(np.asarray(st, np.float64) * res, 0, res - 1e-9)
+    i, j = np.floor(g).astype(int).T
+    fs, ft = (g - np.floor(g)).T
+    base = np.asarray(wall) * r1 * r1
+    a, b = colours[base + i * r1 + j], colours[base + (i + 1) * r1 + j]
+    c, d = colours[base + (i + 1) * r1 + j + 1], colours[base + i * r1 + j + 1]
+    lower = (ft <= fs)[:, None]
+    return np.where(lower, a + fs[:, None] * (b - a) + ft[:, None] * (c - b),
+                    a + ft[:, None] * (d - a) + fs[:, None] * (c - d))
+
+
+def shade_walls(grid_file: GridFile | str | os.PathLike, volume: Volume, isovalue: float,
+                reference, mode: ShadeMode = "hybrid", *, direct_samples: int = 64,
+                rng: np.random.Generator, transport: TransportSettings | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """What the viewer shows on the walls at the points of a wall reference
+    (`worker.accuracy.reference_walls`), with the level set ``f = isovalue`` in the box.
+
+    ``grid``: the baked colour vectors' total; ``hybrid``: their indirect part plus the area
+    light's direct light traced at the points (the page's live term).
+
+    Returns
+    -------
+    radiance, stderr : ndarray, (m, 3)
+        W/(sr m^2); the standard error of the traced direct part (zero in grid mode).
+    """
+    if mode not in ("grid", "hybrid"):
+        raise ShadeError(f"unknown shading mode {mode!r}; use 'grid' or 'hybrid'")
+    gf = grid_file if isinstance(grid_file, GridFile) else read_grid(grid_file)
+    wall, st = np.asarray(reference.meta["wall"]), np.asarray(reference.meta["st"])
+    source = gf.walls.total if mode == "grid" else gf.walls.indirect
+    shown = interpolate_walls(wall_colours_at(source, gf.isovalues, isovalue), wall, st)
+    if mode == "grid":
+        return shown, np.zeros_like(shown)
+    scene = Scene.from_json(gf.scene_json)
+    level_set = extract_level_set(volume, isovalue)
+    geometry = (scene_geometry(scene, None, None) if level_set is None
+                else scene_geometry(scene, level_set.vertices, level_set.faces))
+    albedo = np.asarray([scene.walls[k].albedo for k in wall], np.float32)
+    zero = np.zeros(3, np.float32)
+    settings = (transport or TransportSettings()).model_copy(update={"max_bounces": 1})
+    est = estimate_radiance(geometry, reference.points, reference.normals,
+                            SurfaceMaterial(albedo=albedo, transmission=zero, Le=zero),
+                            samples=direct_samples, rng=rng, settings=settings)
+    return shown + est.direct, np.nan_to_num(est.direct_stderr.astype(np.float64))
