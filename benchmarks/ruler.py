@@ -19,7 +19,7 @@ from worker.closed_forms import (SphericalCavity, emitter_irradiance, one_bounce
 from worker.radiosity import solve_box
 from worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, SurfaceMaterial,
                           build_scene, icosphere, scene_geometry, wall_points)
-from worker.transport import estimate_radiance
+from worker.transport import TransportSettings, estimate_radiance
 
 
 def row(case: str, quantity: str, got: np.ndarray, stderr: np.ndarray, expected: np.ndarray) -> None:
@@ -102,10 +102,14 @@ def empty_box(scale: float, patches: list[int]) -> None:
     walls = wall_points(scene, 16)
     est = estimate_radiance(geometry, walls.points, walls.normals, walls.material(), samples=int(16384 * scale),
                             rng=np.random.default_rng(4))
+    # the direct light alone (one bounce), with 4x the light samples: a per-vertex check at 1 %
+    one_bounce = TransportSettings(max_bounces=1)
+    direct = estimate_radiance(geometry, walls.points, walls.normals, walls.material(),
+                               samples=int(65536 * scale), rng=np.random.default_rng(5), settings=one_bounce)
     light = scene.light
     E = rectangle_irradiance(walls.points, walls.normals, light.corner, light.u, light.v, light.normal)
     expected = walls.albedo / np.pi * E[:, None] * np.asarray(light.radiance)
-    Y, Yref, s = luminance(est.direct), luminance(expected), luminance_stderr(est.direct_stderr)
+    Y, Yref, s = luminance(direct.direct), luminance(expected), luminance_stderr(direct.direct_stderr)
     lit = Yref > 1e-3 * Yref.max()
     rel = (Y[lit] - Yref[lit]) / Yref[lit]
     print(f"{'empty box, every wall vertex':40s} direct    worst vertex {100 * np.abs(rel).max():.2f} % "
