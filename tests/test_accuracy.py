@@ -129,15 +129,30 @@ def test_reference_reaches_its_stderr_target_and_is_read_back_from_cache(ball_ba
     assert not np.array_equal(other.points[:5], ref.points[:5])
 
 
-def test_hybrid_direct_light_matches_the_reference_direct(ball_bake, tmp_path):
-    volume, plan, gf = ball_bake
-    ref = reference_level_set(volume, plan.scene, 0.1, points=64, target_stderr=0.03, pilot_samples=32,
-                              max_samples=2048)
-    s = shade_level_set(gf, volume, 0.1, "hybrid", direct_samples=512, rng=np.random.default_rng(3),
-                        vertex_index=ref.vertex_index)
-    Yd, Yref = luminance(s.radiance_direct), luminance(ref.direct)
-    rel = np.sqrt(np.mean((Yd - Yref) ** 2) / np.mean(Yref ** 2))
-    assert rel < 0.1, f"traced direct light differs from the reference's by {rel:.1%}"
+def test_hybrid_direct_light_matches_lamberts_formula_on_a_plane(tmp_path):
+    """The hybrid mode's direct light on a flat level set under the light (nothing between them)
+    against the closed form ``albedo/pi * Le * E/L`` of the light's rectangle."""
+    from worker.closed_forms import rectangle_irradiance
+    n = 17
+    z = np.linspace(0.0, 1.0, n)[:, None, None] * np.ones((n, n, n))
+    volume = Volume((1.0 - z).astype(np.float32), (1 / (n - 1),) * 3, (0.0, 0.0, 0.0))  # f > c below z = 1 - c
+    settings = BakeSettings.model_validate({"grid": {"resolution": 8}, "transport": {"samples": 4},
+                                            "wall_samples": 4, "wall_resolution": 2,
+                                            "isovalues": {"method": "uniform", "count": 2, "range": (0.2, 0.8)}})
+    plan, assembled = bake(volume, settings, processes=1)
+    write_bake(tmp_path / "grid.exr", volume, plan, assembled)
+    s = shade_level_set(read_grid(tmp_path / "grid.exr"), volume, 0.5, "hybrid", direct_samples=1024,
+                        rng=np.random.default_rng(3))
+    assert np.allclose(s.normals, [0, 0, 1], atol=1e-3), "the plane's normals face the light"
+    light = plan.scene.light
+    E = rectangle_irradiance(s.vertices, s.normals, light.corner, light.u, light.v, light.normal)
+    expected = np.asarray(plan.scene.object.albedo)[1] / np.pi * light.radiance[1] * E
+    got, se = s.radiance_direct[:, 1].astype(np.float64), s.radiance_stderr[:, 1].astype(np.float64)
+    bias = got.mean() / expected.mean() - 1
+    sigma = np.sqrt(np.sum(se ** 2)) / len(got) / expected.mean()
+    rms = np.sqrt(max(np.mean((got - expected) ** 2 - se ** 2), 0) / np.mean(expected ** 2))
+    assert abs(bias) < 0.005 + 3 * sigma, f"direct light {bias:+.2%} +- {sigma:.2%} off Lambert's formula"
+    assert rms < 0.01, f"direct light per vertex {rms:.2%} off Lambert's formula (noise removed)"
     assert np.allclose(s.radiance, s.radiance_direct + s.radiance_indirect, atol=1e-6)
 
 
