@@ -12,6 +12,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+from worker.files import write_atomic
 from worker.gridfile import read_grid
 
 
@@ -106,11 +107,12 @@ def export_vti(grid_exr_path: str | os.PathLike, out_vti_path: str | os.PathLike
         "  </ImageData>",
         '  <AppendedData encoding="raw">',
     ]
-    tmp = out.with_name(out.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(("\n".join(lines) + "\n   _").encode())
-        for b in blocks:
-            f.write(b)
-        f.write(b"\n  </AppendedData>\n</VTKFile>\n")
-    os.replace(tmp, out)
-    return out
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            f.write(("\n".join(lines) + "\n   _").encode())
+            for b in blocks:
+                f.write(b)
+            f.write(b"\n  </AppendedData>\n</VTKFile>\n")
+
+    return write_atomic(out, write)

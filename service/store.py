@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from service.models import ACTIVE_STATES, JobState
+from worker.files import write_atomic
 
 ASSEMBLE = -1
 FAIR_WINDOW = 2
@@ -290,15 +291,10 @@ class Store:
             return path.exists()
         if shutil.disk_usage(self.data_dir).free < 4 * self.reserve_bytes:
             return False
-        tmp = path.with_name(f".{RESERVE_NAME}.{secrets.token_hex(4)}.tmp")
         try:
-            with open(tmp, "wb") as f:
-                f.write(bytes(self.reserve_bytes))  # zeros written, not a sparse file
-            os.replace(tmp, path)
+            write_atomic(path, bytes(self.reserve_bytes))  # zeros written, not a sparse file
         except OSError:
             return False
-        finally:
-            tmp.unlink(missing_ok=True)
         return True
 
     def files(self, job_id: str) -> JobFiles:

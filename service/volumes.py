@@ -24,7 +24,6 @@ import io
 import json
 import os
 import re
-import tempfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import BinaryIO
 
 import numpy as np
 
+from worker.files import write_atomic
 from worker.volume import Volume
 
 __all__ = [
@@ -377,9 +377,8 @@ def save_normalised(volume: Volume, path: str | os.PathLike) -> Path:
     """Write a volume in the canonical form the service and workers share, atomically.
 
     One uncompressed ``.npz`` holding ``values`` (float32, C-order (z, y, x)), ``spacing`` and
-    ``origin`` (float64, world xyz) and ``meta`` (a JSON string: shape_xyz, content_hash). It is
-    written to a temporary file beside ``path`` and moved over it with ``os.replace``, so a
-    reader sees either the old file or the whole new one.
+    ``origin`` (float64, world xyz) and ``meta`` (a JSON string: shape_xyz, content_hash),
+    written with `write_atomic`, so a reader sees either the old file or the whole new one.
 
     Returns
     -------
@@ -390,19 +389,13 @@ def save_normalised(volume: Volume, path: str | os.PathLike) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = json.dumps({"format": "illumgrid-volume", "version": 1,
                        "shape_xyz": list(volume.shape_xyz), "content_hash": volume.content_hash()})
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:  # a file object: np.savez would add ".npz" to another name
             np.savez(fh, values=volume.values, spacing=np.asarray(volume.spacing, np.float64),
                      origin=np.asarray(volume.origin, np.float64), meta=np.asarray(meta))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+
+    return write_atomic(path, write, fsync=True)
 
 
 def load_normalised(path: str | os.PathLike) -> Volume:

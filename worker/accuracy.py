@@ -33,6 +33,7 @@ from worker.levelset import LevelSet, extract_level_set
 from worker.rays import RayScene, offset
 from worker.scene import WALL_INSET, Scene, SurfaceMaterial, scene_geometry
 from worker.transport import TransportSettings, _cosine_direction, estimate_radiance
+from worker.files import write_atomic
 from worker.volume import Volume
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
@@ -126,11 +127,9 @@ class Reference:
     _ARRAYS = ("vertex_index", "weight", "points", "normals", "radiance", "direct", "stderr")
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        with open(tmp, "wb") as f:
-            np.savez(f, isovalue=self.isovalue, samples=self.samples, seconds=self.seconds,
-                     meta=json.dumps(self.meta), **{k: getattr(self, k) for k in self._ARRAYS})
-        os.replace(tmp, path)
+        write_atomic(path, lambda tmp: np.savez(
+            tmp, isovalue=self.isovalue, samples=self.samples, seconds=self.seconds,
+            meta=json.dumps(self.meta), **{k: getattr(self, k) for k in self._ARRAYS}))
 
     @classmethod
     def load(cls, path: Path) -> "Reference":

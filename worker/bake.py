@@ -26,6 +26,7 @@ from worker.levelset import extract_level_set, representative_points
 from worker.sampling import IsovalueSettings, choose_isovalues
 from worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
 from worker.transport import TransportSettings, estimate_radiance
+from worker.files import write_atomic
 from worker.volume import Volume
 
 FORMAT_VERSION = 1
@@ -181,18 +182,9 @@ class LevelResult:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write as `.npz`, atomically (temporary file, then rename)."""
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                np.savez(f, index=self.index, isovalue=self.isovalue, stats=json.dumps(self.stats),
-                         **{k: getattr(self, k) for k in _ARRAYS})
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)  # a partial file would hold the last of a full disk
-            raise
+        write_atomic(path, lambda tmp: np.savez(
+            tmp, index=self.index, isovalue=self.isovalue, stats=json.dumps(self.stats),
+            **{k: getattr(self, k) for k in _ARRAYS}), fsync=True)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "LevelResult":

@@ -41,13 +41,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
+from worker.files import write_atomic
 from worker.grid import GridSpec, IlluminationGrid
 from worker.levelcubes import BIN_NAMES, LevelCubes
 from worker.volume import Volume
@@ -234,13 +234,9 @@ def write_grid(
     exr = OpenEXR.File(parts)
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
     try:
-        exr.write(tmp)
-        os.replace(tmp, path)
+        write_atomic(path, lambda tmp: exr.write(str(tmp)))
     except Exception as err:
-        Path(tmp).unlink(missing_ok=True)
         raise GridFileError(f"could not write {path}: {err}") from err
     return path
 
