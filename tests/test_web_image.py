@@ -34,7 +34,7 @@ SETTINGS = BakeSettings.model_validate({
     "wall_resolution": 8, "wall_samples": 64, "seed": 7})
 MAX_PROJECTION_PX = 0.5
 MAX_COVERAGE_MISMATCH = 0.01   # mean |coverage difference| over the image
-MAX_HYBRID_ERROR = 0.12        # relative RMS of luminance, the bake's (coarse) indirect light included
+MAX_HYBRID_ERROR = 0.10        # relative RMS of luminance, the bake's (coarse) indirect light included
 
 
 class ImageService(FakeService):
