@@ -14,11 +14,9 @@ import time
 import numpy as np
 
 from worker.accuracy import luminance, luminance_stderr
-from worker.closed_forms import (SphericalCavity, emitter_irradiance, one_bounce_quadrature,
-                                 rectangle_irradiance)
+from worker.closed_forms import EmissiveSphere, LitPlate, SphericalCavity, rectangle_irradiance
 from worker.radiosity import solve_box
-from worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, SurfaceMaterial,
-                          build_scene, icosphere, scene_geometry, wall_points)
+from worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
 from worker.transport import TransportSettings, estimate_radiance
 
 
@@ -34,16 +32,9 @@ def row(case: str, quantity: str, got: np.ndarray, stderr: np.ndarray, expected:
 
 def cavity(scale: float) -> None:
     cav = SphericalCavity()
-    tri = icosphere((0, 0, 0), cav.radius, cav.subdivisions)
-    corner, u, v, _ = cav.light()
-    light = AreaLight.rect(corner, u, v, (cav.light_radiance,) * 3)
-    geometry = SceneGeometry.from_parts({"wall": (tri, Material(albedo=cav.albedo))}, light=light)
+    tri, geometry = cav.triangles(), cav.geometry()
     rng = np.random.default_rng(1)
-    t = tri[rng.choice(len(tri), 2000, replace=False)].astype(np.float64)
-    x = t.mean(axis=1)
-    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    n *= np.sign(np.einsum("ij,ij->i", n, -x))[:, None]
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    x, n = cav.wall_samples(2000, rng)
     est = estimate_radiance(geometry, x, n, Material(albedo=cav.albedo), samples=int(2048 * scale), rng=rng)
     direct = cav.direct(x, n)
     lit = direct[:, 0] > 0
@@ -55,45 +46,32 @@ def cavity(scale: float) -> None:
 
 
 def plate(scale: float) -> None:
-    light = AreaLight.rect((-0.25, -0.25, 1.5), (0.0, 0.5, 0.0), (0.5, 0.0, 0.0), (20.0, 20.0, 20.0))
-    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
-    geometry = SceneGeometry.from_parts({"plate": (tris, Material(albedo=(0.6,) * 3))}, light=light)
+    plate = LitPlate()
     x = np.array([[0.0, 0.0, 0.5], [0.3, -0.2, 0.4], [-0.2, 0.1, 0.8], [0.1, 0.2, 0.3]])
     n = np.array([[0, 0, -1.0], [0.1, 0.1, -1.0], [-0.2, 0.0, -1.0], [0.0, 0.15, -1.0]])
     n /= np.linalg.norm(n, axis=1, keepdims=True)
-    E = one_bounce_quadrature(x, n, plate_corner=(-1, -1, 0), plate_u=(2, 0, 0), plate_v=(0, 2, 0),
-                              plate_albedo=0.6, light_corner=light.corner, light_u=light.u, light_v=light.v,
-                              light_normal=light.normal, light_radiance=20.0)
-    est = estimate_radiance(geometry, x, n, Material(albedo=(0.8,) * 3), samples=int(scale * (1 << 20)),
+    est = estimate_radiance(plate.geometry(), x, n, Material(albedo=(0.8,) * 3), samples=int(scale * (1 << 20)),
                             rng=np.random.default_rng(2))
-    expected = np.repeat((0.8 / np.pi * E)[:, None], 3, axis=1)
+    expected = np.repeat((0.8 / np.pi * plate.one_bounce(x, n))[:, None], 3, axis=1)
     for i in range(len(x)):
         row(f"one bounce off a plate, point {i}", "indirect", est.indirect[i:i + 1], est.indirect_stderr[i:i + 1],
             expected[i:i + 1])
 
 
 def slab_and_emitter(scale: float) -> None:
-    light = AreaLight.rect((-0.3, -0.3, 1.0), (0.0, 0.6, 0.0), (0.6, 0.0, 0.0), (10.0, 10.0, 10.0))
-    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
-    slab = Material(albedo=(0.5, 0.4, 0.3), transmission=(0.3, 0.2, 0.1))
-    geometry = SceneGeometry.from_parts({"slab": (tris, slab)}, light=light)
-    xy = np.random.default_rng(0).uniform(-0.9, 0.9, (500, 2))
-    x = np.c_[xy, np.zeros(len(xy))]
-    up = np.tile([0.0, 0.0, 1.0], (len(x), 1))
-    E = 10.0 * rectangle_irradiance(x, up, light.corner, light.u, light.v, light.normal)
-    est = estimate_radiance(geometry, x, -up, slab, samples=int(4096 * scale), rng=np.random.default_rng(1))
-    row("translucent slab, far side", "direct", est.direct, est.direct_stderr,
-        np.asarray(slab.transmission)[None] / np.pi * E[:, None])
-    Le = np.array([8.0, 0.8, 0.4])
-    sphere = icosphere((0.0, 0.0, 0.0), 0.5, 3)
-    geometry = SceneGeometry.from_parts({"emitter": (sphere, Material(Le=tuple(Le)))})
+    slab = LitPlate(albedo=(0.5, 0.4, 0.3), transmission=(0.3, 0.2, 0.1), light_side=0.6, light_height=1.0,
+                    light_radiance=10.0)
+    x = np.c_[np.random.default_rng(0).uniform(-0.9, 0.9, (500, 2)), np.zeros(500)]
+    down = np.tile([0.0, 0.0, -1.0], (len(x), 1))
+    est = estimate_radiance(slab.geometry(), x, down, slab.material(), samples=int(4096 * scale),
+                            rng=np.random.default_rng(1))
+    row("translucent slab, far side", "direct", est.direct, est.direct_stderr, slab.direct(x, facing_light=False))
+    sphere = EmissiveSphere()
     rng = np.random.default_rng(5)
-    d = rng.normal(size=(200, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    x = d * rng.uniform(1.2, 3.0, (200, 1))
-    est = estimate_radiance(geometry, x, -d, Material(albedo=(0.7,) * 3), samples=int(16384 * scale), rng=rng)
+    x, n = sphere.viewers(200, rng, tilt=0.0)
+    est = estimate_radiance(sphere.geometry(), x, n, Material(albedo=(0.7,) * 3), samples=int(16384 * scale), rng=rng)
     row("emissive sphere (1280 facets)", "indirect", est.indirect, est.indirect_stderr,
-        0.7 / np.pi * emitter_irradiance(x, -d, sphere)[:, None] * Le)
+        0.7 / np.pi * sphere.irradiance(x, n))
 
 
 def empty_box(scale: float, patches: list[int]) -> None:

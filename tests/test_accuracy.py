@@ -7,7 +7,7 @@ import pytest
 from worker.accuracy import (AccuracyError, Reference, ambient_occlusion, fit_scale, headlight,
                              luminance, reference_level_set, sample_vertices, shading_error,
                              vertex_areas)
-from worker.bake import BakeSettings, bake, plan_bake, write_bake
+from worker.bake import BakeSettings, bake, write_bake
 from worker.gridfile import read_grid
 from worker.levelset import extract_level_set
 from worker.shade import ShadeError, shade_level_set
@@ -105,16 +105,21 @@ def test_convex_ball_is_unoccluded_and_a_cavity_is_closed():
     assert ambient_occlusion(inside, idx, 32, np.random.default_rng(0)).max() < 0.05
 
 
+def small_bake(volume, folder, *, samples=16, wall_samples=8, wall_resolution=2, levels=5):
+    """Bake the ball on a 12-point grid with `levels` uniform isovalues in [-0.2, 0.6]; the plan
+    and the grid file as read back."""
+    settings = BakeSettings.model_validate({
+        "grid": {"resolution": 12}, "transport": {"samples": samples}, "wall_samples": wall_samples,
+        "wall_resolution": wall_resolution, "isovalues": {"method": "uniform", "count": levels, "range": (-0.2, 0.6)}})
+    plan, assembled = bake(volume, settings, processes=1)
+    write_bake(folder / "grid.exr", volume, plan, assembled)
+    return plan, read_grid(folder / "grid.exr")
+
+
 @pytest.fixture(scope="module")
 def ball_bake(tmp_path_factory):
     volume = ball(20)
-    settings = BakeSettings.model_validate({"grid": {"resolution": 12}, "transport": {"samples": 16},
-                                            "wall_samples": 8, "wall_resolution": 2,
-                                            "isovalues": {"method": "uniform", "count": 5, "range": (-0.2, 0.6)}})
-    plan, assembled = bake(volume, settings, processes=1)
-    path = tmp_path_factory.mktemp("bake") / "grid.exr"
-    write_bake(path, volume, plan, assembled)
-    return volume, plan, read_grid(path)
+    return (volume, *small_bake(volume, tmp_path_factory.mktemp("bake")))
 
 
 def test_reference_reaches_its_stderr_target_and_is_read_back_from_cache(ball_bake, tmp_path):
@@ -227,13 +232,7 @@ def test_wall_error_is_small_for_the_bake_and_sees_walls_that_are_off(tmp_path):
     from worker.accuracy import reference_walls
     from worker.shade import shade_walls
     volume = ball(20)
-    settings = BakeSettings.model_validate({"grid": {"resolution": 12}, "transport": {"samples": 8},
-                                            "wall_samples": 1024, "wall_resolution": 6,
-                                            "isovalues": {"method": "uniform", "count": 3, "range": (-0.2, 0.6)}})
-    plan, assembled = bake(volume, settings, processes=1)
-    path = tmp_path / "grid.exr"
-    write_bake(path, volume, plan, assembled)
-    gf = read_grid(path)
+    plan, gf = small_bake(volume, tmp_path, samples=8, wall_samples=1024, wall_resolution=6, levels=3)
     c = float(plan.isovalues[1])
     ref = reference_walls(volume, plan.scene, c, points=200, target_stderr=0.02, pilot_samples=256,
                           max_samples=4096, cache_dir=tmp_path)

@@ -8,12 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worker.closed_forms import (ClosedFormError, SphericalCavity, emitter_irradiance,
-                                 gauss_legendre_rectangle, one_bounce_quadrature, polygon_irradiance,
-                                 rectangle_irradiance)
+from worker.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
+                                 gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance)
 from worker.radiosity import RadiosityError, solve_box
-from worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, build_scene, icosphere,
-                          scene_geometry, wall_points)
+from worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
 from worker.transport import estimate_radiance
 
 
@@ -66,16 +64,9 @@ def test_points_in_the_lights_plane_or_behind_it_get_no_light():
 
 def test_spherical_cavity_direct_and_every_bounce_match_the_closed_form():
     cavity = SphericalCavity()
-    tri = icosphere((0, 0, 0), cavity.radius, cavity.subdivisions)
-    corner, u, v, _ = cavity.light()
-    light = AreaLight.rect(corner, u, v, (cavity.light_radiance,) * 3)
-    geometry = SceneGeometry.from_parts({"wall": (tri, Material(albedo=cavity.albedo))}, light=light)
+    tri, geometry = cavity.triangles(), cavity.geometry()
     rng = np.random.default_rng(7)
-    t = tri[rng.choice(len(tri), 1000, replace=False)].astype(np.float64)
-    points = t.mean(axis=1)
-    normals = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    normals *= np.sign(np.einsum("ij,ij->i", normals, -points))[:, None]
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points, normals = cavity.wall_samples(1000, rng)
     est = estimate_radiance(geometry, points, normals, Material(albedo=cavity.albedo), samples=512, rng=rng)
     direct, indirect = cavity.direct(points, normals), cavity.indirect(tri)
     lit = direct[:, 0] > 0
@@ -90,19 +81,14 @@ def test_spherical_cavity_direct_and_every_bounce_match_the_closed_form():
 
 
 def test_one_bounce_off_a_plate_matches_the_quadrature():
-    plate = dict(plate_corner=(-1.0, -1.0, 0.0), plate_u=(2.0, 0.0, 0.0), plate_v=(0.0, 2.0, 0.0))
-    light = AreaLight.rect((-0.25, -0.25, 1.5), (0.0, 0.5, 0.0), (0.5, 0.0, 0.0), (20.0, 20.0, 20.0))
-    rho_plate, rho_point = 0.6, 0.8
-    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
-    geometry = SceneGeometry.from_parts({"plate": (tris, Material(albedo=(rho_plate,) * 3))}, light=light)
+    plate = LitPlate()
     points = np.array([[0.0, 0.0, 0.5], [0.3, -0.2, 0.4], [-0.2, 0.1, 0.8], [0.1, 0.2, 0.3]])
     normals = np.array([[0, 0, -1.0], [0.1, 0.1, -1.0], [-0.2, 0.0, -1.0], [0.0, 0.15, -1.0]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    args = dict(plate, plate_albedo=rho_plate, light_corner=light.corner, light_u=light.u, light_v=light.v,
-                light_normal=light.normal, light_radiance=20.0)
-    E = one_bounce_quadrature(points, normals, **args)
-    assert np.allclose(E, one_bounce_quadrature(points, normals, **args, panels=12, order=24), rtol=1e-6)
-    est = estimate_radiance(geometry, points, normals, Material(albedo=(rho_point,) * 3), samples=40000,
+    E = plate.one_bounce(points, normals)
+    assert np.allclose(E, plate.one_bounce(points, normals, panels=12, order=24), rtol=1e-6), "quadrature converged"
+    rho_point = 0.8
+    est = estimate_radiance(plate.geometry(), points, normals, Material(albedo=(rho_point,) * 3), samples=40000,
                             rng=np.random.default_rng(3))
     expected = rho_point / np.pi * E
     assert np.all(est.direct == 0), "the points face away from the light"
@@ -113,37 +99,27 @@ def test_one_bounce_off_a_plate_matches_the_quadrature():
 
 
 def test_translucent_plate_transmits_the_light_by_its_transmittance():
-    light = AreaLight.rect((-0.3, -0.3, 1.0), (0.0, 0.6, 0.0), (0.6, 0.0, 0.0), (10.0, 10.0, 10.0))
-    tris = np.array([[[-1, -1, 0], [1, -1, 0], [1, 1, 0]], [[-1, -1, 0], [1, 1, 0], [-1, 1, 0]]], np.float32)
-    slab = Material(albedo=(0.5, 0.4, 0.3), transmission=(0.3, 0.2, 0.1))
-    geometry = SceneGeometry.from_parts({"slab": (tris, slab)}, light=light)
-    xy = np.random.default_rng(0).uniform(-0.9, 0.9, (200, 2))
-    points = np.c_[xy, np.zeros(200)]
+    slab = LitPlate(albedo=(0.5, 0.4, 0.3), transmission=(0.3, 0.2, 0.1), light_side=0.6, light_height=1.0,
+                    light_radiance=10.0)
+    points = np.c_[np.random.default_rng(0).uniform(-0.9, 0.9, (200, 2)), np.zeros(200)]
     up = np.tile([0.0, 0.0, 1.0], (200, 1))
-    E = 10.0 * rectangle_irradiance(points, up, light.corner, light.u, light.v, light.normal)
-    for normals, coefficient in ((up, slab.albedo), (-up, slab.transmission)):
-        est = estimate_radiance(geometry, points, normals, slab, samples=256, rng=np.random.default_rng(1))
+    for normals, facing in ((up, True), (-up, False)):
+        est = estimate_radiance(slab.geometry(), points, normals, slab.material(), samples=256,
+                                rng=np.random.default_rng(1))
         assert np.all(est.indirect == 0), "a lone plane sees nothing but the light"
+        expected = slab.direct(points, facing_light=facing)
         for c in range(3):
-            expected = coefficient[c] / np.pi * E
-            bias, sigma = relative_bias(est.direct[:, c], est.direct_stderr[:, c], expected)
-            assert abs(bias) <= 0.003 + 3 * sigma, f"channel {c}, normal {normals[0]}: {bias:+.3%} +- {sigma:.3%}"
+            bias, sigma = relative_bias(est.direct[:, c], est.direct_stderr[:, c], expected[:, c])
+            assert abs(bias) <= 0.003 + 3 * sigma, f"channel {c}, facing the light {facing}: {bias:+.3%} +- {sigma:.3%}"
 
 
 def test_emissive_sphere_lights_points_as_its_polyhedron_does():
-    Le = np.array([8.0, 0.8, 0.4])
-    tri = icosphere((0.0, 0.0, 0.0), 0.5, 3)
-    geometry = SceneGeometry.from_parts({"emitter": (tri, Material(Le=tuple(Le)))})
+    sphere = EmissiveSphere()
     rng = np.random.default_rng(5)
-    direction = rng.normal(size=(60, 3))
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    points = direction * rng.uniform(1.2, 3.0, (60, 1))
-    tilt = rng.normal(size=(60, 3)) * 0.15
-    normals = -direction + tilt - np.einsum("ij,ij->i", tilt, direction)[:, None] * direction
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    points, normals = sphere.viewers(60, rng)
     rho = 0.7
-    est = estimate_radiance(geometry, points, normals, Material(albedo=(rho,) * 3), samples=2048, rng=rng)
-    expected = rho / np.pi * emitter_irradiance(points, normals, tri)[:, None] * Le
+    est = estimate_radiance(sphere.geometry(), points, normals, Material(albedo=(rho,) * 3), samples=2048, rng=rng)
+    expected = rho / np.pi * sphere.irradiance(points, normals)
     for c in range(3):
         bias, sigma = relative_bias(est.indirect[:, c], est.indirect_stderr[:, c], expected[:, c])
         assert abs(bias) <= 0.005 + 3 * sigma, f"channel {c}: {bias:+.3%} +- {sigma:.3%}"

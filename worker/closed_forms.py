@@ -12,13 +12,16 @@ Every answer here comes from geometry alone (no rays, no random numbers):
 - `emitter_irradiance`: the irradiance of an emissive polyhedron (our sphere emitter), summed
   facet by facet with Lambert's formula.
 
-Units: radiance in W/(sr m^2) (scene units), irradiance in W/m^2, world xyz throughout.
+Units: radiance in W/(sr m^2) (scene units), irradiance in W/m^2, world xyz throughout. The
+scene classes of `worker.scene` describe the cavity to the tracer; nothing here traces a ray.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+
+from worker.scene import AreaLight, Material, SceneGeometry, icosphere
 
 
 class ClosedFormError(ValueError):
@@ -193,6 +196,24 @@ class SphericalCavity:
         corner = np.array([-s / 2, -s / 2, h])
         return corner, np.array([0.0, s, 0.0]), np.array([s, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
 
+    def triangles(self) -> np.ndarray:
+        """The tessellated wall (m, 3, 3) float32, world xyz."""
+        return icosphere((0.0, 0.0, 0.0), self.radius, self.subdivisions)
+
+    def geometry(self) -> SceneGeometry:
+        """The cavity as the tracer's triangle soup: the wall, and the light's black quad."""
+        corner, u, v, _ = self.light()
+        light = AreaLight.rect(corner, u, v, (self.light_radiance,) * 3)
+        return SceneGeometry.from_parts({"wall": (self.triangles(), Material(albedo=self.albedo))}, light=light)
+
+    def wall_samples(self, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Centroids (count, 3) of distinct random facets and their inward unit normals."""
+        t = self.triangles()[rng.choice(len(self.triangles()), count, replace=False)].astype(np.float64)
+        x = t.mean(axis=1)
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        n *= np.sign(np.einsum("ij,ij->i", n, -x))[:, None]
+        return x, n / np.linalg.norm(n, axis=1, keepdims=True)
+
     def wall_area(self, triangles: np.ndarray) -> float:
         t = np.asarray(triangles, np.float64)
         return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
@@ -209,3 +230,78 @@ class SphericalCavity:
         rho = np.asarray(self.albedo, np.float64)
         flux = np.pi * self.light_radiance * self.light_side ** 2
         return rho / np.pi * rho * flux / self.wall_area(triangles) / (1 - rho)
+
+
+# ----------------------------------------------------------------------------- plate and emitter
+
+
+@dataclass(frozen=True)
+class LitPlate:
+    """A square plate [-1, 1]^2 at z = 0 (world xyz) of a two-sided Lambertian material, under a
+    square light of side `light_side` centred at height `light_height`, emitting down."""
+
+    albedo: tuple[float, float, float] = (0.6, 0.6, 0.6)
+    transmission: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    light_side: float = 0.5
+    light_height: float = 1.5
+    light_radiance: float = 20.0
+
+    def light(self) -> AreaLight:
+        s = self.light_side
+        return AreaLight.rect((-s / 2, -s / 2, self.light_height), (0.0, s, 0.0), (s, 0.0, 0.0),
+                              (self.light_radiance,) * 3)
+
+    def material(self) -> Material:
+        return Material(albedo=self.albedo, transmission=self.transmission)
+
+    def geometry(self) -> SceneGeometry:
+        """The plate's two triangles and the light's black quad."""
+        c = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
+        return SceneGeometry.from_parts({"plate": (c[[[0, 1, 2], [0, 2, 3]]], self.material())}, light=self.light())
+
+    def direct(self, points: np.ndarray, facing_light: bool) -> np.ndarray:
+        """Direct radiance (n, 3) leaving plate points on the light's side (reflected) or the far
+        side (transmitted)."""
+        light = self.light()
+        up = np.broadcast_to([0.0, 0.0, 1.0], np.shape(points))
+        E = self.light_radiance * rectangle_irradiance(points, up, light.corner, light.u, light.v, light.normal)
+        k = np.asarray(self.albedo if facing_light else self.transmission)
+        return k[None] / np.pi * E[:, None]
+
+    def one_bounce(self, points: np.ndarray, normals: np.ndarray, **quadrature) -> np.ndarray:
+        """Irradiance (n,) W/m^2 at points in free space from the light reflected once by the
+        plate (grey albedo: its first channel); `one_bounce_quadrature`'s rule options."""
+        light = self.light()
+        return one_bounce_quadrature(points, normals, plate_corner=(-1.0, -1.0, 0.0), plate_u=(2.0, 0.0, 0.0),
+                                     plate_v=(0.0, 2.0, 0.0), plate_albedo=self.albedo[0],
+                                     light_corner=light.corner, light_u=light.u, light_v=light.v,
+                                     light_normal=light.normal, light_radiance=self.light_radiance,
+                                     **quadrature)
+
+
+@dataclass(frozen=True)
+class EmissiveSphere:
+    """An emissive icosphere (radius 0.5 at the origin, world xyz, radiance `Le`) alone in space."""
+
+    Le: tuple[float, float, float] = (8.0, 0.8, 0.4)
+    subdivisions: int = 3
+
+    def triangles(self) -> np.ndarray:
+        return icosphere((0.0, 0.0, 0.0), 0.5, self.subdivisions)
+
+    def geometry(self) -> SceneGeometry:
+        return SceneGeometry.from_parts({"emitter": (self.triangles(), Material(Le=self.Le))})
+
+    def viewers(self, count: int, rng: np.random.Generator, tilt: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+        """Points (count, 3) 1.2-3 units from the centre, normals facing it tilted by about `tilt`
+        rad (the whole sphere stays above their horizon)."""
+        d = rng.normal(size=(count, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        x = d * rng.uniform(1.2, 3.0, (count, 1))
+        t = rng.normal(size=(count, 3)) * tilt
+        n = -d + t - np.einsum("ij,ij->i", t, d)[:, None] * d
+        return x, n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def irradiance(self, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Irradiance (n, 3) W/m^2 from the polyhedron (`emitter_irradiance` times Le)."""
+        return emitter_irradiance(points, normals, self.triangles())[:, None] * np.asarray(self.Le)[None]
