@@ -152,7 +152,7 @@ def _start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen:
                   log_level="warning", lease_seconds=5.0)
     env = dict(os.environ, PYTHONPATH=str(REPO))
     env.pop("ILLUMGRID_TOKEN", None)
-    return subprocess.Popen([sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+    return subprocess.Popen([sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
                             cwd=str(REPO), env=env, start_new_session=True)
 
 

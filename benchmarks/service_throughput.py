@@ -73,7 +73,7 @@ def start(data_dir: Path, workers: int, scheduler: str | None = None) -> tuple[s
     port = free_port()
     kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
                   scheduler=scheduler, max_upload_bytes=4 << 30, log_level="warning")
-    proc = subprocess.Popen([sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+    proc = subprocess.Popen([sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
                             cwd=str(ROOT))
     url = f"http://127.0.0.1:{port}"
     wait_healthy(url, proc)

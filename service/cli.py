@@ -192,11 +192,11 @@ def cmd_settings(args) -> int:
 
 
 def cmd_serve(args) -> int:
-    from service.api import serve
+    from service.app import serve
 
     serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
           scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
-          expire_after_s=args.expire_after_days * 86400.0)
+          expire_after_s=args.expire_after_days * 86400.0, log_level=args.log_level)
     return 0
 
 
@@ -281,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "every Dask worker reads and writes")
     p.add_argument("--max-upload-mb", type=float, default=2048, help="largest accepted upload (default 2048)")
     p.add_argument("--expire-after-days", type=float, default=7, help="finished jobs are deleted after this")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.epilog = "Set ILLUMGRID_TOKEN to require a bearer token on every route."
     p.set_defaults(func=cmd_serve)
 
@@ -310,8 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from pydantic import ValidationError
 
+    from service.errors import validation_message
     from service.volumes import VolumeError
-    from service.runner import RunnerError
+    from service.tasks import RunnerError
     from worker.bake import BakeError
 
     try:
@@ -320,8 +322,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"illumgrid {args.command}: {e}", file=sys.stderr)
         return 2
     except ValidationError as e:
-        errs = "; ".join(f"{'.'.join(map(str, x['loc']))}: {x['msg']}" for x in e.errors())
-        print(f"illumgrid {args.command}: invalid settings: {errs}", file=sys.stderr)
+        print(f"illumgrid {args.command}: invalid settings: {validation_message(e.errors())}",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

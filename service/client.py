@@ -178,8 +178,8 @@ def run_demo(host: str = "127.0.0.1", port: int = 8000, data_dir: str | os.PathL
         volume = make_demo(demo, size=size)
         path = Path(tmp) / f"{demo}.npy"
         np.save(path, volume.values)
-        proc = subprocess.Popen([sys.executable, "-m", "service.api", "--host", host, "--port",
-                                 str(port), "--data-dir", str(data_dir)])
+        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", host, "--port",
+                                 str(port), "--data-dir", str(data_dir), "--log-level", "warning"])
         try:
             wait_healthy(server, proc)
             spacing = ",".join(map(repr, volume.spacing))

@@ -34,7 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from service.runner import (
+from service.store import ASSEMBLE, Claim, JobFiles, Store
+from service.tasks import (
     JobGoneError,
     RunnerError,
     TaskOutcome,
@@ -42,7 +43,6 @@ from service.runner import (
     release_dead_holders,
     worker_name,
 )
-from service.store import ASSEMBLE, Claim, JobFiles, Store
 
 LOCAL_CLUSTER = "local"
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from enum import Enum
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -134,6 +135,18 @@ class Stats(BaseModel):
     disk_bytes_age_seconds: float = Field(0.0, description="how old the disk_bytes figure is")
     disk_free_bytes: int
     expire_after_seconds: float = Field(description="finished jobs are deleted this long after they finished")
+
+
+class UploadForm(BaseModel):
+    """The `POST /jobs` multipart form (its schema; the body is streamed by `service.uploads`)."""
+
+    file: bytes = Field(description="the volume: .npy, .nrrd, .nii, .nii.gz, or raw bytes")
+    settings: str = Field("", description="BakeSettings as a JSON string (defaults if absent)")
+    format: str = Field("", description="npy, nrrd, nii, nii.gz or raw (default: from the file name)")
+    shape: str = Field("", description="raw only: sample counts x,y,z")
+    dtype: str = Field("float32", description="raw only: numpy dtype name (default float32)")
+    byte_order: Literal["little", "big"] = Field("little", description="raw only")
+    spacing: str = Field("", description="raw only: spacing x,y,z in world units")
 
 
 class ErrorBody(BaseModel):

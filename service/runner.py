@@ -6,8 +6,8 @@ heartbeat its lease from a thread, compute it (`compute_task`: `illuminate_level
 `write_bake`, writing the result atomically into the job folder) and mark the task done. A worker
 whose heartbeat is refused (the job was cancelled, or its lease was taken over) exits at once, so
 cancelled work stops within a heartbeat interval; the supervisor then starts a fresh worker.
-`service.dask_runner.DaskRunner` (`serve(scheduler=...)`) runs the same `compute_task` on a Dask
-cluster instead.
+`service.dask_runner.DaskRunner` (`serve(scheduler=...)`) runs the same `compute_task` (in
+`service.tasks`) on a Dask cluster instead.
 
 The database can fail for a while (locked by another process past the busy timeout, a full disk):
 the supervisor, a worker's claim, its heartbeat and its reports to the store log the error, back
@@ -20,20 +20,17 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import secrets
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
 import threading
 import time
 import traceback
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Protocol
 
-from service.store import ASSEMBLE, Claim, JobFiles, Store, StoreError
+from service.store import Claim, Store, StoreError
+from service.tasks import RunnerError, compute_task, load_job, release_dead_holders, worker_name
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 _log = logging.getLogger("illumgrid.runner")
@@ -48,49 +45,6 @@ EXIT_LEASE_LOST = 75
 def backoff_seconds(failures: int, first_s: float, most_s: float = 5.0) -> float:
     """Wait before the next try after `failures` (>= 1) failures in a row: doubling, capped."""
     return min(most_s, first_s * 2.0 ** (max(failures, 1) - 1))
-
-
-class RunnerError(RuntimeError):
-    """The runner cannot start or is asked for something it does not offer."""
-
-
-class Runner(Protocol):
-    """Where tasks run. `start` begins pulling tasks from the store, `stop` ends it."""
-
-    def start(self) -> None: ...
-
-    def stop(self) -> None: ...
-
-    @property
-    def workers_configured(self) -> int: ...
-
-    def workers_alive(self) -> int: ...
-
-    @property
-    def restarts(self) -> int: ...
-
-
-def worker_name(pid: int, tag: str | None = None) -> str:
-    """The name under which process `pid` of this machine holds leases: `[tag@]host:pid`.
-
-    A process holding several tasks at once (the Dask runner) gives each claim its own `tag`, so
-    one task can be requeued without the others.
-    """
-    name = f"{socket.gethostname()}:{pid}"
-    return f"{tag}@{name}" if tag else name
-
-
-def release_dead_holders(store: Store) -> int:
-    """Requeue tasks held by processes of this machine that are gone (a killed server or worker).
-
-    Their claims count as attempts. Returns how many tasks were requeued.
-    """
-    n = 0
-    for name in store.holders():
-        host, _, pid = name.rpartition("@")[2].rpartition(":")
-        if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
-            n += store.release(name, count_attempt=True)
-    return n
 
 
 class LocalRunner:
@@ -238,142 +192,7 @@ class LocalRunner:
             self._procs = [None] * self.n_workers
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str | None = None,
-                lease_seconds: float = 15.0, busy_timeout_s: float = 30.0) -> Runner:
-    """The runner for `serve`: local worker processes, or a Dask cluster.
-
-    Parameters
-    ----------
-    data_dir : path
-        The store's folder. With a Dask scheduler it must be on a file system every Dask worker
-        reads and writes at the same absolute path.
-    workers : int
-        Local worker processes; with `scheduler="local"`, the embedded cluster's worker processes.
-    scheduler : str or None
-        None: local worker processes (the default). `tcp://HOST:PORT`: the Dask scheduler whose
-        workers run the tasks. `"local"`: an embedded Dask `LocalCluster` of `workers` processes.
-    lease_seconds : float
-        Task lease in the store.
-    busy_timeout_s : float
-        How long the local workers' writes wait for a lock on the database before they fail and
-        are tried again.
-    """
-    if scheduler:
-        from service.dask_runner import DaskRunner
-
-        return DaskRunner(data_dir, scheduler, workers=workers, lease_seconds=lease_seconds)
-    return LocalRunner(data_dir, workers=workers, lease_seconds=lease_seconds,
-                       busy_timeout_s=busy_timeout_s)
-
-
 # ----------------------------------------------------------------------------- the worker process
-
-class JobGoneError(FileNotFoundError):
-    """The job's folder is gone (the job was deleted): its task's result has nowhere to go."""
-
-
-@dataclass(frozen=True)
-class TaskOutcome:
-    """What a computed task reports to the store: `Store.complete(claim, **outcome.fields())`.
-
-    Attributes
-    ----------
-    seconds : float
-        Seconds the computation took (wall clock, in the process that ran it).
-    rays : int
-        Rays traced.
-    message : str
-        The job log's line for the task.
-    data : dict
-        Figures for the log line (points, rays, timings).
-    """
-
-    seconds: float
-    rays: int
-    message: str
-    data: dict = field(default_factory=dict)
-
-    def fields(self) -> dict:
-        return dict(seconds=self.seconds, rays=self.rays, message=self.message, data=self.data)
-
-
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """`write(tmp)` to a temporary file beside `path`, then rename it to `path`; a failed write
-    (a full disk) leaves no temporary file behind."""
-    # Unique per call: two holders of one task (an orphan and its successor) may share a process.
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
-    """Compute task `idx` of a job (level set `idx`, or `ASSEMBLE`) and write its result file.
-
-    A pure function of the job folder's inputs: level set `k` is written to `files.level_npz(k)`,
-    the assemble task's grid to `files.grid_exr`, each atomically (temporary file, then rename),
-    so a reader sees the whole file or none. A level set whose file already exists (its previous
-    holder died before reporting) is read back, not recomputed.
-
-    Parameters
-    ----------
-    files : JobFiles
-        The job's folder; it must exist.
-    volume : worker.volume.Volume
-        The job's normalised volume (world xyz spacing and origin).
-    plan : worker.bake.BakePlan
-        The job's plan.
-    idx : int
-        Level index k >= 0, or `ASSEMBLE` (-1).
-
-    Raises
-    ------
-    JobGoneError
-        The job's folder is gone (deleted while the task ran).
-    """
-    from worker.bake import LevelResult, assemble, illuminate_level, write_bake
-
-    if not files.root.is_dir():
-        raise JobGoneError(f"the job folder {files.root} is gone")
-    t0 = time.perf_counter()
-    if idx == ASSEMBLE:
-        results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
-        assembled = assemble(volume, plan, results)
-        _write_atomically(files.grid_exr, lambda tmp: write_bake(tmp, volume, plan, assembled))
-        seconds = time.perf_counter() - t0
-        return TaskOutcome(seconds=seconds, rays=0,
-                           message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s",
-                           data={"points": assembled.meta.get("points", 0),
-                                 "rays_total": assembled.meta.get("rays", 0)})
-    path = files.level_npz(idx)
-    path.parent.mkdir(exist_ok=True)
-    if path.exists():
-        result = LevelResult.load(path)
-        note = " (result found on disk, reused)"
-    else:
-        result = illuminate_level(volume, plan, idx)
-        _write_atomically(path, result.save)
-        note = ""
-    stats = dict(result.stats)
-    seconds = float(stats.get("seconds", time.perf_counter() - t0))
-    rays = int(stats.get("rays", 0))
-    return TaskOutcome(seconds=seconds, rays=rays, data=stats,
-                       message=f"level set {idx} (isovalue {result.isovalue:.6g}): "
-                               f"{stats.get('points', 0)} points, {rays} rays, {seconds:.2f} s{note}")
-
 
 class _JobCache:
     """The last job's volume and plan, kept between its tasks."""
@@ -385,12 +204,7 @@ class _JobCache:
 
     def get(self, store: Store, job_id: str):
         if job_id != self.job_id:
-            from service.volumes import load_normalised
-            from worker.bake import BakePlan
-
-            files = store.files(job_id)
-            self.volume = load_normalised(files.volume_npz)
-            self.plan = BakePlan.from_json(files.plan_json.read_text())
+            self.volume, self.plan = load_job(store.files(job_id))
             self.job_id = job_id
         return self.volume, self.plan
 

@@ -109,7 +109,7 @@ def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
     env.pop("ILLUMGRID_TOKEN", None)
     with open(log_path, "wb") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-c", f"from service.api import serve; serve(**{kwargs!r})"],
+            [sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
             cwd=str(REPO_ROOT), env=env, stdout=log, stderr=subprocess.STDOUT,
             start_new_session=True)
     server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,

@@ -92,7 +92,7 @@ def test_unknown_job_is_404(shared_server, method, path):
 def test_path_outside_the_routes_is_404(shared_server):
     with shared_server.client() as c:
         expect(c.get("/jobs/..%2F..%2Fetc%2Fpasswd"), 404)
-        expect(c.get("/web/..%2F..%2Fservice%2Fapi.py"), 404)
+        expect(c.get("/web/..%2F..%2Fservice%2Fapp.py"), 404)
 
 
 def test_bad_query_is_422_with_one_message(shared_server):

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.runner import JobGoneError, RunnerError
+from service.tasks import JobGoneError, RunnerError
 from tests.conftest import REPO_ROOT, TINY_SETTINGS, free_port, make_job_folder, sphere_values
 from tests.test_service_jobs import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
 

@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from service.runner import LocalRunner, worker_name
+from service.runner import LocalRunner
+from service.tasks import worker_name
 from service.store import Store
 from tests.conftest import TINY_SETTINGS, make_job_folder
 from tests.test_reliability_faults import database_locked

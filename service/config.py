@@ -1,0 +1,63 @@
+"""How the service runs: `ServiceConfig`, the settings `create_app` and `serve` take."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+_REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
+DEFAULT_EXPIRE_AFTER_S = 7 * 86400.0
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """How the service runs.
+
+    Attributes
+    ----------
+    data_dir : Path
+        Database and job folders.
+    workers : int
+        Local worker processes.
+    token : str or None
+        Bearer token every request must carry; None: no authentication.
+    max_upload_bytes : int
+        Largest accepted upload (the volume file), bytes.
+    lease_seconds : float
+        Task lease; a dead worker's task is redone after at most this long.
+    scheduler : str or None
+        Dask scheduler address (not available yet).
+    web_dir : Path
+        The viewer's static files.
+    expire_after_s : float
+        Finished jobs (done, failed, cancelled) are deleted with their files this many seconds
+        after they finished.
+    sweep_interval_s : float
+        How often the sweeper looks for expired jobs and abandoned uploads.
+    upload_idle_timeout_s : float
+        An upload that sends nothing for this long is cut off (408).
+    upload_timeout_s : float
+        An upload that takes longer than this in all is cut off (408).
+    header_timeout_s : float
+        A connection whose request head is not complete this long after its first byte (or
+        after it opened) is closed (used by `serve`).
+    db_busy_timeout_s : float
+        How long a request waits for a database write lock held elsewhere before a 503.
+    disk_usage_ttl_s : float
+        `/stats` walks the data folder at most once per this many seconds.
+    """
+
+    data_dir: Path
+    workers: int = 2
+    token: str | None = None
+    max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES
+    lease_seconds: float = 15.0
+    scheduler: str | None = None
+    web_dir: Path = field(default_factory=lambda: _REPO_ROOT / "web")
+    expire_after_s: float = DEFAULT_EXPIRE_AFTER_S
+    sweep_interval_s: float = 60.0
+    upload_idle_timeout_s: float = 30.0
+    upload_timeout_s: float = 3600.0
+    header_timeout_s: float = 10.0
+    db_busy_timeout_s: float = 5.0
+    disk_usage_ttl_s: float = 30.0

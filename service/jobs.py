@@ -1,0 +1,138 @@
+"""Jobs: an upload made into a queued job, the API's view of a job, its files served, the sweep."""
+from __future__ import annotations
+
+import gzip
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from service.config import ServiceConfig
+from service.errors import ApiError
+from service.models import JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job, VolumeInfo
+from service.store import JobFiles, JobRecord, Store, file_digest, new_job_id
+from service.uploads import Upload, parse_settings, read_upload
+from worker.files import write_atomic
+
+_log = logging.getLogger("illumgrid.service")
+
+
+def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
+    """Validate, normalise and save the volume, plan the bake and queue its tasks."""
+    from service.volumes import save_normalised
+    from worker.bake import plan_bake
+
+    t0 = time.perf_counter()
+    settings = parse_settings(up.fields.get("settings"))
+    volume = read_upload(up, config)
+    t_read = time.perf_counter() - t0
+    try:
+        plan = plan_bake(volume, settings)
+    except Exception as e:  # noqa: BLE001 - the input made planning fail: say so, log the trace
+        _log.exception("planning a bake failed")
+        raise ApiError(422, f"cannot plan a bake of this volume: {type(e).__name__}: {e}") from None
+    if not plan.isovalues:
+        raise ApiError(422, "the plan has no isovalues: the volume has no level sets to bake")
+    t_plan = time.perf_counter() - t0 - t_read
+    job_id = new_job_id()
+    files = store.files(job_id)
+    files.root.mkdir(parents=True)
+    try:
+        save_normalised(volume, files.volume_npz)
+        write_atomic(files.volume_npy, lambda tmp: np.save(tmp, volume.values))
+        npy_digest = file_digest(files.volume_npy)
+        write_atomic(files.plan_json, plan.to_json().encode())
+        lo, hi = float(volume.values.min()), float(volume.values.max())
+        info = VolumeInfo(shape_zyx=volume.values.shape, spacing=volume.spacing, origin=volume.origin,
+                          value_range=(lo, hi), filename=up.filename,
+                          content_hash=plan.volume_hash, npy_sha256=npy_digest)
+        store.create_job(job_id, filename=up.filename, settings=settings.model_dump(mode="json"),
+                         plan_hash=plan.hash, isovalues=list(plan.isovalues),
+                         volume=info.model_dump(mode="json"),
+                         data={"upload_bytes": up.size, "seconds_upload": up.seconds,
+                               "seconds_read": t_read, "seconds_plan": t_plan,
+                               "seconds_save": time.perf_counter() - t0 - t_read - t_plan,
+                               "isovalue_method": plan.report.get("method")})
+    except BaseException:
+        shutil.rmtree(files.root, ignore_errors=True)
+        raise
+    return JobCreated(id=job_id, state=JobState.queued, levels_total=len(plan.isovalues),
+                      isovalues=list(plan.isovalues), links=links_of(job_id))
+
+
+def links_of(job_id: str) -> JobLinks:
+    return JobLinks(status=f"/jobs/{job_id}", log=f"/jobs/{job_id}/log",
+                    grid=f"/jobs/{job_id}/grid.exr", volume=f"/jobs/{job_id}/volume",
+                    viewer=f"/view/{job_id}")
+
+
+def job_view(rec: JobRecord, now: float | None = None) -> Job:
+    """The API's view of a job record: progress with ETA, timings."""
+    now = now or time.time()
+    total, done = rec.n_levels, rec.levels_done
+    end = rec.finished or now
+    eta = None
+    if rec.state == JobState.done:
+        fraction, eta = 1.0, 0.0
+    else:
+        fraction = done / total if total else 0.0
+        if rec.state == JobState.running and rec.started and done:
+            eta = (end - rec.started) / done * (total - done)
+    timings = JobTimings(
+        created=rec.created, started=rec.started, finished=rec.finished,
+        queued_seconds=(rec.started - rec.created) if rec.started else None,
+        run_seconds=(end - rec.started) if rec.started else None,
+        task_seconds=rec.task_seconds)
+    return Job(id=rec.id, state=rec.state,
+               progress=JobProgress(levels_done=done, levels_total=total, fraction=fraction,
+                                    eta_seconds=eta),
+               timings=timings, settings=rec.settings, isovalues=rec.isovalues,
+               plan_hash=rec.plan_hash, volume=VolumeInfo(**rec.volume), rays=rec.rays,
+               error=rec.error, links=links_of(rec.id))
+
+
+def check_volume_file(files: JobFiles, digest: str | None) -> None:
+    """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
+    from service.volumes import VolumeError, load_normalised
+
+    try:
+        if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):
+            return
+    except OSError:
+        pass
+    _log.warning("%s is missing or fails its checksum; rewriting it", files.volume_npy)
+    try:
+        values = load_normalised(files.volume_npz).values
+    except VolumeError:
+        raise ApiError(404, "the job's volume file is gone or damaged and cannot be rebuilt") from None
+
+    def write(tmp: Path) -> None:
+        np.save(tmp, values)
+        if digest is not None and file_digest(tmp) != digest:
+            raise ApiError(404, "the job's volume file is damaged and its copy disagrees with it")
+        files.volume_npy_gz.unlink(missing_ok=True)
+
+    write_atomic(files.volume_npy, write)
+
+
+def gzipped(src: Path, dst: Path) -> Path:
+    """`dst`, the gzip of `src`, made once on first request (atomically)."""
+    def write(tmp: Path) -> None:
+        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=6) as fout:
+            shutil.copyfileobj(fin, fout, 1 << 20)
+
+    if not dst.exists():
+        write_atomic(dst, write)
+    return dst
+
+
+def sweep(store: Store, config: ServiceConfig) -> list[str]:
+    """One pass of the sweeper: expire finished jobs, drop abandoned uploads; the expired ids."""
+    expired = store.expire_finished(config.expire_after_s)
+    store.sweep_incoming(config.upload_timeout_s + 60.0)
+    store.restore_reserve()
+    if expired:
+        _log.info("expired %d finished jobs: %s", len(expired), ", ".join(expired))
+    return expired

@@ -1,0 +1,120 @@
+"""The jobs resource: upload a volume (`POST /jobs`), follow, cancel or delete its bake, download
+the grid and the normalised volume."""
+from __future__ import annotations
+
+import time
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import FileResponse
+from starlette.concurrency import run_in_threadpool
+
+from service.config import ServiceConfig
+from service.dependencies import get_config, get_job, get_store
+from service.errors import ApiError
+from service.jobs import check_volume_file, gzipped, job_view, prepare_job
+from service.models import (
+    ACTIVE_STATES,
+    ErrorBody,
+    Job,
+    JobCreated,
+    JobList,
+    JobLog,
+    JobState,
+    LogEntry,
+    UploadForm,
+)
+from service.store import ASSEMBLE, JobRecord, Store
+from service.uploads import receive_upload
+
+_ERRORS = {401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 422: {"model": ErrorBody},
+           503: {"model": ErrorBody, "description": "the job database is busy; retry after a while"}}
+_UPLOAD_ERRORS = {400: {"model": ErrorBody}, 408: {"model": ErrorBody}, 413: {"model": ErrorBody},
+                  415: {"model": ErrorBody},
+                  507: {"model": ErrorBody, "description": "the server's disk is full"}}
+
+_UPLOAD_BODY = {"requestBody": {"required": True, "content": {
+    "multipart/form-data": {"schema": UploadForm.model_json_schema()}}}}
+
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses=_ERRORS)
+
+
+@router.post("", status_code=202, response_model=JobCreated, openapi_extra=_UPLOAD_BODY,
+           responses=_UPLOAD_ERRORS, summary="Upload a volume and queue its bake")
+async def create_job(request: Request, response: Response, config: ServiceConfig = Depends(get_config),
+                     store: Store = Depends(get_store)) -> JobCreated:
+    t0 = time.perf_counter()
+    up = await receive_upload(request, store.incoming_path(), config.max_upload_bytes,
+                              idle_timeout_s=config.upload_idle_timeout_s,
+                              total_timeout_s=config.upload_timeout_s)
+    up.seconds = time.perf_counter() - t0
+    try:
+        created = await run_in_threadpool(prepare_job, store, up, config)
+    finally:
+        up.path.unlink(missing_ok=True)
+    response.headers["Location"] = created.links.status
+    return created
+
+
+@router.get("", response_model=JobList, summary="Jobs, newest first")
+def list_jobs(offset: int = Query(0, ge=0, le=2**62), limit: int = Query(50, ge=1, le=500),
+              store: Store = Depends(get_store)) -> JobList:
+    records, total = store.list_jobs(offset, limit)
+    now = time.time()
+    return JobList(jobs=[job_view(r, now) for r in records], total=total, offset=offset, limit=limit)
+
+
+@router.get("/{job_id}", response_model=Job, summary="A job's state and progress")
+def read_job(rec: JobRecord = Depends(get_job)) -> Job:
+    return job_view(rec)
+
+
+@router.delete("/{job_id}", status_code=200, response_model=Job | None,
+             responses={204: {"description": "the finished job and its files are deleted"}},
+             summary="Cancel an unfinished job, or delete a finished one with its files (204)")
+def delete_job(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
+    if rec.state in ACTIVE_STATES and store.cancel_job(rec.id):
+        return job_view(store.get_job(rec.id))
+    store.delete_job(rec.id)
+    return Response(status_code=204)
+
+
+@router.get("/{job_id}/log", response_model=JobLog, summary="A job's log, oldest first")
+def read_log(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)) -> JobLog:
+    return JobLog(id=rec.id, entries=[LogEntry(**e) for e in store.log_entries(rec.id)])
+
+
+@router.get("/{job_id}/grid.exr", response_class=FileResponse, summary="The baked grid (OpenEXR)",
+          responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
+def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
+    if rec.state != JobState.done:
+        raise ApiError(409, f"the job is {rec.state.value}; its grid exists once it is done")
+    if not store.verify_result(rec.id, ASSEMBLE):
+        # Never serve a damaged grid: rebuild it from the level results (checked in turn).
+        store.rebuild_grid(rec.id, "grid.exr is missing or fails its checksum")
+        raise ApiError(503, "the job's grid file was damaged on disk; it is being assembled again,"
+                       " retry once the job is done", headers={"retry-after": "5"})
+    return FileResponse(store.files(rec.id).grid_exr, media_type="image/x-exr",
+                        filename=f"{rec.id}.exr", headers={"etag": f'"{rec.plan_hash}"'})
+
+
+@router.get("/{job_id}/volume", response_class=FileResponse,
+          summary="The normalised float32 volume as .npy, C-order (z, y, x); gzip if accepted",
+          responses={200: {"content": {"application/octet-stream": {}}}})
+def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
+                     store: Store = Depends(get_store)):
+    files = store.files(rec.id)
+    check_volume_file(files, rec.volume.get("npy_sha256"))
+    zipped = "gzip" in request.headers.get("accept-encoding", "").lower()
+    etag = f'"{rec.volume.get("content_hash", rec.plan_hash)}{"-gz" if zipped else ""}"'
+    headers = {"etag": etag, "vary": "Accept-Encoding",
+               "x-volume-spacing": ",".join(map(repr, rec.volume["spacing"])),
+               "x-volume-origin": ",".join(map(repr, rec.volume["origin"])),
+               "x-volume-shape-zyx": ",".join(map(str, rec.volume["shape_zyx"]))}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    path = files.volume_npy
+    if zipped:
+        path = gzipped(files.volume_npy, files.volume_npy_gz)
+        headers["content-encoding"] = "gzip"
+    return FileResponse(path, media_type="application/octet-stream", filename=f"{rec.id}.npy",
+                        headers=headers)

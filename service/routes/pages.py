@@ -1,0 +1,59 @@
+"""The pages and figures of the service: the viewer, its favicon, `/healthz` and `/stats`."""
+from __future__ import annotations
+
+import shutil
+
+from fastapi import APIRouter, Depends, Response
+from fastapi.responses import FileResponse
+
+from service.config import ServiceConfig
+from service.dependencies import get_config, get_job, get_runner, get_store
+from service.errors import ApiError
+from service.models import ErrorBody, Health, Stats
+from service.store import JobRecord, Store
+
+viewer = APIRouter(tags=["viewer"])
+
+
+def _index(config: ServiceConfig) -> FileResponse:
+    page = config.web_dir / "index.html"
+    if not page.is_file():
+        raise ApiError(404, "the viewer is not installed (no web/index.html)")
+    return FileResponse(page, media_type="text/html")
+
+
+@viewer.get("/", response_class=FileResponse, summary="The viewer's start page")
+def index(config: ServiceConfig = Depends(get_config)):
+    return _index(config)
+
+
+@viewer.get("/view/{job_id}", response_class=FileResponse, summary="The viewer of one job",
+            responses={404: {"model": ErrorBody}})
+def view(rec: JobRecord = Depends(get_job), config: ServiceConfig = Depends(get_config)):
+    return _index(config)
+
+
+@viewer.get("/favicon.ico", include_in_schema=False)
+def favicon(config: ServiceConfig = Depends(get_config)):
+    icon = config.web_dir / "favicon.ico"
+    return FileResponse(icon) if icon.is_file() else Response(status_code=204)
+
+
+system = APIRouter(tags=["service"])
+
+
+@system.get("/healthz", response_model=Health)
+def healthz() -> Health:
+    return Health()
+
+
+@system.get("/stats", response_model=Stats, summary="Queue depth, workers, throughput, disk use",
+            responses={503: {"model": ErrorBody}})
+def stats(store: Store = Depends(get_store), config: ServiceConfig = Depends(get_config),
+          runner=Depends(get_runner)) -> Stats:
+    used, age = store.disk_usage(config.disk_usage_ttl_s)
+    return Stats(**store.queue_figures(), workers_configured=runner.workers_configured,
+                 workers_alive=runner.workers_alive(), worker_restarts=runner.restarts,
+                 disk_bytes=used, disk_bytes_age_seconds=age,
+                 disk_free_bytes=shutil.disk_usage(store.data_dir).free,
+                 expire_after_seconds=config.expire_after_s)
