@@ -34,7 +34,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from service.store import ASSEMBLE, Claim, JobFiles, Store
+from service.records import ASSEMBLE, Claim, JobFiles
+from service.store import Store
 from service.tasks import (
     JobGoneError,
     RunnerError,

@@ -5,7 +5,8 @@ from fastapi import Depends, Request
 
 from service.config import ServiceConfig
 from service.errors import ApiError
-from service.store import JobRecord, Store, UnknownJobError, is_job_id
+from service.records import JobRecord, UnknownJobError
+from service.store import Store, is_job_id
 
 
 def get_config(request: Request) -> ServiceConfig:

@@ -12,7 +12,8 @@ import numpy as np
 from service.config import ServiceConfig
 from service.errors import ApiError
 from service.models import JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job, VolumeInfo
-from service.store import JobFiles, JobRecord, Store, file_digest, new_job_id
+from service.records import JobFiles, JobRecord, file_digest
+from service.store import Store, new_job_id
 from service.uploads import Upload, parse_settings, read_upload
 from worker.files import write_atomic
 

@@ -29,7 +29,8 @@ import time
 import traceback
 from pathlib import Path
 
-from service.store import Claim, Store, StoreError
+from service.records import Claim, StoreError
+from service.store import Store
 from service.tasks import RunnerError, compute_task, load_job, release_dead_holders, worker_name
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent

@@ -22,10 +22,12 @@ Scheduling: among the `FAIR_WINDOW` (2) oldest unfinished jobs with claimable wo
 the job with the fewest tasks running now (ties: the older one), and in it the lowest level index.
 Jobs progress in order, but a big job cannot block the next one forever: with 2 workers, one works
 on each of the two oldest jobs.
+
+The records the store hands out and the schema are in `service.records`; the task queue's
+methods (claim, heartbeat, complete, release) in `service.claims`.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import secrets
@@ -34,61 +36,16 @@ import sqlite3
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
+from service.claims import TaskQueue
 from service.models import ACTIVE_STATES, JobState
+from service.records import ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest
 from worker.files import write_atomic
 
-ASSEMBLE = -1
-FAIR_WINDOW = 2
 JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
 _JOB_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
-    seq INTEGER PRIMARY KEY AUTOINCREMENT,
-    id TEXT UNIQUE NOT NULL,
-    state TEXT NOT NULL,
-    created REAL NOT NULL,
-    started REAL,
-    finished REAL,
-    filename TEXT NOT NULL,
-    settings TEXT NOT NULL,
-    plan_hash TEXT NOT NULL,
-    isovalues TEXT NOT NULL,
-    volume TEXT NOT NULL,
-    n_levels INTEGER NOT NULL,
-    error TEXT
-);
-CREATE TABLE IF NOT EXISTS tasks (
-    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
-    idx INTEGER NOT NULL,
-    state TEXT NOT NULL,
-    worker TEXT,
-    lease_until REAL,
-    attempts INTEGER NOT NULL DEFAULT 0,
-    started REAL,
-    finished REAL,
-    seconds REAL,
-    rays INTEGER,
-    digest TEXT,
-    PRIMARY KEY (job_id, idx)
-);
-CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state, job_id);
-CREATE INDEX IF NOT EXISTS tasks_finished ON tasks(finished);
-CREATE TABLE IF NOT EXISTS log (
-    seq INTEGER PRIMARY KEY AUTOINCREMENT,
-    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
-    time REAL NOT NULL,
-    event TEXT NOT NULL,
-    task INTEGER,
-    message TEXT NOT NULL,
-    data TEXT NOT NULL DEFAULT '{}'
-);
-CREATE INDEX IF NOT EXISTS log_job ON log(job_id, seq);
-CREATE INDEX IF NOT EXISTS jobs_finished ON jobs(state, finished);
-"""
 # The WAL is checkpointed every this many pages and truncated back to this size: a bounded WAL
 # keeps needing no new disk space once it has grown, so a full disk still lets jobs be failed.
 _WAL_PAGES = 256
@@ -96,23 +53,6 @@ _WAL_LIMIT_BYTES = 2 << 20
 FINISHED_STATES = ("done", "failed", "cancelled")
 RESERVE_NAME = "reserve.bin"
 _LOW_FREE_BYTES = 256 << 10  # below this much free space a write gives up the reserve first
-
-
-class StoreError(RuntimeError):
-    """The job store cannot do what was asked."""
-
-
-class UnknownJobError(StoreError, KeyError):
-    """No job has this id."""
-
-
-def file_digest(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes (hex); raises OSError if it cannot be read."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def new_job_id() -> str:
@@ -125,73 +65,7 @@ def is_job_id(text: str) -> bool:
     return len(text) == 16 and set(text) <= _JOB_ID_CHARS
 
 
-@dataclass(frozen=True)
-class JobFiles:
-    """Where a job's files live: `<data_dir>/jobs/<id>/`. Names are ours, never the uploader's."""
-
-    root: Path
-
-    @property
-    def volume_npz(self) -> Path:
-        return self.root / "volume.npz"
-
-    @property
-    def volume_npy(self) -> Path:
-        return self.root / "volume.npy"
-
-    @property
-    def volume_npy_gz(self) -> Path:
-        return self.root / "volume.npy.gz"
-
-    @property
-    def plan_json(self) -> Path:
-        return self.root / "plan.json"
-
-    @property
-    def grid_exr(self) -> Path:
-        return self.root / "grid.exr"
-
-    def level_npz(self, k: int) -> Path:
-        return self.root / "levels" / f"level_{k:04d}.npz"
-
-
-@dataclass(frozen=True)
-class JobRecord:
-    """A row of `jobs` with its task tallies."""
-
-    id: str
-    seq: int
-    state: JobState
-    created: float
-    started: float | None
-    finished: float | None
-    filename: str
-    settings: dict
-    plan_hash: str
-    isovalues: list[float]
-    volume: dict
-    n_levels: int
-    error: str | None
-    levels_done: int
-    task_seconds: float
-    rays: int
-
-
-@dataclass(frozen=True)
-class Claim:
-    """A task a worker holds: level set `idx` of job `job_id` (or the assemble task, idx -1)."""
-
-    job_id: str
-    idx: int
-    worker: str
-    attempt: int
-
-    @property
-    def is_assemble(self) -> bool:
-        return self.idx == ASSEMBLE
-
-
-class Store:
+class Store(TaskQueue):
     """The job queue in `<data_dir>/illumgrid.db` (SQLite, WAL) and the job folders beside it.
 
     Safe to use from many threads and processes at once: each thread has its own connection and
@@ -227,7 +101,7 @@ class Store:
         self._disk_lock = threading.Lock()
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
-            db.executescript(_SCHEMA)
+            db.executescript(SCHEMA)
             if "digest" not in {r[1] for r in db.execute("PRAGMA table_info(tasks)")}:
                 db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
         self.restore_reserve()
@@ -423,115 +297,6 @@ class Store:
         with self._write() as db:
             self._log(db, job_id, event, message, task, data)
 
-    # ------------------------------------------------------------------ tasks
-    _CLAIMABLE = """
-        (t.state='queued' OR (t.state='running' AND t.lease_until < :now))
-        AND (t.idx >= 0 OR NOT EXISTS (SELECT 1 FROM tasks l WHERE l.job_id=t.job_id
-                                       AND l.idx >= 0 AND l.state != 'done'))"""
-
-    def claim(self, worker: str) -> Claim | None:
-        """Atomically take the next task for `worker` (see the module's scheduling rule), or None.
-
-        A task taken over from an expired lease is logged as requeued; one claimed more than
-        `max_attempts` times fails its job instead.
-        """
-        while True:
-            with self._write() as db:
-                now = time.time()
-                jobs = db.execute(
-                    f"""SELECT j.id, j.seq,
-                          (SELECT COUNT(*) FROM tasks r WHERE r.job_id=j.id AND r.state='running'
-                             AND r.lease_until >= :now) AS busy
-                        FROM jobs j WHERE j.state IN ('queued','running')
-                          AND EXISTS (SELECT 1 FROM tasks t WHERE t.job_id=j.id AND {self._CLAIMABLE})
-                        ORDER BY j.seq LIMIT {FAIR_WINDOW}""", {"now": now}).fetchall()
-                if not jobs:
-                    return None
-                job = min(jobs, key=lambda r: (r["busy"], r["seq"]))
-                task = db.execute(
-                    f"""SELECT t.idx, t.state, t.attempts, t.worker FROM tasks t
-                        WHERE t.job_id=:job AND {self._CLAIMABLE}
-                        ORDER BY (t.idx < 0), t.idx LIMIT 1""", {"now": now, "job": job["id"]}).fetchone()
-                job_id, idx = job["id"], task["idx"]
-                if idx == ASSEMBLE and self._requeue_damaged_levels(db, job_id, now):
-                    continue
-                if task["state"] == "running":
-                    self._log(db, job_id, "requeued", f"{_task_name(idx)}: lease of {task['worker']}"
-                              " expired, task requeued", idx, now=now)
-                if task["attempts"] >= self.max_attempts:
-                    self._fail_job(db, job_id, f"{_task_name(idx)} was started {task['attempts']} times"
-                                   " and never finished (its worker died each time)", now)
-                    continue
-                db.execute("UPDATE tasks SET state='running', worker=?, lease_until=?,"
-                           " attempts=attempts+1, started=? WHERE job_id=? AND idx=?",
-                           (worker, now + self.lease_seconds, now, job_id, idx))
-                db.execute("UPDATE jobs SET state='running', started=COALESCE(started, ?)"
-                           " WHERE id=? AND state='queued'", (now, job_id))
-                return Claim(job_id=job_id, idx=idx, worker=worker, attempt=task["attempts"] + 1)
-
-    def heartbeat(self, claim: Claim) -> bool:
-        """Extend the claim's lease; False when it is no longer the holder's (cancelled or taken)."""
-        with self._connect() as db:
-            n = db.execute("UPDATE tasks SET lease_until=? WHERE job_id=? AND idx=? AND worker=?"
-                           " AND state='running'",
-                           (time.time() + self.lease_seconds, claim.job_id, claim.idx,
-                            claim.worker)).rowcount
-        return n == 1
-
-    def complete(self, claim: Claim, *, seconds: float, rays: int = 0, message: str = "",
-                 data: dict | None = None) -> bool:
-        """Mark the claimed task done (its result file is already in place) and record its digest.
-
-        The assemble task finishes its job. Returns False (and changes nothing) if the claim had
-        been lost meanwhile.
-        """
-        result = self.result_path(claim.job_id, claim.idx)
-        digest = file_digest(result) if result.exists() else None
-        now = time.time()
-        with self._write() as db:
-            n = db.execute("UPDATE tasks SET state='done', finished=?, seconds=?, rays=?, digest=?,"
-                           " lease_until=NULL WHERE job_id=? AND idx=? AND worker=? AND state='running'",
-                           (now, seconds, rays, digest, claim.job_id, claim.idx, claim.worker)).rowcount
-            if n == 0:
-                return False
-            event = "assemble_done" if claim.is_assemble else "level_done"
-            self._log(db, claim.job_id, event, message or f"{_task_name(claim.idx)} done",
-                      claim.idx, dict(data or {}, seconds=seconds, rays=rays, worker=claim.worker), now)
-            if claim.is_assemble:
-                db.execute("UPDATE jobs SET state='done', finished=? WHERE id=? AND state='running'",
-                           (now, claim.job_id))
-                self._log(db, claim.job_id, "done", "job done", now=now)
-        return True
-
-    def fail(self, claim: Claim, message: str) -> None:
-        """The claimed task raised: the task and its job fail with `message`."""
-        now = time.time()
-        with self._write() as db:
-            n = db.execute("UPDATE tasks SET state='failed', finished=?, lease_until=NULL"
-                           " WHERE job_id=? AND idx=? AND worker=? AND state='running'",
-                           (now, claim.job_id, claim.idx, claim.worker)).rowcount
-            if n:
-                self._fail_job(db, claim.job_id, f"{_task_name(claim.idx)} failed: {message}", now)
-
-    def release(self, worker: str, *, count_attempt: bool = False) -> int:
-        """Requeue every task `worker` holds now; returns how many.
-
-        `count_attempt=False` for a worker stopped on purpose (its claim is not held against the
-        task); True for one that died, so a task that kills every worker still fails its job.
-        """
-        now = time.time()
-        with self._write() as db:
-            rows = db.execute("SELECT job_id, idx FROM tasks WHERE worker=? AND state='running'",
-                              (worker,)).fetchall()
-            for r in rows:
-                db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL,"
-                           " attempts=MAX(attempts-?, 0) WHERE job_id=? AND idx=?",
-                           (0 if count_attempt else 1, r[0], r[1]))
-                why = "died" if count_attempt else "stopped"
-                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: worker {worker} {why},"
-                          " task requeued", r[1], now=now)
-        return len(rows)
-
     # ------------------------------------------------------------------ result files
     def result_path(self, job_id: str, idx: int) -> Path:
         """The result file of task `idx` of a job: a level's `.npz`, or `grid.exr` for assemble."""
@@ -567,27 +332,6 @@ class Store:
         if ok:
             self._verified[key] = row[0]
         return ok
-
-    def _requeue_damaged_levels(self, db, job_id: str, now: float) -> int:
-        """Requeue done level sets whose result file is gone or fails its digest (before assembly)."""
-        rows = db.execute("SELECT idx, digest FROM tasks WHERE job_id=? AND idx>=0 AND state='done'"
-                          " AND digest IS NOT NULL", (job_id,)).fetchall()
-        damaged = []
-        for r in rows:
-            path = self.result_path(job_id, r[0])
-            try:
-                whole = file_digest(path) == r[1]
-            except OSError:
-                whole = False
-            if not whole:
-                path.unlink(missing_ok=True)
-                damaged.append(r[0])
-        for idx in damaged:
-            db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL, attempts=0,"
-                       " digest=NULL WHERE job_id=? AND idx=?", (job_id, idx))
-            self._log(db, job_id, "damaged", f"{_task_name(idx)}: result file missing or failing its"
-                      " checksum, recomputing it", idx, now=now)
-        return len(damaged)
 
     def rebuild_grid(self, job_id: str, reason: str) -> bool:
         """Requeue a done job's assemble task (its grid file is damaged); False if not done.
@@ -650,25 +394,6 @@ class Store:
                 self._disk = (used, at)
         return used, time.monotonic() - at
 
-    def holders(self) -> list[str]:
-        """Names of the workers holding a task now."""
-        with self._connect() as db:
-            return [r[0] for r in db.execute(
-                "SELECT DISTINCT worker FROM tasks WHERE state='running' AND worker IS NOT NULL")]
-
-    def requeue_expired(self) -> int:
-        """Requeue tasks whose lease ran out (at server start: their workers died with it)."""
-        now = time.time()
-        with self._write() as db:
-            rows = db.execute("SELECT job_id, idx, worker FROM tasks WHERE state='running'"
-                              " AND lease_until < ?", (now,)).fetchall()
-            for r in rows:
-                db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL"
-                           " WHERE job_id=? AND idx=?", (r[0], r[1]))
-                self._log(db, r[0], "requeued", f"{_task_name(r[1])}: lease of {r[2]} expired,"
-                          " task requeued", r[1], now=now)
-        return len(rows)
-
     def task_states(self, job_id: str) -> dict[int, str]:
         """State of each task of a job by index (-1: assemble)."""
         with self._connect() as db:
@@ -718,5 +443,3 @@ def _tree_bytes(root: Path) -> int:
     return total
 
 
-def _task_name(idx: int) -> str:
-    return "assemble" if idx == ASSEMBLE else f"level set {idx}"

@@ -13,7 +13,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from service.store import ASSEMBLE, JobFiles, Store
+from service.records import ASSEMBLE, JobFiles
+from service.store import Store
 
 
 class RunnerError(RuntimeError):

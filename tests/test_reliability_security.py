@@ -11,7 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.store import Store, UnknownJobError
+from service.records import UnknownJobError
+from service.store import Store
 from tests.conftest import REPO_ROOT, TINY_SETTINGS, sphere_values
 from tests.test_service_jobs import submit
 

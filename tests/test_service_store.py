@@ -7,7 +7,8 @@ import time
 import pytest
 
 from service.models import JobState
-from service.store import ASSEMBLE, Store, UnknownJobError, is_job_id, new_job_id
+from service.records import ASSEMBLE, UnknownJobError
+from service.store import Store, is_job_id, new_job_id
 
 
 def add_job(store: Store, levels: int = 3) -> str:

@@ -23,7 +23,8 @@ from service.models import (
     LogEntry,
     UploadForm,
 )
-from service.store import ASSEMBLE, JobRecord, Store
+from service.records import ASSEMBLE, JobRecord
+from service.store import Store
 from service.uploads import receive_upload
 
 _ERRORS = {401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 422: {"model": ErrorBody},

@@ -10,7 +10,8 @@ from service.config import ServiceConfig
 from service.dependencies import get_config, get_job, get_runner, get_store
 from service.errors import ApiError
 from service.models import ErrorBody, Health, Stats
-from service.store import JobRecord, Store
+from service.records import JobRecord
+from service.store import Store
 
 viewer = APIRouter(tags=["viewer"])
 

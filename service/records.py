@@ -1,0 +1,145 @@
+"""What the job store keeps: the database schema, the records it hands out (`JobRecord`,
+`Claim`), its errors, and each job's folder layout (`JobFiles`)."""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from service.models import JobState
+
+ASSEMBLE = -1
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT UNIQUE NOT NULL,
+    state TEXT NOT NULL,
+    created REAL NOT NULL,
+    started REAL,
+    finished REAL,
+    filename TEXT NOT NULL,
+    settings TEXT NOT NULL,
+    plan_hash TEXT NOT NULL,
+    isovalues TEXT NOT NULL,
+    volume TEXT NOT NULL,
+    n_levels INTEGER NOT NULL,
+    error TEXT
+);
+CREATE TABLE IF NOT EXISTS tasks (
+    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    worker TEXT,
+    lease_until REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    started REAL,
+    finished REAL,
+    seconds REAL,
+    rays INTEGER,
+    digest TEXT,
+    PRIMARY KEY (job_id, idx)
+);
+CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state, job_id);
+CREATE INDEX IF NOT EXISTS tasks_finished ON tasks(finished);
+CREATE TABLE IF NOT EXISTS log (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    time REAL NOT NULL,
+    event TEXT NOT NULL,
+    task INTEGER,
+    message TEXT NOT NULL,
+    data TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS log_job ON log(job_id, seq);
+CREATE INDEX IF NOT EXISTS jobs_finished ON jobs(state, finished);
+"""
+
+
+class StoreError(RuntimeError):
+    """The job store cannot do what was asked."""
+
+
+class UnknownJobError(StoreError, KeyError):
+    """No job has this id."""
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """SHA-256 of a file's bytes (hex); raises OSError if it cannot be read."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class JobFiles:
+    """Where a job's files live: `<data_dir>/jobs/<id>/`. Names are ours, never the uploader's."""
+
+    root: Path
+
+    @property
+    def volume_npz(self) -> Path:
+        return self.root / "volume.npz"
+
+    @property
+    def volume_npy(self) -> Path:
+        return self.root / "volume.npy"
+
+    @property
+    def volume_npy_gz(self) -> Path:
+        return self.root / "volume.npy.gz"
+
+    @property
+    def plan_json(self) -> Path:
+        return self.root / "plan.json"
+
+    @property
+    def grid_exr(self) -> Path:
+        return self.root / "grid.exr"
+
+    def level_npz(self, k: int) -> Path:
+        return self.root / "levels" / f"level_{k:04d}.npz"
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    """A row of `jobs` with its task tallies."""
+
+    id: str
+    seq: int
+    state: JobState
+    created: float
+    started: float | None
+    finished: float | None
+    filename: str
+    settings: dict
+    plan_hash: str
+    isovalues: list[float]
+    volume: dict
+    n_levels: int
+    error: str | None
+    levels_done: int
+    task_seconds: float
+    rays: int
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A task a worker holds: level set `idx` of job `job_id` (or the assemble task, idx -1)."""
+
+    job_id: str
+    idx: int
+    worker: str
+    attempt: int
+
+    @property
+    def is_assemble(self) -> bool:
+        return self.idx == ASSEMBLE
+
+
+def task_name(idx: int) -> str:
+    """How the log names task `idx`."""
+    return "assemble" if idx == ASSEMBLE else f"level set {idx}"
