@@ -35,9 +35,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.service_throughput import start, stop  # noqa: E402
 from service.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
 from service.demos import make_demo  # noqa: E402
+from service.testing import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
 from worker.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
 from worker.bake import BakeSettings, plan_bake  # noqa: E402
 from worker.camera import default_camera, frame_offsets  # noqa: E402
@@ -49,7 +49,6 @@ from worker.transport import TransportSettings  # noqa: E402
 from worker.volume import Volume  # noqa: E402
 
 WIDTH, HEIGHT = 320, 240
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 REFERENCE_VERSION = 3
 MODES = ("hybrid", "grid")
 
@@ -260,17 +259,18 @@ def main() -> None:
 
     rows = []
     (cache / "service").mkdir(parents=True, exist_ok=True)
-    service, url = start(cache / "service", workers=2)
+    service = start_server(cache / "service", workers=2, max_upload_bytes=4 << 30, lease_seconds=15.0, log=False)
+    url = service.url
     try:
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+            browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
             for name in args.demos.split(","):
                 log(f"{name} {args.size}^3")
                 rows += run_demo(name, args.size, fractions, args.samples, args.frames, url, browser,
                                  cache, args.pictures == "all" or (args.pictures == "head" and name == "head"), log)
             browser.close()
     finally:
-        stop(service)
+        service.stop(timeout=30)
     with open(args.out, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()

@@ -11,10 +11,7 @@ import argparse
 import asyncio
 import io
 import json
-import os
 import random
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -147,15 +144,6 @@ async def run_load(url: str, *, pollers: int = 32, uploaders: int = 3, uploads_e
     return report
 
 
-def _start_server(data_dir: Path, port: int, workers: int) -> subprocess.Popen:
-    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
-                  log_level="warning", lease_seconds=5.0)
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    env.pop("ILLUMGRID_TOKEN", None)
-    return subprocess.Popen([sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
-                            cwd=str(REPO), env=env, start_new_session=True)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--url", help="a running server (default: start one)")
@@ -165,24 +153,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uploads", type=int, default=5, help="uploads per uploader")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
-    from service.client import wait_healthy
-    from tests.conftest import free_port
+    from service.testing import start_server
 
-    proc = None
+    server = None
     url = a.url
     with tempfile.TemporaryDirectory() as tmp:
         if url is None:
-            port = free_port()
-            proc = _start_server(Path(tmp) / "data", port, a.workers)
-            url = f"http://127.0.0.1:{port}"
-            wait_healthy(url, proc, timeout=60)
+            server = start_server(Path(tmp) / "data", workers=a.workers, lease_seconds=5.0, log=False)
+            url = server.url
         try:
             report = asyncio.run(run_load(url, pollers=a.pollers, uploaders=a.uploaders,
                                           uploads_each=a.uploads, token=a.token))
         finally:
-            if proc is not None:
-                os.killpg(proc.pid, signal.SIGTERM)
-                proc.wait(30)
+            if server is not None:
+                server.stop(timeout=30)
     figures = report.figures()
     print(f"load: {a.pollers} pollers, {a.uploaders} uploaders x {a.uploads}, {a.workers} workers")
     for key, value in figures.items():

@@ -16,7 +16,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,8 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.client import connect, wait_for, wait_healthy  # noqa: E402
+from service.client import connect, wait_for  # noqa: E402
 from service.store import Store, new_job_id  # noqa: E402
+from service.testing import RunningServer, free_port, start_server  # noqa: E402
 
 TINY = {"isovalues": {"method": "uniform", "count": 2, "range": [3.0, 6.0]},
         "transport": {"samples": 2, "max_bounces": 2}, "grid": {"resolution": 6},
@@ -58,35 +58,14 @@ def bench_store(tasks: int, threads: int) -> None:
               f"= {tasks / dt:.0f} tasks/s ({1e3 * dt / tasks * threads:.2f} ms per claim+complete)")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def load() -> str:
     return "load average {:.1f} {:.1f} {:.1f}".format(*os.getloadavg())
 
 
-def start(data_dir: Path, workers: int, scheduler: str | None = None) -> tuple[subprocess.Popen, str]:
-    """`serve(...)` in a subprocess on a free port; returns it and its URL once healthy."""
-    port = free_port()
-    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers,
-                  scheduler=scheduler, max_upload_bytes=4 << 30, log_level="warning")
-    proc = subprocess.Popen([sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
-                            cwd=str(ROOT))
-    url = f"http://127.0.0.1:{port}"
-    wait_healthy(url, proc)
-    return proc, url
-
-
-def stop(proc: subprocess.Popen) -> None:
-    proc.terminate()
-    try:
-        proc.wait(30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+def start(data_dir: Path, workers: int, scheduler: str | None = None) -> RunningServer:
+    """`serve(...)` in a subprocess on a free port, uploads up to 4 GiB, once healthy."""
+    return start_server(data_dir, workers=workers, scheduler=scheduler, max_upload_bytes=4 << 30,
+                        lease_seconds=15.0, log=False)
 
 
 def start_dask(workers: int, tmp: Path) -> tuple[str, list[subprocess.Popen]]:
@@ -235,13 +214,13 @@ def service_bake(kind: str, workers: int, path: Path, volume, settings: dict, tm
     dask_procs, scheduler = [], None
     if kind == "dask":
         scheduler, dask_procs = start_dask(workers, tmp)
-    proc, url = start(tmp / f"data-{kind}{workers}-{time.monotonic_ns()}", workers=workers,
-                      scheduler=scheduler)
+    server = start(tmp / f"data-{kind}{workers}-{time.monotonic_ns()}", workers=workers,
+                   scheduler=scheduler)
     try:
-        warm(url)
-        return bake_through_service(url, path, volume, settings, tmp)
+        warm(server.url)
+        return bake_through_service(server.url, path, volume, settings, tmp)
     finally:
-        stop(proc)
+        server.stop(timeout=30)
         stop_dask(dask_procs)
 
 
@@ -306,17 +285,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         if "upload" in parts:
-            proc, url = start(tmp / "data0", workers=0)
+            server = start(tmp / "data0", workers=0)
             try:
-                bench_upload(url, a.upload_mb, tmp)
+                bench_upload(server.url, a.upload_mb, tmp)
             finally:
-                stop(proc)
+                server.stop(timeout=30)
         if "jobs" in parts:
-            proc, url = start(tmp / "data2", workers=2)
+            server = start(tmp / "data2", workers=2)
             try:
-                bench_jobs(url, a.jobs)
+                bench_jobs(server.url, a.jobs)
             finally:
-                stop(proc)
+                server.stop(timeout=30)
         if "bake" in parts:
             bench_bake(a.demo, a.size, a.samples, a.repeats, tmp)
 

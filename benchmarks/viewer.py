@@ -1,8 +1,8 @@
 """The viewer in headless Chromium: surface extraction per isovalue, a whole sweep, frame times.
 
 For each size N the `head` demo (`service.demos.make_demo('head', size=N)`) is served as a job
-by a tiny local server (the browser tests' fake service), with a made-up flat grid and walls
-(frame cost does not depend on the grid's values). Printed per size:
+by a tiny local server (service.testing.FakeService, as in the browser tests), with a made-up
+flat grid and walls (frame cost does not depend on the grid's values). Printed per size:
 
 - extraction time per isovalue (in the Web Worker, copies excluded) at three isovalues, the
   round trip from request to mesh received, and the upload of the mesh to GPU buffers;
@@ -20,9 +20,7 @@ from __future__ import annotations
 import argparse
 import io
 import sys
-import threading
 import time
-from http.server import ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +29,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from service.demos import make_demo  # noqa: E402
-from tests.test_web_viewer import CHROMIUM_ARGS, FakeService  # noqa: E402
+from service.testing import CHROMIUM, CHROMIUM_ARGS, FakeJob, FakeService, fake_job  # noqa: E402
 from worker.grid import GridSpec, IlluminationGrid  # noqa: E402
 from worker.gridfile import WallSamples, write_grid  # noqa: E402
 from worker.scene import SceneSettings, build_scene, wall_points  # noqa: E402
@@ -110,26 +108,23 @@ def main(argv=None) -> None:
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = {}
+        jobs = []
         isos = {}
         for n in args.sizes:
             files, isos[n] = job_files(n, Path(tmp))
-            jobs[f"head{n}"] = {"json": {"id": f"head{n}", "state": "done", "progress": {}, "error": None},
-                                "files": files}
-        FakeService.jobs = jobs
-        server = ThreadingHTTPServer(("127.0.0.1", 0), FakeService)
-        threading.Thread(target=server.serve_forever, daemon=True).start()
+            jobs.append(FakeJob(fake_job(f"head{n}", isovalues=[float(c) for c in isos[n]]), files))
+        service = FakeService(jobs)
         rows = []
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium",
+            browser = p.chromium.launch(executable_path=str(CHROMIUM),
                                         args=CHROMIUM_ARGS if args.browser_args is None else args.browser_args)
             for n in args.sizes:
                 query = f"?vertices={args.vertices}" if args.vertices else ""
-                r = measure(browser, f"http://127.0.0.1:{server.server_port}/view/head{n}{query}", isos[n], args.sweep)
+                r = measure(browser, f"{service.url}/view/head{n}{query}", isos[n], args.sweep)
                 rows.append((n, r))
                 print(f"size {n}^3 measured", file=sys.stderr, flush=True)
             browser.close()
-        server.shutdown()
+        service.close()
 
     print(f"Viewer in headless Chromium ({rows[0][1]['gpu']}), surface made: {rows[0][1]['vertices']}; head demo; times in ms")
     print(f"canvas {rows[0][1]['canvas'][0]}x{rows[0][1]['canvas'][1]} px, {rows[0][1]['light_points']} light "

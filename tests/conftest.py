@@ -1,21 +1,13 @@
-"""Fixtures: a real illumgrid server (uvicorn in a subprocess) on a free loopback port."""
+"""Fixtures: a real illumgrid server (uvicorn in a subprocess) on a free loopback port, small
+volumes, headless Chromium and pages of the viewer in it (servers: `service.testing`)."""
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
-from service.client import ClientError, wait_healthy
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
+from service.testing import CHROMIUM, CHROMIUM_ARGS, REPO_ROOT, RunningServer, free_port, start_server  # noqa: F401
 
 
 def sphere_values(n: int = 24) -> np.ndarray:
@@ -40,7 +32,7 @@ TINY_SETTINGS = {"isovalues": {"method": "uniform", "count": 3, "range": [4.0, 9
                  "wall_resolution": 2, "seed": 7}
 
 
-def bake_tiny_job(client: httpx.Client, n: int = 24) -> str:
+def bake_tiny_job(client, n: int = 24) -> str:
     """Post `sphere_values(n)` with TINY_SETTINGS through `client` and wait until the job is done
     (asserting it is accepted and does not fail); returns its id."""
     from tests.test_service_jobs import done, submit, wait_until
@@ -48,78 +40,6 @@ def bake_tiny_job(client: httpx.Client, n: int = 24) -> str:
     job_id = submit(client, sphere_values(n), TINY_SETTINGS)["id"]
     wait_until(client, job_id, done)
     return job_id
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@dataclass
-class RunningServer:
-    """A server process and how to talk to it."""
-
-    data_dir: Path
-    url: str
-    proc: subprocess.Popen
-    log_path: Path
-    token: str | None = None
-    kwargs: dict = field(default_factory=dict)
-
-    def client(self, token: str | None = "default", **kw) -> httpx.Client:
-        """An httpx client for the server, sending the server's token unless told otherwise."""
-        token = self.token if token == "default" else token
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        return httpx.Client(base_url=self.url, headers=headers, timeout=60.0, **kw)
-
-    def log_tail(self, n: int = 4000) -> str:
-        return self.log_path.read_text(errors="replace")[-n:] if self.log_path.exists() else ""
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 15.0) -> None:
-        """Send `sig` to the server; then make sure it and its worker processes are gone."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                pass
-        try:  # the server's own session: the server and the workers it spawned, nothing else
-            os.killpg(self.proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        self.proc.wait()
-
-
-def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
-                 lease_seconds: float = 3.0, timeout: float = 60.0, log_dir: Path | None = None,
-                 **options) -> RunningServer:
-    """Start `serve(...)` in a subprocess (its own session) and wait for /healthz.
-
-    `options` go on to `serve` (`scheduler=`, `max_upload_bytes=`, further `ServiceConfig` fields
-    such as `expire_after_s=`). The log goes to `log_dir` (default: beside `data_dir`), out of a
-    data folder that may be a small disk.
-    """
-    port = free_port()
-    kwargs = dict(host="127.0.0.1", port=port, data_dir=str(data_dir), workers=workers, token=token,
-                  lease_seconds=lease_seconds, log_level="warning", **options)
-    data_dir.mkdir(parents=True, exist_ok=True)
-    log_path = (log_dir or data_dir.parent) / f"server-{port}.log"
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
-    env.pop("ILLUMGRID_TOKEN", None)
-    with open(log_path, "wb") as log:
-        proc = subprocess.Popen(
-            [sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
-            cwd=str(REPO_ROOT), env=env, stdout=log, stderr=subprocess.STDOUT,
-            start_new_session=True)
-    server = RunningServer(data_dir=data_dir, url=f"http://127.0.0.1:{port}", proc=proc,
-                           log_path=log_path, token=token, kwargs=kwargs)
-    try:
-        wait_healthy(server.url, proc, timeout=timeout, token=token)
-    except ClientError as e:
-        server.stop(signal.SIGKILL)
-        raise RuntimeError(f"{e}:\n{server.log_tail()}") from None
-    return server
 
 
 def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
@@ -177,3 +97,55 @@ def shared_server(tmp_path_factory):
     s = start_server(tmp_path_factory.mktemp("svc") / "data")
     yield s
     s.stop()
+
+
+# ------------------------------------------------------------------------------- the browser
+
+HAS_MC_WORKER = (REPO_ROOT / "web" / "mc-worker.js").exists()
+
+# Every mesh message a page's workers send, with its engine: a Worker that listens to its own replies.
+RECORD_ENGINES = """
+  window.__meshEngines = [];
+  const PageWorker = window.Worker;
+  window.Worker = class extends PageWorker {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener('message', (e) => {
+        if (e.data && e.data.type === 'mesh') window.__meshEngines.push(e.data.engine);
+      });
+    }
+  };
+"""
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Headless Chromium (SwiftShader WebGL2), one per test module."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, url: str):
+    """A page on `url` collecting console errors; `window.__meshEngines` lists the engine of each
+    mesh its marching-cubes workers send."""
+    page = browser.new_page(viewport={"width": 800, "height": 560})
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.add_init_script(RECORD_ENGINES)
+    page.goto(url)
+    return page, errors
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The canvas as an (h, w, 3) uint8 array, from a screenshot."""
+    import io
+
+    import matplotlib.image as mpimg
+
+    png = page.locator("#view").screenshot()
+    return (mpimg.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)

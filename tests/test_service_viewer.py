@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from tests.conftest import bake_tiny_job
-from tests.test_web_viewer import CHROMIUM_ARGS
+from service.testing import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = pytest.mark.browser
 
@@ -17,7 +17,7 @@ def test_viewer_opens_a_baked_job_through_the_token_guard(server_factory):
         job_id = bake_tiny_job(c)
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 640, "height": 480})
             errors: list[str] = []

@@ -9,13 +9,12 @@ transmission/pi * E_back`.
 from __future__ import annotations
 
 import io
-import threading
-from http.server import ThreadingHTTPServer
 
 import numpy as np
 import pytest
 
-from tests.test_web_viewer import HAS_MC_WORKER, FakeService, browser, open_page  # noqa: F401  (fixture)
+from service.testing import FakeJob, FakeService, fake_job
+from tests.conftest import HAS_MC_WORKER, open_page
 from worker.bake import BakeSettings, render_level_set
 from worker.grid import GridSpec, IlluminationGrid
 from worker.gridfile import WallSamples, write_grid
@@ -56,13 +55,8 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.bincount(faces.ravel(), np.repeat(area / 3, 3), minlength=len(vertices))
 
 
-class DirectService(FakeService):
-    jobs: dict = {}
-    files: dict = {}
-
-
 @pytest.fixture(scope="module")
-def scene_page(browser, tmp_path_factory):  # noqa: F811
+def scene_page(browser, tmp_path_factory):
     """The tracer's reference at every vertex and the page on the same scene, surface drawn."""
     volume = Volume(two_balls(), SPACING, ORIGIN)
     runs = [render_level_set(volume, ISO, SETTINGS, samples=SAMPLES, rng=np.random.default_rng(seed))
@@ -81,17 +75,14 @@ def scene_page(browser, tmp_path_factory):  # noqa: F811
                {"method": "test"}, isovalues=isovalues, scene_json=scene.to_json(), volume=volume)
     buf = io.BytesIO()
     np.save(buf, volume.values)
-    DirectService.jobs = {"balls": {"json": {"id": "balls", "state": "done", "progress": {}, "error": None},
-                                    "files": {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()}}}
-    server = ThreadingHTTPServer(("127.0.0.1", 0), DirectService)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    page, errors = open_page(browser, f"http://127.0.0.1:{server.server_port}/view/balls")
+    service = FakeService([FakeJob(fake_job("balls", isovalues=isovalues.tolist()),
+                                   {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()})])
+    page, errors = open_page(browser, f"{service.url}/view/balls")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
     yield runs, page, errors
     page.close()
-    server.shutdown()
-    server.server_close()
+    service.close()
 
 
 def page_direct(page, vertices, normals, **options) -> np.ndarray:

@@ -8,19 +8,17 @@ from __future__ import annotations
 
 import io
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.conftest import bake_tiny_job, start_server
+from service.testing import CHROMIUM, CHROMIUM_ARGS, start_server
+from tests.conftest import bake_tiny_job
 from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
-from tests.test_web_viewer import CHROMIUM_ARGS
 
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(FIREFOX is None, reason="firefox-esr is not installed (bin/setup installs it as root)")]
 
-CHROMIUM = Path("/usr/bin/chromium")
 TOKEN = "firefox-token"
 VIEWPORT = (800, 560)
 

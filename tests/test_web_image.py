@@ -8,14 +8,13 @@ radiance within the bake's error.
 from __future__ import annotations
 
 import io
-import threading
-from http.server import ThreadingHTTPServer
 
 import numpy as np
 import pytest
 
 from tests.conftest import sphere_values
-from tests.test_web_viewer import HAS_MC_WORKER, FakeService, browser, open_page  # noqa: F401  (fixture)
+from service.testing import FakeJob, FakeService, fake_job
+from tests.conftest import HAS_MC_WORKER, open_page
 from worker.bake import BakeSettings, bake, write_bake
 from worker.camera import default_camera, frame_offsets
 from worker.image import luminance_error, render_image
@@ -37,13 +36,8 @@ MAX_COVERAGE_MISMATCH = 0.01   # mean |coverage difference| over the image
 MAX_HYBRID_ERROR = 0.10        # relative RMS of luminance, the bake's (coarse) indirect light included
 
 
-class ImageService(FakeService):
-    jobs: dict = {}
-    files: dict = {}
-
-
 @pytest.fixture(scope="module")
-def ball(browser, tmp_path_factory):  # noqa: F811
+def ball(browser, tmp_path_factory):
     """The baked ball on a page with a WIDTH x HEIGHT canvas, specular off, at ISO."""
     volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     plan, assembled = bake(volume, SETTINGS, processes=1)
@@ -51,11 +45,9 @@ def ball(browser, tmp_path_factory):  # noqa: F811
     write_bake(path, volume, plan, assembled)
     buf = io.BytesIO()
     np.save(buf, volume.values)
-    ImageService.jobs = {"ball": {"json": {"id": "ball", "state": "done", "progress": {}, "error": None},
-                                  "files": {"grid.exr": path.read_bytes(), "volume": buf.getvalue()}}}
-    server = ThreadingHTTPServer(("127.0.0.1", 0), ImageService)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
-    page, errors = open_page(browser, f"http://127.0.0.1:{server.server_port}/view/ball?frames={FRAMES}")
+    service = FakeService([FakeJob(fake_job("ball", isovalues=list(plan.isovalues)),
+                                   {"grid.exr": path.read_bytes(), "volume": buf.getvalue()})])
+    page, errors = open_page(browser, f"{service.url}/view/ball?frames={FRAMES}")
     page.add_style_tag(content=f"#view {{ width: {WIDTH}px !important; height: {HEIGHT}px !important; }}")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate("(c) => window.illumgrid.setIsovalue(c)", ISO)
@@ -65,8 +57,7 @@ def ball(browser, tmp_path_factory):  # noqa: F811
                              rng=np.random.default_rng(1), offsets=frame_offsets(FRAMES))
     yield {"page": page, "errors": errors, "scene": plan.scene, "reference": reference}
     page.close()
-    server.shutdown()
-    server.server_close()
+    service.close()
 
 
 def page_frame(page, mode: str) -> dict:

@@ -8,14 +8,13 @@ binned by the normal. The same bake written without the part falls back to the g
 from __future__ import annotations
 
 import io
-import threading
-from http.server import ThreadingHTTPServer
 
 import numpy as np
 import pytest
 
 from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_web_viewer import HAS_MC_WORKER, FakeService, browser, canvas_pixels, open_page  # noqa: F401  (fixture)
+from service.testing import FakeJob, FakeService, fake_job
+from tests.conftest import HAS_MC_WORKER, canvas_pixels, open_page
 from worker.bake import BakeSettings, bake, write_bake
 from worker.gridfile import read_grid, write_grid
 from worker.levelcubes import bracket_levels
@@ -31,18 +30,8 @@ ISO_HIGH = 7.7   # between the baked 6.5 and 9.0
 MAX_REL_RMS = 0.01
 
 
-class LevelService(FakeService):
-    jobs: dict = {}
-    files: dict = {}
-
-    def do_GET(self):
-        if self.path == "/favicon.ico":  # the browser's own request, which the service also leaves unanswered
-            return self.send(204, b"", "image/x-icon")
-        return super().do_GET()
-
-
 @pytest.fixture(scope="module")
-def baked(browser, tmp_path_factory):  # noqa: F811
+def baked(browser, tmp_path_factory):
     """Two jobs on one bake: `cubes` with the levels part, `plain` without it; the pages open."""
     # A ball whose value falls outward: the region f > iso is inside, its surface faces the box.
     volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
@@ -54,22 +43,18 @@ def baked(browser, tmp_path_factory):  # noqa: F811
                isovalues=plan.isovalues, scene_json=plan.scene.to_json(), volume=volume)
     buf = io.BytesIO()
     np.save(buf, volume.values)
-    LevelService.jobs = {
-        name: {"json": {"id": name, "state": "done", "progress": {}, "error": None},
-               "files": {"grid.exr": (tmp / f"{name}.exr").read_bytes(), "volume": buf.getvalue()}}
-        for name in ("cubes", "plain")}
-    server = ThreadingHTTPServer(("127.0.0.1", 0), LevelService)
-    threading.Thread(target=server.serve_forever, daemon=True).start()
+    service = FakeService([FakeJob(fake_job(name, isovalues=list(plan.isovalues)),
+                                   {"grid.exr": (tmp / f"{name}.exr").read_bytes(), "volume": buf.getvalue()})
+                           for name in ("cubes", "plain")])
     pages = {}
     for name in ("cubes", "plain"):
-        page, errors = open_page(browser, f"http://127.0.0.1:{server.server_port}/view/{name}?frames=1")
+        page, errors = open_page(browser, f"{service.url}/view/{name}?frames=1")
         page.wait_for_selector("body[data-ready='1']", timeout=60_000)
         pages[name] = (page, errors)
     yield {"volume": volume, "files": {n: read_grid(tmp / f"{n}.exr") for n in ("cubes", "plain")}, "pages": pages}
     for page, _ in pages.values():
         page.close()
-    server.shutdown()
-    server.server_close()
+    service.close()
 
 
 def reference(baked, name, iso, indirect="auto"):

@@ -1,23 +1,23 @@
 """The browser viewer (web/) in a real headless Chromium: EXR reading, drawing, shadows, job states.
 
-A small HTTP server in this file serves web/ (subfolders included, so the wasm engine loads as
-users get it) and fake jobs under the service's routes (`/view/{id}`, `/web/*`, `/jobs/{id}`,
+A stand-in for the service (service.testing.FakeService, its JSON from service.models) serves web/
+(subfolders included, so the wasm engine loads as users get it) and fake jobs under its routes (`/view/{id}`, `/web/*`, `/jobs/{id}`,
 `/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's grid.exr is written by worker/gridfile.py
 around a scene built by worker/scene.py.
 """
 from __future__ import annotations
 
 import io
-import json
 import os
-import threading
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 import pytest
 
+from service.models import JobState
+from service.testing import FakeJob, FakeService, fake_job
+from tests.conftest import HAS_MC_WORKER, canvas_pixels, open_page
 from worker.grid import GridSpec, IlluminationGrid
 from worker.gridfile import WallSamples, write_grid
 from worker.scene import SceneSettings, build_scene, wall_points
@@ -25,10 +25,6 @@ from worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 
-REPO = Path(__file__).resolve().parent.parent
-WEB = REPO / "web"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-HAS_MC_WORKER = (WEB / "mc-worker.js").exists()
 needs_mc = pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")
 
 # The fake job: a ball whose radius grows as the isovalue falls, inside the box.
@@ -76,55 +72,6 @@ def write_job_exr(path: Path) -> dict:
     return {"scene": scene, "walls": walls}
 
 
-WEB_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".wasm": "application/wasm"}
-
-
-def web_file(parts: list[str]) -> Path | None:
-    """The file under web/ (subfolders included: web/wasm/mc.wasm) a URL's path parts after
-    /web/ name, or None for one outside web/ or missing."""
-    file = WEB.joinpath(*parts).resolve()
-    return file if file.is_file() and file.is_relative_to(WEB.resolve()) else None
-
-
-class FakeService(BaseHTTPRequestHandler):
-    """The service's routes for the page, over fixed files and job states."""
-
-    jobs: dict = {}
-    files: dict = {}
-
-    def log_message(self, *args):  # keep pytest output clean
-        pass
-
-    def send(self, code: int, body: bytes, ctype: str):
-        self.send_response(code)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.end_headers()
-        self.wfile.write(body)
-
-    def do_GET(self):
-        path = self.path.split("?")[0]
-        parts = [p for p in path.split("/") if p]
-        if path == "/favicon.ico":  # as the service: no content where web/ has no icon
-            return self.send(204, b"", "image/x-icon")
-        if len(parts) == 2 and parts[0] == "view":
-            return self.send(200, (WEB / "index.html").read_bytes(), "text/html")
-        if len(parts) >= 2 and parts[0] == "web":
-            file = web_file(parts[1:])
-            if file is not None:
-                return self.send(200, file.read_bytes(), WEB_TYPES.get(file.suffix, "application/octet-stream"))
-        if parts and parts[0] == "files" and path in self.files:
-            return self.send(200, self.files[path], "application/octet-stream")
-        if len(parts) >= 2 and parts[0] == "jobs" and parts[1] in self.jobs:
-            job = self.jobs[parts[1]]
-            if len(parts) == 2:
-                return self.send(200, json.dumps(job["json"]).encode(), "application/json")
-            key = "/".join(parts[2:])
-            if key in job.get("files", {}):
-                return self.send(200, job["files"][key], "application/octet-stream")
-        return self.send(404, b'{"detail": "not found"}', "application/json")
-
-
 @pytest.fixture(scope="module")
 def fake_service(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("viewer")
@@ -132,60 +79,12 @@ def fake_service(tmp_path_factory):
     buf = io.BytesIO()
     np.save(buf, ball_volume())
     files = {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()}
-    FakeService.jobs = {
-        "done1": {"json": {"id": "done1", "state": "done", "progress": {"done": 4, "total": 4, "fraction": 1.0,
-                                                                        "eta_s": 0}, "error": None},
-                  "files": files},
-        "run1": {"json": {"id": "run1", "state": "running", "progress": {"done": 3, "total": 10, "fraction": 0.3,
-                                                                         "eta_s": 12}, "error": None}},
-        "fail1": {"json": {"id": "fail1", "state": "failed", "progress": {"done": 1, "total": 10, "fraction": 0.1,
-                                                                          "eta_s": None},
-                           "error": "ray tracer ran out of memory"}},
-    }
-    FakeService.files = {}
-    server = ThreadingHTTPServer(("127.0.0.1", 0), FakeService)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    yield {"url": f"http://127.0.0.1:{server.server_port}", "tmp": tmp, **written}
-    server.shutdown()
-    server.server_close()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
-        yield b
-        b.close()
-
-
-# Every mesh message a page's workers send, with its engine: a Worker that listens to its own replies.
-RECORD_ENGINES = """
-  window.__meshEngines = [];
-  const PageWorker = window.Worker;
-  window.Worker = class extends PageWorker {
-    constructor(...args) {
-      super(...args);
-      this.addEventListener('message', (e) => {
-        if (e.data && e.data.type === 'mesh') window.__meshEngines.push(e.data.engine);
-      });
-    }
-  };
-"""
-
-
-def open_page(browser, url: str):
-    """A page on `url` collecting console errors; `window.__meshEngines` lists the engine of each
-    mesh its marching-cubes workers send."""
-    page = browser.new_page(viewport={"width": 800, "height": 560})
-    errors: list[str] = []
-    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.add_init_script(RECORD_ENGINES)
-    page.goto(url)
-    return page, errors
+    jobs = [FakeJob(fake_job("done1", isovalues=ISOVALUES.tolist()), files),
+            FakeJob(fake_job("run1", state=JobState.running, levels_done=3, levels_total=10, eta_seconds=11.2)),
+            FakeJob(fake_job("fail1", state=JobState.failed, levels_done=1, levels_total=10,
+                             error="ray tracer ran out of memory"))]
+    with FakeService(jobs) as service:
+        yield {"url": service.url, "service": service, "tmp": tmp, **written}
 
 
 @pytest.fixture(scope="module")
@@ -199,14 +98,6 @@ def viewer(browser, fake_service):
     page.evaluate("window.illumgrid.settled()")
     yield page, errors
     page.close()
-
-
-def canvas_pixels(page) -> np.ndarray:
-    """The canvas as an (h, w, 3) uint8 array, from a screenshot."""
-    import matplotlib.image as mpimg
-
-    png = page.locator("#view").screenshot()
-    return (mpimg.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
 
 
 # ------------------------------------------------------------------------------- the EXR reader
@@ -233,7 +124,7 @@ def test_exr_reader_matches_python_openexr(browser, fake_service):
     single = fake_service["tmp"] / "reader-single.exr"
     OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
                  {"Y": smooth.astype(np.float16)}).write(str(single))
-    FakeService.files = {"/files/multi.exr": multi.read_bytes(), "/files/single.exr": single.read_bytes()}
+    fake_service["service"].files.update({"/files/multi.exr": multi.read_bytes(), "/files/single.exr": single.read_bytes()})
 
     page, _ = open_page(browser, fake_service["url"] + "/view/none")  # an unknown job: just a page to run in
     got = page.evaluate("""async () => {
@@ -278,7 +169,7 @@ def test_exr_reader_matches_python_openexr(browser, fake_service):
 
 
 @pytest.mark.parametrize("job, expected", [
-    ("run1", ["still running", "30 %", "3 / 10"]),
+    ("run1", ["still running", "30 %", "3 / 10 level sets", "about 12 s left"]),
     ("fail1", ["failed", "ray tracer ran out of memory"]),
     ("nosuchjob", ["Unknown job", "nosuchjob"]),
 ])

@@ -4,22 +4,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.test_web_viewer import browser, fake_service, open_page  # noqa: F401  (fixtures)
+from service.testing import FakeService
+from tests.conftest import open_page
 from worker.scene import SceneSettings, build_scene, wall_points
 
 pytestmark = pytest.mark.browser
 
 
-def denoise_in_page(browser, url, walls):  # noqa: F811
-    page, _ = open_page(browser, url + "/view/none")
-    got = page.evaluate("""async (w) => {
+def denoise_in_page(browser, walls):
+    with FakeService() as service:  # no jobs: just a page to run in
+        page, _ = open_page(browser, service.url + "/view/none")
+        got = page.evaluate(DENOISE, walls)
+        page.close()
+    return {k: np.asarray(v).reshape(-1, walls["n"], 3) for k, v in got.items()}
+
+
+DENOISE = """async (w) => {
       const m = await import('/web/walls.js');
       const r = m.denoiseWalls({total: Float32Array.from(w.total), indirect: Float32Array.from(w.indirect),
                                 indices: Uint32Array.from(w.indices), vertexCount: w.n});
       return {total: Array.from(r.total), indirect: Array.from(r.indirect)};
-    }""", walls)
-    page.close()
-    return {k: np.asarray(v).reshape(-1, walls["n"], 3) for k, v in got.items()}
+    }"""
 
 
 @pytest.fixture(scope="module")
@@ -36,9 +41,9 @@ def noisy_walls():
     return {"mesh": mesh, "clean": clean, "indirect": indirect, "total": indirect + direct, "direct": direct}
 
 
-def test_wall_denoising_reduces_noise_and_keeps_direct_light(browser, fake_service, noisy_walls):  # noqa: F811
+def test_wall_denoising_reduces_noise_and_keeps_direct_light(browser, noisy_walls):
     w = noisy_walls
-    got = denoise_in_page(browser, fake_service["url"], {
+    got = denoise_in_page(browser, {
         "total": w["total"].ravel().tolist(), "indirect": w["indirect"].ravel().tolist(),
         "indices": w["mesh"].faces.ravel().tolist(), "n": len(w["mesh"].vertices)})
     rel = lambda a: np.sqrt(np.mean((a - w["clean"]) ** 2) / np.mean(w["clean"] ** 2))
@@ -51,11 +56,11 @@ def test_wall_denoising_reduces_noise_and_keeps_direct_light(browser, fake_servi
                                err_msg="smoothing should keep each level's mean radiance")
 
 
-def test_wall_denoising_keeps_a_constant_field(browser, fake_service):  # noqa: F811
+def test_wall_denoising_keeps_a_constant_field(browser):
     mesh = wall_points(build_scene(SceneSettings(), np.zeros(3), np.ones(3)), 3)
     n = len(mesh.vertices)
     const = np.full((1, n, 3), 0.37)
-    got = denoise_in_page(browser, fake_service["url"], {
+    got = denoise_in_page(browser, {
         "total": const.ravel().tolist(), "indirect": const.ravel().tolist(),
         "indices": mesh.faces.ravel().tolist(), "n": n})
     np.testing.assert_allclose(got["indirect"], const, rtol=1e-6)

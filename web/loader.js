@@ -34,6 +34,27 @@ export async function fetchJob(id) {
   return r.json();
 }
 
+/** "about 40 s left", "about 3 min left", "about 2 h left". */
+function timeLeft(seconds) {
+  if (seconds < 90) return `about ${Math.max(1, Math.ceil(seconds))} s left`;
+  if (seconds < 5400) return `about ${Math.round(seconds / 60)} min left`;
+  return `about ${Math.round(seconds / 3600)} h left`;
+}
+
+/**
+ * What to say of a queued or running job. The page reads a `Job` of GET /jobs/{id}
+ * (service/models.py) only through variables named `job` and its `JobProgress` through ones named
+ * `progress`: the tests check every field read so against the service's OpenAPI schema.
+ * @returns {{fraction: number, detail: string}}  e.g. "30 % · 3 / 10 level sets · about 12 s left"
+ */
+export function describeJob(job) {
+  const progress = job.progress;
+  const pct = `${Math.round(progress.fraction * 100)} %`;
+  const count = progress.levels_total ? `${progress.levels_done} / ${progress.levels_total} level sets` : '';
+  const eta = progress.eta_seconds != null ? timeLeft(progress.eta_seconds) : '';
+  return { fraction: progress.fraction, detail: [pct, count, eta].filter(Boolean).join(' · ') };
+}
+
 /**
  * Poll the job until it is done.
  * @param {(job: object) => void} onState  called with every state seen

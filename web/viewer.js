@@ -1,6 +1,6 @@
 // Entry point of /view/{id}: wait for the job, load it, extract surfaces in the worker, draw.
 
-import { JobError, jobIdFromLocation, loadJobData, waitForJob } from './loader.js';
+import { JobError, describeJob, jobIdFromLocation, loadJobData, waitForJob } from './loader.js';
 import { readScene, lightSamplePoints, seededRandom } from './scene.js';
 import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from './render.js';
 import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } from './ui.js';
@@ -15,14 +15,6 @@ const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per
 function fail(text, detail = '') {
   showStatus(text, { error: true, detail });
   document.body.dataset.state = 'error';
-}
-
-function describeJob(job) {
-  const p = job.progress ?? {};
-  const pct = p.fraction != null ? `${Math.round(p.fraction * 100)} %` : '';
-  const count = p.total ? `${p.done ?? 0} / ${p.total} level sets` : '';
-  const eta = p.eta_s != null ? `about ${Math.ceil(p.eta_s)} s left` : '';
-  return { fraction: p.fraction ?? 0, detail: [pct, count, eta].filter(Boolean).join(' · ') };
 }
 
 async function main() {
