@@ -40,7 +40,7 @@ router = APIRouter(prefix="/jobs", tags=["jobs"], responses=_ERRORS)
 
 
 @router.post("", status_code=202, response_model=JobCreated, openapi_extra=_UPLOAD_BODY,
-           responses=_UPLOAD_ERRORS, summary="Upload a volume and queue its bake")
+             responses=_UPLOAD_ERRORS, summary="Upload a volume and queue its bake")
 async def create_job(request: Request, response: Response, config: ServiceConfig = Depends(get_config),
                      store: Store = Depends(get_store)) -> JobCreated:
     t0 = time.perf_counter()
@@ -70,8 +70,8 @@ def read_job(rec: JobRecord = Depends(get_job)) -> Job:
 
 
 @router.delete("/{job_id}", status_code=200, response_model=Job | None,
-             responses={204: {"description": "the finished job and its files are deleted"}},
-             summary="Cancel an unfinished job, or delete a finished one with its files (204)")
+               responses={204: {"description": "the finished job and its files are deleted"}},
+               summary="Cancel an unfinished job, or delete a finished one with its files (204)")
 def delete_job(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
     if rec.state in ACTIVE_STATES and store.cancel_job(rec.id):
         return job_view(store.get_job(rec.id))
@@ -85,7 +85,7 @@ def read_log(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store
 
 
 @router.get("/{job_id}/grid.exr", response_class=FileResponse, summary="The baked grid (OpenEXR)",
-          responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
+            responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
 def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
     if rec.state != JobState.done:
         raise ApiError(409, f"the job is {rec.state.value}; its grid exists once it is done")
@@ -99,8 +99,8 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
 
 
 @router.get("/{job_id}/volume", response_class=FileResponse,
-          summary="The normalised float32 volume as .npy, C-order (z, y, x); gzip if accepted",
-          responses={200: {"content": {"application/octet-stream": {}}}})
+            summary="The normalised float32 volume as .npy, C-order (z, y, x); gzip if accepted",
+            responses={200: {"content": {"application/octet-stream": {}}}})
 def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
                      store: Store = Depends(get_store)):
     files = store.files(rec.id)
