@@ -11,7 +11,7 @@ flat grid and walls (frame cost does not depend on the grid's values). Printed p
 - frame time of a view shaded from scratch with GI (hybrid: grid indirect + live direct light
   with shadows of one light set) and with local lighting, and their ratio.
 
-Run: `.venv/bin/python benchmarks/viewer.py [--sizes 64 128 256] [--sweep 16] [--vertices cells|edges|cpu]
+Run: `.venv/bin/python benchmarks/viewer.py [--sizes 64 128 256] [--sweep 16] [--vertices cells|cpu]
 [--browser-args ...]`; on a machine with a GPU, `--browser-args --headless=new --use-angle=vulkan` (or
 the platform's ANGLE backend) times the GPU's own work: the surface's triangle pass and the frames.
 """
@@ -98,7 +98,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256])
     ap.add_argument("--sweep", type=int, default=16, help="isovalues in the timed sweep")
-    ap.add_argument("--vertices", choices=["cells", "edges", "cpu"], default=None,
+    ap.add_argument("--vertices", choices=["cells", "cpu"], default=None,
                     help="where the surface is made (the page's ?vertices=; default: the page's own choice, "
                          "cells on a GPU, cpu on a CPU rasteriser such as SwiftShader)")
     ap.add_argument("--browser-args", nargs="*", default=None,

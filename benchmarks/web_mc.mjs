@@ -2,16 +2,15 @@
 // field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
-//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2e,pool2c] [sweep=16] [sweeps=3]
+//        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2c] [sweep=16] [sweeps=3]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
 //
-// Node mode prints, per volume, size, isovalue and engine (js, wasm, 'wasm-e': wasm in edge mode,
-// vertices as edge ids, and 'js-c', 'wasm-c': the cut cells only, extractCells, whose triangles the
-// GPU makes; their vertices column is the cut cells): triangles, vertices, the best CPU ms of
+// Node mode prints, per volume, size, isovalue and engine (js, wasm, and 'js-c', 'wasm-c': the cut
+// cells only, extractCells, whose triangles the GPU makes; their vertices column is the cut cells): triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
 // extraction (so a busy spell of the machine hits them all), and js/this is the ratio of js's best
@@ -22,9 +21,8 @@
 // turns round by round: 'wasm' (one mc-worker.js, wasm engine), 'js' (the same worker kept to
 // mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N
 // with slabs re-cut per isovalue to split its active bricks evenly, outside the timings: what
-// such balancing could gain at best), and any of these with a trailing 'e' (e.g. 'pool2e'): the
-// same in edge mode, vertices as edge ids for the GPU to place (its placement runs per frame, not
-// in this round trip), or 'c' (e.g. 'pool2c', the viewer's default): cut cells only, their
+// such balancing could gain at best), and any of these with a trailing 'c' (e.g. 'pool2c', the
+// viewer's default on a GPU): cut cells only, their
 // triangles made on the GPU (CellTriangles) after the round trip, which ends once the cells are
 // uploaded and the drawing issued; 'make' is then the wait for those triangles (a one-float
 // readback), here made by SwiftShader on these same two CPU cores, not by a GPU. Prints best and median wall ms, the upload's and each slab's
@@ -115,7 +113,7 @@ function cpuMs(f) {
 }
 
 function timeNode(sizes, repeats) {
-  const engines = [['js', js], ['js-c', js], ['wasm', wasm], ['wasm-e', wasm], ['wasm-c', wasm]];
+  const engines = [['js', js], ['js-c', js], ['wasm', wasm], ['wasm-c', wasm]];
   console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/this  index js/this');
   for (const make of [headVolume, heavyVolume]) {
     for (const n of sizes) {
@@ -128,7 +126,7 @@ function timeNode(sizes, repeats) {
       const mesh = {};
       const run = (name, e, iso) => {
         mesh[name] = name.endsWith('-c') ? e.extractCells(vol.data, vol.dims, iso, index[name], mesh[name])
-          : e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name], undefined, { edges: name === 'wasm-e' });
+          : e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name]);
       };
       for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
@@ -228,13 +226,12 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
     return cuts.slice(0, -1).map((k, p) => [k, cuts[p + 1]]);
   };
   const make = (name) => {
-    const [, kind, workers, balanced, form] = /^(wasm|js|pool(\d+))(b?)([ec]?)$/.exec(name) || [];
+    const [, kind, workers, balanced, form] = /^(wasm|js|pool(\d+))(b?)(c?)$/.exec(name) || [];
     if (!kind) throw new Error(`unknown target ${name}`);
-    const edges = form === 'e';
     const cells = form === 'c';
     const worker = !workers ? new Worker(kind === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
       : new MeshPool('/web/mc-worker.js', { workers: Number(workers) });
-    return { name, worker, balanced: !!balanced, edges, cells, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
+    return { name, worker, balanced: !!balanced, cells, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
       rounds: [], first: null };
   };
   const ts = targets.map(make);
@@ -252,7 +249,7 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
   // process to take the buffers), hand the buffers back.
   const round = async (t, iso) => {
     const t0 = performance.now();
-    const m = await ask(t, { type: 'extract', iso, id: 0, edges: t.edges, cells: t.cells });
+    const m = await ask(t, { type: 'extract', iso, id: 0, cells: t.cells });
     const t1 = performance.now();
     const parts = m.parts ?? [m];
     if (t.cells) cellTriangles.fill(t.gpu, parts, iso);
@@ -360,7 +357,7 @@ async function main() {
   const args = process.argv.slice(2);
   if (args[0] === '--chromium') {
     const sizes = (args[1] || '64,128,256').split(',').map(Number);
-    const targets = (args[3] || 'wasm,pool2,pool2e,pool2c').split(',');
+    const targets = (args[3] || 'wasm,pool2,pool2c').split(',');
     await timeChromium(sizes, Number(args[2] || 10), targets, Number(args[4] || 16), Number(args[5] || 3));
   } else {
     timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));

@@ -176,14 +176,13 @@ def test_a_pool_of_slab_workers_gives_the_single_workers_surface_in_firefox(fire
 
 
 def test_surfaces_made_on_the_gpu_draw_the_cpu_surface_in_firefox(firefox, baked_job):
-    """?vertices=cells (cut cells, triangles made by transform feedback) and ?vertices=edges (edge
-    ids placed by the vertex shaders) in Firefox's WebGL2: the CPU mesh's triangles and pictures,
-    lit locally and with GI."""
+    """?vertices=cells (cut cells, triangles made by transform feedback) in Firefox's WebGL2: the
+    CPU mesh's triangles and pictures, lit locally and with GI."""
     url, job_id = baked_job
     isovalues = firefox.evaluate("window.illumgrid.isovalues")
     c = 0.5 * (isovalues[0] + isovalues[-1])
     seen = {}
-    for vertices in ("cpu", "cells", "edges"):
+    for vertices in ("cpu", "cells"):
         firefox.navigate(f"{url}/view/{job_id}?token={TOKEN}&frames=1&workers=2&vertices={vertices}")
         firefox.wait_for("document.body.dataset.ready === '1'", timeout=60)
         firefox.call("async (c) => { await window.illumgrid.setIsovalue(c); await window.illumgrid.setMode('local'); }", c)
@@ -195,7 +194,7 @@ def test_surfaces_made_on_the_gpu_draw_the_cpu_surface_in_firefox(firefox, baked
         assert not firefox.errors(), f"{vertices}: console errors in Firefox: {firefox.errors()}"
     (n_cpu, cpu), *gpu = seen.values()
     assert n_cpu > 0
-    for vertices, (n, image) in zip(("cells", "edges"), gpu):
+    for vertices, (n, image) in zip(("cells",), gpu):
         assert n == n_cpu, f"{vertices}: {n} triangles, the CPU mesh {n_cpu}"
         off = (np.abs(image - cpu).max(axis=2) > 12).mean()
         assert off < 0.002, f"{vertices}: {off:.2%} of pixels differ from the CPU surface's"

@@ -743,52 +743,6 @@ def test_mesh_pool_cuts_the_slabs_it_is_given_and_refuses_unaligned_ones():
     assert got["refused"] == "RangeError", "slabs starting off a brick layer should be refused"
 
 
-GPU_PLACEMENT_SCRIPT = """async ([values, dims, spacing, origin, isovalues]) => {
-  const { buildIndex, extract } = await import('/mc.js');
-  const { placeEdgeVertices } = await import('/render.js');
-  const gl = document.createElement('canvas').getContext('webgl2');
-  const data = new Float32Array(values);
-  const volume = { data, dims, spacing, origin };
-  const index = buildIndex(data, dims);
-  return isovalues.map((iso) => {
-    const full = extract(data, dims, spacing, origin, iso, index);
-    const cpu = { positions: Array.from(full.positions), normals: Array.from(full.normals) };
-    const edges = extract(data, dims, spacing, origin, iso, index, undefined, undefined, { edges: true }).edges;
-    const gpu = placeEdgeVertices(gl, volume, edges, iso);
-    return { cpu, gpu: { positions: Array.from(gpu.positions), normals: Array.from(gpu.normals) } };
-  });
-}"""
-
-
-@pytest.mark.browser
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
-def test_the_gpu_places_edge_mode_vertices_and_normals_where_mc_js_puts_them():
-    # render.js's EDGE_VERTEX_GLSL, read back by transform feedback: positions and normals from
-    # edge ids and the volume texture, against mc.js's own (double arithmetic) on the same mesh;
-    # anisotropic spacing and an offset origin, and a surface cut by the border (one-sided
-    # differences there).
-    cases = {"folded": (volumes()["folded"], [0.5, -0.5])}
-    s = volumes()["sphere"]
-    cases["cut by the border"] = (Volume(s.values + 8, s.spacing, s.origin), [4.0])
-    with chromium_page() as page:
-        for what, (v, isos) in cases.items():
-            got = page.evaluate(GPU_PLACEMENT_SCRIPT, [v.values.ravel().tolist(), list(v.shape_xyz), list(v.spacing),
-                                                       list(v.origin), isos])
-            for c, r in zip(isos, got):
-                cpu_p, gpu_p = (np.reshape(r[k]["positions"], (-1, 3)) for k in ("cpu", "gpu"))
-                cpu_n, gpu_n = (np.reshape(r[k]["normals"], (-1, 3)) for k in ("cpu", "gpu"))
-                assert len(gpu_p) == len(cpu_p) > 100
-                on_border = np.any(np.isclose(cpu_p, np.asarray(v.origin)) |
-                                   np.isclose(cpu_p, np.asarray(v.origin) + (np.asarray(v.shape_xyz) - 1) * v.spacing), axis=1)
-                if what == "cut by the border":
-                    assert on_border.sum() > 20, "the border case must put vertices on the border"
-                err = np.abs(gpu_p - cpu_p).max() / max(v.spacing)
-                assert err < 1e-5, f"{what} c={c}: GPU positions off by {err:.2e} of a cell"
-                angle = np.arccos(np.clip(np.sum(gpu_n * cpu_n, axis=1), -1, 1))
-                assert np.allclose(np.linalg.norm(gpu_n, axis=1), 1, atol=1e-5)
-                assert angle.max() < 1e-3, f"{what} c={c}: a GPU normal is {angle.max():.2e} rad off"
-
-
 CELL_TRIANGLES_SCRIPT = """async ([values, dims, spacing, origin, isovalues, slabs]) => {
   const { buildIndex, extract } = await import('/mc.js');
   const wasm = await import('/mc-wasm.js');

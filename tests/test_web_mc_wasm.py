@@ -33,8 +33,8 @@ pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not ins
 
 def run_both(volume: Volume, isovalues, tmp: Path, slab=None, sample_base=0) -> dict:
     """Extract every isovalue with both engines; {'js': [Mesh], 'wasm': [Mesh], 'summary': ...}.
-    Each extraction is also made in edge mode (sampleBase `sample_base`): `<engine>_<n>.edges.u32`
-    and `.edge_indices.u32` under `tmp`."""
+    The cut cells of each (sampleBase `sample_base`) are `<engine>_<n>.cells.u32` and `.cases.u8`
+    under `tmp`."""
     summary = run_node(COMPARE, volume, isovalues, tmp, slab, sampleBase=sample_base)
     out = {"summary": summary}
     for engine in ("js", "wasm"):
@@ -99,44 +99,6 @@ def test_surfaces_cut_by_the_border_thin_volumes_and_plateaus_match_js(tmp_path)
         assert all(len(m.faces) > 0 for m in got["wasm"]), f"{what}: an empty mesh tests nothing"
 
 
-def edge_positions(volume: Volume, edges: np.ndarray, sample_base: int, c: float):
-    """World xyz of the vertices named by edge ids 3 (sample_base + s) + axis, placed where the
-    volume, linear along each edge, equals c (in double); and whether every edge is cut."""
-    W, H, _ = volume.shape_xyz
-    s = edges.astype(np.int64) // 3 - sample_base
-    axis = edges.astype(np.int64) % 3
-    f = volume.values.ravel().astype(np.float64)
-    step = np.array([1, W, W * H])[axis]
-    f0, f1 = f[s], f[s + step]
-    ijk = np.stack([s % W, (s // W) % H, s // (W * H)], axis=1).astype(np.float64)
-    ijk[np.arange(len(s)), axis] += (c - f0) / (f1 - f0)
-    return np.asarray(volume.origin) + ijk * np.asarray(volume.spacing), bool(np.all((f0 > c) != (f1 > c)))
-
-
-@pytest.mark.parametrize("case", ["folded", "cut by the border", "slab"])
-def test_edge_mode_names_the_cut_edge_of_every_vertex_of_the_mesh(tmp_path, case):
-    # Edge mode gives each vertex as its cut edge (for the GPU to place): both engines the same
-    # ids, the full mesh's triangles, and ids that put every vertex where the full mesh has it.
-    v = volumes()["sphere"] if case == "cut by the border" else volumes()["folded"]
-    if case == "cut by the border":
-        v = Volume(v.values + 8, v.spacing, v.origin)
-    slab = [8, 20] if case == "slab" else None
-    base = 5 * v.shape_xyz[0] * v.shape_xyz[1] if case == "slab" else 0
-    isos = [0.0, 4.0] if case == "cut by the border" else [0.5, -0.5]
-    got = run_both(v, isos, tmp_path, slab=slab, sample_base=base)
-    for n, (c, full) in enumerate(zip(isos, got["js"])):
-        read = lambda engine, part: np.fromfile(tmp_path / f"{engine}_{n}.{part}.u32", np.uint32)  # noqa: E731
-        edges, faces = read("js", "edges"), read("js", "edge_indices").reshape(-1, 3)
-        np.testing.assert_array_equal(read("wasm", "edges"), edges, err_msg=f"{case} c={c}: the engines' edge ids differ")
-        np.testing.assert_array_equal(read("wasm", "edge_indices").reshape(-1, 3), faces)
-        np.testing.assert_array_equal(faces, full.faces, err_msg=f"{case} c={c}: edge mode changed the triangles")
-        summary = got["summary"]["wasm"]["meshes"][n]["edgeMode"]
-        assert summary == {"vertexCount": len(full.positions), "positions": 0} and len(edges) > 100
-        positions, all_cut = edge_positions(v, edges, base, c)
-        assert all_cut, f"{case} c={c}: an edge id names an edge the surface does not cut"
-        np.testing.assert_allclose(positions, full.positions, rtol=0, atol=1e-5 * float(np.max(v.spacing)))
-
-
 def cut_cells(volume: Volume, c: float, k_range) -> dict[int, int]:
     """{corner-0 sample index: case code} of every cell with k in k_range that f = c cuts (numpy)."""
     f = volume.values > c                                   # (z, y, x), inside
@@ -181,7 +143,7 @@ def test_cut_cells_are_every_cut_cell_with_its_case_by_triangle_count(tmp_path, 
         np.testing.assert_array_equal(per_cell, np.repeat(np.arange(1, 6), counts))
 
 
-def test_edge_ids_that_would_pass_32_bits_are_refused():
+def test_cell_ids_that_would_pass_32_bits_are_refused():
     script = """
       import * as js from './web/mc.js';
       import * as wasm from './web/mc-wasm.js';
@@ -189,11 +151,11 @@ def test_edge_ids_that_would_pass_32_bits_are_refused():
       const out = [];
       for (const e of [js, wasm]) {
         const idx = e.buildIndex(volume, [3, 3, 3]);
-        const top = Math.floor(2 ** 32 / 3) - 27;  // the largest base whose ids all fit 32 bits
+        const top = 2 ** 32 - 27;  // the largest base whose sample ids all fit 32 bits
         for (const sampleBase of [top, top + 1, -1, 0.5]) {
           try {
-            const m = e.extract(volume, [3, 3, 3], [1, 1, 1], [0, 0, 0], 13.5, idx, undefined, undefined, { edges: true, sampleBase });
-            out.push(m.edges.every((id) => id >= 3 * top && id < 2 ** 32) && m.vertexCount > 0 ? 'ok' : 'wrapped ids');
+            const c = e.extractCells(volume, [3, 3, 3], 13.5, idx, undefined, undefined, { sampleBase });
+            out.push(c.cells.every((id) => id >= top && id < 2 ** 32) && c.cellCount > 0 ? 'ok' : 'wrapped ids');
           } catch (err) { out.push(err.name + ': ' + err.message); }
         }
       }

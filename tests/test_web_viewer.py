@@ -392,13 +392,12 @@ def test_page_with_a_pool_of_slab_workers_draws_the_single_workers_surface(brows
 
 def test_surfaces_made_on_the_gpu_draw_the_cpu_meshs_picture(browser, fake_service):
     """Cut cells from a pool of 2 slab workers, triangles made on the GPU from the volume texture
-    (the default on a GPU), an indexed mesh of edge ids with vertices placed on the GPU, and
-    positions and normals from one worker (the default on SwiftShader, a CPU rasteriser): the
-    same triangles and, lit locally or with GI, the same picture."""
+    (the default on a GPU), and positions and normals from one worker (the default on
+    SwiftShader, a CPU rasteriser): the same triangles and, lit locally or with GI, the same
+    picture."""
     pages = {}
     try:
-        for name, query in (("cells", "workers=2&vertices=cells"), ("edges", "workers=2&vertices=edges"),
-                            ("cpu", "workers=1")):
+        for name, query in (("cells", "workers=2&vertices=cells"), ("cpu", "workers=1")):
             page, errors = open_page(browser, fake_service["url"] + f"/view/done1?frames=1&{query}")
             page.wait_for_selector("body[data-ready='1']", timeout=60_000)
             pages[name] = (page, errors)
@@ -414,12 +413,11 @@ def test_surfaces_made_on_the_gpu_draw_the_cpu_meshs_picture(browser, fake_servi
                     page.evaluate(f"window.illumgrid.setMode('{mode}')")
                     images[name, mode] = canvas_pixels(page).astype(int)
                 images[name, "triangles"] = page.evaluate("window.illumgrid.state().triangles")
-            assert images["cells", "triangles"] == images["edges", "triangles"] == images["cpu", "triangles"] > 0
+            assert images["cells", "triangles"] == images["cpu", "triangles"] > 0
             assert np.abs(images["cpu", "hybrid"] - images["cpu", "local"]).mean() > 5
-            for name in ("cells", "edges"):
-                for mode in ("local", "hybrid"):
-                    off = (np.abs(images[name, mode] - images["cpu", mode]).max(axis=2) > 12).mean()
-                    assert off < 0.002, f"iso {iso}, {mode}: {off:.2%} of pixels differ between {name} and CPU vertices"
+            for mode in ("local", "hybrid"):
+                off = (np.abs(images["cells", mode] - images["cpu", mode]).max(axis=2) > 12).mean()
+                assert off < 0.002, f"iso {iso}, {mode}: {off:.2%} of pixels differ between cells and CPU vertices"
         for name, (_, errors) in pages.items():
             assert not errors, f"{name}: {errors}"
     finally:

@@ -17,14 +17,13 @@
  *       the workers' engine ('wasm' or 'js', see mc-worker.js; 'mixed' if they differ) and
  *       engineNote the first worker's note on why wasm did not load (undefined with 'wasm').
  *
- *   page -> pool  {type: 'extract', iso, id, edges?, cells?}
+ *   page -> pool  {type: 'extract', iso, id, cells?}
  *   pool -> page  {type: 'mesh', id, iso, parts, positions, normals, indices, vertexCount,
  *                  triangleCount, ms, workerMs, engine}
  *       parts: each slab's mesh as its worker sent it, {positions, normals, indices, vertexCount,
- *       triangleCount}, with `edges` in edge mode (each slab's edge ids count the samples of the
- *       whole volume: the pool gives each worker its slab's `sampleBase`, see mc-worker.js), or
- *       with `cells` {cells, cases, counts, cellCount, triangleCount} (the same, for cells),
- *       from the lowest z, each part's indices counting its own vertices (a page
+ *       triangleCount}, or with `cells` {cells, cases, counts, cellCount, triangleCount} (each
+ *       slab's cells count the samples of the whole volume: the pool gives each worker its slab's
+ *       `sampleBase`, see mc-worker.js), from the lowest z, each part's indices counting its own vertices (a page
  *       can upload the parts as they are and draw each with its attributes offset to its first
  *       vertex: no copy on the page's thread). positions / normals / indices: the parts merged
  *       into one mesh (world xyz, normals along -grad f, counter-clockwise seen from outside),
@@ -53,7 +52,7 @@
  */
 
 /** The arrays a mesh reply of mc-worker.js may carry (see its 'mesh' and 'recycle' messages). */
-const MESH_ARRAYS = ['positions', 'normals', 'edges', 'indices', 'cells', 'cases'];
+const MESH_ARRAYS = ['positions', 'normals', 'indices', 'cells', 'cases'];
 
 /**
  * The buffers of the arrays of meshes (worker replies or a pool reply's parts) worth
@@ -222,7 +221,7 @@ export class MeshPool extends EventTarget {
     }
     const workers = Array.from({ length: this._active }, (_, p) => p);
     this._queue({ kind: 'extract', id: m.id, iso: m.iso, left: workers.length, workers, parts: [], t0: performance.now() });
-    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id, edges: !!m.edges, cells: !!m.cells });
+    for (const p of workers) this._workers[p].postMessage({ type: 'extract', iso: m.iso, id: m.id, cells: !!m.cells });
   }
 
   _recycle(m) {
@@ -276,7 +275,7 @@ export class MeshPool extends EventTarget {
   _emitMesh(request) {
     const parts = request.parts.map((m) => ({
       positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount,
-      triangleCount: m.triangleCount, ...(m.edges ? { edges: m.edges } : {}),
+      triangleCount: m.triangleCount,
       ...(m.cells ? { cells: m.cells, cases: m.cases, counts: m.counts, cellCount: m.cellCount } : {}),
     }));
     let merged = null;
@@ -286,7 +285,6 @@ export class MeshPool extends EventTarget {
       get positions() { return whole().positions; },
       get normals() { return whole().normals; },
       get indices() { return whole().indices; },
-      get edges() { return whole().edges; },
       vertexCount: parts.reduce((n, m) => n + m.vertexCount, 0),
       triangleCount: parts.reduce((n, m) => n + m.triangleCount, 0),
       ms: performance.now() - request.t0, workerMs: request.parts.map((m) => m.ms),
@@ -305,24 +303,21 @@ function engineOf(replies) {
 }
 
 /**
- * One mesh from the slabs' meshes, in order: positions, normals and edges (in edge mode)
- * concatenated, each part's indices offset by the vertex count before it.
+ * One mesh from the slabs' meshes, in order: positions and normals concatenated, each part's indices offset by the vertex count before it.
  *
  * Parameters
  * ----------
  * parts : array of {positions: Float32Array (3n), normals: Float32Array (3n), indices: Uint32Array (3m),
- *   vertexCount: n, edges?: Uint32Array (n)}
+ *   vertexCount: n}
  *
  * Returns
  * -------
- * {positions, normals, indices, vertexCount, triangleCount, edges (in edge mode)}
+ * {positions, normals, indices, vertexCount, triangleCount}
  */
 export function mergeMeshes(parts) {
-  const edgeMode = parts.every((m) => m.edges);
   if (parts.length === 1) {
     const [m] = parts;
-    return { positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount, triangleCount: m.triangleCount,
-      ...(edgeMode ? { edges: m.edges } : {}) };
+    return { positions: m.positions, normals: m.normals, indices: m.indices, vertexCount: m.vertexCount, triangleCount: m.triangleCount };
   }
   let nv = 0;
   let ni = 0;
@@ -330,22 +325,18 @@ export function mergeMeshes(parts) {
     nv += m.vertexCount;
     ni += m.indices.length;
   }
-  const positions = new Float32Array(edgeMode ? 0 : 3 * nv);
-  const normals = new Float32Array(edgeMode ? 0 : 3 * nv);
-  const edges = edgeMode ? new Uint32Array(nv) : undefined;
+  const positions = new Float32Array(3 * nv);
+  const normals = new Float32Array(3 * nv);
   const indices = new Uint32Array(ni);
   let v = 0;
   let i = 0;
   for (const m of parts) {
-    if (edgeMode) edges.set(m.edges, v);
-    else {
-      positions.set(m.positions, 3 * v);
-      normals.set(m.normals, 3 * v);
-    }
+    positions.set(m.positions, 3 * v);
+    normals.set(m.normals, 3 * v);
     const src = m.indices;
     for (let q = 0; q < src.length; q++) indices[i + q] = src[q] + v;
     v += m.vertexCount;
     i += src.length;
   }
-  return { positions, normals, indices, vertexCount: nv, triangleCount: ni / 3, ...(edgeMode ? { edges } : {}) };
+  return { positions, normals, indices, vertexCount: nv, triangleCount: ni / 3 };
 }

@@ -138,51 +138,44 @@ function grow(array, needed) {
  *
  * Parameters
  * ----------
- * volume, dims, spacing, origin, iso, index, out, slab, options : as extract in mc.js (`index`
+ * volume, dims, spacing, origin, iso, index, out, slab : as extract in mc.js (`index`
  *   from this module's buildIndex or from mc.js's, for this volume).
  *
  * Returns
  * -------
  * { positions: Float32Array (3n, world xyz), normals: Float32Array (3n, unit, along -grad f),
  *   indices: Uint32Array (3m, counter-clockwise seen from outside), vertexCount: n, triangleCount: m,
- *   buffers }, in edge mode `edges` (Uint32Array (n)) in place of positions and normals: views
- *   of `buffers` (plain, transferable ArrayBuffers), valid until the next extraction into the
- *   same `out`.
+ *   buffers }: views of `buffers` (plain, transferable ArrayBuffers), valid until the next
+ *   extraction into the same `out`.
  *
  * Raises
  * ------
  * VolumeShapeError if the volume, dims, spacing, index or slab disagree.
  * WasmMemoryError (a RangeError) if linear memory cannot grow to hold the mesh.
  */
-export function extract(volume, dims, spacing, origin, iso, index, out, slab, options) {
-  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab, options);
-  const edgeMode = !!options?.edges;
+export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
+  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab);
   const result = out || {};
   const buffers = result.buffers ||
-    { positions: new Float32Array(0), normals: new Float32Array(0), edges: new Uint32Array(0), indices: new Uint32Array(0) };
+    { positions: new Float32Array(0), normals: new Float32Array(0), indices: new Uint32Array(0) };
   result.buffers = buffers;
   let nv = 0;
   let ni = 0;
   if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
     ensureResident(volume, dims, index);
     const status = wasm.mc_extract(iso, floatAtOrBelow(iso), spacing[0], spacing[1], spacing[2],
-      origin[0], origin[1], origin[2], kStart, kEnd, edgeMode ? 1 : 0, options?.sampleBase ?? 0);
+      origin[0], origin[1], origin[2], kStart, kEnd);
     if (status !== 0) throw new WasmMemoryError(`no room in WebAssembly memory for the mesh of isovalue ${iso}`);
     nv = wasm.mc_vertex_count();
     ni = wasm.mc_index_count();
-    if (edgeMode) {
-      buffers.edges = grow(buffers.edges, nv);
-      buffers.edges.set(new Uint32Array(wasm.memory.buffer, wasm.mc_edges(), nv));
-    } else {
-      buffers.positions = grow(buffers.positions, 3 * nv);
-      buffers.normals = grow(buffers.normals, 3 * nv);
-      buffers.positions.set(f32(wasm.mc_positions(), 3 * nv));
-      buffers.normals.set(f32(wasm.mc_normals(), 3 * nv));
-    }
+    buffers.positions = grow(buffers.positions, 3 * nv);
+    buffers.normals = grow(buffers.normals, 3 * nv);
+    buffers.positions.set(f32(wasm.mc_positions(), 3 * nv));
+    buffers.normals.set(f32(wasm.mc_normals(), 3 * nv));
     buffers.indices = grow(buffers.indices, ni);
     buffers.indices.set(new Uint32Array(wasm.memory.buffer, wasm.mc_indices(), ni));
   }
-  return meshResult(result, buffers, nv, ni, edgeMode);
+  return meshResult(result, buffers, nv, ni);
 }
 
 /**

@@ -11,20 +11,17 @@
  *       the volume. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
  *       [kStart, kEnd) of this volume (kStart a multiple of 4; see extract() in mc.js), as the
  *       workers of a MeshPool (mc-pool.js) do; optional `sampleBase`: the samples before this
- *       volume's first in the page's whole volume (a slab's offset, for edge ids).
+ *       volume's first in the page's whole volume (a slab's offset, for cut cells).
  *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max], engine}
  *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample;
  *       engine: 'wasm' (mc-wasm.js) or 'js' (mc.js), whichever extracts; with 'js', engineNote says
  *       why the wasm engine did not load.
  *
- *   page -> worker  {type: 'extract', iso: number, id, edges?: boolean}
+ *   page -> worker  {type: 'extract', iso: number, id}
  *   worker -> page  {type: 'mesh', id, iso, positions: Float32Array (3n, world xyz),
  *                    normals: Float32Array (3n, unit, along -grad f, out of f > iso),
  *                    indices: Uint32Array (3m, counter-clockwise seen from outside),
  *                    vertexCount: n, triangleCount: m, ms, engine}
- *       With `edges`, the mesh comes as `edges: Uint32Array (n)`, each vertex's cut edge
- *       3 (sampleBase + sample) + axis (see extract in mc.js), and empty positions and normals:
- *       for a page that places the vertices on the GPU from its own copy of the volume.
  *
  *   page -> worker  {type: 'extract', iso: number, id, cells: true}
  *   worker -> page  {type: 'mesh', id, iso, cells: Uint32Array (n), cases: Uint8Array (n),
@@ -35,7 +32,7 @@
  *       transferred, not copied (`array.buffer` may be longer than the view); ms is the extraction
  *       time in milliseconds. Requests are answered one by one, in order.
  *
- *   page -> worker  {type: 'recycle', positions, normals, edges, indices, cells, cases}   (or {type: 'recycle', parts: [m]})
+ *   page -> worker  {type: 'recycle', positions, normals, indices, cells, cases}   (or {type: 'recycle', parts: [m]})
  *       Optional, no reply: hands a mesh's arrays back once the page is done with them (uploaded to
  *       the GPU), transferring their buffers, so the next extraction writes into them instead of
  *       into freshly allocated memory (any of the arrays may be left out).
@@ -60,7 +57,7 @@ let volume = null; // {data, dims, spacing, origin, index}
 let mesh; // the last extraction's result; its buffers are replaced after each reply
 /** A mesh's arrays by name, and their types. */
 const ARRAYS = {
-  positions: Float32Array, normals: Float32Array, edges: Uint32Array, indices: Uint32Array, cells: Uint32Array, cases: Uint8Array,
+  positions: Float32Array, normals: Float32Array, indices: Uint32Array, cells: Uint32Array, cases: Uint8Array,
 };
 let cellsOut; // the last extractCells result; its buffers.all arrays are replaced after each reply
 let cellsSent = null; // {cells, cases} lengths of the cell arrays last transferred
@@ -128,15 +125,13 @@ function onExtract(m) {
     sentSizes = null;
   }
   const t0 = performance.now();
-  const edges = !!m.edges;
-  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab, { edges, sampleBase: v.sampleBase });
+  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
   const ms = performance.now() - t0;
   const { positions, normals, indices } = mesh;
   const b = mesh.buffers;
-  // Only the arrays this mesh uses travel; the others stay for the next extraction.
-  const names = edges ? ['edges', 'indices'] : ['positions', 'normals', 'indices'];
+  const names = ['positions', 'normals', 'indices'];
   self.postMessage({
-    type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices, ...(edges ? { edges: mesh.edges } : {}),
+    type: 'mesh', id: m.id, iso: m.iso, positions, normals, indices,
     vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount, ms, engine,
   }, names.map((name) => b[name].buffer));
   sentSizes = Object.fromEntries(names.map((name) => [name, b[name].length]));

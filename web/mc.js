@@ -307,7 +307,6 @@ function createBuffers() {
   return {
     positions: new Float32Array(0),
     normals: new Float32Array(0),
-    edges: new Uint32Array(0), // edge mode: each vertex's cut edge (see extract)
     indices: new Uint32Array(0),
     edgeIds: new Uint32Array(0), // vertex id per (ring plane, j, i, axis)
     rowBits: new Int32Array(ROW * ROW), // sign words of a brick's sample rows, (k, j)
@@ -348,9 +347,9 @@ export function checkExtract(volume, dims, spacing, origin, index, slab, options
       `${BRICK} and 0 <= kStart <= kEnd <= ${D - 1}`);
   }
   const sampleBase = options?.sampleBase ?? 0;
-  if (!(Number.isInteger(sampleBase) && sampleBase >= 0 && 3 * (sampleBase + W * H * D) <= 2 ** 32)) {
-    throw new VolumeShapeError(`sampleBase ${sampleBase} must be a whole number >= 0 with 3 (sampleBase + ` +
-      `${W * H * D} samples) <= 2^32, so that every edge id fits 32 bits`);
+  if (!(Number.isInteger(sampleBase) && sampleBase >= 0 && sampleBase + W * H * D <= 2 ** 32)) {
+    throw new VolumeShapeError(`sampleBase ${sampleBase} must be a whole number >= 0 with sampleBase + ` +
+      `${W * H * D} samples <= 2^32, so that every cell's sample index fits 32 bits`);
   }
   return [kStart, kEnd];
 }
@@ -371,27 +370,20 @@ export function checkExtract(volume, dims, spacing, origin, index, slab, options
  *   [0, D - 1]); kStart a multiple of BRICK. For workers that split a volume by z slabs: a slab
  *   makes its own vertices on plane kEnd, so the next slab's mesh repeats them (same positions and
  *   normals) instead of sharing them.
- * options : optional {edges: boolean, sampleBase: number}. With `edges`, each vertex is given as
- *   its cut edge instead of a position and normal: the Uint32 `3 (sampleBase + v) + axis` for the
- *   edge from sample v (C-order index, i + W (j + H k)) to its neighbour along axis (0 x, 1 y,
- *   2 z), for a GPU to place the vertex and take its normal from the volume itself (render.js's
- *   EDGE_VERTEX_GLSL); `sampleBase` (default 0) counts the samples before this volume's first in
- *   the one the GPU holds (a slab's offset). Same vertices in the same order, same indices.
  *
  * Returns
  * -------
  * { positions: Float32Array (3n, world xyz), normals: Float32Array (3n, unit, world xyz, along
  *   -grad f), indices: Uint32Array (3m, counter-clockwise seen from outside), vertexCount: n,
- *   triangleCount: m, buffers }; in edge mode `edges`: Uint32Array (n) and empty positions and
- *   normals. The arrays are views of `buffers`, valid until the next extraction into the same
- *   `out`.
+ *   triangleCount: m, buffers }. The arrays are views of `buffers`, valid until the next
+ *   extraction into the same `out`.
  *
  * Raises
  * ------
  * VolumeShapeError if the volume, dims, spacing, index or slab disagree.
  */
-export function extract(volume, dims, spacing, origin, iso, index, out, slab, options) {
-  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab, options);
+export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
+  const [kStart, kEnd] = checkExtract(volume, dims, spacing, origin, index, slab);
   const [W, H, D] = dims;
   const result = out || {};
   const buffers = result.buffers || createBuffers();
@@ -408,14 +400,13 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab, op
     sx: spacing[0], sy: spacing[1], sz: spacing[2], ox: origin[0], oy: origin[1], oz: origin[2],
     hx: 0.5 / spacing[0], hy: 0.5 / spacing[1], hz: 0.5 / spacing[2], // central-difference factors
     gradients: new Float64Array(6),
-    edgeMode: !!options?.edges, sampleBase: options?.sampleBase ?? 0,
   };
   let nv = 0;
   let ni = 0;
   if (iso < index.hi && iso >= index.lo && kEnd > kStart) {
     [nv, ni] = extractBricks(pass, index, buffers, kStart, kEnd);
   }
-  return meshResult(result, buffers, nv, ni, pass.edgeMode);
+  return meshResult(result, buffers, nv, ni);
 }
 
 /** A cut cell makes 1 to CELL_BUCKETS triangles; extractCells lists the cells by that count. */
@@ -433,7 +424,8 @@ export const CELL_BUCKETS = 5;
  * ----------
  * volume, dims, iso, index, slab : as extract()
  * out : optional, a previous result of extractCells; its buffers are reused and it is returned
- * options : optional {sampleBase: number} as extract()'s (3 (sampleBase + W H D) <= 2^32)
+ * options : optional {sampleBase: number}, the samples before this volume's first in the one the
+ *   GPU holds (a slab's offset; sampleBase + W H D <= 2^32)
  *
  * Returns
  * -------
@@ -522,15 +514,12 @@ export function cellsResult(result, counts, cellsOf, casesOf) {
 }
 
 /**
- * Point `result` at the first `nv` vertices and `ni` indices of `buffers` (views, no copies):
- * positions and normals, or with `edgeMode` edges (and empty positions and normals). Shared by
- * both engines' extract().
+ * Point `result` at the first `nv` vertices and `ni` indices of `buffers` (views, no copies).
+ * Shared by both engines' extract().
  */
-export function meshResult(result, buffers, nv, ni, edgeMode) {
-  result.positions = buffers.positions.subarray(0, edgeMode ? 0 : 3 * nv);
-  result.normals = buffers.normals.subarray(0, edgeMode ? 0 : 3 * nv);
-  if (edgeMode) result.edges = buffers.edges.subarray(0, nv);
-  else delete result.edges;
+export function meshResult(result, buffers, nv, ni) {
+  result.positions = buffers.positions.subarray(0, 3 * nv);
+  result.normals = buffers.normals.subarray(0, 3 * nv);
   result.indices = buffers.indices.subarray(0, ni);
   result.vertexCount = nv;
   result.triangleCount = ni / 3;
@@ -579,8 +568,7 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
   const { hx, hy, hz } = pass;
   const { edgeIds, cellWords, tasks, taskCounts } = buffers;
   const { offsets } = buffers.caseOffsets;
-  let { positions, normals, edges, indices } = buffers;
-  const { edgeMode, sampleBase } = pass;
+  let { positions, normals, indices } = buffers;
   prepareNeighbours(buffers, nbx, nby);
   let nv = 0;
   let ni = 0;
@@ -589,9 +577,7 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
   for (let q = 0; q < bricks; q++) {
     brickAt(buffers.cutList[q], index, W, H, kEnd, box);
     const x0 = box[BOX_X0], x1 = box[BOX_X1], y0 = box[BOX_Y0], y1 = box[BOX_Y1], z0 = box[BOX_Z0], z1 = box[BOX_Z1];
-    if (edgeMode) {
-      if (nv + BRICK_VERTICES > edges.length) buffers.edges = edges = grow(edges, nv + BRICK_VERTICES);
-    } else if (3 * (nv + BRICK_VERTICES) > Math.min(positions.length, normals.length)) {
+    if (3 * (nv + BRICK_VERTICES) > Math.min(positions.length, normals.length)) {
       buffers.positions = positions = grow(positions, 3 * (nv + BRICK_VERTICES));
       buffers.normals = normals = grow(normals, 3 * (nv + BRICK_VERTICES));
     }
@@ -665,17 +651,7 @@ function extractBricks(pass, index, buffers, kStart, kEnd) {
     // (4) The brick's vertices, one loop per edge axis. Central differences need a sample
     // either side of both ends of every edge; bricks on the volume's border take the general
     // path. The gradients are x 2 s (the h factors scale by 1 / 2 s), interpolated to the vertex.
-    // In edge mode a vertex is just its edge's id.
-    if (edgeMode) {
-      const ends = [nx, ny, nz];
-      const base = sampleBase + vBrick;
-      for (let axis = 0; axis < 3; axis++) {
-        for (let q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-          const task = tasks[q];
-          edges[first + (task >> 9)] = 3 * (base + (task & 7) + ((task >> 3) & 7) * W + ((task >> 6) & 7) * WH) + axis;
-        }
-      }
-    } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+    if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
       const px = ox + x0 * sx;
       const py = oy + y0 * sy;
       const pz = oz + z0 * sz;

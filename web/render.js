@@ -169,29 +169,14 @@ vec3 gradientAt(ivec3 p) {
                 sampleAt(ivec3(p.x, p.y, hi.z)) - sampleAt(ivec3(p.x, p.y, lo.z)));
   return d / (vec3(hi - lo) * uVolSpacing);
 }
-void placeOnEdge(ivec3 p0, int axis, bool withNormal, out vec3 pos, out vec3 normal) {
+void placeOnEdge(ivec3 p0, int axis, out vec3 pos, out vec3 normal) {
   ivec3 step = ivec3(axis == 0 ? 1 : 0, axis == 1 ? 1 : 0, axis == 2 ? 1 : 0);
   float f0 = sampleAt(p0), f1 = sampleAt(p0 + step);
   float t = (uIso - f0) / (f1 - f0);
   pos = uVolOrigin + (vec3(p0) + t * vec3(step)) * uVolSpacing;
-  normal = vec3(0.0);
-  if (withNormal) {
-    vec3 g = mix(gradientAt(p0), gradientAt(p0 + step), t);
-    float len2 = dot(g, g);
-    normal = len2 > 0.0 ? -g * inversesqrt(len2) : (f1 > f0 ? -1.0 : 1.0) * vec3(step);
-  }
-}
-`;
-
-// An isosurface vertex given as its cut edge (mc.js's edge mode): aEdge = 3 s + axis names the
-// edge from sample s (C-order index i + W (j + H k)) to its neighbour along axis.
-const EDGE_VERTEX_GLSL = `${VOLUME_GLSL}
-in uint aEdge;
-vec3 aPos;
-vec3 aNormal;
-void edgeVertex(bool withNormal) {
-  uint s = aEdge / 3u;
-  placeOnEdge(sampleCoords(s), int(aEdge - 3u * s), withNormal, aPos, aNormal);
+  vec3 g = mix(gradientAt(p0), gradientAt(p0 + step), t);
+  float len2 = dot(g, g);
+  normal = len2 > 0.0 ? -g * inversesqrt(len2) : (f1 > f0 ? -1.0 : 1.0) * vec3(step);
 }
 `;
 
@@ -219,19 +204,9 @@ void main() {
   int e = int(texelFetch(uCaseEdges, ivec2(q, int(texelFetch(uCodes, at, 0).r)), 0).r);
   int axis = e / 4, n = e - 4 * axis;
   ivec3 off = axis == 0 ? ivec3(0, n & 1, n >> 1) : axis == 1 ? ivec3(n & 1, 0, n >> 1) : ivec3(n & 1, n >> 1, 0);
-  placeOnEdge(sampleCoords(cell) + off, axis, true, vPos, vNormal);
+  placeOnEdge(sampleCoords(cell) + off, axis, vPos, vNormal);
   gl_Position = vec4(0.0, 0.0, 0.0, 1.0);
 }`;
-
-/**
- * A vertex shader that reads `in vec3 aPos` (and `in vec3 aNormal` where `normals`) made to take
- * them from an edge id instead (EDGE_VERTEX_GLSL), for isosurfaces sent in edge mode.
- */
-function edgeVertexShader(vs, normals) {
-  const declared = normals ? 'in vec3 aPos;\nin vec3 aNormal;\n' : 'in vec3 aPos;\n';
-  if (!vs.includes(declared) || !vs.includes('void main() {\n')) throw new Error('vertex shader without aPos/aNormal inputs');
-  return vs.replace(declared, EDGE_VERTEX_GLSL).replace('void main() {\n', `void main() {\n  edgeVertex(${normals});\n`);
-}
 
 /** This context's renderer as the browser names it (the unmasked name where it tells it). */
 export function rendererName(gl) {
@@ -271,8 +246,8 @@ export function volumeTexture(gl, volume) {
   return t;
 }
 
-/** The uniforms of EDGE_VERTEX_GLSL: the volume texture (unit 5), its frame, the isovalue. */
-function bindEdgeUniforms(gl, u, texture, volume, iso) {
+/** The uniforms of VOLUME_GLSL: the volume texture (unit 5), its frame, the isovalue. */
+function bindVolumeUniforms(gl, u, texture, volume, iso) {
   gl.activeTexture(gl.TEXTURE5);
   gl.bindTexture(gl.TEXTURE_3D, texture);
   gl.uniform1i(u.uVolume, 5);
@@ -282,18 +257,7 @@ function bindEdgeUniforms(gl, u, texture, volume, iso) {
   gl.uniform1f(u.uIso, iso);
 }
 
-// Edge-mode vertices captured by transform feedback (placeEdgeVertices).
-const CAPTURE_VS = `#version 300 es
-in vec3 aPos;
-in vec3 aNormal;
-out vec3 vPos;
-out vec3 vNormal;
-void main() {
-  vPos = aPos;
-  vNormal = aNormal;
-  gl_Position = vec4(0.0, 0.0, 0.0, 1.0);
-}`;
-
+// Transform feedback only: nothing is rasterised.
 const CAPTURE_FS = `#version 300 es
 precision highp float;
 out vec4 outColor;
@@ -322,49 +286,6 @@ function readFloats(gl, buffer, length) {
   gl.getBufferSubData(gl.COPY_READ_BUFFER, 0, out);
   gl.bindBuffer(gl.COPY_READ_BUFFER, null);
   return out;
-}
-
-/**
- * Where this GPU puts edge-mode vertices: EDGE_VERTEX_GLSL run over `edges`, read back by
- * transform feedback (to check a GPU's placement against mc.js's positions and normals).
- * @param {WebGL2RenderingContext} gl
- * @param {{data: Float32Array, dims: number[], spacing: number[], origin: number[]}} volume
- * @param {Uint32Array} edges  edge ids of mc.js's edge mode (sampleBase 0 for this volume)
- * @param {number} iso  the isovalue they were extracted at
- * @returns {{positions: Float32Array, normals: Float32Array}} n*3 each, world xyz; normals unit
- * @throws {Error} where the volume does not fit a texture
- */
-export function placeEdgeVertices(gl, volume, edges, iso) {
-  const texture = volumeTexture(gl, volume);
-  if (!texture) throw new Error('the volume does not fit a 3D texture on this GPU');
-  const prog = compile(gl, edgeVertexShader(CAPTURE_VS, true), CAPTURE_FS, ['vPos', 'vNormal']);
-  const n = edges.length;
-  const vao = gl.createVertexArray();
-  const input = gl.createBuffer();
-  gl.bindVertexArray(vao);
-  gl.bindBuffer(gl.ARRAY_BUFFER, input);
-  gl.bufferData(gl.ARRAY_BUFFER, edges, gl.STATIC_DRAW);
-  gl.enableVertexAttribArray(4);
-  gl.vertexAttribIPointer(4, 1, gl.UNSIGNED_INT, 0, 0);
-  const outputs = [0, 1].map(() => {
-    const b = gl.createBuffer();
-    gl.bindBuffer(gl.ARRAY_BUFFER, b);
-    gl.bufferData(gl.ARRAY_BUFFER, 12 * Math.max(n, 1), gl.STREAM_READ);
-    return b;
-  });
-  gl.bindBuffer(gl.ARRAY_BUFFER, null);
-  gl.useProgram(prog.program);
-  bindEdgeUniforms(gl, prog.u, texture, volume, iso);
-  const feedback = gl.createTransformFeedback();
-  capture(gl, feedback, outputs, () => gl.drawArrays(gl.POINTS, 0, n));
-  gl.bindVertexArray(null);
-  const [positions, normals] = outputs.map((b) => readFloats(gl, b, 3 * n));
-  for (const b of [input, ...outputs]) gl.deleteBuffer(b);
-  gl.deleteTransformFeedback(feedback);
-  gl.deleteVertexArray(vao);
-  gl.deleteTexture(texture);
-  gl.deleteProgram(prog.program);
-  return { positions, normals };
 }
 
 /**
@@ -451,7 +372,7 @@ export class CellTriangles {
     if (triangles === 0) return;
     const { program, u } = this.prog;
     gl.useProgram(program);
-    bindEdgeUniforms(gl, u, this.texture, this.volume, iso);
+    bindVolumeUniforms(gl, u, this.texture, this.volume, iso);
     [[this.caseEdges, u.uCaseEdges], [this.cellTex, u.uCells], [this.codeTex, u.uCodes]].forEach(([tex, at], k) => {
       gl.activeTexture(gl.TEXTURE6 + k);
       gl.bindTexture(gl.TEXTURE_2D, tex);
@@ -664,7 +585,6 @@ function compile(gl, vs, fs, varyings) {
   gl.bindAttribLocation(p, 1, 'aNormal');
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
-  gl.bindAttribLocation(p, 4, 'aEdge');
   if (varyings) gl.transformFeedbackVaryings(p, varyings, gl.SEPARATE_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);
@@ -706,16 +626,14 @@ export class GpuMesh {
   }
   /**
    * A mesh in parts, each part's indices counting its own vertices (as slab workers send them):
-   * positions and normals (attributes 0, 1), or in edge mode (parts with `edges`) the Uint32 edge
-   * ids (attribute 4, integer; see EDGE_VERTEX_GLSL), and indices. All parts go into one buffer
-   * per attribute with bufferSubData (no merge copy; the buffers are reused while the mesh fits),
-   * and each part is drawn with its attributes offset to its first vertex. `edgeMode` tells which.
+   * positions and normals (attributes 0, 1) and indices. All parts go into one buffer per
+   * attribute with bufferSubData (no merge copy; the buffers are reused while the mesh fits),
+   * and each part is drawn with its attributes offset to its first vertex.
    */
   setParts(parts) {
     const gl = this.gl;
-    this.edgeMode = parts.length > 0 && parts.every((m) => m.edges);
     this.listCount = 0;
-    const attributes = this.edgeMode ? [[4, 'edges', 1]] : [[0, 'positions', 3], [1, 'normals', 3]];
+    const attributes = [[0, 'positions', 3], [1, 'normals', 3]];
     let nv = 0;
     let ni = 0;
     for (const m of parts) {
@@ -746,13 +664,11 @@ export class GpuMesh {
       if (!this.vaos[p]) this.vaos[p] = gl.createVertexArray();
       gl.bindVertexArray(this.vaos[p]);
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
-      for (const slot of [0, 1, 4]) gl.disableVertexAttribArray(slot);
       for (const [slot, name, size] of attributes) {
         gl.bindBuffer(gl.ARRAY_BUFFER, this.buffers[slot]);
         gl.bufferSubData(gl.ARRAY_BUFFER, 4 * size * v0, m[name]);
         gl.enableVertexAttribArray(slot);
-        if (slot === 4) gl.vertexAttribIPointer(slot, 1, gl.UNSIGNED_INT, 0, 4 * v0);
-        else gl.vertexAttribPointer(slot, size, gl.FLOAT, false, 0, 4 * size * v0);
+        gl.vertexAttribPointer(slot, size, gl.FLOAT, false, 0, 4 * size * v0);
       }
       gl.bindVertexArray(null);
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
@@ -789,7 +705,6 @@ export class GpuMesh {
       gl.bindVertexArray(null);
     }
     gl.bindBuffer(gl.ARRAY_BUFFER, null);
-    this.edgeMode = false;
     this.listCount = 3 * triangles;
     this.count = 0;
     this.draws = [];
@@ -853,17 +768,15 @@ export class Renderer {
 
     this.sceneProg = compile(gl, SCENE_VS, SCENE_FS);
     this.shadowProg = compile(gl, SHADOW_VS, SHADOW_FS);
-    /** The volume as an R32F 3D texture, for surfaces in edge mode; null where it does not fit. */
+    /** The volume as an R32F 3D texture, for surfaces as cut cells; null where it does not fit. */
     this.volumeTex = volumeTexture(gl, data.volume);
-    /** Whether this renderer takes surfaces as cut cells or in edge mode (the GPU makes their
-     * triangles or places their vertices from the volume texture). */
+    /** Whether this renderer takes surfaces as cut cells (the GPU makes their triangles from the
+     * volume texture). */
     this.gpuVertices = !!this.volumeTex;
     /** The renderer's name, and whether it rasterises on the CPU (SwiftShader, llvmpipe, ...). */
     this.gpuName = rendererName(gl);
     this.softwareGpu = SOFTWARE_RENDERERS.test(this.gpuName);
     if (this.volumeTex) {
-      this.edgeSceneProg = compile(gl, edgeVertexShader(SCENE_VS, true), SCENE_FS);
-      this.edgeShadowProg = compile(gl, edgeVertexShader(SHADOW_VS, false), SHADOW_FS);
       this.cellTriangles = new CellTriangles(gl, data.volume, this.volumeTex);
     }
     this.probeProg = compile(gl, PROBE_VS, PROBE_FS);
@@ -904,15 +817,6 @@ export class Renderer {
     this.shadowFar = 2 * length(sub(hi, lo));
     this.shadowNear = 1e-3 * this.shadowFar;
     this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
-  }
-
-  /** The program that draws the surface as it is now: `plain`, or `edge` for an edge-mode mesh. */
-  #surfaceProgram(plain, edge) {
-    return this.surface.edgeMode ? edge : plain;
-  }
-
-  #bindEdgeUniforms(u) {
-    bindEdgeUniforms(this.gl, u, this.volumeTex, this.data.volume, this.surfaceIso);
   }
 
   #gridTexture(rgbaHalf) {
@@ -1108,17 +1012,14 @@ export class Renderer {
 
   /**
    * Replace the isosurface mesh by parts, each indexing its own vertices: {positions, normals,
-   * indices}, or where `gpuVertices` is true, in edge mode {edges, indices, vertexCount}
-   * (mc.js's extract with {edges: true}) or as cut cells {cells, cases, counts} (mc.js's
-   * extractCells), these two counting the samples of data.volume. `iso` is the isovalue they
-   * were extracted at (needed by both GPU forms).
+   * indices}, or where `gpuVertices` is true, as cut cells {cells, cases, counts} (mc.js's
+   * extractCells, counting the samples of data.volume). `iso` is the isovalue they were
+   * extracted at (the cells' triangles are made at it).
    */
   setSurfaceParts(parts, iso) {
-    const gpu = parts.some((m) => m.edges || m.cells);
-    if (gpu && !this.volumeTex) throw new Error('edge-mode meshes and cut cells need the volume texture (gpuVertices is false)');
+    if (parts.some((m) => m.cells) && !this.volumeTex) throw new Error('cut cells need the volume texture (gpuVertices is false)');
     if (parts.length > 0 && parts.every((m) => m.cells)) this.cellTriangles.fill(this.surface, parts, iso);
     else this.surface.setParts(parts);
-    this.surfaceIso = iso;
     // New shadows from the first light set again, and a new average.
     this.#useLightSet(0);
     this.frames = 0;
@@ -1172,9 +1073,8 @@ export class Renderer {
     const gl = this.gl;
     const end = Math.min(this.pointsReady + count, this.lightPoints.length);
     if (end <= this.pointsReady) return;
-    const { program, u } = this.#surfaceProgram(this.shadowProg, this.edgeShadowProg);
+    const { program, u } = this.shadowProg;
     gl.useProgram(program);
-    if (this.surface.edgeMode) this.#bindEdgeUniforms(u);
     gl.bindFramebuffer(gl.FRAMEBUFFER, this.shadowFbo);
     gl.drawBuffers([gl.NONE]);
     gl.readBuffer(gl.NONE);
@@ -1347,13 +1247,10 @@ export class Renderer {
       return u;
     };
 
-    const surfaceProg = this.#surfaceProgram(this.sceneProg, this.edgeSceneProg);
-    const su = use(surfaceProg);
-    if (this.surface.edgeMode) this.#bindEdgeUniforms(su);
-    gl.uniform1i(su.uKind, 0);
+    const u = use(this.sceneProg);
+    gl.uniform1i(u.uKind, 0);
     this.surface.draw();
     if (s.walls) {
-      const u = surfaceProg === this.sceneProg ? this.sceneProg.u : use(this.sceneProg);
       gl.uniform1i(u.uKind, 1);
       this.walls.draw();
       gl.uniform1i(u.uKind, 2);

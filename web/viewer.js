@@ -171,17 +171,16 @@ function start(data) {
   // the cut cells and the GPU makes their triangles ('cells': a round trip about 5x shorter than
   // positions and normals from one worker, docs/viewer.md). A renderer that rasterises on the
   // CPU (SwiftShader, llvmpipe) would do that work on the CPU again, far slower (seconds), so
-  // there the workers make positions and normals ('cpu'). ?vertices=cells|edges|cpu overrides
-  // ('edges': an indexed mesh of edge ids, vertices placed on the GPU).
+  // there the workers make positions and normals ('cpu'). ?vertices=cells|cpu overrides.
   const askedVertices = new URLSearchParams(location.search).get('vertices');
   let vertices = !renderer.gpuVertices ? 'cpu'
-    : ['cells', 'edges', 'cpu'].includes(askedVertices) ? askedVertices : renderer.softwareGpu ? 'cpu' : 'cells';
+    : ['cells', 'cpu'].includes(askedVertices) ? askedVertices : renderer.softwareGpu ? 'cpu' : 'cells';
   let sentAt = 0;
   const extract = () => {
     if (!worker || inFlight || wanted === meshIso) return;
     inFlight = true;
     sentAt = performance.now();
-    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, edges: vertices === 'edges', cells: vertices === 'cells' });
+    worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, cells: vertices === 'cells' });
   };
   const setIso = (c) => {
     iso = c;

@@ -3,11 +3,9 @@
 // usage: node mc_wasm_compare.mjs VOLUME.f32 META.json OUTDIR
 //   VOLUME.f32  raw little-endian float32 samples, C-order (z, y, x)
 //   META.json   {"dims": [W, H, D], "spacing": [sx, sy, sz], "origin": [ox, oy, oz], "isovalues": [...],
-//                "slab": optional [kStart, kEnd] cell layers, "sampleBase": optional edge-id offset}
+//                "slab": optional [kStart, kEnd] cell layers, "sampleBase": optional cell-id offset}
 // writes OUTDIR/<engine>_<n>.positions.f32, .normals.f32, .indices.u32 for engine js and wasm and
-// isovalue n, the same extraction in edge mode ({edges: true, sampleBase}) as .edges.u32 and
-// .edge_indices.u32 (into the same buffers, so the modes take turns in them), its cut cells
-// (extractCells, same sampleBase) as .cells.u32 and .cases.u8, and OUTDIR/summary.json: per
+// isovalue n, its cut cells (extractCells, with sampleBase) as .cells.u32 and .cases.u8, and OUTDIR/summary.json: per
 // engine, the counts per isovalue, the index's lo/hi and whether both engines' brick indices are
 // equal, or the error each engine raised ({name, message}); and caseCounts, the case table's
 // triangles per code. Each engine's extractions reuse its previous one's buffers.
@@ -36,15 +34,10 @@ for (const [name, engine] of [['js', js], ['wasm', wasm]]) {
       writeFileSync(`${stem}.normals.f32`, mesh.normals);
       writeFileSync(`${stem}.indices.u32`, mesh.indices);
       const counts = { vertexCount: mesh.vertexCount, triangleCount: mesh.triangleCount };
-      mesh = engine.extract(volume, meta.dims, meta.spacing, meta.origin, iso, index, mesh, meta.slab,
-        { edges: true, sampleBase: meta.sampleBase ?? 0 });
-      writeFileSync(`${stem}.edges.u32`, mesh.edges);
-      writeFileSync(`${stem}.edge_indices.u32`, mesh.indices);
       cells = engine.extractCells(volume, meta.dims, iso, index, cells, meta.slab, { sampleBase: meta.sampleBase ?? 0 });
       writeFileSync(`${stem}.cells.u32`, cells.cells);
       writeFileSync(`${stem}.cases.u8`, cells.cases);
-      meshes.push({ iso, ...counts, edgeMode: { vertexCount: mesh.vertexCount, positions: mesh.positions.length },
-        cells: { counts: Array.from(cells.counts), cellCount: cells.cellCount, triangleCount: cells.triangleCount } });
+      meshes.push({ iso, ...counts, cells: { counts: Array.from(cells.counts), cellCount: cells.cellCount, triangleCount: cells.triangleCount } });
     });
     summary[name] = { meshes, lo: index.lo, hi: index.hi };
   } catch (e) {

@@ -256,9 +256,8 @@ EXPORT i32 mc_index(void) {
 /* Extraction                                                                                 */
 
 static float *positions, *normals;
-static u32 *edges; /* edge mode: the cut edge of each vertex, 3 (sampleBase + sample) + axis */
 static u32 *indices;
-static size_t vertexCap, edgeCapV, indexCap; /* in vertices (positions, edges), in indices */
+static size_t vertexCap, indexCap; /* in vertices, in indices */
 static u32 *edgeIds;
 static size_t edgeCap;
 static i32 *aboveStamp, *aboveRows, *behindStamp, *behindRows;
@@ -267,7 +266,6 @@ static u32 vertexCount, indexCount;
 
 EXPORT float *mc_positions(void) { return positions; }
 EXPORT float *mc_normals(void) { return normals; }
-EXPORT u32 *mc_edges(void) { return edges; }
 EXPORT u32 *mc_indices(void) { return indices; }
 EXPORT u32 mc_vertex_count(void) { return vertexCount; }
 EXPORT u32 mc_index_count(void) { return indexCount; }
@@ -533,13 +531,11 @@ static inline u64 brick_cut_cells(const struct brick *k, float isoF, u32 *rowBit
 /**
  * Extract the isosurface f = iso of the resident volume over cell layers [kStart, kEnd) (see
  * extract in mc.js). `iso` in double; `isoF` the largest float32 <= iso, so that float compares
- * `f > isoF` agree with double ones `f > iso`. Spacing and origin in world units, xyz. With
- * `edgeMode` set, each vertex is written as its cut edge, 3 (sampleBase + v) + axis for the edge
- * from sample v (C-order index) along axis, into mc_edges instead of positions and normals.
+ * `f > isoF` agree with double ones `f > iso`. Spacing and origin in world units, xyz.
  * Returns 0, or -1 when memory ran out (the mesh is then incomplete).
  */
 EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, double ox, double oy, double oz,
-                      i32 kStart, i32 kEnd, i32 edgeMode, u32 sampleBase) {
+                      i32 kStart, i32 kEnd) {
   struct pass pass = {iso, sx, sy, sz, ox, oy, oz, 0.5 / sx, 0.5 / sy, 0.5 / sz, kEnd};
   const struct pass *P = &pass;
   const double hx = P->hx, hy = P->hy, hz = P->hz;
@@ -565,20 +561,13 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
   for (i32 q = 0; q < bricks; q++) {
     const struct brick k = brick_at(cutList[q], kEnd);
     const i32 x0 = k.x0, x1 = k.x1, y0 = k.y0, y1 = k.y1, z0 = k.z0, z1 = k.z1;
-    if (nv + BRICK_VERTICES > (edgeMode ? edgeCapV : vertexCap)) {
-      size_t have = edgeMode ? edgeCapV : vertexCap;
-      size_t cap = 2 * have > nv + BRICK_VERTICES ? 2 * have : nv + BRICK_VERTICES;
+    if (nv + BRICK_VERTICES > vertexCap) {
+      size_t cap = 2 * vertexCap > nv + BRICK_VERTICES ? 2 * vertexCap : nv + BRICK_VERTICES;
       if (cap < 1024) cap = 1024;
-      if (edgeMode) {
-        edges = grow_block(edges, 4 * (size_t)nv, 4 * cap);
-        edgeCapV = edges ? cap : 0;
-        if (!edgeCapV) return -1;
-      } else {
-        positions = grow_block(positions, 12 * (size_t)nv, 12 * cap);
-        normals = grow_block(normals, 12 * (size_t)nv, 12 * cap);
-        vertexCap = positions && normals ? cap : 0;
-        if (!vertexCap) return -1;
-      }
+      positions = grow_block(positions, 12 * (size_t)nv, 12 * cap);
+      normals = grow_block(normals, 12 * (size_t)nv, 12 * cap);
+      vertexCap = positions && normals ? cap : 0;
+      if (!vertexCap) return -1;
     }
     if (ni + BRICK_INDICES + 16 > indexCap) {
       size_t cap = 2 * indexCap > ni + BRICK_INDICES + 16 ? 2 * indexCap : ni + BRICK_INDICES + 16;
@@ -641,16 +630,7 @@ EXPORT i32 mc_extract(double iso, float isoF, double sx, double sy, double sz, d
     }
     /* (4) The brick's vertices, one loop per edge axis; border bricks take the general path. */
     const i32 end0 = ends[0], end1 = ends[1], end2 = ends[2];
-    if (edgeMode) {
-      const u32 base = sampleBase + (u32)vBrick;
-      for (int axis = 0; axis < 3; axis++) {
-        for (i32 q = axis * AXIS_TASKS; q < ends[axis]; q++) {
-          const u32 task = tasks[q];
-          const u32 v = base + (task & 7) + ((task >> 3) & 7) * (u32)W + ((task >> 6) & 7) * (u32)WH;
-          edges[first + (task >> 9)] = 3 * v + axis;
-        }
-      }
-    } else if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
+    if (x0 > 0 && x1 < W - 1 && y0 > 0 && y1 < H - 1 && z0 > 0 && z1 < D - 1) {
       const double px = ox + x0 * sx;
       const double py = oy + y0 * sy;
       const double pz = oz + z0 * sz;
