@@ -113,8 +113,25 @@ def test_openapi_describes_the_routes(shared_server):
 def test_stats_reports_workers_and_queue(shared_server):
     with shared_server.client() as c:
         s = c.get("/stats").json()
-    assert s["workers_configured"] == 2 and s["workers_alive"] == 2
-    assert s["queue_depth"] >= 0 and s["disk_bytes"] > 0
+    assert s["workers_configured"] == 2 and s["workers_alive"] == 2 and s["disk_bytes"] > 0
+
+
+def test_stats_counts_every_queued_task(server_factory):
+    """Without workers nothing is claimed: the queue holds each job's level sets and its assembly."""
+    s = server_factory(workers=0)
+    volume = npy_bytes(np.random.default_rng(0).random((12, 12, 12), np.float32))
+    with s.client() as c:
+        assert c.get("/stats").json()["queue_depth"] == 0
+        totals = []
+        for count in (3, 5):
+            r = post(c, volume, settings={"isovalues": {"method": "uniform", "count": count}})
+            assert r.status_code == 202, r.text
+            totals.append(c.get(f"/jobs/{r.json()['id']}").json()["progress"]["levels_total"])
+        stats = c.get("/stats").json()
+    assert totals == [3, 5]
+    assert stats["queue_depth"] == sum(totals) + 2, f"queue depth {stats['queue_depth']} for tasks {totals} + 2"
+    assert stats["tasks_running"] == 0 and stats["workers_configured"] == 0
+    assert stats["jobs_by_state"]["queued"] == 2
 
 
 def chunked_multipart(content: bytes, boundary: str = "b0undary"):
