@@ -3,7 +3,13 @@ abandoned uploads are swept; disk use in /stats is a cached figure, not a walk p
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
 
 from service.models import JobState
 from service.store import RESERVE_NAME, Store
@@ -67,12 +73,39 @@ def test_disk_use_is_measured_at_most_once_per_max_age(tmp_path):
     assert fresh >= first + (1 << 20) and age < 1
 
 
+@contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of `size` mounted at `path` for the test's duration (skips where mounting is refused)."""
+    path.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a small disk here: {done.stderr.strip()}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
 def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path):
-    store = Store(tmp_path, reserve_bytes=64 << 10)
-    reserve = tmp_path / RESERVE_NAME
-    assert reserve.stat().st_size == 64 << 10
-    reserve.unlink()
-    assert store.restore_reserve() and reserve.exists()
+    with small_disk(tmp_path / "disk", "4m") as disk:
+        store = Store(disk, reserve_bytes=512 << 10)
+        reserve = disk / RESERVE_NAME
+        assert reserve.stat().st_size == 512 << 10
+        filler = disk / "filler"
+        with open(filler, "wb") as f:  # until the disk is all but full
+            try:
+                while shutil.disk_usage(disk).free > 32 << 10:
+                    f.write(bytes(16 << 10))
+                    f.flush()
+            except OSError:
+                pass
+        job_id = add_job(store)
+        assert not reserve.exists(), "a write on a nearly full disk must give up the reserve first"
+        assert store.task_states(job_id), "the job was recorded with the reserve's room"
+        assert not store.restore_reserve(), "no room for the reserve yet"
+        filler.unlink()
+        assert store.restore_reserve() and reserve.stat().st_size == 512 << 10
 
 
 def test_server_sweeper_expires_finished_jobs_and_stats_shows_disk_use(server_factory):

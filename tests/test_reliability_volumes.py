@@ -120,7 +120,7 @@ def test_truncated_files_are_refused_or_read(name, keep, tail):
 @given(data=st.binary(max_size=4096), suffix=st.sampled_from([".npy", ".nrrd", ".nii", ".nii.gz", ""]),
        magic=st.sampled_from([b"", b"\x93NUMPY", b"NRRD0004\n", b"\x1f\x8b\x08\x00", b"\x5c\x01\x00\x00"]))
 def test_random_bytes_are_refused(data, suffix, magic):
-    assert read_or_refuse(magic + data, None, f"x{suffix}") is None or len(data) > 48
+    assert read_or_refuse(magic + data, None, f"x{suffix}") is None, "random bytes were read as a volume"
 
 
 NRRD_FIELDS = {
