@@ -16,7 +16,7 @@
 // extraction (so a busy spell of the machine hits them all), and js/this is the ratio of js's best
 // CPU ms to each other engine's (and of their index builds).
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
-// viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (render.js's
+// viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (gpu-mesh.js's
 // GpuMesh) and handed back, for each target on the same volume in one page, the targets taking
 // turns round by round: 'wasm' (one mc-worker.js, wasm engine), 'js' (the same worker kept to
 // mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N

@@ -773,7 +773,7 @@ CELL_TRIANGLES_SCRIPT = """async ([values, dims, spacing, origin, isovalues, sla
 @pytest.mark.browser
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
 def test_the_gpu_makes_the_triangles_of_cut_cells_as_mc_js_makes_them():
-    # render.js's CellTriangles (the viewer's default): cut cells of two z slabs -> triangles by
+    # cells.js's CellTriangles (the viewer's default): cut cells of two z slabs -> triangles by
     # transform feedback, read back; every one of mc.js's triangles, with its winding, vertices
     # and normals, and nothing else; also where the surface is cut by the volume's border.
     from scipy.spatial import cKDTree

@@ -413,7 +413,7 @@ export function extract(volume, dims, spacing, origin, iso, index, out, slab) {
 export const CELL_BUCKETS = 5;
 
 /**
- * The cut cells of the isosurface `f = iso`, for a GPU to make the triangles of (render.js's
+ * The cut cells of the isosurface `f = iso`, for a GPU to make the triangles of (cells.js's
  * CellTriangles): each cell as the C-order index of its corner-0 sample (i + W (j + H k),
  * plus `sampleBase`), and its case code (bit c set where corner c, at offset (c & 1, (c >> 1) & 1,
  * (c >> 2) & 1), is inside, f > iso), the cells listed by their triangle count t = 1..5
