@@ -3,26 +3,14 @@ import json
 import struct
 
 import numpy as np
+
+from tests.support import sample_bake
 import OpenEXR
 import pytest
 
-from worker.grid import GridSpec, IlluminationGrid
-from worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
+from worker.grid import IlluminationGrid
+from worker.gridfile import GridFileError, read_grid, write_grid
 from worker.volume import Volume
-
-
-def sample_bake(rng, dims=(5, 4, 3), n=7, levels=3):
-    spec = GridSpec(dims, (-1.0, 2.0, 0.5), (0.5, 0.25, 1.5))
-    rgb = rng.uniform(0, 20, spec.shape + (3,))
-    alpha = rng.uniform(0, 1, spec.shape)
-    grid = IlluminationGrid.from_rgb(rgb, 0.3 * rgb, alpha, spec)
-    walls = WallSamples(
-        vertices=rng.normal(size=(n, 3)), normals=rng.normal(size=(n, 3)), albedo=rng.uniform(size=(n, 3)),
-        faces=rng.integers(0, n, (4, 3)), total=rng.uniform(0, 5, (levels, n, 3)), indirect=rng.uniform(0, 1, (levels, n, 3)),
-    )
-    meta = {"isovalues": np.linspace(0.1, 0.9, levels), "scene": json.dumps({"up": "+z"}), "bake": {"method": "bracket", "hash": "ab12"},
-            "volume_dims": (40, 30, 20), "volume_origin": (-1.0, 2.0, 0.5), "volume_spacing": (0.05, 0.0333, 0.225)}
-    return grid, walls, meta
 
 
 @pytest.fixture

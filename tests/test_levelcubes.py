@@ -12,7 +12,7 @@ from worker.levelcubes import (AXES, BIN_NAMES, LevelCubes, bracket_levels, cube
 from worker.levelset import extract_level_set, representative_points
 from worker.volume import Volume
 
-from tests.test_gridfile import sample_bake
+from tests.support import sample_bake
 
 
 def unit_normals(rng, n):

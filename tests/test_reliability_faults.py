@@ -7,15 +7,13 @@ import io
 import json
 import shutil
 import subprocess
-import sys
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
-from tests.test_service_jobs import done, exr_pixels, submit, wait_failed, wait_until
+from tests.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
+from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
 def expect(r, status: int, *words: str) -> dict:
@@ -87,28 +85,6 @@ def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(
 
 
 # ----------------------------------------------------------------------------- a locked database
-
-LOCKER = """
-import sqlite3, sys, time
-db = sqlite3.connect(sys.argv[1], isolation_level=None)
-db.execute("BEGIN IMMEDIATE")
-print("locked", flush=True)
-time.sleep(float(sys.argv[2]))
-db.execute("ROLLBACK")
-"""
-
-
-@contextmanager
-def database_locked(db_path: Path, seconds: float):
-    """Another process holds the write lock of the database for `seconds` from entry; the block
-    runs while it does, and leaving it waits for the lock to end."""
-    locker = subprocess.Popen([sys.executable, "-c", LOCKER, str(db_path), str(seconds)],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert locker.stdout.readline().strip() == "locked", "the locking process did not start"
-        yield
-    finally:
-        locker.wait(seconds + 10)
 
 
 def test_database_locked_by_another_process_is_503_with_a_message_never_500(server_factory, tmp_path):

@@ -13,9 +13,9 @@ import pytest
 
 from service.models import JobState
 from service.store import RESERVE_NAME, Store
-from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.test_service_jobs import done, submit, wait_until
-from tests.test_service_store import add_job, finish
+from tests.support import TINY_SETTINGS, sphere_values
+from tests.support import done, submit, wait_until
+from tests.support import add_job, finish
 
 
 def finish_job(store: Store, job_id: str) -> None:

@@ -1,12 +1,12 @@
 """Under load on loopback (many pollers, a few uploaders, the workers baking) no job is lost and no
-request gets a 5xx. Figures: benchmarks/load.py."""
+request gets a 5xx (the load: service.loadgen). Figures: benchmarks/load.py."""
 from __future__ import annotations
 
 import asyncio
 
 import pytest
 
-from benchmarks.load import run_load
+from service.loadgen import run_load
 
 
 @pytest.mark.slow

@@ -16,9 +16,9 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from tests.conftest import TINY_SETTINGS, sphere_values
-from tests.conftest import start_server
-from tests.test_service_jobs import done, submit, wait_until
+from tests.support import TINY_SETTINGS, sphere_values
+from service.testing import start_server
+from tests.support import done, submit, wait_until
 
 EXAMPLES = 150  # per operation and way of generating: under a minute in all
 # The contract; not "schema-valid data is accepted": a schema cannot say which bytes are a volume.

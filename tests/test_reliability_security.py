@@ -13,8 +13,9 @@ from hypothesis import strategies as st
 
 from service.records import UnknownJobError
 from service.store import Store
-from tests.conftest import REPO_ROOT, TINY_SETTINGS, sphere_values
-from tests.test_service_jobs import submit
+from tests.support import TINY_SETTINGS, sphere_values
+from service.testing import REPO_ROOT
+from tests.support import submit
 
 TOKEN = "s3cret-token"
 ID = "AAAAAAAAAAAAAAAA"

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 GOOD = npy_bytes(sphere_values(16))
 

@@ -6,7 +6,8 @@ import json
 import numpy as np
 
 from service.client import status, submit
-from tests.conftest import TINY_SETTINGS, free_port, sphere_values
+from tests.support import TINY_SETTINGS, sphere_values
+from service.testing import free_port
 
 
 def test_submit_and_wait_reports_done_and_status_agrees(server_factory, tmp_path, capsys):

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from service.tasks import JobGoneError, RunnerError
-from tests.conftest import REPO_ROOT, TINY_SETTINGS, free_port, make_job_folder, sphere_values
-from tests.test_service_jobs import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
+from tests.support import TINY_SETTINGS, make_job_folder, sphere_values
+from service.testing import REPO_ROOT, free_port
+from tests.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
 
 DASK_CLI = Path(sys.executable).parent / "dask"
 needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),

@@ -4,68 +4,15 @@ from __future__ import annotations
 
 import gzip
 import io
-import json
 import os
 import signal
 import time
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 
-from tests.conftest import TINY_SETTINGS, npy_bytes, sphere_values
-
-FINAL = ("done", "failed", "cancelled")
-
-
-def submit(client, values: np.ndarray, settings: dict) -> dict:
-    r = client.post("/jobs", files={"file": ("sphere.npy", npy_bytes(values))},
-                    data={"settings": json.dumps(settings)})
-    assert r.status_code == 202, r.text
-    return r.json()
-
-
-def wait_until(client, job_id: str, pred, timeout: float = 120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        job = client.get(f"/jobs/{job_id}").json()
-        if pred(job):
-            return job
-        assert time.monotonic() < deadline, f"timed out; job is {job['state']}: {job}"
-        assert not (job["state"] in FINAL and job["state"] != "done"), f"job ended badly: {job}"
-        time.sleep(0.2)
-
-
-def wait_failed(client, job_id: str, timeout: float = 60.0) -> dict:
-    """Poll until the job has failed; it may only be queued or running before."""
-    deadline = time.monotonic() + timeout
-    while (job := client.get(f"/jobs/{job_id}").json())["state"] != "failed":
-        assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
-        time.sleep(0.2)
-    return job
-
-
-def done(job) -> bool:
-    return job["state"] == "done"
-
-
-def level_events(client, job_id: str) -> list[int]:
-    return [e["task"] for e in client.get(f"/jobs/{job_id}/log").json()["entries"]
-            if e["event"] == "level_done"]
-
-
-def worker_pids(server) -> list[int]:
-    """The server's child processes (its workers), from /proc."""
-    path = Path(f"/proc/{server.proc.pid}/task/{server.proc.pid}/children")
-    return [int(p) for p in path.read_text().split()]
-
-
-def exr_pixels(path) -> dict[str, np.ndarray]:
-    import OpenEXR
-
-    with OpenEXR.File(str(path)) as f:
-        return {f"{n}/{name}": np.array(ch.pixels) for n, part in enumerate(f.parts)
-                for name, ch in part.channels.items()}
+from tests.support import done, exr_pixels, level_events, submit, wait_until, worker_pids
+from tests.support import TINY_SETTINGS, sphere_values
 
 
 def test_served_grid_equals_an_in_process_bake(server, tmp_path):
@@ -190,18 +137,3 @@ def test_twenty_concurrent_small_jobs_all_complete(server):
     assert first_done["id"] in [j["id"] for j in by_age[:4]], "the oldest jobs are served first"
 
 
-def finished_levels(data: Path, job_id: str) -> dict:
-    """Level results already on disk, with their modification times (ns)."""
-    return {p.name: p.stat().st_mtime_ns for p in (data / "jobs" / job_id / "levels").glob("level_*.npz")}
-
-
-def assert_completes_keeping(server, data: Path, job_id: str, kept: dict, levels: int) -> None:
-    """The restarted `server` finishes the job, doing each level set once, leaving `kept` untouched."""
-    with server.client() as c:
-        wait_until(c, job_id, done)
-        events = level_events(c, job_id)
-        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
-    assert sorted(events) == list(range(levels)), f"each level set done exactly once, got {events}"
-    now = finished_levels(data, job_id)
-    for name, mtime in kept.items():
-        assert now[name] == mtime, f"{name} was recomputed"

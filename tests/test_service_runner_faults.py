@@ -13,8 +13,8 @@ import pytest
 from service.runner import LocalRunner
 from service.tasks import worker_name
 from service.store import Store
-from tests.conftest import TINY_SETTINGS, make_job_folder
-from tests.test_reliability_faults import database_locked
+from tests.support import TINY_SETTINGS, make_job_folder
+from tests.support import database_locked
 
 BUSY_S = 0.3  # how long a write of the runner waits for the lock before it fails
 # Three level sets of ~1-3 s each on this machine: a worker is mid-task when the lock comes.

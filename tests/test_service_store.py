@@ -9,19 +9,7 @@ import pytest
 from service.models import JobState
 from service.records import ASSEMBLE, UnknownJobError
 from service.store import Store, is_job_id, new_job_id
-
-
-def add_job(store: Store, levels: int = 3) -> str:
-    job_id = new_job_id()
-    store.create_job(job_id, filename="v.npy", settings={}, plan_hash="h" * 8,
-                     isovalues=[float(k) for k in range(levels)],
-                     volume={"shape_zyx": [4, 4, 4], "spacing": [1, 1, 1], "origin": [0, 0, 0],
-                             "value_range": [0, 1], "filename": "v.npy", "content_hash": "x"})
-    return job_id
-
-
-def finish(store: Store, claim):
-    assert store.complete(claim, seconds=0.1, rays=10)
+from tests.support import add_job, finish
 
 
 def test_job_ids_are_unguessable_and_path_safe():

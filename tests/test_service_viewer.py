@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.conftest import bake_tiny_job
+from tests.support import bake_tiny_job
 from service.testing import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = pytest.mark.browser

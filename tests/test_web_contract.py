@@ -13,7 +13,7 @@ import pytest
 
 from service.store import Store
 from service.testing import WEB, start_server
-from tests.conftest import npy_bytes, open_page, sphere_values
+from tests.support import npy_bytes, open_page, sphere_values
 
 pytestmark = pytest.mark.browser
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from service.testing import FakeJob, FakeService, fake_job
-from tests.conftest import HAS_MC_WORKER, open_page
+from tests.support import open_page
 from worker.bake import BakeSettings, render_level_set
 from worker.grid import GridSpec, IlluminationGrid
 from worker.gridfile import WallSamples, write_grid
@@ -22,8 +22,7 @@ from worker.scene import SceneSettings, build_scene, wall_points
 from worker.transport import TransportSettings
 from worker.volume import Volume
 
-pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")]
+pytestmark = pytest.mark.browser
 
 ISO = 0.5
 SAMPLES = 512          # light samples per vertex in each of the two reference runs

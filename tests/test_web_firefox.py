@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from service.testing import CHROMIUM, CHROMIUM_ARGS, start_server
-from tests.conftest import bake_tiny_job
+from tests.support import bake_tiny_job
 from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
 
 pytestmark = [pytest.mark.browser,

@@ -12,17 +12,16 @@ import io
 import numpy as np
 import pytest
 
-from tests.conftest import sphere_values
+from tests.support import sphere_values
 from service.testing import FakeJob, FakeService, fake_job
-from tests.conftest import HAS_MC_WORKER, open_page
+from tests.support import open_page
 from worker.bake import BakeSettings, bake, write_bake
 from worker.camera import default_camera, frame_offsets
 from worker.image import luminance_error, render_image
 from worker.levelset import extract_level_set
 from worker.volume import Volume
 
-pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")]
+pytestmark = pytest.mark.browser
 
 WIDTH, HEIGHT = 160, 120
 FRAMES = 4

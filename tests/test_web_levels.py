@@ -12,17 +12,16 @@ import io
 import numpy as np
 import pytest
 
-from tests.conftest import TINY_SETTINGS, sphere_values
+from tests.support import TINY_SETTINGS, sphere_values
 from service.testing import FakeJob, FakeService, fake_job
-from tests.conftest import HAS_MC_WORKER, canvas_pixels, open_page
+from tests.support import canvas_pixels, open_page
 from worker.bake import BakeSettings, bake, write_bake
 from worker.gridfile import read_grid, write_grid
 from worker.levelcubes import bracket_levels
 from worker.shade import shade_level_set
 from worker.volume import Volume
 
-pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")]
+pytestmark = pytest.mark.browser
 
 SETTINGS = BakeSettings.model_validate({**TINY_SETTINGS, "grid": {"resolution": 8, "level_resolution": 8}})
 ISO_LOW = 5.3    # between the baked 4.0 and 6.5

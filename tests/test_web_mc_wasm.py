@@ -17,10 +17,9 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from tests.test_web_mc import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, Mesh, area_and_volume, centre,
-                               chromium_page, exact_sample_near, isovalues_for, pool_runs, read_meshes, run_node,
-                               skimage_mesh, volumes,
-                               world_grid)
+from tests.mc_support import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, area_and_volume, centre, chromium_page,
+                               exact_sample_near, isovalues_for, pool_runs, read_meshes, run_node, skimage_mesh,
+                               volumes, world_grid)
 from worker.volume import Volume
 
 REPO = Path(__file__).resolve().parent.parent

@@ -17,15 +17,13 @@ import pytest
 
 from service.models import JobState
 from service.testing import FakeJob, FakeService, fake_job
-from tests.conftest import HAS_MC_WORKER, canvas_pixels, open_page
+from tests.support import canvas_pixels, open_page
 from worker.grid import GridSpec, IlluminationGrid
 from worker.gridfile import WallSamples, write_grid
 from worker.scene import SceneSettings, build_scene, wall_points
 from worker.volume import Volume
 
 pytestmark = pytest.mark.browser
-
-needs_mc = pytest.mark.skipif(not HAS_MC_WORKER, reason="web/mc-worker.js (surface extraction) is not there yet")
 
 # The fake job: a ball whose radius grows as the isovalue falls, inside the box.
 VOL_DIMS_XYZ = (26, 22, 30)
@@ -90,8 +88,6 @@ def fake_service(tmp_path_factory):
 @pytest.fixture(scope="module")
 def viewer(browser, fake_service):
     """The viewer on the finished fake job, its first surface drawn."""
-    if not HAS_MC_WORKER:
-        pytest.skip("web/mc-worker.js (surface extraction) is not there yet")
     # 8 light sets at rest (not 32) keep the tests short; the soft-shadow test asks for more itself.
     page, errors = open_page(browser, fake_service["url"] + "/view/done1?frames=8")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
@@ -185,7 +181,6 @@ def test_job_state_is_shown(browser, fake_service, job, expected):
 # ------------------------------------------------------------------------------- drawing
 
 
-@needs_mc
 def test_canvas_shows_a_lit_surface_extracted_with_wasm(viewer):
     page, _ = viewer
     engines = page.evaluate("window.__meshEngines")
@@ -196,7 +191,6 @@ def test_canvas_shows_a_lit_surface_extracted_with_wasm(viewer):
     assert (img.max(-1) > 60).mean() > 0.3, "less than 30 % of the canvas is lit"
 
 
-@needs_mc
 def test_isovalue_slider_changes_triangles_and_image(viewer):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.7)")
@@ -214,7 +208,6 @@ def test_isovalue_slider_changes_triangles_and_image(viewer):
     assert int(page.locator("#triangles").inner_text()) == t_big
 
 
-@needs_mc
 def test_global_and_local_lighting_differ(viewer):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.5)")
@@ -235,7 +228,6 @@ def floor_points(fake_service, fractions):
     return [(c + s * u + t * v).tolist() for s, t in fractions]
 
 
-@needs_mc
 def test_floor_under_the_object_is_shadowed(viewer, fake_service):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.2)")
@@ -249,7 +241,6 @@ def test_floor_under_the_object_is_shadowed(viewer, fake_service):
     assert lum[0] < 0.7 * min(lum[1:]), f"floor under the ball ({lum[0]:.0f}) not darker than its corners {lum[1:]}"
 
 
-@needs_mc
 def test_live_direct_light_matches_quadrature_where_unshadowed(viewer, fake_service):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.8)")  # the smallest ball: these floor points see all the light
@@ -274,7 +265,6 @@ def test_live_direct_light_matches_quadrature_where_unshadowed(viewer, fake_serv
     assert shadowed[0] < 0.1 * expected.max(), f"floor under the ball gets direct light {shadowed[0]}"
 
 
-@needs_mc
 def test_viewer_logs_no_console_errors(viewer):
     page, errors = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.45)")
@@ -285,7 +275,6 @@ def test_viewer_logs_no_console_errors(viewer):
     assert not errors, f"console errors: {errors}"
 
 
-@needs_mc
 def test_screenshot_button_saves_a_png(viewer, tmp_path):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.4)")
@@ -326,7 +315,6 @@ def direct_past_a_sphere(points, normal, light, Le, albedo, centre, radius, n=16
     return albedo / np.pi * Le * light.area * (g * miss).mean(-1)
 
 
-@needs_mc
 def test_soft_shadow_converges_over_fresh_light_sets(viewer, fake_service):
     page, _ = viewer
     iso = 0.2
@@ -351,7 +339,6 @@ def test_soft_shadow_converges_over_fresh_light_sets(viewer, fake_service):
     assert err_many <= 0.6 * err_one, f"averaging light sets did not converge: {err_one:.4f} -> {err_many:.4f}"
 
 
-@needs_mc
 def test_resting_view_averages_light_sets_and_a_change_restarts(viewer):
     page, _ = viewer
     page.evaluate("window.illumgrid.setIsovalue(0.35)")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from service.testing import FakeService
-from tests.conftest import open_page
+from tests.support import open_page
 from worker.scene import SceneSettings, build_scene, wall_points
 
 pytestmark = pytest.mark.browser

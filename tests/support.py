@@ -1,0 +1,230 @@
+"""What the tests share (fixtures stay in conftest.py): small volumes and settings, submitting
+and waiting for jobs, reading their files, small store jobs and grid files, a database held
+locked by another process, and opening a page in Chromium."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+import numpy as np
+from service.store import Store, new_job_id
+from worker.grid import GridSpec, IlluminationGrid
+from worker.gridfile import WallSamples
+import subprocess
+import sys
+from contextlib import contextmanager
+
+
+FINAL = ("done", "failed", "cancelled")
+
+
+def submit(client, values: np.ndarray, settings: dict) -> dict:
+    r = client.post("/jobs", files={"file": ("sphere.npy", npy_bytes(values))},
+                    data={"settings": json.dumps(settings)})
+    assert r.status_code == 202, r.text
+    return r.json()
+
+
+def wait_until(client, job_id: str, pred, timeout: float = 120.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/jobs/{job_id}").json()
+        if pred(job):
+            return job
+        assert time.monotonic() < deadline, f"timed out; job is {job['state']}: {job}"
+        assert not (job["state"] in FINAL and job["state"] != "done"), f"job ended badly: {job}"
+        time.sleep(0.2)
+
+
+def wait_failed(client, job_id: str, timeout: float = 60.0) -> dict:
+    """Poll until the job has failed; it may only be queued or running before."""
+    deadline = time.monotonic() + timeout
+    while (job := client.get(f"/jobs/{job_id}").json())["state"] != "failed":
+        assert job["state"] in ("queued", "running") and time.monotonic() < deadline, job
+        time.sleep(0.2)
+    return job
+
+
+def done(job) -> bool:
+    return job["state"] == "done"
+
+
+def level_events(client, job_id: str) -> list[int]:
+    return [e["task"] for e in client.get(f"/jobs/{job_id}/log").json()["entries"]
+            if e["event"] == "level_done"]
+
+
+def worker_pids(server) -> list[int]:
+    """The server's child processes (its workers), from /proc."""
+    path = Path(f"/proc/{server.proc.pid}/task/{server.proc.pid}/children")
+    return [int(p) for p in path.read_text().split()]
+
+
+def exr_pixels(path) -> dict[str, np.ndarray]:
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as f:
+        return {f"{n}/{name}": np.array(ch.pixels) for n, part in enumerate(f.parts)
+                for name, ch in part.channels.items()}
+
+
+def finished_levels(data: Path, job_id: str) -> dict:
+    """Level results already on disk, with their modification times (ns)."""
+    return {p.name: p.stat().st_mtime_ns for p in (data / "jobs" / job_id / "levels").glob("level_*.npz")}
+
+
+def assert_completes_keeping(server, data: Path, job_id: str, kept: dict, levels: int) -> None:
+    """The restarted `server` finishes the job, doing each level set once, leaving `kept` untouched."""
+    with server.client() as c:
+        wait_until(c, job_id, done)
+        events = level_events(c, job_id)
+        assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 200
+    assert sorted(events) == list(range(levels)), f"each level set done exactly once, got {events}"
+    now = finished_levels(data, job_id)
+    for name, mtime in kept.items():
+        assert now[name] == mtime, f"{name} was recomputed"
+
+
+def add_job(store: Store, levels: int = 3) -> str:
+    job_id = new_job_id()
+    store.create_job(job_id, filename="v.npy", settings={}, plan_hash="h" * 8,
+                     isovalues=[float(k) for k in range(levels)],
+                     volume={"shape_zyx": [4, 4, 4], "spacing": [1, 1, 1], "origin": [0, 0, 0],
+                             "value_range": [0, 1], "filename": "v.npy", "content_hash": "x"})
+    return job_id
+
+
+def finish(store: Store, claim):
+    assert store.complete(claim, seconds=0.1, rays=10)
+
+
+def sample_bake(rng, dims=(5, 4, 3), n=7, levels=3):
+    spec = GridSpec(dims, (-1.0, 2.0, 0.5), (0.5, 0.25, 1.5))
+    rgb = rng.uniform(0, 20, spec.shape + (3,))
+    alpha = rng.uniform(0, 1, spec.shape)
+    grid = IlluminationGrid.from_rgb(rgb, 0.3 * rgb, alpha, spec)
+    walls = WallSamples(
+        vertices=rng.normal(size=(n, 3)), normals=rng.normal(size=(n, 3)), albedo=rng.uniform(size=(n, 3)),
+        faces=rng.integers(0, n, (4, 3)), total=rng.uniform(0, 5, (levels, n, 3)), indirect=rng.uniform(0, 1, (levels, n, 3)),
+    )
+    meta = {"isovalues": np.linspace(0.1, 0.9, levels), "scene": json.dumps({"up": "+z"}), "bake": {"method": "bracket", "hash": "ab12"},
+            "volume_dims": (40, 30, 20), "volume_origin": (-1.0, 2.0, 0.5), "volume_spacing": (0.05, 0.0333, 0.225)}
+    return grid, walls, meta
+
+
+LOCKER = """
+import sqlite3, sys, time
+db = sqlite3.connect(sys.argv[1], isolation_level=None)
+db.execute("BEGIN IMMEDIATE")
+print("locked", flush=True)
+time.sleep(float(sys.argv[2]))
+db.execute("ROLLBACK")
+"""
+
+
+@contextmanager
+def database_locked(db_path: Path, seconds: float):
+    """Another process holds the write lock of the database for `seconds` from entry; the block
+    runs while it does, and leaving it waits for the lock to end."""
+    locker = subprocess.Popen([sys.executable, "-c", LOCKER, str(db_path), str(seconds)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert locker.stdout.readline().strip() == "locked", "the locking process did not start"
+        yield
+    finally:
+        locker.wait(seconds + 10)
+
+
+def sphere_values(n: int = 24) -> np.ndarray:
+    """(n, n, n) float32 distance from the centre (voxel units): its level sets are spheres."""
+    k, j, i = np.mgrid[0:n, 0:n, 0:n].astype(np.float32)
+    c = (n - 1) / 2
+    return np.sqrt((i - c) ** 2 + (j - c) ** 2 + (k - c) ** 2).astype(np.float32)
+
+
+def npy_bytes(values: np.ndarray) -> bytes:
+    """The bytes of `values` saved as a .npy file."""
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, values)
+    return buf.getvalue()
+
+
+# A bake of seconds: 3 uniform level sets, few paths, a coarse grid.
+TINY_SETTINGS = {"isovalues": {"method": "uniform", "count": 3, "range": [4.0, 9.0]},
+                 "transport": {"samples": 2, "max_bounces": 4}, "grid": {"resolution": 8},
+                 "wall_resolution": 2, "seed": 7}
+
+
+def bake_tiny_job(client, n: int = 24) -> str:
+    """Post `sphere_values(n)` with TINY_SETTINGS through `client` and wait until the job is done
+    (asserting it is accepted and does not fail); returns its id."""
+    from tests.support import done, submit, wait_until
+
+    job_id = submit(client, sphere_values(n), TINY_SETTINGS)["id"]
+    wait_until(client, job_id, done)
+    return job_id
+
+
+def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
+                    job_id: str | None = None, queue: bool = False):
+    """A job's folder as the API leaves it: the normalised `sphere_values(n)` volume (unit spacing,
+    origin 0) and its plan; with `queue`, the job is also queued in the store.
+
+    Returns (files, volume, plan); the job's id is `files.root.name`.
+    """
+    from service.store import Store, new_job_id
+    from service.volumes import save_normalised
+    from worker.bake import BakeSettings, plan_bake
+    from worker.volume import Volume
+
+    volume = Volume(sphere_values(n), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    plan = plan_bake(volume, BakeSettings.model_validate(settings))
+    store = Store(data_dir)
+    job_id = job_id or new_job_id()
+    files = store.files(job_id)
+    files.root.mkdir(parents=True)
+    save_normalised(volume, files.volume_npz)
+    files.plan_json.write_text(plan.to_json())
+    if queue:
+        store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
+                         isovalues=list(plan.isovalues), volume={})
+    return files, volume, plan
+
+
+# Every mesh message a page's workers send, with its engine: a Worker that listens to its own replies.
+RECORD_ENGINES = """
+  window.__meshEngines = [];
+  const PageWorker = window.Worker;
+  window.Worker = class extends PageWorker {
+    constructor(...args) {
+      super(...args);
+      this.addEventListener('message', (e) => {
+        if (e.data && e.data.type === 'mesh') window.__meshEngines.push(e.data.engine);
+      });
+    }
+  };
+"""
+
+
+def open_page(browser, url: str):
+    """A page on `url` collecting console errors; `window.__meshEngines` lists the engine of each
+    mesh its marching-cubes workers send."""
+    page = browser.new_page(viewport={"width": 800, "height": 560})
+    errors: list[str] = []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.add_init_script(RECORD_ENGINES)
+    page.goto(url)
+    return page, errors
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The canvas as an (h, w, 3) uint8 array, from a screenshot."""
+    import io
+
+    import matplotlib.image as mpimg
+
+    png = page.locator("#view").screenshot()
+    return (mpimg.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
