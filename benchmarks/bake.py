@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from service.demos import make_demo
-from worker.bake import BakeSettings, bake, write_bake
-from worker.levelset import extract_level_set
-from worker.scene import scene_geometry
-from worker.transport import _cosine_direction
+from illumgrid.service.demos import make_demo
+from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.scene import scene_geometry
+from illumgrid.worker.transport import _cosine_direction
 
 
 def raw_embree_rate(volume, plan, threads: int, n: int = 1 << 19) -> float:

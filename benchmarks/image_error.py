@@ -35,18 +35,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
-from service.demos import make_demo  # noqa: E402
-from service.testing import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
-from worker.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
-from worker.bake import BakeSettings, plan_bake  # noqa: E402
-from worker.camera import default_camera, frame_offsets  # noqa: E402
-from worker.gridfile import read_grid  # noqa: E402
-from worker.image import RenderedImage, display, luminance_error, render_image  # noqa: E402
-from worker.levelset import extract_level_set  # noqa: E402
-from worker.scene import Scene  # noqa: E402
-from worker.transport import TransportSettings  # noqa: E402
-from worker.volume import Volume  # noqa: E402
+from illumgrid.service.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
+from illumgrid.service.demos import make_demo  # noqa: E402
+from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
+from illumgrid.worker.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
+from illumgrid.worker.bake import BakeSettings, plan_bake  # noqa: E402
+from illumgrid.worker.camera import default_camera, frame_offsets  # noqa: E402
+from illumgrid.worker.gridfile import read_grid  # noqa: E402
+from illumgrid.worker.image import RenderedImage, display, luminance_error, render_image  # noqa: E402
+from illumgrid.worker.levelset import extract_level_set  # noqa: E402
+from illumgrid.worker.scene import Scene  # noqa: E402
+from illumgrid.worker.transport import TransportSettings  # noqa: E402
+from illumgrid.worker.volume import Volume  # noqa: E402
 
 WIDTH, HEIGHT = 320, 240
 REFERENCE_VERSION = 3

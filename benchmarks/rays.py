@@ -14,8 +14,8 @@ import time
 import numpy as np
 from skimage.measure import marching_cubes
 
-from worker.scene import SceneSettings, build_scene, scene_geometry, wall_points
-from worker.transport import TransportSettings, _cosine_direction, estimate_radiance
+from illumgrid.worker.scene import SceneSettings, build_scene, scene_geometry, wall_points
+from illumgrid.worker.transport import TransportSettings, _cosine_direction, estimate_radiance
 
 
 def blobby_object(size: int):

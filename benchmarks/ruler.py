@@ -13,11 +13,11 @@ import time
 
 import numpy as np
 
-from worker.accuracy import luminance, luminance_stderr
-from worker.closed_forms import EmissiveSphere, LitPlate, SphericalCavity, rectangle_irradiance
-from worker.radiosity import solve_box
-from worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
-from worker.transport import TransportSettings, estimate_radiance
+from illumgrid.worker.accuracy import luminance, luminance_stderr
+from illumgrid.worker.closed_forms import EmissiveSphere, LitPlate, SphericalCavity, rectangle_irradiance
+from illumgrid.worker.radiosity import solve_box
+from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
+from illumgrid.worker.transport import TransportSettings, estimate_radiance
 
 
 def row(case: str, quantity: str, got: np.ndarray, stderr: np.ndarray, expected: np.ndarray) -> None:

@@ -28,9 +28,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from service.client import connect, wait_for  # noqa: E402
-from service.store import Store, new_job_id  # noqa: E402
-from service.testing import RunningServer, free_port, start_server  # noqa: E402
+from illumgrid.service.client import connect, wait_for  # noqa: E402
+from illumgrid.service.store import Store, new_job_id  # noqa: E402
+from illumgrid.service.testing import RunningServer, free_port, start_server  # noqa: E402
 
 TINY = {"isovalues": {"method": "uniform", "count": 2, "range": [3.0, 6.0]},
         "transport": {"samples": 2, "max_bounces": 2}, "grid": {"resolution": 6},
@@ -201,7 +201,7 @@ def same_grid(a: Path, b: Path) -> bool:
 
 def cli_bake(volume, settings: dict, out: Path):
     """`illumgrid bake`'s work in this process: bake(processes=2) and write the grid file."""
-    from worker.bake import BakeSettings, bake, write_bake
+    from illumgrid.worker.bake import BakeSettings, bake, write_bake
 
     t0 = time.perf_counter()
     plan, assembled = bake(volume, BakeSettings.model_validate(settings), processes=2)
@@ -228,7 +228,7 @@ def bench_bake(demo: str, size: int, samples: int, repeats: int, tmp: Path) -> N
     """The demo bake: CLI `bake(processes=2)` against the service on 1 and 2 local workers and on a
     Dask cluster of 1 and 2 workers; same volume, settings and seed (so the same grid). The
     configurations take turns, `repeats` rounds, so a change of the machine's load hits all."""
-    from service.demos import make_demo
+    from illumgrid.service.demos import make_demo
 
     volume = make_demo(demo, size=size)
     settings = {"transport": {"samples": samples}, "grid": {"resolution": 32}, "wall_samples": 64}

@@ -16,8 +16,6 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
-import hashlib
-import json
 import os
 import tempfile
 import time
@@ -25,13 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
-from service.demos import make_demo
-from worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
+from illumgrid.service.demos import make_demo
+from illumgrid.worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
                              luminance, reference_level_set, reference_walls, shading_error)
-from worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
-from worker.gridfile import read_grid
-from worker.levelset import extract_level_set
-from worker.shade import shade_level_set, shade_walls
+from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.shade import shade_level_set, shade_walls
 
 ROOT = Path(__file__).resolve().parent.parent
 PROCESSES = 2

@@ -28,11 +28,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from service.demos import make_demo  # noqa: E402
-from service.testing import CHROMIUM, CHROMIUM_ARGS, FakeJob, FakeService, fake_job  # noqa: E402
-from worker.grid import GridSpec, IlluminationGrid  # noqa: E402
-from worker.gridfile import WallSamples, write_grid  # noqa: E402
-from worker.scene import SceneSettings, build_scene, wall_points  # noqa: E402
+from illumgrid.service.demos import make_demo  # noqa: E402
+from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, FakeJob, FakeService, fake_job  # noqa: E402
+from illumgrid.worker.grid import GridSpec, IlluminationGrid  # noqa: E402
+from illumgrid.worker.gridfile import WallSamples, write_grid  # noqa: E402
+from illumgrid.worker.scene import SceneSettings, build_scene, wall_points  # noqa: E402
 
 
 def job_files(size: int, tmp: Path) -> tuple[dict, np.ndarray]:

@@ -23,15 +23,15 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
-from service.auth import BearerTokenGuard
-from service.config import DEFAULT_MAX_UPLOAD_BYTES, ServiceConfig
-from service.errors import add_error_handlers
-from service.guards import header_guarded_protocol
-from service.jobs import sweep
-from service.routes import jobs, pages
-from service.runner import LocalRunner
-from service.store import Store
-from service.tasks import Runner
+from illumgrid.service.auth import BearerTokenGuard
+from illumgrid.service.config import DEFAULT_MAX_UPLOAD_BYTES, ServiceConfig
+from illumgrid.service.errors import add_error_handlers
+from illumgrid.service.guards import header_guarded_protocol
+from illumgrid.service.jobs import sweep
+from illumgrid.service.routes import jobs, pages
+from illumgrid.service.runner import LocalRunner
+from illumgrid.service.store import Store
+from illumgrid.service.tasks import Runner
 
 _log = logging.getLogger("illumgrid.service")
 
@@ -57,7 +57,7 @@ def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str
         are tried again.
     """
     if scheduler:
-        from service.dask_runner import DaskRunner  # imports distributed: only when asked for
+        from illumgrid.service.dask_runner import DaskRunner  # imports distributed: only when asked for
 
         return DaskRunner(data_dir, scheduler, workers=workers, lease_seconds=lease_seconds)
     return LocalRunner(data_dir, workers=workers, lease_seconds=lease_seconds,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 
-from service.records import ASSEMBLE, Claim, file_digest, task_name
+from illumgrid.service.records import ASSEMBLE, Claim, file_digest, task_name
 
 FAIR_WINDOW = 2
 

@@ -36,7 +36,7 @@ def _triple(text: str | None, kind, name: str):
 
 
 def _load_volume(args):
-    from service.volumes import RawLayout, read_volume
+    from illumgrid.service.volumes import RawLayout, read_volume
 
     raw = None
     shape = _triple(args.shape, int, "shape")
@@ -60,7 +60,7 @@ def _add_settings_args(p: argparse.ArgumentParser) -> None:
 
 
 def _settings(args):
-    from worker.bake import BakeSettings
+    from illumgrid.worker.bake import BakeSettings
 
     data = {}
     if getattr(args, "settings", None):
@@ -103,7 +103,7 @@ def _bar(desc: str):
 
 
 def cmd_bake(args) -> int:
-    from worker.bake import bake, write_bake
+    from illumgrid.worker.bake import bake, write_bake
 
     volume = _load_volume(args)
     settings = _settings(args)
@@ -118,8 +118,8 @@ def cmd_bake(args) -> int:
 
 
 def cmd_demo_volume(args) -> int:
-    from service.demos import DEMO_NAMES, make_demo
-    from service.volumes import write_volume
+    from illumgrid.service.demos import DEMO_NAMES, make_demo
+    from illumgrid.service.volumes import write_volume
 
     if args.name not in DEMO_NAMES:
         raise CliError(f"unknown demo {args.name!r}; choose one of {', '.join(DEMO_NAMES)}")
@@ -134,7 +134,7 @@ def cmd_demo_volume(args) -> int:
 
 
 def cmd_render_levelset(args) -> int:
-    from worker.bake import render_level_set
+    from illumgrid.worker.bake import render_level_set
 
     volume = _load_volume(args)
     settings = _settings(args)
@@ -151,8 +151,8 @@ def cmd_render_levelset(args) -> int:
 
 
 def cmd_shade(args) -> int:
-    from worker.gridfile import GridFileError, read_grid
-    from worker.shade import ShadeError, shade_level_set
+    from illumgrid.worker.gridfile import GridFileError, read_grid
+    from illumgrid.worker.shade import ShadeError, shade_level_set
 
     if not Path(args.grid).exists():
         raise CliError(f"no such grid file: {args.grid}")
@@ -171,8 +171,8 @@ def cmd_shade(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from service.export import export_vti
-    from worker.gridfile import GridFileError
+    from illumgrid.service.export import export_vti
+    from illumgrid.worker.gridfile import GridFileError
 
     if not Path(args.grid).exists():
         raise CliError(f"no such grid file: {args.grid}")
@@ -185,14 +185,14 @@ def cmd_export(args) -> int:
 
 
 def cmd_settings(args) -> int:
-    from worker.bake import BakeSettings
+    from illumgrid.worker.bake import BakeSettings
 
     print(BakeSettings().model_dump_json(indent=2))
     return 0
 
 
 def cmd_serve(args) -> int:
-    from service.app import serve
+    from illumgrid.service.app import serve
 
     serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
           scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
@@ -201,7 +201,7 @@ def cmd_serve(args) -> int:
 
 
 def cmd_submit(args) -> int:
-    from service.client import submit
+    from illumgrid.service.client import submit
 
     return submit(args.volume, server=args.server, wait=args.wait, settings_path=args.settings,
                   shape=args.shape, dtype=args.dtype if args.shape else None,
@@ -209,13 +209,13 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
-    from service.client import status
+    from illumgrid.service.client import status
 
     return status(args.id, server=args.server)
 
 
 def cmd_demo(args) -> int:
-    from service.client import run_demo
+    from illumgrid.service.client import run_demo
 
     return run_demo(host=args.host, port=args.port, data_dir=args.data_dir, demo=args.name,
                     size=args.size)
@@ -311,10 +311,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from pydantic import ValidationError
 
-    from service.errors import validation_message
-    from service.volumes import VolumeError
-    from service.tasks import RunnerError
-    from worker.bake import BakeError
+    from illumgrid.service.errors import validation_message
+    from illumgrid.service.volumes import VolumeError
+    from illumgrid.service.tasks import RunnerError
+    from illumgrid.worker.bake import BakeError
 
     try:
         return args.func(args)

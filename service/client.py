@@ -171,14 +171,14 @@ def run_demo(host: str = "127.0.0.1", port: int = 8000, data_dir: str | os.PathL
     """Start the service, bake a demo volume through it, print the viewer URL, serve until Ctrl-C."""
     import numpy as np
 
-    from service.demos import make_demo
+    from illumgrid.service.demos import make_demo
 
     server = f"http://{host}:{port}"
     with tempfile.TemporaryDirectory() as tmp:
         volume = make_demo(demo, size=size)
         path = Path(tmp) / f"{demo}.npy"
         np.save(path, volume.values)
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", host, "--port",
+        proc = subprocess.Popen([sys.executable, "-m", "illumgrid.service.cli", "serve", "--host", host, "--port",
                                  str(port), "--data-dir", str(data_dir), "--log-level", "warning"])
         try:
             wait_healthy(server, proc)

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from service.records import ASSEMBLE, Claim, JobFiles
-from service.store import Store
-from service.tasks import (
+from illumgrid.service.records import ASSEMBLE, Claim, JobFiles
+from illumgrid.service.store import Store
+from illumgrid.service.tasks import (
     JobGoneError,
     RunnerError,
     TaskOutcome,
@@ -56,8 +56,8 @@ _cached: dict = {}
 
 def _job_inputs(job_dir: Path, plan_json: str):
     """The job's normalised volume and plan; the last job's volume is kept per worker process."""
-    from service.volumes import load_normalised
-    from worker.bake import BakePlan
+    from illumgrid.service.volumes import load_normalised
+    from illumgrid.worker.bake import BakePlan
 
     files = JobFiles(job_dir)
     if not files.root.is_dir():

@@ -26,7 +26,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 __all__ = ["DEMO_NAMES", "DEMOS", "DemoError", "DemoInfo", "make_demo"]
 

@@ -3,10 +3,10 @@ from __future__ import annotations
 
 from fastapi import Depends, Request
 
-from service.config import ServiceConfig
-from service.errors import ApiError
-from service.records import JobRecord, UnknownJobError
-from service.store import Store, is_job_id
+from illumgrid.service.config import ServiceConfig
+from illumgrid.service.errors import ApiError
+from illumgrid.service.records import JobRecord, UnknownJobError
+from illumgrid.service.store import Store, is_job_id
 
 
 def get_config(request: Request) -> ServiceConfig:

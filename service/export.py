@@ -12,8 +12,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from worker.files import write_atomic
-from worker.gridfile import read_grid
+from illumgrid.worker.files import write_atomic
+from illumgrid.worker.gridfile import read_grid
 
 
 class ExportError(ValueError):

@@ -9,21 +9,21 @@ from pathlib import Path
 
 import numpy as np
 
-from service.config import ServiceConfig
-from service.errors import ApiError
-from service.models import JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job, VolumeInfo
-from service.records import JobFiles, JobRecord, file_digest
-from service.store import Store, new_job_id
-from service.uploads import Upload, parse_settings, read_upload
-from worker.files import write_atomic
+from illumgrid.service.config import ServiceConfig
+from illumgrid.service.errors import ApiError
+from illumgrid.service.models import JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job, VolumeInfo
+from illumgrid.service.records import JobFiles, JobRecord, file_digest
+from illumgrid.service.store import Store, new_job_id
+from illumgrid.service.uploads import Upload, parse_settings, read_upload
+from illumgrid.worker.files import write_atomic
 
 _log = logging.getLogger("illumgrid.service")
 
 
 def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
-    from service.volumes import save_normalised
-    from worker.bake import plan_bake
+    from illumgrid.service.volumes import save_normalised
+    from illumgrid.worker.bake import plan_bake
 
     t0 = time.perf_counter()
     settings = parse_settings(up.fields.get("settings"))
@@ -96,7 +96,7 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
 
 def check_volume_file(files: JobFiles, digest: str | None) -> None:
     """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
-    from service.volumes import VolumeError, load_normalised
+    from illumgrid.service.volumes import VolumeError, load_normalised
 
     try:
         if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):

@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from service.models import JobState
+from illumgrid.service.models import JobState
 
 ASSEMBLE = -1
 

@@ -29,11 +29,10 @@ import time
 import traceback
 from pathlib import Path
 
-from service.records import Claim, StoreError
-from service.store import Store
-from service.tasks import RunnerError, compute_task, load_job, release_dead_holders, worker_name
+from illumgrid.service.records import Claim, StoreError
+from illumgrid.service.store import Store
+from illumgrid.service.tasks import RunnerError, compute_task, load_job, release_dead_holders, worker_name
 
-_REPO_ROOT = Path(__file__).resolve().parent.parent
 _log = logging.getLogger("illumgrid.runner")
 
 # What a store call raises while the database is unusable for a while (locked, disk full, I/O).
@@ -98,13 +97,11 @@ class LocalRunner:
         return len(self.worker_pids())
 
     def _spawn(self) -> subprocess.Popen:
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(_REPO_ROOT), env.get("PYTHONPATH")]))
+        # the same interpreter, so the same installed illumgrid: no path of ours to add
         return subprocess.Popen(
-            [sys.executable, "-m", "service.runner", "--data-dir", str(self.data_dir),
+            [sys.executable, "-m", "illumgrid.service.runner", "--data-dir", str(self.data_dir),
              "--lease", str(self.lease_seconds), "--poll", str(self.poll_seconds),
-             "--busy-timeout", str(self.busy_timeout_s), "--parent", str(os.getpid())],
-            env=env, cwd=str(_REPO_ROOT))
+             "--busy-timeout", str(self.busy_timeout_s), "--parent", str(os.getpid())])
 
     def _store(self) -> Store:
         return Store(self.data_dir, lease_seconds=self.lease_seconds,
@@ -321,8 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
     if args.parent:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
-    import service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease
-    import worker.bake  # noqa: F401
+    import illumgrid.service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease
+    import illumgrid.worker.bake  # noqa: F401
     worker_loop(args.data_dir, lease_seconds=args.lease, poll_seconds=args.poll,
                 busy_timeout_s=args.busy_timeout)
     return 0

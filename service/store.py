@@ -38,10 +38,10 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from service.claims import TaskQueue
-from service.models import ACTIVE_STATES, JobState
-from service.records import ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest
-from worker.files import write_atomic
+from illumgrid.service.claims import TaskQueue
+from illumgrid.service.models import ACTIVE_STATES, JobState
+from illumgrid.service.records import ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest
+from illumgrid.worker.files import write_atomic
 
 JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
 _JOB_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")

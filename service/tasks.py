@@ -13,8 +13,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from service.records import ASSEMBLE, JobFiles
-from service.store import Store
+from illumgrid.service.records import ASSEMBLE, JobFiles
+from illumgrid.service.store import Store
 
 
 class RunnerError(RuntimeError):
@@ -72,8 +72,8 @@ def _pid_alive(pid: int) -> bool:
 
 def load_job(files: JobFiles):
     """The job's normalised volume and its `BakePlan`, read from the job folder."""
-    from service.volumes import load_normalised
-    from worker.bake import BakePlan
+    from illumgrid.service.volumes import load_normalised
+    from illumgrid.worker.bake import BakePlan
 
     return load_normalised(files.volume_npz), BakePlan.from_json(files.plan_json.read_text())
 
@@ -131,7 +131,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     JobGoneError
         The job's folder is gone (deleted while the task ran).
     """
-    from worker.bake import LevelResult, assemble, illuminate_level, write_bake
+    from illumgrid.worker.bake import LevelResult, assemble, illuminate_level, write_bake
 
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import httpx
 
-from service.client import ClientError, wait_healthy
-from service.jobs import links_of
-from service.models import ErrorBody, Job, JobProgress, JobState, JobTimings, VolumeInfo
+from illumgrid.service.client import ClientError, wait_healthy
+from illumgrid.service.jobs import links_of
+from illumgrid.service.models import ErrorBody, Job, JobProgress, JobState, JobTimings, VolumeInfo
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 WEB = REPO_ROOT / "web"
@@ -90,12 +90,12 @@ def start_server(data_dir: Path, *, token: str | None = None, workers: int = 2,
                   lease_seconds=lease_seconds, log_level="warning", **options)
     data_dir.mkdir(parents=True, exist_ok=True)
     log_path = (log_dir or data_dir.parent) / f"server-{port}.log" if log else None
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    env = dict(os.environ)
     env.pop("ILLUMGRID_TOKEN", None)
     out = open(log_path, "wb") if log_path else None
     try:
         proc = subprocess.Popen(
-            [sys.executable, "-c", f"from service.app import serve; serve(**{kwargs!r})"],
+            [sys.executable, "-c", f"from illumgrid.service.app import serve; serve(**{kwargs!r})"],
             cwd=str(REPO_ROOT), env=env, stdout=out, stderr=subprocess.STDOUT if out else None,
             start_new_session=True)
     finally:

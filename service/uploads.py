@@ -19,8 +19,8 @@ from pydantic import ValidationError
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from service.config import ServiceConfig
-from service.errors import ApiError, validation_message
+from illumgrid.service.config import ServiceConfig
+from illumgrid.service.errors import ApiError, validation_message
 
 _log = logging.getLogger("illumgrid.service")
 _MAX_FIELD_BYTES = 1 << 20
@@ -203,7 +203,7 @@ def _upload_format(up: Upload) -> str | None:
 
 def _raw_layout(up: Upload, fmt: str | None):
     """The raw layout from the form's fields (or the file name's `name_NXxNYxNZ_dtype.raw`)."""
-    from service.volumes import RawLayout, raw_layout_from_name
+    from illumgrid.service.volumes import RawLayout, raw_layout_from_name
 
     shape = _triple(up.fields, "shape", int)
     if shape is None:
@@ -215,7 +215,7 @@ def _raw_layout(up: Upload, fmt: str | None):
 
 
 def _volume_error_status(e) -> int:
-    from service.volumes import UnknownFormatError, VolumeTooLargeError
+    from illumgrid.service.volumes import UnknownFormatError, VolumeTooLargeError
 
     if isinstance(e, UnknownFormatError):
         return 415
@@ -226,7 +226,7 @@ def _volume_error_status(e) -> int:
 
 def read_upload(up: Upload, config: ServiceConfig):
     """Parse and validate the uploaded volume; 4xx naming the problem (415 format, 413 size, 422)."""
-    from service.volumes import VolumeError, read_volume
+    from illumgrid.service.volumes import VolumeError, read_volume
 
     # Read from our own file name with the upload's suffix, so the name never becomes a path.
     suffix = next((s for s in _SUFFIXES if up.filename.lower().endswith(s)), "")
@@ -251,7 +251,7 @@ def read_upload(up: Upload, config: ServiceConfig):
 
 def parse_settings(text: str | None):
     """The form's `settings` JSON as `BakeSettings`; 422 naming the offending field."""
-    from worker.bake import BakeSettings
+    from illumgrid.worker.bake import BakeSettings
 
     if text is None or not text.strip():
         return BakeSettings()

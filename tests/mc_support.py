@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from skimage.measure import marching_cubes
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 
 REPO = Path(__file__).resolve().parent.parent

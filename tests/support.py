@@ -7,9 +7,9 @@ import json
 import time
 from pathlib import Path
 import numpy as np
-from service.store import Store, new_job_id
-from worker.grid import GridSpec, IlluminationGrid
-from worker.gridfile import WallSamples
+from illumgrid.service.store import Store, new_job_id
+from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.gridfile import WallSamples
 import subprocess
 import sys
 from contextlib import contextmanager
@@ -174,10 +174,10 @@ def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
 
     Returns (files, volume, plan); the job's id is `files.root.name`.
     """
-    from service.store import Store, new_job_id
-    from service.volumes import save_normalised
-    from worker.bake import BakeSettings, plan_bake
-    from worker.volume import Volume
+    from illumgrid.service.store import Store, new_job_id
+    from illumgrid.service.volumes import save_normalised
+    from illumgrid.worker.bake import BakeSettings, plan_bake
+    from illumgrid.worker.volume import Volume
 
     volume = Volume(sphere_values(n), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     plan = plan_bake(volume, BakeSettings.model_validate(settings))

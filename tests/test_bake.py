@@ -5,9 +5,9 @@ import sys
 import numpy as np
 import pytest
 
-from worker.bake import BakeError, BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
-from worker.gridfile import read_grid
-from worker.volume import Volume
+from illumgrid.worker.bake import BakeError, BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.volume import Volume
 
 
 def two_blobs(n=20):
@@ -108,7 +108,7 @@ def test_render_level_set_reports_every_vertex_with_its_error():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
                           timeout=300)
 
 

@@ -8,11 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worker.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
+from illumgrid.worker.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
                                  gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance)
-from worker.radiosity import RadiosityError, solve_box
-from worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
-from worker.transport import estimate_radiance
+from illumgrid.worker.radiosity import RadiosityError, solve_box
+from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
+from illumgrid.worker.transport import estimate_radiance
 
 
 def relative_bias(estimate: np.ndarray, stderr: np.ndarray, expected: np.ndarray) -> tuple[float, float]:

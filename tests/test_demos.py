@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from skimage.measure import marching_cubes
 
-from service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo
-from service.volumes import validate_volume
+from illumgrid.service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo
+from illumgrid.service.volumes import validate_volume
 
 SIZE = 48
 EXTENT = {"head": 200.0, "fluid": (500 / 0.3) ** (1 / 3), "neuron": 150.0, "pasta": 160.0}

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.export import ExportError, export_vti
-from worker.grid import GridSpec, IlluminationGrid
-from worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
-from worker.scene import SceneSettings, build_scene, wall_points
-from worker.volume import Volume
+from illumgrid.service.export import ExportError, export_vti
+from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
+from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
+from illumgrid.worker.volume import Volume
 
 DIMS_XYZ = (5, 4, 3)
 ORIGIN = (-1.5, 2.25, 10.0)

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from worker.accuracy import luminance, reference_level_set, shading_error
-from worker.bake import BakeSettings, bake, write_bake
-from worker.gridfile import read_grid
-from worker.sampling import IsovalueSettings, choose_isovalues
-from worker.scene import Material, SceneSettings, build_scene, scene_geometry
-from worker.shade import shade_level_set
-from worker.transport import estimate_radiance
-from worker.volume import Volume
+from illumgrid.worker.accuracy import luminance, reference_level_set, shading_error
+from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
+from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry
+from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.transport import estimate_radiance
+from illumgrid.worker.volume import Volume
 
 
 def unit_box_volume(f: np.ndarray) -> Volume:

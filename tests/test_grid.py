@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from worker.grid import GridError, GridSpec, IlluminationGrid, grid_spec_for, sample_grid, splat_to_grid
-from worker.levelset import extract_level_set, representative_points
-from worker.sampling import IsovalueSettings, choose_isovalues
-from worker.volume import Volume
+from illumgrid.worker.grid import GridError, GridSpec, IlluminationGrid, grid_spec_for, sample_grid, splat_to_grid
+from illumgrid.worker.levelset import extract_level_set, representative_points
+from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
+from illumgrid.worker.volume import Volume
 
 
 def ball(n=32, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)):

@@ -8,9 +8,9 @@ from tests.support import sample_bake
 import OpenEXR
 import pytest
 
-from worker.grid import IlluminationGrid
-from worker.gridfile import GridFileError, read_grid, write_grid
-from worker.volume import Volume
+from illumgrid.worker.grid import IlluminationGrid
+from illumgrid.worker.gridfile import GridFileError, read_grid, write_grid
+from illumgrid.worker.volume import Volume
 
 
 @pytest.fixture

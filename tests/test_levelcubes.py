@@ -5,12 +5,12 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from worker.grid import GridError, GridSpec, grid_spec_for, sample_grid, splat_to_grid
-from worker.gridfile import GridFileError, read_grid, write_grid
-from worker.levelcubes import (AXES, BIN_NAMES, LevelCubes, bracket_levels, cube_weights, sample_level_cubes,
+from illumgrid.worker.grid import GridError, GridSpec, grid_spec_for, sample_grid, splat_to_grid
+from illumgrid.worker.gridfile import GridFileError, read_grid, write_grid
+from illumgrid.worker.levelcubes import (AXES, BIN_NAMES, LevelCubes, bracket_levels, cube_weights, sample_level_cubes,
                                splat_level_cubes)
-from worker.levelset import extract_level_set, representative_points
-from worker.volume import Volume
+from illumgrid.worker.levelset import extract_level_set, representative_points
+from illumgrid.worker.volume import Volume
 
 from tests.support import sample_bake
 

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from worker.grid import GridSpec, grid_spec_for
-from worker.levelset import LevelSet, extract_level_set, face_normals, representative_points
-from worker.volume import Volume
+from illumgrid.worker.grid import GridSpec, grid_spec_for
+from illumgrid.worker.levelset import LevelSet, extract_level_set, face_normals, representative_points
+from illumgrid.worker.volume import Volume
 
 
 def ball_volume(n=32, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0), radius=10.0):

@@ -78,7 +78,7 @@ def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(
         wait_until(c, again, done, timeout=60)
         assert c.get(f"/jobs/{again}/grid.exr").status_code == 200
         # Whatever lies under a result's own name is whole (written to a temporary file first).
-        from worker.bake import LevelResult
+        from illumgrid.worker.bake import LevelResult
 
         for path in (data / "jobs" / job_id / "levels").glob("level_*.npz"):
             LevelResult.load(path)

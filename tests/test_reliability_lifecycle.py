@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
-from service.models import JobState
-from service.store import RESERVE_NAME, Store
+from illumgrid.service.models import JobState
+from illumgrid.service.store import RESERVE_NAME, Store
 from tests.support import TINY_SETTINGS, sphere_values
 from tests.support import done, submit, wait_until
 from tests.support import add_job, finish

@@ -6,7 +6,7 @@ import asyncio
 
 import pytest
 
-from service.loadgen import run_load
+from illumgrid.service.loadgen import run_load
 
 
 @pytest.mark.slow

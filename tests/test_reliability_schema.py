@@ -17,7 +17,7 @@ from schemathesis.checks import (
 )
 
 from tests.support import TINY_SETTINGS, sphere_values
-from service.testing import start_server
+from illumgrid.service.testing import start_server
 from tests.support import done, submit, wait_until
 
 EXAMPLES = 150  # per operation and way of generating: under a minute in all

@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.records import UnknownJobError
-from service.store import Store
+from illumgrid.service.records import UnknownJobError
+from illumgrid.service.store import Store
 from tests.support import TINY_SETTINGS, sphere_values
-from service.testing import REPO_ROOT
+from illumgrid.service.testing import REPO_ROOT
 from tests.support import submit
 
 TOKEN = "s3cret-token"

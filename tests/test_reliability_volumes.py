@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.volumes import FORMATS, RawLayout, VolumeError, detect_format, read_volume_bytes
+from illumgrid.service.volumes import FORMATS, RawLayout, VolumeError, detect_format, read_volume_bytes
 from tests.support import TINY_SETTINGS
 
 HANG_S = 10  # a read still running after this long is a hang
@@ -219,7 +219,7 @@ def test_raw_with_fuzzed_layout_is_refused_or_read(shape, dtype, order, nbytes):
 # --- a gzip bomb over HTTP ---------------------------------------------------------------------
 
 def test_gzip_bomb_upload_is_refused_while_inflating(tmp_path):
-    from service.testing import start_server
+    from illumgrid.service.testing import start_server
 
     comp = zlib.compressobj(9, zlib.DEFLATED, zlib.MAX_WBITS | 16)
     bomb = b"".join([comp.compress(bytes(1 << 20)) for _ in range(512)] + [comp.flush()])  # 512 MiB

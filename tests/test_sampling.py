@@ -4,9 +4,9 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial import cKDTree
 
-from worker.levelset import extract_level_set
-from worker.sampling import IsovalueSettings, choose_isovalues
-from worker.volume import Volume
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
+from illumgrid.worker.volume import Volume
 
 
 def radial_volume(n, profile):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from worker.rays import RayScene, offset
-from worker.scene import (EmitterSettings, Scene, SceneSettings, build_scene, closed_box_triangles,
+from illumgrid.worker.rays import RayScene, offset
+from illumgrid.worker.scene import (EmitterSettings, Scene, SceneSettings, build_scene, closed_box_triangles,
                           scene_geometry, wall_points)
 
 LO, HI = np.array([10.0, -5.0, 2.0]), np.array([110.0, 75.0, 62.0])

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.tasks import JobGoneError, RunnerError
+from illumgrid.service.tasks import JobGoneError, RunnerError
 from tests.support import TINY_SETTINGS, make_job_folder, sphere_values
-from service.testing import REPO_ROOT, free_port
+from illumgrid.service.testing import free_port
 from tests.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
 
 DASK_CLI = Path(sys.executable).parent / "dask"
@@ -28,7 +28,7 @@ SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": 
 
 
 def _env() -> dict:
-    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    env = dict(os.environ)
     env.pop("ILLUMGRID_TOKEN", None)
     return env
 
@@ -206,8 +206,8 @@ def test_an_embedded_local_cluster_bakes_a_job(server_factory):
 # ----------------------------------------------------------------------------- the task functions
 
 def test_illuminate_task_writes_the_level_result_and_reuses_it(tmp_path):
-    from service.dask_runner import illuminate_task
-    from worker.bake import LevelResult, illuminate_level
+    from illumgrid.service.dask_runner import illuminate_task
+    from illumgrid.worker.bake import LevelResult, illuminate_level
 
     files, volume, plan = make_job_folder(tmp_path / "data", job_id="A" * 16)
     outcome = illuminate_task(str(files.root), plan.to_json(), 1)
@@ -225,7 +225,7 @@ def test_illuminate_task_writes_the_level_result_and_reuses_it(tmp_path):
 def test_a_task_of_a_deleted_job_writes_nothing(tmp_path):
     import shutil
 
-    from service.dask_runner import illuminate_task
+    from illumgrid.service.dask_runner import illuminate_task
 
     files, _, plan = make_job_folder(tmp_path / "data", job_id="A" * 16)
     plan_json = plan.to_json()
@@ -237,7 +237,7 @@ def test_a_task_of_a_deleted_job_writes_nothing(tmp_path):
 
 
 def test_scheduler_address_is_checked_before_serving():
-    from service.dask_runner import check_scheduler_address
+    from illumgrid.service.dask_runner import check_scheduler_address
 
     with pytest.raises(RunnerError, match="tcp://HOST:PORT"):
         check_scheduler_address("http://127.0.0.1")

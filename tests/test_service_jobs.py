@@ -16,8 +16,8 @@ from tests.support import TINY_SETTINGS, sphere_values
 
 
 def test_served_grid_equals_an_in_process_bake(server, tmp_path):
-    from worker.bake import BakeSettings, assemble, illuminate_level, plan_bake, write_bake
-    from worker.volume import Volume
+    from illumgrid.worker.bake import BakeSettings, assemble, illuminate_level, plan_bake, write_bake
+    from illumgrid.worker.volume import Volume
 
     values = sphere_values(24)
     with server.client() as c:

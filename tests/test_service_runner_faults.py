@@ -10,9 +10,9 @@ import time
 
 import pytest
 
-from service.runner import LocalRunner
-from service.tasks import worker_name
-from service.store import Store
+from illumgrid.service.runner import LocalRunner
+from illumgrid.service.tasks import worker_name
+from illumgrid.service.store import Store
 from tests.support import TINY_SETTINGS, make_job_folder
 from tests.support import database_locked
 

@@ -6,9 +6,9 @@ import time
 
 import pytest
 
-from service.models import JobState
-from service.records import ASSEMBLE, UnknownJobError
-from service.store import Store, is_job_id, new_job_id
+from illumgrid.service.models import JobState
+from illumgrid.service.records import ASSEMBLE, UnknownJobError
+from illumgrid.service.store import Store, is_job_id, new_job_id
 from tests.support import add_job, finish
 
 

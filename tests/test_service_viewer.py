@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from tests.support import bake_tiny_job
-from service.testing import CHROMIUM, CHROMIUM_ARGS
+from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = pytest.mark.browser
 

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, build_scene,
+from illumgrid.worker.scene import (AreaLight, Material, SceneGeometry, SceneSettings, build_scene,
                           closed_box_triangles, icosphere, quad_triangles, scene_geometry)
-from worker.transport import TransportError, TransportSettings, estimate_radiance
+from illumgrid.worker.transport import TransportError, TransportSettings, estimate_radiance
 
 
 def furnace(rho: float, Le: float) -> SceneGeometry:

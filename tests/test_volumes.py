@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.volumes import (
+from illumgrid.service.volumes import (
     RawLayout,
     UnknownFormatError,
     VolumeConstantError,
@@ -33,7 +33,7 @@ from service.volumes import (
     read_volume_bytes,
     save_normalised,
 )
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 SPACING = (0.5, 1.5, 2.5)  # x, y, z
 ORIGIN = (-1.0, 2.0, 3.0)
@@ -536,7 +536,7 @@ def test_load_normalised_refuses_other_files(tmp_path, values):
 
 @pytest.mark.parametrize("name", ["out.nrrd", "out.nii", "out.nii.gz"])
 def test_written_volume_reads_back_identical(tmp_path, values, name):
-    from service.volumes import write_volume
+    from illumgrid.service.volumes import write_volume
 
     path = write_volume(Volume(values, SPACING, ORIGIN), tmp_path / name)
     assert_same_volume(read_volume(path), values)

@@ -11,8 +11,8 @@ import re
 
 import pytest
 
-from service.store import Store
-from service.testing import WEB, start_server
+from illumgrid.service.store import Store
+from illumgrid.service.testing import WEB, start_server
 from tests.support import npy_bytes, open_page, sphere_values
 
 pytestmark = pytest.mark.browser

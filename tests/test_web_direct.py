@@ -13,14 +13,14 @@ import io
 import numpy as np
 import pytest
 
-from service.testing import FakeJob, FakeService, fake_job
+from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import open_page
-from worker.bake import BakeSettings, render_level_set
-from worker.grid import GridSpec, IlluminationGrid
-from worker.gridfile import WallSamples, write_grid
-from worker.scene import SceneSettings, build_scene, wall_points
-from worker.transport import TransportSettings
-from worker.volume import Volume
+from illumgrid.worker.bake import BakeSettings, render_level_set
+from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.gridfile import WallSamples, write_grid
+from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
+from illumgrid.worker.transport import TransportSettings
+from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 

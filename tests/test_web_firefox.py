@@ -12,7 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from service.testing import CHROMIUM, CHROMIUM_ARGS, start_server
+from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, start_server
 from tests.support import bake_tiny_job
 from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
 

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from tests.support import sphere_values
-from service.testing import FakeJob, FakeService, fake_job
+from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import open_page
-from worker.bake import BakeSettings, bake, write_bake
-from worker.camera import default_camera, frame_offsets
-from worker.image import luminance_error, render_image
-from worker.levelset import extract_level_set
-from worker.volume import Volume
+from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.camera import default_camera, frame_offsets
+from illumgrid.worker.image import luminance_error, render_image
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 

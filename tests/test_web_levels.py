@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from tests.support import TINY_SETTINGS, sphere_values
-from service.testing import FakeJob, FakeService, fake_job
+from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import canvas_pixels, open_page
-from worker.bake import BakeSettings, bake, write_bake
-from worker.gridfile import read_grid, write_grid
-from worker.levelcubes import bracket_levels
-from worker.shade import shade_level_set
-from worker.volume import Volume
+from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.gridfile import read_grid, write_grid
+from illumgrid.worker.levelcubes import bracket_levels
+from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 

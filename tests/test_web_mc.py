@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 from tests.mc_support import (REPO, CLI, NODE, CHROMIUM, Mesh, run_node, read_meshes, area_and_volume, skimage_mesh, world_grid, SPACING, ORIGIN, SHAPE, centre, sphere, exact_sample_near, volumes, isovalues_for, chromium_page, pool_runs)
 
 

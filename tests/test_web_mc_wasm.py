@@ -20,7 +20,7 @@ from scipy.ndimage import gaussian_filter
 from tests.mc_support import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, area_and_volume, centre, chromium_page,
                                exact_sample_near, isovalues_for, pool_runs, read_meshes, run_node, skimage_mesh,
                                volumes, world_grid)
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 REPO = Path(__file__).resolve().parent.parent
 COMPARE = REPO / "tests" / "js" / "mc_wasm_compare.mjs"

@@ -15,13 +15,13 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from service.models import JobState
-from service.testing import FakeJob, FakeService, fake_job
+from illumgrid.service.models import JobState
+from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import canvas_pixels, open_page
-from worker.grid import GridSpec, IlluminationGrid
-from worker.gridfile import WallSamples, write_grid
-from worker.scene import SceneSettings, build_scene, wall_points
-from worker.volume import Volume
+from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.gridfile import WallSamples, write_grid
+from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
+from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.testing import FakeService
+from illumgrid.service.testing import FakeService
 from tests.support import open_page
-from worker.scene import SceneSettings, build_scene, wall_points
+from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
 
 pytestmark = pytest.mark.browser
 

@@ -29,12 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from worker.levelset import LevelSet, extract_level_set
-from worker.rays import RayScene, offset
-from worker.scene import WALL_INSET, Scene, SurfaceMaterial, scene_geometry
-from worker.transport import TransportSettings, _cosine_direction, estimate_radiance
-from worker.files import write_atomic
-from worker.volume import Volume
+from illumgrid.worker.levelset import LevelSet, extract_level_set
+from illumgrid.worker.rays import RayScene, offset
+from illumgrid.worker.scene import WALL_INSET, Scene, SurfaceMaterial, scene_geometry
+from illumgrid.worker.transport import TransportSettings, _cosine_direction, estimate_radiance
+from illumgrid.worker.files import write_atomic
+from illumgrid.worker.volume import Volume
 
 REC709 = np.array([0.2126, 0.7152, 0.0722])
 REFERENCE_VERSION = 2  # 2: the light transport fixes of LIGHT_VERSION 2

@@ -19,15 +19,15 @@ from typing import Callable, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
-from worker.gridfile import WallSamples, write_grid
-from worker.levelcubes import LevelCubes, splat_level_cubes
-from worker.levelset import extract_level_set, representative_points
-from worker.sampling import IsovalueSettings, choose_isovalues
-from worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
-from worker.transport import TransportSettings, estimate_radiance
-from worker.files import write_atomic
-from worker.volume import Volume
+from illumgrid.worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
+from illumgrid.worker.gridfile import WallSamples, write_grid
+from illumgrid.worker.levelcubes import LevelCubes, splat_level_cubes
+from illumgrid.worker.levelset import extract_level_set, representative_points
+from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
+from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
+from illumgrid.worker.transport import TransportSettings, estimate_radiance
+from illumgrid.worker.files import write_atomic
+from illumgrid.worker.volume import Volume
 
 FORMAT_VERSION = 1
 # Bumped whenever the traced radiance of the same plan changes (2: the ceiling's hole left open

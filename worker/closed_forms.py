@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worker.scene import AreaLight, Material, SceneGeometry, icosphere
+from illumgrid.worker.scene import AreaLight, Material, SceneGeometry, icosphere
 
 
 class ClosedFormError(ValueError):

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 _QUERY_CHUNK = 1 << 17  # grid points per KD-tree query: bounds the (chunk, k) temporaries
 

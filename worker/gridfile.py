@@ -47,10 +47,10 @@ from pathlib import Path
 import numpy as np
 import OpenEXR
 
-from worker.files import write_atomic
-from worker.grid import GridSpec, IlluminationGrid
-from worker.levelcubes import BIN_NAMES, LevelCubes
-from worker.volume import Volume
+from illumgrid.worker.files import write_atomic
+from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.levelcubes import BIN_NAMES, LevelCubes
+from illumgrid.worker.volume import Volume
 
 VERSION = 1
 GRID_CHANNELS = tuple(f"{q}.{c}" for q in ("total", "indirect") for c in "RGBA")

@@ -21,11 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worker.accuracy import luminance, luminance_stderr, relative_rms
-from worker.camera import PinholeCamera
-from worker.levelset import LevelSet
-from worker.scene import Scene, SceneGeometry, SurfaceMaterial, scene_geometry
-from worker.transport import TransportSettings, estimate_radiance
+from illumgrid.worker.accuracy import luminance, luminance_stderr, relative_rms
+from illumgrid.worker.camera import PinholeCamera
+from illumgrid.worker.levelset import LevelSet
+from illumgrid.worker.scene import Scene, SceneGeometry, SurfaceMaterial, scene_geometry
+from illumgrid.worker.transport import TransportSettings, estimate_radiance
 
 BACKGROUND = np.array([0.06, 0.06, 0.07])  # the page's background, display values
 _MAX_PASSES = 8  # walls seen from outside a ray may pass through on its way to what it shows

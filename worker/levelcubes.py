@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from worker.grid import GridError, GridSpec, _fill_unreached, sample_grid
+from illumgrid.worker.grid import GridError, GridSpec, _fill_unreached, sample_grid
 
 AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float64)
 BIN_NAMES = ("px", "nx", "py", "ny", "pz", "nz")

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from skimage.measure import marching_cubes
 
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 if TYPE_CHECKING:
-    from worker.grid import GridSpec
+    from illumgrid.worker.grid import GridSpec
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worker.closed_forms import gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance
-from worker.scene import Scene
+from illumgrid.worker.closed_forms import gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance
+from illumgrid.worker.scene import Scene
 
 
 class RadiosityError(ValueError):

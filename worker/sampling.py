@@ -12,7 +12,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from worker.volume import Volume
+from illumgrid.worker.volume import Volume
 
 _VALUE_BINS = 2048  # resolution of the gMin(c) table over the data's value range
 _GRAD_BINS = 256  # log-spaced |grad f| bins per value bin
@@ -264,7 +264,7 @@ def _adaptive(volume, settings, default_delta, lo, hi, vmin, vmax, gaps, report)
         delta = float(default_delta)
         report["delta_source"] = "default_delta (one illumination-grid cell)"
     else:
-        from worker.grid import grid_spec_for
+        from illumgrid.worker.grid import grid_spec_for
 
         delta = grid_spec_for(volume).cell
         report["delta_source"] = "one cell of the default 64-point grid"

@@ -366,7 +366,7 @@ class SceneGeometry:
 
     def ray_scene(self, threads: int = 1):
         """The Embree scene over `triangles`, built once per process (never pickled)."""
-        from worker.rays import RayScene
+        from illumgrid.worker.rays import RayScene
 
         key = ("rays", threads)
         if key not in self._cache:

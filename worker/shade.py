@@ -19,14 +19,14 @@ from typing import Literal
 
 import numpy as np
 
-from worker.bake import LevelSetRendering
-from worker.grid import sample_grid
-from worker.levelcubes import sample_level_cubes
-from worker.gridfile import GridFile, read_grid
-from worker.levelset import extract_level_set
-from worker.scene import Scene, SurfaceMaterial, scene_geometry
-from worker.transport import TransportSettings, estimate_radiance
-from worker.volume import Volume
+from illumgrid.worker.bake import LevelSetRendering
+from illumgrid.worker.grid import sample_grid
+from illumgrid.worker.levelcubes import sample_level_cubes
+from illumgrid.worker.gridfile import GridFile, read_grid
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.scene import Scene, SurfaceMaterial, scene_geometry
+from illumgrid.worker.transport import TransportSettings, estimate_radiance
+from illumgrid.worker.volume import Volume
 
 ShadeMode = Literal["grid", "hybrid"]
 

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from worker.rays import offset
-from worker.scene import Material, MaterialTable, SceneGeometry, SurfaceMaterial
+from illumgrid.worker.rays import offset
+from illumgrid.worker.scene import Material, MaterialTable, SceneGeometry, SurfaceMaterial
 
 INV_PI = np.float32(1.0 / np.pi)
 _SHADOW_TMAX = np.float32(1 - 1e-5)  # fraction of the way to the light sample

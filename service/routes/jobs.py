@@ -8,11 +8,11 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import FileResponse
 from starlette.concurrency import run_in_threadpool
 
-from service.config import ServiceConfig
-from service.dependencies import get_config, get_job, get_store
-from service.errors import ApiError
-from service.jobs import check_volume_file, gzipped, job_view, prepare_job
-from service.models import (
+from illumgrid.service.config import ServiceConfig
+from illumgrid.service.dependencies import get_config, get_job, get_store
+from illumgrid.service.errors import ApiError
+from illumgrid.service.jobs import check_volume_file, gzipped, job_view, prepare_job
+from illumgrid.service.models import (
     ACTIVE_STATES,
     ErrorBody,
     Job,
@@ -23,9 +23,9 @@ from service.models import (
     LogEntry,
     UploadForm,
 )
-from service.records import ASSEMBLE, JobRecord
-from service.store import Store
-from service.uploads import receive_upload
+from illumgrid.service.records import ASSEMBLE, JobRecord
+from illumgrid.service.store import Store
+from illumgrid.service.uploads import receive_upload
 
 _ERRORS = {401: {"model": ErrorBody}, 404: {"model": ErrorBody}, 422: {"model": ErrorBody},
            503: {"model": ErrorBody, "description": "the job database is busy; retry after a while"}}

@@ -6,12 +6,12 @@ import shutil
 from fastapi import APIRouter, Depends, Response
 from fastapi.responses import FileResponse
 
-from service.config import ServiceConfig
-from service.dependencies import get_config, get_job, get_runner, get_store
-from service.errors import ApiError
-from service.models import ErrorBody, Health, Stats
-from service.records import JobRecord
-from service.store import Store
+from illumgrid.service.config import ServiceConfig
+from illumgrid.service.dependencies import get_config, get_job, get_runner, get_store
+from illumgrid.service.errors import ApiError
+from illumgrid.service.models import ErrorBody, Health, Stats
+from illumgrid.service.records import JobRecord
+from illumgrid.service.store import Store
 
 viewer = APIRouter(tags=["viewer"])
 

@@ -29,16 +29,16 @@ from typing import BinaryIO
 
 import numpy as np
 
-from service.volumes.arrays import RawLayout, raw_layout_from_name, read_npy, read_raw
-from service.volumes.checks import (  # the errors and limits are part of this package's API
+from illumgrid.service.volumes.arrays import RawLayout, raw_layout_from_name, read_npy, read_raw
+from illumgrid.service.volumes.checks import (  # the errors and limits are part of this package's API
     DEFAULT_MAX_BYTES, DEFAULT_MAX_VOXELS, Limits, UnknownFormatError, VolumeConstantError,
     VolumeDtypeError, VolumeError, VolumeFormatError, VolumeNonFiniteError, VolumeShapeError,
     VolumeSizeMismatchError, VolumeSpacingError, VolumeTooLargeError, check_dtype, check_finite,
     check_shape, check_vector,
 )
-from service.volumes.medical import read_nifti, read_nrrd
-from worker.files import write_atomic
-from worker.volume import Volume
+from illumgrid.service.volumes.medical import read_nifti, read_nrrd
+from illumgrid.worker.files import write_atomic
+from illumgrid.worker.volume import Volume
 
 __all__ = [
     "DEFAULT_MAX_BYTES",

@@ -9,7 +9,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from service.volumes.checks import (
+from illumgrid.service.volumes.checks import (
     Limits,
     VolumeDtypeError,
     VolumeFormatError,
