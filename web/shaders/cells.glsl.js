@@ -39,7 +39,7 @@ void placeOnEdge(ivec3 p0, int axis, out vec3 pos, out vec3 normal) {
 // draw per bucket of cells with uTriangles triangles each: vertex gl_VertexID is corner q of cell
 // uFirst + gl_VertexID / (3 uTriangles) of the cell textures (row-major, CELL_ROW wide), and lies
 // on the case table's edge e = 4 axis + n of corner q, from the cell's corner whose other two
-// offsets are n's bits (mc.js's EDGE_OWNER). uCells: each cell's corner-0 sample; uCodes: its
+// offsets are n's bits (mc-tables.js's EDGE_OWNER). uCells: each cell's corner-0 sample; uCodes: its
 // case code.
 export const CELL_ROW = 2048;
 export const CELL_TRIANGLES_VS = `#version 300 es

@@ -3,7 +3,8 @@
  *
  * The same algorithm as web/mc.js, step for step, so that the two give the same mesh: the same
  * vertices in the same order, the same triangles, positions and normals equal to the last bit
- * (both compute in double and round to float32 at the store). Read web/mc.js for the method:
+ * (both compute in double and round to float32 at the store). Read web/mc.js (and the modules it
+ * imports: mc-tables.js, mc-index.js, mc-bricks.js) for the method:
  * the 4^3 brick min/max index, the one descending pass over the cut bricks, nibble sign words,
  * vertex ids in a ring of z planes, far-face edges, gradient normals along -grad f.
  *
@@ -136,7 +137,7 @@ EXPORT void mc_init(void) {
 }
 
 /* Offsets in edgeIds of every case's triangle corners from the cell's corner-0 entry (see
- * caseOffsets in mc.js): [0, 4096) where plane k + 1 follows plane k in the ring, [4096, 8192)
+ * caseOffsets in mc-bricks.js): [0, 4096) where plane k + 1 follows plane k in the ring, [4096, 8192)
  * where plane k is the ring's last; unused corners point at the cell's own x edge. */
 static void case_offsets(i32 W, i32 planeStride, i32 ringLength) {
   memset(OFFSETS, 0, sizeof OFFSETS);
@@ -330,7 +331,7 @@ static void add_vertex(const struct pass *P, u32 n, i32 i, i32 j, i32 k, int axi
 }
 
 /* Vertex ids and tasks of a last cell's edges on the far faces x = W-1, y = H-1 and z = kEnd
- * (farFaceTasks in mc.js); `code` in the table's corner order. Returns the vertex count. */
+ * (farFaceTasks in mc-bricks.js); `code` in the table's corner order. Returns the vertex count. */
 static u32 far_face_tasks(u32 *tasks, i32 *ends, u32 nv, u32 first, i32 li, i32 lj, i32 lk, int lastI,
                           int lastJ, int lastK, int code, size_t e0, size_t e1, size_t W3) {
 #define CUT(a, b) ((((code) >> (a)) & 1) != (((code) >> (b)) & 1))
@@ -475,7 +476,7 @@ static inline struct brick brick_at(u32 b, i32 kEnd) {
 }
 
 /*
- * Steps (1) and (2) of a cut brick (see mc.js): the sign words of its sample rows (its top plane
+ * Steps (1) and (2) of a cut brick (see mc-index.js): the sign words of its sample rows (its top plane
  * and back rows from the bricks above and behind where those were cut, visited just before in
  * the descending order), its cell rows' corner words into cellWords; returns a bit per cut cell,
  * bit 16 lk + 4 lj + li.
