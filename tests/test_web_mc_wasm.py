@@ -265,7 +265,7 @@ def test_committed_wasm_is_what_build_sh_makes_from_mc_c(tmp_path):
     done = subprocess.run(["sh", str(REPO / "web" / "wasm" / "build.sh"), str(out)], capture_output=True, text=True)
     assert done.returncode == 0, f"build.sh failed:\n{done.stderr}"
     assert out.read_bytes() == WASM.read_bytes(), \
-        "web/wasm/mc.wasm is stale: run web/wasm/build.sh and commit the result with mc.c"
+        "web/wasm/mc.wasm is stale: run web/wasm/build.sh and commit the result with its C sources"
 
 
 # ------------------------------------------------------------------------------- the browser

@@ -1,5 +1,5 @@
 /**
- * Marching cubes in WebAssembly (web/wasm/mc.wasm, built from web/wasm/mc.c by web/wasm/build.sh):
+ * Marching cubes in WebAssembly (web/wasm/mc.wasm, built from web/wasm/mc_index.c and mc.c by web/wasm/build.sh):
  * the contract of ./mc.js, `buildIndex` and `extract`, at several times its speed.
  *
  * Same frames, conventions and output as mc.js, which stays the reference and the fallback: a
