@@ -2,6 +2,7 @@
 virtual environment, serves the whole page from there (shaders and WebAssembly included)."""
 from __future__ import annotations
 
+import shutil
 import site
 import subprocess
 import sys
@@ -29,7 +30,11 @@ def installed(tmp_path_factory):
     """A fresh venv holding the built wheel (its dependencies borrowed from this environment's
     site-packages by a plain path entry, so no editable hook of the checkout is loaded)."""
     tmp = tmp_path_factory.mktemp("wheel")
-    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist", REPO_ROOT)
+    source = tmp / "source"  # a copy of what the package is made of: no build/ left from before
+    for folder in ("worker", "service", "web"):
+        shutil.copytree(REPO_ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(REPO_ROOT / "pyproject.toml", source)
+    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist", source)
     wheel = next((tmp / "dist").glob("illumgrid-*.whl"))
     venv = tmp / "venv"
     run(sys.executable, "-m", "venv", "--without-pip", venv)
