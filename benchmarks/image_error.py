@@ -1,6 +1,6 @@
 """Image-space error of the viewer: its own frame against a path-traced image of the same camera.
 
-For each demo volume, the real service (`service.api`, on a loopback port, its data folder kept
+For each demo volume, the real service (`illumgrid serve`, on a loopback port, its data folder kept
 under the cache) bakes it with the default settings; the viewer in headless Chromium (SwiftShader)
 draws a held-out isovalue (`worker.accuracy.held_out_isovalues`) in hybrid and grid mode, specular
 off, default camera and exposure, on a WIDTH x HEIGHT canvas, and hands back its converged
