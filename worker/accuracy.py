@@ -255,7 +255,6 @@ def wall_sample_points(scene: Scene, count: int, rng: np.random.Generator) -> Wa
     """
     areas = np.array([np.linalg.norm(np.cross(w.u, w.v)) for w in scene.walls])
     light = scene.light
-    lc, lu, lv = (np.asarray(a, np.float64) for a in (light.corner, light.u, light.v))
     out = []
     for k, w in enumerate(scene.walls):
         side = max(1, int(round(np.sqrt(count * areas[k] / areas.sum()))))
@@ -264,8 +263,7 @@ def wall_sample_points(scene: Scene, count: int, rng: np.random.Generator) -> Wa
         st = np.clip(st, WALL_INSET, 1 - WALL_INSET)
         x = np.asarray(w.corner) + st[:, :1] * np.asarray(w.u) + st[:, 1:] * np.asarray(w.v)
         if w.name == "ceiling":
-            d = x - lc
-            a, b = d @ lu / (lu @ lu), d @ lv / (lv @ lv)
+            a, b = light.coordinates(x).T
             off_light = ~((a > 0) & (a < 1) & (b > 0) & (b < 1))
             x, st = x[off_light], st[off_light]
         out.append((x, st, np.full(len(x), k)))

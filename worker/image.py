@@ -173,9 +173,7 @@ def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
     inside the light's rectangle the light is what shows, whichever coplanar triangle the
     tracer reports first.
     """
-    corner, u, v = (np.asarray(a, np.float64) for a in (scene.light.corner, scene.light.u, scene.light.v))
-    q = np.asarray(points, np.float64) - corner
-    s, t = q @ u / (u @ u), q @ v / (v @ v)
+    s, t = scene.light.coordinates(points).T
     return (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
 
 

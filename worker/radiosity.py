@@ -82,21 +82,20 @@ def _gather(x: np.ndarray, n: np.ndarray, corners: np.ndarray, B: np.ndarray) ->
 
 def _patches(scene: Scene, patches: int):
     light = scene.light
-    lc, lu, lv = (np.asarray(a) for a in (light.corner, light.u, light.v))
     corners, wall, albedo = [], [], []
     t = np.arange(patches + 1) / patches
     for k, w in enumerate(scene.walls):
         c, u, v = (np.asarray(a, np.float64) for a in (w.corner, w.u, w.v))
+        du, dv = u / patches, v / patches
         for i in range(patches):
             for j in range(patches):
                 p0 = c + t[i] * u + t[j] * v
-                du, dv = u / patches, v / patches
                 quad = np.stack([p0, p0 + du, p0 + du + dv, p0 + dv])
                 rho = np.asarray(w.albedo, np.float64)
                 if w.name == "ceiling":
-                    inside = _inside_light(quad.mean(0), lc, lu, lv)
-                    corner_in = [_inside_light(q, lc, lu, lv, strict=True) for q in quad]
-                    if inside != all(_inside_light(q, lc, lu, lv) for q in quad) or (not inside and any(corner_in)):
+                    inside = _inside_light(quad.mean(0), light)
+                    corner_in = [_inside_light(q, light, strict=True) for q in quad]
+                    if inside != all(_inside_light(q, light) for q in quad) or (not inside and any(corner_in)):
                         raise RadiosityError(f"{patches} patches per wall do not meet the light's edges")
                     if inside:
                         rho = np.zeros(3)   # the light's quad: black, as the tracer's scene has it
@@ -106,9 +105,8 @@ def _patches(scene: Scene, patches: int):
     return np.asarray(corners), np.asarray(wall), np.asarray(albedo)
 
 
-def _inside_light(p, lc, lu, lv, strict: bool = False) -> bool:
-    d = p - lc
-    s, t = d @ lu / (lu @ lu), d @ lv / (lv @ lv)
+def _inside_light(p, light, strict: bool = False) -> bool:
+    s, t = light.coordinates(p)[0]
     tol = 1e-9
     if strict:
         return tol < s < 1 - tol and tol < t < 1 - tol
@@ -122,7 +120,7 @@ def solve_box(scene: Scene, patches: int = 20, order: int = 2, tol: float = 1e-1
     Parameters
     ----------
     scene : Scene
-        Its walls, light and albedos (a grey light); the object is ignored.
+        Its walls, light and albedos; the object is ignored.
     patches : int
         Squares per wall side; the light's edges must fall on patch edges.
     order : int

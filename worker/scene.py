@@ -104,6 +104,13 @@ class Quad(BaseModel):
         c, u, v = (np.asarray(a, np.float64) for a in (self.corner, self.u, self.v))
         return np.stack([c, c + u, c + u + v, c + v])
 
+    def coordinates(self, points: np.ndarray) -> np.ndarray:
+        """(s, t) of world points (n, 3) along u and v, shape (n, 2): the quad is [0, 1]^2 (for
+        points in its plane; u and v are orthogonal for every quad of the box)."""
+        c, u, v = (np.asarray(a, np.float64) for a in (self.corner, self.u, self.v))
+        d = np.asarray(points, np.float64).reshape(-1, 3) - c
+        return np.stack([d @ u / (u @ u), d @ v / (v @ v)], axis=1)
+
 
 class AreaLight(Quad):
     """The rectangular ceiling light: emits `radiance` (W/(sr m^2)) on the `normal` side."""
