@@ -208,7 +208,8 @@ class SphericalCavity:
 
     def wall_samples(self, count: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """Centroids (count, 3) of distinct random facets and their inward unit normals."""
-        t = self.triangles()[rng.choice(len(self.triangles()), count, replace=False)].astype(np.float64)
+        tri = self.triangles()
+        t = tri[rng.choice(len(tri), count, replace=False)].astype(np.float64)
         x = t.mean(axis=1)
         n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
         n *= np.sign(np.einsum("ij,ij->i", n, -x))[:, None]
