@@ -171,16 +171,21 @@ def cmd_shade(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from illumgrid.service.export import export_vti
+    from illumgrid.service.export import ExportError, export_nifti, export_nrrd, export_vti
     from illumgrid.worker.gridfile import GridFileError
 
+    if not (args.vti or args.nrrd or args.nifti):
+        raise CliError("export wants at least one of --vti, --nrrd, --nifti")
     if not Path(args.grid).exists():
         raise CliError(f"no such grid file: {args.grid}")
+    field = {"field": args.field, "channels": args.channels}
+    writes = [(args.vti, export_vti, {}), (args.nrrd, export_nrrd, field), (args.nifti, export_nifti, field)]
     try:
-        out = export_vti(args.grid, args.vti)
-    except GridFileError as e:
+        for out, write, options in writes:
+            if out:
+                print(f"wrote {write(args.grid, out, **options)}")
+    except (GridFileError, ExportError) as e:
         raise CliError(str(e)) from None
-    print(f"wrote {out}")
     return 0
 
 
@@ -263,9 +268,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help=".npz to write (same arrays as render-levelset)")
     p.set_defaults(func=cmd_shade)
 
-    p = sub.add_parser("export", help="write a grid file as a VTK image for ParaView or PyVista")
+    p = sub.add_parser("export", help="write a grid file as a VTK image (ParaView, PyVista), NRRD or NIfTI")
     p.add_argument("grid", help="grid file (.exr) from a bake")
-    p.add_argument("--vti", required=True, help="VTK ImageData file to write (.vti)")
+    p.add_argument("--vti", help="VTK ImageData file to write (.vti): total, indirect and confidence")
+    p.add_argument("--nrrd", help="NRRD file to write (.nrrd), in the volume's world frame")
+    p.add_argument("--nifti", help="NIfTI-1 file to write (.nii or .nii.gz), in the volume's world frame")
+    p.add_argument("--field", choices=["indirect", "total"], default="indirect",
+                   help="NRRD / NIfTI: the radiance field (default indirect)")
+    p.add_argument("--channels", choices=["rgb", "luminance"], default="rgb",
+                   help="NRRD / NIfTI: RGB radiance or its scalar luminance (default rgb)")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("settings", help="print the default bake settings as JSON")

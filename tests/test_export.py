@@ -1,10 +1,14 @@
-"""export_vti: the grid file as VTK ImageData, read back with VTK's own XML reader."""
+"""export: the grid file as VTK ImageData, NRRD and NIfTI, read back with VTK's own XML reader,
+pynrrd, nibabel and our own volume readers."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from illumgrid.service.export import ExportError, export_vti
+from illumgrid.service.cli import main
+from illumgrid.service.export import ExportError, export_nifti, export_nrrd, export_vti
+from illumgrid.service.volumes import read_volume
+from illumgrid.worker.accuracy import luminance
 from illumgrid.worker.grid import GridSpec, IlluminationGrid
 from illumgrid.worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
 from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
@@ -86,3 +90,75 @@ def test_export_errors_are_typed(grid_file, tmp_path):
         export_vti(grid_file, tmp_path / "no" / "such" / "grid.vti")
     with pytest.raises(GridFileError):
         export_vti(tmp_path / "missing.exr", tmp_path / "grid.vti")
+
+
+def world_of_index(affine: np.ndarray, ijk) -> np.ndarray:
+    return (affine @ np.array([*ijk, 1.0]))[:3]
+
+
+@pytest.mark.parametrize("field", ["indirect", "total"])
+def test_nrrd_read_by_pynrrd_holds_the_field_at_its_world_points(grid_file, tmp_path, field):
+    import nrrd
+
+    out = export_nrrd(grid_file, tmp_path / "grid.nrrd", field=field)
+    data, header = nrrd.read(str(out))  # fastest axis first: (rgb, x, y, z)
+    g = read_grid(grid_file)
+    src = getattr(g.grid, field)[..., :3]
+    W, H, D = DIMS_XYZ
+    assert data.shape == (3, W, H, D) and data.dtype == np.float32
+    np.testing.assert_array_equal(data.transpose(3, 2, 1, 0), src, err_msg=f"NRRD {field} differs from the grid's")
+    assert header["space"] == "right-anterior-superior" and header["kinds"][0] == "RGB-color"
+    dirs = header["space directions"]
+    assert np.all(np.isnan(dirs[0])), "the RGB axis has no space direction"
+    affine = np.eye(4)
+    affine[:3, :3], affine[:3, 3] = dirs[1:].T, header["space origin"]
+    i, j, k = 3, 1, 2
+    np.testing.assert_allclose(world_of_index(affine, (i, j, k)),
+                               np.asarray(ORIGIN) + np.array([i, j, k]) * SPACING, rtol=1e-12)
+    assert field in header["illumgrid field"]
+
+
+@pytest.mark.parametrize("suffix", [".nrrd", ".nii.gz"])
+def test_luminance_read_by_our_reader_lies_on_the_grid_points(grid_file, tmp_path, suffix):
+    write = export_nrrd if suffix == ".nrrd" else export_nifti
+    out = write(grid_file, tmp_path / f"lum{suffix}", channels="luminance")
+    volume = read_volume(out)
+    g = read_grid(grid_file)
+    np.testing.assert_allclose(volume.spacing, SPACING, rtol=1e-6, err_msg="spacing read back differs")
+    np.testing.assert_allclose(volume.origin, ORIGIN, rtol=1e-6, err_msg="world origin read back differs")
+    np.testing.assert_allclose(volume.values, luminance(g.grid.indirect[..., :3]), rtol=1e-6,
+                               err_msg="luminance read back (z, y, x) differs from the grid's")
+
+
+def test_nifti_read_by_nibabel_holds_the_field_at_its_world_points(grid_file, tmp_path):
+    import nibabel as nib
+
+    img = nib.load(str(export_nifti(grid_file, tmp_path / "grid.nii.gz", field="total")))
+    data = np.asarray(img.dataobj)
+    g = read_grid(grid_file)
+    W, H, D = DIMS_XYZ
+    assert data.shape == (W, H, D, 1, 3) and img.header.get_intent()[0] == "vector"
+    assert int(img.header["sform_code"]) == 1 and int(img.header["qform_code"]) == 1
+    i, j, k = 4, 2, 1
+    np.testing.assert_allclose(world_of_index(img.affine, (i, j, k)),
+                               np.asarray(ORIGIN) + np.array([i, j, k]) * SPACING, rtol=1e-6)
+    np.testing.assert_allclose(world_of_index(img.header.get_qform(), (i, j, k)),
+                               world_of_index(img.affine, (i, j, k)), rtol=1e-6)
+    np.testing.assert_array_equal(data[i, j, k, 0], g.grid.total[k, j, i, :3],
+                                  err_msg="NIfTI voxel (i, j, k) should hold grid[k, j, i]")
+    np.testing.assert_array_equal(data[..., 0, :].transpose(2, 1, 0, 3), g.grid.total[..., :3])
+
+
+def test_cli_export_writes_every_format_asked_and_names_bad_input(grid_file, tmp_path, capsys):
+    outs = [tmp_path / "g.vti", tmp_path / "g.nrrd", tmp_path / "g.nii"]
+    assert main(["export", str(grid_file), "--vti", str(outs[0]), "--nrrd", str(outs[1]),
+                 "--nifti", str(outs[2]), "--channels", "luminance"]) == 0
+    assert all(p.is_file() for p in outs), capsys.readouterr()
+    assert read_volume(outs[2]).values.shape == (DIMS_XYZ[2], DIMS_XYZ[1], DIMS_XYZ[0])
+    capsys.readouterr()
+    assert main(["export", str(grid_file)]) == 2
+    assert "at least one of --vti, --nrrd, --nifti" in capsys.readouterr().err
+    assert main(["export", str(grid_file), "--nifti", str(tmp_path / "g.nrrd")]) == 2
+    assert ".nii or .nii.gz" in capsys.readouterr().err
+    assert main(["export", str(grid_file), "--nrrd", str(tmp_path / "no" / "g.nrrd")]) == 2
+    assert "does not exist" in capsys.readouterr().err
