@@ -31,7 +31,7 @@ def installed(tmp_path_factory):
     site-packages by a plain path entry, so no editable hook of the checkout is loaded)."""
     tmp = tmp_path_factory.mktemp("wheel")
     source = tmp / "source"  # a copy of what the package is made of: no build/ left from before
-    for folder in ("worker", "service", "web"):
+    for folder in ("api", "worker", "service", "web"):
         shutil.copytree(REPO_ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(REPO_ROOT / "pyproject.toml", source)
     run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist", source)
@@ -54,6 +54,7 @@ def test_the_wheel_holds_one_package_with_the_whole_page(installed):
     assert not missing, f"page files left out of the wheel: {missing}"
     assert "illumgrid/web/wasm/mc.wasm" in names and any(n.startswith("illumgrid/web/shaders/") for n in names)
     assert "illumgrid/worker/bake.py" in names and "illumgrid/service/app.py" in names
+    assert "illumgrid/__init__.py" in names and "illumgrid/widget.py" in names, "the Python API is left out"
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"illumgrid"}, f"the wheel installs other top-level names: {tops}"
 

@@ -1,0 +1,1 @@
+"""The viewer page: ES modules, shaders and WebAssembly, installed as the package's data (illumgrid/web)."""
