@@ -118,10 +118,10 @@ def check_volume_file(files: JobFiles, digest: str | None) -> None:
     write_atomic(files.volume_npy, write)
 
 
-def gzipped(src: Path, dst: Path) -> Path:
-    """`dst`, the gzip of `src`, made once on first request (atomically)."""
+def gzipped(src: Path, dst: Path, level: int = 6) -> Path:
+    """`dst`, the gzip of `src` (compression `level` 1-9), made once on first request (atomically)."""
     def write(tmp: Path) -> None:
-        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=6) as fout:
+        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=level) as fout:
             shutil.copyfileobj(fin, fout, 1 << 20)
 
     if not dst.exists():

@@ -7,9 +7,15 @@
 
 import { BRICK, VolumeShapeError, VolumeValueError } from './mc-tables.js';
 
-/** Throws VolumeShapeError unless `volume` is a Float32Array of W*H*D samples, each dim >= 2. */
+/**
+ * Throws VolumeShapeError unless `volume` is a Float32Array, Uint16Array or Uint8Array of W*H*D
+ * samples, each dim >= 2. Whole-number samples are stored values (the page maps them to values
+ * by a scale and offset, web/loader.js); the engines extract them in their own units.
+ */
 export function checkVolume(volume, dims) {
-  if (!(volume instanceof Float32Array)) throw new VolumeShapeError('volume must be a Float32Array');
+  if (!(volume instanceof Float32Array || volume instanceof Uint16Array || volume instanceof Uint8Array)) {
+    throw new VolumeShapeError('volume must be a Float32Array, Uint16Array or Uint8Array');
+  }
   if (!dims || dims.length !== 3) throw new VolumeShapeError('dims must be [W, H, D]');
   const [W, H, D] = dims;
   for (const n of dims) {
@@ -25,7 +31,7 @@ export function checkVolume(volume, dims) {
  *
  * Parameters
  * ----------
- * volume : Float32Array, length W*H*D, C-order (z, y, x)
+ * volume : Float32Array, Uint16Array or Uint8Array, length W*H*D, C-order (z, y, x)
  * dims : [W, H, D] sample counts along x, y, z
  *
  * Returns
@@ -36,7 +42,7 @@ export function checkVolume(volume, dims) {
  *
  * Raises
  * ------
- * VolumeShapeError if the buffer does not hold W*H*D float32 samples or a dim is below 2.
+ * VolumeShapeError if the buffer does not hold W*H*D samples of those types or a dim is below 2.
  * VolumeValueError if a sample is NaN or infinite (the sample's side of the isovalue is undefined).
  */
 export function buildIndex(volume, dims) {

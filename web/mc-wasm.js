@@ -3,7 +3,8 @@
  * the contract of ./mc.js, `buildIndex` and `extract`, at several times its speed.
  *
  * Same frames, conventions and output as mc.js, which stays the reference and the fallback: a
- * C-order Float32Array volume `values[k][j][i]` = (z, y, x) of dims `[W, H, D]`, spacing and origin
+ * C-order volume `values[k][j][i]` = (z, y, x) of dims `[W, H, D]` (a Float32Array, Uint16Array
+ * or Uint8Array, held in linear memory in its own type; the isovalue in its units), spacing and origin
  * in xyz order and world units; Float32 positions and unit normals (along -grad f, out of
  * `f > iso`) in world xyz, Uint32 indices counter-clockwise seen from outside. The C code is the
  * same algorithm step for step, in the same arithmetic (double, rounded to float32 at the store),
@@ -57,13 +58,19 @@ class WasmMemoryError extends RangeError {
   }
 }
 
-/** Copy `volume` into linear memory (room for its brick index beside it); forgets the resident one. */
+/** mc_volume's sample types (mc.h), by the volume's array type. */
+const SAMPLE_TYPES = new Map([[Float32Array, 0], [Uint16Array, 1], [Uint8Array, 2]]);
+
+/**
+ * Copy `volume` into linear memory in its own type (room for its brick index beside it); forgets
+ * the resident one.
+ */
 function placeVolume(volume, dims) {
   resident.volume = null;
   resident.index = null;
-  const pointer = wasm.mc_volume(dims[0], dims[1], dims[2]);
+  const pointer = wasm.mc_volume(dims[0], dims[1], dims[2], SAMPLE_TYPES.get(volume.constructor));
   if (pointer === 0) throw new WasmMemoryError(`no room in WebAssembly memory for a ${dims.join('x')} volume`);
-  f32(pointer, volume.length).set(volume);
+  new volume.constructor(wasm.memory.buffer, pointer, volume.length).set(volume);
 }
 
 /**
@@ -72,7 +79,7 @@ function placeVolume(volume, dims) {
  *
  * Parameters
  * ----------
- * volume : Float32Array, length W*H*D, C-order (z, y, x)
+ * volume : Float32Array, Uint16Array or Uint8Array, length W*H*D, C-order (z, y, x)
  * dims : [W, H, D] sample counts along x, y, z
  *
  * Returns
@@ -81,7 +88,7 @@ function placeVolume(volume, dims) {
  *
  * Raises
  * ------
- * VolumeShapeError if the buffer does not hold W*H*D float32 samples or a dim is below 2.
+ * VolumeShapeError if the buffer does not hold W*H*D samples of those types or a dim is below 2.
  * VolumeValueError if a sample is NaN or infinite.
  * WasmMemoryError (a RangeError) if linear memory cannot grow to hold the volume.
  */

@@ -1,7 +1,8 @@
 /**
  * Marching cubes over a scalar volume: the isosurface the viewer shows for one isovalue.
  *
- * Frames (docs/design.md): the volume is a C-order Float32Array `values[k][j][i]` = (z, y, x) of
+ * Frames (docs/design.md): the volume is a C-order Float32Array (or a Uint16Array / Uint8Array of
+ * stored samples, the isovalue then in their units: web/loader.js) `values[k][j][i]` = (z, y, x) of
  * dims `[W, H, D]` (sample counts along x, y, z). Voxel (k, j, i) sits at world
  * `origin + (i * sx, j * sy, k * sz)`; `spacing` and `origin` are given in xyz order, in world
  * units. Every output position and normal is in world xyz.
@@ -67,7 +68,7 @@ export function checkExtract(volume, dims, spacing, origin, index, slab, options
  *
  * Parameters
  * ----------
- * volume : Float32Array, length W*H*D, C-order (z, y, x)
+ * volume : Float32Array, Uint16Array or Uint8Array, length W*H*D, C-order (z, y, x)
  * dims : [W, H, D] sample counts along x, y, z
  * spacing : [sx, sy, sz] world distance between samples along x, y, z
  * origin : [ox, oy, oz] world position of sample (0, 0, 0)

@@ -3,6 +3,7 @@ the grid and the normalised volume."""
 from __future__ import annotations
 
 import time
+from typing import Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from fastapi.responses import FileResponse
@@ -10,6 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.dependencies import get_config, get_job, get_store
+from illumgrid.service.encodings import ENCODINGS, encode_volume
 from illumgrid.service.errors import ApiError
 from illumgrid.service.jobs import check_volume_file, gzipped, job_view, prepare_job
 from illumgrid.service.models import (
@@ -99,14 +101,19 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
 
 
 @router.get("/{job_id}/volume", response_class=FileResponse,
-            summary="The normalised float32 volume as .npy, C-order (z, y, x); gzip if accepted",
+            summary="The volume as .npy, C-order (z, y, x): float32, or 8/16 bits with "
+                    "x-volume-scale and x-volume-offset (service/encodings.py); gzip if accepted",
             responses={200: {"content": {"application/octet-stream": {}}}})
 def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
-                     store: Store = Depends(get_store)):
+                     store: Store = Depends(get_store),
+                     encoding: Literal[ENCODINGS] = Query(  # type: ignore[valid-type]
+                         "f32", description="f32 (the normalised volume), u16, u8 or auto (u8 where "
+                                            "exact, else u16): value = offset + scale * sample")):
     files = store.files(rec.id)
     check_volume_file(files, rec.volume.get("npy_sha256"))
     zipped = "gzip" in request.headers.get("accept-encoding", "").lower()
-    etag = f'"{rec.volume.get("content_hash", rec.plan_hash)}{"-gz" if zipped else ""}"'
+    tag = "" if encoding == "f32" else f"-{encoding}"
+    etag = f'"{rec.volume.get("content_hash", rec.plan_hash)}{tag}{"-gz" if zipped else ""}"'
     headers = {"etag": etag, "vary": "Accept-Encoding",
                "x-volume-spacing": ",".join(map(repr, rec.volume["spacing"])),
                "x-volume-origin": ",".join(map(repr, rec.volume["origin"])),
@@ -114,8 +121,16 @@ def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
     path = files.volume_npy
+    headers["x-volume-encoding"] = "f32"
+    if encoding != "f32":
+        enc = encode_volume(files.volume_npy, files.root, encoding)
+        path = enc.path
+        headers.update({"x-volume-encoding": enc.encoding, "x-volume-scale": repr(enc.scale),
+                        "x-volume-offset": repr(enc.offset), "x-volume-exact": "1" if enc.exact else "0"})
     if zipped:
-        path = gzipped(files.volume_npy, files.volume_npy_gz)
+        # The small encodings are made on the viewer's first request: compress them fast.
+        path = (gzipped(files.volume_npy, files.volume_npy_gz) if encoding == "f32"
+                else gzipped(path, path.with_name(path.name + ".gz"), level=1))
         headers["content-encoding"] = "gzip"
     return FileResponse(path, media_type="application/octet-stream", filename=f"{rec.id}.npy",
                         headers=headers)

@@ -12,8 +12,10 @@
  * the 4^3 brick min/max index, the one descending pass over the cut bricks, nibble sign words,
  * vertex ids in a ring of z planes, far-face edges, gradient normals along -grad f.
  *
- * Frames: the volume is C-order float32 values[k][j][i] = (z, y, x) of W x H x D samples; sample
+ * Frames: the volume is C-order values[k][j][i] = (z, y, x) of W x H x D samples, each a float32, a
+ * uint16 or a uint8 (sampleType; the isovalue is in the same units as the stored samples); sample
  * (k, j, i) sits at world origin + (i sx, j sy, k sz). Positions and normals are world xyz.
+ * mc_typed.h holds the passes that read the samples, compiled once per type.
  *
  * The glue (web/mc-wasm.js) owns the calls: mc_init with mc.js's case table, mc_volume to place a
  * volume in this module's memory, mc_index to build its brick index (or mc_brick_min/max to take
@@ -49,7 +51,9 @@ extern i32 offsetsW, offsetsPlane;
 extern u8 CASE_TABLE[256 + 256 * 16]; /* mc.js's caseTable: counts, then edges */
 #define CASE_COUNTS CASE_TABLE
 #define CASE_EDGES (CASE_TABLE + 256)
-extern float *volume;
+enum { SAMPLE_F32 = 0, SAMPLE_U16 = 1, SAMPLE_U8 = 2 };
+extern void *volume; /* the resident samples, of sampleType */
+extern i32 sampleType;
 extern i32 W, H, D, nbx, nby, nbz;
 extern float *bmin, *bmax;
 

@@ -124,14 +124,18 @@ void case_offsets(i32 W, i32 planeStride, i32 ringLength) {
 /* ------------------------------------------------------------------------------------------ */
 /* The resident volume and its brick index                                                   */
 
-float *volume;
+void *volume;
+i32 sampleType;
 i32 W, H, D, nbx, nby, nbz;
 float *bmin, *bmax;
 static float rangeLo, rangeHi;
 
 
-/** Room for a W x H x D volume and its brick index; returns where to write the samples (0 if out of memory). */
-EXPORT float *mc_volume(i32 w, i32 h, i32 d) {
+/**
+ * Room for a W x H x D volume of `type` samples (SAMPLE_F32, SAMPLE_U16, SAMPLE_U8) and its brick
+ * index; returns where to write the samples (0 if out of memory).
+ */
+EXPORT void *mc_volume(i32 w, i32 h, i32 d, i32 type) {
   mc_free(volume);
   mc_free(bmin);
   mc_free(bmax);
@@ -144,7 +148,8 @@ EXPORT float *mc_volume(i32 w, i32 h, i32 d) {
   nby = ceil_div(H - 1, BRICK);
   nbz = ceil_div(D - 1, BRICK);
   size_t bricks = (size_t)nbx * nby * nbz;
-  volume = mc_alloc((size_t)W * H * D * 4);
+  sampleType = type;
+  volume = mc_alloc((size_t)W * H * D * (type == SAMPLE_U16 ? 2 : type == SAMPLE_U8 ? 1 : 4));
   bmin = mc_alloc(bricks * 4);
   bmax = mc_alloc(bricks * 4);
   if (!volume || !bmin || !bmax) return 0;
@@ -159,9 +164,29 @@ EXPORT float mc_range_hi(void) { return rangeHi; }
 static inline float fmin_(float a, float b) { return b < a ? b : a; }
 static inline float fmax_(float a, float b) { return b > a ? b : a; }
 
+/* The min/max of the samples of each brick's x span of one sample row, per sample type. */
+#define ROW_RANGE(NAME, T)                                                \
+  static void NAME(const T *row, float *rowMin, float *rowMax) {         \
+    for (i32 bx = 0; bx < nbx; bx++) {                                    \
+      i32 end = BRICK * bx + BRICK < W - 1 ? BRICK * bx + BRICK : W - 1; \
+      float lo = row[BRICK * bx];                                         \
+      float hi = lo;                                                      \
+      for (i32 v = BRICK * bx + 1; v <= end; v++) {                       \
+        lo = fmin_(lo, row[v]);                                           \
+        hi = fmax_(hi, row[v]);                                           \
+      }                                                                   \
+      rowMin[bx] = lo;                                                    \
+      rowMax[bx] = hi;                                                    \
+    }                                                                     \
+  }
+ROW_RANGE(row_range_f32, float)
+ROW_RANGE(row_range_u16, unsigned short)
+ROW_RANGE(row_range_u8, u8)
+#undef ROW_RANGE
+
 /**
  * The min/max of each brick's samples (as buildIndex in mc.js) and the volume's range; returns the
- * number of non-finite samples (the index is then meaningless).
+ * number of non-finite samples (the index is then meaningless; whole-number types have none).
  */
 EXPORT i32 mc_index(void) {
   static float rowMin[1 << 14], rowMax[1 << 14];
@@ -176,22 +201,19 @@ EXPORT i32 mc_index(void) {
     i32 bz1 = k / BRICK < nbz - 1 ? k / BRICK : nbz - 1;
     i32 bz0 = k % BRICK == 0 && k > 0 ? bz1 - 1 : bz1;
     for (i32 j = 0; j < H; j++) {
-      const float *row = volume + ((size_t)k * H + j) * W;
-      for (i32 bx = 0; bx < nbx; bx++) {
-        i32 end = BRICK * bx + BRICK < W - 1 ? BRICK * bx + BRICK : W - 1;
-        float lo = row[BRICK * bx];
-        float hi = lo;
-        for (i32 v = BRICK * bx + 1; v <= end; v++) {
-          lo = fmin_(lo, row[v]);
-          hi = fmax_(hi, row[v]);
+      const size_t at = ((size_t)k * H + j) * W;
+      if (sampleType == SAMPLE_U16) {
+        row_range_u16((const unsigned short *)volume + at, rowMin, rowMax);
+      } else if (sampleType == SAMPLE_U8) {
+        row_range_u8((const u8 *)volume + at, rowMin, rowMax);
+      } else {
+        const float *row = (const float *)volume + at;
+        row_range_f32(row, rowMin, rowMax);
+        for (i32 i = 0; i < W; i++) {
+          u32 bits;
+          __builtin_memcpy(&bits, row + i, 4);
+          bad += (bits & 0x7f800000u) == 0x7f800000u; /* NaN or infinite */
         }
-        rowMin[bx] = lo;
-        rowMax[bx] = hi;
-      }
-      for (i32 i = 0; i < W; i++) {
-        u32 bits;
-        __builtin_memcpy(&bits, row + i, 4);
-        bad += (bits & 0x7f800000u) == 0x7f800000u; /* NaN or infinite */
       }
       i32 by1 = j / BRICK < nby - 1 ? j / BRICK : nby - 1;
       i32 by0 = j % BRICK == 0 && j > 0 ? by1 - 1 : by1;
