@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from illumgrid.service.volumes.arrays import RAW_DTYPES
+
 
 class JobState(str, Enum):
     """Life of a job: queued -> running -> done | failed; cancelled at any point before done."""
@@ -144,7 +146,8 @@ class UploadForm(BaseModel):
     settings: str = Field("", description="BakeSettings as a JSON string (defaults if absent)")
     format: str = Field("", description="npy, nrrd, nii, nii.gz or raw (default: from the file name)")
     shape: str = Field("", description="raw only: sample counts x,y,z")
-    dtype: str = Field("float32", description="raw only: numpy dtype name (default float32)")
+    dtype: Literal[RAW_DTYPES] = Field(  # type: ignore[valid-type]
+        "float32", description="raw only: numpy dtype name (default float32)")
     byte_order: Literal["little", "big"] = Field("little", description="raw only")
     spacing: str = Field("", description="raw only: spacing x,y,z in world units")
 

@@ -1,9 +1,9 @@
-"""The pages and figures of the service: the viewer, its favicon, `/healthz` and `/stats`."""
+"""The pages and figures of the service: the start page, the viewer, its favicon, `/healthz` and `/stats`."""
 from __future__ import annotations
 
 import shutil
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import FileResponse
 
 from illumgrid.service.config import ServiceConfig
@@ -16,22 +16,24 @@ from illumgrid.service.store import Store
 viewer = APIRouter(tags=["viewer"])
 
 
-def _index(config: ServiceConfig) -> FileResponse:
-    page = config.web_dir / "index.html"
+def _page(config: ServiceConfig, name: str = "index.html") -> FileResponse:
+    page = config.web_dir / name
     if not page.is_file():
-        raise ApiError(404, "the viewer is not installed (no web/index.html)")
+        raise ApiError(404, f"the web pages are not installed (no web/{name})")
     return FileResponse(page, media_type="text/html")
 
 
-@viewer.get("/", response_class=FileResponse, summary="The viewer's start page")
-def index(config: ServiceConfig = Depends(get_config)):
-    return _index(config)
+@viewer.get("/", response_class=FileResponse,
+            summary="The start page: the jobs, and an upload that opens the viewer when baked")
+def index(job: str | None = Query(None, max_length=200, description="open this job's viewer instead (as /view/{id})"),
+          config: ServiceConfig = Depends(get_config)):
+    return _page(config, "index.html" if job else "start.html")
 
 
 @viewer.get("/view/{job_id}", response_class=FileResponse, summary="The viewer of one job",
             responses={404: {"model": ErrorBody}})
 def view(rec: JobRecord = Depends(get_job), config: ServiceConfig = Depends(get_config)):
-    return _index(config)
+    return _page(config)
 
 
 @viewer.get("/favicon.ico", include_in_schema=False)
