@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from illumgrid.service.volumes.checks import DEFAULT_MAX_VOXELS
+
 
 class CliError(Exception):
     """A problem with the command's input, reported as one line, exit status 2."""
@@ -20,6 +22,16 @@ def _add_volume_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dtype", default="float32", help="raw only: numpy dtype (default float32)")
     p.add_argument("--byte-order", choices=["little", "big"], default="little", help="raw only")
     p.add_argument("--spacing", help="raw only: voxel spacing x,y,z in world units (default 1,1,1)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"wants a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"wants a positive number, got {value}")
+    return value
 
 
 def _triple(text: str | None, kind, name: str):
@@ -118,7 +130,7 @@ def cmd_bake(args) -> int:
 
 
 def cmd_demo_volume(args) -> int:
-    from illumgrid.service.demos import DEMO_NAMES, make_demo
+    from illumgrid.service.demos import DEMO_NAMES, DEMOS, make_demo
     from illumgrid.service.volumes import write_volume
 
     if args.name not in DEMO_NAMES:
@@ -127,7 +139,7 @@ def cmd_demo_volume(args) -> int:
     if not out.name.endswith((".npy", ".nrrd", ".nii", ".nii.gz")):
         raise CliError("write demo volumes as .nrrd, .nii or .nii.gz (spacing kept) or .npy (values only)")
     volume = make_demo(args.name, size=args.size, seed=args.seed)
-    write_volume(volume, out)
+    write_volume(volume, out, dtype=DEMOS[args.name].file_dtype)
     print(f"wrote {out}: {args.name}, {'x'.join(map(str, volume.shape_xyz))} (x, y, z), "
           f"spacing {', '.join(f'{s:g}' for s in volume.spacing)}")
     return 0
@@ -201,7 +213,7 @@ def cmd_serve(args) -> int:
 
     serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
           scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
-          expire_after_s=args.expire_after_days * 86400.0, log_level=args.log_level)
+          max_voxels=args.max_voxels, expire_after_s=args.expire_after_days * 86400.0, log_level=args.log_level)
     return 0
 
 
@@ -239,9 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("demo-volume", help="write one of the demo volumes")
-    p.add_argument("name", help="head, fluid, neuron or pasta")
+    p.add_argument("name", help="head, fluid, neuron, pasta or ct (512 x 512 x 600 int16 in HU)")
     p.add_argument("-o", "--output", required=True)
-    p.add_argument("--size", type=int, default=100, help="samples along the longest axis")
+    p.add_argument("--size", type=int, help="samples along the longest axis (default 100; the ct 600)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo_volume)
 
@@ -291,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "or 'local' for an embedded 2-process cluster; --data-dir must then be a path "
                    "every Dask worker reads and writes")
     p.add_argument("--max-upload-mb", type=float, default=2048, help="largest accepted upload (default 2048)")
+    p.add_argument("--max-voxels", type=_positive_int, default=DEFAULT_MAX_VOXELS,
+                   help=f"largest accepted volume in samples, x*y*z (default {DEFAULT_MAX_VOXELS} = 512*512*1024)")
     p.add_argument("--expire-after-days", type=float, default=7, help="finished jobs are deleted after this")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.epilog = "Set ILLUMGRID_TOKEN to require a bearer token on every route."

@@ -4,6 +4,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from illumgrid.service.volumes.checks import DEFAULT_MAX_VOXELS
+
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
 DEFAULT_EXPIRE_AFTER_S = 7 * 86400.0
@@ -23,6 +25,8 @@ class ServiceConfig:
         Bearer token every request must carry; None: no authentication.
     max_upload_bytes : int
         Largest accepted upload (the volume file), bytes.
+    max_voxels : int
+        Largest accepted volume, in samples (x * y * z); larger ones are refused with a 413.
     lease_seconds : float
         Task lease; a dead worker's task is redone after at most this long.
     scheduler : str or None
@@ -51,6 +55,7 @@ class ServiceConfig:
     workers: int = 2
     token: str | None = None
     max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES
+    max_voxels: int = DEFAULT_MAX_VOXELS
     lease_seconds: float = 15.0
     scheduler: str | None = None
     web_dir: Path = field(default_factory=lambda: _REPO_ROOT / "web")

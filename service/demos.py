@@ -14,9 +14,12 @@ vectorised, and has level sets of rich shape over much of its value range:
 - ``pasta``: nuclear pasta in a neutron-star crust, nucleon density in fm^-3 over a box of
   160 fm: gnocchi (spheres, bcc) at the top, then spaghetti (hexagonal rods), a gyroid-like
   waffle network, and lasagna (slabs) at the bottom, blended smoothly, with defects.
+- ``ct``: a clinical-size CT of head and neck in Hounsfield units (``service.ct_phantom``):
+  512 x 512 x 600 samples of 0.7 x 0.7 x 0.8 mm at its default size, whole numbers within int16.
 
 The physical extent of each demo is fixed; ``size`` sets the number of samples per axis (and so
-the spacing), so a small ``size`` is a coarser view of the same object.
+the spacing), so a small ``size`` is a coarser view of the same object. The four paper demos are
+cubes of ``size``^3 samples; the CT has ``size`` samples along z and 512/600 of that along x and y.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from illumgrid.service.ct_phantom import make_ct
 from illumgrid.worker.volume import Volume
 
 __all__ = ["DEMO_NAMES", "DEMOS", "DemoError", "DemoInfo", "make_demo"]
@@ -44,6 +48,10 @@ class DemoInfo:
     description: str
     world_unit: str
     value_unit: str
+    default_size: int = 100
+    max_size: int = 512
+    file_dtype: str = "float32"
+    """The sample type its files are written in (its values are exact in it)."""
 
 
 DEMOS: dict[str, DemoInfo] = {
@@ -55,21 +63,25 @@ DEMOS: dict[str, DemoInfo] = {
                        "um", "signed distance to the membrane (um, positive inside)"),
     "pasta": DemoInfo("pasta", "astrophysics", "nuclear pasta: gnocchi, spaghetti, waffles, lasagna",
                       "fm", "nucleon density (1/fm^3)"),
+    "ct": DemoInfo("ct", "medicine", "CT-like head and neck: skull, brain, sinuses, jaw, spine, lungs' apices",
+                   "mm", "Hounsfield units (air -1000, water 0, bone 300..1500)",
+                   default_size=600, max_size=1024, file_dtype="int16"),
 }
 DEMO_NAMES: tuple[str, ...] = tuple(DEMOS)
 
-MIN_SIZE, MAX_SIZE = 8, 512
+MIN_SIZE = 8
 
 
-def make_demo(name: str, size: int = 100, seed: int = 0) -> Volume:
-    """Build a demo volume of ``size``^3 samples.
+def make_demo(name: str, size: int | None = None, seed: int = 0) -> Volume:
+    """Build a demo volume of ``size``^3 samples (the CT: ``size`` along z).
 
     Parameters
     ----------
     name : str
-        One of `DEMO_NAMES`: 'head', 'fluid', 'neuron', 'pasta'.
-    size : int
-        Samples per axis (8..512). The physical extent is fixed, so spacing = extent / size.
+        One of `DEMO_NAMES`: 'head', 'fluid', 'neuron', 'pasta', 'ct'.
+    size : int, optional
+        Samples per axis (8..512; the CT: along z, 8..1024); default the demo's `default_size`.
+        The physical extent is fixed, so spacing = extent / size.
     seed : int
         Seed of the random generator; the same (name, size, seed) gives the same volume.
 
@@ -86,10 +98,11 @@ def make_demo(name: str, size: int = 100, seed: int = 0) -> Volume:
     """
     if name not in DEMOS:
         raise DemoError(f"unknown demo {name!r}; the demos are {', '.join(DEMO_NAMES)}")
-    if not (MIN_SIZE <= int(size) <= MAX_SIZE):
-        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{MAX_SIZE}")
+    size = DEMOS[name].default_size if size is None else size
+    if not (MIN_SIZE <= int(size) <= DEMOS[name].max_size):
+        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS[name].max_size}")
     rng = np.random.default_rng(seed)
-    builders = {"head": _head, "fluid": _fluid, "neuron": _neuron, "pasta": _pasta}
+    builders = {"head": _head, "fluid": _fluid, "neuron": _neuron, "pasta": _pasta, "ct": make_ct}
     return builders[name](int(size), rng)
 
 

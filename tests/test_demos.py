@@ -10,11 +10,12 @@ from illumgrid.service.volumes import validate_volume
 
 SIZE = 48
 EXTENT = {"head": 200.0, "fluid": (500 / 0.3) ** (1 / 3), "neuron": 150.0, "pasta": 160.0}
+CUBES = tuple(EXTENT)  # the paper's four disciplines, cubes of SIZE^3 samples
 
 
 @pytest.fixture(scope="module")
 def demos() -> dict:
-    return {name: make_demo(name, size=SIZE, seed=0) for name in DEMO_NAMES}
+    return {name: make_demo(name, size=SIZE, seed=0) for name in CUBES}
 
 
 def faces_at(values: np.ndarray, fraction: float) -> int:
@@ -25,11 +26,11 @@ def faces_at(values: np.ndarray, fraction: float) -> int:
 
 
 def test_every_discipline_of_the_paper_has_a_demo():
-    assert set(DEMO_NAMES) == {"head", "fluid", "neuron", "pasta"}
-    assert {DEMOS[n].discipline for n in DEMO_NAMES} == {"medicine", "chemistry", "biology", "astrophysics"}
+    assert set(DEMO_NAMES) == set(CUBES) | {"ct"}
+    assert {DEMOS[n].discipline for n in CUBES} == {"medicine", "chemistry", "biology", "astrophysics"}
 
 
-@pytest.mark.parametrize("name", DEMO_NAMES)
+@pytest.mark.parametrize("name", CUBES)
 def test_demo_has_the_requested_size_and_finite_float32_values(demos, name):
     vol = demos[name]
     assert vol.values.shape == (SIZE, SIZE, SIZE)
@@ -38,14 +39,14 @@ def test_demo_has_the_requested_size_and_finite_float32_values(demos, name):
     validate_volume(vol.values, vol.spacing, vol.origin)  # what an upload would have to pass
 
 
-@pytest.mark.parametrize("name", DEMO_NAMES)
+@pytest.mark.parametrize("name", CUBES)
 def test_demo_keeps_its_physical_extent_whatever_the_size(demos, name):
     vol = demos[name]
     np.testing.assert_allclose(np.asarray(vol.spacing) * SIZE, EXTENT[name], rtol=1e-6,
                                err_msg=f"{name}: spacing x size should be the fixed extent")
 
 
-@pytest.mark.parametrize("name", DEMO_NAMES)
+@pytest.mark.parametrize("name", CUBES)
 def test_demo_is_deterministic_for_a_seed_and_varies_with_it(demos, name):
     again = make_demo(name, size=SIZE, seed=0)
     assert np.array_equal(again.values, demos[name].values), f"{name} differs for the same seed"
@@ -54,12 +55,12 @@ def test_demo_is_deterministic_for_a_seed_and_varies_with_it(demos, name):
     assert not np.array_equal(other.values, demos[name].values), f"{name} ignores its seed"
 
 
-@pytest.mark.parametrize("name", DEMO_NAMES)
+@pytest.mark.parametrize("name", CUBES)
 def test_mid_range_level_set_is_not_empty(demos, name):
     assert faces_at(demos[name].values, 0.5) > 1000, f"{name}: the mid-range level set is (nearly) empty"
 
 
-@pytest.mark.parametrize("name", DEMO_NAMES)
+@pytest.mark.parametrize("name", CUBES)
 def test_level_sets_exist_over_most_of_the_value_range(demos, name):
     counts = {q: faces_at(demos[name].values, q) for q in (0.2, 0.35, 0.5, 0.65, 0.8)}
     assert all(n >= 100 for n in counts.values()), f"{name}: triangles per level {counts}"
@@ -98,8 +99,42 @@ def test_pasta_density_lies_between_gas_and_nuclear_matter(demos):
     assert bottom.mean() > top.mean(), "the deeper layer (lasagna) should be denser than gnocchi"
 
 
+def test_ct_is_clinical_sized_int16_hounsfield_units_with_a_skull_around_soft_tissue():
+    from illumgrid.service.ct_phantom import ct_shape_xyz
+
+    assert ct_shape_xyz(600) == (512, 512, 600)
+    vol = make_demo("ct", size=120)
+    hu = vol.values
+    assert vol.shape_xyz == ct_shape_xyz(120) and np.allclose(np.asarray(vol.spacing) * vol.shape_xyz, (358.4, 358.4, 480))
+    assert np.array_equal(hu, hu.astype(np.int16)), "CT values should be whole HU within int16"
+    assert hu.min() >= -1024 and 1500 < hu.max() <= 3071
+    air = hu[:, :3, :]  # in front of the face, past the table
+    assert abs(np.median(air) + 1000) < 5 and 8 < air.std() < 25, "air should read -1000 HU with noise"
+    fractions = {name: np.mean((hu > lo) & (hu < hi)) for name, lo, hi in
+                 (("air", -1100, -900), ("fat", -160, -40), ("soft", -10, 90), ("bone", 300, 3000))}
+    assert fractions["air"] > 0.5 and all(f > 0.003 for f in fractions.values()), fractions
+    # a ray up from the brain's centre meets soft tissue, then bone (the skull), then air
+    k, j, i = np.round(vol.world_to_index(np.array([[0.0, 0.0, 120.0]]))[0]).astype(int)
+    column = hu[k:, j, i]
+    bone = np.flatnonzero(column > 300)
+    assert 0 < hu[k, j, i] < 60 and bone.size and np.all(column[bone[-1] + 3:] < -900), column
+
+
+def test_demo_volume_cli_writes_the_ct_as_int16_with_its_spacing(tmp_path):
+    import nibabel as nib
+
+    from illumgrid.service.cli import main
+
+    out = tmp_path / "ct.nii"
+    assert main(["demo-volume", "ct", "--size", "40", "-o", str(out)]) == 0
+    img = nib.load(out)
+    assert img.get_data_dtype() == np.int16 and img.shape == (34, 34, 40)
+    np.testing.assert_allclose(img.header.get_zooms(), (358.4 / 34, 358.4 / 34, 12.0), rtol=1e-5)
+
+
 @pytest.mark.parametrize("kwargs, match", [({"name": "brain"}, "unknown demo 'brain'"),
-                                           ({"name": "head", "size": 4}, "size 4 is out of range")])
+                                           ({"name": "head", "size": 4}, "size 4 is out of range"),
+                                           ({"name": "head", "size": 600}, "out of range 8..512")])
 def test_bad_demo_requests_raise_demo_error(kwargs, match):
     with pytest.raises(DemoError, match=match):
         make_demo(**kwargs)

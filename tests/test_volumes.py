@@ -471,7 +471,7 @@ def test_nifti_claiming_more_than_the_byte_limit_is_refused_before_inflating(tmp
     img.header.write_to(bio)
     path = tmp_path / "claim.nii.gz"
     path.write_bytes(gzip.compress(bio.getvalue() + bytes(4)))
-    raises(VolumeTooLargeError, r"536870912 voxels .* over the limit of 134217728 voxels", path)
+    raises(VolumeTooLargeError, rf"536870912 voxels .* over the limit of {512 * 512 * 1024} voxels", path)
     raises(VolumeTooLargeError, r"over the limit of 1000 bytes", path, max_bytes=1000,
            max_voxels=2**40)
 

@@ -221,11 +221,13 @@ def validate_volume(
     return Volume(values=as32, spacing=spacing, origin=origin)
 
 
-def write_volume(volume: Volume, path: str | os.PathLike) -> Path:
+def write_volume(volume: Volume, path: str | os.PathLike, dtype: str | np.dtype | None = None) -> Path:
     """Write a volume as .nrrd, .nii / .nii.gz (spacing and origin kept) or .npy (values only).
 
     NRRD is written in RAS space (gzip); NIfTI with a diagonal affine; both read back with
     `read_volume` to the same values, spacing and origin. A ``.npy`` keeps only the values.
+    ``dtype`` (default float32, the volume's own) is the sample type written, e.g. int16 for
+    values that are whole numbers in its range.
 
     Raises
     ------
@@ -234,9 +236,10 @@ def write_volume(volume: Volume, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     fmt = detect_format(path)
-    values_xyz = volume.values.transpose(2, 1, 0)
+    values = volume.values if dtype is None else volume.values.astype(dtype)
+    values_xyz = values.transpose(2, 1, 0)
     if fmt == "npy":
-        np.save(path, volume.values)
+        np.save(path, values)
     elif fmt == "nrrd":
         import nrrd
 

@@ -9,10 +9,10 @@ from typing import BinaryIO
 
 import numpy as np
 
-DEFAULT_MAX_VOXELS = 512**3
-"""Largest volume accepted by default: 512^3 samples."""
-DEFAULT_MAX_BYTES = 512**3 * 8
-"""Largest decoded data accepted by default, in bytes (512^3 float64 samples: 1 GiB)."""
+DEFAULT_MAX_VOXELS = 512 * 512 * 1024
+"""Largest volume accepted by default: 512 x 512 x 1024 samples (a clinical CT of 1024 slices)."""
+DEFAULT_MAX_BYTES = DEFAULT_MAX_VOXELS * 8
+"""Largest decoded data accepted by default, in bytes (that many float64 samples: 2 GiB)."""
 
 CHUNK_BYTES = 1 << 20  # inflate in 1 MiB steps so a bomb is stopped within a chunk of the limit
 
