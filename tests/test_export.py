@@ -162,3 +162,54 @@ def test_cli_export_writes_every_format_asked_and_names_bad_input(grid_file, tmp
     assert ".nii or .nii.gz" in capsys.readouterr().err
     assert main(["export", str(grid_file), "--nrrd", str(tmp_path / "no" / "g.nrrd")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def png_text_chunks(data: bytes) -> dict[str, str]:
+    """The tEXt chunks of a PNG, each one's CRC checked (PNG spec 5.3)."""
+    import struct
+    import zlib
+
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    out, at = {}, 8
+    while at < len(data):
+        (n,), kind = struct.unpack(">I", data[at:at + 4]), data[at + 4:at + 8]
+        body, (crc,) = data[at + 8:at + 8 + n], struct.unpack(">I", data[at + 8 + n:at + 12 + n])
+        assert zlib.crc32(kind + body) == crc, f"chunk {kind!r} at byte {at} fails its CRC"
+        if kind == b"tEXt":
+            key, _, text = body.partition(b"\0")
+            out[key.decode("latin-1")] = text.decode("latin-1")
+        at += 12 + n
+    assert kind == b"IEND", "the PNG does not end with IEND"
+    return out
+
+
+@pytest.mark.browser
+def test_viewer_screenshot_names_and_carries_its_isovalue_and_mode(shared_server, browser, tmp_path):
+    from PIL import Image
+
+    from tests.support import bake_tiny_job
+
+    with shared_server.client() as c:
+        job_id = bake_tiny_job(c, n=16)
+    page = browser.new_page(viewport={"width": 400, "height": 300}, accept_downloads=True)
+    try:
+        page.goto(f"{shared_server.url}/view/{job_id}")
+        page.wait_for_selector("body[data-ready='1']", timeout=90_000)
+        page.check("input[name=mode][value=grid]")
+        page.evaluate("window.illumgrid.setIsovalue(6.25, { until: 'drawn' })")
+        size = page.evaluate("[document.getElementById('view').width, document.getElementById('view').height]")
+        with page.expect_download(timeout=30_000) as shot:
+            page.click("#screenshot")
+        download = shot.value
+        path = tmp_path / download.suggested_filename
+        download.save_as(path)
+    finally:
+        page.close()
+    assert download.suggested_filename == f"illumgrid-{job_id}-iso6.25-grid.png"
+    text = png_text_chunks(path.read_bytes())
+    assert text == {"isovalue": "6.25", "mode": "grid", "job": job_id, "Software": "illumgrid viewer"}, text
+    with Image.open(path) as img:
+        assert img.text == text, "PIL reads other metadata than the chunks hold"
+        assert list(img.size) == size
+        pixels = np.asarray(img.convert("RGB"))
+    assert pixels.std() > 1, "the screenshot is blank"

@@ -8,6 +8,7 @@ import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
 import { readFrame } from './frame.js';
+import { saveScreenshot } from './screenshot.js';
 
 const canvas = document.getElementById('view');
 const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
@@ -260,13 +261,7 @@ function start(data) {
     resetView: () => { camera.reset(); requestDraw(); },
     screenshot: () => {
       renderer.present(); // the drawing buffer is only valid until the task ends: capture right after drawing
-      canvas.toBlob((blob) => {
-        const a = document.createElement('a');
-        a.href = URL.createObjectURL(blob);
-        a.download = `illumgrid-${iso.toPrecision(4)}.png`;
-        a.click();
-        setTimeout(() => URL.revokeObjectURL(a.href), 1000);
-      }, 'image/png');
+      saveScreenshot(canvas, { isovalue: iso, mode: renderer.settings.mode, job: jobIdFromLocation() });
     },
   });
   bindOrbit(canvas, camera, requestDraw);

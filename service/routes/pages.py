@@ -25,7 +25,7 @@ def _page(config: ServiceConfig, name: str = "index.html") -> FileResponse:
 
 @viewer.get("/", response_class=FileResponse,
             summary="The start page: the jobs, and an upload that opens the viewer when baked")
-def index(job: str | None = Query(None, max_length=200, description="open this job's viewer instead (as /view/{id})"),
+def index(job: str | None = Query(None, description="open this job's viewer instead (as /view/{id})"),
           config: ServiceConfig = Depends(get_config)):
     return _page(config, "index.html" if job else "start.html")
 
