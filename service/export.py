@@ -229,19 +229,8 @@ def export_nifti(grid_exr_path: str | os.PathLike, out_path: str | os.PathLike, 
                  field: str = "indirect", channels: str = "rgb") -> Path:
     """Write one radiance field of a grid file as NIfTI-1 (.nii, or gzip with .nii.gz) in the volume's world frame.
 
-    Parameters
-    ----------
-    grid_exr_path : path-like
-        A grid file written by `worker.gridfile.write_grid`.
-    out_path : path-like
-        The .nii or .nii.gz to write (replaced atomically if it exists).
-    field, channels : str
-        As `grid_field` takes them.
-
-    Returns
-    -------
-    Path
-        `out_path`.
+    Parameters, return value and errors as `export_nrrd`'s, for a `out_path` ending in .nii or
+    .nii.gz (an ExportError otherwise).
 
     Notes
     -----
@@ -249,14 +238,6 @@ def export_nifti(grid_exr_path: str | os.PathLike, out_path: str | os.PathLike, 
     RAS+ ``origin + (i, j, k) * spacing``. RGB is stored as NIfTI's vector layout, shape
     (x, y, z, 1, 3) with intent ``vector``; luminance as a 3D scalar volume. Units mm, as the
     volume's world units are for medical volumes; ``descrip`` names the field.
-
-    Raises
-    ------
-    GridFileError
-        If the grid file cannot be read.
-    ExportError
-        If the output folder does not exist, the name does not end in .nii or .nii.gz, or
-        `field` / `channels` is unknown.
     """
     import nibabel as nib
 
