@@ -258,6 +258,16 @@ export async function loadJobData(id, onProgress) {
   const base = `/jobs/${encodeURIComponent(id)}`;
   const [gridBuf, volBuf] = await Promise.all([get('grid', `${base}/grid.exr`), get('volume', `${base}/volume`)]);
   onProgress(1, 'decoding');
+  return decodeJobData(gridBuf, volBuf);
+}
+
+/**
+ * The viewer's data from a grid.exr and a volume .npy, however they came (downloaded, or handed
+ * over by the notebook widget: embed.js).
+ * @param {ArrayBuffer} gridBuf  grid.exr
+ * @param {ArrayBuffer} volBuf  the volume as .npy, C order (z, y, x); its placement is the grid file's
+ */
+export async function decodeJobData(gridBuf, volBuf) {
   const data = interpretGridFile(await parseExr(gridBuf));
   const npy = parseNpy(volBuf);
   if (npy.shape.length !== 3) throw new JobError('network', `volume has shape (${npy.shape}), expected 3 dims`);

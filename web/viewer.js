@@ -8,6 +8,7 @@ import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
 import { readFrame } from './frame.js';
+import { embedding } from './embed.js';
 import { saveScreenshot } from './screenshot.js';
 
 const canvas = document.getElementById('view');
@@ -19,8 +20,9 @@ function fail(text, detail = '') {
 }
 
 async function main() {
-  const id = jobIdFromLocation();
-  if (!id) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
+  const embed = embedding();  // in the notebook widget's frame: the data comes from the host page
+  const id = embed ? null : jobIdFromLocation();
+  if (!id && !embed) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
   if (!document.createElement('canvas').getContext('webgl2')) {
     fail('WebGL2 is not available in this browser.', 'The viewer draws with WebGL2; try a current Chrome, Firefox or Safari.');
     return;
@@ -28,6 +30,12 @@ async function main() {
 
   let data;
   try {
+    if (embed) {
+      showStatus('Receiving the volume and illumination grid…', { fraction: null });
+      data = await embed.receive();
+      start(data, embed);
+      return;
+    }
     await waitForJob(id, (job) => {
       if (job.state === 'queued' || job.state === 'running') {
         const { fraction, detail } = describeJob(job);
@@ -74,7 +82,8 @@ function exposureBase(data) {
   return mean > 0 ? 0.6 / mean : 1;
 }
 
-function start(data) {
+/** Draw `data` (loader.js decodeJobData); `embed`: the frame's messages (embed.js) or null. */
+function start(data, embed = null) {
   const isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);
   const range = { lo: isovalues[0], hi: isovalues[isovalues.length - 1] };
   let renderer;
@@ -109,6 +118,7 @@ function start(data) {
 
   let iso = isovalues[Math.floor((isovalues.length - 1) / 2)] ?? range.lo;
   if (isovalues.length > 1) iso = 0.5 * (isovalues[Math.floor((isovalues.length - 1) / 2)] + isovalues[Math.ceil((isovalues.length - 1) / 2)]);
+  if (embed?.isovalue != null) iso = embed.isovalue;
   let meshIso = null;
   let triangles = 0;
   let dirty = true;
@@ -253,7 +263,7 @@ function start(data) {
   }
 
   const controls = bindControls({ ...range, value: iso }, {
-    isovalue: setIso,
+    isovalue: (c) => { setIso(c); embed?.report(c); },  // the slider or the sweep moved it
     mode: (m) => { renderer.settings.mode = m; renderer.setWallIsovalue(iso, isovalues); requestDraw(); },
     specular: (b) => { renderer.settings.specular = b; requestDraw(); },
     walls: (b) => { renderer.settings.walls = b; requestDraw(); },
@@ -265,6 +275,10 @@ function start(data) {
     },
   });
   bindOrbit(canvas, camera, requestDraw);
+  if (embed) {
+    embed.listen((c) => { controls.setIsovalue(c); setIso(c); });
+    embed.report(iso);
+  }
   renderer.setWallIsovalue(iso, isovalues);
   renderer.setLevelIsovalue(iso);
   requestDraw();
