@@ -17,11 +17,15 @@ class CliError(Exception):
 
 
 def _add_volume_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("volume", help="volume file: .npy, .nrrd, .nii, .nii.gz or raw bytes (.raw with --shape)")
+    p.add_argument("volume", help="volume file: .npy, .nrrd, .nii, .nii.gz, raw bytes (.raw with --shape), "
+                   ".tif / .tiff; or a folder (or .zip) of a DICOM series, of 2D TIFF slices, or an OME-Zarr")
     p.add_argument("--shape", help="raw only: sample counts x,y,z (e.g. 128,128,64)")
     p.add_argument("--dtype", default="float32", help="raw only: numpy dtype (default float32)")
     p.add_argument("--byte-order", choices=["little", "big"], default="little", help="raw only")
-    p.add_argument("--spacing", help="raw only: voxel spacing x,y,z in world units (default 1,1,1)")
+    p.add_argument("--spacing", help="voxel spacing x,y,z in world units (raw: default 1,1,1; other formats: "
+                   "overrides the file's, e.g. the z step of a folder of TIFF slices)")
+    p.add_argument("--level", type=int, help="OME-Zarr only: multiscale level, 0 the finest "
+                   "(default: the finest within the size limit)")
 
 
 def _positive_int(text: str) -> int:
@@ -57,8 +61,9 @@ def _load_volume(args):
                         spacing=_triple(args.spacing, float, "spacing") or (1.0, 1.0, 1.0))
     path = Path(args.volume)
     if not path.exists():
-        raise CliError(f"no such volume file: {path}")
-    return read_volume(path, raw=raw)
+        raise CliError(f"no such volume file or folder: {path}")
+    spacing = _triple(args.spacing, float, "spacing") if raw is None else None
+    return read_volume(path, raw=raw, spacing=spacing, level=args.level)
 
 
 def _add_settings_args(p: argparse.ArgumentParser) -> None:
@@ -218,11 +223,30 @@ def cmd_serve(args) -> int:
 
 
 def cmd_submit(args) -> int:
+    import tempfile
+
     from illumgrid.service.client import submit
 
-    return submit(args.volume, server=args.server, wait=args.wait, settings_path=args.settings,
-                  shape=args.shape, dtype=args.dtype if args.shape else None,
-                  byte_order=args.byte_order if args.shape else None, spacing=args.spacing)
+    with tempfile.TemporaryDirectory(prefix="illumgrid-") as tmp:
+        path = Path(args.volume)
+        if path.is_dir():  # a DICOM series, TIFF slices or an OME-Zarr: uploaded as one .zip
+            path = _zip_folder(path, Path(tmp) / f"{path.resolve().name}.zip")
+        return submit(path, server=args.server, wait=args.wait, settings_path=args.settings,
+                      shape=args.shape, dtype=args.dtype if args.shape else None,
+                      byte_order=args.byte_order if args.shape else None, spacing=args.spacing,
+                      level=args.level)
+
+
+def _zip_folder(folder: Path, out: Path) -> Path:
+    """Zip a folder's files (stored as they are: DICOM and zarr chunks rarely shrink much more)."""
+    import zipfile
+
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        for f in sorted(folder.rglob("*")):
+            if f.is_file():
+                z.write(f, (Path(folder.resolve().name) / f.relative_to(folder)).as_posix())
+    print(f"zipped {folder} into {out.stat().st_size} bytes for the upload", file=sys.stderr)
+    return out
 
 
 def cmd_status(args) -> int:

@@ -142,9 +142,13 @@ class Stats(BaseModel):
 class UploadForm(BaseModel):
     """The `POST /jobs` multipart form (its schema; the body is streamed by `service.uploads`)."""
 
-    file: bytes = Field(description="the volume: .npy, .nrrd, .nii, .nii.gz, or raw bytes")
+    file: bytes = Field(description="the volume: .npy, .nrrd, .nii, .nii.gz, raw bytes, a .tif / .tiff "
+                        "stack (OME-TIFF, ImageJ), or a .zip of a DICOM series, TIFF slices or an OME-Zarr")
     settings: str = Field("", description="BakeSettings as a JSON string (defaults if absent)")
-    format: str = Field("", description="npy, nrrd, nii, nii.gz or raw (default: from the file name)")
+    format: str = Field("", description="npy, nrrd, nii, nii.gz, raw, tiff, dicom, omezarr or zip "
+                        "(default: from the file name)")
+    level: str = Field("", description="OME-Zarr only: the multiscale level, 0 the finest (default: "
+                       "the finest within the size limit)")
     shape: str = Field("", description="raw only: sample counts x,y,z")
     dtype: Literal[RAW_DTYPES] = Field(  # type: ignore[valid-type]
         "float32", description="raw only: numpy dtype name (default float32)")

@@ -27,7 +27,7 @@ _MAX_FIELD_BYTES = 1 << 20
 _DRAIN_BYTES = 64 << 20  # read (and drop) this much past the limit so the client sees the 413
 _FILE_FIELDS = ("file", "volume")
 # Suffixes that tell the format; the upload is stored under our own name with one of them.
-_SUFFIXES = (".nii.gz", ".npy", ".nrrd", ".nhdr", ".nii", ".raw")
+_SUFFIXES = (".nii.gz", ".npy", ".nrrd", ".nhdr", ".nii", ".raw", ".tiff", ".tif", ".dcm", ".zip")
 
 
 @dataclass
@@ -201,6 +201,16 @@ def _upload_format(up: Upload) -> str | None:
     return None
 
 
+def _level(up: Upload) -> int | None:
+    """The OME-Zarr multiscale level the form asks for (field `level`), or None for the default."""
+    text = up.fields.get("level", "").strip()
+    if not text:
+        return None
+    if not (text.isascii() and text.isdigit()):
+        raise ApiError(422, f"field 'level' wants a multiscale level 0, 1, 2, ..., got {text[:80]!r}")
+    return int(text)
+
+
 def _raw_layout(up: Upload, fmt: str | None):
     """The raw layout from the form's fields (or the file name's `name_NXxNYxNZ_dtype.raw`)."""
     from illumgrid.service.volumes import RawLayout, raw_layout_from_name
@@ -234,11 +244,12 @@ def read_upload(up: Upload, config: ServiceConfig):
     os.replace(up.path, path)
     up.path = path
     fmt = _upload_format(up)
+    level = _level(up)
     try:
         raw = _raw_layout(up, fmt)
         spacing = _triple(up.fields, "spacing", float) if raw is None else None
         origin = _triple(up.fields, "origin", float) if raw is None else None
-        return read_volume(path, fmt=fmt, raw=raw, spacing=spacing, origin=origin,
+        return read_volume(path, fmt=fmt, raw=raw, spacing=spacing, origin=origin, level=level,
                            max_bytes=config.max_upload_bytes, max_voxels=config.max_voxels)
     except VolumeError as e:
         message = str(e).replace(path.name, up.filename or "the volume file")

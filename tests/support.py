@@ -1,6 +1,7 @@
 """What the tests share (fixtures stay in conftest.py): small volumes and settings, submitting
 and waiting for jobs, reading their files, small store jobs and grid files, a database held
-locked by another process, and opening a page in Chromium."""
+locked by another process, opening a page in Chromium, and reading hostile volume files
+without hanging."""
 from __future__ import annotations
 
 import json
@@ -13,6 +14,9 @@ from illumgrid.worker.gridfile import WallSamples
 import subprocess
 import sys
 from contextlib import contextmanager
+import signal
+
+from hypothesis import HealthCheck, settings
 
 
 FINAL = ("done", "failed", "cancelled")
@@ -228,3 +232,47 @@ def canvas_pixels(page) -> np.ndarray:
 
     png = page.locator("#view").screenshot()
     return (mpimg.imread(io.BytesIO(png), format="png")[..., :3] * 255).astype(np.uint8)
+
+
+# --- reading hostile volume files ---------------------------------------------------------
+
+HANG_S = 10  # a read still running after this long is a hang
+FUZZ_LIMITS = dict(max_bytes=4 << 20, max_voxels=1 << 20)
+FUZZ = settings(max_examples=200, deadline=None, database=None,  # the volume readers' fuzz tests
+                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+
+
+class Hang(BaseException):
+    """Raised in a read that runs too long; a BaseException, so no reader's net catches it."""
+
+
+@contextmanager
+def no_hang(seconds: int = HANG_S):
+    def alarm(*_):
+        raise Hang(f"reading the volume hung for {seconds} s")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(seconds)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def read_or_refuse(data: bytes, fmt: str | None, name: str, **kw):
+    """Read `data` (within FUZZ_LIMITS); a VolumeError is a refusal; anything else escaping fails
+    the test, and so does a read that hangs."""
+    from illumgrid.service.volumes import VolumeError, detect_format, read_volume_bytes
+
+    with no_hang():
+        try:
+            fmt = fmt or detect_format(name, head=data[:352])  # as read_volume does for a file
+            vol = read_volume_bytes(data, fmt, name=name, **FUZZ_LIMITS, **kw)
+        except VolumeError as e:
+            assert str(e), "a refusal must say why"
+            return None
+    assert vol.values.ndim == 3 and vol.values.dtype == np.float32
+    assert np.all(np.isfinite(vol.values)) and min(vol.values.shape) >= 2
+    assert all(s > 0 for s in vol.spacing)
+    return vol

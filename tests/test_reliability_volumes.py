@@ -6,57 +6,17 @@ from __future__ import annotations
 import gzip
 import io
 import json
-import signal
 import struct
 import zlib
-from contextlib import contextmanager
 
 import nibabel as nib
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
-from illumgrid.service.volumes import FORMATS, RawLayout, VolumeError, detect_format, read_volume_bytes
-from tests.support import TINY_SETTINGS
-
-HANG_S = 10  # a read still running after this long is a hang
-LIMITS = dict(max_bytes=4 << 20, max_voxels=1 << 20)
-FUZZ = settings(max_examples=200, deadline=None, database=None,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-
-
-class Hang(BaseException):
-    """Raised in a read that runs too long; a BaseException, so no reader's net catches it."""
-
-
-@contextmanager
-def no_hang(seconds: int = HANG_S):
-    def alarm(*_):
-        raise Hang(f"reading the volume hung for {seconds} s")
-
-    old = signal.signal(signal.SIGALRM, alarm)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, old)
-
-
-def read_or_refuse(data: bytes, fmt: str | None, name: str, **kw):
-    """Read `data`; a VolumeError is a refusal; anything else escaping fails the test."""
-    with no_hang():
-        try:
-            fmt = fmt or detect_format(name, head=data[:352])  # as read_volume does for a file
-            vol = read_volume_bytes(data, fmt, name=name, **LIMITS, **kw)
-        except VolumeError as e:
-            assert str(e), "a refusal must say why"
-            return None
-    assert vol.values.ndim == 3 and vol.values.dtype == np.float32
-    assert np.all(np.isfinite(vol.values)) and min(vol.values.shape) >= 2
-    assert all(s > 0 for s in vol.spacing)
-    return vol
+from illumgrid.service.volumes import FORMATS, RawLayout, VolumeError
+from tests.support import FUZZ, TINY_SETTINGS, read_or_refuse
 
 
 def volume_values() -> np.ndarray:

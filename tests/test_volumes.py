@@ -233,7 +233,7 @@ def test_unknown_format_is_named(tmp_path):
     path = tmp_path / "volume.txt"
     path.write_text("hello, not a volume" * 30)
     raises(UnknownFormatError, r"unknown volume format.*\.nrrd", path)
-    raises(UnknownFormatError, r"unknown volume format 'tiff'", path, fmt="tiff")
+    raises(UnknownFormatError, r"unknown volume format 'vtk'", path, fmt="vtk")
 
 
 def test_detached_nrrd_header_is_refused(tmp_path, values):

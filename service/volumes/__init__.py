@@ -1,4 +1,5 @@
-"""Volumes in: read .npy, .nrrd, .nii / .nii.gz and raw bytes into a validated `Volume`.
+"""Volumes in: read .npy, .nrrd, .nii / .nii.gz, raw bytes, DICOM series, TIFF stacks and
+OME-Zarr into a validated `Volume`.
 
 Every reader ends in the same normal form (see docs/design.md): a C-order float32 array
 ``values[k, j, i]`` of shape (D, H, W) = (z, y, x), with ``spacing`` and ``origin`` in world xyz.
@@ -15,8 +16,10 @@ world position of the first voxel.
 
 The CLI and the HTTP service both use `read_volume` (uploads land on disk first), and the
 service and workers share the canonical on-disk form of `save_normalised` / `load_normalised`.
-The readers live in `arrays` (.npy, raw) and `medical` (NRRD, NIfTI); `checks` holds the errors,
-limits and bounded reads they share.
+The readers live in `arrays` (.npy, raw), `medical` (NRRD, NIfTI), `dicom` (DICOM series), `tiff`
+(TIFF stacks) and `omezarr` (OME-Zarr); `checks` holds the errors, limits and bounded reads they
+share, `bundles` the many-file inputs (a folder, a .zip) read within one byte budget. How each
+format is placed in the world frame: docs/formats.md.
 """
 from __future__ import annotations
 
@@ -30,13 +33,17 @@ from typing import BinaryIO
 import numpy as np
 
 from illumgrid.service.volumes.arrays import RawLayout, raw_layout_from_name, read_npy, read_raw
+from illumgrid.service.volumes.bundles import TIFF_MAGIC, Bundle, FolderBundle, ZipBundle, bundle_format, is_zip
 from illumgrid.service.volumes.checks import (  # the errors and limits are part of this package's API
     DEFAULT_MAX_BYTES, DEFAULT_MAX_VOXELS, Limits, UnknownFormatError, VolumeConstantError,
     VolumeDtypeError, VolumeError, VolumeFormatError, VolumeNonFiniteError, VolumeShapeError,
     VolumeSizeMismatchError, VolumeSpacingError, VolumeTooLargeError, check_dtype, check_finite,
     check_shape, check_vector,
 )
+from illumgrid.service.volumes.dicom import read_dicom
 from illumgrid.service.volumes.medical import read_nifti, read_nrrd
+from illumgrid.service.volumes.omezarr import read_omezarr
+from illumgrid.service.volumes.tiff import read_tiff, read_tiff_slices
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.volume import Volume
 
@@ -66,9 +73,13 @@ __all__ = [
 ]
 
 
-FORMATS = ("npy", "nrrd", "nifti", "raw")
-"""Format names accepted by ``fmt=``."""
-_FORMAT_ALIASES = {"nii": "nifti", "nii.gz": "nifti", "nifti1": "nifti", "nifti2": "nifti", "bin": "raw"}
+FORMATS = ("npy", "nrrd", "nifti", "raw", "tiff", "dicom", "omezarr", "zip")
+"""Format names accepted by ``fmt=``; 'zip' is an archive told by its contents (a DICOM series,
+TIFF slices or an OME-Zarr)."""
+_FORMAT_ALIASES = {"nii": "nifti", "nii.gz": "nifti", "nifti1": "nifti", "nifti2": "nifti", "bin": "raw",
+                   "tif": "tiff", "ome.tif": "tiff", "ome.tiff": "tiff", "dcm": "dicom", "ome-zarr": "omezarr",
+                   "zarr": "omezarr"}
+_BUNDLE_FORMATS = ("dicom", "omezarr", "zip")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -80,7 +91,8 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
     Parameters
     ----------
     path : path-like
-        File name; its suffix decides (.npy, .nrrd, .nii, .nii.gz, .raw).
+        File name; its suffix decides (.npy, .nrrd, .nii, .nii.gz, .raw, .tif, .tiff, .dcm, .zip,
+        .zarr). A folder is told by the files in it (`bundles.bundle_format`).
     head : bytes, optional
         The first bytes of the file (at least 348), used when the suffix says nothing.
 
@@ -89,6 +101,9 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
     UnknownFormatError
         Neither the suffix nor the content is recognised.
     """
+    if Path(path).is_dir():
+        bundle = FolderBundle(Path(path), Limits(DEFAULT_MAX_VOXELS, 1 << 62))
+        return bundle_format(bundle)
     name = Path(path).name.lower()
     if name.endswith(".npy"):
         return "npy"
@@ -102,12 +117,19 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
         return "nifti"
     if name.endswith(".raw"):
         return "raw"
+    if name.endswith((".tif", ".tiff")):
+        return "tiff"
+    if name.endswith(".dcm"):
+        return "dicom"
+    if name.endswith(".zip"):
+        return "zip"
     if head is not None:
         sniffed = _sniff(head)
         if sniffed is not None:
             return sniffed
     raise UnknownFormatError(
-        f"{Path(path).name}: unknown volume format; expected .npy, .nrrd, .nii, .nii.gz or .raw "
+        f"{Path(path).name}: unknown volume format; expected .npy, .nrrd, .nii, .nii.gz, .raw, "
+        ".tif, .tiff, or a .zip of a DICOM series, TIFF slices or an OME-Zarr "
         "(or pass fmt= one of " + ", ".join(FORMATS) + ")")
 
 
@@ -118,6 +140,7 @@ def read_volume(
     raw: RawLayout | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    level: int | None = None,
     max_voxels: int = DEFAULT_MAX_VOXELS,
     max_bytes: int = DEFAULT_MAX_BYTES,
 ) -> Volume:
@@ -127,9 +150,12 @@ def read_volume(
     ----------
     path : path-like
         The file: ``.npy``, ``.nrrd`` (raw, gzip, bzip2 or ascii encoding, attached data),
-        ``.nii`` / ``.nii.gz`` (NIfTI-1 or -2), or raw samples.
-    fmt : {'npy', 'nrrd', 'nifti', 'raw'}, optional
-        Format; by default from the file name (or its first bytes). ``raw=`` implies 'raw'.
+        ``.nii`` / ``.nii.gz`` (NIfTI-1 or -2), raw samples, a multi-page ``.tif`` / ``.tiff``
+        (OME-TIFF, ImageJ); or a folder or ``.zip`` of a DICOM series, of 2D TIFF slices or of
+        an OME-Zarr image (docs/formats.md).
+    fmt : {'npy', 'nrrd', 'nifti', 'raw', 'tiff', 'dicom', 'omezarr', 'zip'}, optional
+        Format; by default from the file name (or its first bytes, or a folder's files).
+        ``raw=`` implies 'raw'.
     raw : RawLayout, optional
         Layout of a raw file; by default parsed from a ``name_NXxNYxNZ_dtype.raw`` file name.
     spacing : 3 floats, optional
@@ -137,11 +163,13 @@ def read_volume(
         nothing: 1, 1, 1).
     origin : 3 floats, optional
         World position (x, y, z) of sample [0, 0, 0]; overrides the file (default 0, 0, 0).
+    level : int, optional
+        OME-Zarr only: the multiscale level (0 the finest); by default the finest that fits.
     max_voxels : int
         Largest accepted sample count.
     max_bytes : int
         Largest accepted decoded data size in bytes, checked on the declared size before reading
-        and while inflating compressed data.
+        and while inflating compressed data (for a folder or archive: also its files' total).
 
     Returns
     -------
@@ -153,6 +181,10 @@ def read_volume(
         One of its subclasses, with a message that names the problem.
     """
     path = Path(path)
+    if path.is_dir():
+        limits = Limits(max_voxels=int(max_voxels), max_bytes=int(max_bytes))
+        return _read_bundle(FolderBundle(path, limits), fmt, name=path.name, spacing=spacing,
+                            origin=origin, level=level, max_voxels=max_voxels)
     try:
         fh = open(path, "rb")
     except OSError as exc:
@@ -165,7 +197,7 @@ def read_volume(
         if fmt == "raw" and raw is None:
             raw = raw_layout_from_name(path)
         return _read_stream(fh, fmt, name=path.name, raw=raw, spacing=spacing, origin=origin,
-                            max_voxels=max_voxels, max_bytes=max_bytes)
+                            level=level, max_voxels=max_voxels, max_bytes=max_bytes)
 
 
 def read_volume_bytes(
@@ -175,6 +207,7 @@ def read_volume_bytes(
     raw: RawLayout | None = None,
     spacing: tuple[float, float, float] | None = None,
     origin: tuple[float, float, float] | None = None,
+    level: int | None = None,
     max_voxels: int = DEFAULT_MAX_VOXELS,
     max_bytes: int = DEFAULT_MAX_BYTES,
     name: str = "<bytes>",
@@ -184,7 +217,7 @@ def read_volume_bytes(
     ``fmt`` is required (there is no file name to tell it); ``name`` only labels messages.
     """
     return _read_stream(io.BytesIO(data), fmt, name=name, raw=raw, spacing=spacing,
-                        origin=origin, max_voxels=max_voxels, max_bytes=max_bytes)
+                        origin=origin, level=level, max_voxels=max_voxels, max_bytes=max_bytes)
 
 
 def validate_volume(
@@ -312,22 +345,59 @@ def load_normalised(path: str | os.PathLike) -> Volume:
 # ---------------------------------------------------------------------------------------------
 # Dispatch
 # ---------------------------------------------------------------------------------------------
-def _read_stream(fh: BinaryIO, fmt: str, *, name, raw, spacing, origin, max_voxels, max_bytes) -> Volume:
-    readers = {"npy": read_npy, "nrrd": read_nrrd, "nifti": read_nifti, "raw": read_raw}
-    fmt = _FORMAT_ALIASES.get(str(fmt).lower().lstrip("."), str(fmt).lower().lstrip("."))
-    if fmt not in readers:
+def _canonical_format(fmt, name: str) -> str:
+    fmt = str(fmt).lower().lstrip(".")
+    fmt = _FORMAT_ALIASES.get(fmt, fmt)
+    if fmt not in FORMATS:
         raise UnknownFormatError(f"{name}: unknown volume format {fmt!r}; expected one of "
                                  + ", ".join(FORMATS))
+    return fmt
+
+
+def _read_stream(fh: BinaryIO, fmt: str, *, name, raw, spacing, origin, level, max_voxels,
+                 max_bytes) -> Volume:
+    readers = {"npy": read_npy, "nrrd": read_nrrd, "nifti": read_nifti, "tiff": read_tiff}
+    fmt = _canonical_format(fmt, name)
     limits = Limits(max_voxels=int(max_voxels), max_bytes=int(max_bytes))
+    head = fh.read(4)
+    fh.seek(0)
+    if fmt in _BUNDLE_FORMATS or (fmt == "tiff" and is_zip(head)):
+        if fmt == "dicom" and not is_zip(head):
+            raise VolumeShapeError(f"{name}: one DICOM file is one slice; send the series' folder "
+                                   "as a .zip (on the command line: the folder)")
+        return _read_bundle(ZipBundle(fh, name, limits), fmt, name=name, spacing=spacing,
+                            origin=origin, level=level, max_voxels=max_voxels)
+    if level is not None:
+        raise VolumeFormatError(f"{name}: a multiscale level applies only to OME-Zarr, not {fmt}")
     if fmt == "raw" and raw is None:
         raise VolumeFormatError(
             f"{name}: a raw file needs its layout (RawLayout: shape_xyz, dtype, byte order); "
             "none given and the name is not of the form name_NXxNYxNZ_dtype.raw")
+    read = (lambda: read_raw(fh, name, limits, raw)) if fmt == "raw" else (lambda: readers[fmt](fh, name, limits))
+    return _validated(read, fmt, name, spacing, origin, max_voxels)
+
+
+def _read_bundle(bundle: Bundle, fmt: str | None, *, name, spacing, origin, level, max_voxels) -> Volume:
+    """A folder's or an archive's DICOM series, TIFF slices or OME-Zarr image."""
     try:
-        if fmt == "raw":
-            values_zyx, file_spacing, file_origin = read_raw(fh, name, limits, raw)
-        else:
-            values_zyx, file_spacing, file_origin = readers[fmt](fh, name, limits)
+        fmt = bundle_format(bundle) if fmt in (None, "zip") else _canonical_format(fmt, name)
+        if level is not None and fmt != "omezarr":
+            raise VolumeFormatError(f"{name}: a multiscale level applies only to OME-Zarr, not {fmt}")
+        readers = {"dicom": read_dicom, "tiff": read_tiff_slices,
+                   "omezarr": lambda b, n, lim: read_omezarr(b, n, lim, level=level)}
+        if fmt not in readers:
+            raise VolumeFormatError(f"{name}: a folder or archive holds a DICOM series, TIFF slices "
+                                    f"or an OME-Zarr, not {fmt}")
+        return _validated(lambda: readers[fmt](bundle, name, bundle.limits), fmt, name, spacing,
+                          origin, max_voxels)
+    finally:
+        bundle.close()
+
+
+def _validated(read, fmt: str, name: str, spacing, origin, max_voxels: int) -> Volume:
+    """Run a reader (values_zyx, spacing, origin); wrap a library's own errors; validate."""
+    try:
+        values_zyx, file_spacing, file_origin = read()
     except (VolumeError, MemoryError):
         raise
     except Exception as exc:  # last net: a library's own exception never escapes as is
@@ -344,6 +414,12 @@ def _sniff(head: bytes) -> str | None:
         return "npy"
     if head.startswith(b"NRRD"):
         return "nrrd"
+    if head[:4] in TIFF_MAGIC:
+        return "tiff"
+    if is_zip(head):
+        return "zip"
+    if len(head) >= 132 and head[128:132] == b"DICM":
+        return "dicom"
     if head.startswith(b"\x1f\x8b"):
         return "nifti"  # the only gzip-wrapped format we read
     if len(head) >= 348 and head[344:348] in (b"n+1\x00", b"ni1\x00"):

@@ -16,6 +16,11 @@ DEFAULT_MAX_BYTES = DEFAULT_MAX_VOXELS * 8
 
 CHUNK_BYTES = 1 << 20  # inflate in 1 MiB steps so a bomb is stopped within a chunk of the limit
 
+LENGTH_UNITS_M = {"Å": 1e-10, "angstrom": 1e-10, "nm": 1e-9, "nanometer": 1e-9, "µm": 1e-6,
+                  "um": 1e-6, "micron": 1e-6, "micrometer": 1e-6, "mm": 1e-3, "millimeter": 1e-3,
+                  "cm": 1e-2, "centimeter": 1e-2, "m": 1.0, "meter": 1.0}
+"""Length units of microscopy metadata (OME-XML, ImageJ, OME-Zarr) in metres."""
+
 
 # ---------------------------------------------------------------------------------------------
 # Errors
@@ -183,3 +188,27 @@ def inflate(fh: BinaryIO, encoding: str, name: str, limit: int) -> tuple[bytes, 
     return bytes(out), False
 
 
+
+
+def check_inflates_within(data: bytes, bound: int, name: str, what: str) -> None:
+    """Refuse zlib or gzip `data` that inflates past `bound` bytes, inflating no further than that.
+
+    Raises
+    ------
+    VolumeTooLargeError
+        It expands past `bound` (a compression bomb); only about `bound` bytes were inflated.
+    VolumeFormatError
+        It is not zlib or gzip data.
+    """
+    decomp = zlib.decompressobj(zlib.MAX_WBITS | 32)
+    out = 0
+    pending = data
+    try:
+        while pending and out <= bound and not decomp.eof:
+            out += len(decomp.decompress(pending, CHUNK_BYTES))
+            pending = decomp.unconsumed_tail
+    except zlib.error as exc:
+        raise VolumeFormatError(f"{name}: corrupt compressed {what}: {exc}") from exc
+    if out > bound:
+        raise VolumeTooLargeError(f"{name}: compressed {what} expands past its {bound} bytes; "
+                                  "refused before inflating the rest")

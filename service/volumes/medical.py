@@ -25,7 +25,7 @@ from illumgrid.service.volumes.checks import (
 # ---------------------------------------------------------------------------------------------
 # Orientation (NIfTI and NRRD)
 # ---------------------------------------------------------------------------------------------
-def _to_canonical(values_xyz: np.ndarray, affine: np.ndarray, name: str):
+def to_canonical(values_xyz: np.ndarray, affine: np.ndarray, name: str):
     """Reorder / flip xyz-indexed samples to RAS+; return (values_zyx, spacing_xyz, origin_xyz).
 
     ``affine`` (4, 4) maps voxel indices (i, j, k) to world RAS+ mm. Whatever rotation or shear
@@ -128,7 +128,7 @@ def read_nrrd(fh: BinaryIO, name: str, limits: Limits):
             raise VolumeSizeMismatchError(
                 f"{name}: the NRRD header declares {count} samples, the ascii data holds {flat.size}")
     values_xyz = flat.reshape(shape_xyz[::-1]).transpose(2, 1, 0)  # x varies fastest in the file
-    return _to_canonical(values_xyz, _nrrd_affine(header, name), name)
+    return to_canonical(values_xyz, _nrrd_affine(header, name), name)
 
 
 def _nrrd_affine(header, name: str) -> np.ndarray:
@@ -220,4 +220,4 @@ def read_nifti(fh: BinaryIO, name: str, limits: Limits):
             affine = np.diag([*(float(z) for z in hdr.get_zooms()[:3]), 1.0])
     except Exception as exc:
         raise VolumeFormatError(f"{name}: unreadable NIfTI data: {exc}") from exc
-    return _to_canonical(values_xyz, affine, name)
+    return to_canonical(values_xyz, affine, name)
