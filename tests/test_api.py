@@ -85,6 +85,12 @@ def test_bad_settings_and_a_foreign_volume_are_refused_by_name(baked, demo, tmp_
         illumgrid.open(path, make_demo("head", size=20))
 
 
+def test_bake_shows_its_progress_over_the_level_sets(demo, capsys):
+    illumgrid.bake(demo, settings=TINY, processes=1, progress=True)
+    err = capsys.readouterr().err
+    assert "illuminating" in err and "3/3" in err, f"no progress bar on stderr: {err!r}"
+
+
 def test_the_widget_carries_the_grid_file_and_the_volume(baked):
     w = baked.show(isovalue=float(baked.isovalues[1]), height=320)
     assert w.grid == baked.file_bytes and w.height == 320 and w.isovalue == float(baked.isovalues[1])
