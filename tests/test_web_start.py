@@ -171,6 +171,7 @@ def test_token_server_works_from_the_page_given_the_token_and_says_so_without(tm
             page.click("button[type=submit]")
             ready(page)
             errors.clear()  # the refused page and its favicon, seen before the token was given
+            page.wait_for_selector("body[data-jobs='0']", timeout=15_000)  # the list, answered
             assert page.locator("#message").is_hidden() and page.locator("#jobs-empty").is_visible()
             drop_file(page, "ball.npy", npy_bytes(sphere_values(16)))
             tiny_settings(page)

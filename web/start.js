@@ -28,14 +28,15 @@ function showMessage(text) {
   if (text) shown.messages.push(text);
 }
 
-/** The upload's or the job's progress: `fraction` null shows a bar without a value. */
+/** The upload's or the job's progress: `fraction` null shows a bar without a value, undefined none. */
 function showPhase(phase, text, fraction, detail = '') {
   $('phase').hidden = false;
   document.body.dataset.phase = phase;
   $('phase-text').textContent = text;
   $('phase-detail').textContent = detail;
   const bar = $('phase-bar');
-  if (fraction === null) bar.removeAttribute('value'); else bar.value = Math.min(Math.max(fraction, 0), 1);
+  bar.hidden = fraction === undefined;
+  if (fraction === undefined || fraction === null) bar.removeAttribute('value'); else bar.value = Math.min(Math.max(fraction, 0), 1);
   shown.phases.push({ phase, text, fraction, detail });
 }
 
@@ -175,12 +176,12 @@ function upload(file) {
     xhr.upload.onprogress = (e) => report(e.loaded, e.lengthComputable ? e.total : 0);
     xhr.onload = () => {
       if (xhr.status === 202) { resolve(JSON.parse(xhr.responseText)); return; }
-      showPhase('refused', 'The upload was refused.', 0);
+      showPhase('refused', 'The upload was refused.');
       showMessage(refusal(xhr.status, xhr.responseText, 'The upload'));
       resolve(null);
     };
     xhr.onerror = () => {
-      showPhase('refused', 'The upload failed.', 0);
+      showPhase('refused', 'The upload failed.');
       showMessage('The upload failed: the server could not be reached or closed the connection.');
       resolve(null);
     };
@@ -204,7 +205,7 @@ async function follow(created) {
     window.location.assign(withToken(job.links.viewer));
   } catch (e) {
     const failed = e instanceof JobError && (e.kind === 'failed' || e.kind === 'cancelled');
-    showPhase('error', failed ? `The job ${e.kind === 'failed' ? 'failed' : 'was cancelled'}.` : 'Lost track of the job.', 0);
+    showPhase('error', failed ? `The job ${e.kind === 'failed' ? 'failed' : 'was cancelled'}.` : 'Lost track of the job.');
     showMessage(failed ? `Job ${created.id}: ${e.message}` : String(e.message ?? e));
     refreshJobs();
   }
