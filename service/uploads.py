@@ -26,8 +26,9 @@ _log = logging.getLogger("illumgrid.service")
 _MAX_FIELD_BYTES = 1 << 20
 _DRAIN_BYTES = 64 << 20  # read (and drop) this much past the limit so the client sees the 413
 _FILE_FIELDS = ("file", "volume")
-# Suffixes that tell the format; the upload is stored under our own name with one of them.
-_SUFFIXES = (".nii.gz", ".npy", ".nrrd", ".nhdr", ".nii", ".raw", ".tiff", ".tif", ".dcm", ".zip")
+# Suffixes that tell the format; the upload is stored under our own name with one of them. Not
+# .mhd: only a header read from a path named .mhd may open a data file beside it.
+_SUFFIXES = (".nii.gz", ".npy", ".nrrd", ".nhdr", ".nii", ".raw", ".tiff", ".tif", ".dcm", ".zip", ".mha")
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""DICOM series, TIFF stacks and OME-Zarr: each written by its own library comes back identical,
+"""DICOM series, TIFF stacks, OME-Zarr and MetaImage: each written by its own library (VTK for
+MetaImage) comes back identical,
 placed in the world as docs/formats.md says; bad files are refused naming the problem, fuzzed
 files only ever give a volume or a `VolumeError`, and the service takes each format zipped."""
 from __future__ import annotations
@@ -281,6 +282,59 @@ def test_omezarr_gzip_chunk_bomb_is_refused_while_inflating(tmp_path, values):
         read_volume(path)
 
 
+# --- MetaImage --------------------------------------------------------------------------------
+
+def write_metaimage(path: Path, values_zyx: np.ndarray, *, compressed=False, spacing=SPACING,
+                    origin=(1.0, -2.0, 3.0), directions=None) -> Path:
+    """Write with VTK's vtkMetaImageWriter (identity directions; `directions`, 9 numbers, are
+    then put into its header's TransformMatrix line)."""
+    vtk = pytest.importorskip("vtk", reason="the vtk package (optional extra 'vtk') writes MetaImage")
+    from vtk.util.numpy_support import numpy_to_vtk
+
+    image = vtk.vtkImageData()
+    image.SetDimensions(*values_zyx.shape[::-1])
+    image.SetSpacing(*spacing)
+    image.SetOrigin(*origin)
+    image.GetPointData().SetScalars(numpy_to_vtk(values_zyx.ravel(), deep=True))
+    writer = vtk.vtkMetaImageWriter()
+    writer.SetFileName(str(path))
+    writer.SetCompression(compressed)
+    writer.SetInputData(image)
+    writer.Write()
+    if directions is not None:
+        data = path.read_bytes().replace(b"TransformMatrix = 1 0 0 0 1 0 0 0 1",
+                                         b"TransformMatrix = " + " ".join(map(str, directions)).encode(), 1)
+        path.write_bytes(data)
+    return path
+
+
+@pytest.mark.parametrize("name, compressed", [("v.mha", False), ("v.mha", True), ("v.mhd", False)])
+def test_metaimage_is_placed_as_nifti_places_the_same_lps_transform(tmp_path, values, name, compressed):
+    vol = read_volume(write_metaimage(tmp_path / name, values, compressed=compressed))
+    affine = np.diag([-SPACING[0], -SPACING[1], SPACING[2], 1.0])  # LPS steps seen in RAS
+    affine[:3, 3] = (-1.0, 2.0, 3.0)
+    nib.save(nib.Nifti1Image(values.T, affine), str(tmp_path / "same.nii"))
+    nifti = read_volume(tmp_path / "same.nii")
+    np.testing.assert_array_equal(vol.values, nifti.values)
+    np.testing.assert_allclose(vol.spacing, nifti.spacing)
+    np.testing.assert_allclose(vol.origin, nifti.origin)
+
+
+def test_metaimage_with_ras_aligned_directions_reads_back_identical(tmp_path, values):
+    vol = read_volume(write_metaimage(tmp_path / "v.mha", values, directions=(-1, 0, 0, 0, -1, 0, 0, 0, 1)))
+    np.testing.assert_array_equal(vol.values, values)
+    np.testing.assert_allclose(vol.spacing, SPACING)
+    np.testing.assert_allclose(vol.origin, ORIGIN, err_msg="LPS (1, -2, 3) is RAS (-1, 2, 3)")
+
+
+def test_metaimage_zlib_bomb_is_refused_while_inflating(tmp_path):
+    header = (b"ObjectType = Image\nNDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+              b"CompressedData = True\nElementDataFile = LOCAL\n")
+    (tmp_path / "bomb.mha").write_bytes(header + zlib.compress(bytes(64 << 20), 9))
+    with pytest.raises(VolumeTooLargeError, match="expand past the 64 bytes"):
+        read_volume(tmp_path / "bomb.mha")
+
+
 # --- archives ---------------------------------------------------------------------------------
 
 def test_zip_whose_files_expand_past_the_limit_is_refused_before_inflating(tmp_path):
@@ -322,6 +376,8 @@ def good_files(tmp: Path) -> dict[str, bytes]:
     tifffile.imwrite(buf, small, ome=True, compression="zlib")
     files["s.ome.tif"] = buf.getvalue()
     files["ct.zip"] = zip_folder(write_dicom_series(tmp / "ct", ct), tmp / "ct.zip").read_bytes()
+    files["v.mha"] = write_metaimage(tmp / "v.mha", small).read_bytes()
+    files["c.mha"] = write_metaimage(tmp / "c.mha", small, compressed=True).read_bytes()
     for fmt in (2, 3):
         files[f"z{fmt}.zip"] = zip_folder(write_omezarr(tmp / f"z{fmt}.zarr", small, fmt),
                                           tmp / f"z{fmt}.zip").read_bytes()
@@ -354,7 +410,7 @@ def rezip(data: bytes, member: int, cut: float, flips: list[tuple[float, int]]) 
 
 
 @FUZZ
-@given(name=st.sampled_from(["s.tif", "s.ome.tif", "ct.zip", "z2.zip", "z3.zip"]),
+@given(name=st.sampled_from(["s.tif", "s.ome.tif", "v.mha", "c.mha", "ct.zip", "z2.zip", "z3.zip"]),
        keep=st.floats(0, 1), tail=st.binary(max_size=64))
 def test_truncated_files_of_the_new_formats_are_refused_or_read(fuzz_files, name, keep, tail):
     data = fuzz_files[name]
@@ -371,8 +427,9 @@ def test_corrupt_files_inside_archives_are_refused_or_read(fuzz_files, name, mem
 
 @FUZZ
 @given(data=st.binary(max_size=2048), magic=st.sampled_from(
-    [b"II*\x00", b"MM\x00*", b"II+\x00\x08\x00\x00\x00", b"PK\x03\x04", b"\x00" * 128 + b"DICM"]),
-       suffix=st.sampled_from([".tif", ".zip", ".dcm", ""]))
+    [b"II*\x00", b"MM\x00*", b"II+\x00\x08\x00\x00\x00", b"PK\x03\x04", b"\x00" * 128 + b"DICM",
+     b"ObjectType = Image\nNDims = 3\nDimSize = 4 3 2\nElementType = MET_UCHAR\nElementDataFile = LOCAL\n"]),
+       suffix=st.sampled_from([".tif", ".zip", ".dcm", ".mha", ""]))
 def test_random_bytes_behind_the_new_magics_are_refused(data, magic, suffix):
     assert read_or_refuse(magic + data, None, f"x{suffix}") is None, "random bytes were read as a volume"
 
@@ -436,6 +493,8 @@ def uploads(tmp: Path, values, stored) -> dict[str, tuple[Path, np.ndarray, dict
         "tiff slices": (zip_folder(tmp / "slices", tmp / "slices.zip"), values, {}),
         "omezarr": (zip_folder(write_omezarr(tmp / "img.zarr", values), tmp / "img.zarr.zip"), values, {}),
         "omezarr level 1": (tmp / "img.zarr.zip", values[::2, ::2, ::2], {"level": "1"}),
+        "metaimage": (write_metaimage(tmp / "v.mha", values, directions=(-1, 0, 0, 0, -1, 0, 0, 0, 1)),
+                      values, {}),
     }
 
 
@@ -448,6 +507,16 @@ def test_each_format_uploaded_is_accepted_with_its_volume(server, tmp_path, valu
         np.testing.assert_array_equal(got, expected, err_msg=what)
 
 
+def test_cli_submits_a_folder_zipped(server, tmp_path, stored, capsys):
+    from illumgrid.service.cli import main
+
+    folder = write_dicom_series(tmp_path / "ct", stored)
+    (tmp_path / "s.json").write_text(json.dumps(SETTINGS))
+    assert main(["submit", str(folder), "--server", server.url, "--settings", str(tmp_path / "s.json")]) == 0
+    job_id = capsys.readouterr().out.split()[1].rstrip(":")
+    np.testing.assert_array_equal(volume_of(server, job_id), hounsfield(stored))
+
+
 def test_bad_uploads_of_each_format_get_4xx_naming_the_problem(server, tmp_path, values, stored):
     write_dicom_series(tmp_path / "mixed", stored, series_uids=["1.2.7"] * 4 + ["1.2.6"] * 4)
     tifffile.imwrite(tmp_path / "one.tif", values[0])
@@ -455,11 +524,13 @@ def test_bad_uploads_of_each_format_get_4xx_naming_the_problem(server, tmp_path,
     shutil.rmtree(tmp_path / "img.zarr" / "1")
     with zipfile.ZipFile(tmp_path / "junk.zip", "w") as z:
         z.writestr("notes.txt", "no volume here")
+    write_metaimage(tmp_path / "v.mhd", values)
     cases = [(zip_folder(tmp_path / "mixed", tmp_path / "mixed.zip"), {}, 422, "1.2.7"),
              (tmp_path / "one.tif", {}, 422, "at least 2 pages"),
              (zarr_zip, {"level": "7"}, 422, "no level 7"),
              (zarr_zip, {"level": "fine"}, 422, "level"),
-             (tmp_path / "junk.zip", {}, 415, "notes.txt")]
+             (tmp_path / "junk.zip", {}, 415, "notes.txt"),
+             (tmp_path / "v.mhd", {}, 422, "send a .mha")]
     for path, fields, status, words in cases:
         r = post(server, path, **fields)
         assert r.status_code == status and words in r.json()["detail"], f"{path.name} {fields}: {r.text}"

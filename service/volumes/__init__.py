@@ -1,5 +1,5 @@
-"""Volumes in: read .npy, .nrrd, .nii / .nii.gz, raw bytes, DICOM series, TIFF stacks and
-OME-Zarr into a validated `Volume`.
+"""Volumes in: read .npy, .nrrd, .nii / .nii.gz, raw bytes, DICOM series, TIFF stacks, OME-Zarr
+and MetaImage into a validated `Volume`.
 
 Every reader ends in the same normal form (see docs/design.md): a C-order float32 array
 ``values[k, j, i]`` of shape (D, H, W) = (z, y, x), with ``spacing`` and ``origin`` in world xyz.
@@ -17,7 +17,7 @@ world position of the first voxel.
 The CLI and the HTTP service both use `read_volume` (uploads land on disk first), and the
 service and workers share the canonical on-disk form of `save_normalised` / `load_normalised`.
 The readers live in `arrays` (.npy, raw), `medical` (NRRD, NIfTI), `dicom` (DICOM series), `tiff`
-(TIFF stacks) and `omezarr` (OME-Zarr); `checks` holds the errors, limits and bounded reads they
+(TIFF stacks), `omezarr` (OME-Zarr) and `metaimage` (.mha / .mhd); `checks` holds the errors, limits and bounded reads they
 share, `bundles` the many-file inputs (a folder, a .zip) read within one byte budget. How each
 format is placed in the world frame: docs/formats.md.
 """
@@ -42,6 +42,8 @@ from illumgrid.service.volumes.checks import (  # the errors and limits are part
 )
 from illumgrid.service.volumes.dicom import read_dicom
 from illumgrid.service.volumes.medical import read_nifti, read_nrrd
+from illumgrid.service.volumes.metaimage import MAGIC as METAIMAGE_MAGIC
+from illumgrid.service.volumes.metaimage import read_metaimage
 from illumgrid.service.volumes.omezarr import read_omezarr
 from illumgrid.service.volumes.tiff import read_tiff, read_tiff_slices
 from illumgrid.worker.files import write_atomic
@@ -73,12 +75,12 @@ __all__ = [
 ]
 
 
-FORMATS = ("npy", "nrrd", "nifti", "raw", "tiff", "dicom", "omezarr", "zip")
+FORMATS = ("npy", "nrrd", "nifti", "raw", "tiff", "dicom", "omezarr", "metaimage", "zip")
 """Format names accepted by ``fmt=``; 'zip' is an archive told by its contents (a DICOM series,
 TIFF slices or an OME-Zarr)."""
 _FORMAT_ALIASES = {"nii": "nifti", "nii.gz": "nifti", "nifti1": "nifti", "nifti2": "nifti", "bin": "raw",
                    "tif": "tiff", "ome.tif": "tiff", "ome.tiff": "tiff", "dcm": "dicom", "ome-zarr": "omezarr",
-                   "zarr": "omezarr"}
+                   "zarr": "omezarr", "mha": "metaimage", "mhd": "metaimage"}
 _BUNDLE_FORMATS = ("dicom", "omezarr", "zip")
 
 
@@ -91,8 +93,8 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
     Parameters
     ----------
     path : path-like
-        File name; its suffix decides (.npy, .nrrd, .nii, .nii.gz, .raw, .tif, .tiff, .dcm, .zip,
-        .zarr). A folder is told by the files in it (`bundles.bundle_format`).
+        File name; its suffix decides (.npy, .nrrd, .nii, .nii.gz, .raw, .tif, .tiff, .mha, .mhd,
+        .dcm, .zip). A folder is told by the files in it (`bundles.bundle_format`).
     head : bytes, optional
         The first bytes of the file (at least 348), used when the suffix says nothing.
 
@@ -121,6 +123,8 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
         return "tiff"
     if name.endswith(".dcm"):
         return "dicom"
+    if name.endswith((".mha", ".mhd")):
+        return "metaimage"
     if name.endswith(".zip"):
         return "zip"
     if head is not None:
@@ -129,7 +133,7 @@ def detect_format(path: str | os.PathLike, head: bytes | None = None) -> str:
             return sniffed
     raise UnknownFormatError(
         f"{Path(path).name}: unknown volume format; expected .npy, .nrrd, .nii, .nii.gz, .raw, "
-        ".tif, .tiff, or a .zip of a DICOM series, TIFF slices or an OME-Zarr "
+        ".tif, .tiff, .mha, .mhd, or a .zip of a DICOM series, TIFF slices or an OME-Zarr "
         "(or pass fmt= one of " + ", ".join(FORMATS) + ")")
 
 
@@ -151,9 +155,10 @@ def read_volume(
     path : path-like
         The file: ``.npy``, ``.nrrd`` (raw, gzip, bzip2 or ascii encoding, attached data),
         ``.nii`` / ``.nii.gz`` (NIfTI-1 or -2), raw samples, a multi-page ``.tif`` / ``.tiff``
-        (OME-TIFF, ImageJ); or a folder or ``.zip`` of a DICOM series, of 2D TIFF slices or of
-        an OME-Zarr image (docs/formats.md).
-    fmt : {'npy', 'nrrd', 'nifti', 'raw', 'tiff', 'dicom', 'omezarr', 'zip'}, optional
+        (OME-TIFF, ImageJ), a MetaImage ``.mha`` (or ``.mhd`` with its data file beside it); or a
+        folder or ``.zip`` of a DICOM series, of 2D TIFF slices or of an OME-Zarr image
+        (docs/formats.md).
+    fmt : {'npy', 'nrrd', 'nifti', 'raw', 'tiff', 'dicom', 'omezarr', 'metaimage', 'zip'}, optional
         Format; by default from the file name (or its first bytes, or a folder's files).
         ``raw=`` implies 'raw'.
     raw : RawLayout, optional
@@ -196,8 +201,10 @@ def read_volume(
             fmt = "raw" if raw is not None else detect_format(path, head)
         if fmt == "raw" and raw is None:
             raw = raw_layout_from_name(path)
+        # only a .mhd header named on a path may point at a data file beside it
+        data_dir = path.parent if path.name.lower().endswith(".mhd") else None
         return _read_stream(fh, fmt, name=path.name, raw=raw, spacing=spacing, origin=origin,
-                            level=level, max_voxels=max_voxels, max_bytes=max_bytes)
+                            level=level, max_voxels=max_voxels, max_bytes=max_bytes, data_dir=data_dir)
 
 
 def read_volume_bytes(
@@ -355,8 +362,9 @@ def _canonical_format(fmt, name: str) -> str:
 
 
 def _read_stream(fh: BinaryIO, fmt: str, *, name, raw, spacing, origin, level, max_voxels,
-                 max_bytes) -> Volume:
-    readers = {"npy": read_npy, "nrrd": read_nrrd, "nifti": read_nifti, "tiff": read_tiff}
+                 max_bytes, data_dir: Path | None = None) -> Volume:
+    readers = {"npy": read_npy, "nrrd": read_nrrd, "nifti": read_nifti, "tiff": read_tiff,
+               "metaimage": lambda f, n, lim: read_metaimage(f, n, lim, data_dir=data_dir)}
     fmt = _canonical_format(fmt, name)
     limits = Limits(max_voxels=int(max_voxels), max_bytes=int(max_bytes))
     head = fh.read(4)
@@ -418,6 +426,8 @@ def _sniff(head: bytes) -> str | None:
         return "tiff"
     if is_zip(head):
         return "zip"
+    if head.startswith(METAIMAGE_MAGIC):
+        return "metaimage"
     if len(head) >= 132 and head[128:132] == b"DICM":
         return "dicom"
     if head.startswith(b"\x1f\x8b"):
