@@ -154,6 +154,14 @@ def test_missing_slice_is_refused(tmp_path, stored):
         read_volume(folder)
 
 
+def test_uneven_slice_spacing_is_refused(tmp_path, stored):
+    steps = np.r_[0.0, np.full(len(stored) - 1, SPACING[2])]
+    steps[3] *= 1.3
+    positions = [(1.0, -2.0, 3.0 + z) for z in np.cumsum(steps)]
+    with pytest.raises(VolumeSpacingError, match="uneven slice spacing"):
+        read_volume(write_dicom_series(tmp_path / "ct", stored, positions=positions))
+
+
 def test_gantry_tilt_is_refused(tmp_path, stored):
     positions = [(1.0, -2.0 + 0.3 * k, 3.0 + SPACING[2] * k) for k in range(len(stored))]
     with pytest.raises(VolumeSpacingError, match="gantry tilt"):
@@ -262,6 +270,8 @@ def test_omezarr_level_chosen_or_the_finest_that_fits(tmp_path, values):
     np.testing.assert_allclose(coarse.spacing, np.multiply(SPACING, 2))
     fits = read_volume(path, max_voxels=values.size // 2)
     assert fits.values.shape == (4, 5, 6), "the finest level over the limit must be passed over"
+    fits = read_volume(path, max_bytes=values.nbytes - 1)  # the whole pyramid's files are larger
+    assert fits.values.shape == (4, 5, 6), "only the chosen level's files count against the byte limit"
     with pytest.raises(VolumeFormatError, match="no level 2; the multiscale has levels 0 to 1"):
         read_volume(path, level=2)
     with pytest.raises(VolumeTooLargeError, match="every level is over the limit"):
@@ -340,7 +350,7 @@ def test_metaimage_zlib_bomb_is_refused_while_inflating(tmp_path):
 def test_zip_whose_files_expand_past_the_limit_is_refused_before_inflating(tmp_path):
     with zipfile.ZipFile(tmp_path / "bomb.zip", "w", zipfile.ZIP_DEFLATED) as z:
         for k in range(4):
-            z.writestr(f"ct/IM{k}", bytes(32 << 20))
+            z.writestr(f"ct/IM{k}.dcm", bytes(32 << 20))
     with pytest.raises(VolumeTooLargeError, match="refused before inflating any"):
         read_volume(tmp_path / "bomb.zip", max_bytes=64 << 20)
 

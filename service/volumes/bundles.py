@@ -1,10 +1,11 @@
 """Volumes that are many files: a folder (on the command line) or a .zip archive (over HTTP).
 
 A `Bundle` lists its members with their declared sizes and reads them within one byte budget:
-the sum of the declared (uncompressed) sizes is checked against the limit before any member is
-inflated, and every read stops as soon as the bytes read pass the budget, so a zip bomb (a
-member that inflates far past what the archive's directory says, or an honest directory with a
-huge total) is refused while inflating. A DICOM series, a folder of TIFF slices and an OME-Zarr
+a reader first reserves the members it will read (`reserve`: the sum of their declared,
+uncompressed sizes against what is left of the budget, before any is inflated), and every read
+stops as soon as it passes the member's declared size or the budget, so a zip bomb (an honest
+directory with a huge total, or a member that inflates far past what the directory says) is
+refused before or while inflating. A DICOM series, a folder of TIFF slices and an OME-Zarr
 hierarchy are read through it (`dicom`, `tiff`, `omezarr`).
 """
 from __future__ import annotations
@@ -53,7 +54,7 @@ class Bundle:
     members : list of Member
         The files, hidden ones left out.
     limits : Limits
-        ``max_bytes`` bounds the sum of the declared sizes and the bytes actually read.
+        ``max_bytes`` bounds the declared sizes reserved and the bytes actually read.
     """
 
     def __init__(self, name: str, members: list[Member], limits: Limits):
@@ -63,11 +64,14 @@ class Bundle:
         self.bytes_read = 0
         if len(self.members) > MAX_MEMBERS:
             raise VolumeTooLargeError(f"{name}: {len(self.members)} files, over the limit of {MAX_MEMBERS}")
-        declared = sum(m.size for m in self.members)
-        if declared > limits.max_bytes:
+
+    def reserve(self, members, what: str = "its files") -> None:
+        """Refuse, before inflating any, members whose declared sizes pass what is left of the budget."""
+        declared = sum(m.size for m in members)
+        if declared > self.limits.max_bytes - self.bytes_read:
             raise VolumeTooLargeError(
-                f"{name}: its files hold {declared} bytes (uncompressed), over the limit of "
-                f"{limits.max_bytes} bytes; refused before inflating any")
+                f"{self.name}: {what} hold {declared} bytes (uncompressed), over the limit of "
+                f"{self.limits.max_bytes} bytes; refused before inflating any")
 
     def read(self, member: Member, max_bytes: int | None = None) -> bytes:
         """The bytes of one member; VolumeTooLargeError past its declared size or the budget."""
@@ -112,8 +116,8 @@ class FolderBundle(Bundle):
                 rel = full.relative_to(self.root).as_posix()
                 if not _hidden(rel) and full.is_file():
                     members.append(Member(rel, full.stat().st_size))
-                if len(members) > MAX_MEMBERS:
-                    break
+            if len(members) > MAX_MEMBERS:
+                break
         super().__init__(self.root.name, members, limits)
 
     def _open(self, member: Member) -> BinaryIO:

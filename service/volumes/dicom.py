@@ -79,6 +79,7 @@ def _images(bundle: Bundle, name: str) -> list[tuple[str, object]]:
     from pydicom.errors import InvalidDicomError
 
     images, others = [], 0
+    bundle.reserve(bundle.members)
     for m in bundle.members:
         data = bundle.read(m)
         try:

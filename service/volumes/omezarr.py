@@ -236,6 +236,7 @@ def _read_level(bundle: Bundle, files, root: str, meta: dict, name: str) -> np.n
     prefix = f"{root}{meta['path']}/"
     expected = int(np.prod(meta["chunks"])) * meta["dtype"].itemsize
     store = {}
+    bundle.reserve([m for key, m in files.items() if key.startswith(prefix)], f"the files of level {meta['path']!r}")
     for key, m in files.items():
         if not key.startswith(prefix):
             continue

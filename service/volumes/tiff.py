@@ -61,6 +61,7 @@ def read_tiff_slices(bundle: Bundle, name: str, limits: Limits):
                      key=lambda m: [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", m.name)])
     if not members:
         raise VolumeFormatError(f"{name}: no TIFF files among its {len(bundle.members)} files")
+    bundle.reserve(members, "its TIFF files")
     tifs = []
     try:
         for m in members:
