@@ -2,14 +2,28 @@
 // workers find (mc.js's extractCells) made from it by transform feedback.
 
 import { CELL_BUCKETS, caseTable } from './mc.js';
-import { CAPTURE_FS, CELL_ROW, CELL_TRIANGLES_VS } from './shaders/cells.glsl.js';
+import { CAPTURE_FS, CELL_ROW, cellTrianglesVs } from './shaders/cells.glsl.js';
 import { capture } from './gpu-mesh.js';
 import { compile } from './programs.js';
+import { toSamples } from './volume.js';
+
+/** Texture formats by the volume's sample type: exact, read with texelFetch (cells.glsl.js). */
+const FORMATS = new Map([
+  [Float32Array, { internal: 'R32F', format: 'RED', type: 'FLOAT', integer: false }],
+  [Uint16Array, { internal: 'R16UI', format: 'RED_INTEGER', type: 'UNSIGNED_SHORT', integer: true }],
+  [Uint8Array, { internal: 'R8UI', format: 'RED_INTEGER', type: 'UNSIGNED_BYTE', integer: true }],
+]);
+
+/** Whether the volume's samples go to the GPU as an integer texture (R16UI, R8UI). */
+const integerSamples = (volume) => FORMATS.get(volume.data.constructor).integer;
 
 /**
- * The volume's samples as an R32F 3D texture (texel (i, j, k) = sample), or null where its dims
- * pass MAX_3D_TEXTURE_SIZE or the GPU has no room for it (with a console warning).
- * @param {{data: Float32Array, dims: number[]}} volume  C-order (z, y, x) samples, dims [W, H, D]
+ * The volume's samples as a 3D texture in their own type (texel (i, j, k) = sample): R32F for a
+ * Float32Array, R16UI for a Uint16Array, R8UI for a Uint8Array (all core WebGL2, 4, 2 or 1 bytes a
+ * sample); or null where its dims pass MAX_3D_TEXTURE_SIZE or the GPU has no room for it (with a
+ * console warning).
+ * @param {{data: Float32Array|Uint16Array|Uint8Array, dims: number[]}} volume  C-order (z, y, x)
+ *   samples, dims [W, H, D]
  */
 export function volumeTexture(gl, volume) {
   if (!volume || !volume.data) return null;
@@ -19,11 +33,12 @@ export function volumeTexture(gl, volume) {
     console.warn(`the volume (${W}x${H}x${D}) is over this GPU's 3D texture size ${max}: surface vertices are placed on the CPU`);
     return null;
   }
+  const f = FORMATS.get(volume.data.constructor);
   while (gl.getError() !== gl.NO_ERROR) { /* clear earlier errors */ }
   const t = gl.createTexture();
   gl.bindTexture(gl.TEXTURE_3D, t);
   gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
-  gl.texImage3D(gl.TEXTURE_3D, 0, gl.R32F, W, H, D, 0, gl.RED, gl.FLOAT, volume.data);
+  gl.texImage3D(gl.TEXTURE_3D, 0, gl[f.internal], W, H, D, 0, gl[f.format], gl[f.type], volume.data);
   gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
   gl.texParameteri(gl.TEXTURE_3D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);
   for (const w of [gl.TEXTURE_WRAP_S, gl.TEXTURE_WRAP_T, gl.TEXTURE_WRAP_R]) gl.texParameteri(gl.TEXTURE_3D, w, gl.CLAMP_TO_EDGE);
@@ -35,7 +50,11 @@ export function volumeTexture(gl, volume) {
   return t;
 }
 
-/** The uniforms of VOLUME_GLSL: the volume texture (unit 5), its frame, the isovalue. */
+/**
+ * The uniforms of volumeGlsl: the volume texture (unit 5), its frame, the isovalue in the units of
+ * its stored samples (value = offset + scale * sample, web/loader.js; scale and offset default to
+ * 1 and 0).
+ */
 export function bindVolumeUniforms(gl, u, texture, volume, iso) {
   gl.activeTexture(gl.TEXTURE5);
   gl.bindTexture(gl.TEXTURE_3D, texture);
@@ -43,7 +62,7 @@ export function bindVolumeUniforms(gl, u, texture, volume, iso) {
   gl.uniform3i(u.uVolDims, volume.dims[0], volume.dims[1], volume.dims[2]);
   gl.uniform3fv(u.uVolOrigin, volume.origin);
   gl.uniform3fv(u.uVolSpacing, volume.spacing);
-  gl.uniform1f(u.uIso, iso);
+  gl.uniform1f(u.uIso, toSamples(volume, iso));
 }
 
 /**
@@ -55,14 +74,17 @@ export function bindVolumeUniforms(gl, u, texture, volume, iso) {
 export class CellTriangles {
   /**
    * @param {WebGL2RenderingContext} gl
-   * @param {{dims: number[], spacing: number[], origin: number[]}} volume  its frame (world xyz)
+   * @param {{data?: Float32Array|Uint16Array|Uint8Array, dims: number[], spacing: number[],
+   *   origin: number[], scale?: number, offset?: number}} volume  its frame (world xyz), its samples'
+   *   map to values, and its samples or none (then float32)
    * @param {WebGLTexture} texture  the volume's samples (volumeTexture)
    */
   constructor(gl, volume, texture) {
+    const integer = volume.data ? integerSamples(volume) : false;
     this.gl = gl;
     this.volume = volume;
     this.texture = texture;
-    this.prog = compile(gl, CELL_TRIANGLES_VS, CAPTURE_FS, ['vPos', 'vNormal']);
+    this.prog = compile(gl, cellTrianglesVs(integer), CAPTURE_FS, ['vPos', 'vNormal']);
     this.caseEdges = gl.createTexture();
     gl.bindTexture(gl.TEXTURE_2D, this.caseEdges);
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);

@@ -70,13 +70,20 @@ export async function waitForJob(id, onState, intervalMs = 1000) {
   }
 }
 
-/** Bytes a .npy of the service's `x-volume-shape-zyx` float32 volume holds (header included). */
+/** Bytes per sample of the volume encodings of GET /jobs/{id}/volume (service/encodings.py). */
+const SAMPLE_BYTES = { f32: 4, u16: 2, u8: 1 };
+
+/** Bytes a .npy of the service's `x-volume-shape-zyx` volume holds (header included). */
 function npyBytes(headers) {
   const shape = headers.get('x-volume-shape-zyx');
-  return shape ? shape.split(',').reduce((a, b) => a * Number(b), 4) + 128 : 0;
+  const bytes = SAMPLE_BYTES[headers.get('x-volume-encoding')] ?? 4;
+  return shape ? shape.split(',').reduce((a, b) => a * Number(b), bytes) + 128 : 0;
 }
 
-/** Fetch a URL into an ArrayBuffer, reporting (loadedBytes, totalBytes|0). */
+/**
+ * Fetch a URL into an ArrayBuffer, reporting (loadedBytes, totalBytes|0).
+ * @returns {Promise<{buffer: ArrayBuffer, headers: Headers}>}
+ */
 export async function fetchWithProgress(url, onProgress) {
   const r = await fetch(url, authorized());
   if (!r.ok) throw new JobError(r.status === 404 ? 'unknown' : 'network', `GET ${url} answered ${r.status}.`);
@@ -85,7 +92,7 @@ export async function fetchWithProgress(url, onProgress) {
   if (!r.body) {
     const b = await r.arrayBuffer();
     onProgress(b.byteLength, total);
-    return b;
+    return { buffer: b, headers: r.headers };
   }
   const reader = r.body.getReader();
   const chunks = [];
@@ -100,7 +107,7 @@ export async function fetchWithProgress(url, onProgress) {
   const out = new Uint8Array(loaded);
   let o = 0;
   for (const c of chunks) { out.set(c, o); o += c.length; }
-  return out.buffer;
+  return { buffer: out.buffer, headers: r.headers };
 }
 
 function v3(h, name, fallback) {
@@ -241,11 +248,63 @@ export function interpretGridFile(parts) {
   return result;
 }
 
+/** The sample arrays the page keeps a volume in, by .npy dtype, and their encoding's name. */
+const SMALL_TYPES = { '|u1': 'u8', '<u2': 'u16', '<f4': 'f32' };
+
 /**
- * Download and decode a finished job's grid and volume.
- * @param {(fraction: number, text: string) => void} onProgress
+ * The volume's samples and their map to values, from its .npy and the headers it came with:
+ * uint8, uint16 and float32 samples stay in their own type (value = offset + scale * sample, by
+ * the x-volume-scale and x-volume-offset headers of GET /jobs/{id}/volume, else 1 and 0); other
+ * dtypes become float32 values.
+ * @param {ArrayBuffer} buffer  the .npy
+ * @param {Headers} [headers]
+ * @returns {{data: Float32Array|Uint16Array|Uint8Array, shape: number[], scale: number,
+ *   offset: number, encoding: string, exact: boolean}}
+ * @throws {JobError} for a scale that is not positive or an offset that is not finite
  */
-export async function loadJobData(id, onProgress) {
+export function volumeSamples(buffer, headers = new Headers()) {
+  const npy = parseNpy(buffer);
+  const encoding = SMALL_TYPES[npy.dtype];
+  const scale = encoding ? Number(headers.get('x-volume-scale') ?? 1) : 1;
+  const offset = encoding ? Number(headers.get('x-volume-offset') ?? 0) : 0;
+  if (!(scale > 0 && scale < Infinity && Number.isFinite(offset))) {
+    throw new JobError('network', `volume has scale ${scale} and offset ${offset}; expected a positive scale`);
+  }
+  return {
+    data: encoding ? npy.data : Float32Array.from(npy.data), shape: npy.shape, scale, offset,
+    encoding: encoding ?? 'f32', exact: headers.get('x-volume-exact') !== '0',
+  };
+}
+
+/**
+ * The viewer's data from a grid.exr and a volume .npy.
+ * @param {ArrayBuffer} gridBuffer
+ * @param {ArrayBuffer} volumeBuffer
+ * @param {Headers} [volumeHeaders]  the volume's response headers (volumeSamples)
+ * @returns {Promise<object>}  interpretGridFile's data, with `volume`: {data (the samples, a
+ *   Float32Array, Uint16Array or Uint8Array, C-order (z, y, x)), dims [W, H, D], spacing, origin
+ *   (world xyz), scale, offset (value = offset + scale * sample), encoding, exact (false where
+ *   quantised)}
+ */
+export async function decodeJobData(gridBuffer, volumeBuffer, volumeHeaders = new Headers()) {
+  const data = interpretGridFile(await parseExr(gridBuffer));
+  const samples = volumeSamples(volumeBuffer, volumeHeaders);
+  if (samples.shape.length !== 3) throw new JobError('network', `volume has shape (${samples.shape}), expected 3 dims`);
+  const [D, H, W] = samples.shape;
+  data.volume = {
+    data: samples.data, dims: [W, H, D], spacing: data.volumeMeta.spacing, origin: data.volumeMeta.origin,
+    scale: samples.scale, offset: samples.offset, encoding: samples.encoding, exact: samples.exact,
+  };
+  return data;
+}
+
+/**
+ * Download and decode a finished job's grid and volume (decodeJobData).
+ * @param {(fraction: number, text: string) => void} onProgress
+ * @param {string} [encoding]  of the volume download (service/encodings.py): 'auto' (default; 8 or
+ *   16 bits), 'u16', 'u8' or 'f32'
+ */
+export async function loadJobData(id, onProgress, encoding = 'auto') {
   const loaded = { grid: 0, volume: 0 };
   const totals = { grid: 0, volume: 0 };
   const report = () => {
@@ -256,25 +315,9 @@ export async function loadJobData(id, onProgress) {
   };
   const get = (key, url) => fetchWithProgress(url, (l, t) => { loaded[key] = l; totals[key] = t; report(); });
   const base = `/jobs/${encodeURIComponent(id)}`;
-  const [gridBuf, volBuf] = await Promise.all([get('grid', `${base}/grid.exr`), get('volume', `${base}/volume`)]);
+  const [grid, volume] = await Promise.all([
+    get('grid', `${base}/grid.exr`), get('volume', `${base}/volume?encoding=${encodeURIComponent(encoding)}`),
+  ]);
   onProgress(1, 'decoding');
-  return decodeJobData(gridBuf, volBuf);
-}
-
-/**
- * The viewer's data from a grid.exr and a volume .npy, however they came (downloaded, or handed
- * over by the notebook widget: embed.js).
- * @param {ArrayBuffer} gridBuf  grid.exr
- * @param {ArrayBuffer} volBuf  the volume as .npy, C order (z, y, x); its placement is the grid file's
- */
-export async function decodeJobData(gridBuf, volBuf) {
-  const data = interpretGridFile(await parseExr(gridBuf));
-  const npy = parseNpy(volBuf);
-  if (npy.shape.length !== 3) throw new JobError('network', `volume has shape (${npy.shape}), expected 3 dims`);
-  const [D, H, W] = npy.shape;
-  data.volume = {
-    data: npy.data instanceof Float32Array ? npy.data : Float32Array.from(npy.data),
-    dims: [W, H, D], spacing: data.volumeMeta.spacing, origin: data.volumeMeta.origin,
-  };
-  return data;
+  return decodeJobData(grid.buffer, volume.buffer, volume.headers);
 }

@@ -6,7 +6,7 @@
  *
  * Messages are those of mc-worker.js:
  *
- *   page -> pool  {type: 'volume', data, dims: [W, H, D], spacing, origin}
+ *   page -> pool  {type: 'volume', data, dims: [W, H, D], spacing, origin, scale?, offset?}
  *       Cut into z slabs of cell layers (starting on brick layers), one per worker. Each worker
  *       gets a copy of its slab's samples only, with BRICK planes below it and one above (so its
  *       gradients are central differences, as in the whole volume): the volume is copied once in
@@ -186,8 +186,8 @@ export class MeshPool extends EventTarget {
   }
 
   _sendVolume(m) {
-    const { data, dims, spacing, origin } = m;
-    if (!(data instanceof Float32Array) || !dims || dims.length !== 3 || data.length !== dims[0] * dims[1] * dims[2]) {
+    const { data, dims, spacing, origin, scale, offset } = m;
+    if (!(data instanceof Float32Array || data instanceof Uint16Array || data instanceof Uint8Array) || !dims || dims.length !== 3 || data.length !== dims[0] * dims[1] * dims[2]) {
       // Let one worker word the error, as a single worker would.
       this._queue({ kind: 'volume', id: m.id, left: 1, workers: [0] });
       this._workers[0].postMessage({ type: 'volume', data, dims, spacing, origin });
@@ -206,7 +206,7 @@ export class MeshPool extends EventTarget {
       const s1 = Math.min(D - 1, k1 + 1);
       const part = data.slice(s0 * WH, (s1 + 1) * WH);
       this._workers[p].postMessage({
-        type: 'volume', data: part, dims: [W, H, s1 - s0 + 1], spacing,
+        type: 'volume', data: part, dims: [W, H, s1 - s0 + 1], spacing, scale, offset,
         origin: [origin[0], origin[1], origin[2] + s0 * spacing[2]], slab: [k0 - s0, k1 - s0], sampleBase: s0 * WH,
       }, [part.buffer]);
     });

@@ -4,16 +4,20 @@
  *
  * Start it with `new Worker('/web/mc-worker.js', { type: 'module' })`. Messages:
  *
- *   page -> worker  {type: 'volume', data: Float32Array, dims: [W, H, D], spacing: [sx, sy, sz],
- *                    origin: [ox, oy, oz]}
+ *   page -> worker  {type: 'volume', data: Float32Array|Uint16Array|Uint8Array, dims: [W, H, D],
+ *                    spacing: [sx, sy, sz], origin: [ox, oy, oz], scale?, offset?, downsample?}
  *       The volume, C-order (z, y, x), dims/spacing/origin in xyz order and world units (transfer
- *       `data.buffer`: the worker keeps it). Builds the brick index once; a later 'volume' replaces
- *       the volume. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
+ *       `data.buffer`: the worker keeps it); value = offset + scale * sample (default 1 and 0: the
+ *       engines extract the samples as they are, every isovalue mapped to their units). Builds the
+ *       brick index once; a later 'volume' replaces the volume. Optional `downsample: f` (2, 4,
+ *       ...): the worker keeps and extracts the coarse level of factor f instead (coarse.js), as
+ *       the page's level while the slider moves. Optional `slab: [kStart, kEnd]`: extract only the cell layers k in
  *       [kStart, kEnd) of this volume (kStart a multiple of 4; see extract() in mc.js), as the
  *       workers of a MeshPool (mc-pool.js) do; optional `sampleBase`: the samples before this
  *       volume's first in the page's whole volume (a slab's offset, for cut cells).
- *   worker -> page  {type: 'ready', indexMs, dims, range: [min, max], engine}
- *       indexMs: time to build the index in ms; range: the volume's smallest and largest sample;
+ *   worker -> page  {type: 'ready', indexMs, downsampleMs, dims, spacing, origin, range: [min, max], engine}
+ *       indexMs: time to build the index in ms (downsampleMs: to make the coarse level); dims,
+ *       spacing, origin: of the volume it extracts; range: its smallest and largest value;
  *       engine: 'wasm' (mc-wasm.js) or 'js' (mc.js), whichever extracts; with 'js', engineNote says
  *       why the wasm engine did not load.
  *
@@ -37,11 +41,18 @@
  *       the GPU), transferring their buffers, so the next extraction writes into them instead of
  *       into freshly allocated memory (any of the arrays may be left out).
  *
+ *   page -> worker  {type: 'downsample', data, dims, spacing, origin, scale?, offset?, factor}
+ *   worker -> page  {type: 'downsampled', data, dims, spacing, origin, scale, offset, factor, ms}
+ *       The level of factor `factor` of a volume (coarse.js's downsample), its samples
+ *       transferred; the worker keeps nothing (the page's level for a volume over the GPU's limits).
+ *
  *   worker -> page  {type: 'error', id, message, name}
  *       A message the worker could not serve (an 'extract' before any 'volume', a volume whose
  *       buffer does not fit its dims, an unknown type); id is the request's id where it had one.
  */
 import * as jsEngine from './mc.js';
+import { downsample } from './coarse.js';
+import { toSamples } from './volume.js';
 
 /**
  * The engine: mc-wasm.js (its import instantiates the wasm, and fails where WebAssembly or the
@@ -53,7 +64,7 @@ let engineNote;
 const loaded = (typeof WebAssembly === 'object' ? import('./mc-wasm.js') : Promise.reject(new Error('no WebAssembly')))
   .then((m) => { mc = m; engine = 'wasm'; }, (error) => { engineNote = `wasm engine unavailable: ${error.message ?? error}`; });
 
-let volume = null; // {data, dims, spacing, origin, index}
+let volume = null; // {data, dims, spacing, origin, scale, offset, index, ...}
 let mesh; // the last extraction's result; its buffers are replaced after each reply
 /** A mesh's arrays by name, and their types. */
 const ARRAYS = {
@@ -101,16 +112,29 @@ function fail(id, error) {
 }
 
 function onVolume(m) {
+  const tDown = performance.now();
+  const v = m.downsample > 1 ? downsample(m, m.downsample) : m;
   const t0 = performance.now();
-  const index = mc.buildIndex(m.data, m.dims);
+  const index = mc.buildIndex(v.data, v.dims);
   const indexMs = performance.now() - t0;
-  volume = { data: m.data, dims: [...m.dims], spacing: [...m.spacing], origin: [...m.origin], index,
+  const scale = m.scale ?? 1;
+  const offset = m.offset ?? 0;
+  volume = { data: v.data, dims: [...v.dims], spacing: [...v.spacing], origin: [...v.origin], scale, offset, index,
     slab: m.slab ? [...m.slab] : undefined, sampleBase: m.sampleBase ?? 0 };
   mesh = undefined;
   sentSizes = null;
   cellsOut = undefined;
   cellsSent = null;
-  self.postMessage({ type: 'ready', indexMs, dims: volume.dims, range: [index.lo, index.hi], engine, engineNote });
+  self.postMessage({
+    type: 'ready', indexMs, downsampleMs: t0 - tDown, dims: volume.dims, spacing: volume.spacing, origin: volume.origin,
+    range: [offset + scale * index.lo, offset + scale * index.hi], engine, engineNote,
+  });
+}
+
+function onDownsample(m) {
+  const t0 = performance.now();
+  const level = downsample(m, m.factor);
+  self.postMessage({ type: 'downsampled', id: m.id, ...level, ms: performance.now() - t0 }, [level.data.buffer]);
 }
 
 function onExtract(m) {
@@ -125,7 +149,7 @@ function onExtract(m) {
     sentSizes = null;
   }
   const t0 = performance.now();
-  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, m.iso, v.index, mesh, v.slab);
+  mesh = mc.extract(v.data, v.dims, v.spacing, v.origin, toSamples(v, m.iso), v.index, mesh, v.slab);
   const ms = performance.now() - t0;
   const { positions, normals, indices } = mesh;
   const b = mesh.buffers;
@@ -144,7 +168,7 @@ function onExtractCells(m) {
     cellsSent = null;
   }
   const t0 = performance.now();
-  cellsOut = mc.extractCells(v.data, v.dims, m.iso, v.index, cellsOut, v.slab, { sampleBase: v.sampleBase });
+  cellsOut = mc.extractCells(v.data, v.dims, toSamples(v, m.iso), v.index, cellsOut, v.slab, { sampleBase: v.sampleBase });
   const ms = performance.now() - t0;
   const all = cellsOut.buffers.all;
   self.postMessage({
@@ -180,6 +204,7 @@ function onMessage(m) {
     if (m && m.type === 'volume') onVolume(m);
     else if (m && m.type === 'extract') onExtract(m);
     else if (m && m.type === 'recycle') onRecycle(m);
+    else if (m && m.type === 'downsample') onDownsample(m);
     else throw new Error(`unknown message type ${m && m.type}`);
   } catch (error) {
     fail(m && m.id, error);

@@ -1,9 +1,19 @@
 // CPU-side lookups in the loaded volume (world xyz in, values out).
 
 /**
+ * An isovalue in the units of the volume's stored samples (value = offset + scale * sample,
+ * web/loader.js; scale 1 and offset 0 where the volume gives none), as the engines compare it.
+ * @param {{scale?: number, offset?: number}} volume
+ */
+export function toSamples(volume, iso) {
+  return (iso - (volume.offset ?? 0)) / (volume.scale ?? 1);
+}
+
+/**
  * Outward unit normals (along -grad f, as the bake's level sets) at world points, from central
- * differences of the trilinearly interpolated volume.
- * @param {{data: Float32Array, dims: number[], spacing: number[], origin: number[]}} volume
+ * differences of the trilinearly interpolated volume (its stored samples: the map to values has a
+ * positive scale, so the direction is the same).
+ * @param {{data: Float32Array|Uint16Array|Uint8Array, dims: number[], spacing: number[], origin: number[]}} volume
  * @param {Float32Array} positions  n*3 world xyz
  * @returns {Float32Array} n*3
  */

@@ -1,18 +1,21 @@
 // GLSL of the marching cubes on the GPU: the volume texture and vertices placed on cut edges
-// (VOLUME_GLSL), the triangles of cut cells into transform feedback (CELL_TRIANGLES_VS).
+// (volumeGlsl), the triangles of cut cells into transform feedback (CELL_TRIANGLES_VS).
 
-// The volume on the GPU: an R32F 3D texture, texel (i, j, k) = sample (i, j, k), read with
-// texelFetch only (no filtering: exact samples), and isosurface vertices placed from it. A vertex
-// on the edge from sample p0 along axis sits where the volume, linear along the edge, crosses
-// uIso; its normal is mc.js's: central differences (one-sided at the border) at the edge's two
-// samples, per world unit, interpolated to the vertex and negated (along -grad f; where the
-// gradient vanishes, the edge's direction, against the side where f rises). World xyz.
-export const VOLUME_GLSL = `
-uniform highp sampler3D uVolume;
+// The volume on the GPU: a 3D texture, texel (i, j, k) = sample (i, j, k) as stored (R32F for
+// float32 samples, R16UI / R8UI for 16- and 8-bit ones: `integer`), read with texelFetch only
+// (no filtering: exact samples), and isosurface vertices placed from it. Everything here is in the
+// stored samples' units: uIso too (the page maps the isovalue by the volume's scale and offset,
+// cells.js), and gradients, whose direction is all a normal keeps. A vertex on the edge from
+// sample p0 along axis sits where the volume, linear along the edge, crosses uIso; its normal is
+// mc.js's: central differences (one-sided at the border) at the edge's two samples, per world
+// unit, interpolated to the vertex and negated (along -grad f; where the gradient vanishes, the
+// edge's direction, against the side where f rises). World xyz.
+export const volumeGlsl = (integer) => `
+uniform highp ${integer ? 'usampler3D' : 'sampler3D'} uVolume;
 uniform ivec3 uVolDims;
 uniform vec3 uVolOrigin, uVolSpacing;
 uniform float uIso;
-float sampleAt(ivec3 p) { return texelFetch(uVolume, p, 0).r; }
+float sampleAt(ivec3 p) { return float(texelFetch(uVolume, p, 0).r); }
 ivec3 sampleCoords(uint s) {
   uint W = uint(uVolDims.x), H = uint(uVolDims.y);
   return ivec3(int(s % W), int((s / W) % H), int(s / (W * H)));
@@ -40,10 +43,10 @@ void placeOnEdge(ivec3 p0, int axis, out vec3 pos, out vec3 normal) {
 // uFirst + gl_VertexID / (3 uTriangles) of the cell textures (row-major, CELL_ROW wide), and lies
 // on the case table's edge e = 4 axis + n of corner q, from the cell's corner whose other two
 // offsets are n's bits (mc-tables.js's EDGE_OWNER). uCells: each cell's corner-0 sample; uCodes: its
-// case code.
+// case code. `integer`: the volume texture holds 16- or 8-bit samples (volumeGlsl).
 export const CELL_ROW = 2048;
-export const CELL_TRIANGLES_VS = `#version 300 es
-${VOLUME_GLSL}
+export const cellTrianglesVs = (integer) => `#version 300 es
+${volumeGlsl(integer)}
 uniform highp usampler2D uCaseEdges;  // R8UI, 16 x 256: texel (q, code) = the edge of corner q
 uniform highp usampler2D uCells;      // R32UI, ${CELL_ROW} wide
 uniform highp usampler2D uCodes;      // R8UI, the same layout
