@@ -212,10 +212,10 @@ RECORD_ENGINES = """
 """
 
 
-def open_page(browser, url: str):
-    """A page on `url` collecting console errors; `window.__meshEngines` lists the engine of each
-    mesh its marching-cubes workers send."""
-    page = browser.new_page(viewport={"width": 800, "height": 560})
+def open_page(browser, url: str, viewport: tuple[int, int] = (800, 560)):
+    """A page on `url` (`viewport` CSS pixels wide, high) collecting console errors;
+    `window.__meshEngines` lists the engine of each mesh its marching-cubes workers send."""
+    page = browser.new_page(viewport={"width": viewport[0], "height": viewport[1]})
     errors: list[str] = []
     page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
     page.on("pageerror", lambda e: errors.append(str(e)))

@@ -10,6 +10,7 @@ import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
 import { readFrame } from './frame.js';
 import { embedding } from './embed.js';
 import { saveScreenshot } from './screenshot.js';
+import { CoarseLevel, REST_MS, fitToGpu, textureLimits } from './detail.js';
 
 const canvas = document.getElementById('view');
 const SHADOW_TRIANGLES_PER_FRAME = 4e6;  // triangles drawn into shadow maps per frame, at most
@@ -23,17 +24,26 @@ async function main() {
   const embed = embedding();  // in the notebook widget's frame: the data comes from the host page
   const id = embed ? null : jobIdFromLocation();
   if (!id && !embed) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
-  if (!document.createElement('canvas').getContext('webgl2')) {
+  const probe = document.createElement('canvas').getContext('webgl2');
+  if (!probe) {
     fail('WebGL2 is not available in this browser.', 'The viewer draws with WebGL2; try a current Chrome, Firefox or Safari.');
     return;
   }
+  const limits = textureLimits(probe);
+  probe.getExtension('WEBGL_lose_context')?.loseContext();
+  // The finest level of the volume that fits this GPU (detail.js), with a note where it is coarser.
+  const fitted = async (d) => {
+    showStatus('Fitting the volume to this GPU…', { fraction: null });
+    const fit = await fitToGpu(d.volume, limits);
+    return { ...d, volume: fit.volume, fit: { factor: fit.factor, note: fit.note, dims: d.volume.dims } };
+  };
 
   let data;
   try {
     if (embed) {
       showStatus('Receiving the volume and illumination grid…', { fraction: null });
       data = await embed.receive();
-      start(data, embed);
+      start(await fitted(data), embed);
       return;
     }
     await waitForJob(id, (job) => {
@@ -46,7 +56,10 @@ async function main() {
     });
     document.body.dataset.state = 'loading';
     showStatus('Loading volume and illumination grid…', { fraction: 0 });
-    data = await loadJobData(id, (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }));
+    // ?volume=f32|u16|u8|auto: the download's encoding (service/encodings.py; default auto).
+    data = await loadJobData(id, (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }),
+      new URLSearchParams(location.search).get('volume') ?? 'auto');
+    data = await fitted(data);
   } catch (e) {
     if (e instanceof JobError && e.kind === 'unknown') fail('Unknown job.', e.message);
     else if (e instanceof JobError && e.kind === 'failed') fail('The job failed.', e.message);
@@ -187,17 +200,41 @@ function start(data, embed = null) {
   let vertices = !renderer.gpuVertices ? 'cpu'
     : ['cells', 'cpu'].includes(askedVertices) ? askedVertices : renderer.softwareGpu ? 'cpu' : 'cells';
   let sentAt = 0;
+  // While the slider moves, a coarse level (detail.js) is extracted, and the full one once it has
+  // rested REST_MS; meshLevel says which is shown.
+  let meshLevel = null;
+  let fullIso = null;
+  let sliding = false;
+  let restTimer = 0;
+  const showCoarse = (m) => {
+    if (meshLevel === 'full' && meshIso === wanted) return;  // the full level is already there
+    renderer.setLevelIsovalue(m.iso);
+    renderer.setSurfaceParts([m], m.iso);
+    meshIso = m.iso;
+    meshLevel = 'coarse';
+    triangles = m.triangleCount;
+    setReadout('triangles', String(triangles));
+    requestDraw();
+  };
+  let coarse = null;
   const extract = () => {
-    if (!worker || inFlight || wanted === meshIso) return;
+    if (!worker || inFlight || wanted === fullIso || (sliding && coarse)) return;
     inFlight = true;
     sentAt = performance.now();
     worker.postMessage({ type: 'extract', iso: wanted, id: nextId++, cells: vertices === 'cells' });
   };
-  const setIso = (c) => {
+  /** `moving`: the slider or the sweep set it (the coarse level then follows until it rests). */
+  const setIso = (c, moving = false) => {
     iso = c;
     wanted = c;
     renderer.setWallIsovalue(c, isovalues);
     requestDraw();
+    if (moving && coarse) {
+      sliding = true;
+      clearTimeout(restTimer);
+      restTimer = setTimeout(() => { sliding = false; extract(); }, REST_MS);
+      coarse.request(c);
+    }
     extract();
   };
   try {
@@ -229,6 +266,11 @@ function start(data, embed = null) {
         inFlight = false;
         const t0 = performance.now();
         const parts = m.parts ?? [m];
+        if (meshLevel === 'coarse' && m.iso !== wanted) {  // the slider moved on: keep the coarse one
+          worker.postMessage({ type: 'recycle', parts }, meshBuffers(parts));
+          extract();
+          return;
+        }
         renderer.setLevelIsovalue(m.iso);  // the indirect light of the surface drawn, not the slider's
         try {
           renderer.setSurfaceParts(parts, m.iso);
@@ -244,6 +286,8 @@ function start(data, embed = null) {
         // The GPU holds the mesh now: its buffers go back for the next extraction to write into.
         worker.postMessage({ type: 'recycle', parts }, meshBuffers(parts));
         meshIso = m.iso;
+        fullIso = m.iso;
+        meshLevel = 'full';
         triangles = m.triangleCount;
         setReadout('extract-ms', meanExtractMs(Number(m.ms)).toFixed(1));
         setReadout('triangles', String(triangles));
@@ -259,11 +303,13 @@ function start(data, embed = null) {
     };
     const v = data.volume;
     showStatus('Indexing the volume for surface extraction…', { fraction: null });
-    worker.postMessage({ type: 'volume', data: v.data.slice(), dims: v.dims, spacing: v.spacing, origin: v.origin });
+    worker.postMessage({ type: 'volume', data: v.data.slice(), dims: v.dims, spacing: v.spacing, origin: v.origin, scale: v.scale, offset: v.offset });
+    if (data.fit.note) setNote(data.fit.note);
+    coarse = CoarseLevel.create(v, showCoarse);
   }
 
   const controls = bindControls({ ...range, value: iso }, {
-    isovalue: (c) => { setIso(c); embed?.report(c); },  // the slider or the sweep moved it
+    isovalue: (c) => { setIso(c, true); embed?.report(c); },  // the slider or the sweep moved it
     mode: (m) => { renderer.settings.mode = m; renderer.setWallIsovalue(iso, isovalues); requestDraw(); },
     specular: (b) => { renderer.settings.specular = b; requestDraw(); },
     walls: (b) => { renderer.settings.walls = b; requestDraw(); },
@@ -297,7 +343,7 @@ function start(data, embed = null) {
     setIsovalue(c, { until = 'settled' } = {}) {
       controls.setIsovalue(c);
       const done = new Promise((resolve) => {
-        if (meshIso === c) resolve(); else isoWaiters.push({ iso: c, resolve });
+        if (fullIso === c) resolve(); else isoWaiters.push({ iso: c, resolve });
       });
       setIso(c);
       return done.then(until === 'drawn' ? nextFrame : settled);
@@ -385,6 +431,11 @@ function start(data, embed = null) {
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
         levels: renderer.levelState(), vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
+        meshLevel, coarseFactor: coarse?.factor ?? 1,
+        volume: {
+          dims: data.volume.dims, encoding: data.volume.encoding, exact: data.volume.exact,
+          sampleBytes: data.volume.data.BYTES_PER_ELEMENT, fitFactor: data.fit.factor, loadedDims: data.fit.dims,
+        },
       };
     },
     /**
