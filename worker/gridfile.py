@@ -19,7 +19,13 @@ Header attributes (EXR type in brackets):
 - ``volumeDims`` [v3i] (W, H, D) of the volume; ``volumeOrigin``, ``volumeSpacing`` [v3f]
 - ``isovalues`` [floatvector] the L baked isovalues, ascending
 - ``scene`` [string] JSON, as ``Scene.to_json()``; ``bake`` [string] JSON (settings, method,
-  sample counts, timings, hash)
+  sample counts, timings, hash; ``error_estimate``: ``worker.crossval.ErrorEstimate.to_dict()``)
+- optional, in files baked with the error estimate (``worker.crossval``): ``errorEstimate``
+  [floatvector] L figures, the hybrid viewer's estimated relative RMS error of luminance around
+  each baked level (a fraction; -1 for a level without samples); ``errorEstimateOverall`` [float]
+  the bake's overall figure. Files without them read as having no estimate.
+- optional, in a partial file of a bake still running: ``previewVersion`` [int] >= 1, counting
+  the partial files published before it (the finished file has none)
 
 Part 1, ``name`` = ``"walls"``: width ``n`` wall vertices, height ``L`` (row ``l`` is isovalue
 ``l``); channels (FLOAT) ``indirect.B indirect.G indirect.R total.B total.G total.R``.
@@ -119,6 +125,12 @@ class GridFile:
         World xyz.
     levels : LevelCubes or None
         The per-level ambient cubes of indirect light, when the file has them.
+    error_per_level : ndarray, float64, shape (L,), or None
+        The estimated viewer error around each level (NaN: no samples), when the file has it.
+    error_overall : float or None
+        The bake's overall estimated error, when the file has it.
+    preview_version : int or None
+        The version of a partial file of a running bake; None for a finished bake's file.
     """
 
     grid: IlluminationGrid
@@ -130,6 +142,9 @@ class GridFile:
     volume_origin: tuple[float, float, float]
     volume_spacing: tuple[float, float, float]
     levels: LevelCubes | None = None
+    error_per_level: np.ndarray | None = None
+    error_overall: float | None = None
+    preview_version: int | None = None
 
 
 def write_grid(
@@ -210,6 +225,7 @@ def write_grid(
         "isovalues": [float(c) for c in isovalues],
         "scene": meta["scene"] if isinstance(meta["scene"], str) else json.dumps(meta["scene"]),
         "bake": meta["bake"] if isinstance(meta["bake"], str) else json.dumps(meta["bake"]),
+        **_estimate_header(meta["bake"], isovalues.size),
     }
     grid_channels = {}
     for q, array in (("total", grid.total), ("indirect", grid.indirect)):
@@ -298,7 +314,14 @@ def read_grid(path: str | os.PathLike) -> GridFile:
         bake_meta = json.loads(_string(gh, "bake", path))
     except json.JSONDecodeError as err:
         raise GridFileError(f"{path}: scene or bake attribute is not JSON: {err}") from err
+    per_level, overall = gh.get("errorEstimate"), gh.get("errorEstimateOverall")
+    if per_level is not None and (not isinstance(per_level, list) or len(per_level) != isovalues.size):
+        raise GridFileError(f"{path}: errorEstimate is not a list of {isovalues.size} figures")
+    version = gh.get("previewVersion")
     return GridFile(
+        error_per_level=None if per_level is None else np.where(np.asarray(per_level) < 0, np.nan, per_level),
+        error_overall=None if overall is None or overall < 0 else float(overall),
+        preview_version=None if version is None else int(version),
         grid=grid,
         walls=walls,
         isovalues=isovalues,
@@ -309,6 +332,24 @@ def read_grid(path: str | os.PathLike) -> GridFile:
         volume_spacing=tuple(float(v) for v in _vec(gh, "volumeSpacing", np.float32, path)),
         levels=_read_levels(parts["levels"], isovalues, path) if "levels" in parts else None,
     )
+
+
+def _estimate_header(bake, levels: int) -> dict:
+    """The header attributes of the bake metadata's error estimate and preview version (none
+    where it has neither)."""
+    bake = json.loads(bake) if isinstance(bake, str) else bake
+    out = {}
+    est = bake.get("error_estimate") if isinstance(bake, dict) else None
+    if est:
+        per_level = [-1.0 if x is None or not np.isfinite(x) else float(x) for x in est["per_level"]]
+        if len(per_level) != levels:
+            raise GridFileError(f"the error estimate has {len(per_level)} levels, the file {levels}")
+        overall = est.get("overall")
+        out = {"errorEstimate": per_level,
+               "errorEstimateOverall": float(overall) if overall is not None and np.isfinite(overall) else -1.0}
+    if isinstance(bake, dict) and bake.get("preview_version"):
+        out["previewVersion"] = int(bake["preview_version"])
+    return out
 
 
 def _levels_part(levels: LevelCubes, isovalues: np.ndarray, common: dict):

@@ -1,0 +1,245 @@
+"""The bake's own error estimate: every baked level set is a held-out test of the others.
+
+The hybrid viewer shows at isovalue ``c`` the indirect light of the model built from the baked
+level sets around it (today the per-level ambient cubes, ``worker.levelcubes``, blended linearly
+in value). Each baked level ``k`` has its own traced samples (points, normals, indirect radiance
+and its standard error), so predicting them from the model *without* ``k`` measures the model's
+error at ``c_k`` for no extra rays. With Rec. 709 luminance ``Y``, the samples' total radiance
+``T`` (emitted + direct + indirect), their indirect part ``I``, its standard error ``s`` and the
+prediction ``P``, the error of one prediction is `worker.accuracy.relative_rms`, the measure of
+docs/accuracy.md::
+
+    e^2 = max(0, sum (P - I)^2 - sum s^2) / sum T^2        (equal weights: one sample per cell)
+
+in which the samples' own noise is subtracted; the hybrid viewer traces the direct light live,
+so the indirect light's error is all of its error. Three predictions per level:
+
+- ``floor`` (``f``): level k's own model at ``c_k``, what no added level set improves
+  (the cubes' spatial resolution and the noise of their fit);
+- ``loo``   (``e1``): the model without level k, i.e. bracketed by ``k - 1`` and ``k + 1``,
+  a gap of ``2 h`` in value for a bake spaced ``h``;
+- ``loo_wide`` (``e2``): the model without ``k - 1 .. k + 1``, bracketed by ``k +- 2`` (``4 h``).
+
+The viewer itself interpolates over a gap of ``h``, so the leave-one-out error overstates its
+error in value. For light that varies in value like ``|c - c0|^p`` locally (p = 2: smooth, the
+linear interpolation error of a quadratic; p = 1: a kink, as where a surface part appears), the
+interpolation error at the middle of a gap ``g`` scales like ``g^p``: the ratio of the two
+leave-out errors, ``(e2^2 - f^2) / (e1^2 - f^2) = 4^p``, measures ``p`` on the bake itself
+(summed over its levels, clipped to [0.5, 2]; 2 when too few levels). The viewer's error over the
+gaps beside level k, at an isovalue uniformly placed in them, is then estimated as::
+
+    est_k^2 = f^2 + (e1^2 - f^2) * (2^-p * S)^2,      S = sqrt(1/30) / (1/4) = 0.730
+
+(``S``: the RMS over the gap of ``t (1 - t)`` over its middle value, for the quadratic; for
+p = 2 the value term shrinks by sqrt(30) = 5.5). The two end levels have no neighbour on one
+side; they take the value term of the nearest interior level. ``overall`` is the RMS of the
+levels' estimates weighted by the span of value each level stands for (half the gap to each
+neighbour), as the held-out measure averages over isovalues spread over the range.
+
+The estimate under-states the error where the viewer's error is not in the model but between its
+samples: light that changes between baked levels in ways no neighbour shows (a feature that
+exists only between two levels), and the direct-light part the viewer traces exactly anyway.
+docs/accuracy.md ("The bake's own error estimate") says how far it is trusted.
+
+One entry point predicts a level from the others, `predict_held_out`; it builds the model with
+the bake's own builder (`worker.bake.level_cubes`) and looks it up with the viewer's lookup
+(`worker.levelcubes.sample_level_cubes`), so the estimate follows any change of the model.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from illumgrid.worker.accuracy import REC709, luminance, luminance_stderr, relative_rms
+from illumgrid.worker.levelcubes import LevelCubes, sample_level_cubes
+
+SHAPE = math.sqrt(1.0 / 30.0) / 0.25  # RMS over a gap of t(1-t), over its middle value
+EXPONENT_RANGE = (0.5, 2.0)
+
+
+class CrossValidationError(ValueError):
+    """Level results and a model that do not belong together (counts, isovalues)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorEstimate:
+    """The bake's estimate of the hybrid viewer's error, per baked level and overall.
+
+    Every figure is a relative RMS error of luminance (the measure of docs/accuracy.md), as a
+    fraction (0.05 = 5 %); NaN for a level without samples.
+
+    Attributes
+    ----------
+    isovalues : ndarray, float64, (L,)
+        The baked isovalues, ascending (value units).
+    per_level : ndarray, (L,)
+        Estimated error of the viewer at isovalues in the gaps beside each level.
+    floor : ndarray, (L,)
+        The level's own model against its samples (what more levels do not improve).
+    loo : ndarray, (L,)
+        Leave-one-out: the model without the level (gap 2 h), noise-corrected.
+    loo_wide : ndarray, (L,)
+        The model without the level and its two neighbours (gap 4 h).
+    noise : ndarray, (L,)
+        RMS standard error of the samples' indirect luminance over RMS total luminance.
+    exponent : float
+        ``p`` of the value term's scaling with the gap (module docstring).
+    overall : float
+        RMS of `per_level` weighted by the value span of each level.
+    """
+
+    isovalues: np.ndarray
+    per_level: np.ndarray
+    floor: np.ndarray
+    loo: np.ndarray
+    loo_wide: np.ndarray
+    noise: np.ndarray
+    exponent: float
+    overall: float
+
+    def to_dict(self) -> dict:
+        """JSON-ready (NaN as None)."""
+        clean = lambda a: [None if not np.isfinite(x) else float(x) for x in np.asarray(a)]
+        return {"overall": float(self.overall), "exponent": float(self.exponent),
+                "isovalues": [float(c) for c in self.isovalues], "per_level": clean(self.per_level),
+                "floor": clean(self.floor), "loo": clean(self.loo), "loo_wide": clean(self.loo_wide),
+                "noise": clean(self.noise)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ErrorEstimate":
+        arr = lambda k: np.array([np.nan if x is None else x for x in d[k]], np.float64)
+        return cls(isovalues=np.asarray(d["isovalues"], np.float64), per_level=arr("per_level"),
+                   floor=arr("floor"), loo=arr("loo"), loo_wide=arr("loo_wide"), noise=arr("noise"),
+                   exponent=float(d["exponent"]), overall=float(d["overall"]))
+
+    def over(self, tolerance: float) -> np.ndarray:
+        """Indices of the levels whose estimate exceeds `tolerance` (a fraction)."""
+        return np.flatnonzero(np.nan_to_num(self.per_level, nan=0.0) > tolerance)
+
+
+def without_levels(model: LevelCubes, levels) -> LevelCubes:
+    """The model with the given levels taken out of the bracket (their sample counts 0).
+
+    The per-level cubes of a level are built from that level's samples alone, so this is the
+    model built without them; tests/test_crossval.py checks it against a rebuild.
+    """
+    samples = model.samples.copy()
+    samples[np.asarray(list(levels), int)] = 0
+    return dataclasses.replace(model, samples=samples)
+
+
+def predict_held_out(model: LevelCubes, results, k: int, *, gap: int = 1) -> np.ndarray:
+    """Level `k`'s indirect light predicted by the model without levels ``k - gap + 1 .. k + gap - 1``.
+
+    Parameters
+    ----------
+    model : LevelCubes
+        The bake's per-level model of all its levels (``worker.bake.level_cubes``, as `assemble`
+        builds it).
+    results : sequence of LevelResult
+        The bake's level results, by level index.
+    k : int
+        The held-out level.
+    gap : int
+        0: level k's own model; 1: leave k out (bracketed by k +- 1); 2: leave k - 1 .. k + 1 out.
+
+    Returns
+    -------
+    ndarray, float32, (n, 3)
+        Indirect radiance (W/(sr m^2)) at level k's sample points (world xyz) and normals.
+    """
+    r = results[k]
+    held = range(max(k - gap + 1, 0), min(k + gap, len(results))) if gap > 0 else ()
+    lookup = without_levels(model, held) if gap > 0 else model
+    if not np.any(lookup.samples > 0):
+        return np.full(r.indirect.shape, np.nan, np.float32)
+    return sample_level_cubes(lookup, float(model.isovalues[k]), r.points, r.normals)
+
+
+def level_error(result, predicted: np.ndarray) -> float:
+    """Relative RMS error of luminance of a prediction of one level's indirect light, against its
+    samples' total radiance, noise-corrected with their indirect standard errors.
+
+    Per channel, `relative_rms` subtracts that channel's own variance exactly; the channels'
+    noise-free errors are then summed with the Rec. 709 weights as fully correlated (the light's
+    error is the same shape in every channel). Taking the luminance's noise as fully correlated
+    instead (`luminance_stderr`, right for references of 0.5 % noise) over-subtracts here, where
+    a sample's noise (about 10 % at 16 paths) is larger than the error sought.
+    """
+    if len(result.points) == 0 or not np.all(np.isfinite(predicted)):
+        return float("nan")
+    total = np.asarray(result.emitted, np.float64) + result.direct + result.indirect
+    other = total - result.indirect
+    ones = np.ones(len(total))
+    error_rgb = [relative_rms(other[:, c] + predicted[:, c], total[:, c],
+                              np.asarray(result.indirect_stderr[:, c], np.float64) ** 2, ones)
+                 * np.sqrt(np.sum(total[:, c] ** 2)) for c in range(3)]
+    return float(np.dot(REC709, error_rgb) / max(np.sqrt(np.sum(luminance(total) ** 2)), 1e-300))
+
+
+def estimate_error(results, model: LevelCubes) -> ErrorEstimate:
+    """The bake's error estimate (module docstring) from its level results and per-level model.
+
+    Raises
+    ------
+    CrossValidationError
+        When the model's levels are not the results'.
+    """
+    results = sorted(results, key=lambda r: r.index)
+    L = len(results)
+    iso = np.asarray(model.isovalues, np.float64)
+    if iso.size != L or not np.allclose(iso, [r.isovalue for r in results], rtol=1e-6, atol=1e-9):
+        raise CrossValidationError(f"the model has {iso.size} levels, the results {L} (or other isovalues)")
+    # Levels without samples bracket nothing: index the present ones.
+    present = [k for k in range(L) if len(results[k].points) and model.samples[k] > 0]
+    sub = [results[k] for k in present]
+    subm = LevelCubes(values=model.values[present], spec=model.spec, isovalues=iso[present],
+                      samples=model.samples[present]) if present else None
+    err = {g: np.full(L, np.nan) for g in (0, 1, 2)}
+    noise = np.full(L, np.nan)
+    for j, k in enumerate(present):
+        r = results[k]
+        for g in (0, 1, 2):
+            interior = g == 0 or (j - g >= 0 and j + g < len(present))
+            if interior:
+                err[g][k] = level_error(r, predict_held_out(subm, sub, j, gap=g))
+        Y = luminance(np.asarray(r.emitted, np.float64) + r.direct + r.indirect)
+        noise[k] = float(np.sqrt(np.sum(luminance_stderr(r.indirect_stderr) ** 2) / max(np.sum(Y * Y), 1e-300)))
+    floor, e1, e2 = err[0], err[1], err[2]
+    v1 = np.maximum(e1 ** 2 - floor ** 2, 0.0)
+    v2 = np.maximum(e2 ** 2 - floor ** 2, 0.0)
+    both = np.isfinite(v1) & np.isfinite(v2)
+    p = 2.0
+    if both.sum() >= 3 and v1[both].sum() > 0 and v2[both].sum() > 0:
+        p = float(np.clip(0.5 * math.log2(v2[both].sum() / v1[both].sum()), *EXPONENT_RANGE))
+    # End levels (no neighbour on one side) take the nearest interior level's value term.
+    interior = [k for k in present if np.isfinite(v1[k])]
+    for k in present:
+        if not np.isfinite(v1[k]) and interior:
+            v1[k] = v1[min(interior, key=lambda i: abs(i - k))]
+    v1 = np.where(np.isfinite(v1), v1, 0.0)
+    per_level = np.full(L, np.nan)
+    per_level[present] = np.sqrt(floor[present] ** 2 + v1[present] * (2.0 ** -p * SHAPE) ** 2)
+    overall = float("nan")
+    if present:
+        c = iso[present]
+        span = np.diff(np.concatenate([[c[0]], 0.5 * (c[1:] + c[:-1]), [c[-1]]])) if len(c) > 1 else np.ones(1)
+        span = span if span.sum() > 0 else np.ones(len(c))
+        overall = float(np.sqrt(np.sum(span * per_level[present] ** 2) / np.sum(span)))
+    return ErrorEstimate(isovalues=iso, per_level=per_level, floor=floor, loo=e1, loo_wide=e2,
+                         noise=noise, exponent=p, overall=overall)
+
+
+def estimate_bake_error(volume, plan, results, model: LevelCubes | None = None) -> ErrorEstimate:
+    """`estimate_error` of a bake; the model is built as `assemble` builds it when not given
+    (``worker.bake.level_cubes``)."""
+    if model is None:
+        from illumgrid.worker.bake import level_cubes
+
+        model = level_cubes(volume, plan, results)
+    if model is None:
+        raise CrossValidationError("the bake has no per-level model (grid.level_resolution 0)")
+    return estimate_error(results, model)
