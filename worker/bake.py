@@ -13,6 +13,7 @@ import os
 import time
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Callable, Literal
 
@@ -22,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from illumgrid.worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
 from illumgrid.worker.gridfile import WallSamples, write_grid
 from illumgrid.worker.levelcubes import LevelCubes, splat_level_cubes
-from illumgrid.worker.levelset import extract_level_set, representative_points
+from illumgrid.worker.levelset import (ExtractionVolume, extract_level_set, extraction_step,
+                                       representative_points)
 from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
 from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
@@ -80,11 +82,19 @@ class BakePlan:
     grid: GridSpec
     volume_hash: str
     report: dict = field(default_factory=dict)
+    extraction_step: tuple[int, int, int] = (1, 1, 1)
+    """Samples block-averaged along x, y, z before extracting the level sets (`worker.levelset`)."""
+
+    def _hash_extraction(self, h) -> None:
+        # Named only when the volume is coarsened: plans extracted at full resolution keep their hashes.
+        if tuple(self.extraction_step) != (1, 1, 1):
+            h.update(f"extraction-step-{tuple(self.extraction_step)}".encode())
 
     @property
     def hash(self) -> str:
         h = hashlib.sha256()
         h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
+        self._hash_extraction(h)
         h.update(self.volume_hash.encode())
         h.update(self.settings.model_dump_json().encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
@@ -96,6 +106,7 @@ class BakePlan:
         resolution (an assembly setting); names the level results' cache folder."""
         h = hashlib.sha256()
         h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
+        self._hash_extraction(h)
         h.update(self.volume_hash.encode())
         h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
@@ -110,6 +121,7 @@ class BakePlan:
                 "grid": self.grid.to_dict(),
                 "volume_hash": self.volume_hash,
                 "report": self.report,
+                "extraction_step": list(self.extraction_step),
             }
         )
 
@@ -123,6 +135,7 @@ class BakePlan:
             grid=GridSpec.from_dict(d["grid"]),
             volume_hash=d["volume_hash"],
             report=d.get("report", {}),
+            extraction_step=tuple(d.get("extraction_step", (1, 1, 1))),
         )
 
 
@@ -143,6 +156,7 @@ def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
         grid=spec,
         volume_hash=volume.content_hash(),
         report=report,
+        extraction_step=extraction_step(volume.spacing, spec.spacing),
     )
 
 
@@ -198,13 +212,34 @@ def level_rng(plan: BakePlan, k: int) -> np.random.Generator:
     return np.random.default_rng([plan.settings.seed, k])
 
 
-def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
-    """Extract level set `k` of the plan, illuminate its grid-representative points and the walls."""
+def extraction_volume(volume: Volume | ExtractionVolume, plan: BakePlan) -> ExtractionVolume:
+    """What the plan's level sets are extracted from: `volume` at the plan's extraction step.
+
+    Prepared once per volume object and reused (the block mean and the brick table cost a pass
+    over the volume; a process that illuminates several level sets of one volume pays it once).
+    """
+    if isinstance(volume, ExtractionVolume):
+        return volume
+    return _prepared(volume, tuple(plan.extraction_step))
+
+
+@lru_cache(maxsize=1)
+def _prepared(volume: Volume, step: tuple[int, int, int]) -> ExtractionVolume:
+    return ExtractionVolume.prepare(volume, step)
+
+
+def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) -> LevelResult:
+    """Extract level set `k` of the plan, illuminate its grid-representative points and the walls.
+
+    `volume` is the plan's volume or its prepared `extraction_volume`. The level set comes from
+    the volume at the plan's extraction step; its stats hold the time of each stage.
+    """
     t0 = time.perf_counter()
     c = plan.isovalues[k]
     rng = level_rng(plan, k)
     transport = plan.settings.transport
-    level_set = extract_level_set(volume, c)
+    source = extraction_volume(volume, plan)
+    level_set = source.extract(c)
     t_extract = time.perf_counter() - t0
     if level_set is None:
         geometry = scene_geometry(plan.scene, None, None)
@@ -216,16 +251,24 @@ def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
         points, normals = level_set.vertices[keep], level_set.normals[keep]
     obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
                             samples=transport.samples, rng=rng, settings=transport)
+    t_trace = time.perf_counter() - t0 - t_extract
     walls = wall_points(plan.scene, plan.settings.wall_resolution)
     wall = estimate_radiance(geometry, walls.points, walls.normals, walls.material(),
                              samples=plan.settings.wall_samples, rng=rng, settings=transport)
+    seconds = time.perf_counter() - t0
     stats = {
         "isovalue": c,
         "vertices": 0 if level_set is None else int(len(level_set.vertices)),
+        "faces": 0 if level_set is None else int(len(level_set.faces)),
         "points": int(len(points)),
         "rays": int(obj.rays_traced + wall.rays_traced),
+        "bricks_crossed": source.expected_cost(c),
+        "extraction_step": list(source.step),
         "seconds_extract": t_extract,
-        "seconds": time.perf_counter() - t0,
+        "seconds_trace": t_trace,
+        "seconds_walls": seconds - t_extract - t_trace,
+        "seconds": seconds,
+        "pid": os.getpid(),
         "empty": level_set is None,
     }
     return LevelResult(
@@ -235,6 +278,15 @@ def illuminate_level(volume: Volume, plan: BakePlan, k: int) -> LevelResult:
         wall_emitted=wall.emitted, wall_direct=wall.direct, wall_indirect=wall.indirect,
         stats=stats,
     )
+
+
+def costliest_first(source: ExtractionVolume, plan: BakePlan, levels: list[int]) -> list[int]:
+    """The level indices in order of expected cost, largest first (bricks crossed; ties by index).
+
+    Handed to a pool in this order, the long level sets start first and the short ones fill in
+    at the end, so no process is left running one big level set alone.
+    """
+    return sorted(levels, key=lambda k: (-source.expected_cost(plan.isovalues[k]), k))
 
 
 @dataclass(frozen=True)
@@ -319,13 +371,14 @@ def write_bake(path: str | os.PathLike, volume: Volume, plan: BakePlan, assemble
 
 # ----------------------------------------------------------------------------- process pool
 
-_POOL_VOLUME: Volume | None = None
+_POOL_VOLUME: ExtractionVolume | None = None
 _POOL_PLAN: BakePlan | None = None
 
 
-def _pool_init(values, spacing, origin, plan_json):
+def _pool_init(source: ExtractionVolume, plan_json: str):
+    """Each process gets the volume the level sets are extracted from (the coarse one, if any)."""
     global _POOL_VOLUME, _POOL_PLAN
-    _POOL_VOLUME = Volume(values, spacing, origin)
+    _POOL_VOLUME = source
     _POOL_PLAN = BakePlan.from_json(plan_json)
 
 
@@ -339,7 +392,8 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
     """Illuminate every level set of the plan on `processes` processes (1: in this process).
 
     With `cache_dir`, results are kept as `cache_dir/<plan.light_hash>/level_<k>.npz` and reused.
-    `progress(done, total)` is called after each level set.
+    `progress(done, total)` is called after each level set. The level sets are started costliest
+    first (`costliest_first`); each process receives only the volume they are extracted from.
     """
     n = len(plan.isovalues)
     cache = Path(cache_dir) / plan.light_hash if cache_dir is not None else None
@@ -363,16 +417,19 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
 
     if progress:
         progress(len(results), n)
+    if not todo:
+        return [results[k] for k in range(n)]
+    source = extraction_volume(volume, plan)
+    todo = costliest_first(source, plan, todo)
     if processes <= 1 or len(todo) <= 1:
         for k in todo:
-            done(illuminate_level(volume, plan, k))
+            done(illuminate_level(source, plan, k))
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=_pool_init,
-                                 initargs=(volume.values, volume.spacing, volume.origin,
-                                           plan.to_json())) as pool:
+                                 initargs=(source, plan.to_json())) as pool:
             futures = [pool.submit(_pool_level, k) for k in todo]
             for fut in as_completed(futures):
                 done(fut.result())
