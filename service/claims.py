@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 
-from illumgrid.service.records import ASSEMBLE, Claim, file_digest, task_name
+from illumgrid.service.records import ASSEMBLE, Claim, file_digest, preview_of, task_name
 
 FAIR_WINDOW = 2
 
@@ -20,7 +20,8 @@ class TaskQueue:
     _CLAIMABLE = """
         (t.state='queued' OR (t.state='running' AND t.lease_until < :now))
         AND (t.idx >= 0 OR NOT EXISTS (SELECT 1 FROM tasks l WHERE l.job_id=t.job_id
-                                       AND l.idx >= 0 AND l.state != 'done'))"""
+                                       AND l.idx >= 0 AND l.state != 'done'
+                                       AND (t.idx = -1 OR l.round <= t.round)))"""
 
     def claim(self, worker: str) -> Claim | None:
         """Atomically take the next task for `worker` (see the module's scheduling rule), or None.
@@ -44,7 +45,7 @@ class TaskQueue:
                 task = db.execute(
                     f"""SELECT t.idx, t.state, t.attempts, t.worker FROM tasks t
                         WHERE t.job_id=:job AND {self._CLAIMABLE}
-                        ORDER BY (t.idx < 0), t.idx LIMIT 1""", {"now": now, "job": job["id"]}).fetchone()
+                        ORDER BY t.round, (t.idx < 0), t.idx LIMIT 1""", {"now": now, "job": job["id"]}).fetchone()
                 job_id, idx = job["id"], task["idx"]
                 if idx == ASSEMBLE and self._requeue_damaged_levels(db, job_id, now):
                     continue
@@ -87,12 +88,16 @@ class TaskQueue:
                            (now, seconds, rays, digest, claim.job_id, claim.idx, claim.worker)).rowcount
             if n == 0:
                 return False
-            event = "assemble_done" if claim.is_assemble else "level_done"
+            event = ("assemble_done" if claim.is_assemble else
+                     "preview_done" if preview_of(claim.idx) is not None else "level_done")
             self._log(db, claim.job_id, event, message or f"{task_name(claim.idx)} done",
                       claim.idx, dict(data or {}, seconds=seconds, rays=rays, worker=claim.worker), now)
             if claim.is_assemble:
                 db.execute("UPDATE jobs SET state='done', finished=? WHERE id=? AND state='running'",
                            (now, claim.job_id))
+                # A preview not yet made is no longer worth making.
+                db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'",
+                           (claim.job_id,))
                 self._log(db, claim.job_id, "done", "job done", now=now)
         return True
 

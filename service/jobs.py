@@ -11,7 +11,8 @@ import numpy as np
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError
-from illumgrid.service.models import JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job, VolumeInfo
+from illumgrid.service.models import (ErrorEstimate, JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job,
+                                      VolumeInfo)
 from illumgrid.service.records import JobFiles, JobRecord, file_digest
 from illumgrid.service.store import Store, new_job_id
 from illumgrid.service.uploads import Upload, parse_settings, read_upload
@@ -91,7 +92,21 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
                                     eta_seconds=eta),
                timings=timings, settings=rec.settings, isovalues=rec.isovalues,
                plan_hash=rec.plan_hash, volume=VolumeInfo(**rec.volume), rays=rec.rays,
-               error=rec.error, links=links_of(rec.id))
+               error=rec.error, error_estimate=_error_estimate(rec), grid_version=grid_version(rec),
+               grid_versions=rec.previews + 1, links=links_of(rec.id))
+
+
+def grid_version(rec: JobRecord) -> int:
+    """The version of the grid `GET /jobs/{id}/grid.exr` serves now: the finished grid's
+    (previews + 1) once done, else the latest partial's (0: none yet)."""
+    if rec.state == JobState.done:
+        return rec.previews + 1
+    return 0 if rec.preview_round is None else rec.preview_round + 1
+
+
+def _error_estimate(rec: JobRecord) -> ErrorEstimate | None:
+    est = (rec.assembled or {}).get("error_estimate") if rec.state == JobState.done else None
+    return ErrorEstimate(**{k: est[k] for k in ("overall", "per_level", "exponent")}) if est else None
 
 
 def check_volume_file(files: JobFiles, digest: str | None) -> None:

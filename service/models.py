@@ -64,6 +64,17 @@ class VolumeInfo(BaseModel):
     npy_sha256: str | None = Field(None, description="SHA-256 of the served .npy file (checked before serving)")
 
 
+class ErrorEstimate(BaseModel):
+    """The bake's own estimate of the hybrid viewer's error (worker/crossval.py), from each baked
+    level set predicted by the others: relative RMS error of luminance, as fractions (0.05 = 5 %),
+    the measure of docs/accuracy.md."""
+
+    overall: float | None = Field(description="the whole range of isovalues")
+    per_level: list[float | None] = Field(description="around each baked isovalue (the job's `isovalues`); "
+                                          "null for a level set without samples")
+    exponent: float = Field(description="how the error in value grows with the gap between baked levels")
+
+
 class Job(BaseModel):
     """A bake job as `GET /jobs/{id}` reports it."""
 
@@ -77,6 +88,12 @@ class Job(BaseModel):
     volume: VolumeInfo
     rays: int = Field(0, description="rays traced by the finished level sets")
     error: str | None = None
+    error_estimate: ErrorEstimate | None = Field(None, description="once done: the bake's estimate of "
+                                                 "the viewer's error (null for a bake without per-level cubes)")
+    grid_version: int = Field(0, ge=0, description="version of the grid `links.grid` serves now: 0 none yet, "
+                              "1.. partial grids published while the job runs (coarse to fine in value), "
+                              "`grid_versions` the finished one")
+    grid_versions: int = Field(1, ge=1, description="the version of the finished grid (preview rounds + 1)")
     links: JobLinks
 
 

@@ -10,6 +10,17 @@ from pathlib import Path
 from illumgrid.service.models import JobState
 
 ASSEMBLE = -1
+PREVIEW = -2  # task idx PREVIEW - r assembles the partial grid of preview round r (worker.rounds)
+
+
+def preview_task(round_: int) -> int:
+    """The task index of preview round `round_`."""
+    return PREVIEW - round_
+
+
+def preview_of(idx: int) -> int | None:
+    """The preview round of task `idx`, or None for a level set or the assemble task."""
+    return PREVIEW - idx if idx <= PREVIEW else None
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -39,6 +50,7 @@ CREATE TABLE IF NOT EXISTS tasks (
     seconds REAL,
     rays INTEGER,
     digest TEXT,
+    round INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (job_id, idx)
 );
 CREATE INDEX IF NOT EXISTS tasks_state ON tasks(state, job_id);
@@ -100,6 +112,10 @@ class JobFiles:
     def grid_exr(self) -> Path:
         return self.root / "grid.exr"
 
+    def preview_exr(self, round_: int) -> Path:
+        """The partial grid published after preview round `round_`."""
+        return self.root / f"preview_{round_}.exr"
+
     def level_npz(self, k: int) -> Path:
         return self.root / "levels" / f"level_{k:04d}.npz"
 
@@ -124,6 +140,9 @@ class JobRecord:
     levels_done: int
     task_seconds: float
     rays: int
+    preview_round: int | None = None  # the latest preview round whose partial grid is done
+    previews: int = 0  # preview tasks the job has
+    assembled: dict | None = None  # the assemble task's figures (its log line's data)
 
 
 @dataclass(frozen=True)
@@ -142,4 +161,6 @@ class Claim:
 
 def task_name(idx: int) -> str:
     """How the log names task `idx`."""
+    if preview_of(idx) is not None:
+        return f"preview {preview_of(idx) + 1}"
     return "assemble" if idx == ASSEMBLE else f"level set {idx}"

@@ -40,7 +40,8 @@ from pathlib import Path
 
 from illumgrid.service.claims import TaskQueue
 from illumgrid.service.models import ACTIVE_STATES, JobState
-from illumgrid.service.records import ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest
+from illumgrid.service.records import (ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest,
+                                       preview_of, preview_task)
 from illumgrid.worker.files import write_atomic
 
 JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
@@ -102,8 +103,11 @@ class Store(TaskQueue):
         with self._connect() as db:
             db.execute("PRAGMA journal_mode=WAL")
             db.executescript(SCHEMA)
-            if "digest" not in {r[1] for r in db.execute("PRAGMA table_info(tasks)")}:
+            columns = {r[1] for r in db.execute("PRAGMA table_info(tasks)")}
+            if "digest" not in columns:
                 db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
+            if "round" not in columns:  # before preview rounds: every task in round 0, by index
+                db.execute("ALTER TABLE tasks ADD COLUMN round INTEGER NOT NULL DEFAULT 0")
         self.restore_reserve()
 
     # ------------------------------------------------------------------ plumbing
@@ -184,11 +188,17 @@ class Store(TaskQueue):
     # ------------------------------------------------------------------ jobs
     def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
                    isovalues: list[float], volume: dict, data: dict | None = None) -> None:
-        """Insert a queued job with one task per level set and the assemble task.
+        """Insert a queued job with one task per level set, a preview task per preview round but
+        the last (`worker.rounds`: coarse to fine in value) and the assemble task.
 
         `data` (figures of the upload: sizes, seconds) goes into the job's "created" log line.
         """
+        from illumgrid.worker.rounds import preview_round, preview_rounds
+
         n = len(isovalues)
+        rounds = preview_rounds(n)
+        tasks = ([(job_id, k, preview_round(k, n)) for k in range(n)]
+                 + [(job_id, preview_task(r), r) for r in range(rounds - 1)] + [(job_id, ASSEMBLE, rounds)])
         with self._write() as db:
             now = time.time()  # under the write lock, so `created` follows the insertion order
             db.execute(
@@ -196,8 +206,7 @@ class Store(TaskQueue):
                 " volume, n_levels) VALUES (?,?,?,?,?,?,?,?,?)",
                 (job_id, JobState.queued.value, now, filename, json.dumps(settings), plan_hash,
                  json.dumps([float(c) for c in isovalues]), json.dumps(volume), n))
-            db.executemany("INSERT INTO tasks(job_id, idx, state) VALUES (?,?,'queued')",
-                           [(job_id, k) for k in [*range(n), ASSEMBLE]])
+            db.executemany("INSERT INTO tasks(job_id, idx, state, round) VALUES (?,?,'queued',?)", tasks)
             self._log(db, job_id, "created", f"job created: {n} level sets, plan {plan_hash}",
                       data=dict(data or {}, levels=n, isovalues=[float(c) for c in isovalues]),
                       now=now)
@@ -206,7 +215,11 @@ class Store(TaskQueue):
         SELECT j.*,
           (SELECT COUNT(*) FROM tasks t WHERE t.job_id=j.id AND t.idx>=0 AND t.state='done') AS levels_done,
           (SELECT COALESCE(SUM(t.seconds),0) FROM tasks t WHERE t.job_id=j.id AND t.state='done') AS task_seconds,
-          (SELECT COALESCE(SUM(t.rays),0) FROM tasks t WHERE t.job_id=j.id AND t.state='done') AS rays
+          (SELECT COALESCE(SUM(t.rays),0) FROM tasks t WHERE t.job_id=j.id AND t.state='done') AS rays,
+          (SELECT MIN(t.idx) FROM tasks t WHERE t.job_id=j.id AND t.idx<=-2 AND t.state='done') AS preview_idx,
+          (SELECT COUNT(*) FROM tasks t WHERE t.job_id=j.id AND t.idx<=-2) AS previews,
+          (SELECT l.data FROM log l WHERE l.job_id=j.id AND l.event='assemble_done'
+             ORDER BY l.seq DESC LIMIT 1) AS assembled
         FROM jobs j"""
 
     @staticmethod
@@ -217,7 +230,9 @@ class Store(TaskQueue):
             settings=json.loads(row["settings"]), plan_hash=row["plan_hash"],
             isovalues=json.loads(row["isovalues"]), volume=json.loads(row["volume"]),
             n_levels=row["n_levels"], error=row["error"], levels_done=row["levels_done"],
-            task_seconds=float(row["task_seconds"]), rays=int(row["rays"]))
+            task_seconds=float(row["task_seconds"]), rays=int(row["rays"]),
+            preview_round=None if row["preview_idx"] is None else preview_of(row["preview_idx"]),
+            previews=int(row["previews"]), assembled=json.loads(row["assembled"]) if row["assembled"] else None)
 
     def get_job(self, job_id: str) -> JobRecord:
         """The job `job_id`; raises `UnknownJobError`."""
@@ -299,8 +314,11 @@ class Store(TaskQueue):
 
     # ------------------------------------------------------------------ result files
     def result_path(self, job_id: str, idx: int) -> Path:
-        """The result file of task `idx` of a job: a level's `.npz`, or `grid.exr` for assemble."""
+        """The result file of task `idx` of a job: a level's `.npz`, `grid.exr` for assemble, a
+        preview round's partial grid."""
         files = self.files(job_id)
+        if preview_of(idx) is not None:
+            return files.preview_exr(preview_of(idx))
         return files.grid_exr if idx == ASSEMBLE else files.level_npz(idx)
 
     def verify_result(self, job_id: str, idx: int) -> bool:

@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
-from illumgrid.service.records import ASSEMBLE, JobFiles
+from illumgrid.service.records import ASSEMBLE, JobFiles, preview_of
 from illumgrid.service.store import Store
 
 
@@ -132,6 +132,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
         The job's folder is gone (deleted while the task ran).
     """
     from illumgrid.worker.bake import LevelResult, assemble, illuminate_level, write_bake
+    from illumgrid.worker.rounds import annotate
 
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
@@ -139,12 +140,17 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     if idx == ASSEMBLE:
         results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
         assembled = assemble(volume, plan, results)
+        est = annotate(results, assembled)
         write_bake(files.grid_exr, volume, plan, assembled)  # atomic (write_grid)
         seconds = time.perf_counter() - t0
+        said = f"; estimated error {est.overall:.1%}" if est is not None else ""
         return TaskOutcome(seconds=seconds, rays=0,
-                           message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s",
+                           message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s{said}",
                            data={"points": assembled.meta.get("points", 0),
-                                 "rays_total": assembled.meta.get("rays", 0)})
+                                 "rays_total": assembled.meta.get("rays", 0),
+                                 "error_estimate": assembled.meta.get("error_estimate")})
+    if preview_of(idx) is not None:
+        return _preview(files, volume, plan, preview_of(idx), t0)
     path = files.level_npz(idx)
     path.parent.mkdir(exist_ok=True)
     if path.exists():
@@ -160,3 +166,30 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     return TaskOutcome(seconds=seconds, rays=rays, data=stats,
                        message=f"level set {idx} (isovalue {result.isovalue:.6g}): "
                                f"{stats.get('points', 0)} points, {rays} rays, {seconds:.2f} s{note}")
+
+
+def _preview(files: JobFiles, volume, plan, round_: int, t0: float) -> TaskOutcome:
+    """The partial grid of the level sets of rounds <= `round_` (`worker.rounds`), written
+    atomically as `files.preview_exr(round_)` with its version in the header. A level file that
+    cannot be read is left out: the preview shows what it has, the final grid checks every file."""
+    from illumgrid.worker.bake import LevelResult, assemble, write_bake
+    from illumgrid.worker.rounds import partial_bake, preview_round
+
+    n = len(plan.isovalues)
+    results = []
+    for k in range(n):
+        if preview_round(k, n) <= round_:
+            try:
+                results.append(LevelResult.load(files.level_npz(k)))
+            except (OSError, ValueError, KeyError):
+                pass
+    if not results:
+        raise FileNotFoundError(f"no level set of preview round {round_} could be read")
+    sub, reindexed = partial_bake(plan, results)
+    assembled = assemble(volume, sub, reindexed)
+    assembled.meta["preview_version"] = round_ + 1
+    write_bake(files.preview_exr(round_), volume, sub, assembled)
+    seconds = time.perf_counter() - t0
+    return TaskOutcome(seconds=seconds, rays=0, data={"levels": len(results), "version": round_ + 1},
+                       message=f"preview {round_ + 1}: a partial grid of {len(results)} of {n} level sets"
+                               f" in {seconds:.2f} s")

@@ -56,14 +56,15 @@ export function describeJob(job) {
 }
 
 /**
- * Poll the job until it is done.
+ * Poll the job until it is done, or until `until(job)` holds.
  * @param {(job: object) => void} onState  called with every state seen
+ * @param {(job: object) => boolean} [until]  e.g. a partial grid to show: `job.grid_version > 0`
  */
-export async function waitForJob(id, onState, intervalMs = 1000) {
+export async function waitForJob(id, onState, intervalMs = 1000, until = () => false) {
   for (;;) {
     const job = await fetchJob(id);
     onState(job);
-    if (job.state === 'done') return job;
+    if (job.state === 'done' || (job.state === 'running' && until(job))) return job;
     if (job.state === 'failed') throw new JobError('failed', job.error || 'the bake failed');
     if (job.state === 'cancelled') throw new JobError('cancelled', 'the job was cancelled');
     await new Promise((res) => setTimeout(res, intervalMs));
@@ -219,6 +220,11 @@ export function interpretGridFile(parts) {
       spacing: v3(h, 'volumeSpacing', [1, 1, 1]),
     },
     isovalues: Float32Array.from(h.isovalues ?? []),
+    // The bake's own estimate of the hybrid view's error per baked level (worker/crossval.py; -1
+    // where a level has no samples) and overall, or null for a file without it; the version of a
+    // partial grid of a running job (null for a finished one).
+    errorEstimate: h.errorEstimate ? { perLevel: Float32Array.from(h.errorEstimate), overall: h.errorEstimateOverall ?? -1 } : null,
+    previewVersion: h.previewVersion ?? null,
     scene: parseJson(h.scene),
     bake: parseJson(h.bake),
     walls: null,
@@ -320,4 +326,14 @@ export async function loadJobData(id, onProgress, encoding = 'auto') {
   ]);
   onProgress(1, 'decoding');
   return decodeJobData(grid.buffer, volume.buffer, volume.headers);
+}
+
+/**
+ * Download and decode a job's grid.exr alone (interpretGridFile): the newer partial grid of a
+ * running job, or its finished grid.
+ * @returns {Promise<object>}  interpretGridFile's data
+ */
+export async function loadGridFile(id) {
+  const { buffer } = await fetchWithProgress(`/jobs/${encodeURIComponent(id)}/grid.exr`, () => {});
+  return interpretGridFile(await parseExr(buffer));
 }

@@ -99,6 +99,20 @@ export class Renderer {
   /** Where the hybrid indirect light comes from now: the ambient cubes' bracket, or the grid. */
   levelState() { return this.indirect.state(); }
 
+  /**
+   * Take the baked lighting of a newer grid file of the same job (a running job's next partial
+   * grid, or its finished one): grid, walls, per-level cubes and isovalues; the volume and the
+   * surface stay. Call setLevelIsovalue and setWallIsovalue after it.
+   */
+  setLighting(data) {
+    const old = this.indirect;
+    this.data = { ...this.data, grid: data.grid, walls: data.walls, levels: data.levels, isovalues: data.isovalues };
+    this.indirect = new IndirectLight(this.gl, this.data);
+    for (const v of Object.values(old).flat()) if (v instanceof WebGLTexture) this.gl.deleteTexture(v);
+    this.#buildWalls();
+    this.version++;
+  }
+
   /** The running mean's float targets (web/frame.js reads them), or null. */
   get targets() { return this.accumulation?.targets ?? null; }
 

@@ -20,6 +20,68 @@ export function setReadout(id, text) { $(id).textContent = text; }
 
 export function setNote(text) { $('note').textContent = text; }
 
+/** The bake's estimate of the view's error (loader.js `errorEstimate`) and its isovalues. */
+let estimate = null;
+
+/**
+ * The estimated error (a fraction) at isovalue `c`: linear between the two baked levels around
+ * it, the end one's outside; null without an estimate or where neither level has one.
+ */
+export function errorAt(c) {
+  if (!estimate) return null;
+  const { isovalues, perLevel } = estimate;
+  const L = isovalues.length;
+  let l = 0;
+  while (l < L - 2 && c > isovalues[l + 1]) l++;
+  const t = L > 1 ? Math.min(Math.max((c - isovalues[l]) / (isovalues[l + 1] - isovalues[l] || 1), 0), 1) : 0;
+  const [a, b] = [perLevel[l], perLevel[Math.min(l + 1, L - 1)]];
+  if (a < 0 && b < 0) return null;
+  return a < 0 ? b : b < 0 ? a : a + t * (b - a);
+}
+
+/** Green below 2 %, through yellow, red from 15 %: a log scale of the estimated error. */
+export function errorColour(e) {
+  const x = Math.min(Math.max(Math.log(e / 0.02) / Math.log(0.15 / 0.02), 0), 1);
+  return `hsl(${Math.round(120 * (1 - x))}, 75%, 45%)`;
+}
+
+function showError(c) {
+  const e = errorAt(c);
+  $('isovalue-error').textContent = e === null ? '' : `± ${(100 * e).toFixed(e < 0.1 ? 1 : 0)} % (estimated)`;
+}
+
+/**
+ * Show the bake's error estimate: the current isovalue's figure next to the slider and a strip
+ * along the slider coloured by it. `errorEstimate` null (a file without one) hides both.
+ * @param {Float32Array} isovalues  the baked isovalues, ascending
+ * @param {{perLevel: Float32Array, overall: number} | null} errorEstimate
+ * @param {{lo: number, hi: number}} range  the slider's
+ */
+export function setErrorEstimate(isovalues, errorEstimate, range) {
+  estimate = errorEstimate ? { isovalues, perLevel: errorEstimate.perLevel } : null;
+  const strip = $('error-strip');
+  strip.hidden = !estimate;
+  if (estimate) {
+    const ctx = strip.getContext('2d');
+    const w = strip.width;
+    for (let x = 0; x < w; x++) {
+      const e = errorAt(range.lo + ((x + 0.5) / w) * (range.hi - range.lo));
+      ctx.fillStyle = e === null ? '#333' : errorColour(e);
+      ctx.fillRect(x, 0, 1, strip.height);
+    }
+    const o = errorEstimate.overall;
+    strip.title = `Estimated error of the view along the isovalue range${o >= 0 ? ` (overall ${(100 * o).toFixed(1)} %)` : ''}: green below 2 %, red from 15 %`;
+  }
+  showError(Number($('isovalue').value));
+}
+
+/** The bake's progress while the view shows a partial grid; null hides it. */
+export function setBakeProgress(text) {
+  const box = $('bake-progress');
+  box.hidden = text === null;
+  box.textContent = text ?? '';
+}
+
 /**
  * Wire the panel's controls to handlers.
  * @param {{lo: number, hi: number, value: number}} range  the baked isovalue range
@@ -32,7 +94,7 @@ export function bindControls(range, on) {
   slider.min = String(range.lo);
   slider.max = String(range.hi);
   slider.step = String((range.hi - range.lo) / 1000 || 'any');
-  const showIso = (c) => { $('isovalue-value').textContent = Number(c).toPrecision(4); };
+  const showIso = (c) => { $('isovalue-value').textContent = Number(c).toPrecision(4); showError(Number(c)); };
   const setIsovalue = (c) => { slider.value = String(c); showIso(c); };
   setIsovalue(range.value);
   slider.addEventListener('input', () => { showIso(slider.value); on.isovalue(Number(slider.value)); });

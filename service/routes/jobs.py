@@ -13,7 +13,7 @@ from illumgrid.service.config import ServiceConfig
 from illumgrid.service.dependencies import get_config, get_job, get_store
 from illumgrid.service.encodings import ENCODINGS, encode_volume
 from illumgrid.service.errors import ApiError
-from illumgrid.service.jobs import check_volume_file, gzipped, job_view, prepare_job
+from illumgrid.service.jobs import check_volume_file, grid_version, gzipped, job_view, prepare_job
 from illumgrid.service.models import (
     ACTIVE_STATES,
     ErrorBody,
@@ -25,7 +25,7 @@ from illumgrid.service.models import (
     LogEntry,
     UploadForm,
 )
-from illumgrid.service.records import ASSEMBLE, JobRecord
+from illumgrid.service.records import ASSEMBLE, JobRecord, preview_task
 from illumgrid.service.store import Store
 from illumgrid.service.uploads import receive_upload
 
@@ -86,9 +86,21 @@ def read_log(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store
     return JobLog(id=rec.id, entries=[LogEntry(**e) for e in store.log_entries(rec.id)])
 
 
-@router.get("/{job_id}/grid.exr", response_class=FileResponse, summary="The baked grid (OpenEXR)",
+@router.get("/{job_id}/grid.exr", response_class=FileResponse,
+            summary="The baked grid (OpenEXR); while the job runs, the latest partial grid",
+            description="`x-grid-version` names the version served (the job's `grid_version`); "
+                        "`x-grid-partial: 1` marks a partial grid of a running job (409 before the first).",
             responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
 def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
+    version = grid_version(rec)
+    if rec.state == JobState.running and rec.preview_round is not None:
+        # A partial grid, checked like any result; one damaged is not served (the next round's will be).
+        if not store.verify_result(rec.id, preview_task(rec.preview_round)):
+            raise ApiError(409, "the job's latest partial grid is damaged on disk; wait for the next")
+        return FileResponse(store.files(rec.id).preview_exr(rec.preview_round), media_type="image/x-exr",
+                            filename=f"{rec.id}-preview{version}.exr",
+                            headers={"etag": f'"{rec.plan_hash}-{version}"', "x-grid-version": str(version),
+                                     "x-grid-partial": "1", "cache-control": "no-store"})
     if rec.state != JobState.done:
         raise ApiError(409, f"the job is {rec.state.value}; its grid exists once it is done")
     if not store.verify_result(rec.id, ASSEMBLE):
@@ -97,7 +109,8 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
         raise ApiError(503, "the job's grid file was damaged on disk; it is being assembled again,"
                        " retry once the job is done", headers={"retry-after": "5"})
     return FileResponse(store.files(rec.id).grid_exr, media_type="image/x-exr",
-                        filename=f"{rec.id}.exr", headers={"etag": f'"{rec.plan_hash}"'})
+                        filename=f"{rec.id}.exr", headers={"etag": f'"{rec.plan_hash}"',
+                                                           "x-grid-version": str(version)})
 
 
 @router.get("/{job_id}/volume", response_class=FileResponse,
