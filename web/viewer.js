@@ -1,9 +1,9 @@
 // Entry point of /view/{id}: wait for the job, load it, extract surfaces in the worker, draw.
 
-import { JobError, describeJob, jobIdFromLocation, loadJobData, waitForJob } from './loader.js';
+import { JobError, describeJob, fetchJob, jobIdFromLocation, loadGridFile, loadJobData, waitForJob } from './loader.js';
 import { readScene, lightSamplePoints, seededRandom } from './scene.js';
 import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from './render.js';
-import { bindControls, bindOrbit, hideStatus, setNote, setReadout, showStatus } from './ui.js';
+import { bindControls, bindOrbit, hideStatus, setBakeProgress, setErrorEstimate, setNote, setReadout, showStatus } from './ui.js';
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
@@ -39,6 +39,7 @@ async function main() {
   };
 
   let data;
+  let job = null;
   try {
     if (embed) {
       showStatus('Receiving the volume and illumination grid…', { fraction: null });
@@ -46,14 +47,15 @@ async function main() {
       start(await fitted(data), embed);
       return;
     }
-    await waitForJob(id, (job) => {
-      if (job.state === 'queued' || job.state === 'running') {
-        const { fraction, detail } = describeJob(job);
-        document.body.dataset.state = job.state;
-        showStatus(job.state === 'queued' ? 'The job is queued; waiting for it to start…' : 'The job is still running: baking the illumination grid…',
+    // A running job's first partial grid (coarse in value) is enough to start; newer ones follow.
+    job = await waitForJob(id, (seen) => {
+      if (seen.state === 'queued' || seen.state === 'running') {
+        const { fraction, detail } = describeJob(seen);
+        document.body.dataset.state = seen.state;
+        showStatus(seen.state === 'queued' ? 'The job is queued; waiting for it to start…' : 'The job is still running: baking the illumination grid…',
           { fraction, detail });
       }
-    });
+    }, 1000, (seen) => seen.grid_version > 0);
     document.body.dataset.state = 'loading';
     showStatus('Loading volume and illumination grid…', { fraction: 0 });
     // ?volume=f32|u16|u8|auto: the download's encoding (service/encodings.py; default auto).
@@ -67,7 +69,7 @@ async function main() {
     else fail('Could not load the job.', String(e.message ?? e));
     return;
   }
-  start(data);
+  start(data, null, job.state === 'done' ? null : { id, job });
 }
 
 /**
@@ -95,9 +97,12 @@ function exposureBase(data) {
   return mean > 0 ? 0.6 / mean : 1;
 }
 
-/** Draw `data` (loader.js decodeJobData); `embed`: the frame's messages (embed.js) or null. */
-function start(data, embed = null) {
-  const isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);
+/**
+ * Draw `data` (loader.js decodeJobData); `embed`: the frame's messages (embed.js) or null;
+ * `running`: {id, job} of a job still baking, whose newer grids replace the lighting as they come.
+ */
+function start(data, embed = null, running = null) {
+  let isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);
   const range = { lo: isovalues[0], hi: isovalues[isovalues.length - 1] };
   let renderer;
   let scene;
@@ -321,6 +326,35 @@ function start(data, embed = null) {
     },
   });
   bindOrbit(canvas, camera, requestDraw);
+  setErrorEstimate(isovalues, data.errorEstimate, range);
+  let gridVersion = running?.job.grid_version ?? null;
+  if (running) {
+    // Follow the bake: its progress under the slider, and each newer grid's lighting once it lands.
+    const follow = async () => {
+      for (;;) {
+        await new Promise((res) => setTimeout(res, 1000));
+        let seen;
+        try { seen = await fetchJob(running.id); } catch { continue; }
+        if (seen.state === 'failed' || seen.state === 'cancelled') { setBakeProgress(`The bake ${seen.state}; showing its last partial grid.`); return; }
+        if (seen.state !== 'done') {
+          setBakeProgress(`Still baking, showing partial grid ${gridVersion} of ${seen.grid_versions}: ${describeJob(seen).detail}`);
+        }
+        if (seen.grid_version > gridVersion) {
+          let next;
+          try { next = await loadGridFile(running.id); } catch { continue; }
+          gridVersion = seen.grid_version;
+          isovalues = next.isovalues;
+          renderer.setLighting(next);
+          renderer.setLevelIsovalue(meshIso ?? iso);
+          renderer.setWallIsovalue(iso, isovalues);
+          setErrorEstimate(isovalues, next.errorEstimate, range);
+          requestDraw();
+        }
+        if (seen.state === 'done' && gridVersion >= seen.grid_version) { setBakeProgress(null); return; }
+      }
+    };
+    follow();
+  }
   if (embed) {
     embed.listen((c) => { controls.setIsovalue(c); setIso(c); });
     embed.report(iso);
@@ -335,7 +369,7 @@ function start(data, embed = null) {
 
   // A small hook for tests and scripts.
   window.illumgrid = {
-    isovalues: Array.from(isovalues),
+    get isovalues() { return Array.from(isovalues); },
     /**
      * Set the isovalue; resolves once its surface is drawn with one whole light set, or with
      * `until: 'drawn'` after the first frame that shows it (as while sweeping).
@@ -431,7 +465,7 @@ function start(data, embed = null) {
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
         levels: renderer.levelState(), vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
-        meshLevel, coarseFactor: coarse?.factor ?? 1,
+        meshLevel, coarseFactor: coarse?.factor ?? 1, gridVersion,
         volume: {
           dims: data.volume.dims, encoding: data.volume.encoding, exact: data.volume.exact,
           sampleBytes: data.volume.data.BYTES_PER_ELEMENT, fitFactor: data.fit.factor, loadedDims: data.fit.dims,
