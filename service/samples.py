@@ -21,7 +21,7 @@ import numpy as np
 
 from illumgrid.worker.volume import Volume
 
-__all__ = ["write_dicom_series", "write_ome_tiff", "write_ome_zarr"]
+__all__ = ["ct_slice", "write_dicom_series", "write_ome_tiff", "write_ome_zarr"]
 
 CT_RESCALE = (1.0, -1024.0)  # slope, intercept: stored 0 is -1024 HU, as most CT scanners store
 
@@ -47,8 +47,7 @@ def write_dicom_series(volume: Volume, folder: str | Path, *, rescale: tuple[flo
     Path
         The folder.
     """
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+    from pydicom.uid import generate_uid
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -60,33 +59,67 @@ def write_dicom_series(volume: Volume, folder: str | Path, *, rescale: tuple[flo
     sx, sy, sz = volume.spacing
     x0, y0, z0 = volume.origin
     corner_lps = (-(x0 + (w - 1) * sx), -(y0 + (h - 1) * sy))  # pixel (0, 0): the RAS x and y maxima
-    study, series, frame = generate_uid(), generate_uid(), generate_uid()
+    series = {"study": generate_uid(), "series": generate_uid(), "frame": generate_uid()}
     order = range(d - 1, -1, -1) if head_first else range(d)
     for number, k in enumerate(order, start=1):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = CTImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
-        ds.Modality, ds.PatientName, ds.PatientID = "CT", "Phantom^Head", "PHANTOM"
-        ds.StudyInstanceUID, ds.SeriesInstanceUID, ds.FrameOfReferenceUID = study, series, frame
-        ds.SeriesNumber, ds.InstanceNumber, ds.ImageType = 1, number, ["ORIGINAL", "PRIMARY", "AXIAL"]
-        ds.PatientPosition, ds.KVP = "HFS", "120"
-        ds.ImagePositionPatient = [f"{v:.4f}" for v in (*corner_lps, z0 + k * sz)]
-        ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
-        ds.PixelSpacing = [f"{sy:.6g}", f"{sx:.6g}"]  # between rows (y), between columns (x)
-        ds.SliceThickness = f"{sz:.6g}"
-        ds.SliceLocation = f"{z0 + k * sz:.4f}"
-        ds.Rows, ds.Columns = h, w
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        ds.RescaleSlope, ds.RescaleIntercept, ds.RescaleType = f"{slope:g}", f"{intercept:g}", "HU"
-        ds.WindowCenter, ds.WindowWidth = "40", "400"
-        ds.PixelData = stored[k, ::-1, ::-1].astype("<i2").tobytes()
+        ds = ct_slice(stored[k, ::-1, ::-1], position_lps=(*corner_lps, z0 + k * sz), pixel_spacing=(sy, sx),
+                      slice_thickness=sz, number=number, rescale=rescale, **series)
         ds.save_as(folder / f"CT{number:06d}.dcm", enforce_file_format=True)
     return folder
+
+
+def ct_slice(stored: np.ndarray, *, position_lps, orientation=(1, 0, 0, 0, 1, 0), pixel_spacing,
+             slice_thickness: float, number: int, study: str, series: str, frame: str | None = None,
+             rescale: tuple[float, float] = CT_RESCALE):
+    """One CT slice as a pydicom Dataset with its file meta (save it with ``enforce_file_format``).
+
+    Parameters
+    ----------
+    stored : ndarray, shape (rows, columns)
+        Stored values, cast to little-endian int16.
+    position_lps : 3 floats
+        ImagePositionPatient: LPS+ mm of pixel (0, 0).
+    orientation : 6 floats
+        ImageOrientationPatient: the row direction (the way column indices run), then the column
+        direction (the way row indices run), LPS+.
+    pixel_spacing : (float, float)
+        mm between rows, between columns (PixelSpacing's order).
+    slice_thickness : float
+        SliceThickness, mm (readers must not take it for the slice spacing).
+    number : int
+        InstanceNumber.
+    study, series, frame : str
+        StudyInstanceUID, SeriesInstanceUID, FrameOfReferenceUID (default: a new one).
+    rescale : (float, float)
+        RescaleSlope, RescaleIntercept.
+    """
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = CTImageStorage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
+    ds.Modality, ds.PatientName, ds.PatientID = "CT", "Phantom^Head", "PHANTOM"
+    ds.StudyInstanceUID, ds.SeriesInstanceUID = study, series
+    ds.FrameOfReferenceUID = frame or generate_uid()
+    ds.SeriesNumber, ds.InstanceNumber, ds.ImageType = 1, number, ["ORIGINAL", "PRIMARY", "AXIAL"]
+    ds.PatientPosition, ds.KVP = "HFS", "120"
+    ds.ImagePositionPatient = [f"{v:.4f}" for v in position_lps]
+    ds.ImageOrientationPatient = [f"{v:g}" for v in orientation]
+    ds.PixelSpacing = [f"{v:.6g}" for v in pixel_spacing]
+    ds.SliceThickness = f"{slice_thickness:.6g}"
+    ds.SliceLocation = f"{position_lps[2]:.4f}"
+    ds.Rows, ds.Columns = stored.shape
+    ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
+    ds.RescaleSlope, ds.RescaleIntercept, ds.RescaleType = f"{rescale[0]:g}", f"{rescale[1]:g}", "HU"
+    ds.WindowCenter, ds.WindowWidth = "40", "400"
+    ds.PixelData = np.ascontiguousarray(stored).astype("<i2").tobytes()
+    return ds
 
 
 def write_ome_tiff(volume: Volume, path: str | Path, *, dtype: str | np.dtype = np.uint16,

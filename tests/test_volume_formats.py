@@ -20,8 +20,7 @@ import tifffile
 import zarr
 from hypothesis import given
 from hypothesis import strategies as st
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+from pydicom.uid import generate_uid
 
 from illumgrid.service.volumes import (
     UnknownFormatError,
@@ -33,6 +32,7 @@ from illumgrid.service.volumes import (
     VolumeTooLargeError,
     read_volume,
 )
+from illumgrid.service.samples import ct_slice
 from tests.support import FUZZ, TINY_SETTINGS, read_or_refuse
 
 SPACING = (0.5, 1.5, 2.5)  # x, y, z
@@ -81,25 +81,9 @@ def write_dicom_series(folder: Path, stored_zyx: np.ndarray, *, iop=(-1, 0, 0, 0
     study, series = generate_uid(), generate_uid()
     order = order if order is not None else np.random.default_rng(5).permutation(n)
     for number, k in enumerate(order):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = CTImageStorage
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID, ds.SOPInstanceUID = CTImageStorage, meta.MediaStorageSOPInstanceUID
-        ds.Modality, ds.StudyInstanceUID = "CT", study
-        ds.SeriesInstanceUID = series_uids[k] if series_uids else series
-        ds.InstanceNumber = number + 1
-        ds.ImagePositionPatient = [f"{x:.4f}" for x in positions[k]]
-        ds.ImageOrientationPatient = [f"{x:g}" for x in iop]
-        ds.PixelSpacing = [f"{spacing[1]:g}", f"{spacing[0]:g}"]  # row spacing (y), column spacing (x)
-        ds.SliceThickness = "9.9"
-        ds.Rows, ds.Columns = stored_zyx.shape[1:]
-        ds.SamplesPerPixel, ds.PhotometricInterpretation = 1, "MONOCHROME2"
-        ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 1
-        ds.RescaleSlope, ds.RescaleIntercept = "2", "-1024"
-        ds.PixelData = stored_zyx[k].astype("<i2").tobytes()
+        ds = ct_slice(stored_zyx[k], position_lps=positions[k], orientation=iop,
+                      pixel_spacing=(spacing[1], spacing[0]), slice_thickness=9.9, number=number + 1,
+                      study=study, series=series_uids[k] if series_uids else series, rescale=(2, -1024))
         ds.save_as(folder / f"IM{(number * 7919) % 1000:04d}", enforce_file_format=True)
     return folder
 
