@@ -120,17 +120,28 @@ def _bar(desc: str):
 
 
 def cmd_bake(args) -> int:
-    from illumgrid.worker.bake import bake, write_bake
+    from illumgrid.worker.bake import write_bake
+    from illumgrid.worker.rounds import Budget, BudgetError, bake_to_tolerance, parse_tolerance
 
+    try:
+        tolerance = None if args.tolerance is None else parse_tolerance(args.tolerance)
+        budget = Budget.parse(args.budget)
+    except BudgetError as e:
+        raise CliError(str(e)) from None
     volume = _load_volume(args)
     settings = _settings(args)
-    plan, assembled = bake(volume, settings, processes=args.processes, cache_dir=args.cache,
-                           progress=_bar("illuminating"))
-    write_bake(args.output, volume, plan, assembled)
-    m = assembled.meta
+    out = bake_to_tolerance(volume, settings, tolerance=tolerance, budget=budget, processes=args.processes,
+                            cache_dir=args.cache, progress=_bar("illuminating"))
+    plan, m = out.plan, out.assembled.meta
+    write_bake(args.output, volume, plan, out.assembled)
+    said = "" if out.estimate is None else f", estimated error {out.estimate.overall:.1%}"
+    if tolerance is not None:
+        why = {"met": "met", "budget": "not met: the budget would run out",
+               "rounds": f"not met in {len(out.rounds)} rounds", "converged": "not met: nothing left to add"}
+        said += f" (tolerance {tolerance:.1%} {why[out.stopped]}, {len(out.rounds)} round(s))"
     print(f"wrote {args.output}: {len(plan.isovalues)} level sets, grid "
           f"{'x'.join(map(str, plan.grid.dims_xyz))}, {m['rays'] / 1e6:.1f} M rays, "
-          f"{m['seconds_total']:.1f} s")
+          f"{m['seconds_total']:.1f} s{said}")
     return 0
 
 
@@ -272,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, help="grid file to write (.exr)")
     p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--cache", help="folder that keeps finished level sets, to resume a bake")
+    p.add_argument("--tolerance", help="bake in rounds until the estimated error of the view meets this "
+                   "(e.g. 3%%): level sets added in value where it is over, paths where noise dominates")
+    p.add_argument("--budget", help="with --tolerance: stop before a round that would overrun this: "
+                   "seconds (300, 300s, 5min) or rays (2e9rays)")
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("demo-volume", help="write one of the demo volumes")

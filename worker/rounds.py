@@ -13,6 +13,11 @@ tolerance or a budget runs out.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
 
 from illumgrid.worker.crossval import ErrorEstimate, estimate_error
 
@@ -48,3 +53,175 @@ def annotate(results, assembled) -> ErrorEstimate | None:
     est = estimate_error(results, assembled.levels)
     assembled.meta["error_estimate"] = est.to_dict()
     return est
+
+
+# ----------------------------------------------------------------------------- rounds to a tolerance
+
+
+class BudgetError(ValueError):
+    """A budget or tolerance that cannot be read ("300s", "5min", "2e9rays"; "3%")."""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What a bake to a tolerance may spend: wall-clock seconds and/or rays (None: no limit)."""
+
+    seconds: float | None = None
+    rays: float | None = None
+
+    @classmethod
+    def parse(cls, text: str | None) -> "Budget":
+        """``"300"`` or ``"300s"``, ``"5min"``, ``"2e9rays"`` / ``"2000Mrays"``; None: no limit."""
+        if not text:
+            return cls()
+        t = text.strip().lower().replace(" ", "")
+        for unit, scale, kind in (("mrays", 1e6, "rays"), ("rays", 1.0, "rays"), ("min", 60.0, "seconds"),
+                                  ("s", 1.0, "seconds"), ("", 1.0, "seconds")):
+            if t.endswith(unit):
+                try:
+                    value = float(t[: len(t) - len(unit)]) * scale
+                except ValueError:
+                    continue
+                if not value > 0:
+                    raise BudgetError(f"a budget must be positive, got {text!r}")
+                return cls(**{kind: value})
+        raise BudgetError(f"cannot read the budget {text!r}: give seconds (300, 300s, 5min) or rays (2e9rays)")
+
+
+def parse_tolerance(text: str) -> float:
+    """``"3%"`` or ``"0.03"`` -> 0.03 (a relative RMS error, as a fraction)."""
+    t = text.strip()
+    try:
+        value = float(t[:-1]) / 100.0 if t.endswith("%") else float(t)
+    except ValueError:
+        raise BudgetError(f"cannot read the tolerance {text!r}: give a percentage (3%) or a fraction (0.03)") from None
+    if not 0 < value < 1:
+        raise BudgetError(f"a tolerance lies between 0 and 100 %, got {text!r}")
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class RoundsOutcome:
+    """A bake in rounds: the final plan (all isovalues, ascending), its assembly, its error
+    estimate, one dict per round (what it traced, the estimate after it, rays and seconds so far)
+    and why it stopped: ``met``, ``budget``, ``rounds`` (the most rounds ran), ``converged``
+    (nothing left to add) or ``single`` (no tolerance asked)."""
+
+    plan: object
+    assembled: object
+    estimate: ErrorEstimate | None
+    rounds: list
+    stopped: str
+
+
+def _round_seed(seed: int, r: int) -> int:
+    return int(hashlib.sha256(f"illumgrid-round-{seed}-{r}".encode()).hexdigest()[:8], 16)
+
+
+def merge_passes(a, b, weight_a: float = 0.5):
+    """Two traces of the same level set's points as one: means weighted `weight_a` and
+    ``1 - weight_a`` (by their paths), standard errors combined; their points must be the same."""
+    if a.points.shape != b.points.shape or not np.array_equal(a.points, b.points):
+        raise ValueError(f"level set {a.isovalue}: passes traced at different points")
+    wa, wb = weight_a, 1.0 - weight_a
+    mean = lambda x, y: (wa * np.asarray(x, np.float64) + wb * np.asarray(y, np.float64)).astype(np.float32)
+    se = lambda x, y: np.sqrt((wa * np.asarray(x, np.float64)) ** 2 + (wb * np.asarray(y, np.float64)) ** 2).astype(np.float32)
+    stats = dict(a.stats, rays=a.stats.get("rays", 0) + b.stats.get("rays", 0),
+                 seconds=a.stats.get("seconds", 0.0) + b.stats.get("seconds", 0.0))
+    return dataclasses.replace(
+        a, emitted=mean(a.emitted, b.emitted), direct=mean(a.direct, b.direct), indirect=mean(a.indirect, b.indirect),
+        direct_stderr=se(a.direct_stderr, b.direct_stderr), indirect_stderr=se(a.indirect_stderr, b.indirect_stderr),
+        wall_emitted=mean(a.wall_emitted, b.wall_emitted), wall_direct=mean(a.wall_direct, b.wall_direct),
+        wall_indirect=mean(a.wall_indirect, b.wall_indirect), stats=stats)
+
+
+def next_round(estimate: ErrorEstimate, tolerance: float, passes: dict) -> tuple[list[float], list[float]]:
+    """What the next round traces: (new isovalues, isovalues to trace once more).
+
+    A level over `tolerance` gets a level set halfway to each neighbour, unless its own samples'
+    noise is what dominates: where the model's noise (about a quarter of a sample's, the cubes
+    fitting some 16 samples each) is at least half its estimate, it gets another pass of paths
+    instead (its paths doubled, at most 8 passes)."""
+    c = estimate.isovalues
+    new, again = set(), set()
+    for k in estimate.over(tolerance):
+        if np.isfinite(estimate.noise[k]) and estimate.noise[k] / 4 >= 0.5 * estimate.per_level[k] \
+                and passes.get(float(c[k]), 1) < 8:
+            again.add(float(c[k]))
+            continue
+        for j in (k - 1, k + 1):
+            if 0 <= j < len(c):
+                new.add(float(0.5 * (c[k] + c[j])))
+    return sorted(new), sorted(again)
+
+
+def bake_to_tolerance(volume, settings=None, *, tolerance: float | None = None, budget: Budget = Budget(),
+                      processes: int = 2, cache_dir=None, progress=None, max_rounds: int = 6) -> RoundsOutcome:
+    """Bake, then add level sets and paths in rounds until the error estimate meets `tolerance`.
+
+    Round 0 is the plan of `settings` (`worker.bake.plan_bake`). Round r > 0 is itself a plan:
+    the isovalues it adds or traces again, listed explicitly, with a seed of its own derived from
+    the bake's and r; so every round is a pure function of the inputs and the rounds before, and
+    its level sets are cached by `illuminate_all` under that plan's hash like any bake's (a rerun
+    traces nothing it has traced). Before each round its cost is predicted from the rays and
+    seconds per level set so far; a round that would overrun `budget` is not started.
+
+    Returns
+    -------
+    RoundsOutcome
+    """
+    from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
+
+    t0 = time.perf_counter()
+    settings = settings or BakeSettings()
+    plan0 = plan_bake(volume, settings)
+    by_value = {float(r.isovalue): r for r in illuminate_all(volume, plan0, processes=processes,
+                                                                cache_dir=cache_dir, progress=progress)}
+    passes = {c: 1 for c in by_value}
+    rounds, stopped, r = [], "single", 0
+    while True:
+        values = sorted(by_value)
+        isovalues = settings.isovalues.model_copy(update={"method": "explicit", "values": values, "min_count": 1})
+        plan = dataclasses.replace(plan0, isovalues=tuple(values),
+                                   settings=settings.model_copy(update={"isovalues": isovalues}) if r else settings)
+        results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
+        assembled = assemble(volume, plan, results)
+        est = annotate(results, assembled)
+        rays = sum(x.stats.get("rays", 0) for x in results)
+        rounds.append({"round": r, "levels": len(values), "estimate": None if est is None else est.overall,
+                       "rays": rays, "seconds": time.perf_counter() - t0})
+        if tolerance is None or est is None:
+            break
+        if est.overall <= tolerance:
+            stopped = "met"
+            break
+        if r + 1 >= max_rounds:
+            stopped = "rounds"
+            break
+        new, again = next_round(est, tolerance, passes)
+        if not new and not again:
+            stopped = "converged"
+            break
+        traces = len(new) + len(again)
+        per_rays, per_s = rays / max(sum(passes.values()), 1), (time.perf_counter() - t0) / max(sum(passes.values()), 1)
+        if (budget.rays is not None and rays + traces * per_rays > budget.rays) or \
+                (budget.seconds is not None and time.perf_counter() - t0 + traces * per_s > budget.seconds):
+            stopped = "budget"
+            break
+        r += 1
+        todo = sorted(new + again)
+        spec = settings.isovalues.model_copy(update={"method": "explicit", "values": todo, "min_count": 1})
+        round_plan = dataclasses.replace(plan0, isovalues=tuple(todo), settings=settings.model_copy(
+            update={"isovalues": spec, "seed": _round_seed(settings.seed, r)}))
+        for res in illuminate_all(volume, round_plan, processes=processes, cache_dir=cache_dir, progress=progress):
+            c = float(res.isovalue)
+            if c in by_value:
+                by_value[c] = merge_passes(by_value[c], res, passes[c] / (passes[c] + 1))
+                passes[c] += 1
+            else:
+                by_value[c] = res
+                passes[c] = 1
+        rounds[-1]["added"], rounds[-1]["traced_again"] = len(new), len(again)
+    assembled.meta.update(rounds=rounds, stopped=stopped, tolerance=tolerance,
+                          seconds_total=time.perf_counter() - t0, processes=processes)
+    return RoundsOutcome(plan=plan, assembled=assembled, estimate=est, rounds=rounds, stopped=stopped)

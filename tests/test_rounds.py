@@ -1,0 +1,82 @@
+"""Bakes in rounds (worker.rounds): the preview order, rounds to a tolerance that add level sets
+and paths, reuse what earlier runs traced and stop before a round the budget cannot pay; the
+command line's tolerance and its last line."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from illumgrid.worker.bake import BakeSettings
+from illumgrid.worker.rounds import Budget, BudgetError, bake_to_tolerance, parse_tolerance, preview_round
+from illumgrid.worker.volume import Volume
+from tests.support import npy_bytes, sphere_values
+
+BALL = {"isovalues": {"method": "uniform", "count": 5, "range": [-7.5, -2.5]},  # balls, normals out
+        "transport": {"samples": 32, "max_bounces": 3}, "grid": {"resolution": 12, "level_resolution": 8},
+        "wall_resolution": 2, "wall_samples": 8}
+
+
+def test_preview_rounds_go_every_fourth_then_every_second_then_the_rest():
+    assert [preview_round(k, 9) for k in range(9)] == [0, 2, 1, 2, 0, 2, 1, 2, 0]
+    assert [preview_round(k, 10) for k in range(10)] == [0, 2, 1, 2, 0, 2, 1, 2, 0, 0], "the last comes first"
+    assert {preview_round(k, 6) for k in range(6)} == {0}, "a small bake has one round"
+
+
+def test_budget_and_tolerance_are_read_or_refused_by_name():
+    assert Budget.parse("5min").seconds == 300 and Budget.parse("2e9rays").rays == 2e9
+    assert Budget.parse("300").seconds == 300 and Budget.parse(None) == Budget()
+    assert parse_tolerance("3%") == pytest.approx(0.03) and parse_tolerance("0.05") == 0.05
+    for bad in ("fast", "-3s"):
+        with pytest.raises(BudgetError, match="budget"):
+            Budget.parse(bad)
+    with pytest.raises(BudgetError, match="tolerance"):
+        parse_tolerance("300%")
+
+
+def test_rounds_add_levels_and_paths_reuse_traced_level_sets_and_stop_at_the_budget(tmp_path):
+    volume = Volume(-sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    settings = BakeSettings.model_validate(BALL)
+    cache = tmp_path / "cache"
+    out = bake_to_tolerance(volume, settings, tolerance=1e-4, processes=1, cache_dir=cache, max_rounds=3)
+    assert out.stopped == "rounds" and len(out.rounds) == 3, out.rounds
+    assert sum(r.get("added", 0) + r.get("traced_again", 0) for r in out.rounds) > 0
+    assert len(out.plan.isovalues) == out.rounds[-1]["levels"] >= 5
+    assert list(out.plan.isovalues) == sorted(out.plan.isovalues)
+    assert out.assembled.meta["error_estimate"]["overall"] == pytest.approx(out.estimate.overall)
+    traced = {p: p.stat().st_mtime_ns for p in cache.rglob("*.npz")}
+
+    again = bake_to_tolerance(volume, settings, tolerance=1e-4, processes=1, cache_dir=cache, max_rounds=3)
+    assert {p: p.stat().st_mtime_ns for p in cache.rglob("*.npz")} == traced, "a rerun traces nothing new"
+    assert again.plan.isovalues == out.plan.isovalues and again.estimate.overall == out.estimate.overall
+
+    first = out.rounds[0]["rays"]
+    capped = bake_to_tolerance(volume, settings, tolerance=1e-4, budget=Budget(rays=1.5 * first),
+                               processes=1, cache_dir=cache, max_rounds=3)
+    assert capped.stopped == "budget" and len(capped.rounds) == 1 and capped.rounds[0]["rays"] <= 1.5 * first
+
+    met = bake_to_tolerance(volume, settings, tolerance=0.5, processes=1, cache_dir=cache)
+    assert met.stopped == "met" and len(met.rounds) == 1
+
+
+def test_bake_command_reports_the_estimate_and_the_tolerance(tmp_path):
+    src = tmp_path / "ball.npy"
+    src.write_bytes(npy_bytes(-sphere_values(16)))
+    import json
+
+    (tmp_path / "s.json").write_text(json.dumps(BALL))
+    run = lambda *a: subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "bake", str(src), "-o",
+                                     str(tmp_path / "g.exr"), "--settings", str(tmp_path / "s.json"),
+                                     "--processes", "1", *a], capture_output=True, text=True, timeout=120)
+    done = run("--tolerance", "50%", "--budget", "2e9rays")
+    assert done.returncode == 0, done.stderr
+    last = done.stdout.strip().splitlines()[-1]
+    assert "estimated error" in last and "tolerance 50.0% met" in last, last
+    from illumgrid.worker.gridfile import read_grid
+
+    gf = read_grid(tmp_path / "g.exr")
+    assert gf.error_overall is not None and np.all(np.isfinite(gf.error_per_level))
+    bad = run("--tolerance", "lots")
+    assert bad.returncode == 2 and "tolerance" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
