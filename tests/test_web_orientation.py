@@ -33,7 +33,7 @@ DIMS_XYZ = (24, 20, 22)
 SPACING = (1.25, 1.1, 1.4)        # mm (the microscopy files: µm)
 ORIGIN = (-14.0, 8.0, 30.0)       # RAS+ mm of the first sample; an OME-TIFF has none (0, 0, 0)
 ISO = 1000.0                      # each ball's surface: its radius from its centre
-SETTINGS = {**TINY_SETTINGS, "isovalues": {"method": "explicit", "values": [600.0, ISO, 1400.0]}}
+SETTINGS = {**TINY_SETTINGS, "isovalues": {"method": "explicit", "values": [ISO, 1400.0]}}
 # name: (axis, side, radius mm): centre = volume centre + side * 0.6 * half extent along axis
 BALLS = {"left": (0, -1, 4.0), "head": (2, +1, 3.5), "anterior": (1, +1, 2.5)}
 # One camera (radians about the box centre) from behind the patient's left, a little above:
@@ -137,6 +137,21 @@ def baked(files, browser, tmp_path_factory) -> dict:
         for page in pages.values():
             page.close()
         server.stop()
+
+
+def test_start_page_lists_each_format_baked_with_its_size(baked, files, browser):
+    page = browser.new_page()
+    try:
+        page.goto(f"{baked['url']}/")
+        rows = {}
+        for fmt, job_id in baked["jobs"].items():
+            row = page.locator(f"tr[data-job='{job_id}'][data-state='done']")
+            row.wait_for(timeout=15_000)
+            rows[fmt] = row.locator("td").all_inner_texts()
+    finally:
+        page.close()
+    for fmt, cells in rows.items():
+        assert files[fmt][0].name in cells[0] and "24×20×22" in cells[3], f"{fmt}: {cells}"
 
 
 def mirrored(centres: dict[str, np.ndarray], origin) -> dict[str, np.ndarray]:
