@@ -14,6 +14,15 @@ flat grid and walls (frame cost does not depend on the grid's values). Printed p
 Run: `.venv/bin/python benchmarks/viewer.py [--sizes 64 128 256] [--sweep 16] [--vertices cells|cpu]
 [--browser-args ...]`; on a machine with a GPU, `--browser-args --headless=new --use-angle=vulkan` (or
 the platform's ANGLE backend) times the GPU's own work: the surface's triangle pass and the frames.
+
+`--real-sizes [head:256 head:512 ct]` measures the page on large volumes instead, once per volume
+encoding (`--encodings f32 auto`: the float32 download the page used to take, and the 8/16-bit one
+of service/encodings.py, served with its scale and offset headers as `GET /jobs/{id}/volume` sends
+them): the download's bytes (raw, and gzipped as the route compresses them), the time to first
+picture (navigation to the first frame with a surface), the volume's download within it, the level
+the page shows (1/2 where the volume passes the GPU's texture limits), the full level's extraction
+per isovalue and the coarse level's while the slider moves. `ct` is `make_demo('ct')`, 512 x 512 x
+600 whole Hounsfield units.
 """
 from __future__ import annotations
 
@@ -38,23 +47,28 @@ from illumgrid.worker.scene import SceneSettings, build_scene, wall_points  # no
 def job_files(size: int, tmp: Path) -> tuple[dict, np.ndarray]:
     """grid.exr and volume (.npy bytes) of the head demo at size^3, and three isovalues."""
     volume = make_demo("head", size=size)
+    # skin, skull and brain-like levels of the MRI-like head (its noise floor lies below)
+    isovalues = (float(volume.values.max()) * np.array([0.15, 0.45, 0.8])).astype(np.float32)
+    grid = grid_file(volume, isovalues, tmp / f"grid{size}.exr")
+    buf = io.BytesIO()
+    np.save(buf, volume.values)
+    return {"grid.exr": grid, "volume": buf.getvalue()}, isovalues
+
+
+def grid_file(volume, isovalues: np.ndarray, path: Path) -> bytes:
+    """A grid.exr for `volume`: a made-up flat grid and walls (frame cost does not depend on them)."""
     lo, hi = (np.asarray(b) for b in volume.bounds())
     scene = build_scene(SceneSettings(), lo, hi)
     mesh = wall_points(scene, 16)
     dims = (16, 16, 16)
     spec = GridSpec(dims_xyz=dims, origin=tuple(lo), spacing=tuple((hi - lo) / (np.asarray(dims) - 1)))
     flat = np.full(dims[::-1] + (3,), 0.3)
-    v = volume.values
-    # skin, skull and brain-like levels of the MRI-like head (its noise floor lies below)
-    isovalues = (float(v.max()) * np.array([0.15, 0.45, 0.8])).astype(np.float32)
     walls = WallSamples(vertices=mesh.vertices, normals=mesh.normals, albedo=mesh.albedo, faces=mesh.faces,
                         total=np.broadcast_to(mesh.albedo, (3,) + mesh.albedo.shape),
                         indirect=np.broadcast_to(0.3 * mesh.albedo, (3,) + mesh.albedo.shape))
-    write_grid(tmp / f"grid{size}.exr", IlluminationGrid.from_rgb(flat, 0.3 * flat, np.ones(dims[::-1]), spec),
+    write_grid(path, IlluminationGrid.from_rgb(flat, 0.3 * flat, np.ones(dims[::-1]), spec),
                walls, {"method": "benchmark"}, isovalues=isovalues, scene_json=scene.to_json(), volume=volume)
-    buf = io.BytesIO()
-    np.save(buf, v)
-    return {"grid.exr": (tmp / f"grid{size}.exr").read_bytes(), "volume": buf.getvalue()}, isovalues
+    return path.read_bytes()
 
 
 def measure(browser, url: str, isovalues: np.ndarray, sweep: int) -> dict:
@@ -94,6 +108,157 @@ def measure(browser, url: str, isovalues: np.ndarray, sweep: int) -> dict:
     return out
 
 
+# ------------------------------------------------------------------------------- real sizes
+
+
+def real_volume(spec: str):
+    """`head:N` (the head demo at N^3) or `ct` (the CT demo), and three isovalues on it."""
+    if spec == "ct":
+        volume = make_demo("ct")
+        return volume, np.array([-400.0, 40.0, 500.0], np.float32)  # skin, soft tissue, bone (HU)
+    name, _, size = spec.partition(":")
+    volume = make_demo(name, size=int(size))
+    return volume, (float(volume.values.max()) * np.array([0.15, 0.45, 0.8])).astype(np.float32)
+
+
+def gzip_bytes(path: Path, level: int) -> int:
+    """Bytes of `path` gzipped at `level`, as the route compresses it (counted, not kept)."""
+    import gzip
+
+    class Count(io.RawIOBase):
+        n = 0
+
+        def writable(self):
+            return True
+
+        def write(self, b):
+            self.n += len(b)
+            return len(b)
+
+    sink = Count()
+    with open(path, "rb") as fin, gzip.GzipFile(fileobj=sink, mode="wb", compresslevel=level) as fout:
+        while chunk := fin.read(1 << 22):
+            fout.write(chunk)
+    return sink.n
+
+
+def served_volume(volume, encoding: str, tmp: Path) -> tuple[bytes, dict, int]:
+    """The volume as `GET /jobs/{id}/volume?encoding=` serves it: body, headers, gzipped bytes."""
+    from illumgrid.service.encodings import encode_volume
+
+    npy = tmp / "volume.npy"
+    if not npy.exists():
+        np.save(npy, volume.values)
+    if encoding == "f32":
+        return npy.read_bytes(), {}, gzip_bytes(npy, 6)
+    enc = encode_volume(npy, tmp, encoding)
+    headers = {"x-volume-encoding": enc.encoding, "x-volume-scale": repr(enc.scale),
+               "x-volume-offset": repr(enc.offset), "x-volume-exact": "1" if enc.exact else "0"}
+    return enc.path.read_bytes(), headers, gzip_bytes(enc.path, 1)
+
+
+# The slider moved to c by one input event: the coarse level's extraction ms, once it is back
+# (null without a coarse level), then the full one's once the slider has rested (2 min at most).
+SLIDE_TO = """async (c) => {
+  const ig = window.illumgrid;
+  const slider = document.getElementById('isovalue');
+  slider.value = String(c);
+  slider.dispatchEvent(new Event('input'));
+  const end = Number(slider.value);
+  const t0 = performance.now();
+  const until = (f) => new Promise((resolve) => {
+    const t = () => (f() || performance.now() - t0 > 120e3 ? resolve() : setTimeout(t, 5));
+    t();
+  });
+  let coarse = null;
+  if (ig.state().coarseFactor > 1) {
+    const before = ig.state().coarseMs;
+    await until(() => ig.state().coarseMs !== before);  // shown, or come after the full level (then not shown)
+    coarse = ig.state().coarseMs;
+  }
+  await until(() => ig.state().meshLevel === 'full' && ig.state().meshIsovalue === end);
+  return { coarse, full: ig.state().extractMs, triangles: ig.state().triangles };
+}"""
+
+
+def measure_real(browser, url: str, isovalues: np.ndarray) -> dict:
+    page = browser.new_page(viewport={"width": 640, "height": 480})
+    t0 = time.perf_counter()
+    page.goto(url)
+    page.wait_for_selector("body[data-ready='1']", timeout=600_000)
+    out = {"first_picture_s": time.perf_counter() - t0}
+    out["download_s"] = page.evaluate("""() => {
+      const e = performance.getEntriesByType('resource').find((r) => r.name.includes('/volume'));
+      return e ? (e.responseEnd - e.startTime) / 1000 : null;
+    }""")
+    ig = "window.illumgrid"
+    s = page.evaluate(f"{ig}.state()")
+    out.update(fit=s["volume"]["fitFactor"], shown=s["volume"]["dims"], coarse_factor=s["coarseFactor"],
+               encoding=s["volume"]["encoding"], gpu=s["gpu"], vertices=s["vertices"])
+    out["full_ms"], out["coarse_ms"], out["triangles"] = [], [], []
+    page.evaluate(f"{ig}.setMode('local')")  # frames without shadows: the extractions are timed here
+    for c in isovalues:
+        for _ in range(2):  # the second, warm, run is kept
+            other = float(isovalues[-1] if c == isovalues[0] else isovalues[0])
+            page.evaluate(f"{ig}.setIsovalue({other}, {{until: 'drawn'}})")
+            r = page.evaluate(SLIDE_TO, float(c))
+        out["full_ms"].append(r["full"])
+        out["coarse_ms"].append(r["coarse"])
+        out["triangles"].append(r["triangles"])
+    page.close()
+    return out
+
+
+def real_sizes(specs: list[str], encodings: list[str], vertices: str | None, browser_args) -> None:
+    from playwright.sync_api import sync_playwright
+    import os
+    import tempfile
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM),
+                                    args=CHROMIUM_ARGS if browser_args is None else browser_args)
+        for spec in specs:
+            volume, isovalues = real_volume(spec)
+            folder = Path(tmp) / spec.replace(":", "")
+            folder.mkdir()
+            grid = grid_file(volume, isovalues, folder / "grid.exr")
+            for encoding in encodings:
+                body, headers, zipped = served_volume(volume, encoding, folder)
+                job = FakeJob(fake_job("big", isovalues=[float(c) for c in isovalues]),
+                              {"grid.exr": grid, "volume": body}, {"volume": headers})
+                raw = len(body)
+                del body
+                with FakeService([job]) as service:
+                    query = f"&vertices={vertices}" if vertices else ""
+                    r = measure_real(browser, f"{service.url}/view/big?frames=1&volume={encoding}{query}", isovalues)
+                del job
+                rows.append(dict(spec=spec, dims=volume.shape_xyz, raw=raw, zipped=zipped, isovalues=isovalues,
+                                 load=os.getloadavg()[0], **r))
+                print(f"{spec} {encoding} measured", file=sys.stderr, flush=True)
+            del volume
+        browser.close()
+    print(f"Viewer on large volumes, headless Chromium ({rows[0]['gpu']}), surface made: {rows[0]['vertices']}")
+    head = (f"{'volume':>9} {'dims':>13} {'enc':>4} {'MB raw':>7} {'MB gzip':>8} {'first pic s':>12} "
+            f"{'download s':>11} {'shown':>13} {'coarse':>6} {'load avg':>9}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        coarse = f"1/{r['coarse_factor']}" if r["coarse_factor"] > 1 else "-"
+        print(f"{r['spec']:>9} {'x'.join(map(str, r['dims'])):>13} {r['encoding']:>4} {r['raw'] / 1048576:7.1f} "
+              f"{r['zipped'] / 1048576:8.1f} {r['first_picture_s']:12.1f} {r['download_s']:11.2f} "
+              f"{'x'.join(map(str, r['shown'])):>13} {coarse:>6} {r['load']:9.1f}")
+    print()
+    head = f"{'volume':>9} {'enc':>4} {'isovalue':>9} {'triangles':>10} {'full ms':>8} {'coarse ms':>10}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        for k, c in enumerate(r["isovalues"]):
+            coarse = r["coarse_ms"][k]
+            print(f"{r['spec']:>9} {r['encoding']:>4} {c:9.1f} {r['triangles'][k]:10d} {r['full_ms'][k]:8.1f} "
+                  f"{'-' if coarse is None else f'{coarse:.1f}':>10}")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[64, 128, 256])
@@ -103,7 +268,14 @@ def main(argv=None) -> None:
                          "cells on a GPU, cpu on a CPU rasteriser such as SwiftShader)")
     ap.add_argument("--browser-args", nargs="*", default=None,
                     help="Chromium flags in place of the SwiftShader ones (e.g. to run on a real GPU)")
+    ap.add_argument("--real-sizes", nargs="*", default=None, metavar="VOLUME",
+                    help="measure large volumes instead (head:N or ct; none given: head:256 head:512 ct)")
+    ap.add_argument("--encodings", nargs="+", default=["f32", "auto"], choices=["f32", "u16", "u8", "auto"],
+                    help="volume downloads compared with --real-sizes")
     args = ap.parse_args(argv)
+    if args.real_sizes is not None:
+        real_sizes(args.real_sizes or ["head:256", "head:512", "ct"], args.encodings, args.vertices, args.browser_args)
+        return
     from playwright.sync_api import sync_playwright
     import tempfile
 

@@ -1,20 +1,25 @@
 // Time marching cubes per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic
 // field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
 //
-// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15]
+// usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15] [engines=js,js-c,wasm,wasm-c]
 //        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2c] [sweep=16] [sweeps=3]
 //
 // head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
-// is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45.
+// is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45. A size 'ct'
+// (node mode) is the CT demo, make_demo('ct'): 512 x 512 x 600 whole Hounsfield units, isovalues
+// -400, 40, 500 (skin, soft tissue, bone); heavy is left out at sizes over 256 (its generator is slow).
 //
 // Node mode prints, per volume, size, isovalue and engine (js, wasm, and 'js-c', 'wasm-c': the cut
 // cells only, extractCells, whose triangles the GPU makes; their vertices column is the cut cells): triangles, vertices, the best CPU ms of
 // `repeats` extractions (this thread's CPU time: steadier than wall time on a shared machine), the
 // median wall ms, and the index build (best CPU ms of 3); the engines take turns extraction by
-// extraction (so a busy spell of the machine hits them all), and js/this is the ratio of js's best
-// CPU ms to each other engine's (and of their index builds).
+// extraction (so a busy spell of the machine hits them all), and first/this is the ratio of the first
+// engine's best CPU ms to each other engine's (and of their index builds). Engines ending in 16
+// ('js16', 'wasm16', with -c for cut cells) take the volume in 16 bits as the page keeps it
+// (service/encodings.py's rule: exact where the samples are whole numbers, else quantised), each
+// wasm sample type in a module instance of its own, so turns do not copy volumes.
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (gpu-mesh.js's
 // GpuMesh) and handed back, for each target on the same volume in one page, the targets taking
@@ -71,26 +76,50 @@ export function headLikeVolume(n, seed = 1) {
   return volume;
 }
 
-/** The head demo at n^3 as a raw float32 file (written by Python once) and its frame. */
-function headFile(n) {
-  const path = join(CACHE, `head_${n}.f32`);
-  const metaPath = join(CACHE, `head_${n}.json`);
+/** A demo (head at n^3, or the CT at its own size) as a raw float32 file (written by Python once) and its frame. */
+function demoFile(name, n) {
+  const path = join(CACHE, `${name}_${n}.f32`);
+  const metaPath = join(CACHE, `${name}_${n}.json`);
   if (!existsSync(path) || !existsSync(metaPath)) {
     mkdirSync(CACHE, { recursive: true });
     const python = join(REPO, '.venv', 'bin', 'python');
     execFileSync(python, ['-c', `
 import json, sys
-from service.demos import make_demo
-v = make_demo('head', size=${n})
+from illumgrid.service.demos import make_demo
+v = make_demo('${name}', size=${n === 'ct' ? 'None' : n})
 v.values.astype('<f4').tofile(sys.argv[1])
-json.dump({'dims': [${n}, ${n}, ${n}], 'spacing': list(v.spacing), 'origin': list(v.origin)}, open(sys.argv[2], 'w'))
+json.dump({'dims': list(v.shape_xyz), 'spacing': list(v.spacing), 'origin': list(v.origin)}, open(sys.argv[2], 'w'))
 `, path, metaPath], { cwd: REPO, stdio: ['ignore', 'inherit', 'inherit'] });
   }
   return { path, ...JSON.parse(readFileSync(metaPath, 'utf8')) };
 }
 
+function ctVolume() {
+  const file = demoFile('ct', 'ct');
+  const bytes = readFileSync(file.path);
+  const data = new Float32Array(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength));
+  return { name: 'ct', data, dims: file.dims, spacing: file.spacing, origin: file.origin, isovalues: [-400, 40, 500] };
+}
+
+/**
+ * `data` in 16 bits as service/encodings.py sends it: {data: Uint16Array, scale, offset} with
+ * value = offset + scale * sample, exact where every sample is a whole number within 65535 steps.
+ */
+function asUint16(data) {
+  let lo = Infinity;
+  let hi = -Infinity;
+  let whole = true;
+  for (let v = 0; v < data.length; v++) {
+    lo = Math.min(lo, data[v]);
+    hi = Math.max(hi, data[v]);
+    whole = whole && Number.isInteger(data[v]);
+  }
+  const scale = whole && hi - lo <= 65535 ? 1 : (hi - lo) / 65535 || 1;
+  return { data: Uint16Array.from(data, (f) => Math.round((f - lo) / scale)), scale, offset: lo };
+}
+
 function headVolume(n) {
-  const file = headFile(n);
+  const file = demoFile('head', n);
   const bytes = readFileSync(file.path);
   const data = new Float32Array(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength));
   return { name: 'head', data, dims: file.dims, spacing: file.spacing, origin: file.origin, isovalues: HEAD_ISOVALUES };
@@ -112,21 +141,37 @@ function cpuMs(f) {
   return (c.user + c.system) / 1000;
 }
 
-function timeNode(sizes, repeats) {
-  const engines = [['js', js], ['js-c', js], ['wasm', wasm], ['wasm-c', wasm]];
-  console.log('volume size   iso  engine  triangles  vertices  cpu_ms  wall_ms  index_ms  js/this  index js/this');
+async function timeNode(sizes, repeats, names) {
+  const wasm16 = await import('../web/mc-wasm.js?16'); // a second instance: its own linear memory
+  const modules = { js, 'js-c': js, wasm, 'wasm-c': wasm, js16: js, 'js16-c': js, wasm16, 'wasm16-c': wasm16 };
+  const engines = names.map((name) => {
+    if (!modules[name]) throw new Error(`unknown engine ${name}; known: ${Object.keys(modules).join(', ')}`);
+    return [name, modules[name]];
+  });
+  const [first] = names;
+  console.log(`volume size   iso  engine    triangles  vertices  cpu_ms  wall_ms  index_ms  ${first}/this  index ${first}/this`);
+  const volumes = [];
   for (const make of [headVolume, heavyVolume]) {
-    for (const n of sizes) {
+    for (const n of sizes) if (n !== 'ct' && (make === headVolume || n <= 256)) volumes.push([make, n]);
+  }
+  if (sizes.includes('ct')) volumes.push([ctVolume, 'ct']);
+  for (const [make, n] of volumes) {
+    {
       const vol = make(n);
+      const small = names.some((name) => name.includes('16')) ? asUint16(vol.data) : null;
+      const samples = (name) => (name.includes('16') ? small.data : vol.data);
+      const toSamples = (name, iso) => (name.includes('16') ? (iso - small.offset) / small.scale : iso);
       const index = {};
       const builds = Object.fromEntries(engines.map(([name]) => [name, []]));
       for (let r = 0; r < 3; r++) {
-        for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(vol.data, vol.dims); }));
+        for (const [name, e] of engines) builds[name].push(cpuMs(() => { index[name] = e.buildIndex(samples(name), vol.dims); }));
       }
       const mesh = {};
       const run = (name, e, iso) => {
-        mesh[name] = name.endsWith('-c') ? e.extractCells(vol.data, vol.dims, iso, index[name], mesh[name])
-          : e.extract(vol.data, vol.dims, vol.spacing, vol.origin, iso, index[name], mesh[name]);
+        const data = samples(name);
+        const at = toSamples(name, iso);
+        mesh[name] = name.endsWith('-c') ? e.extractCells(data, vol.dims, at, index[name], mesh[name])
+          : e.extract(data, vol.dims, vol.spacing, vol.origin, at, index[name], mesh[name]);
       };
       for (const iso of vol.isovalues) for (const [name, e] of engines) run(name, e, iso); // warm up
       for (const iso of vol.isovalues) {
@@ -139,17 +184,20 @@ function timeNode(sizes, repeats) {
             wall[name].push(performance.now() - t0);
           }
         }
-        if (engines.some(([name]) => mesh[name].triangleCount !== mesh.js.triangleCount ||
-            (!name.endsWith('-c') && mesh[name].vertexCount !== mesh.js.vertexCount))) {
-          throw new Error(`${vol.name} ${n} iso ${iso}: the engines' meshes differ in size`);
+        // Engines on the same samples make the same mesh (16 bits of a float volume are quantised).
+        const same = (a, b) => mesh[a].triangleCount === mesh[b].triangleCount;
+        for (const [name] of engines) {
+          const twin = engines.find(([other]) => other.includes('16') === name.includes('16'))[0];
+          if (!same(name, twin)) throw new Error(`${vol.name} ${n} iso ${iso}: ${name} and ${twin} differ in size`);
         }
         for (const [name] of engines) {
-          const ratio = name !== 'js' ? (Math.min(...cpu.js) / Math.min(...cpu[name])).toFixed(2) : '';
-          const indexRatio = name !== 'js' ? (Math.min(...builds.js) / Math.min(...builds[name])).toFixed(2) : '';
-          console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ${name.padEnd(6)}  ` +
+          const ratio = name !== first ? (Math.min(...cpu[first]) / Math.min(...cpu[name])).toFixed(2) : '';
+          const indexRatio = name !== first ? (Math.min(...builds[first]) / Math.min(...builds[name])).toFixed(2) : '';
+          console.log(`${vol.name.padEnd(6)} ${String(n).padStart(4)}  ${String(iso).padStart(4)}  ${name.padEnd(8)}  ` +
             `${String(mesh[name].triangleCount).padStart(9)}  ${String(mesh[name].vertexCount ?? mesh[name].cellCount).padStart(8)}  ` +
             `${Math.min(...cpu[name]).toFixed(2).padStart(6)}  ${median(wall[name]).toFixed(2).padStart(7)}  ` +
-            `${Math.min(...builds[name]).toFixed(1).padStart(8)}  ${ratio.padStart(7)}  ${indexRatio.padStart(13)}`);
+            `${Math.min(...builds[name]).toFixed(1).padStart(8)}  ${ratio.padStart(first.length + 5)}  ` +
+            `${indexRatio.padStart(first.length + 11)}`);
         }
       }
     }
@@ -360,7 +408,9 @@ async function main() {
     const targets = (args[3] || 'wasm,pool2,pool2c').split(',');
     await timeChromium(sizes, Number(args[2] || 10), targets, Number(args[4] || 16), Number(args[5] || 3));
   } else {
-    timeNode((args[0] || '64,128,256').split(',').map(Number), Number(args[1] || 15));
+    const sizes = (args[0] || '64,128,256').split(',').map((x) => (x === 'ct' ? x : Number(x)));
+    await timeNode(sizes, Number(args[1] || 15), (args[2] || 'js,js-c,wasm,wasm-c').split(','));
+    console.log(`load average at the end ${loadavg().map((x) => x.toFixed(2)).join(' ')}`);
   }
 }
 

@@ -138,10 +138,12 @@ def fake_job(job_id: str, *, state: JobState = JobState.done, levels_done: int |
 
 @dataclass
 class FakeJob:
-    """A job of the stand-in service: its `Job` and its files by route (`grid.exr`, `volume`)."""
+    """A job of the stand-in service: its `Job`, its files by route (`grid.exr`, `volume`) and any
+    response headers of a route (e.g. the volume's `x-volume-scale`, `x-volume-offset`)."""
 
     job: Job
     files: dict[str, bytes] = field(default_factory=dict)
+    headers: dict[str, dict[str, str]] = field(default_factory=dict)
 
 
 _WEB_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html", ".wasm": "application/wasm"}
@@ -160,10 +162,12 @@ class _Handler(BaseHTTPRequestHandler):
     def log_message(self, *args):  # keep test and benchmark output clean
         pass
 
-    def send(self, code: int, body: bytes, ctype: str):
+    def send(self, code: int, body: bytes, ctype: str, headers: dict[str, str] | None = None):
         self.send_response(code)
         self.send_header("Content-Type", ctype)
         self.send_header("Content-Length", str(len(body)))
+        for name, value in (headers or {}).items():
+            self.send_header(name, value)
         self.end_headers()
         self.wfile.write(body)
 
@@ -187,7 +191,7 @@ class _Handler(BaseHTTPRequestHandler):
                 return self.send(200, job.job.model_dump_json().encode(), "application/json")
             key = "/".join(parts[2:])
             if key in job.files:
-                return self.send(200, job.files[key], "application/octet-stream")
+                return self.send(200, job.files[key], "application/octet-stream", job.headers.get(key))
         return self.send(404, ErrorBody(detail="not found").model_dump_json().encode(), "application/json")
 
 

@@ -82,7 +82,7 @@ export class CoarseLevel {
     this.ready = false;
     this.busy = false;
     this.wanted = null;
-    this.sentIso = null;
+    this.lastIso = null; // the isovalue of the last extraction (none since the last request)
     this.nextId = 1;
     this.worker = new Worker(WORKER_URL, { type: 'module' });
     this.worker.onmessage = (e) => {
@@ -90,13 +90,13 @@ export class CoarseLevel {
       if (m.type === 'ready') {
         this.ready = true;
         this.dims = m.dims;
-        this.request(this.wanted);
+        this.#next();
       } else if (m.type === 'mesh') {
         this.busy = false;
         onMesh(m);
         this.worker.postMessage({ type: 'recycle', positions: m.positions, normals: m.normals, indices: m.indices },
           [m.positions.buffer, m.normals.buffer, m.indices.buffer]);
-        this.request(this.wanted);
+        this.#next();
       } else if (m.type === 'error') {
         this.busy = false;
         console.warn(`coarse level: ${m.message}`);
@@ -110,9 +110,14 @@ export class CoarseLevel {
   /** Extract `iso` once the worker is free (a later request replaces an earlier waiting one). */
   request(iso) {
     this.wanted = iso;
-    if (!this.ready || this.busy || iso === null || iso === this.sentIso) return;
+    this.lastIso = null;
+    this.#next();
+  }
+
+  #next() {
+    if (!this.ready || this.busy || this.wanted === null || this.wanted === this.lastIso) return;
     this.busy = true;
-    this.sentIso = iso;
-    this.worker.postMessage({ type: 'extract', iso, id: this.nextId++ });
+    this.lastIso = this.wanted;
+    this.worker.postMessage({ type: 'extract', iso: this.wanted, id: this.nextId++ });
   }
 }

@@ -195,7 +195,7 @@ function start(data, embed = null, running = null) {
   let wanted = iso;
   let nextId = 1;
   const isoWaiters = [];
-  const timing = { extractMs: null, uploadMs: null, roundTripMs: null };
+  const timing = { extractMs: null, uploadMs: null, roundTripMs: null, coarseMs: null };
   // On a GPU, where the volume fits a texture, the GPU makes the surface: the workers find only
   // the cut cells and the GPU makes their triangles ('cells': a round trip about 5x shorter than
   // positions and normals from one worker, docs/viewer.md). A renderer that rasterises on the
@@ -212,6 +212,7 @@ function start(data, embed = null, running = null) {
   let sliding = false;
   let restTimer = 0;
   const showCoarse = (m) => {
+    timing.coarseMs = m.ms;
     if (meshLevel === 'full' && meshIso === wanted) return;  // the full level is already there
     renderer.setLevelIsovalue(m.iso);
     renderer.setSurfaceParts([m], m.iso);
