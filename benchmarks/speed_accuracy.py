@@ -6,10 +6,11 @@ the grid file, shaded as the viewer does (`worker.shade`) and compared. Bake tim
 2 processes: isovalue choice + (sum of the level sets' illumination seconds) / 2 + assembly,
 taken from the level results' own timings so that cached re-runs report the same figures.
 
-    .venv/bin/python benchmarks/speed_accuracy.py [--quick] [--demos head,fluid,...]
+    .venv/bin/python benchmarks/speed_accuracy.py [--quick] [--demos head,fluid,...] [--out PREFIX]
 
 writes docs/speed_accuracy.png (error against time, log-log, Pareto front per panel) and
-docs/speed_accuracy.csv (one row per configuration and mode).
+docs/speed_accuracy.csv (one row per configuration and mode), or PREFIX.png / PREFIX.csv; the
+rows of demos not run this time are kept from the CSV already there.
 """
 from __future__ import annotations
 
@@ -215,6 +216,7 @@ def pareto(points: list[tuple[float, float]]) -> list[int]:
 
 
 DEFAULT_CONFIG = "uniform24 r64 s16 bracket k16"  # what BakeSettings() bakes
+FULL_SIZE = ("head", "folded")  # demos run at --head-size, the others at --size
 
 
 def chart(rows: list[dict], path: Path) -> None:
@@ -278,15 +280,17 @@ def chart(rows: list[dict], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--quick", action="store_true", help="small volumes, few configurations (minutes)")
-    ap.add_argument("--demos", default="head,fluid,neuron,pasta")
-    ap.add_argument("--head-size", type=int, default=100)
+    ap.add_argument("--demos", default="head,fluid,neuron,pasta,folded")
+    ap.add_argument("--head-size", type=int, default=100,
+                    help="size of the head and folded demos (the folded one's sulci close below 100)")
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set")
     ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
     ap.add_argument("--configs", default="", help="only these illumination configurations (comma list of names)")
     ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
-    ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"),
+                    help="path prefix of the CSV and the chart")
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
     if args.chart_only:
@@ -304,7 +308,7 @@ def main() -> None:
                          reference_stderr=float(r["reference_stderr"]))
                     for r in csv.DictReader(f) if r["demo"] not in demos]
     for name in demos:
-        size = (48 if args.quick else args.head_size) if name == "head" else (32 if args.quick else args.size)
+        size = (48 if args.quick else args.head_size) if name in FULL_SIZE else (32 if args.quick else args.size)
         light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
         if args.configs:
             light = {k: v for k, v in light.items() if k in args.configs.split(",")}

@@ -14,12 +14,17 @@ vectorised, and has level sets of rich shape over much of its value range:
 - ``pasta``: nuclear pasta in a neutron-star crust, nucleon density in fm^-3 over a box of
   160 fm: gnocchi (spheres, bcc) at the top, then spaghetti (hexagonal rods), a gyroid-like
   waffle network, and lasagna (slabs) at the bottom, blended smoothly, with defects.
+- ``folded``: a brain as folded as a T1 MRI at 2 mm, in mm, RAS+: scalp (bright), skull (dark),
+  CSF, a cortical ribbon of 3.5 mm folded by sulci of three depths (16, 9 and 4 mm) whose CSF
+  gaps are 2 mm wide (narrower than a cell of the default 64-point grid), an interhemispheric
+  fissure, white matter and two ventricles; partial-volume edges, mild Rician noise.
 - ``ct``: a clinical-size CT of head and neck in Hounsfield units (``service.ct_phantom``):
   512 x 512 x 600 samples of 0.7 x 0.7 x 0.8 mm at its default size, whole numbers within int16.
 
 The physical extent of each demo is fixed; ``size`` sets the number of samples per axis (and so
-the spacing), so a small ``size`` is a coarser view of the same object. The four paper demos are
-cubes of ``size``^3 samples; the CT has ``size`` samples along z and 512/600 of that along x and y.
+the spacing), so a small ``size`` is a coarser view of the same object (the folded demo's sulci
+close below about 100 samples). The four paper demos and ``folded`` are cubes of ``size``^3
+samples; the CT has ``size`` samples along z and 512/600 of that along x and y.
 """
 from __future__ import annotations
 
@@ -63,6 +68,8 @@ DEMOS: dict[str, DemoInfo] = {
                        "um", "signed distance to the membrane (um, positive inside)"),
     "pasta": DemoInfo("pasta", "astrophysics", "nuclear pasta: gnocchi, spaghetti, waffles, lasagna",
                       "fm", "nucleon density (1/fm^3)"),
+    "folded": DemoInfo("folded", "medicine", "T1-like brain folded finer than a grid cell: nested shells, narrow sulci",
+                       "mm", "T1-like intensity (0..255)"),
     "ct": DemoInfo("ct", "medicine", "CT-like head and neck: skull, brain, sinuses, jaw, spine, lungs' apices",
                    "mm", "Hounsfield units (air -1000, water 0, bone 300..1500)",
                    default_size=600, max_size=1024, file_dtype="int16"),
@@ -78,7 +85,7 @@ def make_demo(name: str, size: int | None = None, seed: int = 0) -> Volume:
     Parameters
     ----------
     name : str
-        One of `DEMO_NAMES`: 'head', 'fluid', 'neuron', 'pasta', 'ct'.
+        One of `DEMO_NAMES`: 'head', 'fluid', 'neuron', 'pasta', 'folded', 'ct'.
     size : int, optional
         Samples per axis (8..512; the CT: along z, 8..1024); default the demo's `default_size`.
         The physical extent is fixed, so spacing = extent / size.
@@ -102,7 +109,8 @@ def make_demo(name: str, size: int | None = None, seed: int = 0) -> Volume:
     if not (MIN_SIZE <= int(size) <= DEMOS[name].max_size):
         raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS[name].max_size}")
     rng = np.random.default_rng(seed)
-    builders = {"head": _head, "fluid": _fluid, "neuron": _neuron, "pasta": _pasta, "ct": make_ct}
+    builders = {"head": _head, "fluid": _fluid, "neuron": _neuron, "pasta": _pasta, "folded": _folded,
+                "ct": make_ct}
     return builders[name](int(size), rng)
 
 
@@ -185,6 +193,84 @@ def _head(size: int, rng: np.random.Generator) -> Volume:
     noise = rng.normal(0.0, 3.5, size=(2,) + t1.shape).astype(np.float32)
     t1 = np.sqrt((t1 + noise[0]) ** 2 + noise[1] ** 2)  # Rician magnitude noise
     origin = (float(coords[0]), float(coords[0]), float(coords[0]))
+    return Volume(values=t1.astype(np.float32), spacing=(sp, sp, sp), origin=origin)
+
+
+# ---------------------------------------------------------------------------------------------
+# folded: medicine, folded as finely as a T1 MRI of the brain at 2 mm
+# ---------------------------------------------------------------------------------------------
+# sulci: (frequency range on the unit sphere, depth mm, CSF gap mm): primary, secondary, tertiary
+_SULCI = (((12.0, 16.0), 20.0, 2.4), ((22.0, 28.0), 12.0, 2.0), ((36.0, 44.0), 6.0, 1.6))
+_RIBBON_MM = 3.5  # cortical thickness
+_T1 = {"scalp": 205.0, "skull": 22.0, "csf": 38.0, "grey": 118.0, "white": 170.0}
+
+
+def _sphere_waves_with_gradient(n_xyz: np.ndarray, rng, count: int, freq: tuple[float, float]):
+    """`_sphere_waves` (float32) and its gradient along the sphere (n, 3), per unit direction."""
+    k = rng.normal(size=(count, 3))
+    k = (k * (rng.uniform(*freq, size=count) / np.linalg.norm(k, axis=1))[:, None]).astype(np.float32)
+    phase = n_xyz @ k.T + rng.uniform(0, 2 * np.pi, size=count).astype(np.float32)
+    norm = np.float32(np.sqrt(count / 2))
+    grad = -(np.sin(phase) @ k) / norm
+    grad -= np.sum(grad * n_xyz, axis=1, keepdims=True) * n_xyz  # tangential part
+    return np.cos(phase).sum(axis=1) / norm, grad
+
+
+def _ellipsoid_radius(n_xyz: np.ndarray, axes: tuple[float, float, float]) -> np.ndarray:
+    """Radius (mm) along unit directions (..., 3) of an ellipsoid with semi-axes ``axes`` (mm, xyz)."""
+    return 1.0 / np.sqrt(sum((n_xyz[..., i] / a) ** 2 for i, a in enumerate(axes)))
+
+
+def _partial(phi_mm: np.ndarray, spacing: float) -> np.ndarray:
+    """Fraction of a voxel inside a surface at signed distance ``phi_mm`` (positive inside)."""
+    return np.clip(0.5 + phi_mm / spacing, 0.0, 1.0).astype(np.float32)
+
+
+def _folded(size: int, rng: np.random.Generator) -> Volume:
+    coords, sp = _axes(size, 200.0)  # 200 mm field of view, 2 mm voxels at size 100
+    z, y, x = _grid(coords)
+    z = z - 8.0
+    p = np.stack(np.broadcast_arrays(x, y, z), axis=-1).reshape(-1, 3).astype(np.float32)
+    r = np.linalg.norm(p, axis=1) + 1e-6
+    n = p / r[:, None]
+
+    # radial depth (mm) below the scalp's surface and below the brain's unfolded hull
+    depth_scalp = _ellipsoid_radius(n, (74.0, 92.0, 84.0)) - r
+    lump = _sphere_waves(n, rng, count=12, freq=(2.0, 4.0))
+    base = 12.0 * np.clip(-n[:, 2] - 0.6, 0.0, None)  # a flatter base
+    depth = _ellipsoid_radius(n, (74.0, 92.0, 84.0)) - 15.0 - 1.5 * (1.0 + np.tanh(lump)) - base - r
+
+    # the brain's signed distance (mm, > 0 inside): the hull less every sulcus, a slot of CSF
+    # along the zero line of a random field on the sphere, as deep as a second field allows
+    phi = depth.copy()
+    deepest = max(d for _, d, _ in _SULCI) + _RIBBON_MM + 2 * sp
+    band = np.flatnonzero((depth > -2 * sp) & (depth < deepest))
+    nb, rb, db = n[band], r[band], depth[band]
+    for freq, sulcus_depth, gap in _SULCI:
+        g, grad = _sphere_waves_with_gradient(nb, rng, count=24, freq=freq)
+        m = _sphere_waves(nb, rng, count=8, freq=(2.0, 4.0))
+        across = rb * g / np.maximum(np.linalg.norm(grad, axis=1), 0.3 * freq[0])  # mm to the zero line
+        reach = sulcus_depth * np.clip(0.8 + 0.5 * m, 0.2, 1.0)  # sulci end where m is low
+        phi[band] = np.minimum(phi[band], np.maximum(np.abs(across) - gap / 2, db - reach))
+    fissure = 40.0 * np.clip((n[:, 2] + 0.35) / 0.3, 0.0, 1.0)  # between the hemispheres, above the base
+    phi = np.minimum(phi, np.maximum(np.abs(p[:, 0]) - 1.2, depth - fissure))
+
+    # lateral ventricles: two bent ellipsoids either side of the midline (approximate distance)
+    bend = p[:, 2] - 10.0 - 0.006 * p[:, 1] ** 2
+    ventricle = np.maximum(*(5.0 * (1.0 - np.sqrt(((p[:, 0] - s * 9.0) / 5.0) ** 2 + (p[:, 1] / 28.0) ** 2
+                                                  + (bend / 6.0) ** 2)) for s in (-1.0, 1.0)))
+
+    # T1-like intensities with partial-volume edges, outside in (each layer over the last)
+    t1 = np.zeros(r.shape, np.float32)
+    for tissue, inside in (("scalp", depth_scalp), ("skull", depth_scalp - 5.0), ("csf", depth_scalp - 11.0),
+                           ("grey", phi), ("white", phi - _RIBBON_MM), ("csf", ventricle)):
+        f = _partial(inside, sp)
+        t1 += f * (_T1[tissue] - t1)
+    t1 = ndimage.gaussian_filter(t1.reshape((size,) * 3), sigma=0.5)
+    t1 *= 1.0 + 0.06 * x / 100.0 + 0.04 * z / 100.0  # a gentle coil bias field
+    noise = rng.normal(0.0, 2.5, size=(2,) + t1.shape).astype(np.float32)
+    t1 = np.sqrt((t1 + noise[0]) ** 2 + noise[1] ** 2)  # Rician magnitude noise
+    origin = (float(coords[0]),) * 3
     return Volume(values=t1.astype(np.float32), spacing=(sp, sp, sp), origin=origin)
 
 
