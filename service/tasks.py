@@ -140,7 +140,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     if idx == ASSEMBLE:
         results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
         assembled = assemble(volume, plan, results)
-        est = annotate(results, assembled)
+        est = annotate(volume, plan, results, assembled)
         write_bake(files.grid_exr, volume, plan, assembled)  # atomic (write_grid)
         seconds = time.perf_counter() - t0
         said = f"; estimated error {est.overall:.1%}" if est is not None else ""

@@ -66,14 +66,23 @@ def test_quadratic_light_gives_the_analytic_interpolation_error(setup):
     assert SHAPE == pytest.approx(math.sqrt(1 / 30) * 4)
 
 
-def test_pure_noise_is_subtracted(setup):
+def test_pure_noise_is_subtracted_leaving_the_models_own_noise(setup):
     volume, plan = setup
     sigma = 1.5  # 15 % of the total radiance per sample
-    est = estimate_bake_error(volume, plan, synthetic_results(plan, lambda c: 0.0 * c, stderr=sigma, seed=3))
-    raw = sigma / DIRECT
+    results = synthetic_results(plan, lambda c: 5.0 + 0.0 * c, stderr=sigma, n=2000, seed=3)
+    est = estimate_bake_error(volume, plan, results)
+    raw = sigma / (DIRECT + 5.0)
     assert np.nanmax(est.noise) == pytest.approx(raw, rel=0.01)
-    # what remains is the model's own noise (its fit averages ~30 samples), far below a sample's
-    assert est.overall < 0.25 * raw, f"noise-corrected estimate {est.overall:.4f} against sample noise {raw:.3f}"
+    # The truth: the model (fitted to noisy samples) against the noise-free light, at fresh points.
+    from illumgrid.worker.levelcubes import sample_level_cubes
+
+    model = level_cubes(volume, plan, results)
+    fresh = synthetic_results(plan, lambda c: 5.0 + 0.0 * c, seed=11)[0]
+    held_out = np.random.default_rng(12).uniform(plan.isovalues[0], plan.isovalues[-1], 40)
+    true = np.sqrt(np.mean([np.mean((sample_level_cubes(model, c, fresh.points, fresh.normals)[:, 1] - 5.0) ** 2)
+                            for c in held_out])) / (DIRECT + 5.0)
+    assert est.overall < 0.5 * raw, f"noise-corrected estimate {est.overall:.4f} against sample noise {raw:.3f}"
+    assert true / 1.5 < est.overall < 1.5 * true, f"estimate {est.overall:.4f}, the model's true error {true:.4f}"
 
 
 def test_leaving_levels_out_is_rebuilding_the_model_without_them(setup):

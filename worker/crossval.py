@@ -115,6 +115,14 @@ class ErrorEstimate:
                    floor=arr("floor"), loo=arr("loo"), loo_wide=arr("loo_wide"), noise=arr("noise"),
                    exponent=float(d["exponent"]), overall=float(d["overall"]))
 
+    def at(self, isovalue: float) -> float:
+        """The estimate at any isovalue: linear in value between the baked levels around it (the
+        end one's outside), as the viewer's readout shows it; levels without samples skipped."""
+        ok = np.isfinite(self.per_level)
+        if not ok.any():
+            return float("nan")
+        return float(np.interp(isovalue, self.isovalues[ok], self.per_level[ok]))
+
     def over(self, tolerance: float) -> np.ndarray:
         """Indices of the levels whose estimate exceeds `tolerance` (a fraction)."""
         return np.flatnonzero(np.nan_to_num(self.per_level, nan=0.0) > tolerance)
@@ -180,8 +188,38 @@ def level_error(result, predicted: np.ndarray) -> float:
     return float(np.dot(REC709, error_rgb) / max(np.sqrt(np.sum(luminance(total) ** 2)), 1e-300))
 
 
-def estimate_error(results, model: LevelCubes) -> ErrorEstimate:
+HOLDOUT = 8  # one sample in HOLDOUT is held out of its own level's model for the floor
+MIN_HELD = 8  # fewer held-out samples than this give no floor of their own
+
+
+def spatial_holdout(results) -> tuple[list, list]:
+    """Each level's samples split, one in `HOLDOUT` (drawn by a generator of the level's index)
+    held out: (the results to build the model from, the held-out results), by level."""
+    fit, held = [], []
+    for r in results:
+        test = np.random.default_rng([r.index, len(r.points), HOLDOUT]).random(len(r.points)) < 1.0 / HOLDOUT
+        part = lambda mask: dataclasses.replace(r, **{f: getattr(r, f)[mask] for f in _SAMPLE_ARRAYS})
+        fit.append(part(~test))
+        held.append(part(test))
+    return fit, held
+
+
+_SAMPLE_ARRAYS = ("points", "normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr")
+
+
+def estimate_error(results, model: LevelCubes, spatial: LevelCubes | None = None,
+                   held: list | None = None) -> ErrorEstimate:
     """The bake's error estimate (module docstring) from its level results and per-level model.
+
+    Parameters
+    ----------
+    results : sequence of LevelResult
+    model : LevelCubes
+        The model of all levels, as the viewer gets it.
+    spatial, held : LevelCubes and list of LevelResult, optional
+        The model built from the samples `spatial_holdout` keeps, and the ones it holds out: the
+        floor is then each level's error at samples its model did not see. Without them the
+        floor is the model at its own samples (biased low: the fit absorbs part of their noise).
 
     Raises
     ------
@@ -195,51 +233,72 @@ def estimate_error(results, model: LevelCubes) -> ErrorEstimate:
         raise CrossValidationError(f"the model has {iso.size} levels, the results {L} (or other isovalues)")
     # Levels without samples bracket nothing: index the present ones.
     present = [k for k in range(L) if len(results[k].points) and model.samples[k] > 0]
-    sub = [results[k] for k in present]
-    subm = LevelCubes(values=model.values[present], spec=model.spec, isovalues=iso[present],
-                      samples=model.samples[present]) if present else None
+    only = lambda m: LevelCubes(values=m.values[present], spec=m.spec, isovalues=iso[present],
+                                samples=m.samples[present])
+    sub, subm = [results[k] for k in present], only(model) if present else None
     err = {g: np.full(L, np.nan) for g in (0, 1, 2)}
     noise = np.full(L, np.nan)
     for j, k in enumerate(present):
         r = results[k]
-        for g in (0, 1, 2):
-            interior = g == 0 or (j - g >= 0 and j + g < len(present))
-            if interior:
+        for g in (1, 2):
+            if j - g >= 0 and j + g < len(present):
                 err[g][k] = level_error(r, predict_held_out(subm, sub, j, gap=g))
+        if spatial is None:
+            err[0][k] = level_error(r, predict_held_out(subm, sub, j, gap=0))
+        elif len(held[k].points) >= MIN_HELD:
+            err[0][k] = level_error(held[k], predict_held_out(spatial, held, k, gap=0))
         Y = luminance(np.asarray(r.emitted, np.float64) + r.direct + r.indirect)
         noise[k] = float(np.sqrt(np.sum(luminance_stderr(r.indirect_stderr) ** 2) / max(np.sum(Y * Y), 1e-300)))
-    floor, e1, e2 = err[0], err[1], err[2]
+    floor, e1, e2 = (_nearest_filled(err[g], present) for g in (0, 1, 2))
     v1 = np.maximum(e1 ** 2 - floor ** 2, 0.0)
     v2 = np.maximum(e2 ** 2 - floor ** 2, 0.0)
-    both = np.isfinite(v1) & np.isfinite(v2)
+    both = np.isfinite(err[1]) & np.isfinite(err[2])
     p = 2.0
     if both.sum() >= 3 and v1[both].sum() > 0 and v2[both].sum() > 0:
         p = float(np.clip(0.5 * math.log2(v2[both].sum() / v1[both].sum()), *EXPONENT_RANGE))
-    # End levels (no neighbour on one side) take the nearest interior level's value term.
-    interior = [k for k in present if np.isfinite(v1[k])]
-    for k in present:
-        if not np.isfinite(v1[k]) and interior:
-            v1[k] = v1[min(interior, key=lambda i: abs(i - k))]
     v1 = np.where(np.isfinite(v1), v1, 0.0)
+    f2 = np.where(np.isfinite(floor), floor, 0.0) ** 2
     per_level = np.full(L, np.nan)
-    per_level[present] = np.sqrt(floor[present] ** 2 + v1[present] * (2.0 ** -p * SHAPE) ** 2)
+    per_level[present] = np.sqrt(_smoothed(f2[present] + v1[present] * (2.0 ** -p * SHAPE) ** 2))
     overall = float("nan")
     if present:
         c = iso[present]
         span = np.diff(np.concatenate([[c[0]], 0.5 * (c[1:] + c[:-1]), [c[-1]]])) if len(c) > 1 else np.ones(1)
         span = span if span.sum() > 0 else np.ones(len(c))
         overall = float(np.sqrt(np.sum(span * per_level[present] ** 2) / np.sum(span)))
-    return ErrorEstimate(isovalues=iso, per_level=per_level, floor=floor, loo=e1, loo_wide=e2,
+    return ErrorEstimate(isovalues=iso, per_level=per_level, floor=err[0], loo=err[1], loo_wide=err[2],
                          noise=noise, exponent=p, overall=overall)
 
 
-def estimate_bake_error(volume, plan, results, model: LevelCubes | None = None) -> ErrorEstimate:
-    """`estimate_error` of a bake; the model is built as `assemble` builds it when not given
-    (``worker.bake.level_cubes``)."""
-    if model is None:
-        from illumgrid.worker.bake import level_cubes
+def _smoothed(e2: np.ndarray) -> np.ndarray:
+    """Squared errors of consecutive levels averaged with weights 1/4, 1/2, 1/4 (the ends with
+    their one neighbour): a noise-corrected figure is a small difference of large sums, and its
+    scatter from level to level is mostly that; the light itself changes little in one step."""
+    if len(e2) < 3:
+        return e2
+    padded = np.concatenate([e2[:1], e2, e2[-1:]])
+    return 0.25 * padded[:-2] + 0.5 * padded[1:-1] + 0.25 * padded[2:]
 
+
+def _nearest_filled(values: np.ndarray, present: list[int]) -> np.ndarray:
+    """`values` with the present levels that have none taken from the nearest present level
+    that has one (the end levels' leave-outs, levels too small for a floor of their own)."""
+    out = values.copy()
+    have = [k for k in present if np.isfinite(values[k])]
+    for k in present:
+        if not np.isfinite(out[k]) and have:
+            out[k] = values[min(have, key=lambda i: abs(i - k))]
+    return out
+
+
+def estimate_bake_error(volume, plan, results, model: LevelCubes | None = None) -> ErrorEstimate:
+    """`estimate_error` of a bake, with the spatial floor: the model (when not given) and the
+    hold-out model are built as `assemble` builds the model (``worker.bake.level_cubes``)."""
+    from illumgrid.worker.bake import level_cubes
+
+    if model is None:
         model = level_cubes(volume, plan, results)
     if model is None:
         raise CrossValidationError("the bake has no per-level model (grid.level_resolution 0)")
-    return estimate_error(results, model)
+    fit, held = spatial_holdout(sorted(results, key=lambda r: r.index))
+    return estimate_error(results, model, level_cubes(volume, plan, fit), held)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from illumgrid.worker.crossval import ErrorEstimate, estimate_error
+from illumgrid.worker.crossval import ErrorEstimate, estimate_bake_error
 
 PREVIEW_MIN_LEVELS = 8  # fewer level sets bake in one round: a preview would save nothing
 
@@ -45,12 +45,13 @@ def partial_bake(plan, results):
     return sub, [dataclasses.replace(r, index=i) for i, r in enumerate(results)]
 
 
-def annotate(results, assembled) -> ErrorEstimate | None:
-    """Put the bake's error estimate into `assembled.meta["error_estimate"]` (the grid file's
-    header takes it from there) and return it; None for a bake without per-level cubes."""
+def annotate(volume, plan, results, assembled) -> ErrorEstimate | None:
+    """Put the bake's error estimate (`worker.crossval.estimate_bake_error`) into
+    `assembled.meta["error_estimate"]` (the grid file's header takes it from there) and return
+    it; None for a bake without per-level cubes."""
     if assembled.levels is None:
         return None
-    est = estimate_error(results, assembled.levels)
+    est = estimate_bake_error(volume, plan, results, assembled.levels)
     assembled.meta["error_estimate"] = est.to_dict()
     return est
 
@@ -186,7 +187,7 @@ def bake_to_tolerance(volume, settings=None, *, tolerance: float | None = None, 
                                    settings=settings.model_copy(update={"isovalues": isovalues}) if r else settings)
         results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
         assembled = assemble(volume, plan, results)
-        est = annotate(results, assembled)
+        est = annotate(volume, plan, results, assembled)
         rays = sum(x.stats.get("rays", 0) for x in results)
         rounds.append({"round": r, "levels": len(values), "estimate": None if est is None else est.overall,
                        "rays": rays, "seconds": time.perf_counter() - t0})

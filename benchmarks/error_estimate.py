@@ -1,0 +1,109 @@
+"""The bake's own error estimate against the measured held-out error, on the four demos.
+
+For each demo at the sizes of `benchmarks/speed_accuracy.py`, the default bake (its level
+results cached under build/accuracy/levels, shared with that benchmark) gets its error estimate
+(`worker.crossval`), and the hybrid view's error is measured at the held-out isovalues against the
+traced references (cached under build/accuracy/references), exactly as speed_accuracy measures it.
+Prints both per isovalue and overall, and draws docs/error_estimate.png: estimated against
+measured, with the y = x and factor-1.5 lines.
+
+    .venv/bin/python benchmarks/error_estimate.py [--demos head,fluid,neuron,pasta] [--points 256]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROOT, light_plan
+from illumgrid.service.demos import make_demo
+from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
+from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
+from illumgrid.worker.crossval import estimate_error
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.shade import shade_level_set
+
+LIGHT = DEFAULT_CONFIG.rsplit(" bracket", 1)[0]  # "uniform24 r64 s16"
+
+
+def measure_demo(name: str, size: int, points: int, cache: Path, log) -> dict:
+    """Estimated and measured error of the default bake of one demo."""
+    volume = make_demo(name, size)
+    default_plan = plan_bake(volume, BakeSettings())
+    plan, canon = light_plan(volume, LIGHT_FULL[LIGHT])
+    results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
+    assembled = assemble(volume, plan, results)
+    est = estimate_error(results, assembled.levels)
+    lo, hi = default_plan.report["range"]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        f = Path(tmp) / "grid.exr"
+        write_bake(f, volume, plan, assembled)
+        gf = read_grid(f)
+        for c in held_out_isovalues(lo, hi):
+            ref = reference_level_set(volume, default_plan.scene, float(c), points=points,
+                                      cache_dir=cache / "references")
+            if ref is None:
+                continue
+            s = shade_level_set(gf, volume, ref.isovalue, "hybrid", direct_samples=256,
+                                rng=np.random.default_rng(2), vertex_index=ref.vertex_index)
+            measured = shading_error(s.radiance, ref, s.radiance_stderr).rms
+            rows.append((ref.isovalue, measured, est.at(ref.isovalue)))
+            log(f"  {name} c={ref.isovalue:<9.4g} measured {measured:6.2%}  estimated {rows[-1][2]:6.2%}")
+    measured_all = float(np.sqrt(np.mean([m ** 2 for _, m, _ in rows])))
+    log(f"  {name} overall: measured {measured_all:.2%} (RMS of the held-out isovalues), estimated "
+        f"{est.overall:.2%} (exponent {est.exponent:.2f})")
+    return {"name": name, "rows": rows, "measured": measured_all, "estimated": est.overall}
+
+
+def chart(demos: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=120)
+    top = 1.3 * max(max(max(m, e) for _, m, e in d["rows"]) for d in demos)
+    x = np.array([0.0, top])
+    ax.plot(x, x, "k-", lw=1, label="estimated = measured")
+    ax.plot(x, 1.5 * x, "k--", lw=0.8, label="factor 1.5")
+    ax.plot(x, x / 1.5, "k--", lw=0.8)
+    for d, colour in zip(demos, ("tab:blue", "tab:orange", "tab:green", "tab:red")):
+        m, e = np.array([r[1] for r in d["rows"]]), np.array([r[2] for r in d["rows"]])
+        ax.scatter(100 * m, 100 * e, s=22, color=colour, alpha=0.8, label=f"{d['name']} (held-out isovalues)")
+        ax.scatter(100 * d["measured"], 100 * d["estimated"], s=110, marker="*", color=colour,
+                   edgecolor="k", linewidth=0.6)
+    ax.plot(100 * x, 100 * x, alpha=0)  # axes in percent
+    ax.set_xlim(0, 100 * top)
+    ax.set_ylim(0, 100 * top)
+    ax.set_xlabel("measured held-out error, hybrid (% relative RMS luminance)")
+    ax.set_ylabel("the bake's own estimate (%)")
+    ax.set_title("Estimated against measured error (stars: overall)", fontsize=10)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--demos", default="head,fluid,neuron,pasta")
+    ap.add_argument("--head-size", type=int, default=100)
+    ap.add_argument("--size", type=int, default=48, help="size of the other demos")
+    ap.add_argument("--points", type=int, default=256, help="reference vertices per level set (the head: 1024)")
+    ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "error_estimate.png"))
+    args = ap.parse_args()
+    log = lambda s: print(s, flush=True)
+    log(f"load average {os.getloadavg()}")
+    demos = [measure_demo(n, args.head_size if n == "head" else args.size,
+                          1024 if n == "head" else args.points, Path(args.cache), log)
+             for n in args.demos.split(",")]
+    chart(demos, Path(args.out))
+    log(f"load average {os.getloadavg()}")
+
+
+if __name__ == "__main__":
+    main()
