@@ -3,14 +3,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from skimage.measure import marching_cubes
+from scipy import ndimage
+from skimage.measure import marching_cubes, mesh_surface_area
 
 from illumgrid.service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo
 from illumgrid.service.volumes import validate_volume
+from illumgrid.worker.accuracy import held_out_isovalues
+from illumgrid.worker.grid import grid_spec_for
+from illumgrid.worker.levelset import extract_level_set
 
 SIZE = 48
-EXTENT = {"head": 200.0, "fluid": (500 / 0.3) ** (1 / 3), "neuron": 150.0, "pasta": 160.0}
-CUBES = tuple(EXTENT)  # the paper's four disciplines, cubes of SIZE^3 samples
+EXTENT = {"head": 200.0, "fluid": (500 / 0.3) ** (1 / 3), "neuron": 150.0, "pasta": 160.0, "folded": 200.0}
+CUBES = tuple(EXTENT)  # the paper's four disciplines and the folded brain, cubes of SIZE^3 samples
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +32,7 @@ def faces_at(values: np.ndarray, fraction: float) -> int:
 def test_every_discipline_of_the_paper_has_a_demo():
     assert set(DEMO_NAMES) == set(CUBES) | {"ct"}
     assert {DEMOS[n].discipline for n in CUBES} == {"medicine", "chemistry", "biology", "astrophysics"}
+    assert DEMOS["folded"].discipline == "medicine"
 
 
 @pytest.mark.parametrize("name", CUBES)
@@ -97,6 +102,69 @@ def test_pasta_density_lies_between_gas_and_nuclear_matter(demos):
     assert 0.01 <= rho.min() and rho.max() <= 0.08
     top, bottom = rho[-8:], rho[:8]
     assert bottom.mean() > top.mean(), "the deeper layer (lasagna) should be denser than gnocchi"
+
+
+@pytest.fixture(scope="module")
+def at_100() -> dict:
+    """The folded demo and the head at their default size (the folded one's sulci need it)."""
+    return {name: make_demo(name, size=100, seed=0) for name in ("folded", "head")}
+
+
+def pial_isovalue(values: np.ndarray) -> float:
+    """The lower mid-range held-out isovalue of the benchmarks (35 % of the range): the folded
+    demo's CSF-grey boundary."""
+    return float(held_out_isovalues(float(values.min()), float(values.max()))[1])
+
+
+def test_folded_pial_surface_has_over_2_5_times_the_area_of_a_sphere_of_its_volume(at_100):
+    vol = at_100["folded"]
+    c, sp = pial_isovalue(vol.values), vol.spacing[0]
+    labels, _ = ndimage.label(vol.values > c)
+    brain = labels == labels[tuple(s // 2 for s in labels.shape)]  # the component at the centre
+    only = np.where(ndimage.binary_dilation(brain, iterations=2), vol.values, vol.values.min())
+    verts, faces, _, _ = marching_cubes(only, c, spacing=(sp,) * 3)
+    area, volume = mesh_surface_area(verts, faces), brain.sum() * sp**3
+    ratio = area / (36 * np.pi * volume**2) ** (1 / 3)
+    # measured: 3.7 (1.77e5 mm^2 around 9.8e5 mm^3); a human brain's pial surface is ~3.5 times
+    assert 0.6e6 < volume < 1.4e6 and ratio > 2.5, f"area {ratio:.2f} x a sphere's, volume {volume:.3g} mm^3"
+
+
+def opposite_facing_cells(vol) -> float:
+    """Fraction of the default grid's cells crossed by the pial level set that hold vertices whose
+    normals face opposite ways (n . n0 < -0.5 against the cell's first vertex): two sheets within
+    one cell."""
+    ls = extract_level_set(vol, pial_isovalue(vol.values))
+    spec = grid_spec_for(vol)  # the default grid: 64 points along the longest axis
+    (w, h, _), cell = spec.dims_xyz, np.floor((ls.vertices - spec.origin) / spec.spacing).astype(np.int64)
+    key = (cell[:, 2] * h + cell[:, 1]) * w + cell[:, 0]
+    order = np.argsort(key, kind="stable")
+    key, normals = key[order], ls.normals[order].astype(np.float64)
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    first = np.repeat(normals[start], np.diff(np.r_[start, key.size]), axis=0)
+    return float(np.mean(np.minimum.reduceat(np.sum(normals * first, axis=1), start) < -0.5))
+
+
+def test_folded_has_sheets_closer_than_a_cell_of_the_default_grid(at_100):
+    folded, head = (opposite_facing_cells(at_100[n]) for n in ("folded", "head"))
+    # measured: 7.6 % of the crossed cells against the head's 1.0 %
+    assert folded > 0.05 and folded > 4 * head, f"two sheets in {folded:.1%} of cells (head {head:.1%})"
+
+
+def test_folded_rays_from_the_centre_cross_nested_shells_with_t1_contrast(at_100):
+    vol = at_100["folded"]
+    t1, c = vol.values, pial_isovalue(vol.values)
+    k, j, i = np.round(vol.world_to_index(np.array([[0.0, 0.0, 8.0]]))[0]).astype(int)
+    rays = [t1[k, j, i:], t1[k, j, i::-1], t1[k, j:, i + 20], t1[k, j::-1, i + 20], t1[k:, j, i + 20]]
+    crossings = [int(np.count_nonzero(np.diff(np.sign(r - c)))) for r in rays]
+    # brain (pial surface), inside and outside of the scalp: at least three shells on every ray
+    assert min(crossings) >= 3, f"crossings of the level set {c:.0f} along five rays: {crossings}"
+    for r in rays:
+        scalp = np.flatnonzero(r > 175)[-1]  # the bright scalp, the last thing before the air
+        skull = int(np.argmin(r[scalp - 6:scalp])) + scalp - 6
+        assert r[scalp + 3:].max() < 25 and r[skull] < 40, f"air {r[scalp + 3:].max():.0f}, skull {r[skull]:.0f}"
+    white = np.median(t1[k - 3:k + 4, j - 3:j + 4, i + 12:i + 16])  # 24-32 mm right of the centre
+    ventricles = vol.sample_trilinear(np.array([[-9.0, 0.0, 18.0], [9.0, 0.0, 18.0]]))
+    assert white > 150 and ventricles.max() < 60, f"white matter {white:.0f}, ventricles {ventricles}"
 
 
 def test_ct_is_clinical_sized_int16_hounsfield_units_with_a_skull_around_soft_tissue():
