@@ -4,7 +4,8 @@
 Each bake runs in a child process of its own (`--one NAME SIZE`), so its memory and CPU time are
 its own. Per size it prints: samples, the extraction step, wall seconds of `bake()`, rays, cores
 busy on average (CPU seconds of the bake's process and its pool processes, `cpu_s`, over the wall time),
-peak RSS of the main process and of the largest pool process, the per-level stages summed over
+peak RSS of the main process and of the largest pool process (VmHWM: a pool process's
+`ru_maxrss` counts its parent's memory at the fork), the per-level stages summed over
 level sets (extraction, tracing, walls; CPU seconds in the pool), the longest level set, and the
 load average of the machine before and after (the machine may be shared: a load above the core
 count inflates the wall times; CPU seconds over 2 are what an idle 2-core machine would take). It
@@ -35,7 +36,7 @@ FIELDS = ("demo", "size", "voxels", "step", "levels", "seconds", "cpu_s", "mrays
 def one(name: str, size: int) -> dict:
     """Bake one demo in this process (2 pool processes) and return its figures."""
     from illumgrid.service.demos import make_demo
-    from illumgrid.worker.bake import bake
+    from illumgrid.worker.bake import bake, peak_rss_mb
 
     volume = make_demo(name, size=size)
     load_before = os.getloadavg()[0]
@@ -52,7 +53,7 @@ def one(name: str, size: int) -> dict:
         "step": "x".join(map(str, plan.extraction_step)), "levels": len(levels),
         "seconds": round(wall, 2), "cpu_s": round(cpu, 1), "mrays": round(assembled.meta["rays"] / 1e6, 2),
         "cores_busy": round(cpu / wall, 2),
-        "rss_main_mb": round(self1.ru_maxrss / 1024), "rss_pool_mb": round(pool.ru_maxrss / 1024),
+        "rss_main_mb": round(peak_rss_mb()), "rss_pool_mb": round(max(s["peak_rss_mb"] for s in levels)),
         "extract_s": round(sum(s["seconds_extract"] for s in levels), 2),
         "trace_s": round(sum(s["seconds_trace"] for s in levels), 2),
         "walls_s": round(sum(s["seconds_walls"] for s in levels), 2),

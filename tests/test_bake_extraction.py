@@ -49,7 +49,7 @@ def test_a_level_result_reports_each_stage_and_lies_on_the_coarse_surface():
     r = illuminate_level(volume, plan, k)
     s = r.stats
     assert s["extraction_step"] == [3, 3, 3] and s["points"] == len(r.points) > 0
-    assert s["vertices"] > s["points"] and s["faces"] > 0 and s["bricks_crossed"] > 0
+    assert s["vertices"] > s["points"] and s["faces"] > 0 and s["bricks_crossed"] > 0 and s["peak_rss_mb"] > 10
     stages = s["seconds_extract"] + s["seconds_trace"] + s["seconds_walls"]
     assert all(s[f"seconds_{x}"] >= 0 for x in ("extract", "trace", "walls")) and stages == pytest.approx(s["seconds"])
     centre = (np.asarray(volume.shape_xyz) - 1) / 2 * 0.25

@@ -269,6 +269,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         "seconds_walls": seconds - t_extract - t_trace,
         "seconds": seconds,
         "pid": os.getpid(),
+        "peak_rss_mb": peak_rss_mb(),
         "empty": level_set is None,
     }
     return LevelResult(
@@ -278,6 +279,18 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         wall_emitted=wall.emitted, wall_direct=wall.direct, wall_indirect=wall.indirect,
         stats=stats,
     )
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory so far, MiB (Linux's VmHWM: the process's own, unlike
+    ``ru_maxrss``, which a spawned process inherits from the parent it was forked from)."""
+    try:
+        with open("/proc/self/status") as fh:
+            return next(int(line.split()[1]) for line in fh if line.startswith("VmHWM")) / 1024.0
+    except (OSError, StopIteration, ValueError):
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def costliest_first(source: ExtractionVolume, plan: BakePlan, levels: list[int]) -> list[int]:
