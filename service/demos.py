@@ -14,10 +14,11 @@ vectorised, and has level sets of rich shape over much of its value range:
 - ``pasta``: nuclear pasta in a neutron-star crust, nucleon density in fm^-3 over a box of
   160 fm: gnocchi (spheres, bcc) at the top, then spaghetti (hexagonal rods), a gyroid-like
   waffle network, and lasagna (slabs) at the bottom, blended smoothly, with defects.
-- ``folded``: a brain as folded as a T1 MRI at 2 mm, in mm, RAS+: scalp (bright), skull (dark),
-  CSF, a cortical ribbon of 3.5 mm folded by sulci of three depths (16, 9 and 4 mm) whose CSF
-  gaps are 2 mm wide (narrower than a cell of the default 64-point grid), an interhemispheric
-  fissure, white matter and two ventricles; partial-volume edges, mild Rician noise.
+- ``folded``: a brain as folded as a T1 MRI at 2 mm, in mm, RAS+: a cortical ribbon of 3.5 mm
+  cut by sulci of three depths (up to 20, 12 and 6 mm) whose CSF gaps (1.6-2.4 mm) are
+  narrower than a cell of the default 64-point grid, an interhemispheric fissure, white matter
+  and two ventricles, within CSF, a dark skull and a bright scalp: nested shells, their top cut
+  away so that the light reaches the cortex; partial-volume edges, mild Rician noise.
 - ``ct``: a clinical-size CT of head and neck in Hounsfield units (``service.ct_phantom``):
   512 x 512 x 600 samples of 0.7 x 0.7 x 0.8 mm at its default size, whole numbers within int16.
 
@@ -68,7 +69,7 @@ DEMOS: dict[str, DemoInfo] = {
                        "um", "signed distance to the membrane (um, positive inside)"),
     "pasta": DemoInfo("pasta", "astrophysics", "nuclear pasta: gnocchi, spaghetti, waffles, lasagna",
                       "fm", "nucleon density (1/fm^3)"),
-    "folded": DemoInfo("folded", "medicine", "T1-like brain folded finer than a grid cell: nested shells, narrow sulci",
+    "folded": DemoInfo("folded", "medicine", "T1-like brain folded finer than a grid cell: narrow sulci, nested open shells",
                        "mm", "T1-like intensity (0..255)"),
     "ct": DemoInfo("ct", "medicine", "CT-like head and neck: skull, brain, sinuses, jaw, spine, lungs' apices",
                    "mm", "Hounsfield units (air -1000, water 0, bone 300..1500)",
@@ -202,6 +203,7 @@ def _head(size: int, rng: np.random.Generator) -> Volume:
 # sulci: (frequency range on the unit sphere, depth mm, CSF gap mm): primary, secondary, tertiary
 _SULCI = (((12.0, 16.0), 20.0, 2.4), ((22.0, 28.0), 12.0, 2.0), ((36.0, 44.0), 6.0, 1.6))
 _RIBBON_MM = 3.5  # cortical thickness
+_CUT_MM = 25.0  # scalp, skull and CSF end at this height (z above the head's centre)
 _T1 = {"scalp": 205.0, "skull": 22.0, "csf": 38.0, "grey": 118.0, "white": 170.0}
 
 
@@ -262,8 +264,12 @@ def _folded(size: int, rng: np.random.Generator) -> Volume:
 
     # T1-like intensities with partial-volume edges, outside in (each layer over the last)
     t1 = np.zeros(r.shape, np.float32)
-    for tissue, inside in (("scalp", depth_scalp), ("skull", depth_scalp - 5.0), ("csf", depth_scalp - 11.0),
-                           ("grey", phi), ("white", phi - _RIBBON_MM), ("csf", ventricle)):
+    # the calvaria is cut away above z = 25 mm: a closed scalp would leave every shell within it
+    # in the dark, as an MRI's does not (and a skull-stripped one has none)
+    below = _CUT_MM - p[:, 2]
+    for tissue, inside in (("scalp", np.minimum(depth_scalp, below)), ("skull", np.minimum(depth_scalp - 5.0, below)),
+                           ("csf", np.minimum(depth_scalp - 11.0, below)), ("grey", phi),
+                           ("white", phi - _RIBBON_MM), ("csf", ventricle)):
         f = _partial(inside, sp)
         t1 += f * (_T1[tissue] - t1)
     t1 = ndimage.gaussian_filter(t1.reshape((size,) * 3), sigma=0.5)
