@@ -125,7 +125,7 @@ def test_folded_pial_surface_has_over_2_5_times_the_area_of_a_sphere_of_its_volu
     verts, faces, _, _ = marching_cubes(only, c, spacing=(sp,) * 3)
     area, volume = mesh_surface_area(verts, faces), brain.sum() * sp**3
     ratio = area / (36 * np.pi * volume**2) ** (1 / 3)
-    # measured: 3.7 (1.77e5 mm^2 around 9.8e5 mm^3); a human brain's pial surface is ~3.5 times
+    # measured: 3.6 (1.71e5 mm^2 around 9.6e5 mm^3); a human brain's pial surface is ~3.5 times
     assert 0.6e6 < volume < 1.4e6 and ratio > 2.5, f"area {ratio:.2f} x a sphere's, volume {volume:.3g} mm^3"
 
 
@@ -154,14 +154,17 @@ def test_folded_rays_from_the_centre_cross_nested_shells_with_t1_contrast(at_100
     vol = at_100["folded"]
     t1, c = vol.values, pial_isovalue(vol.values)
     k, j, i = np.round(vol.world_to_index(np.array([[0.0, 0.0, 8.0]]))[0]).astype(int)
-    rays = [t1[k, j, i:], t1[k, j, i::-1], t1[k, j:, i + 20], t1[k, j::-1, i + 20], t1[k:, j, i + 20]]
-    crossings = [int(np.count_nonzero(np.diff(np.sign(r - c)))) for r in rays]
+    sideways = [t1[k, j, i:], t1[k, j, i::-1], t1[k, j:, i + 20], t1[k, j::-1, i + 20]]
+    crossings = [int(np.count_nonzero(np.diff(np.sign(r - c)))) for r in sideways]
     # brain (pial surface), inside and outside of the scalp: at least three shells on every ray
-    assert min(crossings) >= 3, f"crossings of the level set {c:.0f} along five rays: {crossings}"
-    for r in rays:
+    assert min(crossings) >= 3, f"crossings of the level set {c:.0f} along four rays: {crossings}"
+    for r in sideways:
         scalp = np.flatnonzero(r > 175)[-1]  # the bright scalp, the last thing before the air
         skull = int(np.argmin(r[scalp - 6:scalp])) + scalp - 6
         assert r[scalp + 3:].max() < 25 and r[skull] < 40, f"air {r[scalp + 3:].max():.0f}, skull {r[skull]:.0f}"
+    up = t1[k:, j, i + 8]  # 16 mm right of the fissure; the top is cut away: the cortex meets the air
+    top = np.flatnonzero(up > c)[-1]
+    assert top < len(up) - 5 and up[top + 4:].max() < 25, f"above the brain: {up[top:].round()}"
     white = np.median(t1[k - 3:k + 4, j - 3:j + 4, i + 12:i + 16])  # 24-32 mm right of the centre
     ventricles = vol.sample_trilinear(np.array([[-9.0, 0.0, 18.0], [9.0, 0.0, 18.0]]))
     assert white > 150 and ventricles.max() < 60, f"white matter {white:.0f}, ventricles {ventricles}"
