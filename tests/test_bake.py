@@ -5,7 +5,8 @@ import sys
 import numpy as np
 import pytest
 
-from illumgrid.worker.bake import BakeError, BakeSettings, LevelResult, bake, plan_bake, render_level_set, write_bake
+from illumgrid.worker.bake import (BakeError, BakeSettings, LevelResult, assemble, bake, illuminate_level, plan_bake,
+                                   render_level_set, write_bake)
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
 
@@ -63,12 +64,26 @@ def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked,
     other = plan_bake(volume, BakeSettings.model_validate({**SMALL.model_dump(), "grid": {
         **SMALL.grid.model_dump(), "level_resolution": SMALL.grid.level_resolution + 1}}))
     assert other.hash != plan.hash and other.light_hash == plan.light_hash
+    smoother = plan_bake(volume, SMALL.model_copy(update={"wall_smoothing": 2.0}))
+    assert smoother.hash != plan.hash and smoother.light_hash == plan.light_hash, "the walls' smoothing is assembly"
     # A cached level set is reused, not recomputed: poison one and see it come back.
     r = LevelResult.load(cached[0])
     poisoned = LevelResult(**{**r.__dict__, "indirect": r.indirect + 7.0})
     poisoned.save(cached[0])
     _, resumed = bake(volume, SMALL, processes=1, cache_dir=tmp_path)
     assert resumed.grid.indirect[..., :3].max() > assembled.grid.indirect[..., :3].max() + 1.0
+
+
+def test_walls_smooth_only_their_indirect_light(baked):
+    volume, plan, assembled = baked
+    raw = assemble(volume, plan_bake(volume, SMALL.model_copy(update={"wall_smoothing": 0.0})),
+                   [illuminate_level(volume, plan, k) for k in range(len(plan.isovalues))])
+    w, w0 = assembled.walls, raw.walls
+    assert not np.allclose(w.indirect, w0.indirect), "wall_smoothing 1 changed nothing"
+    # the direct light keeps its shadows: total - indirect is the same with and without smoothing
+    np.testing.assert_allclose(w.total - w.indirect, w0.total - w0.indirect, atol=1e-5)
+    # the smoothing spreads noise, it does not add or remove light on a wall (up to its edges)
+    assert abs(w.indirect.mean() / w0.indirect.mean() - 1) < 0.05
 
 
 def test_a_range_without_level_sets_is_refused_by_name():

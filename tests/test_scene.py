@@ -6,8 +6,8 @@ import pytest
 from pydantic import ValidationError
 
 from illumgrid.worker.rays import RayScene, offset
-from illumgrid.worker.scene import (EmitterSettings, Scene, SceneSettings, build_scene, closed_box_triangles,
-                          scene_geometry, wall_points)
+from illumgrid.worker.scene import (EmitterSettings, Scene, SceneError, SceneSettings, build_scene,
+                          closed_box_triangles, scene_geometry, smooth_walls, wall_points)
 
 LO, HI = np.array([10.0, -5.0, 2.0]), np.array([110.0, 75.0, 62.0])
 AXES = ["+x", "-x", "+y", "-y", "+z", "-z"]
@@ -163,3 +163,25 @@ def test_offset_moves_origins_to_the_side_rays_leave_towards():
     n = np.array([[0.0, 0, 1], [0.0, 0, 1]])
     d = np.array([[0.0, 0, 1], [0.0, 0, -1]])
     assert np.allclose(offset(p, n, 0.1, d)[:, 2], [0.1, -0.1])
+
+
+def test_smooth_walls_averages_noise_within_each_wall_and_level_only():
+    res, r1 = 16, 17
+    rng = np.random.default_rng(0)
+    noise = 1.0 + 0.1 * rng.standard_normal((3, 5 * r1 * r1, 3))
+    smooth = smooth_walls(noise, res, 1.0)
+    inner = np.zeros((5, r1, r1), bool)
+    inner[:, 3:-3, 3:-3] = True
+    inner = inner.ravel()
+    # a 2D Gaussian of sigma 1 cell leaves 1 / (2 sqrt(pi)) of white noise's spread
+    ratio = (smooth[:, inner] - 1).std() / (noise[:, inner] - 1).std()
+    assert 0.2 < ratio < 0.36, f"noise spread kept: {ratio:.2f}, expected ~0.28"
+    assert np.allclose(smooth_walls(np.full((2, 5 * r1 * r1, 3), 2.5), res, 1.0), 2.5), "a constant moves"
+    spike = np.zeros((2, 5 * r1 * r1, 1))
+    spike[1, 2 * r1 * r1 + 8 * r1 + 8] = 1.0  # the middle of wall 2, level 1
+    out = smooth_walls(spike, res, 1.0).reshape(2, 5, r1, r1)
+    assert out[0].max() == 0 and np.delete(out[1], 2, axis=0).max() == 0, "light crossed to another level or wall"
+    assert abs(out[1, 2].sum() - 1) < 1e-9, "the wall's light is not conserved"
+    assert np.array_equal(smooth_walls(noise, res, 0.0), noise)
+    with pytest.raises(SceneError):
+        smooth_walls(noise[:, :-1], res, 1.0)

@@ -26,7 +26,7 @@ from illumgrid.worker.levelcubes import LevelCubes, splat_level_cubes
 from illumgrid.worker.levelset import (ExtractionVolume, extract_level_set, extraction_step,
                                        representative_points)
 from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
-from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, wall_points
+from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, smooth_walls, wall_points
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.volume import Volume
@@ -69,6 +69,8 @@ class BakeSettings(BaseModel):
     grid: GridSettings = Field(default_factory=GridSettings)
     wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
     wall_samples: int = Field(256, ge=1, le=1 << 16, description="paths per wall vertex and level set")
+    wall_smoothing: float = Field(1.0, ge=0, le=8, description="width (sigma, in cells of the wall mesh) of the "
+                                  "Gaussian that smooths each wall's indirect light per level set; 0: none")
     seed: int = Field(0, ge=0, description="seed of every random generator of the bake")
 
 
@@ -103,12 +105,12 @@ class BakePlan:
     @property
     def light_hash(self) -> str:
         """The hash of what the level results depend on: the plan's, less the per-level cubes'
-        resolution (an assembly setting); names the level results' cache folder."""
+        resolution and the walls' smoothing (assembly settings); names the level results' cache folder."""
         h = hashlib.sha256()
         h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
         self._hash_extraction(h)
         h.update(self.volume_hash.encode())
-        h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}}).encode())
+        h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}, "wall_smoothing": True}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
         return h.hexdigest()[:32]
 
@@ -338,9 +340,13 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
                             spec=plan.grid)
     levels = level_cubes(volume, plan, results)
     wm = wall_points(plan.scene, plan.settings.wall_resolution)
+    # the walls' indirect light is smooth and its samples noisy (256 paths: ~8 % per vertex)
+    wall_indirect = smooth_walls(np.stack([r.wall_indirect for r in results]), plan.settings.wall_resolution,
+                                 plan.settings.wall_smoothing)
     walls = WallSamples(vertices=wm.vertices, normals=wm.normals, albedo=wm.albedo, faces=wm.faces,
-                        total=np.stack([r.wall_total for r in results]).astype(np.float32),
-                        indirect=np.stack([r.wall_indirect for r in results]).astype(np.float32))
+                        total=(np.stack([r.wall_emitted + r.wall_direct for r in results]) + wall_indirect
+                               ).astype(np.float32),
+                        indirect=wall_indirect.astype(np.float32))
     seconds_grid = time.perf_counter() - t0
     meta = {
         "hash": plan.hash,

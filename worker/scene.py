@@ -14,6 +14,7 @@ from functools import cached_property
 from typing import Literal
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 RGB = tuple[float, float, float]
@@ -550,3 +551,34 @@ def wall_points(scene: Scene, resolution: int = 16) -> WallMesh:
     cat = lambda x, t: np.ascontiguousarray(np.concatenate(x), dtype=t)
     return WallMesh(cat(verts, np.float32), cat(points, np.float32), cat(faces, np.int32), cat(normals, np.float32),
                     cat(albedo, np.float32), cat(wall, np.int32), tuple(w.name for w in scene.walls))
+
+
+def smooth_walls(values: np.ndarray, resolution: int, sigma_cells: float) -> np.ndarray:
+    """Each wall's vertex values smoothed by a Gaussian of `sigma_cells` cells of its mesh.
+
+    Parameters
+    ----------
+    values : ndarray, shape (..., 5 * (resolution + 1)^2, C)
+        Per-vertex values laid out as `wall_points` lays out the vertices (wall-major, then the
+        wall's u index, then v); leading axes (e.g. level sets) are kept apart.
+    resolution : int
+        Cells per wall edge of the mesh.
+    sigma_cells : float
+        Gaussian width in cells; 0 returns the values unchanged. At a wall's edges the filter
+        repeats the edge vertices (no light from the neighbouring wall's plane).
+
+    Returns
+    -------
+    ndarray, float64, same shape as `values`
+    """
+    values = np.asarray(values, np.float64)
+    if sigma_cells <= 0:
+        return values
+    r1 = resolution + 1
+    lead, channels = values.shape[:-2], values.shape[-1]
+    if values.shape[-2] != 5 * r1 * r1:
+        raise SceneError(f"{values.shape[-2]} wall values do not fit five {r1} x {r1} vertex grids")
+    grids = values.reshape(lead + (5, r1, r1, channels))
+    sigma = (0,) * (len(lead) + 1) + (sigma_cells, sigma_cells, 0)
+    return gaussian_filter(grids, sigma, mode="nearest").reshape(values.shape)
+
