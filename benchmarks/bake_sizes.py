@@ -96,7 +96,7 @@ def draw(rows: list[dict], path: Path) -> None:
             ax.loglog([r["voxels"]], [float(r[key]) * scale], "s", color=colour, markeredgecolor="k",
                       label=f"CT 512x512x600, {label}")
     for r in head + ct:
-        ax.annotate(f"{r['demo']} {r['size']}, step {r['step']}", (r["voxels"], float(r["seconds"])),
+        ax.annotate(f"{r['demo']} {int(r['size'])}, step {r['step']}", (r["voxels"], float(r["seconds"])),
                     textcoords="offset points", xytext=(6, 4), fontsize=7)
     loads = [float(r["load_before"]) for r in rows] + [float(r["load_after"]) for r in rows]
     ax.set_xlabel("volume samples")
@@ -124,7 +124,7 @@ def main() -> None:
         return
     if args.replot:
         with open(args.csv) as fh:
-            rows = [{k: (int(v) if k in ("size", "voxels") else v) for k, v in r.items()} for r in csv.DictReader(fh)]
+            rows = [{k: (v if k in ("demo", "step") else float(v)) for k, v in r.items()} for r in csv.DictReader(fh)]
         draw(rows, Path(args.png))
         print(f"wrote {args.png}")
         return
