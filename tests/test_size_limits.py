@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import httpx
+import pytest
 
 from illumgrid.service.cli import build_parser
 from illumgrid.service.client import wait_healthy
@@ -43,8 +44,9 @@ def test_serve_max_voxels_refuses_larger_volumes_with_413_and_takes_the_rest(tmp
         proc.wait(15)
 
 
-def test_serve_max_voxels_must_be_a_positive_whole_number():
-    for bad in ("0", "many"):
-        run = subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "serve", "--max-voxels", bad],
-                             capture_output=True, text=True, timeout=60)
-        assert run.returncode == 2 and "--max-voxels" in run.stderr and "Traceback" not in run.stderr, run.stderr
+@pytest.mark.parametrize("bad", ["0", "many"])
+def test_serve_max_voxels_must_be_a_positive_whole_number(bad, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["serve", "--max-voxels", bad])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and "argument --max-voxels" in err and "Traceback" not in err, err
