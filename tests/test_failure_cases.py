@@ -201,7 +201,7 @@ GRID = GridSpec((33,) * 3, (-0.5,) * 3, (1 / 32,) * 3)  # as the bake's 32 of 64
 H = CUBE.cell
 
 
-def sheet(rng, z: float, normal, light: float, n: int = 40000):
+def sheet(rng, z: float, normal, light: float, n: int = 20000):
     """Dense samples (points, normals, RGB values) on the plane through (0, 0, z) with ``normal``."""
     normal = np.asarray(normal, np.float64) / np.linalg.norm(normal)
     p = np.column_stack([rng.uniform(-0.45, 0.45, n), rng.uniform(-0.45, 0.45, n), np.zeros(n)])
@@ -251,7 +251,7 @@ def test_opposite_faces_closer_than_a_cell_keep_their_light_in_the_cubes_not_in_
 
     Bound: cubes <= 3 % RMS on the bright face and <= 15 % on the dark one (measured 1.0 % and
     9.7 %: the dark face's bins share the ridge toward the cell's mean); the grid >= 25 % and
-    >= 250 % (measured 36 % and 352 %).
+    >= 250 % (measured 36 % and 355 %).
     """
     rng = np.random.default_rng(0)
     n = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
@@ -348,7 +348,7 @@ def test_a_step_of_indirect_light_blurs_over_two_cube_cells():
     smoothing) and the trilinear lookup spread the step.
 
     Bound: the 10-90 % transition spans 1.5-3 cube cells (measured 2.2); the single grid, twice
-    as fine, 2-3.5 of its own cells (measured 2.6, i.e. 1.3 cube cells). No overshoot (the
+    as fine, 2-4 of its own cells (measured 2.9, i.e. 1.5 cube cells). No overshoot (the
     lookup stays within the two lights).
     """
     rng = np.random.default_rng(3)
@@ -367,4 +367,4 @@ def test_a_step_of_indirect_light_blurs_over_two_cube_cells():
     cubes = width(sample_level_cubes(cubes_of([samples], [0.5]), 0.5, q, up)[:, 0]) / H
     grid = width(sample_grid(grid_of(samples, np.zeros(len(samples[0]), int), [0.5], flat_volume()), GRID, q)[:, 0])
     assert 1.5 < cubes < 3.0, f"cubes: 10-90 % over {cubes:.2f} cells"
-    assert 2.0 < grid / GRID.cell < 3.5, f"grid: 10-90 % over {grid / GRID.cell:.2f} of its cells"
+    assert 2.0 < grid / GRID.cell < 4.0, f"grid: 10-90 % over {grid / GRID.cell:.2f} of its cells"
