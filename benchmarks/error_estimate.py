@@ -7,7 +7,11 @@ traced references (cached under build/accuracy/references), exactly as speed_acc
 Prints both per isovalue and overall, and draws docs/error_estimate.png: estimated against
 measured, with the y = x and factor-1.5 lines.
 
-    .venv/bin/python benchmarks/error_estimate.py [--demos head,fluid,neuron,pasta] [--points 256]
+    .venv/bin/python -m benchmarks.error_estimate [--demos head,fluid,neuron,pasta] [--points 256]
+                                                  [--tolerance 5% --budget 600s]
+
+With --tolerance, each demo is also baked to that tolerance (`worker.rounds.bake_to_tolerance`,
+from the default bake's level sets) and its measured error shown as its own point.
 """
 from __future__ import annotations
 
@@ -22,41 +26,59 @@ from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROO
 from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
-from illumgrid.worker.crossval import estimate_error
+from illumgrid.worker.crossval import estimate_bake_error
 from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.rounds import Budget, bake_to_tolerance, parse_tolerance
 from illumgrid.worker.shade import shade_level_set
 
 LIGHT = DEFAULT_CONFIG.rsplit(" bracket", 1)[0]  # "uniform24 r64 s16"
 
 
-def measure_demo(name: str, size: int, points: int, cache: Path, log) -> dict:
-    """Estimated and measured error of the default bake of one demo."""
+def held_out_errors(volume, scene, plan, assembled, isovalues, points: int, cache: Path) -> list[tuple[float, float]]:
+    """(isovalue, measured hybrid error) at the held-out isovalues, as speed_accuracy measures it."""
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        f = Path(tmp) / "grid.exr"
+        write_bake(f, volume, plan, assembled)
+        gf = read_grid(f)
+        for c in isovalues:
+            ref = reference_level_set(volume, scene, float(c), points=points, cache_dir=cache / "references")
+            if ref is None:
+                continue
+            s = shade_level_set(gf, volume, ref.isovalue, "hybrid", direct_samples=256,
+                                rng=np.random.default_rng(2), vertex_index=ref.vertex_index)
+            out.append((ref.isovalue, shading_error(s.radiance, ref, s.radiance_stderr).rms))
+    return out
+
+
+def measure_demo(name: str, size: int, points: int, cache: Path, log, tolerance: float | None = None,
+                 budget: Budget = Budget()) -> dict:
+    """Estimated and measured error of the default bake of one demo (and of a bake to `tolerance`)."""
     volume = make_demo(name, size)
     default_plan = plan_bake(volume, BakeSettings())
     plan, canon = light_plan(volume, LIGHT_FULL[LIGHT])
     results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
     assembled = assemble(volume, plan, results)
-    est = estimate_error(results, assembled.levels)
-    lo, hi = default_plan.report["range"]
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        f = Path(tmp) / "grid.exr"
-        write_bake(f, volume, plan, assembled)
-        gf = read_grid(f)
-        for c in held_out_isovalues(lo, hi):
-            ref = reference_level_set(volume, default_plan.scene, float(c), points=points,
-                                      cache_dir=cache / "references")
-            if ref is None:
-                continue
-            s = shade_level_set(gf, volume, ref.isovalue, "hybrid", direct_samples=256,
-                                rng=np.random.default_rng(2), vertex_index=ref.vertex_index)
-            measured = shading_error(s.radiance, ref, s.radiance_stderr).rms
-            rows.append((ref.isovalue, measured, est.at(ref.isovalue)))
-            log(f"  {name} c={ref.isovalue:<9.4g} measured {measured:6.2%}  estimated {rows[-1][2]:6.2%}")
-    measured_all = float(np.sqrt(np.mean([m ** 2 for _, m, _ in rows])))
-    log(f"  {name} overall: measured {measured_all:.2%} (RMS of the held-out isovalues), estimated "
+    est = estimate_bake_error(volume, plan, results, assembled.levels)
+    held = held_out_isovalues(*default_plan.report["range"])
+    measured = held_out_errors(volume, default_plan.scene, plan, assembled, held, points, cache)
+    rows = [(c, m, est.at(c)) for c, m in measured]
+    for c, m, e in rows:
+        log(f"  {name} c={c:<9.4g} measured {m:6.2%}  estimated {e:6.2%}")
+    rms = lambda xs: float(np.sqrt(np.mean(np.square(xs))))
+    out = {"name": name, "rows": rows, "measured": rms([m for _, m, _ in rows]), "estimated": est.overall}
+    log(f"  {name} overall: measured {out['measured']:.2%} (RMS of the held-out isovalues), estimated "
         f"{est.overall:.2%} (exponent {est.exponent:.2f})")
-    return {"name": name, "rows": rows, "measured": measured_all, "estimated": est.overall}
+    if tolerance is not None:
+        t = bake_to_tolerance(volume, canon.settings, tolerance=tolerance, budget=budget, processes=PROCESSES,
+                              cache_dir=cache / "levels")
+        m = rms([e for _, e in held_out_errors(volume, default_plan.scene, t.plan, t.assembled, held, points, cache)])
+        out["tolerance"] = {"measured": m, "estimated": t.estimate.overall, "stopped": t.stopped,
+                            "levels": len(t.plan.isovalues), "rays": t.rounds[-1]["rays"]}
+        log(f"  {name} to {tolerance:.1%}: {t.stopped} after {len(t.rounds)} rounds, {len(t.plan.isovalues)} level sets,"
+            f" {t.rounds[-1]['rays'] / 1e6:.0f} M rays: estimated {t.estimate.overall:.2%}, measured {m:.2%}"
+            f" ({'meets' if m <= tolerance else 'misses'} it)")
+    return out
 
 
 def chart(demos: list[dict], path: Path) -> None:
@@ -67,6 +89,7 @@ def chart(demos: list[dict], path: Path) -> None:
 
     fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=120)
     top = 1.3 * max(max(max(m, e) for _, m, e in d["rows"]) for d in demos)
+    top = max([top] + [1.2 * max(d["tolerance"]["measured"], d["tolerance"]["estimated"]) for d in demos if "tolerance" in d])
     x = np.array([0.0, top])
     ax.plot(x, x, "k-", lw=1, label="estimated = measured")
     ax.plot(x, 1.5 * x, "k--", lw=0.8, label="factor 1.5")
@@ -76,12 +99,16 @@ def chart(demos: list[dict], path: Path) -> None:
         ax.scatter(100 * m, 100 * e, s=22, color=colour, alpha=0.8, label=f"{d['name']} (held-out isovalues)")
         ax.scatter(100 * d["measured"], 100 * d["estimated"], s=110, marker="*", color=colour,
                    edgecolor="k", linewidth=0.6)
+        if "tolerance" in d:
+            t = d["tolerance"]
+            ax.scatter(100 * t["measured"], 100 * t["estimated"], s=60, marker="^", color=colour,
+                       edgecolor="k", linewidth=0.6)
     ax.plot(100 * x, 100 * x, alpha=0)  # axes in percent
     ax.set_xlim(0, 100 * top)
     ax.set_ylim(0, 100 * top)
     ax.set_xlabel("measured held-out error, hybrid (% relative RMS luminance)")
     ax.set_ylabel("the bake's own estimate (%)")
-    ax.set_title("Estimated against measured error (stars: overall)", fontsize=10)
+    ax.set_title("Estimated against measured error (stars: overall;\ntriangles: baked to the tolerance)", fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
@@ -93,13 +120,17 @@ def main() -> None:
     ap.add_argument("--head-size", type=int, default=100)
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set (the head: 1024)")
+    ap.add_argument("--tolerance", help="also bake each demo to this tolerance (e.g. 5%%) and measure it")
+    ap.add_argument("--budget", help="of each bake to the tolerance (seconds or rays, as `illumgrid bake`)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "error_estimate.png"))
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
     log(f"load average {os.getloadavg()}")
+    tolerance = parse_tolerance(args.tolerance) if args.tolerance else None
     demos = [measure_demo(n, args.head_size if n == "head" else args.size,
-                          1024 if n == "head" else args.points, Path(args.cache), log)
+                          1024 if n == "head" else args.points, Path(args.cache), log, tolerance,
+                          Budget.parse(args.budget))
              for n in args.demos.split(",")]
     chart(demos, Path(args.out))
     log(f"load average {os.getloadavg()}")

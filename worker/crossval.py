@@ -192,12 +192,19 @@ HOLDOUT = 8  # one sample in HOLDOUT is held out of its own level's model for th
 MIN_HELD = 8  # fewer held-out samples than this give no floor of their own
 
 
-def spatial_holdout(results) -> tuple[list, list]:
+def spatial_holdout(results, stride: int = 1) -> tuple[list, list]:
     """Each level's samples split, one in `HOLDOUT` (drawn by a generator of the level's index)
-    held out: (the results to build the model from, the held-out results), by level."""
+    held out: (the results to build the model from, the held-out results), by level; with
+    `stride` > 1 only every stride-th level is split, the others get no samples in either (their
+    floor is their neighbours', and building their empty models costs nothing)."""
     fit, held = [], []
-    for r in results:
+    for j, r in enumerate(results):
         test = np.random.default_rng([r.index, len(r.points), HOLDOUT]).random(len(r.points)) < 1.0 / HOLDOUT
+        if j % stride:
+            test = np.zeros(len(r.points), bool)
+            fit.append(dataclasses.replace(r, **{f: getattr(r, f)[test] for f in _SAMPLE_ARRAYS}))
+            held.append(fit[-1])
+            continue
         part = lambda mask: dataclasses.replace(r, **{f: getattr(r, f)[mask] for f in _SAMPLE_ARRAYS})
         fit.append(part(~test))
         held.append(part(test))
@@ -300,5 +307,6 @@ def estimate_bake_error(volume, plan, results, model: LevelCubes | None = None) 
         model = level_cubes(volume, plan, results)
     if model is None:
         raise CrossValidationError("the bake has no per-level model (grid.level_resolution 0)")
-    fit, held = spatial_holdout(sorted(results, key=lambda r: r.index))
+    # The hold-out model costs as much as the model: on every other level of a bake of many.
+    fit, held = spatial_holdout(sorted(results, key=lambda r: r.index), stride=1 if len(results) <= 12 else 2)
     return estimate_error(results, model, level_cubes(volume, plan, fit), held)
