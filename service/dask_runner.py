@@ -32,6 +32,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 from urllib.parse import urlsplit
 
 from illumgrid.service.records import ASSEMBLE, Claim, JobFiles
@@ -51,30 +52,55 @@ LOCAL_CLUSTER = "local"
 # ----------------------------------------------------------------------------- on the workers
 
 _cache_lock = threading.Lock()
-_cached: dict = {}
+_cached: dict = {}  # per kind of task ("level", "whole"): (the file's identity, its volume)
 
 
-def _job_inputs(job_dir: Path, plan_json: str):
-    """The job's normalised volume and plan; the last job's volume is kept per worker process."""
-    from illumgrid.service.volumes import load_normalised
+def _job_inputs(job_dir: Path, plan_json: str, *, level: bool):
+    """The job's volume as its task needs it (`_job_volume`) and its plan; the last job's volume
+    of each kind is kept per worker process."""
     from illumgrid.worker.bake import BakePlan
 
     files = JobFiles(job_dir)
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
+    plan = BakePlan.from_json(plan_json)
+    kind = "level" if level else "whole"
     try:
         st = files.volume_npz.stat()
-        key = (str(files.volume_npz), st.st_mtime_ns, st.st_size)
+        key = (str(files.volume_npz), st.st_mtime_ns, st.st_size, tuple(plan.extraction_step))
     except FileNotFoundError:
         key = None
     with _cache_lock:
-        volume = _cached.get(key) if key is not None else None
+        held = _cached.get(kind)
+    volume = held[1] if held is not None and key is not None and held[0] == key else None
     if volume is None:
-        volume = load_normalised(files.volume_npz)  # raises, naming the file, if it is unreadable
+        volume = _job_volume(files, plan, level=level)
         with _cache_lock:
-            _cached.clear()
-            _cached[key] = volume
-    return files, volume, BakePlan.from_json(plan_json)
+            _cached[kind] = (key, volume)
+    return files, volume, plan
+
+
+def _job_volume(files: JobFiles, plan, *, level: bool):
+    """The job's volume without the whole of it in this process's memory.
+
+    A level set's task gets the volume it is extracted from (`worker.bake.extraction_volume`:
+    the block mean at the plan's step), made slab by slab from the normalised file read in place;
+    the assembly and previews get the whole volume memory-mapped (they read it only at the
+    grid's points). A file that cannot be read in place is loaded whole.
+    """
+    from illumgrid.service.volumes import load_normalised
+    from illumgrid.worker.bake import extraction_volume
+    from illumgrid.worker.volumefile import NpyVolume, VolumeFileError, extraction_source
+
+    try:
+        stored = NpyVolume.normalised(files.volume_npz)
+    except VolumeFileError:
+        volume = load_normalised(files.volume_npz)  # raises, naming the file, if it is unreadable
+        return extraction_volume(volume, plan) if level else volume
+    if not level:
+        return stored.mapped()
+    coarse, _ = stored.block_mean(plan.extraction_step)
+    return extraction_source(coarse, plan.extraction_step)
 
 
 def illuminate_task(job_dir: str, plan_json: str, k: int) -> TaskOutcome:
@@ -87,21 +113,108 @@ def illuminate_task(job_dir: str, plan_json: str, k: int) -> TaskOutcome:
     plan_json : str
         The job's `BakePlan.to_json()`.
     k : int
-        Level index, 0 <= k < len(plan.isovalues).
+        Level index, 0 <= k < len(plan.isovalues), or a preview round's (negative) task index.
 
     Returns
     -------
     TaskOutcome
         Seconds, rays and the log line; the server reports it to the store.
     """
-    files, volume, plan = _job_inputs(Path(job_dir), plan_json)
+    files, volume, plan = _job_inputs(Path(job_dir), plan_json, level=int(k) >= 0)
     return compute_task(files, volume, plan, int(k))
 
 
 def assemble_task(job_dir: str, plan_json: str) -> TaskOutcome:
     """Assemble a job's grid from its level files on a Dask worker; writes `grid.exr` atomically."""
-    files, volume, plan = _job_inputs(Path(job_dir), plan_json)
+    files, volume, plan = _job_inputs(Path(job_dir), plan_json, level=False)
     return compute_task(files, volume, plan, ASSEMBLE)
+
+
+# ----------------------------------------------------------------------------- a volume file
+
+def bake_file(client, volume, settings=None, *, rows: int | None = None,
+              progress: Callable[[str, int, int], None] | None = None):
+    """Bake a volume file on a Dask cluster; no process holds more of it than a slab.
+
+    The workers read the file in slabs of z planes and return their rows of the block mean the
+    level sets are extracted from (and the slabs' value ranges) while this process hashes the
+    file, slab by slab; the plan comes from those (`worker.volumefile.plan_bake_file`, equal to
+    `plan_bake`'s of the volume in memory for uniform or explicit isovalues). Every worker then
+    receives the block mean alone (at most about ``(2 x grid resolution)^3`` samples), lights
+    the level sets handed to it, costliest first, and one of them assembles the grid, reading the
+    whole volume through a memory map only at the grid's points.
+
+    Parameters
+    ----------
+    client : distributed.Client
+        Its workers read `volume.path` at that same path.
+    volume : worker.volumefile.NpyVolume
+        The volume: a C-order float32 .npy (or a normalised .npz), placed in the world.
+    settings : worker.bake.BakeSettings, optional
+    rows : int, optional
+        Block-mean rows (z) per reading task; default about 64 MiB of the file each.
+    progress : callable, optional
+        ``progress(stage, done, total)`` after each task, stage ``"rows"``, ``"levels"`` or
+        ``"assemble"``.
+
+    Returns
+    -------
+    (BakePlan, Assembled)
+        As `worker.bake.bake`: the same grid as a bake of the volume in memory. The meta has
+        ``seconds_plan`` (reading, hashing, planning), ``seconds_wall_levels``, ``seconds_total``
+        and ``processes`` (the cluster's workers).
+    """
+    from distributed import as_completed
+
+    from illumgrid.worker.bake import BakeSettings, costliest_first
+    from illumgrid.worker.volumefile import (bake_geometry, extraction_source, join_rows,
+                                             plan_bake_file, row_ranges)
+
+    say = progress or (lambda *_: None)
+    t0 = time.perf_counter()
+    settings = settings or BakeSettings()
+    _, step = bake_geometry(volume, settings)
+    ranges = row_ranges(volume.shape_zyx, step, rows)
+    reads = [client.submit(_coarse_rows, volume, step, a, b, pure=False) for a, b in ranges]
+    volume_hash = volume.content_hash()  # here, while the workers read their slabs
+    for i, _ in enumerate(as_completed(reads), 1):
+        say("rows", i, len(reads))
+    coarse, summary = join_rows(client.gather(reads))
+    del reads
+    plan = plan_bake_file(volume, coarse, summary, settings, volume_hash=volume_hash)
+    source = extraction_source(coarse, step)
+    t_plan = time.perf_counter() - t0
+
+    n, plan_json = len(plan.isovalues), plan.to_json()
+    shared = client.scatter(source, broadcast=True, hash=False)
+    order = costliest_first(source, plan, list(range(n)))
+    levels = [client.submit(_level, shared, plan_json, k, priority=n - i, pure=False)
+              for i, k in enumerate(order)]
+    for i, _ in enumerate(as_completed(levels), 1):
+        say("levels", i, n)
+    t_levels = time.perf_counter() - t0 - t_plan
+    assembled = client.submit(_assemble_file, volume, plan_json, levels, pure=False).result()
+    say("assemble", 1, 1)
+    assembled.meta.update(seconds_plan=t_plan, seconds_wall_levels=t_levels,
+                          seconds_total=time.perf_counter() - t0,
+                          processes=len(client.scheduler_info(n_workers=-1).get("workers", {})))
+    return plan, assembled
+
+
+def _coarse_rows(volume, step, a: int, b: int):
+    return volume.coarse_rows(step, a, b)
+
+
+def _level(source, plan_json: str, k: int):
+    from illumgrid.worker.bake import BakePlan, illuminate_level
+
+    return illuminate_level(source, BakePlan.from_json(plan_json), k)
+
+
+def _assemble_file(volume, plan_json: str, results: list):
+    from illumgrid.worker.bake import BakePlan, assemble
+
+    return assemble(volume.mapped(), BakePlan.from_json(plan_json), results)
 
 
 # ----------------------------------------------------------------------------- in the server

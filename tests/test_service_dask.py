@@ -243,3 +243,88 @@ def test_scheduler_address_is_checked_before_serving():
         check_scheduler_address("http://127.0.0.1")
     with pytest.raises(RunnerError, match="no Dask scheduler answers"):
         check_scheduler_address(f"tcp://127.0.0.1:{free_port()}", timeout=2.0)
+
+
+# ----------------------------------------------------------------------------- a volume read in slabs
+
+# A 40^3 volume on an 8-point grid: extracted at a step of 2 (5.6 samples per grid cell).
+COARSENED = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 3, "range": [5.0, 15.0]})
+
+
+def _on_disk(tmp_path, values, spacing=(0.5, 0.5, 1.0), origin=(-3.0, 1.0, 2.0)):
+    from illumgrid.service.volumes import save_normalised
+    from illumgrid.worker.volume import Volume
+    from illumgrid.worker.volumefile import NpyVolume
+
+    volume = Volume(values, spacing, origin)
+    np.save(tmp_path / "v.npy", volume.values)
+    save_normalised(volume, tmp_path / "v.npz")
+    return volume, NpyVolume.open(tmp_path / "v.npy", spacing, origin), NpyVolume.normalised(tmp_path / "v.npz")
+
+
+@pytest.mark.parametrize("whole_numbers", [False, True])
+def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume_in_memory(tmp_path, whole_numbers):
+    from illumgrid.worker.bake import BakeSettings, plan_bake
+    from illumgrid.worker.levelset import block_mean
+    from illumgrid.worker.volumefile import bake_geometry, plan_bake_file
+
+    values = sphere_values(40) * 7.3
+    values = np.round(values) if whole_numbers else values
+    volume, npy, npz = _on_disk(tmp_path, values)
+    settings = BakeSettings.model_validate(dict(COARSENED, isovalues={"method": "uniform", "count": 5}))
+    _, step = bake_geometry(npy, settings)
+    assert step[0] != step[2] and min(step) > 1, f"the test wants an anisotropic coarsening step, got {step}"
+    expected = block_mean(volume, step)
+    for stored in (npy, npz):
+        coarse, summary = stored.block_mean(step, rows=3)  # pieces of 3 coarse rows
+        np.testing.assert_array_equal(coarse.values, expected.values, err_msg="block mean read in slabs")
+        assert (coarse.spacing, coarse.origin) == (expected.spacing, expected.origin)
+        assert stored.content_hash() == volume.content_hash(), "the hash over slabs is the volume's"
+        assert (summary.distinct is not None) == whole_numbers
+        plan = plan_bake_file(stored, coarse, summary, settings)
+        in_memory = plan_bake(volume, settings)
+        assert plan.isovalues == in_memory.isovalues and plan.hash == in_memory.hash, \
+            (plan.isovalues, in_memory.isovalues)
+
+
+@needs_dask_cli
+def test_a_volume_file_baked_on_dask_gives_the_grid_of_the_bake_in_memory(scheduler, dask_workers, tmp_path):
+    from illumgrid.service.dask_runner import bake_file
+    from illumgrid.worker.bake import BakeSettings, bake
+
+    _, client = scheduler
+    dask_workers()
+    dask_workers()
+    volume, npy, _ = _on_disk(tmp_path, sphere_values(40))
+    settings = BakeSettings.model_validate(COARSENED)
+    stages = []
+    plan, on_dask = bake_file(client, npy, settings, rows=4, progress=lambda *a: stages.append(a))
+    in_memory_plan, in_memory = bake(volume, settings, processes=1)
+    assert max(plan.extraction_step) > 1 and plan.hash == in_memory_plan.hash
+    rows = [a for a in stages if a[0] == "rows"]
+    assert rows[-1][1] == rows[-1][2] > 1 and ("levels", 3, 3) in stages, stages
+    pids = {r["pid"] for r in on_dask.meta["levels"]}
+    assert len(pids) >= 1 and os.getpid() not in pids, "the level sets were lit on the workers"
+    for name in ("total", "indirect"):
+        np.testing.assert_array_equal(getattr(on_dask.grid, name), getattr(in_memory.grid, name),
+                                      err_msg=f"grid {name}: Dask from the file against the bake in memory")
+    np.testing.assert_array_equal(on_dask.walls.total, in_memory.walls.total)
+    np.testing.assert_array_equal(on_dask.levels.values, in_memory.levels.values)
+
+
+def test_a_level_task_holds_only_the_block_mean_read_from_the_normalised_file(tmp_path):
+    from illumgrid.service import dask_runner
+    from illumgrid.worker.bake import LevelResult, illuminate_level
+
+    files, volume, plan = make_job_folder(tmp_path / "data", settings=COARSENED, n=40, job_id="B" * 16)
+    assert plan.extraction_step == (2, 2, 2)
+    dask_runner.illuminate_task(str(files.root), plan.to_json(), 2)
+    held = dask_runner._cached["level"][1]
+    assert held.volume.values.shape == (20, 20, 20), "the worker keeps the block mean, not the volume"
+    expected = illuminate_level(volume, plan, 2)
+    written = LevelResult.load(files.level_npz(2))
+    np.testing.assert_array_equal(written.total, expected.total)
+    np.testing.assert_array_equal(written.points, expected.points)
+    whole = dask_runner._job_inputs(files.root, plan.to_json(), level=False)[1]
+    assert isinstance(whole.values.base, np.memmap) or isinstance(whole.values, np.memmap), \
+        "the assembly reads the volume through a memory map"

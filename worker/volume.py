@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from typing import Iterable
 
 import numpy as np
 
@@ -57,8 +58,25 @@ class Volume:
 
     def content_hash(self) -> str:
         """Stable hex digest of values, spacing and origin."""
-        h = hashlib.sha256()
-        h.update(str(self.values.shape).encode())
-        h.update(np.asarray(self.spacing + self.origin, dtype="<f8").tobytes())
-        h.update(self.values.astype("<f4", copy=False).tobytes())
-        return h.hexdigest()
+        return hash_volume_slabs(self.values.shape, self.spacing, self.origin, [self.values])
+
+
+def hash_volume_slabs(shape_zyx, spacing, origin, slabs: Iterable[np.ndarray]) -> str:
+    """`Volume.content_hash` of a volume given as consecutive z slabs, without joining them.
+
+    Parameters
+    ----------
+    shape_zyx : tuple of 3 ints
+        The whole volume's shape (D, H, W).
+    spacing, origin : sequence of 3 floats
+        World xyz, as in `Volume`.
+    slabs : iterable of ndarray, shape (d_i, H, W)
+        The samples ``[z0:z1]`` in z order, covering all D planes; any real dtype (hashed as
+        little-endian float32, as `Volume` holds them).
+    """
+    h = hashlib.sha256()
+    h.update(str(tuple(int(n) for n in shape_zyx)).encode())
+    h.update(np.asarray(tuple(spacing) + tuple(origin), dtype="<f8").tobytes())
+    for slab in slabs:
+        h.update(np.ascontiguousarray(slab, dtype="<f4"))  # a buffer: no bytes copy of the slab
+    return h.hexdigest()

@@ -1,0 +1,323 @@
+"""A volume on disk too big for one process's memory: a C-order float32 `.npy` read in z slabs
+(a file of its own, or the values of the service's normalised, uncompressed `.npz`).
+
+The bake needs the fine samples only for what it derives from them once: the volume's hash, its
+value range (and, for integer data, its distinct values), and the block mean it extracts the
+level sets from (`worker.levelset.block_mean`, at the plan's extraction step: at most about
+``(2 x grid resolution)^3`` samples whatever the volume's size). Each of these is computed here
+slab by slab with plain file reads, so a process never holds more than one slab, and no mapping
+of the whole file stays resident (a mapping's touched pages count in the process's resident
+memory, which a Dask worker's memory limit watches). The plan then comes from those summaries
+(`plan_bake_file`) and equals `worker.bake.plan_bake` of the volume in memory, for uniform and
+explicit isovalues; the adaptive choice takes its gradient statistics from the block mean.
+
+`NpyVolume.mapped` gives the whole volume as a read-only memory map for what reads a few samples
+of it (the grid's trilinear look-ups in `assemble`, the file's dims and placement in `write_bake`).
+"""
+from __future__ import annotations
+
+import os
+import struct
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from illumgrid.worker.volume import Volume, hash_volume_slabs
+
+SLAB_SAMPLES = 1 << 24
+"""Samples per slab of a pass over the file (64 MiB of float32)."""
+
+
+class VolumeFileError(ValueError):
+    """A file the chunked path cannot read in z slabs (not a 3-D C-order float32 .npy)."""
+
+
+@dataclass(frozen=True)
+class ValueSummary:
+    """What the isovalue choice needs of the fine samples: their finite range and whether they
+    are all whole numbers (then their distinct values).
+
+    Attributes
+    ----------
+    vmin, vmax : float
+        Smallest and largest finite sample, value units (NaN, NaN when none is finite).
+    distinct : ndarray of float64 or None
+        The distinct finite values, ascending, of integer-valued data; None when some finite
+        sample is not a whole number.
+    fractional : float
+        One finite sample that is not a whole number (NaN for integer-valued data).
+    """
+
+    vmin: float
+    vmax: float
+    distinct: np.ndarray | None
+    fractional: float = np.nan
+
+    @classmethod
+    def of(cls, values: np.ndarray) -> "ValueSummary":
+        ok = np.isfinite(values)
+        finite = values.ravel() if ok.all() else values[ok]
+        if finite.size == 0:
+            return cls(np.nan, np.nan, np.zeros(0))
+        vmin, vmax = float(finite.min()), float(finite.max())
+        off = np.flatnonzero(finite != np.round(finite))
+        if off.size:
+            return cls(vmin, vmax, None, float(finite[off[0]]))
+        if vmax - vmin < 1 << 22:  # a bincount is far cheaper than np.unique on a slab
+            distinct = np.flatnonzero(np.bincount((finite - vmin).astype(np.int64))) + vmin
+        else:
+            distinct = np.unique(finite).astype(np.float64)
+        return cls(vmin, vmax, distinct)
+
+    def merge(self, other: "ValueSummary") -> "ValueSummary":
+        """The summary of both parts' samples together."""
+        if not np.isfinite(self.vmin):
+            return other
+        if not np.isfinite(other.vmin):
+            return self
+        distinct, fractional = None, self.fractional if np.isfinite(self.fractional) else other.fractional
+        if self.distinct is not None and other.distinct is not None:
+            distinct = np.union1d(self.distinct, other.distinct)
+        return ValueSummary(min(self.vmin, other.vmin), max(self.vmax, other.vmax), distinct, fractional)
+
+    def stand_in(self) -> Volume:
+        """A few samples whose uniform or explicit isovalue choice is the whole volume's: the
+        same finite range and, for integer data, the same distinct values (else one sample that
+        is not a whole number: all that choice looks at)."""
+        if not np.isfinite(self.vmin):
+            return Volume(np.zeros((1, 1, 1)))
+        values = self.distinct if self.distinct is not None else [self.vmin, self.vmax, self.fractional]
+        return Volume(np.asarray(values, np.float32).reshape(1, 1, -1))
+
+
+@dataclass(frozen=True)
+class NpyVolume:
+    """A volume stored as a 3-D C-order little-endian float32 `.npy`, placed in the world.
+
+    Picklable (a path and numbers): what travels to the processes that read it.
+
+    Attributes
+    ----------
+    path : str
+        The file; every process that reads it sees it at this path.
+    shape_zyx : tuple of 3 ints
+        (D, H, W) samples.
+    offset : int
+        Bytes before the first sample (the .npy header; in an .npz, the member's place too).
+    spacing, origin : tuple of 3 floats
+        World xyz, as in `Volume`.
+    """
+
+    path: str
+    shape_zyx: tuple[int, int, int]
+    offset: int
+    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0), *,
+             offset: int = 0) -> "NpyVolume":
+        """Read the header of the .npy at byte `offset` of `path` (no samples).
+
+        Raises
+        ------
+        VolumeFileError
+            Not a .npy, not 3-D, Fortran-ordered or not little-endian float32.
+        """
+        path = Path(path).resolve()
+        fmt = np.lib.format
+        try:
+            with open(path, "rb") as fh:
+                fh.seek(offset)
+                version = fmt.read_magic(fh)
+                read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
+                if read is None:
+                    raise ValueError(f".npy format version {version}")
+                shape, fortran, dtype = read(fh)
+                data = fh.tell()
+        except (OSError, ValueError) as e:
+            raise VolumeFileError(f"{path}: not a readable .npy file ({e})") from None
+        if len(shape) != 3:
+            raise VolumeFileError(f"{path}: a volume is 3-D, this array has shape {shape}")
+        if dtype != np.dtype("<f4"):
+            raise VolumeFileError(f"{path}: read in slabs only as little-endian float32, not {dtype}")
+        if fortran and min(shape) > 1:
+            raise VolumeFileError(f"{path}: Fortran-ordered; z slabs need C order (z, y, x)")
+        return cls(str(path), tuple(int(n) for n in shape), int(data),
+                   tuple(float(s) for s in spacing), tuple(float(o) for o in origin))
+
+    @classmethod
+    def normalised(cls, path: str | os.PathLike) -> "NpyVolume":
+        """The ``values`` of a `service.volumes.save_normalised` file (an uncompressed .npz), in place.
+
+        Raises
+        ------
+        VolumeFileError
+            Not such a file, or its values are compressed.
+        """
+        try:
+            with zipfile.ZipFile(path) as zf:
+                info = zf.getinfo("values.npy")
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise VolumeFileError(f"{path}: its values are compressed, not readable in place")
+                with zf.open("spacing.npy") as fh:
+                    spacing = np.lib.format.read_array(fh)
+                with zf.open("origin.npy") as fh:
+                    origin = np.lib.format.read_array(fh)
+            with open(path, "rb") as fh:  # the member's data follows its local header
+                fh.seek(info.header_offset)
+                local = fh.read(30)
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+        except (OSError, KeyError, ValueError, zipfile.BadZipFile, struct.error) as e:
+            raise VolumeFileError(f"{path}: not a normalised volume file ({e})") from None
+        return cls.open(path, spacing, origin, offset=info.header_offset + 30 + name_len + extra_len)
+
+    def slab(self, z0: int, z1: int) -> np.ndarray:
+        """Samples ``[z0:z1]``, float32 (z1 - z0, H, W), read from the file (nothing stays mapped)."""
+        d, h, w = self.shape_zyx
+        z0, z1 = max(0, int(z0)), min(d, int(z1))
+        with open(self.path, "rb") as fh:
+            fh.seek(self.offset + 4 * z0 * h * w)
+            out = np.fromfile(fh, dtype="<f4", count=max(0, z1 - z0) * h * w)
+        if out.size != max(0, z1 - z0) * h * w:
+            raise VolumeFileError(f"{self.path}: shorter than its header says (planes {z0}..{z1})")
+        return out.reshape(-1, h, w)
+
+    def slabs(self, planes: int | None = None, z0: int = 0, z1: int | None = None) -> Iterator[np.ndarray]:
+        """Consecutive slabs of `planes` planes (default about `SLAB_SAMPLES` samples) over ``[z0:z1]``."""
+        d, h, w = self.shape_zyx
+        z1 = d if z1 is None else z1
+        planes = planes or max(1, SLAB_SAMPLES // (h * w))
+        for a in range(z0, z1, planes):
+            yield self.slab(a, min(z1, a + planes))
+
+    def mapped(self) -> Volume:
+        """The whole volume over a read-only memory map: only the samples read become resident."""
+        values = np.memmap(self.path, dtype="<f4", mode="r", offset=self.offset, shape=self.shape_zyx)
+        return Volume(values, spacing=self.spacing, origin=self.origin)
+
+    def content_hash(self) -> str:
+        """`Volume.content_hash` of the volume, from one pass of slabs."""
+        return hash_volume_slabs(self.shape_zyx, self.spacing, self.origin, self.slabs())
+
+    def coarse_rows(self, step, a: int, b: int) -> tuple[Volume, ValueSummary]:
+        """Rows ``[a:b]`` (z) of the volume's `block_mean` by `step` (x, y, z), and the summary of
+        the fine planes they are made of.
+
+        Returns
+        -------
+        rows : Volume
+            The block mean's rows ``[a:b]``, values (b - a, ny, nx), placed as `block_mean` places
+            the whole (so rows from ``a = 0`` carry the whole block mean's origin and spacing).
+        summary : ValueSummary
+            Of the fine planes ``[a*sz : b*sz]`` (the last rows' also of the planes past the last
+            whole block, which `block_mean` drops but the value range keeps).
+        """
+        from illumgrid.worker.levelset import block_mean
+
+        d = self.shape_zyx[0]
+        sz = min(int(step[2]), d)
+        nz = max(1, d // sz)
+        z0, z1 = a * sz, (d if b >= nz else b * sz)
+        fine = self.slab(z0, z1)
+        origin = np.asarray(self.origin) + (0.0, 0.0, z0 * self.spacing[2])
+        whole = fine[: (b - a) * sz]
+        rows = block_mean(Volume(whole, spacing=self.spacing, origin=tuple(origin)), step)
+        return rows, ValueSummary.of(fine)
+
+    def block_mean(self, step, rows: int | None = None) -> tuple[Volume, ValueSummary]:
+        """`block_mean` of the whole volume and the `ValueSummary` of its samples, `rows` coarse
+        z rows (default: a slab of about `SLAB_SAMPLES` fine samples) at a time."""
+        parts = [self.coarse_rows(step, a, b) for a, b in row_ranges(self.shape_zyx, step, rows)]
+        return join_rows(parts)
+
+
+def row_ranges(shape_zyx, step, rows: int | None = None) -> list[tuple[int, int]]:
+    """The block mean's z rows in consecutive ranges ``(a, b)`` of `rows` rows (default: about
+    `SLAB_SAMPLES` fine samples each): the pieces `NpyVolume.coarse_rows` computes."""
+    d, h, w = shape_zyx
+    sz = min(int(step[2]), d)
+    nz = max(1, d // sz)
+    rows = rows or max(1, SLAB_SAMPLES // (h * w * sz))
+    return [(a, min(nz, a + rows)) for a in range(0, nz, rows)]
+
+
+def join_rows(parts: list[tuple[Volume, ValueSummary]]) -> tuple[Volume, ValueSummary]:
+    """The block mean and summary from its row ranges' (`coarse_rows`), given in z order."""
+    first = parts[0][0]
+    values = np.concatenate([rows.values for rows, _ in parts]) if len(parts) > 1 else first.values
+    summary = parts[0][1]
+    for _, s in parts[1:]:
+        summary = summary.merge(s)
+    return Volume(values, spacing=first.spacing, origin=first.origin), summary
+
+
+def extraction_source(coarse: Volume, step):
+    """The `ExtractionVolume` of a volume whose block mean by `step` is `coarse` (its bricks'
+    ranges made here): what a process needs to extract and light any of the plan's level sets."""
+    from illumgrid.worker.levelset import ExtractionVolume, brick_ranges
+
+    return ExtractionVolume(volume=coarse, step=tuple(int(s) for s in step), bricks=brick_ranges(coarse.values))
+
+
+def bake_geometry(volume: NpyVolume, settings=None):
+    """The grid of a bake of `volume` with `settings` and the step its level sets are extracted
+    at: ``(GridSpec, (sx, sy, sz))``, as `worker.bake.plan_bake` makes them (from the placement alone)."""
+    from illumgrid.worker.bake import BakeSettings
+    from illumgrid.worker.grid import grid_spec_for
+    from illumgrid.worker.levelset import extraction_step
+
+    settings = settings or BakeSettings()
+    spec = grid_spec_for(volume.mapped(), settings.grid.resolution)  # no sample is read
+    return spec, extraction_step(volume.spacing, spec.spacing)
+
+
+def plan_bake_file(volume: NpyVolume, coarse: Volume, summary: ValueSummary, settings=None, *,
+                   volume_hash: str | None = None):
+    """The bake's plan for a volume on disk, from its block mean and summary.
+
+    The grid, the scene and the extraction step come from the volume's placement; uniform or
+    explicit isovalues from `summary`, so the plan equals `worker.bake.plan_bake`'s of the volume
+    in memory; adaptive ones from `coarse`, the block mean the level sets are extracted from (its
+    gradient statistics, range and values; at step 1 the volume itself).
+
+    Parameters
+    ----------
+    volume : NpyVolume
+    coarse : Volume
+        The volume's block mean at the plan's extraction step (`NpyVolume.block_mean` with
+        `bake_geometry`'s step).
+    summary : ValueSummary
+        Of the volume's samples.
+    settings : BakeSettings, optional
+    volume_hash : str, optional
+        The volume's `content_hash`, if already known (else one pass over the file).
+
+    Returns
+    -------
+    BakePlan
+    """
+    import time
+
+    from illumgrid.worker.bake import BakeError, BakePlan, BakeSettings
+    from illumgrid.worker.sampling import choose_isovalues
+    from illumgrid.worker.scene import build_scene
+
+    settings = settings or BakeSettings()
+    spec, step = bake_geometry(volume, settings)
+    t0 = time.perf_counter()
+    adaptive = settings.isovalues.method == "adaptive"
+    choice = choose_isovalues(coarse if adaptive else summary.stand_in(), settings.isovalues,
+                              default_delta=float(max(spec.spacing)))
+    report = dict(choice.report, seconds=time.perf_counter() - t0)
+    if adaptive and step != (1, 1, 1):
+        report["gradients_from"] = f"the block mean by {list(step)}"
+    if len(choice.isovalues) == 0:
+        raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
+    return BakePlan(settings=settings, isovalues=tuple(float(c) for c in choice.isovalues),
+                    scene=build_scene(settings.scene, *volume.mapped().bounds()), grid=spec,
+                    volume_hash=volume_hash or volume.content_hash(), report=report,
+                    extraction_step=step)
