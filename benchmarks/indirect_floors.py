@@ -1,0 +1,233 @@
+"""Floors of models of the indirect light: oracles on the calibrated references, no page needed.
+
+    .venv/bin/python benchmarks/indirect_floors.py [--demo head] [--size 100] [--quick]
+
+Every figure is the held-out error of `benchmarks/speed_accuracy.py` (noise-corrected relative RMS
+of luminance at 1024 area-drawn vertices per held-out isovalue), with the direct light taken from
+the reference itself, so that what is left is the indirect model's own error. Candidates:
+
+- ``cubes``: the shipped per-level ambient cubes (`worker.levelcubes`), and variants of their fit;
+- ``surface kNN``: the bracketing baked levels' own samples (one per grid cell, 16 paths), looked
+  up at the held-out vertex by a Gaussian-weighted k-nearest average that weights normals by
+  ``max(0, n . n_i)^2``, with or without first moving the vertex onto the baked level set by
+  Newton steps ``x' = x + (c_k - c) grad f / |grad f|^2`` (a representation at the surface's
+  own resolution);
+- ``dense``: every vertex of the bracketing levels traced (8 paths), then the same lookup;
+- ``own level``: the held-out level set itself baked (its representative points traced with 16,
+  64 or 256 paths) and looked up the same way: a perfect interpolation in value, so the floor of
+  any model fed the bake's spatial sampling;
+- ``AO-modulated``: the own-level samples divided by their local ambient occlusion (rays of 1-2
+  grid cells against the level set), smoothed, multiplied back by the vertex's own occlusion;
+- walls: the baked colour vectors raw and smoothed (`worker.scene.smooth_walls`), and the floor
+  of the wall mesh itself (the held-out isovalue's walls traced with 2048 paths per vertex).
+
+Writes docs/indirect_floors.csv (one row per candidate) and prints the table.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+from scipy.spatial import cKDTree
+
+from illumgrid.service.demos import make_demo
+from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, reference_level_set,
+                                       reference_walls, shading_error)
+from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
+from illumgrid.worker.grid import grid_spec_for
+from illumgrid.worker.levelcubes import LevelCubes, bracket_levels, sample_level_cubes, splat_level_cubes
+from illumgrid.worker.levelset import extract_level_set, representative_points
+from illumgrid.worker.rays import RayScene, offset
+from illumgrid.worker.scene import scene_geometry, smooth_walls, wall_points
+from illumgrid.worker.shade import interpolate_walls, wall_colours_at
+from illumgrid.worker.transport import estimate_radiance
+
+ROOT = Path(__file__).resolve().parent.parent
+CACHE = ROOT / "build" / "accuracy"
+
+
+class Field:
+    """The volume's value and gradient (world units), trilinear, for Newton steps onto a level."""
+
+    def __init__(self, volume):
+        self.volume = volume
+        sp = np.asarray(volume.spacing)
+        v = volume.values.astype(np.float64)
+        self.values = v
+        gz, gy, gx = np.gradient(v, sp[2], sp[1], sp[0])
+        self.gradient = (gx, gy, gz)
+
+    def project(self, points: np.ndarray, isovalue: float, steps: int = 3) -> np.ndarray:
+        p = np.asarray(points, np.float64).copy()
+        for _ in range(steps):
+            kji = self.volume.world_to_index(p).T
+            f = map_coordinates(self.values, kji, order=1, mode="nearest")
+            g = np.stack([map_coordinates(a, kji, order=1, mode="nearest") for a in self.gradient], 1)
+            p += ((isovalue - f) / np.maximum((g * g).sum(1), 1e-12))[:, None] * g
+        return p
+
+
+def knn_lookup(points, normals, values, x, n, *, k: int, h: float) -> np.ndarray:
+    """Gaussian (width h, world units) and normal-weighted mean of the k nearest samples at x."""
+    k = min(k, len(points))
+    d, j = cKDTree(points).query(x, k=k)
+    d, j = d.reshape(len(x), k), j.reshape(len(x), k)
+    w = np.exp(-0.5 * (d / h) ** 2) * np.clip(np.einsum("nc,nkc->nk", n, normals[j]), 0, None) ** 2 + 1e-12
+    return np.einsum("nk,nkc->nc", w, values[j]) / w.sum(1, keepdims=True)
+
+
+def occlusion(level_set, index, rays: int, reach: float, rng) -> np.ndarray:
+    """Unoccluded fraction of the cosine-weighted hemisphere within `reach` (world units)."""
+    scene = RayScene(level_set.vertices[level_set.faces])
+    p = np.repeat(level_set.vertices[index], rays, 0)
+    n = np.repeat(level_set.normals[index], rays, 0)
+    u = rng.random((2, len(p)), dtype=np.float32)
+    d = np.ascontiguousarray(_cosine_direction(np.ascontiguousarray(n.T), u[0], u[1]).T)
+    blocked = scene.occluded(offset(p, n, 1e-3), d, np.full(len(p), np.float32(reach)))
+    return 1.0 - blocked.reshape(-1, rays).mean(1)
+
+
+def error(refs, predict) -> tuple[float, list[float]]:
+    """RMS over the held-out isovalues of the error of reference direct + predicted indirect."""
+    e = [shading_error(r.direct + predict(r), r).rms for r in refs]
+    return float(np.sqrt(np.mean(np.square(e)))), e
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--demo", default="head")
+    ap.add_argument("--size", type=int, default=100)
+    ap.add_argument("--points", type=int, default=1024)
+    ap.add_argument("--quick", action="store_true", help="skip the dense and 256-path oracles")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "indirect_floors.csv"))
+    args = ap.parse_args()
+    volume = make_demo(args.demo, args.size)
+    plan = plan_bake(volume, BakeSettings())
+    results = sorted(illuminate_all(volume, plan, processes=2, cache_dir=CACHE / "levels"), key=lambda r: r.index)
+    lo, hi = plan.report["range"]
+    refs = [r for c in held_out_isovalues(lo, hi)
+            if (r := reference_level_set(volume, plan.scene, float(c), points=args.points,
+                                         cache_dir=CACHE / "references")) is not None]
+    iso = np.asarray(plan.isovalues)
+    counts = np.array([len(r.points) for r in results])
+    cell = float(np.min(plan.grid.spacing))
+    voxel = float(np.min(volume.spacing))
+    field = Field(volume)
+    rows = []
+
+    def report(family, name, value):
+        total, per = value
+        rows.append({"demo": args.demo, "size": args.size, "family": family, "candidate": name, "error": total,
+                     "per_isovalue": " ".join(f"{r.isovalue:.4g}:{e:.4f}" for r, e in zip(refs, per))})
+        print(f"{family:<12} {name:<44} {total:7.2%}   " + " ".join(f"{e:.2%}" for e in per), flush=True)
+
+    def bracketed(r, lookup, newton: bool):
+        l0, l1, t = bracket_levels(iso, counts, r.isovalue)
+        at = lambda l: lookup(l, field.project(r.points, iso[l]) if newton else r.points, r.normals)
+        return at(l0) if t == 0 or l0 == l1 else (1 - t) * at(l0) + t * at(l1)
+
+    # the shipped model and its fit's parameters
+    report("cubes", "shipped (32 points, k 32, h 1 cell)",
+           error(refs, lambda r: sample_level_cubes(assemble(volume, plan, results).levels, r.isovalue,
+                                                    r.points, r.normals)))
+    for res, k, h, reach in [(32, 64, 1.5, 4.0), (48, 64, 1.5, 4.0), (24, 32, 1.0, 3.0)]:
+        spec = grid_spec_for(volume, res)
+        values = np.stack([splat_level_cubes(x.points, x.normals, x.indirect, spec, k=k, smoothing=h * spec.cell,
+                                             radius=reach * spec.cell) for x in results])
+        cubes = LevelCubes(values=values, spec=spec, isovalues=iso, samples=counts)
+        report("cubes", f"{res} points, k {k}, h {h} cells, reach {reach}",
+               error(refs, lambda r: sample_level_cubes(cubes, r.isovalue, r.points, r.normals)))
+
+    # the baked samples at the surface's own resolution
+    for K, h in [(32, 1.0), (64, 2.0)]:
+        for newton in (False, True):
+            look = lambda l, x, n: knn_lookup(results[l].points, results[l].normals, results[l].indirect, x, n,
+                                              k=K, h=h * cell)
+            report("surface kNN", f"k {K}, h {h} cells{', Newton steps' if newton else ''}",
+                   error(refs, lambda r: bracketed(r, look, newton)))
+
+    if not args.quick:  # every vertex of the bracketing levels traced
+        dense = {}
+
+        def dense_level(l):
+            if l not in dense:
+                ls = extract_level_set(volume, float(iso[l]))
+                est = estimate_radiance(scene_geometry(plan.scene, ls.vertices, ls.faces), ls.vertices, ls.normals,
+                                        plan.scene.object_material(), samples=8, rng=np.random.default_rng(l))
+                dense[l] = (ls.vertices, ls.normals, est.indirect)
+            return dense[l]
+        for K, h in [(64, 1.5), (256, 3.0)]:
+            for newton in (False, True):
+                look = lambda l, x, n: knn_lookup(*dense_level(l), x, n, k=K, h=h * voxel)
+                report("dense", f"every vertex, 8 paths, k {K}, h {h} voxels{', Newton' if newton else ''}",
+                       error(refs, lambda r: bracketed(r, look, newton)))
+
+    # the held-out level set itself baked: the floor of the bake's spatial sampling
+    own_values = [r.isovalue for r in refs]
+    for samples in (16, 64) if args.quick else (16, 64, 256):
+        s = BakeSettings.model_validate({"isovalues": {"method": "explicit", "values": own_values, "min_count": 1},
+                                         "transport": {"samples": samples}})
+        own = sorted(illuminate_all(volume, plan_bake(volume, s), processes=2, cache_dir=CACHE / "levels"),
+                     key=lambda x: x.index)
+        for K, h in [(1, 1e-6), (16, 1.0), (64, 2.0)]:
+            look = {r.isovalue: x for r, x in zip(refs, own)}
+            report("own level", f"{samples} paths, k {K}, h {h:g} cells",
+                   error(refs, lambda r: knn_lookup(look[r.isovalue].points, look[r.isovalue].normals,
+                                                    look[r.isovalue].indirect, r.points, r.normals,
+                                                    k=K, h=h * cell)))
+        if samples == 64:  # local occlusion as the fine-scale factor
+            for reach in (1.0, 2.0):
+                def modulated(r):
+                    x = look[r.isovalue]
+                    ls = extract_level_set(volume, r.isovalue)
+                    rng = np.random.default_rng(5)
+                    a_samples = occlusion(ls, representative_points(ls, plan.grid), 64, reach * cell, rng)
+                    a_vertex = occlusion(ls, r.vertex_index, 64, reach * cell, rng)
+                    ratio = x.indirect / np.maximum(a_samples, 0.05)[:, None]
+                    return knn_lookup(x.points, x.normals, ratio, r.points, r.normals, k=16, h=cell) * a_vertex[:, None]
+                report("AO-modulated", f"own level, 64 paths, occlusion within {reach:g} cells", error(refs, modulated))
+
+    # the walls
+    wall_refs = [reference_walls(volume, plan.scene, r.isovalue, points=512, cache_dir=CACHE / "references")
+                 for r in refs]
+    res = plan.settings.wall_resolution
+
+    def wall_error(colours_at):
+        e = []
+        for w in wall_refs:
+            shown = interpolate_walls(colours_at(w.isovalue), np.asarray(w.meta["wall"]), np.asarray(w.meta["st"]))
+            e.append(shading_error(shown + w.direct, w).rms)
+        return float(np.sqrt(np.mean(np.square(e)))), e
+
+    raw = np.stack([x.wall_indirect for x in results])
+    for sigma in (0.0, 0.7, 1.0, 1.5):
+        smooth = smooth_walls(raw, res, sigma)
+        report("walls", f"baked, {plan.settings.wall_samples} paths, smoothed {sigma:g} cells",
+               wall_error(lambda c: wall_colours_at(smooth, iso, c)))
+    if not args.quick:
+        for mesh, paths in ((16, 2048), (32, 2048)):
+            own = {}
+            for w in wall_refs:
+                ls = extract_level_set(volume, w.isovalue)
+                wp = wall_points(plan.scene, mesh)
+                own[w.isovalue] = estimate_radiance(scene_geometry(plan.scene, ls.vertices, ls.faces), wp.points,
+                                                    wp.normals, wp.material(), samples=paths,
+                                                    rng=np.random.default_rng(0)).indirect
+            for sigma in (0.0, 1.0):
+                report("walls", f"own isovalue, mesh {mesh}, {paths} paths, smoothed {sigma:g}",
+                       wall_error(lambda c: smooth_walls(own[c], mesh, sigma)))
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
