@@ -115,7 +115,7 @@ def real_volume(spec: str):
     """`head:N` (the head demo at N^3) or `ct` (the CT demo), and three isovalues on it."""
     if spec == "ct":
         volume = make_demo("ct")
-        return volume, np.array([-400.0, 40.0, 500.0], np.float32)  # skin, soft tissue, bone (HU)
+        return volume, np.array([-500.0, 200.0, 700.0], np.float32)  # skin, soft tissue to bone, bone (HU)
     name, _, size = spec.partition(":")
     volume = make_demo(name, size=int(size))
     return volume, (float(volume.values.max()) * np.array([0.15, 0.45, 0.8])).astype(np.float32)
@@ -188,7 +188,7 @@ def measure_real(browser, url: str, isovalues: np.ndarray) -> dict:
     page.wait_for_selector("body[data-ready='1']", timeout=600_000)
     out = {"first_picture_s": time.perf_counter() - t0}
     out["download_s"] = page.evaluate("""() => {
-      const e = performance.getEntriesByType('resource').find((r) => r.name.includes('/volume'));
+      const e = performance.getEntriesByType('resource').find((r) => r.name.includes('/volume?'));
       return e ? (e.responseEnd - e.startTime) / 1000 : null;
     }""")
     ig = "window.illumgrid"
@@ -209,12 +209,27 @@ def measure_real(browser, url: str, isovalues: np.ndarray) -> dict:
     return out
 
 
+def print_real(r: dict, header: bool) -> None:
+    """One volume and encoding's figures, as they come (a run on large volumes is long)."""
+    if header:
+        print(f"Viewer on large volumes, headless Chromium ({r['gpu']}), surface made: {r['vertices']}")
+        print(f"{'volume':>9} {'dims':>13} {'enc':>4} {'MB raw':>7} {'MB gzip':>8} {'first pic s':>12} "
+              f"{'download s':>11} {'shown':>13} {'coarse':>6} {'load avg':>9}   full ms / coarse ms per isovalue")
+    coarse = f"1/{r['coarse_factor']}" if r["coarse_factor"] > 1 else "-"
+    per = ", ".join(f"{c:g}: {r['triangles'][k]} tris {r['full_ms'][k]:.1f} / "
+                    f"{'-' if r['coarse_ms'][k] is None else format(r['coarse_ms'][k], '.1f')}"
+                    for k, c in enumerate(r["isovalues"]))
+    print(f"{r['spec']:>9} {'x'.join(map(str, r['dims'])):>13} {r['encoding']:>4} {r['raw'] / 1048576:7.1f} "
+          f"{r['zipped'] / 1048576:8.1f} {r['first_picture_s']:12.1f} {r['download_s']:11.2f} "
+          f"{'x'.join(map(str, r['shown'])):>13} {coarse:>6} {r['load']:9.1f}   {per}", flush=True)
+
+
 def real_sizes(specs: list[str], encodings: list[str], vertices: str | None, browser_args) -> None:
     from playwright.sync_api import sync_playwright
     import os
     import tempfile
 
-    rows = []
+    header = True
     with tempfile.TemporaryDirectory() as tmp, sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM),
                                     args=CHROMIUM_ARGS if browser_args is None else browser_args)
@@ -233,30 +248,11 @@ def real_sizes(specs: list[str], encodings: list[str], vertices: str | None, bro
                     query = f"&vertices={vertices}" if vertices else ""
                     r = measure_real(browser, f"{service.url}/view/big?frames=1&volume={encoding}{query}", isovalues)
                 del job
-                rows.append(dict(spec=spec, dims=volume.shape_xyz, raw=raw, zipped=zipped, isovalues=isovalues,
-                                 load=os.getloadavg()[0], **r))
-                print(f"{spec} {encoding} measured", file=sys.stderr, flush=True)
+                print_real(dict(spec=spec, dims=volume.shape_xyz, raw=raw, zipped=zipped, isovalues=isovalues,
+                                load=os.getloadavg()[0], **r), header)
+                header = False
             del volume
         browser.close()
-    print(f"Viewer on large volumes, headless Chromium ({rows[0]['gpu']}), surface made: {rows[0]['vertices']}")
-    head = (f"{'volume':>9} {'dims':>13} {'enc':>4} {'MB raw':>7} {'MB gzip':>8} {'first pic s':>12} "
-            f"{'download s':>11} {'shown':>13} {'coarse':>6} {'load avg':>9}")
-    print(head)
-    print("-" * len(head))
-    for r in rows:
-        coarse = f"1/{r['coarse_factor']}" if r["coarse_factor"] > 1 else "-"
-        print(f"{r['spec']:>9} {'x'.join(map(str, r['dims'])):>13} {r['encoding']:>4} {r['raw'] / 1048576:7.1f} "
-              f"{r['zipped'] / 1048576:8.1f} {r['first_picture_s']:12.1f} {r['download_s']:11.2f} "
-              f"{'x'.join(map(str, r['shown'])):>13} {coarse:>6} {r['load']:9.1f}")
-    print()
-    head = f"{'volume':>9} {'enc':>4} {'isovalue':>9} {'triangles':>10} {'full ms':>8} {'coarse ms':>10}"
-    print(head)
-    print("-" * len(head))
-    for r in rows:
-        for k, c in enumerate(r["isovalues"]):
-            coarse = r["coarse_ms"][k]
-            print(f"{r['spec']:>9} {r['encoding']:>4} {c:9.1f} {r['triangles'][k]:10d} {r['full_ms'][k]:8.1f} "
-                  f"{'-' if coarse is None else f'{coarse:.1f}':>10}")
 
 
 def main(argv=None) -> None:

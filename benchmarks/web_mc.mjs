@@ -9,7 +9,8 @@
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45. A size 'ct'
 // (node mode) is the CT demo, make_demo('ct'): 512 x 512 x 600 whole Hounsfield units, isovalues
-// -400, 40, 500 (skin, soft tissue, bone); heavy is left out at sizes over 256 (its generator is slow).
+// -500, 200, 700 (skin, soft tissue to bone, bone; 40, soft tissue itself, lies in its noise);
+// heavy is left out at sizes over 256 (its generator is slow).
 //
 // Node mode prints, per volume, size, isovalue and engine (js, wasm, and 'js-c', 'wasm-c': the cut
 // cells only, extractCells, whose triangles the GPU makes; their vertices column is the cut cells): triangles, vertices, the best CPU ms of
@@ -98,7 +99,7 @@ function ctVolume() {
   const file = demoFile('ct', 'ct');
   const bytes = readFileSync(file.path);
   const data = new Float32Array(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.byteLength));
-  return { name: 'ct', data, dims: file.dims, spacing: file.spacing, origin: file.origin, isovalues: [-400, 40, 500] };
+  return { name: 'ct', data, dims: file.dims, spacing: file.spacing, origin: file.origin, isovalues: [-500, 200, 700] };
 }
 
 /**
@@ -115,7 +116,9 @@ function asUint16(data) {
     whole = whole && Number.isInteger(data[v]);
   }
   const scale = whole && hi - lo <= 65535 ? 1 : (hi - lo) / 65535 || 1;
-  return { data: Uint16Array.from(data, (f) => Math.round((f - lo) / scale)), scale, offset: lo };
+  const out = new Uint16Array(data.length); // (TypedArray.from with a map collects a list first)
+  for (let v = 0; v < data.length; v++) out[v] = Math.round((data[v] - lo) / scale);
+  return { data: out, scale, offset: lo };
 }
 
 function headVolume(n) {
