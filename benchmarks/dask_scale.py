@@ -13,7 +13,7 @@ client, the largest resident memory the Dask workers' own metrics reported while
 and checks that no process came near holding the volume: every peak below half the volume's
 bytes. It writes docs/scale_out.csv and docs/scale_out.png (time and peak memory against samples).
 
-    .venv/bin/python benchmarks/dask_scale.py [--sizes 256,512,1024] [--workers 2] [--memory-limit 4GB]
+    .venv/bin/python -m benchmarks.dask_scale [--sizes 256,512,1024] [--workers 2] [--memory-limit 4GB]
         [--data-dir /tmp/illumgrid-dask-scale] [--keep]
 
 The machine this was written on has 2 cores: 2 workers of one thread each is what it can run.
@@ -24,8 +24,6 @@ import argparse
 import csv
 import json
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -34,6 +32,8 @@ from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
+from benchmarks.service_throughput import start_dask, stop_dask
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 DASK = Path(sys.executable).parent / "dask"
@@ -73,41 +73,6 @@ def write_ct_cube(path: Path, size: int, seed: int = 0) -> float:
                 print(f"  writing {path.name}: {k0 + len(hu)}/{size} planes", flush=True)
     tmp.replace(path)
     return time.perf_counter() - t0
-
-
-# ----------------------------------------------------------------------------- the cluster
-def start_cluster(workers: int, memory_limit: str, log_dir: Path) -> tuple[str, list[subprocess.Popen]]:
-    """A `dask scheduler` and `workers` `dask worker`s on free loopback ports; (address, processes)."""
-    from illumgrid.service.testing import free_port
-
-    port = free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    procs = []
-    with open(log_dir / "scheduler.log", "wb") as out:
-        procs.append(subprocess.Popen([str(DASK), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                                       "--no-dashboard"], stdout=out, stderr=subprocess.STDOUT,
-                                      start_new_session=True))
-    for i in range(workers):
-        with open(log_dir / f"worker-{i}.log", "wb") as out:
-            procs.append(subprocess.Popen([str(DASK), "worker", address, "--nworkers", "1", "--nthreads", "1",
-                                           "--memory-limit", memory_limit, "--no-dashboard",
-                                           "--local-directory", str(log_dir / f"worker-{i}")],
-                                          stdout=out, stderr=subprocess.STDOUT, start_new_session=True))
-    return address, procs
-
-
-def stop_cluster(procs: list[subprocess.Popen]) -> None:
-    for p in reversed(procs):
-        try:
-            os.killpg(p.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            pass
-    for p in procs:
-        try:
-            p.wait(20)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
 
 
 # ----------------------------------------------------------------------------- one bake (a child process)
@@ -174,7 +139,7 @@ def measure(size: int, args) -> dict:
     origin = (float(x[0]), float(y[0]), float(z[0]))
     logs = data / f"logs_{size}"
     logs.mkdir(exist_ok=True)
-    address, procs = start_cluster(args.workers, args.memory_limit, logs)
+    address, procs = start_dask(args.workers, logs, ("--memory-limit", args.memory_limit))
     try:
         load_before = os.getloadavg()[0]
         print(f"{size}^3: baking on {args.workers} workers (memory limit {args.memory_limit} each), "
@@ -184,7 +149,7 @@ def measure(size: int, args) -> dict:
                             str(data / f"grid_{size}.exr")).result()
         load_after = os.getloadavg()[0]
     finally:
-        stop_cluster(procs)
+        stop_dask(procs)
         if not args.keep and size >= 1024:
             path.unlink(missing_ok=True)
     volume_mb = 4 * size**3 / 2**20

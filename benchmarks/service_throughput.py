@@ -68,8 +68,9 @@ def start(data_dir: Path, workers: int, scheduler: str | None = None) -> Running
                         lease_seconds=15.0, log=False)
 
 
-def start_dask(workers: int, tmp: Path) -> tuple[str, list[subprocess.Popen]]:
-    """A `dask scheduler` and `workers` `dask worker`s (1 process, 1 thread each) on loopback."""
+def start_dask(workers: int, tmp: Path, worker_args: tuple[str, ...] = ()) -> tuple[str, list[subprocess.Popen]]:
+    """A `dask scheduler` and `workers` `dask worker`s (1 process, 1 thread each, and
+    `worker_args`, e.g. ``("--memory-limit", "4GB")``) on loopback."""
     from distributed import Client
 
     dask = str(Path(sys.executable).parent / "dask")
@@ -82,7 +83,7 @@ def start_dask(workers: int, tmp: Path) -> tuple[str, list[subprocess.Popen]]:
     with Client(address, timeout="60s") as client:
         for _ in range(workers):
             procs.append(subprocess.Popen([dask, "worker", address, "--nworkers", "1", "--nthreads",
-                                           "1", "--no-dashboard"], stdout=log,
+                                           "1", "--no-dashboard", *worker_args], stdout=log,
                                           stderr=subprocess.STDOUT, cwd=str(tmp),
                                           start_new_session=True))
         client.wait_for_workers(workers, timeout=120)

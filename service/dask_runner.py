@@ -23,6 +23,11 @@ Failures:
 The job folder (`<data_dir>/jobs/<id>/`) must be on a file system every Dask worker can read and
 write at the same absolute path as the server (NFS, a cluster file system, or one machine), and
 every worker must be able to import this package (`pip install` it in the workers' environment).
+A level set's task keeps only the volume it is extracted from (the block mean at the plan's
+step, read from the normalised file slab by slab), the assembly the volume memory-mapped.
+
+`bake_file` bakes a volume file (a .npy too big for any one process) on a cluster without the
+service: the workers read it in slabs, nothing holds it whole (docs/scale-out.md).
 """
 from __future__ import annotations
 

@@ -285,6 +285,10 @@ def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume
         in_memory = plan_bake(volume, settings)
         assert plan.isovalues == in_memory.isovalues and plan.hash == in_memory.hash, \
             (plan.isovalues, in_memory.isovalues)
+        lo, hi = volume.bounds()
+        points = np.random.default_rng(0).uniform(lo - 2.0, hi + 2.0, size=(2000, 3))  # some outside
+        np.testing.assert_array_equal(stored.mapped().sample_trilinear(points), volume.sample_trilinear(points),
+                                      err_msg="look-ups read plane by plane from the file")
 
 
 @needs_dask_cli

@@ -12,7 +12,8 @@ memory, which a Dask worker's memory limit watches). The plan then comes from th
 explicit isovalues; the adaptive choice takes its gradient statistics from the block mean.
 
 `NpyVolume.mapped` gives the whole volume as a read-only memory map for what reads a few samples
-of it (the grid's trilinear look-ups in `assemble`, the file's dims and placement in `write_bake`).
+of it (the grid's trilinear look-ups in `assemble`, read plane by plane; the file's dims and
+placement in `write_bake`).
 """
 from __future__ import annotations
 
@@ -194,10 +195,10 @@ class NpyVolume:
         for a in range(z0, z1, planes):
             yield self.slab(a, min(z1, a + planes))
 
-    def mapped(self) -> Volume:
-        """The whole volume over a read-only memory map: only the samples read become resident."""
+    def mapped(self) -> "MappedVolume":
+        """The whole volume over a read-only memory map (`MappedVolume`): nothing is read until asked."""
         values = np.memmap(self.path, dtype="<f4", mode="r", offset=self.offset, shape=self.shape_zyx)
-        return Volume(values, spacing=self.spacing, origin=self.origin)
+        return MappedVolume(values, spacing=self.spacing, origin=self.origin, file=self)
 
     def content_hash(self) -> str:
         """`Volume.content_hash` of the volume, from one pass of slabs."""
@@ -233,6 +234,44 @@ class NpyVolume:
         z rows (default: a slab of about `SLAB_SAMPLES` fine samples) at a time."""
         parts = [self.coarse_rows(step, a, b) for a, b in row_ranges(self.shape_zyx, step, rows)]
         return join_rows(parts)
+
+
+@dataclass(frozen=True, eq=False)
+class MappedVolume(Volume):
+    """A `Volume` over a read-only memory map of its file (`NpyVolume.mapped`), for what reads few
+    of its samples: the placement, or trilinear look-ups at a grid's points.
+
+    `sample_trilinear` reads the two planes each look-up needs from the file with plain reads
+    instead of through the map: the kernel maps a run of pages around every touched one, which
+    stays resident, so look-ups at a 64-point grid's planes through the map would make an eighth
+    of a 1024^3 volume resident. Its values equal `Volume.sample_trilinear`'s of the volume in
+    memory. Pickled, it is mapped again where it is unpickled (the samples do not travel).
+    """
+
+    file: NpyVolume | None = None
+
+    def __reduce__(self):
+        return (NpyVolume.mapped, (self.file,))
+
+    def sample_trilinear(self, points: np.ndarray) -> np.ndarray:
+        """Trilinearly interpolated values at world points (n, 3) xyz; clamped at the border.
+
+        Reads two planes (z) per distinct cell layer the points fall in, one layer at a time.
+        """
+        from scipy.ndimage import map_coordinates
+
+        kji = self.world_to_index(points)
+        d = self.values.shape[0]
+        out = np.empty(len(kji), np.float32)
+        layer = np.floor(kji[:, 0]).astype(np.int64)
+        order = np.argsort(layer, kind="stable")
+        layers, starts = np.unique(layer[order], return_index=True)
+        for p, sel in zip(layers, np.split(order, starts[1:])):
+            lo, hi = (int(np.clip(q, 0, d - 1)) for q in (p, p + 1))
+            coords = kji[sel].T.copy()
+            coords[0] -= lo  # exact: the same interpolation weights as in the whole volume
+            out[sel] = map_coordinates(self.file.slab(lo, hi + 1), coords, order=1, mode="nearest")
+        return out
 
 
 def row_ranges(shape_zyx, step, rows: int | None = None) -> list[tuple[int, int]]:
