@@ -290,7 +290,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bake)
 
     p = sub.add_parser("demo-volume", help="write one of the demo volumes")
-    p.add_argument("name", help="head, fluid, neuron, pasta or ct (512 x 512 x 600 int16 in HU)")
+    p.add_argument("name", help="head, fluid, neuron, pasta, folded (a T1-like brain as folded as an MRI at "
+                                "2 mm) or ct (512 x 512 x 600 int16 in HU)")
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--size", type=int, help="samples along the longest axis (default 100; the ct 600)")
     p.add_argument("--seed", type=int, default=0)
