@@ -38,7 +38,7 @@ from benchmarks.service_throughput import start_dask, stop_dask
 DOCS = Path(__file__).resolve().parent.parent / "docs"
 DASK = Path(sys.executable).parent / "dask"
 FIELDS = ("size", "voxels", "file_gib", "step", "levels", "workers", "memory_limit_gb", "seconds",
-          "seconds_plan", "seconds_levels", "seconds_assemble", "mrays", "peak_worker_mb", "peak_worker_metric_mb",
+          "seconds_plan", "seconds_hash", "seconds_rows", "seconds_levels", "seconds_assemble", "mrays", "peak_worker_mb", "peak_worker_metric_mb",
           "peak_client_mb", "peak_scheduler_mb", "write_s", "load_before", "load_after")
 
 
@@ -119,6 +119,7 @@ def bake_one(address: str, path: str, spacing, origin, workers: int, grid_out: s
     write_bake(grid_out, volume.mapped(), plan, assembled)
     levels = assembled.meta["levels"]
     return {"seconds": wall, "seconds_plan": assembled.meta["seconds_plan"],
+            "seconds_hash": assembled.meta["seconds_hash"], "seconds_rows": assembled.meta["seconds_rows"],
             "seconds_levels": assembled.meta["seconds_wall_levels"], "rays": assembled.meta["rays"],
             "levels": len(levels), "step": list(plan.extraction_step), "worker_peaks_mb": worker_peaks,
             "worker_metric_peaks_mb": metric_peak, "scheduler_peak_mb": scheduler_peak,
@@ -158,6 +159,7 @@ def measure(size: int, args) -> dict:
            "step": "x".join(map(str, r["step"])), "levels": r["levels"], "workers": args.workers,
            "memory_limit_gb": round(max(r["memory_limits"].values()) / 1e9, 2),
            "seconds": round(r["seconds"], 1), "seconds_plan": round(r["seconds_plan"], 1),
+           "seconds_hash": round(r["seconds_hash"], 1), "seconds_rows": round(r["seconds_rows"], 1),
            "seconds_levels": round(r["seconds_levels"], 1),
            "seconds_assemble": round(r["seconds"] - r["seconds_plan"] - r["seconds_levels"], 1), "mrays": round(r["rays"] / 1e6, 1),
            "peak_worker_mb": round(max(r["worker_peaks_mb"].values())),
@@ -185,9 +187,12 @@ def chart(rows: list[dict], out: Path) -> None:
     a.loglog(v, [r["seconds"] for r in rows], "o-", label="whole bake")
     a.loglog(v, [r["seconds_plan"] for r in rows], "s--", label="read, hash, block mean, plan")
     a.loglog(v, [r["seconds_levels"] for r in rows], "^--", label="level sets")
+    a.loglog(v, [r["seconds_assemble"] for r in rows], "v:", label="assemble")
     a.set_xlabel("samples")
     a.set_ylabel("wall seconds")
-    a.set_title(f"Dask bake, default settings, {rows[0]['workers']} workers")
+    loads = [r["load_before"] for r in rows]
+    a.set_title(f"Dask bake, defaults, {rows[0]['workers']} workers (load {min(loads):.0f}-{max(loads):.0f} on 2 cores)",
+                fontsize=9)
     a.legend(fontsize=8)
     b.loglog(v, [r["peak_worker_mb"] for r in rows], "o-", label="largest worker (VmHWM)")
     b.loglog(v, [r["peak_client_mb"] for r in rows], "s-", label="client (VmHWM)")

@@ -166,8 +166,9 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     -------
     (BakePlan, Assembled)
         As `worker.bake.bake`: the same grid as a bake of the volume in memory. The meta has
-        ``seconds_plan`` (reading, hashing, planning), ``seconds_wall_levels``, ``seconds_total``
-        and ``processes`` (the cluster's workers).
+        ``seconds_plan`` (reading, hashing, planning; of which ``seconds_hash`` until this
+        process has hashed the file, ``seconds_rows`` until the workers' rows are in),
+        ``seconds_wall_levels``, ``seconds_total`` and ``processes`` (the cluster's workers).
     """
     from distributed import as_completed
 
@@ -182,10 +183,12 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     ranges = row_ranges(volume.shape_zyx, step, rows)
     reads = [client.submit(_coarse_rows, volume, step, a, b, pure=False) for a, b in ranges]
     volume_hash = volume.content_hash()  # here, while the workers read their slabs
+    t_hash = time.perf_counter() - t0
     for i, _ in enumerate(as_completed(reads), 1):
         say("rows", i, len(reads))
     coarse, summary = join_rows(client.gather(reads))
     del reads
+    t_rows = time.perf_counter() - t0
     plan = plan_bake_file(volume, coarse, summary, settings, volume_hash=volume_hash)
     source = extraction_source(coarse, step)
     t_plan = time.perf_counter() - t0
@@ -200,7 +203,7 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     t_levels = time.perf_counter() - t0 - t_plan
     assembled = client.submit(_assemble_file, volume, plan_json, levels, pure=False).result()
     say("assemble", 1, 1)
-    assembled.meta.update(seconds_plan=t_plan, seconds_wall_levels=t_levels,
+    assembled.meta.update(seconds_hash=t_hash, seconds_rows=t_rows, seconds_plan=t_plan, seconds_wall_levels=t_levels,
                           seconds_total=time.perf_counter() - t0,
                           processes=len(client.scheduler_info(n_workers=-1).get("workers", {})))
     return plan, assembled
