@@ -90,7 +90,7 @@ def chart(demos: list[dict], path: Path) -> None:
     fig, ax = plt.subplots(figsize=(5.2, 5.0), dpi=120)
     top = 1.3 * max(max(max(m, e) for _, m, e in d["rows"]) for d in demos)
     top = max([top] + [1.2 * max(d["tolerance"]["measured"], d["tolerance"]["estimated"]) for d in demos if "tolerance" in d])
-    x = np.array([0.0, top])
+    x = np.array([0.0, 100 * top])  # percent
     ax.plot(x, x, "k-", lw=1, label="estimated = measured")
     ax.plot(x, 1.5 * x, "k--", lw=0.8, label="factor 1.5")
     ax.plot(x, x / 1.5, "k--", lw=0.8)
@@ -103,12 +103,13 @@ def chart(demos: list[dict], path: Path) -> None:
             t = d["tolerance"]
             ax.scatter(100 * t["measured"], 100 * t["estimated"], s=60, marker="^", color=colour,
                        edgecolor="k", linewidth=0.6)
-    ax.plot(100 * x, 100 * x, alpha=0)  # axes in percent
     ax.set_xlim(0, 100 * top)
     ax.set_ylim(0, 100 * top)
     ax.set_xlabel("measured held-out error, hybrid (% relative RMS luminance)")
     ax.set_ylabel("the bake's own estimate (%)")
-    ax.set_title("Estimated against measured error (stars: overall;\ntriangles: baked to the tolerance)", fontsize=9)
+    tolerance = any("tolerance" in d for d in demos)
+    ax.set_title("Estimated against measured error, default bakes (stars: overall"
+                 + ("; triangles: baked to the tolerance)" if tolerance else ")"), fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)

@@ -288,13 +288,17 @@ def _smoothed(e2: np.ndarray) -> np.ndarray:
 
 
 def _nearest_filled(values: np.ndarray, present: list[int]) -> np.ndarray:
-    """`values` with the present levels that have none taken from the nearest present level
-    that has one (the end levels' leave-outs, levels too small for a floor of their own)."""
+    """`values` with the present levels that have none filled from the nearest present levels
+    that have one, below and above (the RMS of the two where both exist): the end levels'
+    leave-outs, levels too small or skipped for a floor of their own."""
     out = values.copy()
-    have = [k for k in present if np.isfinite(values[k])]
+    have = np.array([k for k in present if np.isfinite(values[k])])
     for k in present:
-        if not np.isfinite(out[k]) and have:
-            out[k] = values[min(have, key=lambda i: abs(i - k))]
+        if np.isfinite(out[k]) or not have.size:
+            continue
+        near = [have[have < k].max(initial=-1), have[have > k].min(initial=len(values))]
+        near = [i for i in near if 0 <= i < len(values)]
+        out[k] = float(np.sqrt(np.mean([values[i] ** 2 for i in near])))
     return out
 
 
