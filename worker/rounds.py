@@ -139,15 +139,17 @@ def merge_passes(a, b, weight_a: float = 0.5):
 def next_round(estimate: ErrorEstimate, tolerance: float, passes: dict) -> tuple[list[float], list[float]]:
     """What the next round traces: (new isovalues, isovalues to trace once more).
 
-    A level over `tolerance` gets a level set halfway to each neighbour, unless its own samples'
-    noise is what dominates: where the model's noise (about a quarter of a sample's, the cubes
-    fitting some 16 samples each) is at least half its estimate, it gets another pass of paths
-    instead (its paths doubled, at most 8 passes)."""
+    A level over `tolerance` whose floor (its error at samples its own model did not see, which no
+    added level set improves) is at least half its estimate in the square gets another pass of
+    paths (its paths doubled, at most 8 passes): the fit's noise is what more paths reduce. Any
+    other level over it gets a level set halfway to each neighbour: its error is in value."""
     c = estimate.isovalues
     new, again = set(), set()
     for k in estimate.over(tolerance):
-        if np.isfinite(estimate.noise[k]) and estimate.noise[k] / 4 >= 0.5 * estimate.per_level[k] \
-                and passes.get(float(c[k]), 1) < 8:
+        near = estimate.floor[max(k - 1, 0):k + 2]  # a level without a floor of its own: its neighbours'
+        floor = estimate.floor[k] if np.isfinite(estimate.floor[k]) else \
+            (float(np.sqrt(np.nanmean(near ** 2))) if np.isfinite(near).any() else 0.0)
+        if floor ** 2 >= 0.5 * estimate.per_level[k] ** 2 and passes.get(float(c[k]), 1) < 8:
             again.add(float(c[k]))
             continue
         for j in (k - 1, k + 1):
