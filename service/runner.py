@@ -316,6 +316,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--parent", type=int, help="exit when this process is no longer our parent")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
+    # Ctrl-C in the terminal reaches the workers too: leave as kill -9 would (the lease lapses and
+    # the task is claimed again), without a traceback
+    signal.signal(signal.SIGINT, lambda *_: os._exit(130))
     if args.parent:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
     import illumgrid.service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease

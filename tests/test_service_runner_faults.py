@@ -96,3 +96,18 @@ def test_a_worker_whose_heartbeat_fails_past_its_lease_gives_its_task_up_and_the
     assert handed_back, f"the given-up task {task} was never requeued: {requeues(entries)}"
     done = sorted(e["task"] for e in entries if e["event"] == "level_done")
     assert done == [0, 1, 2], f"each level set is done once: {done}"
+
+
+def test_a_worker_stopped_by_ctrl_c_leaves_without_a_traceback(tmp_path):
+    import subprocess
+    import sys
+
+    Store(tmp_path / "data")
+    proc = subprocess.Popen([sys.executable, "-m", "illumgrid.service.runner", "--data-dir", str(tmp_path / "data"),
+                             "--poll", "0.05"], stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)  # imports done, polling the empty store
+    assert proc.poll() is None, f"the worker ended early: {proc.stderr.read()}"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, f"exit status {proc.returncode}"
+    assert "Traceback" not in err, f"a traceback on Ctrl-C:\n{err}"
