@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -99,9 +101,6 @@ def test_a_worker_whose_heartbeat_fails_past_its_lease_gives_its_task_up_and_the
 
 
 def test_a_worker_stopped_by_ctrl_c_leaves_without_a_traceback(tmp_path):
-    import subprocess
-    import sys
-
     Store(tmp_path / "data")
     proc = subprocess.Popen([sys.executable, "-m", "illumgrid.service.runner", "--data-dir", str(tmp_path / "data"),
                              "--poll", "0.05"], stderr=subprocess.PIPE, text=True)
