@@ -140,3 +140,31 @@ def test_explicit_keeps_given_values_inside_the_data():
 def test_inconsistent_settings_are_rejected(bad):
     with pytest.raises(ValidationError):
         IsovalueSettings(**bad)
+
+
+@pytest.mark.parametrize("kind", ["whole", "half", "huge", "nan", "float64", "one_fraction"])
+def test_the_value_summary_in_slabs_chooses_what_the_whole_volume_chooses(kind):
+    """The plan reads only a summary (range, distinct values) of the samples, in z slabs on
+    threads: its uniform isovalues must be those of the volume itself, on data where the
+    whole-number test could be fooled (values k + 0.5, values beyond int32, one fraction)."""
+    from illumgrid.worker.volumefile import ValueSummary
+
+    rng = np.random.default_rng(3)
+    values = rng.integers(-40, 60, (40, 9, 11)).astype(np.float32)
+    if kind == "half":
+        values += 0.5  # whole numbers after subtracting the minimum, but not whole numbers
+    elif kind == "huge":
+        values = values * 1e8  # whole, but beyond int32
+    elif kind == "nan":
+        values[5, 3, 4] = np.nan
+    elif kind == "float64":
+        values = values.astype(np.float64) + 1e-3  # not whole in float32 either
+    elif kind == "one_fraction":
+        values[39, 8, 10] += 0.25  # in the last slab only
+    volume = Volume(values)
+    settings = IsovalueSettings(method="uniform", count=7)
+    summary = ValueSummary.of_slabs(volume.values, threads=2, planes=3)
+    for of in (summary, ValueSummary.of(values), ValueSummary.of(volume.values)):
+        assert (of.distinct is None) == (kind in ("half", "float64", "one_fraction"))
+    expected = choose_isovalues(volume, settings).isovalues
+    np.testing.assert_array_equal(choose_isovalues(summary.stand_in(), settings).isovalues, expected)

@@ -29,6 +29,7 @@ from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
 from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, smooth_walls, wall_points
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 from illumgrid.worker.files import write_atomic
+from illumgrid.worker.volumefile import ValueSummary
 from illumgrid.worker.volume import Volume
 
 FORMAT_VERSION = 1
@@ -142,12 +143,22 @@ class BakePlan:
 
 
 def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
-    """Choose the isovalues, build the scene and the grid for `volume`."""
+    """Choose the isovalues, build the scene and the grid for `volume`.
+
+    Uniform and explicit isovalues need only the samples' range and distinct values
+    (`ValueSummary`, computed in z slabs on two threads); the adaptive choice reads the gradients
+    of the whole volume. The volume's hash is computed beside either, on a thread of its own.
+    """
     settings = settings or BakeSettings()
     spec = grid_spec_for(volume, settings.grid.resolution)
-    t0 = time.perf_counter()
-    choice = choose_isovalues(volume, settings.isovalues, default_delta=float(max(spec.spacing)))
-    report = dict(choice.report, seconds=time.perf_counter() - t0)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        digest = pool.submit(volume.content_hash)  # hashlib releases the GIL on large buffers
+        t0 = time.perf_counter()
+        adaptive = settings.isovalues.method == "adaptive"
+        source = volume if adaptive else ValueSummary.of_slabs(volume.values).stand_in()
+        choice = choose_isovalues(source, settings.isovalues, default_delta=float(max(spec.spacing)))
+        report = dict(choice.report, seconds=time.perf_counter() - t0)
+        volume_hash = digest.result()
     if len(choice.isovalues) == 0:
         raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
     scene = build_scene(settings.scene, *volume.bounds())
@@ -156,7 +167,7 @@ def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
         isovalues=tuple(float(c) for c in choice.isovalues),
         scene=scene,
         grid=spec,
-        volume_hash=volume.content_hash(),
+        volume_hash=volume_hash,
         report=report,
         extraction_step=extraction_step(volume.spacing, spec.spacing),
     )

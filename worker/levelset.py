@@ -16,6 +16,7 @@ that spans them, which gives the very mesh of a whole-volume pass.
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -159,12 +160,12 @@ def extraction_step(volume_spacing, cell_spacing, fraction: float = EXTRACTION_F
     return tuple(int(max(1, np.floor(r + 1e-9))) for r in ratio)
 
 
-def block_mean(volume: Volume, step) -> Volume:
+def block_mean(volume: Volume, step, threads: int = 2) -> Volume:
     """The volume averaged over blocks of ``step`` (x, y, z) samples, placed at the blocks' centres.
 
     Only whole blocks are kept: up to ``step - 1`` samples at the far end of an axis are dropped,
     and the coarse samples span ``(step - 1) / 2`` fine samples less at either end. Averaged in z
-    slabs (float64 sums), so the temporaries stay one slab of blocks.
+    slabs (float64 sums) on `threads` threads, so the temporaries stay a slab of blocks per thread.
 
     Returns
     -------
@@ -179,10 +180,14 @@ def block_mean(volume: Volume, step) -> Volume:
     sz, sy, sx = min(sz, d), min(sy, h), min(sx, w)
     out = np.empty((nz, ny, nx), np.float32)
     rows = max(1, (1 << 22) // (h * w * sz))  # coarse z rows per slab, about 4 M fine samples
-    for a in range(0, nz, rows):
+
+    def rows_from(a: int) -> None:
         b = min(nz, a + rows)
         slab = volume.values[a * sz: b * sz, : ny * sy, : nx * sx]
         out[a:b] = slab.reshape(b - a, sz, ny, sy, nx, sx).mean(axis=(1, 3, 5), dtype=np.float64)
+
+    with ThreadPoolExecutor(max_workers=threads) as pool:  # numpy's reductions release the GIL
+        list(pool.map(rows_from, range(0, nz, rows)))
     spacing = np.asarray(volume.spacing) * (sx, sy, sz)
     origin = np.asarray(volume.origin) + 0.5 * (np.asarray((sx, sy, sz)) - 1) * np.asarray(volume.spacing)
     return Volume(out, spacing=tuple(spacing), origin=tuple(origin))

@@ -64,14 +64,31 @@ class ValueSummary:
         if finite.size == 0:
             return cls(np.nan, np.nan, np.zeros(0))
         vmin, vmax = float(finite.min()), float(finite.max())
-        off = np.flatnonzero(finite != np.round(finite))
-        if off.size:
-            return cls(vmin, vmax, None, float(finite[off[0]]))
-        if vmax - vmin < 1 << 22:  # a bincount is far cheaper than np.unique on a slab
-            distinct = np.flatnonzero(np.bincount((finite - vmin).astype(np.int64))) + vmin
+        if vmax - vmin < 1 << 22 and -(1 << 31) < vmin and vmax < (1 << 31) - 1:
+            ints = finite.astype(np.int32)  # equal to the samples exactly when they are whole numbers
+            off = np.flatnonzero(ints.astype(finite.dtype) != finite)
+            if off.size == 0:  # a bincount is far cheaper than np.unique on a slab
+                return cls(vmin, vmax, np.flatnonzero(np.bincount(ints - np.int32(vmin))) + vmin)
         else:
-            distinct = np.unique(finite).astype(np.float64)
-        return cls(vmin, vmax, distinct)
+            off = np.flatnonzero(finite != np.round(finite))
+            if off.size == 0:
+                return cls(vmin, vmax, np.unique(finite).astype(np.float64))
+        return cls(vmin, vmax, None, float(finite[off[0]]))
+
+    @classmethod
+    def of_slabs(cls, values: np.ndarray, threads: int = 2, planes: int | None = None) -> "ValueSummary":
+        """`of` the whole of `values` (D, H, W), in z slabs of `planes` planes (default about
+        `SLAB_SAMPLES` samples) on `threads` threads (the array operations release the GIL)."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        planes = planes or max(1, SLAB_SAMPLES // max(1, values[0].size))
+        slabs = [values[a:a + planes] for a in range(0, len(values), planes)] or [values]
+        with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+            parts = list(pool.map(cls.of, slabs))
+        summary = parts[0]
+        for part in parts[1:]:
+            summary = summary.merge(part)
+        return summary
 
     def merge(self, other: "ValueSummary") -> "ValueSummary":
         """The summary of both parts' samples together."""
