@@ -22,6 +22,8 @@ import numpy as np
 from illumgrid.worker.crossval import ErrorEstimate, estimate_bake_error
 
 PREVIEW_MIN_LEVELS = 8  # fewer level sets bake in one round: a preview would save nothing
+MAX_ROUNDS = 6  # rounds to a tolerance at most, round 0 included
+STOP_REASONS = ("met", "budget", "rounds", "converged")  # why a bake to a tolerance stopped
 
 
 def preview_round(k: int, n: int) -> int:
@@ -158,73 +160,143 @@ def next_round(estimate: ErrorEstimate, tolerance: float, passes: dict) -> tuple
     return sorted(new), sorted(again)
 
 
+def explicit_plan(plan0, values, seed: int | None = None):
+    """`plan0` over the isovalues `values` (ascending), listed explicitly in its settings, and with
+    `seed` (None: the plan's own): what each round traces or assembles."""
+    s = plan0.settings
+    spec = s.isovalues.model_copy(update={"method": "explicit", "values": list(values), "min_count": 1})
+    update = {"isovalues": spec} if seed is None else {"isovalues": spec, "seed": seed}
+    return dataclasses.replace(plan0, isovalues=tuple(values), settings=s.model_copy(update=update))
+
+
+def trace_plan(plan0, todo, r: int):
+    """The plan of round `r` >= 1: the isovalues `todo` it adds or traces again, with a seed of its
+    own derived from the bake's and `r` (`_round_seed`)."""
+    return explicit_plan(plan0, todo, seed=_round_seed(plan0.settings.seed, r))
+
+
+def fold_round(by_value: dict, passes: dict, results) -> tuple[dict, dict]:
+    """The level results by isovalue and their passes after a round's `results`: a new isovalue
+    is added, one traced before is merged with its earlier passes (`merge_passes`, weighted by
+    paths). Returns new dicts; round 0 folds into empty ones."""
+    by_value, passes = dict(by_value), dict(passes)
+    for res in results:
+        c = float(res.isovalue)
+        if c in by_value:
+            by_value[c] = merge_passes(by_value[c], res, passes[c] / (passes[c] + 1))
+            passes[c] += 1
+        else:
+            by_value[c], passes[c] = res, 1
+    return by_value, passes
+
+
+def assemble_round(volume, plan0, by_value: dict, r: int):
+    """The grid after round `r`: every isovalue of `by_value` (ascending) assembled, with its error
+    estimate (`annotate`). Round 0 keeps `plan0` itself; later rounds list their isovalues.
+
+    Returns
+    -------
+    plan, results, assembled, estimate
+        The plan assembled, its level results (indexed for it), the assembly and its estimate.
+    """
+    from illumgrid.worker.bake import assemble
+
+    values = sorted(by_value)
+    plan = explicit_plan(plan0, values) if r else plan0
+    results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
+    assembled = assemble(volume, plan, results)
+    return plan, results, assembled, annotate(volume, plan, results, assembled)
+
+
+def traced(results) -> tuple[int, float]:
+    """Rays and seconds the level results recorded (all their passes)."""
+    return (sum(int(x.stats.get("rays", 0)) for x in results),
+            sum(float(x.stats.get("seconds", 0.0)) for x in results))
+
+
+@dataclass(frozen=True)
+class RoundStep:
+    """What follows a round: `stopped` (``met``, ``budget``, ``rounds``, ``converged``, ``single``),
+    or None and the isovalues the next round adds (`new`) and traces again (`again`)."""
+
+    stopped: str | None
+    new: tuple[float, ...] = ()
+    again: tuple[float, ...] = ()
+
+    @property
+    def todo(self) -> list[float]:
+        """The next round's isovalues, ascending."""
+        return sorted(self.new + self.again)
+
+
+def decide_round(estimate: ErrorEstimate | None, tolerance: float | None, passes: dict, *, r: int,
+                 max_rounds: int, budget: Budget, rays: float, seconds: float) -> RoundStep:
+    """Whether a round follows round `r`, and what it traces (`next_round`).
+
+    The next round's cost is predicted from what the traces so far cost on average (`rays` and
+    `seconds` over the passes of `passes`); a round that would take the bake past `budget` is not
+    started. A pure function of its inputs, so a bake resumed after a crash decides the same
+    where its inputs are the recorded ones.
+    """
+    if tolerance is None or estimate is None:
+        return RoundStep("single")
+    if estimate.overall <= tolerance:
+        return RoundStep("met")
+    if r + 1 >= max_rounds:
+        return RoundStep("rounds")
+    new, again = next_round(estimate, tolerance, passes)
+    if not new and not again:
+        return RoundStep("converged")
+    traces, n = len(new) + len(again), max(sum(passes.values()), 1)
+    if (budget.rays is not None and rays + traces * rays / n > budget.rays) or \
+            (budget.seconds is not None and seconds + traces * seconds / n > budget.seconds):
+        return RoundStep("budget")
+    return RoundStep(None, tuple(new), tuple(again))
+
+
+def round_record(r: int, results, estimate: ErrorEstimate | None, rays: int, seconds: float) -> dict:
+    """One round's line of `RoundsOutcome.rounds` (and of the grid file's ``rounds``)."""
+    return {"round": r, "levels": len(results), "estimate": None if estimate is None else estimate.overall,
+            "rays": rays, "seconds": seconds}
+
+
 def bake_to_tolerance(volume, settings=None, *, tolerance: float | None = None, budget: Budget = Budget(),
-                      processes: int = 2, cache_dir=None, progress=None, max_rounds: int = 6) -> RoundsOutcome:
+                      processes: int = 2, cache_dir=None, progress=None, max_rounds: int = MAX_ROUNDS) -> RoundsOutcome:
     """Bake, then add level sets and paths in rounds until the error estimate meets `tolerance`.
 
-    Round 0 is the plan of `settings` (`worker.bake.plan_bake`). Round r > 0 is itself a plan:
-    the isovalues it adds or traces again, listed explicitly, with a seed of its own derived from
-    the bake's and r; so every round is a pure function of the inputs and the rounds before, and
-    its level sets are cached by `illuminate_all` under that plan's hash like any bake's (a rerun
-    traces nothing it has traced). Before each round its cost is predicted from the rays and
-    seconds per level set so far; a round that would overrun `budget` is not started.
+    Round 0 is the plan of `settings` (`worker.bake.plan_bake`). Round r > 0 is itself a plan
+    (`trace_plan`): the isovalues it adds or traces again, listed explicitly, with a seed of its
+    own derived from the bake's and r; so every round is a pure function of the inputs and the
+    rounds before, and its level sets are cached by `illuminate_all` under that plan's hash like
+    any bake's (a rerun traces nothing it has traced). Before each round its cost is predicted
+    from the rays and seconds (wall clock, here) per level set so far (`decide_round`); a round
+    that would overrun `budget` is not started. The service bakes the same rounds as tasks
+    (`illumgrid.service.tasks`).
 
     Returns
     -------
     RoundsOutcome
     """
-    from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
+    from illumgrid.worker.bake import BakeSettings, illuminate_all, plan_bake
 
     t0 = time.perf_counter()
     settings = settings or BakeSettings()
     plan0 = plan_bake(volume, settings)
-    by_value = {float(r.isovalue): r for r in illuminate_all(volume, plan0, processes=processes,
-                                                                cache_dir=cache_dir, progress=progress)}
-    passes = {c: 1 for c in by_value}
-    rounds, stopped, r = [], "single", 0
+    by_value, passes = fold_round({}, {}, illuminate_all(volume, plan0, processes=processes,
+                                                         cache_dir=cache_dir, progress=progress))
+    rounds, r = [], 0
     while True:
-        values = sorted(by_value)
-        isovalues = settings.isovalues.model_copy(update={"method": "explicit", "values": values, "min_count": 1})
-        plan = dataclasses.replace(plan0, isovalues=tuple(values),
-                                   settings=settings.model_copy(update={"isovalues": isovalues}) if r else settings)
-        results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
-        assembled = assemble(volume, plan, results)
-        est = annotate(volume, plan, results, assembled)
-        rays = sum(x.stats.get("rays", 0) for x in results)
-        rounds.append({"round": r, "levels": len(values), "estimate": None if est is None else est.overall,
-                       "rays": rays, "seconds": time.perf_counter() - t0})
-        if tolerance is None or est is None:
-            break
-        if est.overall <= tolerance:
-            stopped = "met"
-            break
-        if r + 1 >= max_rounds:
-            stopped = "rounds"
-            break
-        new, again = next_round(est, tolerance, passes)
-        if not new and not again:
-            stopped = "converged"
-            break
-        traces = len(new) + len(again)
-        per_rays, per_s = rays / max(sum(passes.values()), 1), (time.perf_counter() - t0) / max(sum(passes.values()), 1)
-        if (budget.rays is not None and rays + traces * per_rays > budget.rays) or \
-                (budget.seconds is not None and time.perf_counter() - t0 + traces * per_s > budget.seconds):
-            stopped = "budget"
+        plan, results, assembled, est = assemble_round(volume, plan0, by_value, r)
+        rays = traced(results)[0]
+        rounds.append(round_record(r, results, est, rays, time.perf_counter() - t0))
+        step = decide_round(est, tolerance, passes, r=r, max_rounds=max_rounds, budget=budget, rays=rays,
+                            seconds=time.perf_counter() - t0)
+        if step.stopped is not None:
             break
         r += 1
-        todo = sorted(new + again)
-        spec = settings.isovalues.model_copy(update={"method": "explicit", "values": todo, "min_count": 1})
-        round_plan = dataclasses.replace(plan0, isovalues=tuple(todo), settings=settings.model_copy(
-            update={"isovalues": spec, "seed": _round_seed(settings.seed, r)}))
-        for res in illuminate_all(volume, round_plan, processes=processes, cache_dir=cache_dir, progress=progress):
-            c = float(res.isovalue)
-            if c in by_value:
-                by_value[c] = merge_passes(by_value[c], res, passes[c] / (passes[c] + 1))
-                passes[c] += 1
-            else:
-                by_value[c] = res
-                passes[c] = 1
-        rounds[-1]["added"], rounds[-1]["traced_again"] = len(new), len(again)
-    assembled.meta.update(rounds=rounds, stopped=stopped, tolerance=tolerance,
+        by_value, passes = fold_round(by_value, passes, illuminate_all(
+            volume, trace_plan(plan0, step.todo, r), processes=processes, cache_dir=cache_dir, progress=progress))
+        rounds[-1]["added"], rounds[-1]["traced_again"] = len(step.new), len(step.again)
+    assembled.meta.update(rounds=rounds, stopped=step.stopped, tolerance=tolerance,
                           seconds_total=time.perf_counter() - t0, processes=processes)
-    return RoundsOutcome(plan=plan, assembled=assembled, estimate=est, rounds=rounds, stopped=stopped)
+    return RoundsOutcome(plan=plan, assembled=assembled, estimate=est, rounds=rounds, stopped=step.stopped)
