@@ -7,9 +7,10 @@ store's. The scheduling rule and the lease semantics are in `service.store`'s do
 """
 from __future__ import annotations
 
+import json
 import time
 
-from illumgrid.service.records import ASSEMBLE, Claim, file_digest, preview_of, task_name
+from illumgrid.service.records import ASSEMBLE, PREVIEW, Claim, file_digest, preview_of, task_name
 
 FAIR_WINDOW = 2
 
@@ -73,12 +74,15 @@ class TaskQueue:
         return n == 1
 
     def complete(self, claim: Claim, *, seconds: float, rays: int = 0, message: str = "",
-                 data: dict | None = None) -> bool:
+                 data: dict | None = None, rounds: dict | None = None) -> bool:
         """Mark the claimed task done (its result file is already in place) and record its digest.
 
-        The assemble task finishes its job. Returns False (and changes nothing) if the claim had
-        been lost meanwhile.
+        The assemble task finishes its job, unless its `rounds` (a bake to a tolerance,
+        `service.tasks`) say another round follows: then `_next_round`. Returns False (and changes
+        nothing) if the claim had been lost meanwhile.
         """
+        if claim.is_assemble and rounds and rounds.get("next"):
+            return self._next_round(claim, seconds, message, data, rounds)
         result = self.result_path(claim.job_id, claim.idx)
         digest = file_digest(result) if result.exists() else None
         now = time.time()
@@ -95,11 +99,59 @@ class TaskQueue:
             if claim.is_assemble:
                 db.execute("UPDATE jobs SET state='done', finished=? WHERE id=? AND state='running'",
                            (now, claim.job_id))
+                if rounds:
+                    self._record_round(db, claim.job_id, rounds)
                 # A preview not yet made is no longer worth making.
                 db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'",
                            (claim.job_id,))
                 self._log(db, claim.job_id, "done", "job done", now=now)
         return True
+
+    def _next_round(self, claim: Claim, seconds: float, message: str, data: dict | None, rounds: dict) -> bool:
+        """The assembly of a round that is not the last, in one transaction: its partial grid is
+        recorded as a done preview task (a newer `grid_version`), the next round's level tasks
+        are queued after the job's others, the assemble task waits for them again and the job
+        stays running. A crash before this leaves the assembly to be claimed again; it decides
+        the same (`worker.rounds.decide_round` on the recorded level results)."""
+        nxt = rounds["next"]
+        preview = PREVIEW - nxt["preview"]
+        partial = self.result_path(claim.job_id, preview)
+        digest = file_digest(partial)
+        now = time.time()
+        with self._write() as db:
+            row = db.execute("SELECT round FROM tasks WHERE job_id=? AND idx=? AND worker=? AND state='running'",
+                             (claim.job_id, ASSEMBLE, claim.worker)).fetchone()
+            if row is None:
+                return False
+            db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL, attempts=0, digest=NULL"
+                       " WHERE job_id=? AND idx=?", (claim.job_id, ASSEMBLE))
+            # A partial grid older than this one is no longer worth making.
+            db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'",
+                       (claim.job_id,))
+            db.execute("INSERT INTO tasks(job_id, idx, state, round, started, finished, seconds, rays, digest)"
+                       " VALUES (?,?,'done',?,?,?,?,0,?)", (claim.job_id, preview, row[0], now - seconds, now,
+                                                           seconds, digest))
+            db.executemany("INSERT INTO tasks(job_id, idx, state, round) VALUES (?,?,'queued',?)",
+                           [(claim.job_id, k, row[0]) for k in range(nxt["start"], nxt["start"] + nxt["tasks"])])
+            db.execute("UPDATE jobs SET n_levels=? WHERE id=?", (nxt["start"] + nxt["tasks"], claim.job_id))
+            self._record_round(db, claim.job_id, rounds)
+            self._log(db, claim.job_id, "round_done", message, claim.idx,
+                      dict(data or {}, seconds=seconds, worker=claim.worker), now)
+        return True
+
+    @staticmethod
+    def _record_round(db, job_id: str, rounds: dict) -> None:
+        """Put an assembled round into the job's `rounds`: its report (replacing one of the same
+        round: a grid assembled again), the grid's isovalues, the next round or why it stopped."""
+        row = db.execute("SELECT rounds FROM jobs WHERE id=?", (job_id,)).fetchone()
+        state = json.loads(row[0]) if row and row[0] else {}
+        report, nxt = rounds["report"], rounds.get("next")
+        state["history"] = [h for h in state.get("history", []) if h["round"] != report["round"]] + [report]
+        state["stopped"] = rounds.get("stopped")
+        if nxt:
+            state.update(round=report["round"] + 1, start=nxt["start"])
+        db.execute("UPDATE jobs SET rounds=?, isovalues=? WHERE id=?",
+                   (json.dumps(state), json.dumps(rounds["isovalues"]), job_id))
 
     def fail(self, claim: Claim, message: str) -> None:
         """The claimed task raised: the task and its job fail with `message`."""

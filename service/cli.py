@@ -245,7 +245,7 @@ def cmd_submit(args) -> int:
         return submit(path, server=args.server, wait=args.wait, settings_path=args.settings,
                       shape=args.shape, dtype=args.dtype if args.shape else None,
                       byte_order=args.byte_order if args.shape else None, spacing=args.spacing,
-                      level=args.level)
+                      level=args.level, tolerance=args.tolerance, budget=args.budget)
 
 
 def _zip_folder(folder: Path, out: Path) -> Path:
@@ -354,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_volume_args(p)
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--settings", help="JSON file of bake settings")
+    p.add_argument("--tolerance", help="bake in rounds until the estimated error meets this (e.g. 3%%)")
+    p.add_argument("--budget", help="with --tolerance: stop before a round that would overrun this: trace "
+                   "seconds (300, 300s, 5min) or rays (2e9rays)")
     p.add_argument("--wait", action="store_true", help="poll with a progress bar until done")
     p.set_defaults(func=cmd_submit)
 

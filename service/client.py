@@ -85,6 +85,7 @@ def _bar():
         if "bar" not in state:
             state["bar"] = tqdm(total=p["levels_total"], unit="level set", file=sys.stderr)
         bar = state["bar"]
+        bar.total = p["levels_total"]  # a bake to a tolerance adds level sets in rounds
         bar.update(p["levels_done"] - bar.n)
         bar.set_postfix_str(job["state"])
         if job["state"] in FINAL_STATES:
@@ -104,6 +105,11 @@ def _summary(server: str, job: dict) -> str:
         line += f", {job['rays'] / 1e6:.2f} M rays"
     if job.get("error"):
         line += f"\n  error: {job['error']}"
+    if tol := job.get("tolerance"):
+        est = tol["rounds"][-1]["estimate"] if tol["rounds"] else None
+        line += (f"\n  tolerance {tol['tolerance']:.1%}: round {tol['round']}"
+                 + ("" if est is None else f", estimated error {est:.1%}")
+                 + (f", stopped: {tol['stopped']}" if tol.get("stopped") else ""))
     if job["state"] == "done":
         line += f"\n  grid:   {server.rstrip('/')}{job['links']['grid']}"
     line += f"\n  viewer: {server.rstrip('/')}{job['links']['viewer']}"

@@ -12,10 +12,11 @@ import numpy as np
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError
 from illumgrid.service.models import (ErrorEstimate, JobCreated, JobLinks, JobProgress, JobState, JobTimings, Job,
-                                      VolumeInfo)
+                                      ToleranceRounds, VolumeInfo)
 from illumgrid.service.records import JobFiles, JobRecord, file_digest
 from illumgrid.service.store import Store, new_job_id
-from illumgrid.service.uploads import Upload, parse_settings, read_upload
+from illumgrid.service.tasks import write_tolerance
+from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload
 from illumgrid.worker.files import write_atomic
 
 _log = logging.getLogger("illumgrid.service")
@@ -25,9 +26,11 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
     from illumgrid.service.volumes import save_normalised
     from illumgrid.worker.bake import plan_bake
+    from illumgrid.worker.rounds import MAX_ROUNDS
 
     t0 = time.perf_counter()
     settings = parse_settings(up.fields.get("settings"))
+    tolerance = parse_tolerance_fields(up.fields)
     volume = read_upload(up, config)
     t_read = time.perf_counter() - t0
     try:
@@ -46,6 +49,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
         write_atomic(files.volume_npy, lambda tmp: np.save(tmp, volume.values))
         npy_digest = file_digest(files.volume_npy)
         write_atomic(files.plan_json, plan.to_json().encode())
+        spec = None if tolerance is None else write_tolerance(files, *tolerance, MAX_ROUNDS)
         lo, hi = float(volume.values.min()), float(volume.values.max())
         info = VolumeInfo(shape_zyx=volume.values.shape, spacing=volume.spacing, origin=volume.origin,
                           value_range=(lo, hi), filename=up.filename,
@@ -56,7 +60,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
                          data={"upload_bytes": up.size, "seconds_upload": up.seconds,
                                "seconds_read": t_read, "seconds_plan": t_plan,
                                "seconds_save": time.perf_counter() - t0 - t_read - t_plan,
-                               "isovalue_method": plan.report.get("method")})
+                               "isovalue_method": plan.report.get("method")}, tolerance=spec)
     except BaseException:
         shutil.rmtree(files.root, ignore_errors=True)
         raise
@@ -78,6 +82,12 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
     eta = None
     if rec.state == JobState.done:
         fraction, eta = 1.0, 0.0
+    elif rec.rounds:  # round r fills half of what is left (JobProgress)
+        start = rec.rounds.get("start", 0)
+        part = max(done - start, 0) / max(total - start, 1)
+        fraction = 1.0 - 2.0 ** -rec.rounds.get("round", 0) * (1.0 - part / 2.0)
+        if rec.state == JobState.running and rec.started and fraction > 0:
+            eta = (end - rec.started) * (1.0 - fraction) / fraction
     else:
         fraction = done / total if total else 0.0
         if rec.state == JobState.running and rec.started and done:
@@ -93,7 +103,16 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
                timings=timings, settings=rec.settings, isovalues=rec.isovalues,
                plan_hash=rec.plan_hash, volume=VolumeInfo(**rec.volume), rays=rec.rays,
                error=rec.error, error_estimate=_error_estimate(rec), grid_version=grid_version(rec),
-               grid_versions=rec.previews + 1, links=links_of(rec.id))
+               grid_versions=rec.previews + 1, tolerance=_tolerance(rec), links=links_of(rec.id))
+
+
+def _tolerance(rec: JobRecord) -> ToleranceRounds | None:
+    r = rec.rounds
+    if not r:
+        return None
+    return ToleranceRounds(tolerance=r["tolerance"], budget_seconds=r["budget"]["seconds"],
+                           budget_rays=r["budget"]["rays"], max_rounds=r["max_rounds"], round=r["round"],
+                           rounds=r["history"], stopped=r["stopped"] if rec.state == JobState.done else None)
 
 
 def grid_version(rec: JobRecord) -> int:

@@ -33,11 +33,18 @@ class JobLinks(BaseModel):
 
 
 class JobProgress(BaseModel):
-    """How far the bake is: level sets illuminated out of the plan's total."""
+    """How far the bake is: level sets illuminated out of the plan's total.
+
+    A bake to a tolerance does not know how many rounds it will take: round r (0 first) fills the
+    half of what is left, ``fraction = 1 - 2**-r * (1 - d / (2 t))`` with d of its t level tasks
+    done, so the fraction never falls when a round is added and reaches 1 only when the job is
+    done; `levels_total` counts the level tasks of the rounds so far and grows with each.
+    """
 
     levels_done: int = Field(ge=0)
     levels_total: int = Field(ge=0)
-    fraction: float = Field(ge=0.0, le=1.0, description="levels_done / levels_total (1 when done)")
+    fraction: float = Field(ge=0.0, le=1.0, description="levels_done / levels_total (1 when done); for a "
+                            "bake to a tolerance, each round fills half of what is left")
     eta_seconds: float | None = Field(None, description="estimated seconds to finish; null if unknown")
 
 
@@ -75,6 +82,35 @@ class ErrorEstimate(BaseModel):
     exponent: float = Field(description="how the error in value grows with the gap between baked levels")
 
 
+class RoundReport(BaseModel):
+    """One assembled round of a bake to a tolerance."""
+
+    round: int = Field(ge=0, description="0 the plan's own level sets, then each round added")
+    levels: int = Field(ge=0, description="isovalues of the grid assembled after the round")
+    estimate: float | None = Field(description="the grid's estimated error after the round (fraction)")
+    rays: int = Field(ge=0, description="rays traced by all rounds so far")
+    seconds: float = Field(ge=0.0, description="seconds the level sets of all rounds so far took to "
+                           "trace, summed over workers (what a seconds budget counts)")
+    added: int = Field(0, ge=0, description="isovalues the next round adds")
+    traced_again: int = Field(0, ge=0, description="isovalues the next round traces with more paths")
+
+
+class ToleranceRounds(BaseModel):
+    """A bake to a tolerance (`worker.rounds`): rounds of level sets added where the estimated
+    error is over `tolerance` and paths where it is noise, until it is met or the budget ends."""
+
+    tolerance: float = Field(gt=0.0, lt=1.0, description="the asked relative RMS error (0.03 = 3 %)")
+    budget_seconds: float | None = Field(None, description="trace seconds the rounds may spend (summed over "
+                                         "workers); null: no limit")
+    budget_rays: float | None = Field(None, description="rays the rounds may trace; null: no limit")
+    max_rounds: int = Field(ge=1, description="rounds at most, round 0 included")
+    round: int = Field(ge=0, description="the round being baked now (the last one once done)")
+    rounds: list[RoundReport] = Field(description="a report per round assembled, oldest first")
+    stopped: Literal["met", "budget", "rounds", "converged"] | None = Field(
+        None, description="once done, why: the estimate met the tolerance, the next round would overrun the "
+        "budget, the most rounds ran, or no level set was left to add")
+
+
 class Job(BaseModel):
     """A bake job as `GET /jobs/{id}` reports it."""
 
@@ -93,7 +129,9 @@ class Job(BaseModel):
     grid_version: int = Field(0, ge=0, description="version of the grid `links.grid` serves now: 0 none yet, "
                               "1.. partial grids published while the job runs (coarse to fine in value), "
                               "`grid_versions` the finished one")
-    grid_versions: int = Field(1, ge=1, description="the version of the finished grid (preview rounds + 1)")
+    grid_versions: int = Field(1, ge=1, description="the version of the finished grid (preview rounds + 1); "
+                               "a bake to a tolerance adds one per round")
+    tolerance: ToleranceRounds | None = Field(None, description="a bake to a tolerance: its rounds")
     links: JobLinks
 
 
@@ -171,6 +209,10 @@ class UploadForm(BaseModel):
         "float32", description="raw only: numpy dtype name (default float32)")
     byte_order: Literal["little", "big"] = Field("little", description="raw only")
     spacing: str = Field("", description="raw only: spacing x,y,z in world units")
+    tolerance: str = Field("", description="bake in rounds until the estimated error meets this: 3% or 0.03 "
+                           "(default: one round)")
+    budget: str = Field("", description="with tolerance: stop before a round that would overrun this: trace "
+                        "seconds (300, 300s, 5min) or rays (2e9rays)")
 
 
 class ErrorBody(BaseModel):

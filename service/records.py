@@ -36,7 +36,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     isovalues TEXT NOT NULL,
     volume TEXT NOT NULL,
     n_levels INTEGER NOT NULL,
-    error TEXT
+    error TEXT,
+    rounds TEXT
 );
 CREATE TABLE IF NOT EXISTS tasks (
     job_id TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
@@ -112,6 +113,16 @@ class JobFiles:
     def grid_exr(self) -> Path:
         return self.root / "grid.exr"
 
+    @property
+    def tolerance_json(self) -> Path:
+        """A bake to a tolerance: its tolerance, budget and most rounds (absent otherwise)."""
+        return self.root / "tolerance.json"
+
+    def round_json(self, r: int) -> Path:
+        """Round `r` >= 1 of a bake to a tolerance: its trace plan, its first level task's index and
+        the report of the round before (`service.tasks`)."""
+        return self.root / f"round_{r}.json"
+
     def preview_exr(self, round_: int) -> Path:
         """The partial grid published after preview round `round_`."""
         return self.root / f"preview_{round_}.exr"
@@ -143,6 +154,7 @@ class JobRecord:
     preview_round: int | None = None  # the latest preview round whose partial grid is done
     previews: int = 0  # preview tasks the job has
     assembled: dict | None = None  # the assemble task's figures (its log line's data)
+    rounds: dict | None = None  # a bake to a tolerance: `service.store.Store.create_job`'s `rounds`
 
 
 @dataclass(frozen=True)

@@ -108,6 +108,8 @@ class Store(TaskQueue):
                 db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
             if "round" not in columns:  # before preview rounds: every task in round 0, by index
                 db.execute("ALTER TABLE tasks ADD COLUMN round INTEGER NOT NULL DEFAULT 0")
+            if "rounds" not in {r[1] for r in db.execute("PRAGMA table_info(jobs)")}:
+                db.execute("ALTER TABLE jobs ADD COLUMN rounds TEXT")  # before bakes to a tolerance
         self.restore_reserve()
 
     # ------------------------------------------------------------------ plumbing
@@ -187,11 +189,16 @@ class Store(TaskQueue):
 
     # ------------------------------------------------------------------ jobs
     def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
-                   isovalues: list[float], volume: dict, data: dict | None = None) -> None:
+                   isovalues: list[float], volume: dict, data: dict | None = None,
+                   tolerance: dict | None = None) -> None:
         """Insert a queued job with one task per level set, a preview task per preview round but
         the last (`worker.rounds`: coarse to fine in value) and the assemble task.
 
         `data` (figures of the upload: sizes, seconds) goes into the job's "created" log line.
+        `tolerance` makes it a bake to a tolerance: ``{"tolerance", "budget": {"seconds", "rays"},
+        "max_rounds"}``, kept as the job's ``rounds``; the store adds ``round`` (the round now), ``start`` (its first level task),
+        ``history`` (a report per assembled round) and ``stopped`` as the rounds go
+        (`TaskQueue.complete`).
         """
         from illumgrid.worker.rounds import preview_round, preview_rounds
 
@@ -203,9 +210,11 @@ class Store(TaskQueue):
             now = time.time()  # under the write lock, so `created` follows the insertion order
             db.execute(
                 "INSERT INTO jobs(id, state, created, filename, settings, plan_hash, isovalues,"
-                " volume, n_levels) VALUES (?,?,?,?,?,?,?,?,?)",
+                " volume, n_levels, rounds) VALUES (?,?,?,?,?,?,?,?,?,?)",
                 (job_id, JobState.queued.value, now, filename, json.dumps(settings), plan_hash,
-                 json.dumps([float(c) for c in isovalues]), json.dumps(volume), n))
+                 json.dumps([float(c) for c in isovalues]), json.dumps(volume), n,
+                 None if tolerance is None else json.dumps(
+                     dict(tolerance, round=0, start=0, history=[], stopped=None))))
             db.executemany("INSERT INTO tasks(job_id, idx, state, round) VALUES (?,?,'queued',?)", tasks)
             self._log(db, job_id, "created", f"job created: {n} level sets, plan {plan_hash}",
                       data=dict(data or {}, levels=n, isovalues=[float(c) for c in isovalues]),
@@ -232,7 +241,8 @@ class Store(TaskQueue):
             n_levels=row["n_levels"], error=row["error"], levels_done=row["levels_done"],
             task_seconds=float(row["task_seconds"]), rays=int(row["rays"]),
             preview_round=None if row["preview_idx"] is None else preview_of(row["preview_idx"]),
-            previews=int(row["previews"]), assembled=json.loads(row["assembled"]) if row["assembled"] else None)
+            previews=int(row["previews"]), assembled=json.loads(row["assembled"]) if row["assembled"] else None,
+            rounds=json.loads(row["rounds"]) if row["rounds"] else None)
 
     def get_job(self, job_id: str) -> JobRecord:
         """The job `job_id`; raises `UnknownJobError`."""

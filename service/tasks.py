@@ -7,6 +7,7 @@ requeued (`release_dead_holders`).
 """
 from __future__ import annotations
 
+import json
 import os
 import socket
 import time
@@ -15,6 +16,7 @@ from typing import Protocol
 
 from illumgrid.service.records import ASSEMBLE, JobFiles, preview_of
 from illumgrid.service.store import Store
+from illumgrid.worker.files import write_atomic
 
 
 class RunnerError(RuntimeError):
@@ -102,15 +104,21 @@ class TaskOutcome:
     rays: int
     message: str
     data: dict = field(default_factory=dict)
+    rounds: dict | None = None
+    """An assembled round of a bake to a tolerance: its report, the grid's isovalues, and the next
+    round (``next``: its first level task, task count and partial grid) or why it stopped."""
 
     def fields(self) -> dict:
-        return dict(seconds=self.seconds, rays=self.rays, message=self.message, data=self.data)
+        return dict(seconds=self.seconds, rays=self.rays, message=self.message, data=self.data,
+                    rounds=self.rounds)
 
 
 def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     """Compute task `idx` of a job (level set `idx`, or `ASSEMBLE`) and write its result file.
 
-    A pure function of the job folder's inputs: level set `k` is written to `files.level_npz(k)`,
+    A pure function of the job folder's inputs: level set `k` is written to `files.level_npz(k)`
+    (a level task of a later round of a bake to a tolerance traces its round's plan,
+    `round_of_level`),
     the assemble task's grid to `files.grid_exr`, each atomically (temporary file, then rename),
     so a reader sees the whole file or none. A level set whose file already exists (its previous
     holder died before reporting) is read back, not recomputed.
@@ -137,6 +145,8 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
     t0 = time.perf_counter()
+    if idx == ASSEMBLE and files.tolerance_json.exists():
+        return _assemble_round(files, volume, plan, t0)
     if idx == ASSEMBLE:
         results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
         assembled = assemble(volume, plan, results)
@@ -157,7 +167,8 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
         result = LevelResult.load(path)
         note = " (result found on disk, reused)"
     else:
-        result = illuminate_level(volume, plan, idx)
+        traced_plan, k = round_of_level(files, plan, idx)
+        result = illuminate_level(volume, traced_plan, k)
         result.save(path)  # atomic, under a name unique to this call
         note = ""
     stats = dict(result.stats)
@@ -193,3 +204,91 @@ def _preview(files: JobFiles, volume, plan, round_: int, t0: float) -> TaskOutco
     return TaskOutcome(seconds=seconds, rays=0, data={"levels": len(results), "version": round_ + 1},
                        message=f"preview {round_ + 1}: a partial grid of {len(results)} of {n} level sets"
                                f" in {seconds:.2f} s")
+
+
+# ----------------------------------------------------------------------------- rounds to a tolerance
+
+def write_tolerance(files: JobFiles, tolerance: float, budget, max_rounds: int) -> dict:
+    """Make the job a bake to `tolerance` within `budget` (`worker.rounds.Budget`), at most
+    `max_rounds` rounds: written to `files.tolerance_json`; returns what `Store.create_job` takes."""
+    spec = {"tolerance": float(tolerance), "budget": {"seconds": budget.seconds, "rays": budget.rays},
+            "max_rounds": int(max_rounds)}
+    write_atomic(files.tolerance_json, json.dumps(spec).encode())
+    return spec
+
+
+def _round_files(files: JobFiles):
+    """The job's later rounds written so far: (r, first level task, plan, report of round r - 1)."""
+    from illumgrid.worker.bake import BakePlan
+
+    r, out = 1, []
+    while files.round_json(r).exists():
+        d = json.loads(files.round_json(r).read_text())
+        out.append((r, d["start"], BakePlan.from_json(json.dumps(d["plan"])), d["before"]))
+        r += 1
+    return out
+
+
+def round_of_level(files: JobFiles, plan, idx: int):
+    """The plan that level task `idx` traces and its index in it: round 0's `plan` for the first
+    ``len(plan.isovalues)``, else the round (`worker.rounds.trace_plan`) whose tasks include it."""
+    if idx < len(plan.isovalues):
+        return plan, idx
+    for _, start, traced_plan, _ in _round_files(files):
+        if start <= idx < start + len(traced_plan.isovalues):
+            return traced_plan, idx - start
+    raise FileNotFoundError(f"no round of the job {files.root.name} has level task {idx}")
+
+
+def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
+    """Assemble the latest round of a bake to a tolerance and decide what follows, as
+    `worker.rounds.bake_to_tolerance` does: the level results of every round merged in round order
+    (`fold_round`), assembled with the error estimate, and the next round (`decide_round`) costed
+    from the rays and seconds the level results recorded, not the wall clock, so an assembly
+    claimed again after a crash decides the same. A next round's plan goes to `files.round_json`
+    and the grid so far to a partial grid; the last round's grid, with the rounds and why they
+    stopped in its header, to `files.grid_exr`. The latest round is the last whose level results
+    are all on disk (a round file written by an assembly that died before reporting has none)."""
+    from illumgrid.worker.bake import LevelResult, write_bake
+    from illumgrid.worker.rounds import (Budget, assemble_round, decide_round, fold_round, preview_rounds,
+                                         round_record, trace_plan, traced)
+
+    spec = json.loads(files.tolerance_json.read_text())
+    n0 = len(plan0.isovalues)
+    by_value, passes = fold_round({}, {}, [LevelResult.load(files.level_npz(k)) for k in range(n0)])
+    reports, r, start = [], 0, n0
+    for r_, first, traced_plan, before in _round_files(files):
+        paths = [files.level_npz(first + k) for k in range(len(traced_plan.isovalues))]
+        if not all(p.exists() for p in paths):
+            break
+        by_value, passes = fold_round(by_value, passes, [LevelResult.load(p) for p in paths])
+        reports.append(before)
+        r, start = r_, first + len(paths)
+    plan, results, assembled, est = assemble_round(volume, plan0, by_value, r)
+    rays, seconds = traced(results)
+    report = round_record(r, results, est, rays, seconds)
+    step = decide_round(est, spec["tolerance"], passes, r=r, max_rounds=spec["max_rounds"],
+                        budget=Budget(**spec["budget"]), rays=rays, seconds=seconds)
+    rounds = {"report": report, "isovalues": [float(c) for c in plan.isovalues], "stopped": step.stopped}
+    said = "" if est is None else f", estimated error {est.overall:.1%}"
+    if step.stopped is None:
+        report.update(added=len(step.new), traced_again=len(step.again))
+        todo = trace_plan(plan0, step.todo, r + 1)
+        write_atomic(files.round_json(r + 1), json.dumps(
+            {"start": start, "plan": json.loads(todo.to_json()), "before": report}).encode())
+        preview = preview_rounds(n0) - 1 + r  # after the coarse-to-fine previews of round 0
+        assembled.meta["preview_version"] = preview + 1
+        write_bake(files.preview_exr(preview), volume, plan, assembled)
+        rounds["next"] = {"start": start, "tasks": len(step.todo), "preview": preview}
+        message = (f"round {r}: {len(results)} level sets{said} over the tolerance {spec['tolerance']:.1%};"
+                   f" round {r + 1} adds {len(step.new)} and traces {len(step.again)} again")
+    else:
+        assembled.meta.update(rounds=reports + [report], stopped=step.stopped, tolerance=spec["tolerance"])
+        write_bake(files.grid_exr, volume, plan, assembled)
+        message = (f"assembled the grid of round {r} from {len(results)} level sets{said}; "
+                   f"stopped: {step.stopped}")
+    seconds_taken = time.perf_counter() - t0
+    return TaskOutcome(seconds=seconds_taken, rays=0, message=f"{message} ({seconds_taken:.2f} s)", rounds=rounds,
+                       data={"points": assembled.meta.get("points", 0), "rays_total": rays,
+                             "error_estimate": assembled.meta.get("error_estimate"), "round": r,
+                             "stopped": step.stopped})

@@ -271,3 +271,23 @@ def parse_settings(text: str | None):
         return BakeSettings.model_validate_json(text)
     except ValidationError as e:
         raise ApiError(422, f"invalid settings: {validation_message(e.errors(), 'settings')}") from None
+
+
+def parse_tolerance_fields(fields: dict[str, str]):
+    """The form's `tolerance` ("3%" or "0.03") and `budget` ("300s", "5min", "2e9rays") as
+    (tolerance, `worker.rounds.Budget`), or None without a tolerance; 422 naming the field."""
+    from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
+
+    tolerance, budget = fields.get("tolerance", "").strip(), fields.get("budget", "").strip()
+    if not tolerance:
+        if budget:
+            raise ApiError(422, "invalid budget: a budget limits a bake to a tolerance; give a tolerance too")
+        return None
+    try:
+        value = parse_tolerance(tolerance)
+    except BudgetError as e:
+        raise ApiError(422, f"invalid tolerance: {e}") from None
+    try:
+        return value, Budget.parse(budget or None)
+    except BudgetError as e:
+        raise ApiError(422, f"invalid budget: {e}") from None
