@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 
-from illumgrid.service.records import ASSEMBLE, PREVIEW, Claim, file_digest, preview_of, task_name
+from illumgrid.service.records import ASSEMBLE, Claim, file_digest, preview_of, preview_task, task_name
 
 FAIR_WINDOW = 2
 
@@ -114,7 +114,7 @@ class TaskQueue:
         stays running. A crash before this leaves the assembly to be claimed again; it decides
         the same (`worker.rounds.decide_round` on the recorded level results)."""
         nxt = rounds["next"]
-        preview = PREVIEW - nxt["preview"]
+        preview = preview_task(nxt["preview"])
         partial = self.result_path(claim.job_id, preview)
         digest = file_digest(partial)
         now = time.time()

@@ -158,7 +158,8 @@ class LogEntry(BaseModel):
     """One line of a job's log."""
 
     time: float = Field(description="Unix seconds")
-    event: str = Field(description="created, level_done, assemble_done, task_failed, requeued, cancelled, ...")
+    event: str = Field(description="created, level_done, preview_done, round_done (a bake to a tolerance "
+                       "goes on), assemble_done, task_failed, requeued, cancelled, ...")
     task: int | None = Field(None, description="level-set index, or null for the assemble task / the job")
     message: str
     data: dict = Field(default_factory=dict, description="figures of the event (seconds, rays, points, ...)")

@@ -9,6 +9,11 @@ before their task is marked done, so a done task always has its file, and `compl
 the file's SHA-256 (`digest`): a result damaged on disk later is found by `verify_result` before it
 is served, and a damaged level result is recomputed before the grid is assembled from it.
 
+A bake to a tolerance (`create_job(tolerance=...)`) has the same tasks for its round 0; when the
+assembly of a round says another follows, the next round's level tasks (indices after the job's
+others, one per isovalue it adds or traces again) and the round's partial grid are added and the
+assemble task queued again, in one transaction (`TaskQueue.complete`).
+
 A full disk: the store keeps a reserve file (`reserve_bytes`) beside the database and gives it up
 when a write transaction finds the disk nearly full (or fails on a full disk), so the failure of whatever filled the
 disk can still be recorded; `restore_reserve` puts it back once there is room.

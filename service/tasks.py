@@ -280,7 +280,7 @@ def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
         assembled.meta["preview_version"] = preview + 1
         write_bake(files.preview_exr(preview), volume, plan, assembled)
         rounds["next"] = {"start": start, "tasks": len(step.todo), "preview": preview}
-        message = (f"round {r}: {len(results)} level sets{said} over the tolerance {spec['tolerance']:.1%};"
+        message = (f"round {r}: {len(results)} level sets{said} over the tolerance {100 * spec['tolerance']:.3g}%;"
                    f" round {r + 1} adds {len(step.new)} and traces {len(step.again)} again")
     else:
         assembled.meta.update(rounds=reports + [report], stopped=step.stopped, tolerance=spec["tolerance"])

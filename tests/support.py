@@ -172,9 +172,9 @@ def bake_tiny_job(client, n: int = 24) -> str:
 
 
 def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
-                    job_id: str | None = None, queue: bool = False):
-    """A job's folder as the API leaves it: the normalised `sphere_values(n)` volume (unit spacing,
-    origin 0) and its plan; with `queue`, the job is also queued in the store.
+                    job_id: str | None = None, queue: bool = False, values: np.ndarray | None = None):
+    """A job's folder as the API leaves it: the normalised `sphere_values(n)` volume (or `values`;
+    unit spacing, origin 0) and its plan; with `queue`, the job is also queued in the store.
 
     Returns (files, volume, plan); the job's id is `files.root.name`.
     """
@@ -183,7 +183,7 @@ def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
     from illumgrid.worker.bake import BakeSettings, plan_bake
     from illumgrid.worker.volume import Volume
 
-    volume = Volume(sphere_values(n), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    volume = Volume(sphere_values(n) if values is None else values, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     plan = plan_bake(volume, BakeSettings.model_validate(settings))
     store = Store(data_dir)
     job_id = job_id or new_job_id()

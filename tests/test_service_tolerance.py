@@ -7,15 +7,20 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 
 import pytest
 
+from illumgrid.service.records import ASSEMBLE
+from illumgrid.service.store import Store
+from illumgrid.service.tasks import compute_task, write_tolerance
 from illumgrid.worker.bake import BakeSettings, plan_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.rounds import Budget, bake_to_tolerance
 from illumgrid.worker.volume import Volume
-from tests.support import done, npy_bytes, sphere_values, wait_until, worker_pids
+from tests.support import done, make_job_folder, npy_bytes, sphere_values, wait_until, worker_pids
 
 # Balls (normals out) at 5 isovalues, few paths: round 0 traces in well under a second.
 BALL = {"isovalues": {"method": "uniform", "count": 5, "range": [-7.5, -2.5]},
@@ -91,10 +96,17 @@ def test_a_tolerance_out_of_reach_adds_rounds_as_the_one_process_bake_does(serve
 
 
 def test_a_tolerance_met_stops_after_round_0_and_a_small_budget_before_round_1(server, tmp_path):
+    (tmp_path / "ball.npy").write_bytes(npy_bytes(ball().values))
+    (tmp_path / "ball.json").write_text(json.dumps(BALL))
     with server.client() as c:
-        met = submit(c, tolerance="50%")["id"]
         poor = submit(c, tolerance="0.01%", budget="1rays")["id"]
         plain = submit(c)["id"]
+        cli = subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "submit", str(tmp_path / "ball.npy"),
+                              "--server", server.url, "--settings", str(tmp_path / "ball.json"),
+                              "--tolerance", "50%", "--wait"], capture_output=True, text=True, timeout=120)
+        assert cli.returncode == 0, cli.stderr
+        assert "tolerance 50.0%: round 0, estimated error" in cli.stdout and "stopped: met" in cli.stdout, cli.stdout
+        met = cli.stdout.split()[1].rstrip(":")
         jobs = {k: wait_until(c, j, done) for k, j in (("met", met), ("budget", poor), ("plain", plain))}
         files = {k: header(c, jobs[k]["id"], tmp_path) for k in jobs}
     for why in ("met", "budget"):
@@ -136,8 +148,12 @@ def test_a_worker_and_the_server_killed_in_a_later_round_leave_a_job_that_comple
     first = server_factory(data)
     with first.client() as c:
         job_id = submit(c, SLOWER, tolerance=f"{OUT_OF_REACH:g}", budget=f"{budget:.0f}rays")["id"]
-        at_kill = wait_until(c, job_id, lambda j: j["tolerance"]["round"] >= 1
-                             and j["progress"]["levels_done"] < j["progress"]["levels_total"], timeout=60)
+        deadline = time.monotonic() + 60
+        while not ((at_kill := c.get(f"/jobs/{job_id}").json())["tolerance"]["round"] >= 1
+                   and at_kill["progress"]["levels_done"] < at_kill["progress"]["levels_total"]):
+            assert at_kill["state"] in ("queued", "running") and time.monotonic() < deadline, \
+                f"the job left round 1 before it could be killed there: {at_kill}"
+            time.sleep(0.02)  # round 1 traces for well under a second
     os.kill(worker_pids(first)[0], signal.SIGKILL)
     time.sleep(0.2)
     first.stop(signal.SIGKILL)
@@ -150,3 +166,28 @@ def test_a_worker_and_the_server_killed_in_a_later_round_leave_a_job_that_comple
         requeued = [e for e in c.get(f"/jobs/{job_id}/log").json()["entries"] if e["event"] == "requeued"]
     assert requeued, "the killed round's tasks should have been requeued"
     assert_same_bake(job, ref, gf)
+
+
+def test_an_assembly_that_died_before_reporting_decides_the_same_when_claimed_again(tmp_path):
+    settings = dict(BALL, seed=3)
+    files, volume, plan = make_job_folder(tmp_path / "data", settings, values=ball().values)
+    store = Store(tmp_path / "data")
+    spec = write_tolerance(files, OUT_OF_REACH, Budget(), max_rounds=2)
+    job_id = files.root.name
+    store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
+                     isovalues=list(plan.isovalues), volume={}, tolerance=spec)
+    died = None
+    while (claim := store.claim("host:1")) is not None:
+        outcome = compute_task(files, volume, plan, claim.idx)
+        if claim.idx == ASSEMBLE and died is None:  # its worker dies: the round file and partial grid are left
+            died = outcome.rounds
+            assert files.round_json(1).exists(), died
+            store.release("host:1", count_attempt=True)
+            continue
+        if claim.idx == ASSEMBLE and outcome.rounds.get("next"):
+            assert outcome.rounds == died, "the assembly claimed again decided otherwise"
+        assert store.complete(claim, **outcome.fields())
+    job = store.get_job(job_id)
+    assert job.state.value == "done", job.error
+    assert [h["round"] for h in job.rounds["history"]] == [0, 1] and job.rounds["stopped"] == "rounds"
+    assert job.rounds["history"][0] == died["report"]
