@@ -118,7 +118,8 @@ def illuminate_task(job_dir: str, plan_json: str, k: int) -> TaskOutcome:
     plan_json : str
         The job's `BakePlan.to_json()`.
     k : int
-        Level index, 0 <= k < len(plan.isovalues), or a preview round's (negative) task index.
+        Level index k >= 0 (past ``len(plan.isovalues)``: a later round's of a bake to a tolerance,
+        `service.tasks.round_of_level`), or a preview round's (negative) task index.
 
     Returns
     -------

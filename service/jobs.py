@@ -31,6 +31,9 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     t0 = time.perf_counter()
     settings = parse_settings(up.fields.get("settings"))
     tolerance = parse_tolerance_fields(up.fields)
+    if tolerance is not None and settings.grid.level_resolution == 0:
+        raise ApiError(422, "invalid tolerance: a bake to a tolerance needs the per-level cubes its error "
+                            "estimate is made from (settings grid.level_resolution > 0)")
     volume = read_upload(up, config)
     t_read = time.perf_counter() - t0
     try:

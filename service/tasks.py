@@ -273,9 +273,9 @@ def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
     said = "" if est is None else f", estimated error {est.overall:.1%}"
     if step.stopped is None:
         report.update(added=len(step.new), traced_again=len(step.again))
-        todo = trace_plan(plan0, step.todo, r + 1)
+        next_plan = trace_plan(plan0, step.todo, r + 1)
         write_atomic(files.round_json(r + 1), json.dumps(
-            {"start": start, "plan": json.loads(todo.to_json()), "before": report}).encode())
+            {"start": start, "plan": json.loads(next_plan.to_json()), "before": report}).encode())
         preview = preview_rounds(n0) - 1 + r  # after the coarse-to-fine previews of round 0
         assembled.meta["preview_version"] = preview + 1
         write_bake(files.preview_exr(preview), volume, plan, assembled)

@@ -124,7 +124,8 @@ def test_a_tolerance_met_stops_after_round_0_and_a_small_budget_before_round_1(s
 
 BAD = [({"tolerance": "lots"}, "tolerance"), ({"tolerance": "300%"}, "tolerance"), ({"tolerance": "0"}, "tolerance"),
        ({"tolerance": "3%", "budget": "fast"}, "budget"), ({"tolerance": "3%", "budget": "-5min"}, "budget"),
-       ({"budget": "300s"}, "budget")]
+       ({"budget": "300s"}, "budget"),
+       ({"tolerance": "3%", "settings": json.dumps({"grid": {"level_resolution": 0}})}, "tolerance")]
 
 
 def test_a_bad_tolerance_or_budget_is_refused_naming_the_field(server):
