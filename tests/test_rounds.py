@@ -80,3 +80,29 @@ def test_bake_command_reports_the_estimate_and_the_tolerance(tmp_path):
     assert gf.error_overall is not None and np.all(np.isfinite(gf.error_per_level))
     bad = run("--tolerance", "lots")
     assert bad.returncode == 2 and "tolerance" in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+
+
+def test_passes_merge_across_float_rounding_of_their_points_but_not_across_other_points():
+    """A level set traced again may have its vertices rounded differently in the last place (it
+    was extracted from a box of bricks instead of the whole volume); its passes still merge, by
+    their paths. Points that differ by more are refused."""
+    import dataclasses
+
+    from illumgrid.worker.bake import LevelResult
+    from illumgrid.worker.rounds import merge_passes
+
+    rng = np.random.default_rng(0)
+    n = 50
+    p = (rng.uniform(-100, 100, (n, 3))).astype(np.float32)
+    arrays = {k: rng.uniform(0, 1, (n, 3)).astype(np.float32)
+              for k in ("normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr")}
+    walls = {k: np.ones((4, 3), np.float32) for k in ("wall_emitted", "wall_direct", "wall_indirect")}
+    a = LevelResult(index=0, isovalue=1.0, points=p, **arrays, **walls, stats={"rays": 10, "seconds": 1.0})
+    b = dataclasses.replace(a, points=np.nextafter(p, np.float32(np.inf)), indirect=3 * a.indirect)
+    m = merge_passes(a, b, 0.75)
+    np.testing.assert_allclose(m.indirect, 1.5 * a.indirect, rtol=1e-6)
+    assert m.stats["rays"] == 20
+    moved = p.copy()
+    moved[7, 1] += 1e-3
+    with pytest.raises(ValueError, match="different points"):
+        merge_passes(a, dataclasses.replace(a, points=moved))

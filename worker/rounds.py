@@ -123,8 +123,15 @@ def _round_seed(seed: int, r: int) -> int:
 
 def merge_passes(a, b, weight_a: float = 0.5):
     """Two traces of the same level set's points as one: means weighted `weight_a` and
-    ``1 - weight_a`` (by their paths), standard errors combined; their points must be the same."""
-    if a.points.shape != b.points.shape or not np.array_equal(a.points, b.points):
+    ``1 - weight_a`` (by their paths), standard errors combined.
+
+    Their points must be the same, row for row, up to float32 rounding (a few units in the last
+    place of the coordinates: a level set extracted from a box of bricks rather than the whole
+    volume carries its vertices' offsets differently rounded); anything more is refused.
+    """
+    same = a.points.shape == b.points.shape and np.allclose(
+        a.points, b.points, rtol=0.0, atol=16 * np.finfo(np.float32).eps * max(float(np.abs(a.points).max(initial=0.0)), 1.0))
+    if not same:
         raise ValueError(f"level set {a.isovalue}: passes traced at different points")
     wa, wb = weight_a, 1.0 - weight_a
     mean = lambda x, y: (wa * np.asarray(x, np.float64) + wb * np.asarray(y, np.float64)).astype(np.float32)
