@@ -8,10 +8,13 @@ Prints both per isovalue and overall, and draws docs/error_estimate.png: estimat
 measured, with the y = x and factor-1.5 lines.
 
     .venv/bin/python -m benchmarks.error_estimate [--demos head,fluid,neuron,pasta] [--points 256]
-                                                  [--tolerance 5% --budget 600s]
+                                                  [--tolerance 5% | head=5%,fluid=6% --budget 600s]
 
-With --tolerance, each demo is also baked to that tolerance (`worker.rounds.bake_to_tolerance`,
-from the default bake's level sets) and its measured error shown as its own point.
+With --tolerance (one for all, or one per demo), each demo is also baked to that tolerance
+(`worker.rounds.bake_to_tolerance`, from the default bake's level sets) and its measured error
+shown as its own point; the tolerance bakes also go into docs/speed_accuracy.csv as their own
+rows (mode ``tolerance``: bake time from the level sets' own seconds over 2 processes, as that
+chart counts it) and the chart is redrawn.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROOT, light_plan
+from benchmarks.speed_accuracy import chart as speed_chart
 from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
@@ -72,9 +76,15 @@ def measure_demo(name: str, size: int, points: int, cache: Path, log, tolerance:
     if tolerance is not None:
         t = bake_to_tolerance(volume, canon.settings, tolerance=tolerance, budget=budget, processes=PROCESSES,
                               cache_dir=cache / "levels")
-        m = rms([e for _, e in held_out_errors(volume, default_plan.scene, t.plan, t.assembled, held, points, cache)])
+        per = held_out_errors(volume, default_plan.scene, t.plan, t.assembled, held, points, cache)
+        m = rms([e for _, e in per])
+        levels = t.assembled.meta["levels"]
+        seconds = sum(x.get("seconds", 0.0) for x in levels) / PROCESSES + t.assembled.meta["seconds_grid"]
         out["tolerance"] = {"measured": m, "estimated": t.estimate.overall, "stopped": t.stopped,
-                            "levels": len(t.plan.isovalues), "rays": t.rounds[-1]["rays"]}
+                            "levels": len(t.plan.isovalues), "rays": t.rounds[-1]["rays"], "asked": tolerance,
+                            "rounds": len(t.rounds), "seconds": seconds, "size": size,
+                            "per_isovalue": " ".join(f"{c:.4g}:{e:.3f}" for c, e in per),
+                            "points": int(t.assembled.meta["points"])}
         log(f"  {name} to {tolerance:.1%}: {t.stopped} after {len(t.rounds)} rounds, {len(t.plan.isovalues)} level sets,"
             f" {t.rounds[-1]['rays'] / 1e6:.0f} M rays: estimated {t.estimate.overall:.2%}, measured {m:.2%}"
             f" ({'meets' if m <= tolerance else 'misses'} it)")
@@ -108,11 +118,50 @@ def chart(demos: list[dict], path: Path) -> None:
     ax.set_xlabel("measured held-out error, hybrid (% relative RMS luminance)")
     ax.set_ylabel("the bake's own estimate (%)")
     tolerance = any("tolerance" in d for d in demos)
-    ax.set_title("Estimated against measured error, default bakes (stars: overall"
-                 + ("; triangles: baked to the tolerance)" if tolerance else ")"), fontsize=9)
+    ax.set_title("Estimated against measured error: dots per held-out isovalue,\nstars the default bakes overall"
+                 + (", triangles baked to a tolerance" if tolerance else ""), fontsize=9)
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
     fig.savefig(path)
+
+
+def tolerances(text: str | None, demos: list[str]) -> dict[str, float]:
+    """``"5%"`` for every demo, or ``"head=5%,fluid=6%"`` for those named."""
+    if not text:
+        return {}
+    if "=" not in text:
+        return {d: parse_tolerance(text) for d in demos}
+    pairs = dict(part.split("=", 1) for part in text.split(","))
+    return {d: parse_tolerance(t) for d, t in pairs.items() if d in demos}
+
+
+def add_to_speed_chart(demos: list[dict], prefix: Path) -> None:
+    """The tolerance bakes as rows of mode ``tolerance`` in `prefix`.csv (replacing the demos'
+    earlier ones) and the chart `prefix`.png redrawn."""
+    import csv
+
+    path = prefix.with_suffix(".csv")
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    fields = list(rows[0].keys())
+    done = {d["name"] for d in demos if "tolerance" in d}
+    rows = [r for r in rows if not (r["mode"] == "tolerance" and r["demo"] in done)]
+    for d in demos:
+        if "tolerance" not in d:
+            continue
+        t = d["tolerance"]
+        like = next(r for r in rows if r["demo"] == d["name"] and r["config"] == DEFAULT_CONFIG)
+        rows.append(dict({k: "" for k in fields}, demo=d["name"], size=t["size"], mode="tolerance",
+                         config=f"to {t['asked']:.0%} ({t['rounds']} rounds, stopped: {t['stopped']})",
+                         seconds=t["seconds"], error=t["measured"], per_isovalue=t["per_isovalue"],
+                         reference_stderr=like["reference_stderr"], load=round(os.getloadavg()[0], 1),
+                         levels=t["levels"], points=t["points"]))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    speed_chart([dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
+                      reference_stderr=float(r["reference_stderr"])) for r in rows], prefix.with_suffix(".png"))
 
 
 def main() -> None:
@@ -121,19 +170,25 @@ def main() -> None:
     ap.add_argument("--head-size", type=int, default=100)
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set (the head: 1024)")
-    ap.add_argument("--tolerance", help="also bake each demo to this tolerance (e.g. 5%%) and measure it")
+    ap.add_argument("--tolerance", help="also bake each demo to this tolerance: 5%% for all, or "
+                                        "head=5%%,fluid=6%% per demo; measured as its own point")
     ap.add_argument("--budget", help="of each bake to the tolerance (seconds or rays, as `illumgrid bake`)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "error_estimate.png"))
+    ap.add_argument("--speed-accuracy", default=str(ROOT / "docs" / "speed_accuracy"),
+                    help="path prefix of the speed-accuracy CSV and chart the tolerance bakes join")
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
     log(f"load average {os.getloadavg()}")
-    tolerance = parse_tolerance(args.tolerance) if args.tolerance else None
+    names = args.demos.split(",")
+    asked = tolerances(args.tolerance, names)
     demos = [measure_demo(n, args.head_size if n == "head" else args.size,
-                          1024 if n == "head" else args.points, Path(args.cache), log, tolerance,
+                          1024 if n == "head" else args.points, Path(args.cache), log, asked.get(n),
                           Budget.parse(args.budget))
-             for n in args.demos.split(",")]
+             for n in names]
     chart(demos, Path(args.out))
+    if asked:
+        add_to_speed_chart(demos, Path(args.speed_accuracy))
     log(f"load average {os.getloadavg()}")
 
 

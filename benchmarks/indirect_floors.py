@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, reference_level_set,
                                        reference_walls, shading_error)
-from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
+from illumgrid.worker.bake import BakeSettings, assemble, extraction_volume, illuminate_all, plan_bake
 from illumgrid.worker.grid import grid_spec_for
 from illumgrid.worker.levelcubes import LevelCubes, bracket_levels, sample_level_cubes, splat_level_cubes
 from illumgrid.worker.levelset import extract_level_set, representative_points
@@ -183,8 +183,9 @@ def main() -> None:
                 def modulated(r):
                     x = look[r.isovalue]
                     ls = extract_level_set(volume, r.isovalue)
+                    baked = extraction_volume(volume, plan).extract(r.isovalue)  # where the samples lie
                     rng = np.random.default_rng(5)
-                    a_samples = occlusion(ls, representative_points(ls, plan.grid), 64, reach * cell, rng)
+                    a_samples = occlusion(baked, representative_points(baked, plan.grid), 64, reach * cell, rng)
                     a_vertex = occlusion(ls, r.vertex_index, 64, reach * cell, rng)
                     ratio = x.indirect / np.maximum(a_samples, 0.05)[:, None]
                     return knn_lookup(x.points, x.normals, ratio, r.points, r.normals, k=16, h=cell) * a_vertex[:, None]

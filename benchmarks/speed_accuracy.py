@@ -84,7 +84,8 @@ ASSEMBLY_EXTRA = {  # on the default illumination only
     "shepard k32 p1": ({"method": "shepard", "neighbours": 32, "power": 1.0, "smoothing_cells": 1.0}, "linear"),
     "bracket k16 nearest": ({"method": "bracket", "neighbours": 16, "smoothing_cells": 1.0}, "nearest"),
 }
-COLOURS = {"grid": "tab:blue", "hybrid": "tab:orange", "local": "tab:gray", "ao": "tab:green"}
+COLOURS = {"grid": "tab:blue", "hybrid": "tab:orange", "local": "tab:gray", "ao": "tab:green",
+           "tolerance": "tab:purple"}  # tolerance: hybrid bakes to a tolerance (benchmarks/error_estimate.py)
 
 
 def merged(base: dict, over: dict) -> dict:
@@ -240,8 +241,13 @@ def chart(rows: list[dict], path: Path) -> None:
         for mode in COLOURS:
             sel = [r for r in mine if r["mode"] == mode]
             if sel:
+                tol = mode == "tolerance"
                 ax.scatter([r["seconds"] for r in sel], [max(r["error"], 1e-4) for r in sel],
-                           c=COLOURS[mode], label=mode, s=28, edgecolors="k", linewidths=0.4)
+                           c=COLOURS[mode], label="hybrid, baked to a tolerance" if tol else mode,
+                           s=60 if tol else 28, marker="^" if tol else "o", edgecolors="k", linewidths=0.4)
+                for r in sel if tol else ():
+                    ax.annotate(r["config"], (r["seconds"], r["error"]), fontsize=6, color=COLOURS[mode],
+                                xytext=(4, -9), textcoords="offset points")
         walls = [r for r in mine if r["mode"] in ("grid", "hybrid") and r.get("wall_error") not in ("", None)]
         if walls:
             ax.scatter([r["seconds"] for r in walls], [max(float(r["wall_error"]), 1e-4) for r in walls],
