@@ -64,3 +64,39 @@ def test_wall_denoising_keeps_a_constant_field(browser):
         "total": const.ravel().tolist(), "indirect": const.ravel().tolist(),
         "indices": mesh.faces.ravel().tolist(), "n": n})
     np.testing.assert_allclose(got["indirect"], const, rtol=1e-6)
+
+
+MIX = """async ([levels, n, isovalues, isos]) => {
+      const m = await import('/web/render.js');
+      return isos.map((c) => Array.from(m.wallColoursAt(Float32Array.from(levels), n, isovalues, c)));
+    }"""
+
+
+def test_page_mixes_wall_levels_in_value_as_the_shading_code_does(browser):
+    """The walls' colours between baked levels: the page's monotone cubic equals
+    `worker.shade.wall_colours_at` (what the accuracy figures measure), passes through every baked
+    level, stays within the two levels around it, and is clamped outside their range."""
+    from illumgrid.worker.shade import wall_colours_at
+
+    rng = np.random.default_rng(7)
+    isovalues = np.array([1.3, 12.6, 20.0, 91.6, 102.9, 160.0])
+    n = 40
+    steps = rng.uniform(-0.2, 1.0, (len(isovalues), n))  # rising mostly, some turning points
+    levels = np.cumsum(steps, axis=0).astype(np.float32)
+    isos = [0.0, 1.3, 5.0, 12.6, 15.0, 50.0, 91.6, 95.0, 130.0, 160.0, 400.0]
+    with FakeService() as service:
+        page, _ = open_page(browser, service.url + "/view/none")
+        got = np.asarray(page.evaluate(MIX, [levels.ravel().tolist(), n, isovalues.tolist(), isos]))
+        page.close()
+    want = np.array([wall_colours_at(levels[:, :, None], isovalues, c)[:, 0] for c in isos])
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    for c, row in zip(isos, want):
+        l = int(np.clip(np.searchsorted(isovalues, c) - 1, 0, len(isovalues) - 2))
+        lo, hi = np.minimum(levels[l], levels[l + 1]), np.maximum(levels[l], levels[l + 1])
+        assert np.all(row >= lo - 1e-6) and np.all(row <= hi + 1e-6), f"overshoots between levels at {c}"
+        if c in isovalues:
+            np.testing.assert_allclose(row, levels[list(isovalues).index(c)], atol=1e-6)
+    np.testing.assert_allclose(want[0], levels[0], atol=1e-6)  # clamped below and above
+    np.testing.assert_allclose(want[-1], levels[-1], atol=1e-6)
+    linear = levels[3] + (95.0 - 91.6) / (102.9 - 91.6) * (levels[4] - levels[3])
+    assert np.abs(want[7] - linear).max() > 1e-3, "a cubic, not the linear mix"

@@ -181,24 +181,13 @@ export class Renderer {
     this.pointsReady = 0;
   }
 
-  /** Wall radiance for isovalue `iso`: lerp between the two baked levels that bracket it. */
+  /** Wall radiance for isovalue `iso`: a monotone cubic in value through the baked levels around
+   * it (wallColoursAt, as worker/shade.py `wall_colours_at`). */
   setWallIsovalue(iso, isovalues) {
     const w = this.data.walls;
     if (!w || !w.vertexCount) return;
     const src = this.settings.mode === 'grid' ? this.wallColours.total : this.wallColours.indirect;
-    const L = isovalues.length;
-    let l = 0;
-    let t = 0;
-    if (L > 1) {
-      while (l < L - 2 && iso > isovalues[l + 1]) l++;
-      t = Math.min(Math.max((iso - isovalues[l]) / (isovalues[l + 1] - isovalues[l] || 1), 0), 1);
-    }
-    const n = w.vertexCount * 3;
-    const a = src.subarray(l * n, (l + 1) * n);
-    const b = L > 1 ? src.subarray((l + 1) * n, (l + 2) * n) : a;
-    const out = new Float32Array(n);
-    for (let i = 0; i < n; i++) out[i] = a[i] + t * (b[i] - a[i]);
-    this.walls.attribute(2, out, this.gl.DYNAMIC_DRAW);
+    this.walls.attribute(2, wallColoursAt(src, w.vertexCount * 3, isovalues, iso), this.gl.DYNAMIC_DRAW);
     this.wallIso = iso;
     this.version++;
   }
@@ -393,4 +382,46 @@ export class Renderer {
     });
     return out;
   }
+}
+
+
+/**
+ * The walls' vertex colours at isovalue `iso` from `levels` (L blocks of `n` floats, one per baked
+ * isovalue, ascending): the monotone cubic in value of worker/shade.py `wall_colours_at` (Hermite,
+ * slopes by Fritsch-Butland's weighted harmonic mean, zero where the secants differ in sign, the
+ * secant at either end), clamped at the ends; two levels mix linearly.
+ * @param {Float32Array} levels
+ * @param {number} n
+ * @param {ArrayLike<number>} isovalues
+ * @param {number} iso
+ * @returns {Float32Array}
+ */
+export function wallColoursAt(levels, n, isovalues, iso) {
+  const L = isovalues.length;
+  const out = new Float32Array(n);
+  if (L < 2) {
+    out.set(levels.subarray(0, n));
+    return out;
+  }
+  let l = 0;
+  while (l < L - 2 && iso > isovalues[l + 1]) l++;
+  const h = isovalues[l + 1] - isovalues[l] || 1;
+  const t = Math.min(Math.max((iso - isovalues[l]) / h, 0), 1);
+  const t2 = t * t, t3 = t2 * t;
+  const a = 2 * t3 - 3 * t2 + 1, b = t3 - 2 * t2 + t, c = -2 * t3 + 3 * t2, d = t3 - t2;
+  const gap = (j) => isovalues[j + 1] - isovalues[j] || 1;
+  const slope = (k, i) => {
+    const y = (j) => levels[j * n + i];
+    if (k === 0) return (y(1) - y(0)) / gap(0);
+    if (k === L - 1) return (y(L - 1) - y(L - 2)) / gap(L - 2);
+    const h0 = isovalues[k] - isovalues[k - 1], h1 = isovalues[k + 1] - isovalues[k];
+    const d0 = (y(k) - y(k - 1)) / gap(k - 1), d1 = (y(k + 1) - y(k)) / gap(k);
+    if (!(d0 * d1 > 0)) return 0;
+    const w0 = 2 * h1 + h0, w1 = h1 + 2 * h0;
+    return (w0 + w1) / (w0 / d0 + w1 / d1);
+  };
+  for (let i = 0; i < n; i++) {
+    out[i] = a * levels[l * n + i] + b * h * slope(l, i) + c * levels[(l + 1) * n + i] + d * h * slope(l + 1, i);
+  }
+  return out;
 }

@@ -122,16 +122,47 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
 
 
 def wall_colours_at(walls_total: np.ndarray, isovalues: np.ndarray, isovalue: float) -> np.ndarray:
-    """The walls' vertex colours (n, 3) at `isovalue`, as the viewer mixes them: linear between
-    the two baked levels around it, clamped at the ends. `walls_total` is (L, n, 3)."""
+    """The walls' vertex colours (n, 3) at `isovalue`, as the viewer mixes them: a monotone cubic
+    in value (`monotone_slopes`, Hermite) through the baked levels around it, clamped at the
+    ends. `walls_total` is (L, n, 3); two levels mix linearly.
+
+    The walls' light changes fast in value near the volume's low values and slowly elsewhere;
+    a monotone cubic follows the curve there without overshooting between two levels (on the
+    head demo it errs 3.8 % where the linear mix errs 4.4 %, docs/accuracy.md).
+    """
     iso = np.asarray(isovalues, np.float64)
     L = len(iso)
     if L == 1:
         return walls_total[0].astype(np.float64)
     l = int(np.clip(np.searchsorted(iso, isovalue) - 1, 0, L - 2))
-    span = iso[l + 1] - iso[l] or 1.0
-    t = float(np.clip((isovalue - iso[l]) / span, 0.0, 1.0))
-    return (1 - t) * walls_total[l].astype(np.float64) + t * walls_total[l + 1].astype(np.float64)
+    h = iso[l + 1] - iso[l] or 1.0
+    t = float(np.clip((isovalue - iso[l]) / h, 0.0, 1.0))
+    near = range(max(l - 1, 0), min(l + 3, L))  # the slopes at l and l + 1 need one level either side
+    y = {k: walls_total[k].astype(np.float64) for k in near}
+    m0, m1 = (monotone_slope(iso, y, k) for k in (l, l + 1))
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * y[l] + (t3 - 2 * t2 + t) * h * m0
+            + (-2 * t3 + 3 * t2) * y[l + 1] + (t3 - t2) * h * m1)
+
+
+def monotone_slope(x: np.ndarray, y: dict, k: int) -> np.ndarray:
+    """The slope at knot `k` of the monotone piecewise cubic through ``(x[j], y[j])`` (Fritsch and
+    Carlson's condition, Fritsch-Butland's weighted harmonic mean of the two secants; zero where
+    they differ in sign; the secant at either end). `y` maps the knots k - 1..k + 1 it has to
+    arrays of one shape; web/render.js computes the same per vertex."""
+    L = len(x)
+    secant = lambda j: (y[j + 1] - y[j]) / ((x[j + 1] - x[j]) or 1.0)
+    if k == 0:
+        return secant(0)
+    if k == L - 1:
+        return secant(L - 2)
+    d0, d1 = secant(k - 1), secant(k)
+    h0, h1 = x[k] - x[k - 1], x[k + 1] - x[k]
+    w0, w1 = 2 * h1 + h0, h1 + 2 * h0
+    same = d0 * d1 > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = (w0 + w1) / (w0 / np.where(same, d0, 1.0) + w1 / np.where(same, d1, 1.0))
+    return np.where(same, m, 0.0)
 
 
 def interpolate_walls(colours: np.ndarray, wall: np.ndarray, st: np.ndarray) -> np.ndarray:
