@@ -89,7 +89,12 @@ def host(widget):
 def viewer_frame(page):
     """The viewer's frame in the host page, once its first surface is drawn with a whole light set."""
     page.wait_for_function("window.host && window.host.rendered", timeout=30_000)
-    frame = next(f for f in page.frames if "embed=1" in f.url)
+    for _ in range(300):  # the iframe's URL is its src once its navigation commits, a moment later
+        frame = next((f for f in page.frames if "embed=1" in f.url), None)
+        if frame is not None:
+            break
+        page.wait_for_timeout(100)
+    assert frame is not None, f"no viewer frame in the host page: {[f.url for f in page.frames]}"
     frame.wait_for_selector("body[data-ready='1']", timeout=60_000)
     frame.evaluate("window.illumgrid.settled()")
     return frame
