@@ -110,7 +110,8 @@ def small_bake(volume, folder, *, samples=16, wall_samples=8, wall_resolution=2,
     and the grid file as read back."""
     settings = BakeSettings.model_validate({
         "grid": {"resolution": 12}, "transport": {"samples": samples}, "wall_samples": wall_samples,
-        "wall_resolution": wall_resolution, "isovalues": {"method": "uniform", "count": levels, "range": (-0.2, 0.6)}})
+        "wall_resolution": wall_resolution, "wall_smoothing": 1.0,  # one cell of these coarse walls
+        "isovalues": {"method": "uniform", "count": levels, "range": (-0.2, 0.6)}})
     plan, assembled = bake(volume, settings, processes=1)
     write_bake(folder / "grid.exr", volume, plan, assembled)
     return plan, read_grid(folder / "grid.exr")

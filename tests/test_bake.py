@@ -25,6 +25,7 @@ SMALL = BakeSettings.model_validate({
     "isovalues": {"method": "uniform", "count": 4},
     "wall_resolution": 4,
     "wall_samples": 8,
+    "wall_smoothing": 1.0,  # one cell of four: the default's 1.5 cells of 32 would blur a wall this coarse away
 })
 
 

@@ -68,9 +68,12 @@ class BakeSettings(BaseModel):
     scene: SceneSettings = Field(default_factory=SceneSettings)
     transport: TransportSettings = Field(default_factory=TransportSettings)
     grid: GridSettings = Field(default_factory=GridSettings)
-    wall_resolution: int = Field(16, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
+    # Walls: a 32-cell mesh smoothed by 1.5 of its cells errs 2.3-3.8 % on the demos' held-out
+    # isovalues, where 16 cells smoothed by 1 erred 3.2-5.5 % (the mesh's own interpolation was
+    # the floor); it costs 4x the walls' rays (docs/accuracy.md, "Two per cent").
+    wall_resolution: int = Field(32, ge=1, le=128, description="cells per wall edge for the walls' colour vectors")
     wall_samples: int = Field(256, ge=1, le=1 << 16, description="paths per wall vertex and level set")
-    wall_smoothing: float = Field(1.0, ge=0, le=8, description="width (sigma, in cells of the wall mesh) of the "
+    wall_smoothing: float = Field(1.5, ge=0, le=8, description="width (sigma, in cells of the wall mesh) of the "
                                   "Gaussian that smooths each wall's indirect light per level set; 0: none")
     seed: int = Field(0, ge=0, description="seed of every random generator of the bake")
 
