@@ -307,18 +307,21 @@ def main() -> None:
     log(f"load average {os.getloadavg()}")
     demos = args.demos.split(",")
     previous = Path(args.out + ("_quick" if args.quick else "") + ".csv")
-    rows = []  # other demos' rows of an earlier run stay in the chart
-    if previous.exists():
+    rows, kept = [], []  # other demos' rows of an earlier run stay in the chart (and, with
+    if previous.exists():  # --configs, the run demos' rows of the configurations not run)
         with open(previous) as f:
-            rows = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
-                         reference_stderr=float(r["reference_stderr"]))
-                    for r in csv.DictReader(f) if r["demo"] not in demos]
+            earlier = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
+                            reference_stderr=float(r["reference_stderr"])) for r in csv.DictReader(f)]
+        rows = [r for r in earlier if r["demo"] not in demos]
+        kept = [r for r in earlier if r["demo"] in demos and args.configs and r["mode"] in ("grid", "hybrid", "tolerance")
+                and not any(r["config"].startswith(c + " ") for c in args.configs.split(","))]
     for name in demos:
         size = (48 if args.quick else args.head_size) if name in FULL_SIZE else (32 if args.quick else args.size)
         light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
         if args.configs:
             light = {k: v for k, v in light.items() if k in args.configs.split(",")}
         log(f"{name} {size}^3")
+        rows += [r for r in kept if r["demo"] == name]
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
                          points=min(args.points, 128) if args.quick else args.points, log=log)
         write(rows, Path(args.out + ("_quick" if args.quick else "")))
