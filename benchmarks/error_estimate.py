@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROOT, light_plan
-from benchmarks.speed_accuracy import chart as speed_chart
+from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROOT, light_plan, read_rows
+from benchmarks.speed_accuracy import write as write_speed_chart
 from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
@@ -138,11 +138,7 @@ def tolerances(text: str | None, demos: list[str]) -> dict[str, float]:
 def add_to_speed_chart(demos: list[dict], prefix: Path) -> None:
     """The tolerance bakes as rows of mode ``tolerance`` in `prefix`.csv (replacing the demos'
     earlier ones) and the chart `prefix`.png redrawn."""
-    import csv
-
-    path = prefix.with_suffix(".csv")
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(prefix.with_suffix(".csv"))
     fields = list(rows[0].keys())
     done = {d["name"] for d in demos if "tolerance" in d}
     rows = [r for r in rows if not (r["mode"] == "tolerance" and r["demo"] in done)]
@@ -156,12 +152,7 @@ def add_to_speed_chart(demos: list[dict], prefix: Path) -> None:
                          seconds=t["seconds"], error=t["measured"], per_isovalue=t["per_isovalue"],
                          reference_stderr=like["reference_stderr"], load=round(os.getloadavg()[0], 1),
                          levels=t["levels"], points=t["points"]))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        w.writerows(rows)
-    speed_chart([dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
-                      reference_stderr=float(r["reference_stderr"])) for r in rows], prefix.with_suffix(".png"))
+    write_speed_chart(rows, prefix)
 
 
 def main() -> None:

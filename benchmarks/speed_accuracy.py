@@ -300,18 +300,13 @@ def main() -> None:
     args = ap.parse_args()
     log = lambda s: print(s, flush=True)
     if args.chart_only:
-        with open(args.out + ".csv") as f:
-            rows = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
-                         reference_stderr=float(r["reference_stderr"])) for r in csv.DictReader(f)]
-        return chart(rows, Path(args.out + ".png"))
+        return chart(read_rows(Path(args.out + ".csv")), Path(args.out + ".png"))
     log(f"load average {os.getloadavg()}")
     demos = args.demos.split(",")
     previous = Path(args.out + ("_quick" if args.quick else "") + ".csv")
     rows, kept = [], []  # other demos' rows of an earlier run stay in the chart (and, with
     if previous.exists():  # --configs, the run demos' rows of the configurations not run)
-        with open(previous) as f:
-            earlier = [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
-                            reference_stderr=float(r["reference_stderr"])) for r in csv.DictReader(f)]
+        earlier = read_rows(previous)
         rows = [r for r in earlier if r["demo"] not in demos]
         kept = [r for r in earlier if r["demo"] in demos and args.configs and r["mode"] in ("grid", "hybrid", "tolerance")
                 and not any(r["config"].startswith(c + " ") for c in args.configs.split(","))]
@@ -328,14 +323,20 @@ def main() -> None:
     log(f"load average {os.getloadavg()}")
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a CSV `write` wrote, with the figures the chart reads as numbers."""
+    with open(path) as f:
+        return [dict(r, seconds=float(r["seconds"]), error=float(r["error"]),
+                     reference_stderr=float(r["reference_stderr"])) for r in csv.DictReader(f)]
+
+
 def write(rows: list[dict], out: Path) -> None:
-    """The CSV and the chart of the rows so far."""
-    suffix = ""
-    with open(f"{out}{suffix}.csv", "w", newline="") as f:
+    """The CSV `out`.csv and the chart `out`.png of the rows so far."""
+    with open(f"{out}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
         w.writeheader()
         w.writerows(rows)
-    chart(rows, Path(f"{out}{suffix}.png"))
+    chart(rows, Path(f"{out}.png"))
 
 
 if __name__ == "__main__":

@@ -101,9 +101,7 @@ class TaskQueue:
                            (now, claim.job_id))
                 if rounds:
                     self._record_round(db, claim.job_id, rounds)
-                # A preview not yet made is no longer worth making.
-                db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'",
-                           (claim.job_id,))
+                self._cancel_queued_previews(db, claim.job_id)
                 self._log(db, claim.job_id, "done", "job done", now=now)
         return True
 
@@ -125,9 +123,7 @@ class TaskQueue:
                 return False
             db.execute("UPDATE tasks SET state='queued', worker=NULL, lease_until=NULL, attempts=0, digest=NULL"
                        " WHERE job_id=? AND idx=?", (claim.job_id, ASSEMBLE))
-            # A partial grid older than this one is no longer worth making.
-            db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'",
-                       (claim.job_id,))
+            self._cancel_queued_previews(db, claim.job_id)
             db.execute("INSERT INTO tasks(job_id, idx, state, round, started, finished, seconds, rays, digest)"
                        " VALUES (?,?,'done',?,?,?,?,0,?)", (claim.job_id, preview, row[0], now - seconds, now,
                                                            seconds, digest))
@@ -138,6 +134,11 @@ class TaskQueue:
             self._log(db, claim.job_id, "round_done", message, claim.idx,
                       dict(data or {}, seconds=seconds, worker=claim.worker), now)
         return True
+
+    @staticmethod
+    def _cancel_queued_previews(db, job_id: str) -> None:
+        """A partial grid not yet made is no longer worth making once a newer grid is in place."""
+        db.execute("UPDATE tasks SET state='cancelled' WHERE job_id=? AND idx<=-2 AND state='queued'", (job_id,))
 
     @staticmethod
     def _record_round(db, job_id: str, rounds: dict) -> None:

@@ -23,7 +23,6 @@ from illumgrid.worker.crossval import ErrorEstimate, estimate_bake_error
 
 PREVIEW_MIN_LEVELS = 8  # fewer level sets bake in one round: a preview would save nothing
 MAX_ROUNDS = 6  # rounds to a tolerance at most, round 0 included
-STOP_REASONS = ("met", "budget", "rounds", "converged")  # why a bake to a tolerance stopped
 
 
 def preview_round(k: int, n: int) -> int:
