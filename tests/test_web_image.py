@@ -3,7 +3,8 @@
 A small ball is baked (`worker.bake`) and served to the page; `worker.camera` must place world
 points where the page's `illumgrid.project` does, and the page's linear frame
 (`illumgrid.readFrame`) must cover the pixels `worker.image.render_image` sees and agree with its
-radiance within the bake's error.
+radiance within the bake's error. A half ball open towards the camera checks the inner side of
+an open surface against the traced image.
 """
 from __future__ import annotations
 
@@ -17,8 +18,10 @@ from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import open_page
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.camera import default_camera, frame_offsets
-from illumgrid.worker.image import luminance_error, render_image
+from illumgrid.worker.accuracy import luminance
+from illumgrid.worker.image import first_drawn_hit, luminance_error, render_image
 from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.scene import scene_geometry
 from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser
@@ -33,14 +36,14 @@ SETTINGS = BakeSettings.model_validate({
 MAX_PROJECTION_PX = 0.5
 MAX_COVERAGE_MISMATCH = 0.01   # mean |coverage difference| over the image
 MAX_HYBRID_ERROR = 0.10        # relative RMS of luminance, the bake's (coarse) indirect light included
+MAX_INNER_OFF = 0.05           # mean luminance of an open surface's inner side, fraction of the image's mean
 
 
-@pytest.fixture(scope="module")
-def ball(browser, tmp_path_factory):
-    """The baked ball on a page with a WIDTH x HEIGHT canvas, specular off, at ISO."""
-    volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+def baked_page(browser, folder, volume: Volume) -> dict:
+    """`volume` baked with SETTINGS on a page with a WIDTH x HEIGHT canvas, specular off, at ISO,
+    and its path-traced reference image."""
     plan, assembled = bake(volume, SETTINGS, processes=1)
-    path = tmp_path_factory.mktemp("image") / "grid.exr"
+    path = folder / "grid.exr"
     write_bake(path, volume, plan, assembled)
     buf = io.BytesIO()
     np.save(buf, volume.values)
@@ -52,11 +55,33 @@ def ball(browser, tmp_path_factory):
     page.evaluate("(c) => window.illumgrid.setIsovalue(c)", ISO)
     page.evaluate("window.illumgrid.setOptions({ specular: false })")
     level_set = extract_level_set(volume, ISO)
-    reference = render_image(plan.scene, level_set, default_camera(plan.scene), WIDTH, HEIGHT, samples=4,
+    camera = default_camera(plan.scene)
+    reference = render_image(plan.scene, level_set, camera, WIDTH, HEIGHT, samples=4,
                              rng=np.random.default_rng(1), offsets=frame_offsets(FRAMES))
-    yield {"page": page, "errors": errors, "scene": plan.scene, "reference": reference}
-    page.close()
-    service.close()
+    return {"page": page, "errors": errors, "scene": plan.scene, "reference": reference, "service": service,
+            "level_set": level_set, "camera": camera}
+
+
+@pytest.fixture(scope="module")
+def ball(browser, tmp_path_factory):
+    """The baked ball (closed, inside the volume)."""
+    baked = baked_page(browser, tmp_path_factory.mktemp("image"), Volume(12 - sphere_values(16), (1.0, 1.0, 1.0),
+                                                                          (0.0, 0.0, 0.0)))
+    yield baked
+    baked["page"].close()
+    baked["service"].close()
+
+
+@pytest.fixture(scope="module")
+def bowl(browser, tmp_path_factory):
+    """A ball centred on the volume's front face: the level set is a half sphere open towards
+    the camera, whose inner side the camera sees through the opening."""
+    k, j, i = np.mgrid[0:16, 0:16, 0:16].astype(np.float32)
+    values = 12 - np.sqrt((i - 7.5) ** 2 + j ** 2 + (k - 7.5) ** 2)
+    baked = baked_page(browser, tmp_path_factory.mktemp("bowl"), Volume(values, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)))
+    yield baked
+    baked["page"].close()
+    baked["service"].close()
 
 
 def page_frame(page, mode: str) -> dict:
@@ -98,3 +123,37 @@ def test_hybrid_frame_matches_the_path_traced_image(ball):
     assert err <= MAX_HYBRID_ERROR, f"the page's hybrid frame is {err:.2%} off the path-traced image"
     assert flipped > 3 * MAX_HYBRID_ERROR, "an upside-down frame should fail the comparison, or it shows nothing"
     assert not ball["errors"], f"console errors: {ball['errors']}"
+
+
+def inner_side_pixels(baked) -> np.ndarray:
+    """(H, W) bool: pixels whose centre sees the level set from its inner side (the side its
+    normals point away from), the first surface the page draws there."""
+    ls, scene = baked["level_set"], baked["scene"]
+    origins, directions = baked["camera"].rays(WIDTH, HEIGHT)
+    o, d = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    geometry = scene_geometry(scene, ls.vertices, ls.faces)
+    prim, _ = first_drawn_hit(geometry, scene, o, d)
+    first_object = int(np.flatnonzero(geometry.material == geometry.materials.index("object"))[0])
+    on_object = prim >= first_object
+    face = ls.faces[np.maximum(prim - first_object, 0)]
+    outward = ls.normals[face].sum(axis=1)
+    inner = on_object & (np.einsum("nc,nc->n", outward, d) > 0)
+    return inner.reshape(HEIGHT, WIDTH)
+
+
+@pytest.mark.parametrize("mode", ["hybrid", "grid"])
+def test_inner_side_of_an_open_surface_takes_no_baked_light_of_its_outer_side(bowl, mode):
+    """The bake samples outer sides only; seen through the opening, the bowl's inside is dark in the
+    traced image (its opening faces the open front of the box), and must not show the light baked
+    for its outer side (it showed 0.66 of the image's mean luminance where the tracer sees 0.017)."""
+    frame = page_frame(bowl["page"], mode)
+    inner = inner_side_pixels(bowl)
+    ref = bowl["reference"]
+    Y, Yref = luminance(frame["rgb"]), luminance(ref.radiance)
+    scale = Yref[ref.coverage > 0].mean()
+    shown, traced = Y[inner].mean() / scale, Yref[inner].mean() / scale
+    print(f"\nbowl's inner side, {inner.sum()} pixels, {mode}: page {shown:.3f}, traced {traced:.3f} of the image's mean")
+    assert inner.sum() >= 200, f"the camera should see the bowl's inner side, sees {inner.sum()} pixels of it"
+    assert abs(shown - traced) <= MAX_INNER_OFF, \
+        f"the inner side shows {shown:.3f} of the image's mean luminance in {mode} mode, the traced image {traced:.3f}"
+    assert not bowl["errors"], f"console errors: {bowl['errors']}"

@@ -45,11 +45,18 @@ void main() {
   vec3 wo = normalize(uEye - vWorld);
   vec3 n = normalize(vNormal);
   vec3 nOut = n;                     // the mesh's own side, as the bake's normals
+  bool inner = false;                // the surface seen from its inner side (through an opening)
   if (uKind != 0) {
     if (dot(n, wo) < 0.0) discard;   // walls and light are seen from inside the box only
     if (uKind == 2) { outColor = uMode == 0 ? vec4(1.0) : (uToneHere ? display(uLe) : vec4(uLe, 1.0)); return; }
-  } else if (dot(n, wo) < 0.0) {
-    n = -n;                          // two-sided surface: shade the side we see
+  } else {
+    // Which side we see: the face's own normal turned to the eye against the outward normal, so
+    // the winding does not matter and front faces at a silhouette (n a little away from the eye)
+    // stay outer.
+    vec3 ng = cross(dFdx(vWorld), dFdy(vWorld));
+    if (dot(ng, wo) < 0.0) ng = -ng;
+    inner = dot(ng, n) < 0.0;
+    if (inner) n = -n;               // two-sided surface: shade the side we see
   }
   vec3 albedo = uKind == 0 ? uAlbedo : vAlbedo;
   vec3 trans = uKind == 0 ? uTrans : vec3(0.0);
@@ -64,11 +71,14 @@ void main() {
   vec3 spec;
   if (uKind == 0) {
     vec3 tc = ((vWorld - uGridOrigin) / uGridSpacing + 0.5) / uGridDims;
+    // The bake samples the outer side only; the inner side of an open surface gets light only
+    // through the surface's openings, so it takes none of the outer side's baked light: the live
+    // direct light alone in hybrid mode, nothing in grid mode (docs/accuracy.md, "Image-space").
     if (uMode == 1) {
-      L = texture(uGridTotal, tc).rgb;
+      L = inner ? vec3(0.0) : texture(uGridTotal, tc).rgb;
       if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec); else spec = vec3(0.0);
     } else {
-      L = indirectLight(vWorld, nOut) + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
+      L = (inner ? vec3(0.0) : indirectLight(vWorld, nOut)) + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
     }
   } else {
     L = vColor;
