@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import make_demo
+from illumgrid.service.demos import make_demo, make_head
 from illumgrid.worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
                              luminance, reference_level_set, reference_walls, shading_error)
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
@@ -116,9 +116,15 @@ def bake_seconds(plan, results, seconds_grid: float) -> float:
     return plan.report.get("seconds", 0.0) + sum(r.stats["seconds"] for r in results) / PROCESSES + seconds_grid
 
 
+def demo_volume(name: str, size: int):
+    """A demo by name; ``head-2mm`` is the head with its blur and noise fixed at 2 mm in world
+    units (`make_head`), the same object at every size (the head itself at 100^3)."""
+    return make_head(size, noise_mm=2.0) if name == "head-2mm" else make_demo(name, size)
+
+
 def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
              log, wall_points: int = 512) -> list[dict]:
-    volume = make_demo(name, size)
+    volume = demo_volume(name, size)
     default_plan = plan_bake(volume, BakeSettings())
     lo, hi = default_plan.report["range"]
     refs = []
@@ -217,7 +223,7 @@ def pareto(points: list[tuple[float, float]]) -> list[int]:
 
 
 DEFAULT_CONFIG = "uniform24 r64 s16 bracket k16"  # what BakeSettings() bakes
-FULL_SIZE = ("head", "folded")  # demos run at --head-size, the others at --size
+FULL_SIZE = ("head", "head-2mm", "folded")  # demos run at --head-size, the others at --size
 
 
 def chart(rows: list[dict], path: Path) -> None:
@@ -312,7 +318,7 @@ def main() -> None:
                 and not any(r["config"].startswith(c + " ") for c in args.configs.split(","))]
     for name in demos:
         size = (48 if args.quick else args.head_size) if name in FULL_SIZE else (32 if args.quick else args.size)
-        light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name == "head" else LIGHT_SMALL)
+        light = LIGHT_QUICK if args.quick else (dict(LIGHT_FULL, **(LIGHT_HIRES if args.hires else {})) if name in ("head", "head-2mm") else LIGHT_SMALL)
         if args.configs:
             light = {k: v for k, v in light.items() if k in args.configs.split(",")}
         log(f"{name} {size}^3")

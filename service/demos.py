@@ -138,7 +138,37 @@ def _sphere_waves(n_xyz: np.ndarray, rng, count: int, freq: tuple[float, float])
     return np.cos(n_xyz @ k.T.astype(np.float32) + phase.astype(np.float32)).sum(axis=1) / np.sqrt(count / 2)
 
 
-def _head(size: int, rng: np.random.Generator) -> Volume:
+def make_head(size: int, seed: int = 0, *, noise_mm: float | None = None) -> Volume:
+    """The head demo at ``size``^3 samples; with `noise_mm`, its blur and scanner noise are fixed in
+    world units (the noise drawn on a lattice of that spacing, mm, and interpolated linearly; the
+    blur 0.7 of it), so that a larger size samples the same object more finely instead of adding
+    noise at every finer voxel (as `make_demo('head', size)`, a scanner's noise, does).
+    At size 100 with ``noise_mm=2`` both are the same volume."""
+    if not (MIN_SIZE <= int(size) <= DEMOS["head"].max_size):
+        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS['head'].max_size}")
+    if noise_mm is not None and not noise_mm > 0:
+        raise DemoError(f"noise_mm must be > 0, got {noise_mm}")
+    return _head(int(size), np.random.default_rng(seed), noise_mm)
+
+
+def _lattice_noise(rng: np.random.Generator, sigma: float, extent: float, spacing: float,
+                   coords: np.ndarray, count: int = 2) -> np.ndarray:
+    """`count` fields of normal noise (sigma) drawn on a centred lattice of `spacing` over `extent`
+    world units and interpolated linearly at `coords` along each axis: (count, n, n, n) float32."""
+    m = max(int(round(extent / spacing)), 2)
+    field = rng.normal(0.0, sigma, size=(count, m, m, m)).astype(np.float32)
+    u = np.asarray(coords, np.float64) / spacing + (m - 1) / 2
+    i0 = np.clip(np.floor(u).astype(int), 0, m - 2)
+    t = np.clip(u - i0, 0.0, 1.0).astype(np.float32)
+    for axis in (1, 2, 3):
+        shape = [1, 1, 1, 1]
+        shape[axis] = len(t)
+        w = t.reshape(shape)
+        field = (1 - w) * np.take(field, i0, axis=axis) + w * np.take(field, i0 + 1, axis=axis)
+    return field
+
+
+def _head(size: int, rng: np.random.Generator, noise_mm: float | None = None) -> Volume:
     coords, sp = _axes(size, 200.0)  # 200 mm field of view, 2 mm voxels at size 100
     z, y, x = _grid(coords)
     z = z - 8.0  # the head sits a little above the centre: room for the skull base
@@ -189,9 +219,12 @@ def _head(size: int, rng: np.random.Generator) -> Volume:
     t1[ventricles & brain] = 26.0
     t1[lesion] = 250.0
 
-    t1 = ndimage.gaussian_filter(t1, sigma=0.7)
+    t1 = ndimage.gaussian_filter(t1, sigma=0.7 if noise_mm is None else 0.7 * noise_mm / sp)
     t1 *= 1.0 + 0.08 * x / 100.0 + 0.05 * z / 100.0  # a gentle coil bias field
-    noise = rng.normal(0.0, 3.5, size=(2,) + t1.shape).astype(np.float32)
+    if noise_mm is None:  # per voxel, as a scanner's
+        noise = rng.normal(0.0, 3.5, size=(2,) + t1.shape).astype(np.float32)
+    else:
+        noise = _lattice_noise(rng, 3.5, 200.0, noise_mm, coords)
     t1 = np.sqrt((t1 + noise[0]) ** 2 + noise[1] ** 2)  # Rician magnitude noise
     origin = (float(coords[0]), float(coords[0]), float(coords[0]))
     return Volume(values=t1.astype(np.float32), spacing=(sp, sp, sp), origin=origin)

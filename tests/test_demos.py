@@ -6,7 +6,7 @@ import pytest
 from scipy import ndimage
 from skimage.measure import marching_cubes, mesh_surface_area
 
-from illumgrid.service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo
+from illumgrid.service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo, make_head
 from illumgrid.service.volumes import validate_volume
 from illumgrid.worker.accuracy import held_out_isovalues
 from illumgrid.worker.grid import grid_spec_for
@@ -209,3 +209,22 @@ def test_demo_volume_cli_writes_the_ct_as_int16_with_its_spacing(tmp_path):
 def test_bad_demo_requests_raise_demo_error(kwargs, match):
     with pytest.raises(DemoError, match=match):
         make_demo(**kwargs)
+
+
+def _area(volume, isovalue: float) -> float:
+    ls = extract_level_set(volume, isovalue)
+    return float(mesh_surface_area(ls.vertices, ls.faces))
+
+
+def test_head_with_noise_fixed_in_mm_is_the_same_object_at_every_size():
+    """`make_head(noise_mm=...)` draws its noise on a world lattice: a finer volume keeps the level
+    sets' area (within 6 %), where the scanner's per-voxel noise roughens them (+15 % and more)."""
+    lattice = 200.0 / 32
+    np.testing.assert_allclose(make_head(32, noise_mm=lattice).values, make_demo("head", 32).values, atol=1e-3)
+    for c in (92.0, 158.0):
+        fixed = _area(make_head(96, noise_mm=lattice), c) / _area(make_head(64, noise_mm=lattice), c)
+        assert abs(fixed - 1) <= 0.06, f"at c = {c} the fixed-noise head's area changes {fixed - 1:+.1%} from 64^3 to 96^3"
+    per_voxel = _area(make_demo("head", 96), 158.0) / _area(make_demo("head", 64), 158.0)
+    assert per_voxel >= 1.15, f"the per-voxel noise should roughen the level set, its area changes {per_voxel - 1:+.1%}"
+    with pytest.raises(DemoError, match="noise_mm must be > 0"):
+        make_head(32, noise_mm=0.0)
