@@ -18,15 +18,23 @@ the reference itself, so that what is left is the indirect model's own error. Ca
   any model fed the bake's spatial sampling;
 - ``AO-modulated``: the own-level samples divided by their local ambient occlusion (rays of 1-2
   grid cells against the level set), smoothed, multiplied back by the vertex's own occlusion;
+- ``near field``: the indirect light split in two: the object's near field (first bounces that
+  meet the object within R of the point, the direct light there reflected once, traced) and the
+  rest. The rest is fitted and looked up as the shipped cubes (or the own level's samples), the
+  near field traced exactly at the held-out vertex: the floor of any model that computes the
+  near field live where the surface is (the page would have to trace it);
 - walls: the baked colour vectors raw and smoothed (`worker.scene.smooth_walls`), and the floor
   of the wall mesh itself (the held-out isovalue's walls traced with 2048 paths per vertex).
 
-Writes docs/indirect_floors.csv (one row per candidate) and prints the table.
+Writes docs/indirect_floors.csv (one row per candidate) and prints the table. With
+``--families near,walls`` only those families run, and their rows replace the same demo's and
+size's rows of those families in the CSV.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -34,19 +42,23 @@ from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
 from illumgrid.service.demos import make_demo
-from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, reference_level_set,
+from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, luminance, reference_level_set,
                                        reference_walls, shading_error)
-from illumgrid.worker.bake import BakeSettings, assemble, extraction_volume, illuminate_all, plan_bake
+from illumgrid.worker.bake import (BakeSettings, assemble, extraction_volume, illuminate_all, level_cubes,
+                                   plan_bake)
 from illumgrid.worker.grid import grid_spec_for
 from illumgrid.worker.levelcubes import LevelCubes, bracket_levels, sample_level_cubes, splat_level_cubes
 from illumgrid.worker.levelset import extract_level_set, representative_points
 from illumgrid.worker.rays import RayScene, offset
 from illumgrid.worker.scene import scene_geometry, smooth_walls, wall_points
 from illumgrid.worker.shade import interpolate_walls, wall_colours_at
-from illumgrid.worker.transport import estimate_radiance
+from illumgrid.worker.transport import TransportSettings, estimate_radiance
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "build" / "accuracy"
+# --families keys and the CSV family names each one writes
+FAMILY_NAMES = {"cubes": ("cubes",), "knn": ("surface kNN",), "dense": ("dense",),
+                "own": ("own level", "AO-modulated"), "near": ("near field",), "walls": ("walls",)}
 
 
 class Field:
@@ -90,6 +102,45 @@ def occlusion(level_set, index, rays: int, reach: float, rng) -> np.ndarray:
     return 1.0 - blocked.reshape(-1, rays).mean(1)
 
 
+def near_field(geometry, scene, points, normals, reach: float, rays: int, rng) -> np.ndarray:
+    """The object's near field at `points` (n, 3), W/(sr m^2) RGB: rho times the mean over
+    cosine-weighted directions of the direct light leaving the object where a ray first meets it
+    within `reach` (world units; zero where it meets nothing or a wall first), one light sample a
+    hit. The hit's normal is its face's, turned to the ray."""
+    obj = geometry.materials.index("object")
+    scene_rays = geometry._cache.setdefault("near_rays", RayScene(geometry.triangles, threads=2))
+    p = np.repeat(points, rays, 0).astype(np.float32)
+    n = np.repeat(normals, rays, 0).astype(np.float32)
+    u = rng.random((2, len(p)), dtype=np.float32)
+    d = np.ascontiguousarray(_cosine_direction(np.ascontiguousarray(n.T), u[0], u[1]).T)
+    o = offset(p, n, np.float32(1e-5 * geometry.diagonal))
+    hits = scene_rays.intersect(o, d)
+    near = np.isfinite(hits.t) & (hits.t < reach)
+    near[near] = geometry.material[hits.prim[near]] == obj
+    light = np.zeros((len(p), 3), np.float32)
+    if near.any():
+        tri = geometry.triangles[hits.prim[near]]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+        fn *= -np.sign(np.einsum("nc,nc->n", fn, d[near]))[:, None]
+        at = o[near] + d[near] * hits.t[near][:, None]
+        light[near] = estimate_radiance(geometry, at, fn, scene.object_material(), samples=1, rng=rng,
+                                        settings=TransportSettings(max_bounces=1)).direct
+    rho = np.asarray(scene.object_material().albedo, np.float32)
+    return rho * light.reshape(len(points), rays, 3).mean(1)
+
+
+def tail_shares(refs, predict, share: float = 0.01) -> list[float]:
+    """Per held-out isovalue, the fraction of the (area-weighted) squared luminance error that the
+    `share` of its vertices with the largest errors carry."""
+    out = []
+    for r in refs:
+        sq = r.weight * (luminance(r.direct + predict(r)) - luminance(r.radiance)) ** 2
+        top = np.sort(sq)[::-1][:max(1, int(share * len(sq)))]
+        out.append(float(top.sum() / max(sq.sum(), 1e-30)))
+    return out
+
+
 def error(refs, predict) -> tuple[float, list[float]]:
     """RMS over the held-out isovalues of the error of reference direct + predicted indirect."""
     e = [shading_error(r.direct + predict(r), r).rms for r in refs]
@@ -102,8 +153,13 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=100)
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--quick", action="store_true", help="skip the dense and 256-path oracles")
+    ap.add_argument("--families", default="all",
+                    help="comma-separated: cubes,knn,dense,own,near,walls (default all)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "indirect_floors.csv"))
     args = ap.parse_args()
+    families = set(FAMILY_NAMES) if args.families == "all" else set(args.families.split(","))
+    if families - set(FAMILY_NAMES):
+        ap.error(f"unknown families {sorted(families - set(FAMILY_NAMES))}; use {','.join(FAMILY_NAMES)}")
     volume = make_demo(args.demo, args.size)
     plan = plan_bake(volume, BakeSettings())
     results = sorted(illuminate_all(volume, plan, processes=2, cache_dir=CACHE / "levels"), key=lambda r: r.index)
@@ -129,27 +185,40 @@ def main() -> None:
         at = lambda l: lookup(l, field.project(r.points, iso[l]) if newton else r.points, r.normals)
         return at(l0) if t == 0 or l0 == l1 else (1 - t) * at(l0) + t * at(l1)
 
-    # the shipped model and its fit's parameters
-    report("cubes", "shipped (32 points, k 32, h 1 cell)",
-           error(refs, lambda r: sample_level_cubes(assemble(volume, plan, results).levels, r.isovalue,
-                                                    r.points, r.normals)))
-    for res, k, h, reach in [(32, 64, 1.5, 4.0), (48, 64, 1.5, 4.0), (24, 32, 1.0, 3.0)]:
-        spec = grid_spec_for(volume, res)
-        values = np.stack([splat_level_cubes(x.points, x.normals, x.indirect, spec, k=k, smoothing=h * spec.cell,
-                                             radius=reach * spec.cell) for x in results])
-        cubes = LevelCubes(values=values, spec=spec, isovalues=iso, samples=counts)
-        report("cubes", f"{res} points, k {k}, h {h} cells, reach {reach}",
-               error(refs, lambda r: sample_level_cubes(cubes, r.isovalue, r.points, r.normals)))
+    def own_level(samples: int) -> dict:
+        """The held-out level sets themselves baked with `samples` paths, by isovalue."""
+        s = BakeSettings.model_validate({"isovalues": {"method": "explicit", "values": [r.isovalue for r in refs],
+                                                       "min_count": 1}, "transport": {"samples": samples}})
+        own = sorted(illuminate_all(volume, plan_bake(volume, s), processes=2, cache_dir=CACHE / "levels"),
+                     key=lambda x: x.index)
+        return {r.isovalue: x for r, x in zip(refs, own)}
 
-    # the baked samples at the surface's own resolution
-    for K, h in [(32, 1.0), (64, 2.0)]:
-        for newton in (False, True):
-            look = lambda l, x, n: knn_lookup(results[l].points, results[l].normals, results[l].indirect, x, n,
-                                              k=K, h=h * cell)
-            report("surface kNN", f"k {K}, h {h} cells{', Newton steps' if newton else ''}",
-                   error(refs, lambda r: bracketed(r, look, newton)))
+    if "cubes" in families:  # the shipped model and its fit's parameters
+        shipped = assemble(volume, plan, results).levels
+        report("cubes", "shipped (32 points, k 32, h 1 cell)",
+               error(refs, lambda r: sample_level_cubes(shipped, r.isovalue, r.points, r.normals)))
+        print("  the 1 % of vertices with the largest errors carry "
+              + " / ".join(f"{t:.0%}" for t in tail_shares(
+                  refs, lambda r: sample_level_cubes(shipped, r.isovalue, r.points, r.normals)))
+              + " of the squared error", flush=True)
+        for res, k, h, reach in [(32, 64, 1.5, 4.0), (48, 64, 1.5, 4.0), (24, 32, 1.0, 3.0)]:
+            spec = grid_spec_for(volume, res)
+            values = np.stack([splat_level_cubes(x.points, x.normals, x.indirect, spec, k=k, smoothing=h * spec.cell,
+                                                 radius=reach * spec.cell) for x in results])
+            cubes = LevelCubes(values=values, spec=spec, isovalues=iso, samples=counts)
+            report("cubes", f"{res} points, k {k}, h {h} cells, reach {reach}",
+                   error(refs, lambda r: sample_level_cubes(cubes, r.isovalue, r.points, r.normals)))
 
-    if not args.quick:  # every vertex of the bracketing levels traced
+    if "knn" in families:
+        # the baked samples at the surface's own resolution
+        for K, h in [(32, 1.0), (64, 2.0)]:
+            for newton in (False, True):
+                look = lambda l, x, n: knn_lookup(results[l].points, results[l].normals, results[l].indirect, x, n,
+                                                  k=K, h=h * cell)
+                report("surface kNN", f"k {K}, h {h} cells{', Newton steps' if newton else ''}",
+                       error(refs, lambda r: bracketed(r, look, newton)))
+
+    if "dense" in families and not args.quick:  # every vertex of the bracketing levels traced
         dense = {}
 
         def dense_level(l):
@@ -165,64 +234,95 @@ def main() -> None:
                 report("dense", f"every vertex, 8 paths, k {K}, h {h} voxels{', Newton' if newton else ''}",
                        error(refs, lambda r: bracketed(r, look, newton)))
 
-    # the held-out level set itself baked: the floor of the bake's spatial sampling
-    own_values = [r.isovalue for r in refs]
-    for samples in (16, 64) if args.quick else (16, 64, 256):
-        s = BakeSettings.model_validate({"isovalues": {"method": "explicit", "values": own_values, "min_count": 1},
-                                         "transport": {"samples": samples}})
-        own = sorted(illuminate_all(volume, plan_bake(volume, s), processes=2, cache_dir=CACHE / "levels"),
-                     key=lambda x: x.index)
-        for K, h in [(1, 1e-6), (16, 1.0), (64, 2.0)]:
-            look = {r.isovalue: x for r, x in zip(refs, own)}
-            report("own level", f"{samples} paths, k {K}, h {h:g} cells",
-                   error(refs, lambda r: knn_lookup(look[r.isovalue].points, look[r.isovalue].normals,
-                                                    look[r.isovalue].indirect, r.points, r.normals,
-                                                    k=K, h=h * cell)))
-        if samples == 64:  # local occlusion as the fine-scale factor
-            for reach in (1.0, 2.0):
-                def modulated(r):
-                    x = look[r.isovalue]
-                    ls = extract_level_set(volume, r.isovalue)
-                    baked = extraction_volume(volume, plan).extract(r.isovalue)  # where the samples lie
-                    rng = np.random.default_rng(5)
-                    a_samples = occlusion(baked, representative_points(baked, plan.grid), 64, reach * cell, rng)
-                    a_vertex = occlusion(ls, r.vertex_index, 64, reach * cell, rng)
-                    ratio = x.indirect / np.maximum(a_samples, 0.05)[:, None]
-                    return knn_lookup(x.points, x.normals, ratio, r.points, r.normals, k=16, h=cell) * a_vertex[:, None]
-                report("AO-modulated", f"own level, 64 paths, occlusion within {reach:g} cells", error(refs, modulated))
+    if "own" in families:
+        # the held-out level set itself baked: the floor of the bake's spatial sampling
+        for samples in (16, 64) if args.quick else (16, 64, 256):
+            look = own_level(samples)
+            for K, h in [(1, 1e-6), (16, 1.0), (64, 2.0)]:
+                report("own level", f"{samples} paths, k {K}, h {h:g} cells",
+                       error(refs, lambda r: knn_lookup(look[r.isovalue].points, look[r.isovalue].normals,
+                                                        look[r.isovalue].indirect, r.points, r.normals,
+                                                        k=K, h=h * cell)))
+            if samples == 64:  # local occlusion as the fine-scale factor
+                for reach in (1.0, 2.0):
+                    def modulated(r):
+                        x = look[r.isovalue]
+                        ls = extract_level_set(volume, r.isovalue)
+                        baked = extraction_volume(volume, plan).extract(r.isovalue)  # where the samples lie
+                        rng = np.random.default_rng(5)
+                        a_samples = occlusion(baked, representative_points(baked, plan.grid), 64, reach * cell, rng)
+                        a_vertex = occlusion(ls, r.vertex_index, 64, reach * cell, rng)
+                        ratio = x.indirect / np.maximum(a_samples, 0.05)[:, None]
+                        return knn_lookup(x.points, x.normals, ratio, r.points, r.normals, k=16, h=cell) * a_vertex[:, None]
+                    report("AO-modulated", f"own level, 64 paths, occlusion within {reach:g} cells", error(refs, modulated))
 
-    # the walls
-    wall_refs = [reference_walls(volume, plan.scene, r.isovalue, points=512, cache_dir=CACHE / "references")
-                 for r in refs]
-    res = plan.settings.wall_resolution
+    if "near" in families:  # the object's near field traced at the held-out vertex, the rest modelled
+        ev = extraction_volume(volume, plan)
+        rng = np.random.default_rng(11)
+        def geometry_of(ls):
+            return None if ls is None else scene_geometry(plan.scene, ls.vertices, ls.faces)
 
-    def wall_error(colours_at):
-        e = []
-        for w in wall_refs:
-            shown = interpolate_walls(colours_at(w.isovalue), np.asarray(w.meta["wall"]), np.asarray(w.meta["st"]))
-            e.append(shading_error(shown + w.direct, w).rms)
-        return float(np.sqrt(np.mean(np.square(e)))), e
+        def near(geometry, x, reach, rays):
+            if geometry is None or len(x.points) == 0:
+                return np.zeros_like(x.indirect)
+            return near_field(geometry, plan.scene, x.points, x.normals, reach, rays, rng)
 
-    raw = np.stack([x.wall_indirect for x in results])
-    for sigma in (0.0, 0.7, 1.0, 1.5):
-        smooth = smooth_walls(raw, res, sigma)
-        report("walls", f"baked, {plan.settings.wall_samples} paths, smoothed {sigma:g} cells",
-               wall_error(lambda c: wall_colours_at(smooth, iso, c)))
-    if not args.quick:
-        for mesh, paths in ((16, 2048), (32, 2048)):
-            own = {}
+        held = {r.isovalue: geometry_of(extract_level_set(volume, r.isovalue)) for r in refs}
+        baked = [geometry_of(ev.extract(float(x.isovalue))) for x in results]
+        for reach in (0.5, 1.0, 2.0):
+            target = {r.isovalue: near_field(held[r.isovalue], plan.scene, r.points, r.normals, reach * cell, 512, rng)
+                      for r in refs}
+            rest = [replace(x, indirect=x.indirect - near(g, x, reach * cell, 64)) for g, x in zip(baked, results)]
+            cubes = level_cubes(volume, plan, rest)
+            report("near field", f"shipped cubes of the rest, near field within {reach:g} cells",
+                   error(refs, lambda r: sample_level_cubes(cubes, r.isovalue, r.points, r.normals) + target[r.isovalue]))
+            for samples in (64,) if args.quick else (64, 256):  # the rest of the held-out level itself
+                look = own_level(samples)
+                # the samples lie on the held-out level's own mesh
+                rest = {c: x.indirect - near(held[c], x, reach * cell, 128) for c, x in look.items()}
+                report("near field", f"own level's rest, {samples} paths, k 16, near field within {reach:g} cells",
+                       error(refs, lambda r: knn_lookup(look[r.isovalue].points, look[r.isovalue].normals,
+                                                        rest[r.isovalue], r.points, r.normals, k=16, h=cell)
+                             + target[r.isovalue]))
+    if "walls" in families:
+        # the walls
+        wall_refs = [reference_walls(volume, plan.scene, r.isovalue, points=512, cache_dir=CACHE / "references")
+                     for r in refs]
+        res = plan.settings.wall_resolution
+
+        def wall_error(colours_at):
+            e = []
             for w in wall_refs:
-                ls = extract_level_set(volume, w.isovalue)
-                wp = wall_points(plan.scene, mesh)
-                own[w.isovalue] = estimate_radiance(scene_geometry(plan.scene, ls.vertices, ls.faces), wp.points,
-                                                    wp.normals, wp.material(), samples=paths,
-                                                    rng=np.random.default_rng(0)).indirect
-            for sigma in (0.0, 1.0):
-                report("walls", f"own isovalue, mesh {mesh}, {paths} paths, smoothed {sigma:g}",
-                       wall_error(lambda c: smooth_walls(own[c], mesh, sigma)))
+                shown = interpolate_walls(colours_at(w.isovalue), np.asarray(w.meta["wall"]), np.asarray(w.meta["st"]))
+                e.append(shading_error(shown + w.direct, w).rms)
+            return float(np.sqrt(np.mean(np.square(e)))), e
+
+        raw = np.stack([x.wall_indirect for x in results])
+        for sigma in (0.0, 0.7, 1.0, 1.5):
+            smooth = smooth_walls(raw, res, sigma)
+            report("walls", f"baked, {plan.settings.wall_samples} paths, smoothed {sigma:g} cells",
+                   wall_error(lambda c: wall_colours_at(smooth, iso, c)))
+        if not args.quick:
+            for mesh, paths in ((16, 2048), (32, 2048)):
+                own = {}
+                for w in wall_refs:
+                    ls = extract_level_set(volume, w.isovalue)
+                    wp = wall_points(plan.scene, mesh)
+                    own[w.isovalue] = estimate_radiance(scene_geometry(plan.scene, ls.vertices, ls.faces), wp.points,
+                                                        wp.normals, wp.material(), samples=paths,
+                                                        rng=np.random.default_rng(0)).indirect
+                for sigma in (0.0, 1.0):
+                    report("walls", f"own isovalue, mesh {mesh}, {paths} paths, smoothed {sigma:g}",
+                           wall_error(lambda c: smooth_walls(own[c], mesh, sigma)))
 
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if args.families != "all" and out.exists():  # keep the rows of the families not run
+        names = {n for key in families for n in FAMILY_NAMES[key]}
+        with open(out, newline="") as f:
+            kept = [row for row in csv.DictReader(f)
+                    if not (row["demo"] == args.demo and int(row["size"]) == args.size and row["family"] in names)]
+        rows = kept + rows
     with open(out, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
