@@ -17,7 +17,7 @@ from tests.support import sphere_values
 from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from tests.support import open_page
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
-from illumgrid.worker.camera import default_camera, frame_offsets
+from illumgrid.worker.camera import default_camera, frame_offsets, orbit_camera
 from illumgrid.worker.accuracy import luminance
 from illumgrid.worker.image import first_drawn_hit, luminance_error, render_image
 from illumgrid.worker.levelset import extract_level_set
@@ -37,11 +37,14 @@ MAX_PROJECTION_PX = 0.5
 MAX_COVERAGE_MISMATCH = 0.01   # mean |coverage difference| over the image
 MAX_HYBRID_ERROR = 0.10        # relative RMS of luminance, the bake's (coarse) indirect light included
 MAX_INNER_OFF = 0.05           # mean luminance of an open surface's inner side, fraction of the image's mean
+DISH_ELEVATION = 1.0           # radians: the camera looks into a bowl open towards the light
+DISH_SHOWN = (0.35, 0.8)       # failure case: the share of the traced light its inner side shows (0.55)
 
 
-def baked_page(browser, folder, volume: Volume) -> dict:
+def baked_page(browser, folder, volume: Volume, elevation: float | None = None) -> dict:
     """`volume` baked with SETTINGS on a page with a WIDTH x HEIGHT canvas, specular off, at ISO,
-    and its path-traced reference image."""
+    and its path-traced reference image; the page's default camera, or its orbit lifted to
+    `elevation` (radians)."""
     plan, assembled = bake(volume, SETTINGS, processes=1)
     path = folder / "grid.exr"
     write_bake(path, volume, plan, assembled)
@@ -56,6 +59,10 @@ def baked_page(browser, folder, volume: Volume) -> dict:
     page.evaluate("window.illumgrid.setOptions({ specular: false })")
     level_set = extract_level_set(volume, ISO)
     camera = default_camera(plan.scene)
+    if elevation is not None:
+        page.evaluate("(e) => window.illumgrid.setCamera({ elevation: e })", elevation)
+        scene = plan.scene
+        camera = orbit_camera(scene.box_lo, scene.box_hi, scene.up, scene.forward, elevation=elevation)
     reference = render_image(plan.scene, level_set, camera, WIDTH, HEIGHT, samples=4,
                              rng=np.random.default_rng(1), offsets=frame_offsets(FRAMES))
     return {"page": page, "errors": errors, "scene": plan.scene, "reference": reference, "service": service,
@@ -125,6 +132,18 @@ def test_hybrid_frame_matches_the_path_traced_image(ball):
     assert not ball["errors"], f"console errors: {ball['errors']}"
 
 
+@pytest.fixture(scope="module")
+def dish(browser, tmp_path_factory):
+    """A ball centred on the volume's top face: a bowl open towards the light, seen from above."""
+    k, j, i = np.mgrid[0:16, 0:16, 0:16].astype(np.float32)
+    values = 12 - np.sqrt((i - 7.5) ** 2 + (j - 7.5) ** 2 + (k - 15) ** 2)
+    baked = baked_page(browser, tmp_path_factory.mktemp("dish"), Volume(values, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0)),
+                       elevation=DISH_ELEVATION)
+    yield baked
+    baked["page"].close()
+    baked["service"].close()
+
+
 def inner_side_pixels(baked) -> np.ndarray:
     """(H, W) bool: pixels whose centre sees the level set from its inner side (the side its
     normals point away from), the first surface the page draws there."""
@@ -157,3 +176,20 @@ def test_inner_side_of_an_open_surface_takes_no_baked_light_of_its_outer_side(bo
     assert abs(shown - traced) <= MAX_INNER_OFF, \
         f"the inner side shows {shown:.3f} of the image's mean luminance in {mode} mode, the traced image {traced:.3f}"
     assert not bowl["errors"], f"console errors: {bowl['errors']}"
+
+
+def test_failure_case_an_opening_that_faces_the_light_shows_the_inner_side_only_its_direct_light(dish):
+    """Light bounced in through an opening reaches the inner side in the tracer; no baked sample
+    holds it, so the page shows the direct part alone (hybrid: 0.55 of the traced luminance when
+    measured) and nothing in grid mode. docs/accuracy.md, "Image-space error"."""
+    inner = inner_side_pixels(dish)
+    ref = dish["reference"]
+    traced = luminance(ref.radiance)[inner].mean()
+    shown = {m: luminance(page_frame(dish["page"], m)["rgb"])[inner].mean() / traced for m in ("hybrid", "grid")}
+    print(f"\ndish open to the light, {inner.sum()} inner pixels: hybrid {shown['hybrid']:.2f}, grid {shown['grid']:.2f} "
+          "of the traced luminance")
+    assert inner.sum() >= 200, f"the camera should see the dish's inner side, sees {inner.sum()} pixels of it"
+    assert DISH_SHOWN[0] <= shown["hybrid"] <= DISH_SHOWN[1], \
+        f"the inner side shows {shown['hybrid']:.2f} of the traced luminance, expected {DISH_SHOWN} (its direct light)"
+    assert shown["grid"] <= 0.05, f"grid mode should show the inner side dark, shows {shown['grid']:.2f} of the traced"
+    assert not dish["errors"], f"console errors: {dish['errors']}"
