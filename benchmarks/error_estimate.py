@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.speed_accuracy import DEFAULT_CONFIG, LIGHT_FULL, PROCESSES, ROOT, light_plan, read_rows
+from benchmarks.speed_accuracy import (DEFAULT_CONFIG, FULL_SIZE, LIGHT_FULL, PROCESSES, ROOT, demo_volume,
+                                       light_plan, read_rows)
 from benchmarks.speed_accuracy import write as write_speed_chart
-from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.crossval import estimate_bake_error
@@ -58,7 +58,7 @@ def held_out_errors(volume, scene, plan, assembled, isovalues, points: int, cach
 def measure_demo(name: str, size: int, points: int, cache: Path, log, tolerance: float | None = None,
                  budget: Budget = Budget()) -> dict:
     """Estimated and measured error of the default bake of one demo (and of a bake to `tolerance`)."""
-    volume = make_demo(name, size)
+    volume = demo_volume(name, size)
     default_plan = plan_bake(volume, BakeSettings())
     plan, canon = light_plan(volume, LIGHT_FULL[LIGHT])
     results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
@@ -173,8 +173,8 @@ def main() -> None:
     log(f"load average {os.getloadavg()}")
     names = args.demos.split(",")
     asked = tolerances(args.tolerance, names)
-    demos = [measure_demo(n, args.head_size if n == "head" else args.size,
-                          1024 if n == "head" else args.points, Path(args.cache), log, asked.get(n),
+    demos = [measure_demo(n, args.head_size if n in FULL_SIZE else args.size,
+                          1024 if n.startswith("head") else args.points, Path(args.cache), log, asked.get(n),
                           Budget.parse(args.budget))
              for n in names]
     chart(demos, Path(args.out))
