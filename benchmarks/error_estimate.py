@@ -146,7 +146,10 @@ def add_to_speed_chart(demos: list[dict], prefix: Path) -> None:
         if "tolerance" not in d:
             continue
         t = d["tolerance"]
-        like = next(r for r in rows if r["demo"] == d["name"] and r["config"] == DEFAULT_CONFIG)
+        like = next((r for r in rows if r["demo"] == d["name"] and r["config"] == DEFAULT_CONFIG), None)
+        if like is None:
+            print(f"  {prefix}.csv has no {DEFAULT_CONFIG!r} row of {d['name']}: its tolerance bake is not charted")
+            continue
         rows.append(dict({k: "" for k in fields}, demo=d["name"], size=t["size"], mode="tolerance",
                          config=f"to {t['asked']:.0%} ({t['rounds']} rounds, stopped: {t['stopped']})",
                          seconds=t["seconds"], error=t["measured"], per_isovalue=t["per_isovalue"],
@@ -173,6 +176,9 @@ def main() -> None:
     log(f"load average {os.getloadavg()}")
     names = args.demos.split(",")
     asked = tolerances(args.tolerance, names)
+    chart_csv = Path(args.speed_accuracy + ".csv")
+    if asked and not chart_csv.exists():  # the tolerance rows join the demos' rows there
+        ap.error(f"{chart_csv} does not exist: run benchmarks/speed_accuracy.py with --out {args.speed_accuracy} first")
     demos = [measure_demo(n, args.head_size if n in FULL_SIZE else args.size,
                           1024 if n.startswith("head") else args.points, Path(args.cache), log, asked.get(n),
                           Budget.parse(args.budget))
