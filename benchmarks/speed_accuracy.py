@@ -56,6 +56,8 @@ LIGHT_FULL = {
                           "transport": {"samples": 64}},
     "uniform24 r128 s32": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 128},
                            "transport": {"samples": 32}},
+    "uniform24 r128 s16": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 128},
+                           "transport": {"samples": 16}},
 }
 LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
@@ -183,6 +185,9 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
             results = illuminate_all(volume, canon, processes=PROCESSES, cache_dir=cache / "levels")
             traced = time.perf_counter() - t0
             assemblies = dict(ASSEMBLY, **(ASSEMBLY_EXTRA if extra and lname == "uniform24 r64 s16" else {}))
+            if " r128 " in lname:  # the grid's samples at its own resolution in the cubes too
+                assemblies["bracket k16 level cubes 128"] = ({"method": "bracket", "neighbours": 16,
+                                                              "smoothing_cells": 1.0, "level_resolution": 128}, "linear")
             if lname.startswith("adaptive15-50"):
                 assemblies = {"shepard k16 h0": ASSEMBLY["shepard k16 h0"]}  # the paper's own method
             for aname, (grid_over, lookup) in assemblies.items():
