@@ -108,7 +108,7 @@ def near_field(geometry, scene, points, normals, reach: float, rays: int, rng) -
     within `reach` (world units; zero where it meets nothing or a wall first), one light sample a
     hit. The hit's normal is its face's, turned to the ray."""
     obj = geometry.materials.index("object")
-    scene_rays = geometry._cache.setdefault("near_rays", RayScene(geometry.triangles, threads=2))
+    scene_rays = geometry.ray_scene(threads=2)
     p = np.repeat(points, rays, 0).astype(np.float32)
     n = np.repeat(normals, rays, 0).astype(np.float32)
     u = rng.random((2, len(p)), dtype=np.float32)
@@ -269,6 +269,7 @@ def main() -> None:
 
         held = {r.isovalue: geometry_of(extract_level_set(volume, r.isovalue)) for r in refs}
         baked = [geometry_of(ev.extract(float(x.isovalue))) for x in results]
+        owns = {samples: own_level(samples) for samples in ((64,) if args.quick else (64, 256))}
         for reach in (0.5, 1.0, 2.0):
             target = {r.isovalue: near_field(held[r.isovalue], plan.scene, r.points, r.normals, reach * cell, 512, rng)
                       for r in refs}
@@ -276,8 +277,7 @@ def main() -> None:
             cubes = level_cubes(volume, plan, rest)
             report("near field", f"shipped cubes of the rest, near field within {reach:g} cells",
                    error(refs, lambda r: sample_level_cubes(cubes, r.isovalue, r.points, r.normals) + target[r.isovalue]))
-            for samples in (64,) if args.quick else (64, 256):  # the rest of the held-out level itself
-                look = own_level(samples)
+            for samples, look in owns.items():  # the rest of the held-out level itself
                 # the samples lie on the held-out level's own mesh
                 rest = {c: x.indirect - near(held[c], x, reach * cell, 128) for c, x in look.items()}
                 report("near field", f"own level's rest, {samples} paths, k 16, near field within {reach:g} cells",

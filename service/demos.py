@@ -107,12 +107,16 @@ def make_demo(name: str, size: int | None = None, seed: int = 0) -> Volume:
     if name not in DEMOS:
         raise DemoError(f"unknown demo {name!r}; the demos are {', '.join(DEMO_NAMES)}")
     size = DEMOS[name].default_size if size is None else size
-    if not (MIN_SIZE <= int(size) <= DEMOS[name].max_size):
-        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS[name].max_size}")
+    _check_size(name, size)
     rng = np.random.default_rng(seed)
     builders = {"head": _head, "fluid": _fluid, "neuron": _neuron, "pasta": _pasta, "folded": _folded,
                 "ct": make_ct}
     return builders[name](int(size), rng)
+
+
+def _check_size(name: str, size: int) -> None:
+    if not (MIN_SIZE <= int(size) <= DEMOS[name].max_size):
+        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS[name].max_size}")
 
 
 def _axes(size: int, extent: float, centred: bool = True):
@@ -144,8 +148,7 @@ def make_head(size: int, seed: int = 0, *, noise_mm: float | None = None) -> Vol
     blur 0.7 of it), so that a larger size samples the same object more finely instead of adding
     noise at every finer voxel (as `make_demo('head', size)`, a scanner's noise, does).
     At size 100 with ``noise_mm=2`` both are the same volume."""
-    if not (MIN_SIZE <= int(size) <= DEMOS["head"].max_size):
-        raise DemoError(f"demo size {size} is out of range {MIN_SIZE}..{DEMOS['head'].max_size}")
+    _check_size("head", size)
     if noise_mm is not None and not noise_mm > 0:
         raise DemoError(f"noise_mm must be > 0, got {noise_mm}")
     return _head(int(size), np.random.default_rng(seed), noise_mm)

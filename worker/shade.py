@@ -123,12 +123,12 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
 
 def wall_colours_at(walls_total: np.ndarray, isovalues: np.ndarray, isovalue: float) -> np.ndarray:
     """The walls' vertex colours (n, 3) at `isovalue`, as the viewer mixes them: a monotone cubic
-    in value (`monotone_slopes`, Hermite) through the baked levels around it, clamped at the
+    in value (`monotone_slope`, Hermite) through the baked levels around it, clamped at the
     ends. `walls_total` is (L, n, 3); two levels mix linearly.
 
     The walls' light changes fast in value near the volume's low values and slowly elsewhere;
     a monotone cubic follows the curve there without overshooting between two levels (on the
-    head demo it errs 3.8 % where the linear mix errs 4.4 %, docs/accuracy.md).
+    head demo's 16-cell walls it erred 3.7 % where the linear mix erred 4.2 %, docs/accuracy.md).
     """
     iso = np.asarray(isovalues, np.float64)
     L = len(iso)
