@@ -50,6 +50,11 @@ LIGHT_FULL = {
                               "transport": {"samples": 32}},
     "uniform48 r64 s16": {"isovalues": {"method": "uniform", "count": 48}, "grid": {"resolution": 64},
                           "transport": {"samples": 16}},
+    # the default's rays spread over more level sets
+    "uniform48 r64 s8": {"isovalues": {"method": "uniform", "count": 48}, "grid": {"resolution": 64},
+                         "transport": {"samples": 8}},
+    "uniform32 r64 s12": {"isovalues": {"method": "uniform", "count": 32}, "grid": {"resolution": 64},
+                          "transport": {"samples": 12}},
     "uniform24 r64 s32": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
                           "transport": {"samples": 32}},
     "uniform24 r64 s64": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 64},
@@ -58,6 +63,11 @@ LIGHT_FULL = {
                            "transport": {"samples": 32}},
     "uniform24 r128 s16": {"isovalues": {"method": "uniform", "count": 24}, "grid": {"resolution": 128},
                            "transport": {"samples": 16}},
+    # 24 level sets, half of them placed as uniform, half by the gradient (sampling.IsovalueSettings.mix)
+    "mixed24 r64 s16": {"isovalues": {"method": "mixed", "count": 24, "mix": 0.5}, "grid": {"resolution": 64},
+                        "transport": {"samples": 16}},
+    "mixed24 m0.25 r64 s16": {"isovalues": {"method": "mixed", "count": 24, "mix": 0.25}, "grid": {"resolution": 64},
+                              "transport": {"samples": 16}},
 }
 LIGHT_HIRES = {"adaptive r128 s4": {"isovalues": {"method": "adaptive"}, "grid": {"resolution": 128}, "transport": {"samples": 4}}}
 LIGHT_SMALL = {k: LIGHT_FULL[k] for k in ("adaptive r64 s32", "adaptive r32 s16", "adaptive r64 s8",
@@ -125,10 +135,14 @@ def demo_volume(name: str, size: int):
 
 
 def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
-             log, wall_points: int = 512) -> list[dict]:
+             log, wall_points: int = 512, held_out_size: int | None = None) -> list[dict]:
+    """The rows of one demo; held out at fixed fractions of its value range, or of the range the
+    same demo has at `held_out_size` (the same isovalues at every size of one object)."""
     volume = demo_volume(name, size)
     default_plan = plan_bake(volume, BakeSettings())
     lo, hi = default_plan.report["range"]
+    if held_out_size is not None and held_out_size != size:
+        lo, hi = plan_bake(demo_volume(name, held_out_size), BakeSettings()).report["range"]
     refs = []
     for c in held_out_isovalues(lo, hi):
         ref = reference_level_set(volume, default_plan.scene, float(c), points=points,
@@ -303,6 +317,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=48, help="size of the other demos")
     ap.add_argument("--points", type=int, default=256, help="reference vertices per level set")
     ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
+    ap.add_argument("--held-out-from", type=int, default=None, metavar="SIZE",
+                    help="hold out the isovalues the demo has at this size (default: its own range's)")
     ap.add_argument("--configs", default="", help="only these illumination configurations (comma list of names)")
     ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
@@ -329,7 +345,8 @@ def main() -> None:
         log(f"{name} {size}^3")
         rows += [r for r in kept if r["demo"] == name]
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
-                         points=min(args.points, 128) if args.quick else args.points, log=log)
+                         points=min(args.points, 128) if args.quick else args.points, log=log,
+                         held_out_size=args.held_out_from)
         write(rows, Path(args.out + ("_quick" if args.quick else "")))
     log(f"load average {os.getloadavg()}")
 

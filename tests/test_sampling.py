@@ -168,3 +168,53 @@ def test_the_value_summary_in_slabs_chooses_what_the_whole_volume_chooses(kind):
         assert (of.distinct is None) == (kind in ("half", "float64", "one_fraction"))
     expected = choose_isovalues(volume, settings).isovalues
     np.testing.assert_array_equal(choose_isovalues(summary.stand_in(), settings).isovalues, expected)
+
+
+def kinked_ramp(n=64, kink=32, shallow=0.125):
+    """f = x (slope 1) up to x = kink voxels, then slope ``shallow``: along x, the same across y, z."""
+    x = np.arange(n, dtype=np.float64)
+    f = np.where(x <= kink, x, kink + (x - kink) * shallow)
+    return Volume(np.broadcast_to(f, (8, 8, n)).copy())
+
+
+@pytest.mark.parametrize("mix", [0.25, 0.5, 1.0])
+def test_mixed_places_its_share_by_world_distance(mix):
+    """Closed form: with k2 ~ 0 the gradient share is spread evenly in world distance along the
+    ramp (w = 1 / |grad f|), the rest evenly in value, so the fraction of isovalues below the kink is
+    (1 - mix) * value fraction + mix * distance fraction."""
+    vol, n = kinked_ramp(), 49
+    choice = choose_isovalues(vol, IsovalueSettings(method="mixed", count=n, mix=mix, k2=1e-9))
+    c = choice.isovalues
+    lo, hi = choice.report["range"]
+    assert c.size == n and np.all(np.diff(c) > 0) and np.isclose(c[0], lo) and np.isclose(c[-1], hi)
+    kink, shallow = 32.0, 0.125
+    below_value = (kink - lo) / (hi - lo)
+    below_world = (kink - lo) / ((kink - lo) + (hi - kink) / shallow)
+    expected = (1 - mix) * below_value + mix * below_world
+    measured = (np.searchsorted(c, kink) - 0.5) / (n - 1)
+    assert abs(measured - expected) < 1.5 / (n - 1), f"{measured:.3f} of the isovalues below the kink, expected {expected:.3f}"
+
+
+def test_mixed_with_no_gradient_share_is_uniform():
+    vol = tenfold_ball(16)
+    mixed = choose_isovalues(vol, IsovalueSettings(method="mixed", count=9, mix=0.0)).isovalues
+    uniform = choose_isovalues(vol, IsovalueSettings(method="uniform", count=9)).isovalues
+    assert np.allclose(mixed, uniform)
+
+
+def test_mixed_on_integer_data_falls_between_values_and_keeps_to_the_count():
+    k, j, i = np.mgrid[:16, :16, :16]
+    vol = Volume((i + j).astype(np.float64))  # 31 distinct integers
+    c = choose_isovalues(vol, IsovalueSettings(method="mixed", count=12)).isovalues
+    assert 2 <= c.size <= 12 and np.allclose(c % 1.0, 0.5)
+
+
+def test_a_bake_plan_chooses_mixed_isovalues_from_the_whole_volume():
+    """The plan's choice reads the gradients (not only the values' summary, which has none)."""
+    from illumgrid.worker.bake import BakeSettings, plan_bake
+
+    vol = kinked_ramp()
+    iso = IsovalueSettings(method="mixed", count=17, mix=0.75)
+    plan = plan_bake(vol, BakeSettings(isovalues=iso))
+    assert np.allclose(plan.isovalues, choose_isovalues(vol, iso).isovalues)
+    assert not np.allclose(plan.isovalues, choose_isovalues(vol, iso.model_copy(update={"mix": 0.0})).isovalues)

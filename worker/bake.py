@@ -102,9 +102,15 @@ class BakePlan:
         h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
         self._hash_extraction(h)
         h.update(self.volume_hash.encode())
-        h.update(self.settings.model_dump_json().encode())
+        h.update(self._settings_json({}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
         return h.hexdigest()[:32]
+
+    def _settings_json(self, exclude: dict) -> str:
+        # The mixed sampling's share is named only where it is used: other plans keep their hashes.
+        if self.settings.isovalues.method != "mixed":
+            exclude = dict(exclude, isovalues={"mix"})
+        return self.settings.model_dump_json(exclude=exclude or None)
 
     @property
     def light_hash(self) -> str:
@@ -114,7 +120,7 @@ class BakePlan:
         h.update(f"illumgrid-bake-{FORMAT_VERSION}-{LIGHT_VERSION}".encode())
         self._hash_extraction(h)
         h.update(self.volume_hash.encode())
-        h.update(self.settings.model_dump_json(exclude={"grid": {"level_resolution"}, "wall_smoothing": True}).encode())
+        h.update(self._settings_json({"grid": {"level_resolution"}, "wall_smoothing": True}).encode())
         h.update(json.dumps([float(c) for c in self.isovalues]).encode())
         return h.hexdigest()[:32]
 
@@ -149,15 +155,15 @@ def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
     """Choose the isovalues, build the scene and the grid for `volume`.
 
     Uniform and explicit isovalues need only the samples' range and distinct values
-    (`ValueSummary`, computed in z slabs on two threads); the adaptive choice reads the gradients
-    of the whole volume. The volume's hash is computed beside either, on a thread of its own.
+    (`ValueSummary`, computed in z slabs on two threads); the adaptive and mixed choices read the
+    gradients of the whole volume. The volume's hash is computed beside either, on a thread of its own.
     """
     settings = settings or BakeSettings()
     spec = grid_spec_for(volume, settings.grid.resolution)
     with ThreadPoolExecutor(max_workers=1) as pool:
         digest = pool.submit(volume.content_hash)  # hashlib releases the GIL on large buffers
         t0 = time.perf_counter()
-        adaptive = settings.isovalues.method == "adaptive"
+        adaptive = settings.isovalues.reads_gradients
         source = volume if adaptive else ValueSummary.of_slabs(volume.values).stand_in()
         choice = choose_isovalues(source, settings.isovalues, default_delta=float(max(spec.spacing)))
         report = dict(choice.report, seconds=time.perf_counter() - t0)

@@ -1,8 +1,9 @@
-"""Choose the isovalues to bake (paper section 2.3): adaptive, uniform or explicit.
+"""Choose the isovalues to bake (paper section 2.3): adaptive, uniform, mixed or explicit.
 
 Adaptive sampling steps through the value range by ``Delta(c) = delta * (gMin(c) + k2)`` so that
 neighbouring level sets lie at most about ``delta`` apart in the domain (world units), where
-``gMin(c)`` is the smallest gradient magnitude on ``L_c``.
+``gMin(c)`` is the smallest gradient magnitude on ``L_c``. Mixed sampling keeps a fixed count and
+spends a share of it as uniform does, the rest as adaptive does.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ class IsovalueSettings(BaseModel):
 
     Attributes
     ----------
-    method : {"adaptive", "uniform", "explicit"}
+    method : {"adaptive", "uniform", "mixed", "explicit"}
     delta : float, optional
         Adaptive: target world distance between neighbouring level sets; None = one
         illumination-grid cell (the caller's ``default_delta``).
@@ -44,7 +45,12 @@ class IsovalueSettings(BaseModel):
         Value range (lo, hi) to sample; default the data's, 0.5 % of its span inside min and
         max (for integer data, the midpoints of its first and last gaps between values).
     count : int
-        Uniform: number of evenly spaced isovalues over the range, ends included.
+        Uniform and mixed: number of isovalues over the range, ends included.
+    mix : float
+        Mixed: the share of the isovalues placed by the gradient, 0 (uniform) to 1 (all where
+        ``gMin(c) + k2`` is small). The isovalues sit at equal steps of the cumulative density
+        ``(1 - mix) / (hi - lo) + mix * w(c) / integral(w)``, ``w(c) = 1 / (gMin(c) + k2)``
+        (zero where no level set exists): the adaptive loop's density, at a fixed count.
     values : list of float, optional
         Explicit: the isovalues themselves.
     gmin_percentile : float
@@ -56,15 +62,21 @@ class IsovalueSettings(BaseModel):
 
     # Uniform 24 by default: adaptive sampling measured no better at equal count
     # (docs/accuracy.md), and a fixed count bounds the bake's time.
-    method: Literal["adaptive", "uniform", "explicit"] = "uniform"
+    method: Literal["adaptive", "uniform", "mixed", "explicit"] = "uniform"
     delta: float | None = Field(default=None, gt=0)
     k2: float | None = Field(default=None, ge=0)
     min_count: int = Field(default=8, ge=1)
     max_count: int = Field(default=48, ge=1)
     range: tuple[float, float] | None = None
     count: int = Field(default=24, ge=1)
+    mix: float = Field(default=0.5, ge=0, le=1)
     values: list[float] | None = None
     gmin_percentile: float = Field(default=1.0, ge=0, le=100)
+
+    @property
+    def reads_gradients(self) -> bool:
+        """Whether the choice needs the whole volume's gradients, not only its values' summary."""
+        return self.method in ("adaptive", "mixed")
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -145,6 +157,10 @@ def choose_isovalues(volume: Volume, settings: IsovalueSettings, default_delta: 
         report.update(count=int(c.size), reason=f"{settings.count} evenly spaced over the range"
                       + (", snapped to gaps between integer values" if gaps is not None else ""))
         return IsovalueChoice(c, "uniform", report)
+
+    if settings.method == "mixed":
+        c = _mixed(volume, settings, lo, hi, vmin, vmax, gaps, report)
+        return IsovalueChoice(c, "mixed", report)
 
     c = _adaptive(volume, settings, default_delta, lo, hi, vmin, vmax, gaps, report)
     return IsovalueChoice(c, "adaptive", report)
@@ -256,6 +272,43 @@ def _cell_corners(a: np.ndarray) -> list[np.ndarray]:
             for dk in offsets[0] for dj in offsets[1] for di in offsets[2]]
 
 
+def _k2(settings, g_typical, report) -> float:
+    if settings.k2 is not None:
+        report["k2_source"] = "settings"
+        return float(settings.k2)
+    report["k2_source"] = f"{_K2_FRACTION:g} x median non-zero |grad f| ({float(g_typical):.4g})"
+    return _K2_FRACTION * float(g_typical)
+
+
+def _mixed(volume, settings, lo, hi, vmin, vmax, gaps, report) -> np.ndarray:
+    """``count`` isovalues at equal steps of the mixed cumulative density (``IsovalueSettings.mix``)."""
+    n = settings.count
+    if lo >= hi or n == 1:
+        c = np.array([lo]) if n == 1 or lo >= hi else np.array([lo, hi])
+        report.update(count=int(c.size), reason="range holds one value")
+        return _snap_to_gaps(c, gaps)
+    edges, gmin, g_typical = _gmin_table(volume, vmin, vmax, settings.gmin_percentile)
+    k2 = _k2(settings, g_typical, report)
+    if k2 <= 0:
+        k2 = float(np.min(gmin[np.isfinite(gmin) & (gmin > 0)], initial=1.0))
+        report["k2_source"] += "; zero, replaced by the smallest non-zero gMin"
+    # Density per value bin, clipped to [lo, hi]: uniform share plus gradient share.
+    left, right = np.clip(edges[:-1], lo, hi), np.clip(edges[1:], lo, hi)
+    width = right - left
+    w = np.where(np.isfinite(gmin), 1.0 / (np.where(np.isfinite(gmin), gmin, 0.0) + k2), 0.0) * width
+    share = settings.mix if w.sum() > 0 else 0.0
+    mass = (1.0 - share) * width / (hi - lo) + (share * w / w.sum() if share > 0 else 0.0)
+    cdf = np.concatenate([[0.0], np.cumsum(mass)])
+    cdf /= cdf[-1]
+    knots = np.concatenate([[lo], right])
+    c = np.interp(np.linspace(0.0, 1.0, n), cdf, knots)
+    c = _snap_to_gaps(np.clip(c, lo, hi), gaps)
+    report.update(k2=k2, mix=share, gmin_percentile=settings.gmin_percentile, count=int(c.size),
+                  reason=f"{n} at equal steps of a density {1 - share:g} uniform, {share:g} by 1 / (gMin(c) + k2)"
+                  + (", snapped to gaps between integer values" if gaps is not None else ""))
+    return c
+
+
 def _adaptive(volume, settings, default_delta, lo, hi, vmin, vmax, gaps, report) -> np.ndarray:
     if settings.delta is not None:
         delta = float(settings.delta)
@@ -269,12 +322,7 @@ def _adaptive(volume, settings, default_delta, lo, hi, vmin, vmax, gaps, report)
         delta = grid_spec_for(volume).cell
         report["delta_source"] = "one cell of the default 64-point grid"
     edges, gmin, g_typical = _gmin_table(volume, vmin, vmax, settings.gmin_percentile)
-    if settings.k2 is not None:
-        k2 = float(settings.k2)
-        report["k2_source"] = "settings"
-    else:
-        k2 = _K2_FRACTION * float(g_typical)
-        report["k2_source"] = f"{_K2_FRACTION:g} x median non-zero |grad f| ({float(g_typical):.4g})"
+    k2 = _k2(settings, g_typical, report)
     if k2 <= 0:  # only when every gradient is zero or k2 = 0 was asked: keep steps positive
         k2 = (vmax - vmin) / (max(volume.values.shape) * delta * 1e3)
         report["k2_source"] += "; zero, replaced by a floor that keeps steps positive"

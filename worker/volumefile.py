@@ -365,7 +365,7 @@ def plan_bake_file(volume: NpyVolume, coarse: Volume, summary: ValueSummary, set
     settings = settings or BakeSettings()
     spec, step = bake_geometry(volume, settings)
     t0 = time.perf_counter()
-    adaptive = settings.isovalues.method == "adaptive"
+    adaptive = settings.isovalues.reads_gradients
     choice = choose_isovalues(coarse if adaptive else summary.stand_in(), settings.isovalues,
                               default_delta=float(max(spec.spacing)))
     report = dict(choice.report, seconds=time.perf_counter() - t0)
