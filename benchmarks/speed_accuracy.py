@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from illumgrid.service.demos import make_demo, make_head
-from illumgrid.worker.accuracy import (ambient_occlusion, fit_scale, headlight, held_out_isovalues,
+from illumgrid.worker.accuracy import (ambient_occlusion, combined_rms, fit_scale, headlight, held_out_isovalues,
                              luminance, reference_level_set, reference_walls, shading_error)
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.gridfile import read_grid
@@ -135,7 +135,8 @@ def demo_volume(name: str, size: int):
 
 
 def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
-             log, wall_points: int = 512, held_out_size: int | None = None) -> list[dict]:
+             log, wall_points: int = 512, held_out_size: int | None = None,
+             only_assemblies: tuple[str, ...] = ()) -> list[dict]:
     """The rows of one demo; held out at fixed fractions of its value range, or of the range the
     same demo has at `held_out_size` (the same isovalues at every size of one object)."""
     volume = demo_volume(name, size)
@@ -162,14 +163,16 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
         kw["wall_error"] = float(np.sqrt(np.mean(w ** 2))) if len(w) else ""
         kw["wall_bias"] = float(np.mean([x.bias for x in wall_errors])) if len(w) else ""
         kw["wall_per_isovalue"] = " ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, wall_errors))
+        _, low, high = combined_rms(errors)
         rows.append(dict(demo=name, size=size, config=config, mode=mode, seconds=seconds,
-                         error=float(np.sqrt(np.mean(e ** 2))), error_max=float(e.max()),
+                         error=float(np.sqrt(np.mean(e ** 2))), error_low=low, error_high=high,
+                         error_max=float(e.max()),
                          p95=float(np.mean([x.p95 for x in errors])),
                          bias=float(np.mean([x.bias for x in errors])),
                          per_isovalue=" ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, errors)),
                          reference_stderr=ref_stderr, load=round(os.getloadavg()[0], 1), **kw))
         walls = f", walls {rows[-1]['wall_error']:.2%}" if len(w) else ""
-        log(f"  {config:<34} {mode:<7} {seconds:8.1f} s  error {rows[-1]['error']:.2%}"
+        log(f"  {config:<34} {mode:<7} {seconds:8.1f} s  error {rows[-1]['error']:.2%} [{low:.2%}, {high:.2%}]"
             f" (max {rows[-1]['error_max']:.2%}){walls}")
 
     # baselines: local lighting (headlight along the camera's forward axis) and vicinity shading
@@ -204,6 +207,8 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
                                                               "smoothing_cells": 1.0, "level_resolution": 128}, "linear")
             if lname.startswith("adaptive15-50"):
                 assemblies = {"shepard k16 h0": ASSEMBLY["shepard k16 h0"]}  # the paper's own method
+            if only_assemblies:
+                assemblies = {k: v for k, v in assemblies.items() if k in only_assemblies}
             for aname, (grid_over, lookup) in assemblies.items():
                 settings = plan.settings.model_copy(update={"grid": plan.settings.grid.model_copy(update=grid_over)})
                 p = dataclasses.replace(canon, settings=settings)
@@ -319,6 +324,7 @@ def main() -> None:
     ap.add_argument("--hires", action="store_true", help="also the 128-point grid on the head (slow)")
     ap.add_argument("--held-out-from", type=int, default=None, metavar="SIZE",
                     help="hold out the isovalues the demo has at this size (default: its own range's)")
+    ap.add_argument("--assemblies", default="", help="only these assemblies (comma list, e.g. 'bracket k16')")
     ap.add_argument("--configs", default="", help="only these illumination configurations (comma list of names)")
     ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
@@ -346,7 +352,8 @@ def main() -> None:
         rows += [r for r in kept if r["demo"] == name]
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
                          points=min(args.points, 128) if args.quick else args.points, log=log,
-                         held_out_size=args.held_out_from)
+                         held_out_size=args.held_out_from,
+                         only_assemblies=tuple(a for a in args.assemblies.split(",") if a))
         write(rows, Path(args.out + ("_quick" if args.quick else "")))
     log(f"load average {os.getloadavg()}")
 

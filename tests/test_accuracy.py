@@ -252,3 +252,23 @@ def test_wall_error_is_small_for_the_bake_and_sees_walls_that_are_off(tmp_path):
                         rng=np.random.default_rng(1))
     off = shading_error(L, ref, se)
     assert off.rms > errors["hybrid"] + 0.05 and off.bias > 0.05, f"walls 50 % too bright indirectly err only {off.rms:.1%}"
+
+
+def test_the_bootstrap_interval_of_the_error_covers_the_true_error():
+    """Vertices with relative errors drawn N(0, 0.05): the 5-95 % interval of the resampled measure
+    holds the population's 0.05 in about 90 % of draws, and narrows as 1 / sqrt(vertices)."""
+    from illumgrid.worker.accuracy import relative_rms_draws
+
+    rng = np.random.default_rng(7)
+    covered, widths = 0, {}
+    for n in (100, 400):
+        ref, w, noise2 = np.ones(n), np.ones(n), np.zeros(n)
+        trials = 200 if n == 400 else 40
+        for trial in range(trials):
+            x = ref + rng.normal(0.0, 0.05, n)
+            lo, hi = np.percentile(relative_rms_draws(x, ref, noise2, w, seed=trial), [5, 95])
+            widths.setdefault(n, []).append(hi - lo)
+            covered += n == 400 and lo <= 0.05 <= hi
+    assert 0.8 <= covered / 200 <= 0.97, f"coverage {covered / 200:.2f}"
+    ratio = np.mean(widths[100]) / np.mean(widths[400])
+    assert 1.6 < ratio < 2.5, f"interval width ratio {ratio:.2f} for 4x the vertices (expected 2)"

@@ -332,7 +332,9 @@ class ShadingError:
     ``rms`` the noise-corrected relative RMS error of luminance (the measure of the module
     docstring), ``rms_rgb`` the same per channel, ``p95`` and ``max`` the 95th percentile and
     maximum of ``|Y - Yref| / mean Yref`` (area-weighted), ``reference_stderr`` the reference's
-    relative standard error, ``bias`` the area-weighted mean of ``(Y - Yref) / mean Yref``.
+    relative standard error, ``bias`` the area-weighted mean of ``(Y - Yref) / mean Yref``;
+    ``rms_draws`` the ``rms`` of bootstrap resamples of the reference's vertices (its spread from
+    which vertices were drawn, `relative_rms_draws`).
     """
 
     rms: float
@@ -341,6 +343,7 @@ class ShadingError:
     max: float
     bias: float
     reference_stderr: float
+    rms_draws: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False, compare=False)
 
     def to_dict(self) -> dict:
         return {"rms": self.rms, "rms_rgb": list(self.rms_rgb), "p95": self.p95, "max": self.max,
@@ -366,6 +369,35 @@ def relative_rms(x, ref, noise2, w) -> float:
     """
     num = np.sum(w * (x - ref) ** 2) - np.sum(w * noise2)
     return float(np.sqrt(max(0.0, num) / max(np.sum(w * ref * ref), 1e-300)))
+
+
+def relative_rms_draws(x, ref, noise2, w, draws: int = 256, seed: int = 0) -> np.ndarray:
+    """`relative_rms` of `draws` bootstrap resamples of the n rows (drawn uniformly with
+    replacement, each keeping its weight): the spread of the measure over which vertices a
+    reference happened to draw. (draws,) float64."""
+    n = len(x)
+    if n == 0:
+        return np.zeros(0)
+    rng = np.random.default_rng(seed)
+    sq, noise, norm = w * (x - ref) ** 2, w * noise2, w * ref * ref
+    block = max(1, (1 << 22) // n)  # resamples per pass: bounds the (block, n) index array
+    out = []
+    for start in range(0, draws, block):
+        idx = rng.integers(0, n, (min(block, draws - start), n))
+        num = sq[idx].sum(axis=1) - noise[idx].sum(axis=1)
+        out.append(np.sqrt(np.maximum(0.0, num) / np.maximum(norm[idx].sum(axis=1), 1e-300)))
+    return np.concatenate(out)
+
+
+def combined_rms(errors) -> tuple[float, float, float]:
+    """The RMS over level sets of their ``rms``, with its 5-95 % bootstrap interval (the level
+    sets' resamples drawn independently), as (rms, low, high)."""
+    rms = float(np.sqrt(np.mean([e.rms ** 2 for e in errors])))
+    if not errors or any(e.rms_draws.size == 0 for e in errors):
+        return rms, float("nan"), float("nan")
+    k = min(e.rms_draws.size for e in errors)
+    combined = np.sqrt(np.mean([e.rms_draws[:k] ** 2 for e in errors], axis=0))
+    return rms, float(np.percentile(combined, 5)), float(np.percentile(combined, 95))
 
 
 def shading_error(radiance: np.ndarray, reference: Reference,
@@ -406,7 +438,8 @@ def shading_error(radiance: np.ndarray, reference: Reference,
     p95 = float(rel[order][min(np.searchsorted(cdf, 0.95), len(rel) - 1)])
     return ShadingError(rms=rms, rms_rgb=rgb, p95=p95, max=float(rel.max()),
                         bias=float(np.sum(w * (Y - Yref)) / np.sum(w) / mean),
-                        reference_stderr=reference.relative_stderr)
+                        reference_stderr=reference.relative_stderr,
+                        rms_draws=relative_rms_draws(Y, Yref, noise2, w))
 
 
 def held_out_isovalues(lo: float, hi: float,
