@@ -125,6 +125,10 @@ def test_lookup_blends_the_two_bracketing_levels_linearly_in_value():
     n = np.array([[0.0, 0.6, 0.8]])
     assert np.allclose(sample_level_cubes(lc, 0.5, p, n), 1.5)  # level 1 has no samples
     assert np.allclose(sample_level_cubes(lc, 2.0, p, n), 3.0)
+    # a forced blend weighs the upper bracketing level by it; at an end level there is nothing to blend
+    assert np.allclose(sample_level_cubes(lc, 0.5, p, n, blend=0.9), 0.1 * 1.0 + 0.9 * 3.0)
+    assert np.allclose(sample_level_cubes(lc, 0.5, p, n, blend=0.0), 1.0)
+    assert np.allclose(sample_level_cubes(lc, 2.5, p, n, blend=0.0), 3.0)
     with pytest.raises(GridError):
         LevelCubes(values=values[:2], spec=spec, isovalues=[0.0, 1.0, 2.0], samples=[1, 1, 1])
 

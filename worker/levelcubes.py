@@ -165,9 +165,15 @@ def bracket_levels(isovalues: np.ndarray, samples: np.ndarray, isovalue: float) 
     return int(present[lo]), int(present[hi]), t
 
 
-def sample_level_cubes(cubes: LevelCubes, isovalue: float, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """Indirect radiance (n, 3) float32 at world points with unit normals on the level set ``isovalue``."""
+def sample_level_cubes(cubes: LevelCubes, isovalue: float, points: np.ndarray, normals: np.ndarray,
+                       blend: float | None = None) -> np.ndarray:
+    """Indirect radiance (n, 3) float32 at world points with unit normals on the level set ``isovalue``.
+
+    ``blend``, if given, replaces the linear blend ``t`` between the two bracketing levels.
+    """
     lo, hi, t = bracket_levels(cubes.isovalues, cubes.samples, isovalue)
+    if blend is not None and lo != hi:
+        t = float(blend)
     u = cube_weights(normals)
 
     def at(level):

@@ -40,7 +40,8 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
                     rng: np.random.Generator, vertex_index: np.ndarray | None = None,
                     lookup: Literal["linear", "nearest"] = "linear",
                     transport: TransportSettings | None = None,
-                    indirect: Literal["auto", "grid", "levels"] = "auto") -> LevelSetRendering | None:
+                    indirect: Literal["auto", "grid", "levels"] = "auto",
+                    blend: float | None = None) -> LevelSetRendering | None:
     """Shade the level set ``f = isovalue`` as the viewer does, from a baked grid.
 
     Parameters
@@ -69,6 +70,9 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
     indirect : {"auto", "grid", "levels"}
         Hybrid: where the indirect light comes from; ``auto`` is the per-level cubes when the
         file has them (as the viewer does), else the grid.
+    blend : float, optional
+        Hybrid with level cubes: the weight of the upper bracketing level in place of the
+        viewer's linear blend in value (an oracle for benchmarks; `sample_level_cubes`).
 
     Returns
     -------
@@ -110,7 +114,7 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
                                 samples=direct_samples, rng=rng, settings=settings)
         direct, stderr, rays = est.direct, est.direct_stderr, est.rays_traced
         if gf.levels is not None and indirect != "grid":
-            light = sample_level_cubes(gf.levels, isovalue, points, normals)
+            light = sample_level_cubes(gf.levels, isovalue, points, normals, blend=blend)
         total = light + est.emitted + direct
     return LevelSetRendering(
         vertices=points, faces=level_set.faces, normals=normals,
