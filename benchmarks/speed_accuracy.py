@@ -250,11 +250,21 @@ DEFAULT_CONFIG = "uniform24 r64 s16 bracket k16"  # what BakeSettings() bakes
 FULL_SIZE = ("head", "head-2mm", "folded")  # demos run at --head-size, the others at --size
 
 
+def _interval(row: dict) -> tuple[float, float] | None:
+    """The row's 5-95 % interval of its error, where it has one."""
+    try:
+        low, high = float(row.get("error_low", "")), float(row.get("error_high", ""))
+    except (TypeError, ValueError):
+        return None
+    return (low, high) if np.isfinite(low) and np.isfinite(high) else None
+
+
 def chart(rows: list[dict], path: Path) -> None:
     """Error against bake time, one panel per demo (2 columns), Pareto front dashed.
 
     The hybrid front's points are numbered on the plot and named in a box beside them; the
-    default configuration is ringed.
+    default configuration is ringed. Rows with an interval (`error_low`, `error_high`) get it as
+    an error bar.
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -278,6 +288,12 @@ def chart(rows: list[dict], path: Path) -> None:
                 for r in sel if tol else ():
                     ax.annotate(r["config"], (r["seconds"], r["error"]), fontsize=6, color=COLOURS[mode],
                                 xytext=(4, -9), textcoords="offset points")
+                spread = [r for r in sel if _interval(r)]
+                if spread:  # the measure's 5-95 % interval over the reference's vertices
+                    ax.errorbar([r["seconds"] for r in spread], [r["error"] for r in spread],
+                                yerr=np.array([[r["error"] - _interval(r)[0], _interval(r)[1] - r["error"]]
+                                               for r in spread]).T.clip(0, None),
+                                fmt="none", ecolor=COLOURS[mode], elinewidth=0.7, capsize=2, alpha=0.7)
         walls = [r for r in mine if r["mode"] in ("grid", "hybrid") and r.get("wall_error") not in ("", None)]
         if walls:
             ax.scatter([r["seconds"] for r in walls], [max(float(r["wall_error"]), 1e-4) for r in walls],
