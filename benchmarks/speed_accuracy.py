@@ -164,7 +164,7 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
         kw["wall_bias"] = float(np.mean([x.bias for x in wall_errors])) if len(w) else ""
         kw["wall_per_isovalue"] = " ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, wall_errors))
         _, low, high = combined_rms(errors)
-        rows.append(dict(demo=name, size=size, config=config, mode=mode, seconds=seconds,
+        rows.append(dict(demo=name, size=size, held_out_from=held_out_size or size, config=config, mode=mode, seconds=seconds,
                          error=float(np.sqrt(np.mean(e ** 2))), error_low=low, error_high=high,
                          error_max=float(e.max()),
                          p95=float(np.mean([x.p95 for x in errors])),
