@@ -28,7 +28,8 @@ import numpy as np
 from benchmarks.speed_accuracy import (DEFAULT_CONFIG, FULL_SIZE, LIGHT_FULL, PROCESSES, ROOT, demo_volume,
                                        light_plan, read_rows)
 from benchmarks.speed_accuracy import write as write_speed_chart
-from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error
+from illumgrid.worker.accuracy import (ShadingError, combined_rms, held_out_isovalues, reference_level_set,
+                                       shading_error)
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.crossval import estimate_bake_error
 from illumgrid.worker.gridfile import read_grid
@@ -38,7 +39,7 @@ from illumgrid.worker.shade import shade_level_set
 LIGHT = DEFAULT_CONFIG.rsplit(" bracket", 1)[0]  # "uniform24 r64 s16"
 
 
-def held_out_errors(volume, scene, plan, assembled, isovalues, points: int, cache: Path) -> list[tuple[float, float]]:
+def held_out_errors(volume, scene, plan, assembled, isovalues, points: int, cache: Path) -> list[tuple[float, ShadingError]]:
     """(isovalue, measured hybrid error) at the held-out isovalues, as speed_accuracy measures it."""
     out = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -51,7 +52,7 @@ def held_out_errors(volume, scene, plan, assembled, isovalues, points: int, cach
                 continue
             s = shade_level_set(gf, volume, ref.isovalue, "hybrid", direct_samples=256,
                                 rng=np.random.default_rng(2), vertex_index=ref.vertex_index)
-            out.append((ref.isovalue, shading_error(s.radiance, ref, s.radiance_stderr).rms))
+            out.append((ref.isovalue, shading_error(s.radiance, ref, s.radiance_stderr)))
     return out
 
 
@@ -66,7 +67,7 @@ def measure_demo(name: str, size: int, points: int, cache: Path, log, tolerance:
     est = estimate_bake_error(volume, plan, results, assembled.levels)
     held = held_out_isovalues(*default_plan.report["range"])
     measured = held_out_errors(volume, default_plan.scene, plan, assembled, held, points, cache)
-    rows = [(c, m, est.at(c)) for c, m in measured]
+    rows = [(c, m.rms, est.at(c)) for c, m in measured]
     for c, m, e in rows:
         log(f"  {name} c={c:<9.4g} measured {m:6.2%}  estimated {e:6.2%}")
     rms = lambda xs: float(np.sqrt(np.mean(np.square(xs))))
@@ -77,13 +78,13 @@ def measure_demo(name: str, size: int, points: int, cache: Path, log, tolerance:
         t = bake_to_tolerance(volume, canon.settings, tolerance=tolerance, budget=budget, processes=PROCESSES,
                               cache_dir=cache / "levels")
         per = held_out_errors(volume, default_plan.scene, t.plan, t.assembled, held, points, cache)
-        m = rms([e for _, e in per])
+        m, low, high = combined_rms([e for _, e in per])
         levels = t.assembled.meta["levels"]
         seconds = sum(x.get("seconds", 0.0) for x in levels) / PROCESSES + t.assembled.meta["seconds_grid"]
-        out["tolerance"] = {"measured": m, "estimated": t.estimate.overall, "stopped": t.stopped,
+        out["tolerance"] = {"measured": m, "low": low, "high": high, "estimated": t.estimate.overall, "stopped": t.stopped,
                             "levels": len(t.plan.isovalues), "rays": t.rounds[-1]["rays"], "asked": tolerance,
                             "rounds": len(t.rounds), "seconds": seconds, "size": size,
-                            "per_isovalue": " ".join(f"{c:.4g}:{e:.3f}" for c, e in per),
+                            "per_isovalue": " ".join(f"{c:.4g}:{e.rms:.3f}" for c, e in per),
                             "points": int(t.assembled.meta["points"])}
         log(f"  {name} to {tolerance:.1%}: {t.stopped} after {len(t.rounds)} rounds, {len(t.plan.isovalues)} level sets,"
             f" {t.rounds[-1]['rays'] / 1e6:.0f} M rays: estimated {t.estimate.overall:.2%}, measured {m:.2%}"
@@ -152,7 +153,8 @@ def add_to_speed_chart(demos: list[dict], prefix: Path) -> None:
             continue
         rows.append(dict({k: "" for k in fields}, demo=d["name"], size=t["size"], mode="tolerance",
                          config=f"to {t['asked']:.0%} ({t['rounds']} rounds, stopped: {t['stopped']})",
-                         seconds=t["seconds"], error=t["measured"], per_isovalue=t["per_isovalue"],
+                         seconds=t["seconds"], error=t["measured"], error_low=t["low"], error_high=t["high"],
+                         per_isovalue=t["per_isovalue"],
                          reference_stderr=like["reference_stderr"], load=round(os.getloadavg()[0], 1),
                          levels=t["levels"], points=t["points"]))
     write_speed_chart(rows, prefix)
