@@ -163,9 +163,9 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
         kw["wall_error"] = float(np.sqrt(np.mean(w ** 2))) if len(w) else ""
         kw["wall_bias"] = float(np.mean([x.bias for x in wall_errors])) if len(w) else ""
         kw["wall_per_isovalue"] = " ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, wall_errors))
-        _, low, high = combined_rms(errors)
+        error, low, high = combined_rms(errors)
         rows.append(dict(demo=name, size=size, held_out_from=held_out_size or size, config=config, mode=mode, seconds=seconds,
-                         error=float(np.sqrt(np.mean(e ** 2))), error_low=low, error_high=high,
+                         error=error, error_low=low, error_high=high,
                          error_max=float(e.max()),
                          p95=float(np.mean([x.p95 for x in errors])),
                          bias=float(np.mean([x.bias for x in errors])),
@@ -288,11 +288,12 @@ def chart(rows: list[dict], path: Path) -> None:
                 for r in sel if tol else ():
                     ax.annotate(r["config"], (r["seconds"], r["error"]), fontsize=6, color=COLOURS[mode],
                                 xytext=(4, -9), textcoords="offset points")
-                spread = [r for r in sel if _interval(r)]
+                spread = [(r, _interval(r)) for r in sel]
+                spread = [(r, iv) for r, iv in spread if iv]
                 if spread:  # the measure's 5-95 % interval over the reference's vertices
-                    ax.errorbar([r["seconds"] for r in spread], [r["error"] for r in spread],
-                                yerr=np.array([[r["error"] - _interval(r)[0], _interval(r)[1] - r["error"]]
-                                               for r in spread]).T.clip(0, None),
+                    ax.errorbar([r["seconds"] for r, _ in spread], [r["error"] for r, _ in spread],
+                                yerr=np.array([[r["error"] - lo, hi - r["error"]]
+                                               for r, (lo, hi) in spread]).T.clip(0, None),
                                 fmt="none", ecolor=COLOURS[mode], elinewidth=0.7, capsize=2, alpha=0.7)
         walls = [r for r in mine if r["mode"] in ("grid", "hybrid") and r.get("wall_error") not in ("", None)]
         if walls:

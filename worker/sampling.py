@@ -284,9 +284,8 @@ def _mixed(volume, settings, lo, hi, vmin, vmax, gaps, report) -> np.ndarray:
     """``count`` isovalues at equal steps of the mixed cumulative density (``IsovalueSettings.mix``)."""
     n = settings.count
     if lo >= hi or n == 1:
-        c = np.array([lo]) if n == 1 or lo >= hi else np.array([lo, hi])
-        report.update(count=int(c.size), reason="range holds one value")
-        return _snap_to_gaps(c, gaps)
+        report.update(count=1, reason="one isovalue: the range holds one value or one was asked")
+        return _snap_to_gaps(np.array([lo]), gaps)
     edges, gmin, g_typical = _gmin_table(volume, vmin, vmax, settings.gmin_percentile)
     k2 = _k2(settings, g_typical, report)
     if k2 <= 0:
