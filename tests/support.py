@@ -276,3 +276,17 @@ def read_or_refuse(data: bytes, fmt: str | None, name: str, **kw):
     assert np.all(np.isfinite(vol.values)) and min(vol.values.shape) >= 2
     assert all(s > 0 for s in vol.spacing)
     return vol
+
+
+def serve_bake(folder: Path, volume, settings, job_id: str = "baked"):
+    """`volume` baked with `settings` (a `BakeSettings`), written to `folder/grid.exr` and served
+    with its volume as job `job_id` by a `FakeService`; returns (service, plan, grid path)."""
+    from illumgrid.service.testing import FakeJob, FakeService, fake_job
+    from illumgrid.worker.bake import bake, write_bake
+
+    plan, assembled = bake(volume, settings, processes=1)
+    path = Path(folder) / "grid.exr"
+    write_bake(path, volume, plan, assembled)
+    service = FakeService([FakeJob(fake_job(job_id, isovalues=list(plan.isovalues)),
+                                   {"grid.exr": path.read_bytes(), "volume": npy_bytes(volume.values)})])
+    return service, plan, path

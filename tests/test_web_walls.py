@@ -1,69 +1,90 @@
-"""Denoising of the walls' baked colour vectors in the page (web/walls.js), in headless Chromium."""
+"""The walls as the page draws them against `worker.shade` (what the accuracy figures measure),
+in headless Chromium."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.ndimage import binary_erosion
 
 from illumgrid.service.testing import FakeService
-from tests.support import open_page
-from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
+from illumgrid.worker.bake import BakeSettings
+from illumgrid.worker.camera import default_camera, frame_offsets
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.image import first_drawn_hit, on_light
+from illumgrid.worker.levelset import extract_level_set
+from illumgrid.worker.scene import scene_geometry
+from illumgrid.worker.shade import interpolate_walls, wall_colours_at
+from illumgrid.worker.volume import Volume
+from tests.support import open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 
+WIDTH, HEIGHT = 96, 72
+FRAMES = 4
+HELD_OUT = 5.3  # between the baked 4.0 and 6.5
+SETTINGS = BakeSettings.model_validate({
+    "isovalues": {"method": "uniform", "count": 3, "range": [4.0, 9.0]},
+    "transport": {"samples": 4}, "grid": {"resolution": 8},
+    "wall_resolution": 6, "wall_samples": 32, "seed": 3})
+MAX_WALL_OFF = 0.01  # relative, per pixel: the frame's half floats and rasterisation at edges
 
-def denoise_in_page(browser, walls):
-    with FakeService() as service:  # no jobs: just a page to run in
-        page, _ = open_page(browser, service.url + "/view/none")
-        got = page.evaluate(DENOISE, walls)
+
+def shown_on_walls(scene, level_set, grid_file, isovalue, camera) -> tuple[np.ndarray, np.ndarray]:
+    """What `worker.shade` says grid mode shows on the walls at every pixel's frame sample points:
+    `wall_colours_at` at `isovalue`, `interpolate_walls` at the wall point each sample point sees.
+
+    Returns the pixels' mean radiance (H, W, 3) and a mask (H, W) of the pixels whose every
+    sample point, and every neighbour's, sees the same wall (off the light)."""
+    origins, directions = camera.rays(WIDTH, HEIGHT, frame_offsets(FRAMES))
+    o, d = origins.reshape(-1, 3), directions.reshape(-1, 3)
+    geometry = scene_geometry(scene, level_set.vertices, level_set.faces)
+    prim, x = first_drawn_hit(geometry, scene, o, d)
+    names = geometry.materials.names
+    material = np.where(prim >= 0, geometry.material.take(np.maximum(prim, 0)), -1)
+    wall = np.full(len(o), -1)
+    for k, w in enumerate(scene.walls):
+        wall[material == names.index(w.name)] = k
+    wall[(wall == scene.walls.index(scene.wall("ceiling"))) & on_light(scene, x)] = -1
+    colours = wall_colours_at(grid_file.walls.total, grid_file.isovalues, isovalue)
+    radiance = np.zeros((len(o), 3))
+    st = np.zeros((len(o), 2))
+    for k, w in enumerate(scene.walls):
+        st[wall == k] = w.coordinates(x[wall == k])
+    seen = wall >= 0
+    radiance[seen] = interpolate_walls(colours, wall[seen], st[seen])
+    wall = wall.reshape(HEIGHT, WIDTH, FRAMES)
+    same = (wall[..., :1] == wall).all(axis=2) & (wall[..., 0] >= 0)
+    # A pixel beside another wall, the light or the object may be drawn with a neighbour's sample.
+    return radiance.reshape(HEIGHT, WIDTH, FRAMES, 3).mean(axis=2), binary_erosion(same, np.ones((3, 3)))
+
+
+def test_page_draws_the_walls_that_worker_shade_measures(browser, tmp_path):
+    """Grid mode at a held-out isovalue: every wall pixel of the page's linear frame equals the
+    baked wall colours mixed in value (`wall_colours_at`) and read at the pixel's wall points
+    (`interpolate_walls`): no smoothing or blend of the page's own on top of the bake's (the
+    page's former step of neighbour averaging at weight 0.5 put them up to 6 % apart, median 1.2 %)."""
+    volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    service, plan, path = serve_bake(tmp_path, volume, SETTINGS, "walls")
+    with service:
+        page, errors = open_page(browser, f"{service.url}/view/walls?frames={FRAMES}")
+        page.add_style_tag(content=f"#view {{ width: {WIDTH}px !important; height: {HEIGHT}px !important; }}")
+        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+        page.evaluate("(c) => window.illumgrid.setIsovalue(c)", HELD_OUT)
+        page.evaluate("window.illumgrid.setMode('grid')")
+        page.evaluate("window.illumgrid.converged()")
+        f = page.evaluate("window.illumgrid.readFrame()")
         page.close()
-    return {k: np.asarray(v).reshape(-1, walls["n"], 3) for k, v in got.items()}
-
-
-DENOISE = """async (w) => {
-      const m = await import('/web/walls.js');
-      const r = m.denoiseWalls({total: Float32Array.from(w.total), indirect: Float32Array.from(w.indirect),
-                                indices: Uint32Array.from(w.indices), vertexCount: w.n});
-      return {total: Array.from(r.total), indirect: Array.from(r.indirect)};
-    }"""
-
-
-@pytest.fixture(scope="module")
-def noisy_walls():
-    """Smooth indirect radiance on the box walls plus 20 % noise, a sharp direct edge, 2 levels."""
-    scene = build_scene(SceneSettings(), np.zeros(3), np.ones(3) * 10)
-    mesh = wall_points(scene, 16)
-    rng = np.random.default_rng(4)
-    x = mesh.vertices
-    clean = 0.2 + 0.05 * np.sin(x / 4) + 0.02 * x[:, 2:3] / 10
-    clean = np.stack([clean, 1.3 * clean])
-    indirect = clean * (1 + 0.2 * rng.standard_normal(clean.shape))
-    direct = np.where(x[:, :1] > 5, 1.0, 0.0) * np.ones(3)
-    return {"mesh": mesh, "clean": clean, "indirect": indirect, "total": indirect + direct, "direct": direct}
-
-
-def test_wall_denoising_reduces_noise_and_keeps_direct_light(browser, noisy_walls):
-    w = noisy_walls
-    got = denoise_in_page(browser, {
-        "total": w["total"].ravel().tolist(), "indirect": w["indirect"].ravel().tolist(),
-        "indices": w["mesh"].faces.ravel().tolist(), "n": len(w["mesh"].vertices)})
-    rel = lambda a: np.sqrt(np.mean((a - w["clean"]) ** 2) / np.mean(w["clean"] ** 2))
-    before, after = rel(w["indirect"]), rel(got["indirect"])
-    print(f"\nwall indirect noise {before:.3f} -> {after:.3f}")
-    assert after < 0.7 * before, f"one smoothing step should cut 20 % noise by a third: {before:.3f} -> {after:.3f}"
-    np.testing.assert_allclose(got["total"] - got["indirect"], w["direct"][None].repeat(2, 0), atol=1e-5,
-                               err_msg="the direct part of the walls' total must stay as baked")
-    np.testing.assert_allclose(got["indirect"].mean((1, 2)), w["indirect"].mean((1, 2)), rtol=0.02,
-                               err_msg="smoothing should keep each level's mean radiance")
-
-
-def test_wall_denoising_keeps_a_constant_field(browser):
-    mesh = wall_points(build_scene(SceneSettings(), np.zeros(3), np.ones(3)), 3)
-    n = len(mesh.vertices)
-    const = np.full((1, n, 3), 0.37)
-    got = denoise_in_page(browser, {
-        "total": const.ravel().tolist(), "indirect": const.ravel().tolist(),
-        "indices": mesh.faces.ravel().tolist(), "n": n})
-    np.testing.assert_allclose(got["indirect"], const, rtol=1e-6)
+    assert (f["width"], f["height"]) == (WIDTH, HEIGHT), f"the frame is {f['width']} x {f['height']}"
+    rgb = np.asarray(f["rgb"], np.float64).reshape(HEIGHT, WIDTH, 3)
+    want, walls = shown_on_walls(plan.scene, extract_level_set(volume, HELD_OUT), read_grid(path),
+                                 HELD_OUT, default_camera(plan.scene))
+    assert walls.sum() > 0.15 * walls.size, f"the view should show the walls, shows {walls.sum()} wall pixels"
+    off = np.abs(rgb[walls] - want[walls]) / want[walls].max(axis=1, keepdims=True)
+    print(f"\nwalls in grid mode at {HELD_OUT}: {walls.sum()} pixels, page off worker.shade by "
+          f"median {np.median(off):.2e}, max {off.max():.2e}")
+    assert off.max() <= MAX_WALL_OFF, \
+        f"the page's walls differ from worker.shade's by up to {off.max():.2%} (median {np.median(off):.2%})"
+    assert not errors, f"console errors: {errors}"
 
 
 MIX = """async ([levels, n, isovalues, isos]) => {
@@ -76,8 +97,6 @@ def test_page_mixes_wall_levels_in_value_as_the_shading_code_does(browser):
     """The walls' colours between baked levels: the page's monotone cubic equals
     `worker.shade.wall_colours_at` (what the accuracy figures measure), passes through every baked
     level, stays within the two levels around it, and is clamped outside their range."""
-    from illumgrid.worker.shade import wall_colours_at
-
     rng = np.random.default_rng(7)
     isovalues = np.array([1.3, 12.6, 20.0, 91.6, 102.9, 160.0])
     n = 40

@@ -9,7 +9,6 @@
 // source lives in shaders/. All positions are world xyz.
 
 import { lookAt, multiply, perspective, sub, length, add, scale } from './math.js';
-import { denoiseWalls } from './walls.js';
 import { Accumulation, BACKGROUND, halton } from './accumulation.js';
 import { CellTriangles, volumeTexture } from './cells.js';
 import { GpuMesh, probePoints } from './gpu-mesh.js';
@@ -124,7 +123,6 @@ export class Renderer {
     this.walls.attribute(3, w.albedo.length ? w.albedo : new Float32Array(w.vertexCount * 3).fill(0.7));
     this.walls.attribute(2, new Float32Array(w.vertexCount * 3), this.gl.DYNAMIC_DRAW);
     this.walls.indices(w.indices);
-    this.wallColours = denoiseWalls(w);
   }
 
   #buildLight() {
@@ -186,7 +184,7 @@ export class Renderer {
   setWallIsovalue(iso, isovalues) {
     const w = this.data.walls;
     if (!w || !w.vertexCount) return;
-    const src = this.settings.mode === 'grid' ? this.wallColours.total : this.wallColours.indirect;
+    const src = this.settings.mode === 'grid' ? w.total : w.indirect;
     this.walls.attribute(2, wallColoursAt(src, w.vertexCount * 3, isovalues, iso), this.gl.DYNAMIC_DRAW);
     this.wallIso = iso;
     this.version++;
