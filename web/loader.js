@@ -209,7 +209,11 @@ export function interpretGridFile(parts) {
     });
     return out;
   };
-  const parseJson = (s) => { try { return s ? JSON.parse(s) : {}; } catch { return {}; } };
+  // A header that does not parse is an error the page shows, not an empty object.
+  const parseJson = (name) => {
+    if (!h[name]) return null;
+    try { return JSON.parse(h[name]); } catch (e) { throw new JobError('network', `grid.exr's ${name} attribute is not JSON: ${e.message}`); }
+  };
   const result = {
     grid: {
       dims, origin: v3(h, 'gridOrigin'), spacing: v3(h, 'gridSpacing'),
@@ -225,8 +229,8 @@ export function interpretGridFile(parts) {
     // partial grid of a running job (null for a finished one).
     errorEstimate: h.errorEstimate ? { perLevel: Float32Array.from(h.errorEstimate), overall: h.errorEstimateOverall ?? -1 } : null,
     previewVersion: h.previewVersion ?? null,
-    scene: parseJson(h.scene),
-    bake: parseJson(h.bake),
+    scene: parseJson('scene'),
+    bake: parseJson('bake') ?? {},
     walls: null,
     levels: null,
   };

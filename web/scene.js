@@ -1,72 +1,67 @@
 // The bake's scene (the `scene` JSON in grid.exr) read into what the viewer draws and lights.
 
-import { cross, dot, length, normalize, scale, sub, add } from './math.js';
+import { scale, add } from './math.js';
 
-const AXES = { '+x': [1, 0, 0], '-x': [-1, 0, 0], '+y': [0, 1, 0], '-y': [0, -1, 0], '+z': [0, 0, 1], '-z': [0, 0, -1] };
-
-function pick(obj, names, fallback) {
-  for (const n of names) if (obj && obj[n] !== undefined && obj[n] !== null) return obj[n];
-  return fallback;
+/** A scene the page cannot read: the message names the field. */
+export class SceneError extends Error {
+  constructor(message) {
+    super(message);
+    this.name = 'SceneError';
+  }
 }
 
-function rgb(v, fallback) {
-  if (v === undefined || v === null) return fallback;
-  if (typeof v === 'number') return [v, v, v];
-  return [Number(v[0]), Number(v[1]), Number(v[2])];
+// The highlight is the page's own (the bake's materials are Lambertian): view settings, not scene fields.
+export const SPECULAR = 0.25;
+export const SHININESS = 40;
+
+/** `obj[key]` as three finite numbers, or a SceneError naming `path`. */
+function vec3(obj, key, path) {
+  const v = obj?.[key];
+  if (!Array.isArray(v) || v.length !== 3 || !v.every((x) => typeof x === 'number' && Number.isFinite(x))) {
+    throw new SceneError(`the grid file's scene has no ${path}${key} (three numbers), got ${JSON.stringify(v)}`);
+  }
+  return v.slice();
+}
+
+/** `obj[key]` as an object, or a SceneError naming `path`. */
+function part(obj, key, path = '') {
+  const v = obj?.[key];
+  if (!v || typeof v !== 'object' || Array.isArray(v)) throw new SceneError(`the grid file's scene has no ${path}${key}`);
+  return v;
 }
 
 /**
- * Read the light, the object material and the frame from the scene JSON.
- *
- * Reads worker/scene.py's `Scene.to_json()`: `light` {corner, u, v, radiance} (world xyz, Le in
- * W/(sr m^2)), `object` {albedo, transmission}, `up` and `forward` axis vectors. Optional
- * `specular` and `shininess` on the material set the view-dependent highlight.
+ * Read the light, the object material and the frame from the scene JSON, worker/scene.py's
+ * `Scene.to_json()` (its pydantic model is the schema; no other names, no defaults): `light`
+ * {corner, u, v, normal, area, radiance} (world xyz, normal into the box, area in world units^2,
+ * Le in W/(sr m^2)), `object` {albedo, transmission}, and the `up` and `forward` unit axes.
  *
  * @param {object} json   the parsed scene
- * @param {{lo: number[], hi: number[]}} box  world bounds to fall back on (walls or volume)
+ * @throws {SceneError} naming the first field missing or malformed
  */
-export function readScene(json, box) {
-  // `up` is a unit axis vector or a name like '+z'; `forward` (the depth axis) may be given.
-  const upJson = pick(json, ['up'], null) ?? pick(json?.settings, ['up'], '+z');
-  const up = Array.isArray(upJson) ? upJson.map(Number) : (AXES[upJson] ?? AXES['+z']);
-  const a = up.findIndex((x) => x !== 0);
-  let depth = [0, 0, 0];
-  depth[(a + 2) % 3] = 1;
-  if (Array.isArray(json?.forward)) depth = json.forward.map(Number);
-  const lightJson = pick(json, ['light'], null) ?? (Array.isArray(json?.lights) ? json.lights[0] : null) ?? {};
-  const centre = scale(add(box.lo, box.hi), 0.5);
-  const size = sub(box.hi, box.lo);
-  let corner = pick(lightJson, ['corner', 'origin', 'position'], null);
-  let edges = pick(lightJson, ['edges'], null);
-  let eu = pick(lightJson, ['edge_u', 'u', 'edge1', 'e1', 'edge0'], edges ? edges[0] : null);
-  let ev = pick(lightJson, ['edge_v', 'v', 'edge2', 'e2', 'edge1'], edges ? edges[1] : null);
-  if (!corner || !eu || !ev) {
-    // No light in the file: a quarter-size square under the ceiling.
-    const r = [0, 0, 0]; r[(a + 1) % 3] = size[(a + 1) % 3] * 0.25;
-    const d = [0, 0, 0]; d[(a + 2) % 3] = size[(a + 2) % 3] * 0.25;
-    const top = up[a] > 0 ? box.hi[a] : box.lo[a];
-    corner = [...centre]; corner[a] = top - 1e-4 * size[a] * up[a];
-    corner = sub(corner, scale(add(r, d), 0.5));
-    eu = r; ev = d;
-  }
-  corner = corner.map(Number); eu = eu.map(Number); ev = ev.map(Number);
-  let n = normalize(cross(eu, ev));
-  const lightCentre = add(corner, scale(add(eu, ev), 0.5));
-  if (dot(n, sub(centre, lightCentre)) < 0) n = scale(n, -1); // emits into the box
-  const matJson = pick(json, ['object_material', 'material', 'object'], {}) ?? {};
-  const mat = matJson.material ?? matJson;
+export function readScene(json) {
+  if (!json || typeof json !== 'object') throw new SceneError('the grid file holds no scene');
+  const light = part(json, 'light');
+  const object = part(json, 'object');
+  const corner = vec3(light, 'corner', 'light.');
+  const edgeU = vec3(light, 'u', 'light.');
+  const edgeV = vec3(light, 'v', 'light.');
+  const area = light.area;
+  if (typeof area !== 'number' || !(area > 0)) throw new SceneError(`the grid file's scene has no light.area (> 0), got ${JSON.stringify(area)}`);
   return {
-    up, depth,
+    up: vec3(json, 'up', ''),
+    depth: vec3(json, 'forward', ''),
     light: {
-      corner, edgeU: eu, edgeV: ev, normal: n, centre: lightCentre,
-      area: length(cross(eu, ev)),
-      radiance: rgb(pick(lightJson, ['radiance', 'Le', 'emission'], null), [10, 10, 10]),
+      corner, edgeU, edgeV, area,
+      normal: vec3(light, 'normal', 'light.'),
+      centre: add(corner, scale(add(edgeU, edgeV), 0.5)),
+      radiance: vec3(light, 'radiance', 'light.'),
     },
     material: {
-      albedo: rgb(pick(mat, ['albedo', 'reflectance', 'color'], null), [0.7, 0.7, 0.7]),
-      transmission: rgb(pick(mat, ['transmission', 'transmittance'], null), [0, 0, 0]),
-      specular: Number(pick(mat, ['specular', 'ks'], 0.25)),
-      shininess: Number(pick(mat, ['shininess', 'exponent'], 40)),
+      albedo: vec3(object, 'albedo', 'object.'),
+      transmission: vec3(object, 'transmission', 'object.'),
+      specular: SPECULAR,
+      shininess: SHININESS,
     },
   };
 }

@@ -107,18 +107,7 @@ function start(data, embed = null, running = null) {
   let renderer;
   let scene;
   try {
-    const box = (() => {
-      const v = data.volume;
-      const lo = [...v.origin];
-      const hi = v.origin.map((o, a) => o + (v.dims[a] - 1) * v.spacing[a]);
-      const w = data.walls;
-      if (!w || !w.vertexCount) return { lo, hi };
-      for (let i = 0; i < w.positions.length; i += 3) {
-        for (let a = 0; a < 3; a++) { lo[a] = Math.min(lo[a], w.positions[i + a]); hi[a] = Math.max(hi[a], w.positions[i + a]); }
-      }
-      return { lo, hi };
-    })();
-    scene = readScene(data.scene, box);
+    scene = readScene(data.scene);
     const side = Math.round(Math.sqrt(MAX_LIGHT_POINTS));
     // Light set k: one jittered point per stratum, a generator of its own per set.
     const lightSet = (k) => lightSamplePoints(scene.light, side, seededRandom(7 + 7919 * k));
