@@ -7,7 +7,9 @@ import pytest
 
 from illumgrid.worker.bake import (BakeError, BakeSettings, LevelResult, assemble, bake, illuminate_level, plan_bake,
                                    render_level_set, write_bake)
+from illumgrid.worker.accuracy import luminance
 from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.shade import shade_level_set
 from illumgrid.worker.volume import Volume
 
 
@@ -36,19 +38,32 @@ def baked():
     return volume, plan, assembled
 
 
-def test_bake_grid_covers_the_volume_box_and_holds_positive_radiance(baked):
+def test_bake_grid_covers_the_volume_box_and_holds_the_samples_radiance(baked):
+    """The grid spans the volume's box; 4 uniform isovalues are 4 equal steps inside the values'
+    range; every cell's radiance is a convex mix of the level sets' samples (within their range
+    per channel, indirect never above total), and the brightest cell reaches most of the way to
+    the brightest sample."""
     volume, plan, assembled = baked
     lo, hi = volume.bounds()
     spec = assembled.grid.spec
     np.testing.assert_allclose(spec.origin, lo, rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(spec.origin) + (np.asarray(spec.dims_xyz) - 1) * spec.spacing, hi,
                                rtol=1e-6)
+    iso = np.asarray(plan.isovalues)
+    assert len(iso) == 4, f"4 uniform isovalues were asked for, the plan has {len(iso)}"
+    np.testing.assert_allclose(np.diff(iso), np.diff(iso).mean(), rtol=1e-6, err_msg="uniform steps in value")
+    assert volume.values.min() < iso[0] and iso[-1] < volume.values.max(), f"{iso} outside the volume's values"
+    results = [illuminate_level(volume, plan, k) for k in range(len(iso))]
+    samples = np.concatenate([r.total for r in results])
     total = assembled.grid.total[..., :3]
     indirect = assembled.grid.indirect[..., :3]
-    assert np.isfinite(total).all() and total.max() > 0, "the grid holds no light"
+    assert np.isfinite(total).all(), "the grid holds non-finite radiance"
+    assert (total >= 0).all() and (total <= samples.max(axis=0) + 1e-4).all(), \
+        f"the grid's radiance {total.reshape(-1, 3).max(0)} leaves the samples' range {samples.max(0)}"
+    assert (total.reshape(-1, 3).max(0) >= 0.5 * samples.max(axis=0)).all(), \
+        f"the grid's brightest cell {total.reshape(-1, 3).max(0)} is far below the brightest sample {samples.max(0)}"
     assert (indirect <= total + 1e-4).all(), "indirect light exceeds the total somewhere"
-    assert 3 <= len(plan.isovalues) <= 5
-    assert assembled.walls.total.shape == (len(plan.isovalues), assembled.walls.vertices.shape[0], 3)
+    assert assembled.walls.total.shape == (len(iso), assembled.walls.vertices.shape[0], 3)
 
 
 def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked, tmp_path):
@@ -113,13 +128,24 @@ def test_grid_file_round_trips_the_bake(baked, tmp_path):
 
 
 def test_render_level_set_reports_every_vertex_with_its_error():
+    """Every vertex with direct + indirect = total, and a standard error that is what it says: two
+    renders of other seeds differ by it (their z-scores' RMS near 1), more paths shrink it as
+    1 / sqrt(paths)."""
     volume = two_blobs(16)
     r = render_level_set(volume, 0.5, SMALL, samples=8, rng=np.random.default_rng(3))
     n = len(r.vertices)
     for name in ("normals", "radiance", "radiance_direct", "radiance_indirect", "radiance_stderr"):
         assert getattr(r, name).shape == (n, 3), name
     np.testing.assert_allclose(r.radiance, r.radiance_direct + r.radiance_indirect, rtol=1e-5, atol=1e-6)
-    assert (r.radiance_stderr > 0).any() and np.isfinite(r.radiance_stderr).all()
+    other = render_level_set(volume, 0.5, SMALL, samples=32, rng=np.random.default_rng(4))
+    np.testing.assert_array_equal(other.vertices, r.vertices)
+    lit = (r.radiance_stderr > 0) & (other.radiance_stderr > 0)
+    z = (r.radiance - other.radiance)[lit] / np.hypot(r.radiance_stderr, other.radiance_stderr)[lit]
+    rms = float(np.sqrt(np.mean(z ** 2)))
+    assert lit.mean() > 0.5 and 0.7 <= rms <= 1.4, f"z-scores' RMS {rms:.2f} over {lit.mean():.0%} of the vertices"
+    shrink = float(np.median(other.radiance_stderr[lit] / r.radiance_stderr[lit]))
+    print(f"\nrender_level_set: z-scores' RMS {rms:.2f}, standard error x{shrink:.2f} with 4x the paths")
+    assert 0.35 <= shrink <= 0.65, f"4x the paths should halve the standard error, it shrinks by {shrink:.2f}"
     assert render_level_set(volume, 5.0, SMALL, samples=2) is None
 
 
@@ -159,12 +185,19 @@ def test_cli_shade_writes_what_the_viewer_shows_with_the_reference_arrays(tmp_pa
     assert _cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
                 "--processes", "1").returncode == 0
     ref, shaded = tmp_path / "ref.npz", tmp_path / "shade.npz"
-    assert _cli("render-levelset", str(vol), "--iso", "0.5", "--paths", "4", "-o", str(ref)).returncode == 0
+    assert _cli("render-levelset", str(vol), "--iso", "0.5", "--paths", "16", "-o", str(ref)).returncode == 0
     r = _cli("shade", str(grid), str(vol), "--iso", "0.5", "--mode", "hybrid", "-o", str(shaded))
     assert r.returncode == 0, r.stderr
+    volume = Volume(np.load(vol), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    want = shade_level_set(read_grid(grid), volume, 0.5, "hybrid", rng=np.random.default_rng(0))
     with np.load(ref) as a, np.load(shaded) as b:
         assert set(a.files) == set(b.files)
         np.testing.assert_allclose(a["vertices"], b["vertices"])
-        assert np.isfinite(b["radiance"]).all() and b["radiance"].max() > 0
+        for name in ("vertices", "normals", "radiance", "radiance_direct", "radiance_indirect"):
+            np.testing.assert_array_equal(b[name], getattr(want, name), err_msg=f"the CLI's {name} is not shade_level_set's")
+        Y, Yref = luminance(b["radiance"]), luminance(a["radiance"])
+        err = float(np.sqrt(np.mean((Y - Yref) ** 2) / np.mean(Yref ** 2)))
+        print(f"\nshade --mode hybrid: {err:.1%} relative RMS of luminance off render-levelset")
+        assert err < 0.2, f"what the viewer shows is {err:.1%} off the traced reference"
     bad = _cli("shade", str(tmp_path / "missing.exr"), str(vol), "--iso", "0.5", "-o", str(shaded))
     assert bad.returncode == 2 and "no such grid file" in bad.stderr
