@@ -11,6 +11,8 @@ from pydantic import ValidationError
 import illumgrid
 from illumgrid.service.demos import make_demo
 from illumgrid.service.volumes import VolumeError, write_volume
+from illumgrid.worker.accuracy import luminance
+from illumgrid.worker.bake import render_level_set
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.shade import ShadeError
 
@@ -52,8 +54,17 @@ def test_shade_returns_the_lit_level_set_and_open_shades_the_same(baked, demo, t
     assert (r.radiance > 0).all(axis=1).mean() > 0.9, "most vertices should be lit"
     lo, hi = baked.volume.bounds()
     assert (r.vertices >= lo - 1e-4).all() and (r.vertices <= hi + 1e-4).all(), "vertices outside the volume"
-    hybrid = baked.shade(c, direct_samples=4)
-    assert np.abs(hybrid.radiance - r.radiance).max() > 0, "hybrid mode should trace its own direct light"
+    # Hybrid: the traced direct light on top of the baked indirect light, nearer the traced
+    # reference than the grid's total (54 % and 18 % off when measured, direct 17 %).
+    hybrid = baked.shade(c)
+    np.testing.assert_allclose(hybrid.radiance, hybrid.radiance_direct + hybrid.radiance_indirect, rtol=1e-5, atol=1e-6)
+    ref = render_level_set(baked.volume, c, baked.plan.settings, samples=64, rng=np.random.default_rng(1))
+    np.testing.assert_array_equal(ref.vertices, r.vertices)
+    rel = lambda x, y: float(np.sqrt(np.mean((luminance(x) - luminance(y)) ** 2) / np.mean(luminance(y) ** 2)))
+    grid_err, hybrid_err = rel(r.radiance, ref.radiance), rel(hybrid.radiance, ref.radiance)
+    direct_err = rel(hybrid.radiance_direct, ref.radiance_direct)
+    assert hybrid_err < 0.3 and hybrid_err < 0.5 * grid_err and direct_err < 0.25, \
+        f"off the traced reference: hybrid {hybrid_err:.1%} (its direct part {direct_err:.1%}), grid {grid_err:.1%}"
     # Reopened from the saved file with the bare array: placement from the file, same shading.
     again = illumgrid.open(baked.save(tmp_path / "again.exr"), demo.values)
     np.testing.assert_allclose(again.shade(c, "grid").radiance, r.radiance, rtol=1e-5, atol=1e-6)
