@@ -1,6 +1,8 @@
 """The bake extracts its level sets at the grid's resolution: the plan's step, its hash, the stats of
 each stage, and the order the level sets are handed to the processes."""
 import dataclasses
+import os
+import time
 
 import numpy as np
 import pytest
@@ -16,6 +18,12 @@ TINY = BakeSettings.model_validate({
     "wall_resolution": 2,
     "wall_samples": 4,
 })
+
+
+def proc_status_mb(field: str) -> float:
+    """A memory figure of this process from /proc/self/status (VmRSS: now; VmHWM: its peak), MiB."""
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1]) for line in fh if line.startswith(field + ":")) / 1024.0
 
 
 def fine_ball(n=48, spacing=0.25):
@@ -46,12 +54,23 @@ def test_a_level_result_reports_each_stage_and_lies_on_the_coarse_surface():
     volume = fine_ball()
     plan = plan_bake(volume, TINY)
     k = 1  # isovalue 5: a sphere of radius 5 voxels, 1.25 world units
+    rss_before = proc_status_mb("VmRSS")
+    t0 = time.perf_counter()
     r = illuminate_level(volume, plan, k)
+    elapsed = time.perf_counter() - t0
     s = r.stats
+    source = extraction_volume(volume, plan)
+    level_set = source.extract(plan.isovalues[k])
     assert s["extraction_step"] == [3, 3, 3] and s["points"] == len(r.points) > 0
-    assert s["vertices"] > s["points"] and s["faces"] > 0 and s["bricks_crossed"] > 0 and s["peak_rss_mb"] > 10
-    stages = s["seconds_extract"] + s["seconds_trace"] + s["seconds_walls"]
-    assert all(s[f"seconds_{x}"] >= 0 for x in ("extract", "trace", "walls")) and stages == pytest.approx(s["seconds"])
+    assert (s["vertices"], s["faces"]) == (len(level_set.vertices), len(level_set.faces)) and s["vertices"] > s["points"]
+    assert s["bricks_crossed"] == source.expected_cost(plan.isovalues[k]) > 0 and s["pid"] == os.getpid()
+    walls = 5 * (TINY.wall_resolution + 1) ** 2
+    assert s["rays"] >= TINY.transport.samples * s["points"] + TINY.wall_samples * walls, "a ray at least per path"
+    assert rss_before <= s["peak_rss_mb"] <= proc_status_mb("VmHWM"), \
+        f"peak {s['peak_rss_mb']:.1f} MiB outside the process's resident {rss_before:.1f} MiB before and its peak after"
+    stages = [s[f"seconds_{x}"] for x in ("extract", "trace", "walls")]
+    assert all(0 < t for t in stages) and sum(stages) == pytest.approx(s["seconds"]) and s["seconds"] <= elapsed, \
+        f"stages {stages} should add up to {s['seconds']:.3f} s, within the call's {elapsed:.3f} s"
     centre = (np.asarray(volume.shape_xyz) - 1) / 2 * 0.25
     radius = np.linalg.norm(r.points - centre, axis=1)
     assert np.abs(radius - 5 * 0.25).max() < 0.5 * 0.75, f"points at radius {radius.min():.3f}..{radius.max():.3f}"

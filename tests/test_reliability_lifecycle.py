@@ -65,10 +65,13 @@ def test_abandoned_uploads_are_swept_and_recent_ones_kept(tmp_path):
 
 def test_disk_use_is_measured_at_most_once_per_max_age(tmp_path):
     store = Store(tmp_path, reserve_bytes=0)
-    first, _ = store.disk_usage(max_age_s=60)
+    t0 = time.monotonic()
+    first, first_age = store.disk_usage(max_age_s=60)
     (tmp_path / "jobs" / "big.bin").write_bytes(bytes(1 << 20))
     cached, age = store.disk_usage(max_age_s=60)
-    assert cached == first and age >= 0, "a call within max_age must not walk the folder again"
+    since = time.monotonic() - t0
+    assert cached == first, "a call within max_age must not walk the folder again"
+    assert first_age <= age <= since, f"the cached figure's age {age:.4f} s should count from its walk, {since:.4f} s ago at most"
     fresh, age = store.disk_usage(max_age_s=0)
     assert fresh >= first + (1 << 20) and age < 1
 

@@ -203,7 +203,8 @@ def test_isovalue_slider_changes_triangles_and_image(viewer):
     assert page.locator("#isovalue-value").inner_text().startswith("0.3")
     assert t_big > t_small * 1.5, f"a lower isovalue should give a bigger ball: {t_small} -> {t_big} triangles"
     assert np.abs(img_big.astype(int) - img_small).mean() > 3, "image did not change with the isovalue"
-    assert float(page.locator("#extract-ms").inner_text()) >= 0
+    assert float(page.locator("#extract-ms").inner_text()) > 0 and page.evaluate("window.illumgrid.state().extractMs") > 0, \
+        "the extraction's time should be measured and shown"
     assert float(page.locator("#frame-ms").inner_text()) > 0
     assert int(page.locator("#triangles").inner_text()) == t_big
 
