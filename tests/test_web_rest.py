@@ -1,11 +1,17 @@
 """The page's at-rest estimator (web/bvh.js, web/rest.js), in headless Chromium."""
 from __future__ import annotations
 
+import io
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import FakeService
-from tests.support import open_page
+from illumgrid.service.testing import FakeJob, FakeService, fake_job
+from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.gridfile import WallSamples, read_grid
+from illumgrid.worker.volume import Volume
+from tests.support import TINY_SETTINGS, open_page, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -71,3 +77,124 @@ def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
     np.testing.assert_array_equal(hits[:, 1].astype(int), tri, err_msg="the BVH's closest triangle differs")
     hit = tri >= 0
     np.testing.assert_allclose(hits[hit, 0], t[hit], rtol=1e-9, err_msg="the BVH's hit distance differs")
+
+
+# --- the page at rest against the Python twin (worker/rest.py) --------------------------------
+
+REST_SETTINGS = {**TINY_SETTINGS, "grid": {"resolution": 8, "level_resolution": 8}, "wall_resolution": 4}
+ISO = 5.3          # between the baked 4.0 and 6.5
+PASSES = 96        # paths per start in the page
+PY_PATHS = 256     # paths per vertex in the Python twin
+DIRECT_SAMPLES = 4096
+
+
+def wall_constant_per_wall(walls: WallSamples) -> WallSamples:
+    """The walls' baked indirect light replaced by its mean over each wall (per level): the page
+    draws its walls lightly denoised (web/walls.js), which leaves such a field as it is, so the
+    page's cache and the twin's read the same colours."""
+    per_wall = len(walls.vertices) // 5
+    ind = walls.indirect.reshape(len(walls.indirect), 5, per_wall, 3)
+    flat = np.broadcast_to(ind.mean(axis=2, keepdims=True), ind.shape).reshape(walls.indirect.shape)
+    return replace(walls, indirect=flat.astype(np.float32), total=(walls.total - walls.indirect + flat).astype(np.float32))
+
+
+@pytest.fixture(scope="module")
+def rest_page(browser, tmp_path_factory):
+    """A tiny bake of a ball (cubes and walls as the cache) and the page on it, resting at ISO
+    until PASSES paths per start are in."""
+    volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    plan, assembled = bake(volume, BakeSettings.model_validate(REST_SETTINGS), processes=1)
+    assembled = replace(assembled, walls=wall_constant_per_wall(assembled.walls))
+    tmp = tmp_path_factory.mktemp("rest")
+    write_bake(tmp / "grid.exr", volume, plan, assembled)
+    buf = io.BytesIO()
+    np.save(buf, volume.values)
+    service = FakeService([FakeJob(fake_job("ball", isovalues=list(plan.isovalues)),
+                                   {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()})])
+    page, errors = open_page(browser, f"{service.url}/view/ball?frames=1&workers=1&paths={PASSES}")
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
+    page.wait_for_function(f"window.illumgrid.state().rest?.passes >= {PASSES}", timeout=240_000, polling=500)
+    rest = page.evaluate("window.illumgrid.readRest()")
+    yield {"volume": volume, "grid": read_grid(tmp / "grid.exr"), "page": page, "errors": errors, "rest": rest}
+    page.close()
+    service.close()
+
+
+def agreement(page_mean, page_se, py_mean, py_se):
+    """The mean relative difference of luminance over starts with its standard error, and the
+    mean and spread of the per-start z = (page - python) / combined standard error."""
+    lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
+    se = lambda s: np.sqrt((s ** 2) @ np.array([0.2126, 0.7152, 0.0722]) ** 2)  # channels' noise, as independent
+    d, s = lum(page_mean) - lum(py_mean), np.sqrt(se(page_se) ** 2 + se(py_se) ** 2)
+    scale = lum(py_mean).mean()
+    z = d[s > 0] / s[s > 0]
+    return d.mean() / scale, np.sqrt((s ** 2).sum()) / len(s) / scale, z.mean(), z.std()
+
+
+def matched(page_positions, points):
+    """Index into `points` of every page start (by position), asserting they coincide."""
+    from scipy.spatial import cKDTree
+
+    dist, index = cKDTree(points).query(page_positions)
+    assert dist.max() < 1e-3, f"page starts {dist.max():.2g} away from the twin's vertices"
+    return index
+
+
+def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page):
+    from illumgrid.worker.rest import shade_at_rest
+
+    rest = rest_page["rest"]
+    assert rest["passes"] >= PASSES and rest["bounces"] == 3
+    obj = {k: np.asarray(v, np.float64).reshape(-1, 3) for k, v in rest["object"].items()}
+    # Its standard error holds the direct term's too: enough light samples make that negligible.
+    twin = shade_at_rest(rest_page["grid"], rest_page["volume"], ISO, paths=PY_PATHS, bounces=3,
+                         rng=np.random.default_rng(11), direct_samples=DIRECT_SAMPLES)
+    i = matched(obj["positions"], twin.vertices)
+    rel, rel_se, z_mean, z_std = agreement(obj["mean"], obj["stderr"], twin.radiance_indirect[i], twin.radiance_stderr[i])
+    # The same twin with the cache dropped (the baked light zero): the test must see the difference.
+    gf = rest_page["grid"]
+    no_cache = replace(gf, levels=replace(gf.levels, values=np.zeros_like(gf.levels.values)),
+                       walls=replace(gf.walls, indirect=np.zeros_like(gf.walls.indirect)))
+    dropped = shade_at_rest(no_cache, rest_page["volume"], ISO, paths=PY_PATHS, bounces=3, rng=np.random.default_rng(12),
+                            direct_samples=DIRECT_SAMPLES)
+    rel_d, _, z_d, _ = agreement(obj["mean"], obj["stderr"], dropped.radiance_indirect[i], dropped.radiance_stderr[i])
+    print(f"\nobject, {len(i)} vertices, {rest['passes']} page passes, {PY_PATHS} twin paths: mean relative "
+          f"difference {rel:+.4f} +- {rel_se:.4f}, z mean {z_mean:+.3f} std {z_std:.3f}; "
+          f"against the twin without its cache {rel_d:+.4f}, z mean {z_d:+.3f}")
+    assert len(i) > 200
+    assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} (noise {rel_se:.2%})"
+    assert abs(z_mean) <= 0.25 and 0.7 <= z_std <= 1.4, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+    assert abs(rel_d) > 4 * rel_se + 0.005, "dropping the cache should be seen by this comparison"
+    assert not rest_page["errors"], rest_page["errors"]
+
+
+def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
+    from illumgrid.worker.rest import walls_at_rest
+    from illumgrid.worker.scene import Scene, wall_points
+
+    rest = rest_page["rest"]
+    walls = {k: np.asarray(v, np.float64).reshape(-1, 3) for k, v in rest["walls"].items()}
+    gf = rest_page["grid"]
+    mesh = wall_points(Scene.from_json(gf.scene_json), REST_SETTINGS["wall_resolution"])
+    mean, se = walls_at_rest(gf, rest_page["volume"], ISO, paths=PY_PATHS, bounces=3, rng=np.random.default_rng(13))
+    i = matched(walls["positions"], mesh.points)
+    assert len(np.unique(i)) == len(mesh.points), "every wall vertex should be a start"
+    rel, rel_se, z_mean, z_std = agreement(walls["mean"], walls["stderr"], mean[i], se[i])
+    print(f"\nwalls, {len(i)} vertices: mean relative difference {rel:+.4f} +- {rel_se:.4f}, "
+          f"z mean {z_mean:+.3f} std {z_std:.3f}")
+    assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} on the walls (noise {rel_se:.2%})"
+    assert abs(z_mean) <= 0.35 and 0.6 <= z_std <= 1.5, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+
+
+def test_rest_estimate_survives_an_orbit_and_restarts_on_a_new_isovalue(rest_page):
+    page = rest_page["page"]
+    before = page.evaluate("window.illumgrid.state().rest.passes")
+    page.evaluate("window.illumgrid.setCamera({azimuth: 0.7, elevation: 0.3})")
+    after_orbit = page.evaluate("window.illumgrid.state().rest.passes")
+    assert after_orbit >= before, f"an orbit dropped the estimate: {before} passes, then {after_orbit}"
+    page.evaluate("window.illumgrid.setIsovalue(6.0)")
+    assert page.evaluate("window.illumgrid.state().rest.passes") < before, "a new isovalue should start anew"
+    page.wait_for_function("window.illumgrid.state().rest?.passes >= 2", timeout=60_000, polling=200)
+    rest = page.evaluate("window.illumgrid.readRest()")
+    assert rest["passes"] >= 2 and len(rest["object"]["mean"]) > 0

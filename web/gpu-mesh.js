@@ -100,7 +100,7 @@ export class GpuMesh {
       }
       gl.bindVertexArray(null);
       gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.ibo);
-      this.draws.push([this.vaos[p], m.indices.length, 4 * i0]);
+      this.draws.push([this.vaos[p], m.indices.length, 4 * i0, v0]);
       v0 += m.vertexCount ?? m.positions.length / 3;
       i0 += m.indices.length;
     });
@@ -137,6 +137,27 @@ export class GpuMesh {
     this.count = 0;
     this.draws = [];
     return [this.buffers[0], this.buffers[1]];
+  }
+
+  /**
+   * Read attribute `slot` (vec4 per vertex) from `buffer`, its vertex 0 at `firstVertex` (each
+   * part offset to its own first vertex), or stop reading it where `buffer` is null.
+   */
+  perVertex(slot, buffer, firstVertex = 0) {
+    const gl = this.gl;
+    const vaos = this.listCount ? [[this.listVao, 0]] : this.draws ? this.draws.map((d) => [d[0], d[3]]) : [[this.vao, 0]];
+    for (const [vao, v0] of vaos) {
+      gl.bindVertexArray(vao);
+      if (buffer) {
+        gl.bindBuffer(gl.ARRAY_BUFFER, buffer);
+        gl.enableVertexAttribArray(slot);
+        gl.vertexAttribPointer(slot, 4, gl.FLOAT, false, 16, 16 * (firstVertex + v0));
+      } else {
+        gl.disableVertexAttribArray(slot);
+      }
+    }
+    gl.bindVertexArray(null);
+    gl.bindBuffer(gl.ARRAY_BUFFER, null);
   }
 
   /** A triangle list's positions and normals read back from the GPU (n*9 floats each). */

@@ -18,6 +18,7 @@ export function compile(gl, vs, fs, varyings) {
   gl.bindAttribLocation(p, 1, 'aNormal');
   gl.bindAttribLocation(p, 2, 'aColor');
   gl.bindAttribLocation(p, 3, 'aAlbedo');
+  gl.bindAttribLocation(p, 4, 'aRest');
   if (varyings) gl.transformFeedbackVaryings(p, varyings, gl.SEPARATE_ATTRIBS);
   gl.linkProgram(p);
   if (!gl.getProgramParameter(p, gl.LINK_STATUS)) throw new Error(`program: ${gl.getProgramInfoLog(p)}`);

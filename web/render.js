@@ -13,6 +13,7 @@ import { Accumulation, BACKGROUND, halton } from './accumulation.js';
 import { CellTriangles, volumeTexture } from './cells.js';
 import { GpuMesh, probePoints } from './gpu-mesh.js';
 import { IndirectLight } from './indirect.js';
+import { DEFAULT_BOUNCES, RestEstimate } from './rest.js';
 import { SOFTWARE_RENDERERS, compile, rendererName } from './programs.js';
 import { ShadowMaps } from './shadows.js';
 import { MAX_LIGHT_POINTS } from './shaders/shade.glsl.js';
@@ -40,12 +41,13 @@ export class WebGLUnavailableError extends Error {
  * @param {object} scene   readScene() output
  * @param {(k: number) => number[][]} lightSet  the k-th set of world xyz points on the light (at
  *   most MAX_LIGHT_POINTS, stratified; a fresh jitter for every k)
- * @param {{shadowSize?: number, maxFrames?: number}} [options]  shadow face size in texels; how
- *   many light sets a resting view averages before it stops refining
+ * @param {{shadowSize?: number, maxFrames?: number, bounces?: number, restPaths?: number}} [options]
+ *   shadow face size in texels; how many light sets a resting view averages before it stops
+ *   refining; the at-rest paths' bounces and how many paths per vertex they stop after (rest.js)
  * @throws {WebGLUnavailableError} when WebGL2 is missing
  */
 export class Renderer {
-  constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32 } = {}) {
+  constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32, bounces = DEFAULT_BOUNCES, restPaths = 0 } = {}) {
     const gl = canvas.getContext('webgl2', { antialias: true, preserveDrawingBuffer: false });
     if (!gl) throw new WebGLUnavailableError('This browser has no WebGL2, which the viewer needs.');
     this.canvas = canvas;
@@ -88,11 +90,15 @@ export class Renderer {
     const { lo, hi } = this.bounds();
     this.shadows = new ShadowMaps(gl, shadowSize, 2 * length(sub(hi, lo)));
     this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
+    /** The view at rest traces its own indirect light (hybrid mode, float targets only; none
+     * where restPaths is 0, the default for now: ?paths=N turns it on). */
+    this.rest = this.floatTargets && restPaths > 0 ? new RestEstimate(gl, scene, data.scene, { bounces, diagonal: length(sub(hi, lo)) }) : null;
+    this.restPaths = restPaths;
   }
 
   /** The isovalue of the drawn surface, for its indirect light (IndirectLight.setLevelIsovalue). */
   setLevelIsovalue(iso) {
-    if (this.indirect.setLevelIsovalue(iso)) this.version++;
+    if (this.indirect.setLevelIsovalue(iso)) { this.version++; this.#restReset(); }
   }
 
   /** Where the hybrid indirect light comes from now: the ambient cubes' bracket, or the grid. */
@@ -110,6 +116,7 @@ export class Renderer {
     for (const v of Object.values(old).flat()) if (v instanceof WebGLTexture) this.gl.deleteTexture(v);
     this.#buildWalls();
     this.version++;
+    this.#restReset();
   }
 
   /** The running mean's float targets (web/frame.js reads them), or null. */
@@ -166,8 +173,11 @@ export class Renderer {
    */
   setSurfaceParts(parts, iso) {
     if (parts.some((m) => m.cells) && !this.volumeTex) throw new Error('cut cells need the volume texture (gpuVertices is false)');
-    if (parts.length > 0 && parts.every((m) => m.cells)) this.cellTriangles.fill(this.surface, parts, iso);
+    const cells = parts.length > 0 && parts.every((m) => m.cells);
+    if (cells) this.cellTriangles.fill(this.surface, parts, iso);
     else this.surface.setParts(parts);
+    this.surface.perVertex(4, null);
+    this.rest?.setSurface(parts, cells ? () => this.surface.readTriangleList() : null);
     // New shadows from the first light set again, and a new average.
     this.#useLightSet(0);
     this.frames = 0;
@@ -185,9 +195,25 @@ export class Renderer {
     const w = this.data.walls;
     if (!w || !w.vertexCount) return;
     const src = this.settings.mode === 'grid' ? w.total : w.indirect;
-    this.walls.attribute(2, wallColoursAt(src, w.vertexCount * 3, isovalues, iso), this.gl.DYNAMIC_DRAW);
+    const colours = wallColoursAt(src, w.vertexCount * 3, isovalues, iso);
+    this.walls.attribute(2, colours, this.gl.DYNAMIC_DRAW);
     this.wallIso = iso;
     this.version++;
+    // The at-rest paths read the walls' baked indirect light, as the hybrid view draws it.
+    const indirect = this.settings.mode === 'hybrid' ? colours : wallColoursAt(this.wallColours.indirect, w.vertexCount * 3, isovalues, iso);
+    this.rest?.setWallColours(indirect, Math.round(Math.sqrt(w.vertexCount / 5)) - 1);
+    this.walls.perVertex(4, null);
+  }
+
+  #restReset() {
+    this.rest?.reset();
+    this.surface.perVertex(4, null);
+    this.walls.perVertex(4, null);
+  }
+
+  /** True while the view at rest has paths to trace (hybrid mode). */
+  restWorking() {
+    return !!this.rest && this.settings.mode === 'hybrid' && this.rest.ready() && this.rest.passes < this.restPaths;
   }
 
   /** Light points averaged into the shown image so far (the current set's ready points while the
@@ -223,8 +249,10 @@ export class Renderer {
    * mean; show the mean. A camera, size or setting unlike the mean's restarts it.
    * @param {{eye, target, up, fovy}} camera
    * @param {number} [pointsPerFrame]  shadow points drawn per call (6 depth faces each)
+   * @param {{atRest?: boolean}} [options]  whether the view rests (then a band of at-rest paths is
+   *   traced after the frame; each refresh of their shown estimate restarts the running mean)
    */
-  step(camera, pointsPerFrame = 4) {
+  step(camera, pointsPerFrame = 4, { atRest = false } = {}) {
     this.lastCamera = camera;
     const key = JSON.stringify([camera, this.canvas.width, this.canvas.height, this.settings, this.version]);
     if (key !== this.accumKey) { this.accumKey = key; this.frames = 0; }
@@ -250,6 +278,7 @@ export class Renderer {
       if (whole) this.frames++;
     }
     this.present();
+    if (atRest && this.restWorking() && this.rest.work(this.indirect, this.restPaths)) this.version++;
   }
 
   /** Drop the running mean: the next step shades it anew. */
@@ -318,14 +347,22 @@ export class Renderer {
     };
 
     const u = use(this.sceneProg);
+    // At rest in hybrid mode, once a pass is in: the traced indirect light per vertex.
+    const rest = s.mode === 'hybrid' ? this.rest?.shown() : null;
+    gl.uniform1i(u.uRest, rest ? 1 : 0);
+    gl.uniform1f(u.uRestScale, rest ? rest.scale : 0);
     gl.uniform1i(u.uKind, 0);
+    if (rest) this.surface.perVertex(4, rest.buffer, 0);
     this.surface.draw();
     if (s.walls) {
       gl.uniform1i(u.uKind, 1);
+      if (rest) this.walls.perVertex(4, rest.buffer, rest.objectStarts);
       this.walls.draw();
       gl.uniform1i(u.uKind, 2);
+      gl.uniform1i(u.uRest, 0);
       this.light.draw();
     }
+    if (rest) { this.surface.perVertex(4, null); this.walls.perVertex(4, null); }
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);
   }
 

@@ -113,7 +113,10 @@ function start(data, embed = null, running = null) {
     const lightSet = (k) => lightSamplePoints(scene.light, side, seededRandom(7 + 7919 * k));
     // ?frames=N: light sets a resting view averages (default 32, i.e. 512 light points).
     const frames = Number(new URLSearchParams(window.location.search).get('frames')) || 32;
-    renderer = new Renderer(canvas, data, scene, lightSet, { maxFrames: Math.max(1, Math.min(frames, 1024)) });
+    // ?bounces=K, ?paths=N: the at-rest paths' bounces before the baked light, and paths per vertex.
+    const query = new URLSearchParams(window.location.search);
+    renderer = new Renderer(canvas, data, scene, lightSet, { maxFrames: Math.max(1, Math.min(frames, 1024)),
+      bounces: Number(query.get('bounces')) || undefined, restPaths: Number(query.get('paths')) || undefined });
   } catch (e) {
     if (e instanceof WebGLUnavailableError) fail('WebGL2 is not available.', e.message);
     else fail('The viewer could not start.', String(e.message ?? e));
@@ -149,7 +152,8 @@ function start(data, embed = null, running = null) {
     const t0 = performance.now();
     // Shadow points per frame: fewer for big meshes (6 depth faces each), so a frame stays short
     // while sweeping; a resting view catches up over the next frames.
-    renderer.step(camera.view(), Math.max(1, Math.min(4, Math.floor(SHADOW_TRIANGLES_PER_FRAME / (6 * (triangles || 1))))));
+    renderer.step(camera.view(), Math.max(1, Math.min(4, Math.floor(SHADOW_TRIANGLES_PER_FRAME / (6 * (triangles || 1))))),
+      { atRest: atRest() });
     frameMs = performance.now() - t0;
   };
 
@@ -160,7 +164,8 @@ function start(data, embed = null, running = null) {
     drawNow();
     setReadout('frame-ms', meanFrameMs(frameMs).toFixed(1));
     setReadout('shadow-samples', String(renderer.samplesShown()));
-    if (renderer.refining()) requestDraw();
+    setReadout('rest-paths', renderer.rest?.readout() ?? '–');
+    if (renderer.refining() || (atRest() && renderer.restWorking())) requestDraw();
     while (frameWaiters.length) frameWaiters.shift()();
     if (meshIso !== null) {
       document.body.dataset.ready = '1';
@@ -199,6 +204,7 @@ function start(data, embed = null, running = null) {
   let meshLevel = null;
   let fullIso = null;
   let sliding = false;
+  const atRest = () => meshLevel === 'full' && !sliding && meshIso === wanted;  // input always wins
   let restTimer = 0;
   const showCoarse = (m) => {
     timing.coarseMs = m.ms;
@@ -455,6 +461,7 @@ function start(data, embed = null, running = null) {
         canvas: [canvas.width, canvas.height], ...timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs,
         levels: renderer.levelState(), vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
+        rest: renderer.rest?.state() ?? null,
         meshLevel, coarseFactor: coarse?.factor ?? 1, gridVersion,
         volume: {
           dims: data.volume.dims, encoding: data.volume.encoding, exact: data.volume.exact,
@@ -470,6 +477,16 @@ function start(data, embed = null, running = null) {
     readFrame() {
       const f = readFrame(renderer);
       return { ...f, rgb: Array.from(f.rgb), coverage: Array.from(f.coverage) };
+    },
+    /**
+     * The at-rest estimate (web/rest.js) per start, or null before its first pass: {passes,
+     * bounces, object, walls}, each {positions (world xyz), mean, stderr (indirect RGB, W/(sr
+     * m^2))} as flat plain arrays.
+     */
+    readRest() {
+      const r = renderer.rest?.read();
+      const plain = (p) => ({ positions: Array.from(p.positions), mean: Array.from(p.mean), stderr: Array.from(p.stderr) });
+      return r && { passes: r.passes, bounces: r.bounces, object: plain(r.object), walls: plain(r.walls) };
     },
     /** Resolves once one whole light set is shown. */
     settled,

@@ -9,16 +9,19 @@ in vec3 aPos;
 in vec3 aNormal;
 in vec3 aColor;      // walls: indirect or total radiance for the current isovalue
 in vec3 aAlbedo;
+in vec4 aRest;       // the at-rest estimate's sum of indirect radiance (web/rest.js)
 uniform mat4 uViewProj;
 out vec3 vWorld;
 out vec3 vNormal;
 out vec3 vColor;
 out vec3 vAlbedo;
+out vec3 vRest;
 void main() {
   vWorld = aPos;
   vNormal = aNormal;
   vColor = aColor;
   vAlbedo = aAlbedo;
+  vRest = aRest.rgb;
   gl_Position = uViewProj * vec4(aPos, 1.0);
 }`;
 
@@ -33,6 +36,9 @@ in vec3 vWorld;
 in vec3 vNormal;
 in vec3 vColor;
 in vec3 vAlbedo;
+in vec3 vRest;
+uniform bool uRest;          // hybrid at rest: the traced indirect light, vRest * uRestScale
+uniform float uRestScale;
 uniform int uMode;
 uniform int uKind;
 uniform bool uSpecular;
@@ -78,10 +84,11 @@ void main() {
       L = inner ? vec3(0.0) : texture(uGridTotal, tc).rgb;
       if (ks > 0.0) areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec); else spec = vec3(0.0);
     } else {
-      L = (inner ? vec3(0.0) : indirectLight(vWorld, nOut)) + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
+      vec3 indirect = uRest ? vRest * uRestScale : indirectLight(vWorld, nOut);
+      L = (inner ? vec3(0.0) : indirect) + areaLight(vWorld, n, wo, albedo, trans, ks, uShin, 1.0, spec);
     }
   } else {
-    L = vColor;
+    L = uRest && uMode == 2 ? vRest * uRestScale : vColor;
     if (uMode == 2) L += areaLight(vWorld, n, wo, albedo, trans, 0.0, 1.0, 0.0, spec);
     spec = vec3(0.0);
   }
