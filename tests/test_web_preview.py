@@ -10,6 +10,7 @@ import pytest
 from illumgrid.service.records import ASSEMBLE, preview_of
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, load_job
+from illumgrid.worker.gridfile import read_grid
 from tests.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, submit
 
 pytestmark = pytest.mark.browser
@@ -35,7 +36,7 @@ def test_viewer_of_a_running_job_shows_each_round_as_it_lands(server_factory, tm
     data = tmp_path / "data"
     server = server_factory(data, workers=0)
     with server.client() as c:
-        job = submit(c, sphere_values(20), NINE)
+        job = submit(c, 12 - sphere_values(20), NINE)  # a ball: lit from outside, its indirect light above the noise
         job_id = job["id"]
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409, "no grid before the first round"
         assert preview_of(run_round(data, job_id)) == 0
@@ -69,12 +70,25 @@ def test_viewer_of_a_running_job_shows_each_round_as_it_lands(server_factory, tm
         page.wait_for_function("window.illumgrid.state().gridVersion === 3", timeout=20_000)
         page.wait_for_selector("#bake-progress[hidden]", state="attached", timeout=10_000)
         assert page.evaluate("window.illumgrid.isovalues") == pytest.approx(isovalues)
-        assert page.is_visible("#error-strip") and "%" in page.inner_text("#isovalue-error")
+        assert page.is_visible("#error-strip")
+        shown_error = page.inner_text("#isovalue-error")
+        shown_at = page.evaluate("window.illumgrid.state().isovalue")
     finally:
         page.close()
     assert not errors, errors
     with server.client() as c:
         done = c.get(f"/jobs/{job_id}").json()
+        (tmp_path / "grid.exr").write_bytes(c.get(f"/jobs/{job_id}/grid.exr").content)
     assert done["state"] == "done" and done["grid_version"] == 3
-    est = done["error_estimate"]
-    assert len(est["per_level"]) == 9 and all(0 <= e < 10 for e in est["per_level"]) and 0 <= est["overall"] < 10, est
+    est, header = done["error_estimate"], read_grid(tmp_path / "grid.exr")
+    # The job reports the figures its grid file holds, fractions above 0 (a hollow level set in
+    # the dark, as a distance field's spheres are with the solid side above, estimated 0 everywhere).
+    np.testing.assert_allclose(est["per_level"], header.error_per_level, rtol=1e-6)
+    assert est["overall"] == pytest.approx(header.error_overall, rel=1e-6)
+    assert all(0 < e < 1 for e in est["per_level"]) and 0 < est["overall"] < 1, est
+    # ... and the page shows the one at its isovalue, mixed linearly between the levels around it.
+    want = 100 * float(np.interp(shown_at, isovalues, est["per_level"]))
+    got = float(shown_error.split()[1])
+    print(f"\nerror estimate per level {np.round(est['per_level'], 4)}, the page shows {shown_error!r} at {shown_at:.3f}")
+    assert shown_error.endswith("% (estimated)") and abs(got - want) <= (0.05 if want < 10 else 0.5), \
+        f"the page shows {shown_error!r} at {shown_at}, the file's estimate there is {want:.2f} %"
