@@ -123,9 +123,11 @@ def rest_page(browser, tmp_path_factory):
 
 def agreement(page_mean, page_se, py_mean, py_se):
     """The mean relative difference of luminance over starts with its standard error, and the
-    mean and spread of the per-start z = (page - python) / combined standard error."""
+    mean and spread of the per-start z = (page - python) / combined standard error. Two runs of
+    the twin give z a mean near -0.15 here, not 0: a start's mean and its standard error rise
+    together when a rare bright path comes in (the estimate is skewed)."""
     lum = lambda a: a @ np.array([0.2126, 0.7152, 0.0722])
-    se = lambda s: np.sqrt((s ** 2) @ np.array([0.2126, 0.7152, 0.0722]) ** 2)  # channels' noise, as independent
+    se = lambda s: s @ np.array([0.2126, 0.7152, 0.0722])  # the channels share their paths: their noise adds
     d, s = lum(page_mean) - lum(py_mean), np.sqrt(se(page_se) ** 2 + se(py_se) ** 2)
     scale = lum(py_mean).mean()
     z = d[s > 0] / s[s > 0]
@@ -164,7 +166,7 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page)
           f"against the twin without its cache {rel_d:+.4f}, z mean {z_d:+.3f}")
     assert len(i) > 200
     assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} (noise {rel_se:.2%})"
-    assert abs(z_mean) <= 0.25 and 0.7 <= z_std <= 1.4, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+    assert abs(z_mean) <= 0.3 and 0.75 <= z_std <= 1.3, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
     assert abs(rel_d) > 4 * rel_se + 0.005, "dropping the cache should be seen by this comparison"
     assert not rest_page["errors"], rest_page["errors"]
 
