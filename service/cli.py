@@ -16,8 +16,8 @@ class CliError(Exception):
     """A problem with the command's input, reported as one line, exit status 2."""
 
 
-def _add_volume_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("volume", help="volume file: .npy, .nrrd, .nii, .nii.gz, raw bytes (.raw with --shape), "
+def _add_volume_args(p: argparse.ArgumentParser, optional: bool = False) -> None:
+    p.add_argument("volume", nargs="?" if optional else None, help="volume file: .npy, .nrrd, .nii, .nii.gz, raw bytes (.raw with --shape), "
                    ".tif / .tiff; or a folder (or .zip) of a DICOM series, of 2D TIFF slices, or an OME-Zarr")
     p.add_argument("--shape", help="raw only: sample counts x,y,z (e.g. 128,128,64)")
     p.add_argument("--dtype", default="float32", help="raw only: numpy dtype (default float32)")
@@ -233,6 +233,72 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def _view(args):
+    """The first view `--iso`, `--mode` and `--camera AZIMUTH,ELEVATION[,ZOOM]` (degrees) ask for."""
+    from illumgrid.service.publish import PublishedCamera, PublishedView
+
+    camera = None
+    if args.camera:
+        try:
+            parts = [float(t) for t in args.camera.split(",")]
+        except ValueError:
+            parts = []
+        if len(parts) not in (2, 3):
+            raise CliError(f"--camera wants AZIMUTH,ELEVATION[,ZOOM] in degrees, got {args.camera!r}")
+        camera = PublishedCamera(azimuth_deg=parts[0], elevation_deg=parts[1], zoom=parts[2] if len(parts) == 3 else 1.0)
+    return PublishedView(isovalue=args.iso, mode=args.mode, camera=camera)
+
+
+def _bake_files(args, folder: Path):
+    """(grid, gzipped compact volume, its x-volume-* headers) of GRID VOLUME or `--server --job`."""
+    from illumgrid.service.publish import check_volume_matches, encoded_volume, fetch_job
+
+    if args.job:
+        if args.grid or args.volume:
+            raise CliError("give either GRID.exr VOLUME or --job (with --server), not both")
+        import httpx
+
+        from illumgrid.service.client import ClientError, connect
+
+        try:
+            with connect(args.server) as client:
+                return fetch_job(client, args.job, folder)
+        except ClientError as e:
+            raise CliError(str(e)) from None
+        except httpx.HTTPError as e:
+            raise CliError(f"{args.server}: {e}") from None
+    if not (args.grid and args.volume):
+        raise CliError("give GRID.exr and VOLUME, or --job ID with --server URL")
+    if not Path(args.grid).is_file():
+        raise CliError(f"no such grid file: {args.grid}")
+    volume = _load_volume(args)
+    check_volume_matches(Path(args.grid), volume)
+    volume_gz, headers = encoded_volume(volume, folder)
+    return Path(args.grid), volume_gz, headers
+
+
+def _add_bake_source_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("grid", nargs="?", help="grid file (.exr) from a bake (or give --job)")
+    _add_volume_args(p, optional=True)
+    p.add_argument("--server", default="http://127.0.0.1:8000", help="with --job: the service")
+    p.add_argument("--job", help="a finished job on --server instead of GRID.exr VOLUME")
+
+
+def cmd_publish(args) -> int:
+    from illumgrid.service.publish import folder_bytes, prepare_folder, publish
+    from illumgrid.webserver import web_dir
+
+    out = Path(args.output)
+    view = _view(args)
+    prepare_folder(out)
+    grid, volume_gz, headers = _bake_files(args, out)
+    publish(out, grid, volume_gz, headers, web_dir(), view=view, title=args.title or "", caption=args.caption or "")
+    print(f"wrote {out}: {folder_bytes(out) / 1e6:.1f} MB (volume {volume_gz.stat().st_size / 1e6:.1f} MB "
+          f"{headers['x-volume-encoding']} gzipped); serve it with `python -m http.server -d {out}` and open "
+          "http://127.0.0.1:8000/")
+    return 0
+
+
 def cmd_submit(args) -> int:
     import tempfile
 
@@ -344,6 +410,17 @@ def build_parser() -> argparse.ArgumentParser:
                    "every Dask worker reads and writes")
     p.add_argument("--max-upload-mb", type=float, default=2048, help="largest accepted upload (default 2048)")
     p.add_argument("--max-voxels", type=_positive_int, default=DEFAULT_MAX_VOXELS,
+    p = sub.add_parser("publish", help="write a bake as a folder any static file server opens in the viewer")
+    _add_bake_source_args(p)
+    p.add_argument("-o", "--output", required=True, help="folder to write (new, empty or published before)")
+    p.add_argument("--iso", type=float, help="the isovalue shown first (default: the page's)")
+    p.add_argument("--mode", choices=["hybrid", "grid", "local"], help="the lighting shown first")
+    p.add_argument("--camera", help="the first camera: AZIMUTH,ELEVATION[,ZOOM], degrees about the box's "
+                   "centre from its open front, zoom a factor on the default distance")
+    p.add_argument("--title", help="shown as the page's heading and title")
+    p.add_argument("--caption", help="shown under the title")
+    p.set_defaults(func=cmd_publish)
+
                    help=f"largest accepted volume in samples, x*y*z (default {DEFAULT_MAX_VOXELS} = 512*512*1024)")
     p.add_argument("--expire-after-days", type=float, default=7, help="finished jobs are deleted after this")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -386,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (CliError, VolumeError, BakeError, RunnerError) as e:
+    except (CliError, VolumeError, BakeError, RunnerError, PublishError) as e:
         print(f"illumgrid {args.command}: {e}", file=sys.stderr)
         return 2
     except ValidationError as e:
@@ -396,6 +473,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
 
+    from illumgrid.service.publish import PublishError
 
 if __name__ == "__main__":
     sys.exit(main())

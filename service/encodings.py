@@ -120,3 +120,28 @@ def encode_volume(npy: Path, folder: Path, asked: str) -> Encoded:
     result = Encoded(path=path, encoding=encoding, scale=scale, offset=offset, exact=exact)
     write_atomic(meta_path, lambda tmp: tmp.write_text(json.dumps({**asdict(result), "path": str(path)})))
     return result
+
+
+def volume_headers(shape_zyx, spacing, origin, encoded: Encoded | None = None) -> dict[str, str]:
+    """The ``x-volume-*`` headers of ``GET /jobs/{id}/volume``: what the page reads beside the .npy.
+
+    A published folder's manifest (service/publish.py) carries the same dict, since a static host
+    sends no headers of its own.
+
+    Parameters
+    ----------
+    shape_zyx : the volume's sample counts, C order (z, y, x)
+    spacing, origin : world units, xyz
+    encoded : the 8- or 16-bit file sent, or None for the float32 volume
+
+    Returns
+    -------
+    dict of str to str
+    """
+    headers = {"x-volume-spacing": ",".join(map(repr, spacing)),
+               "x-volume-origin": ",".join(map(repr, origin)),
+               "x-volume-shape-zyx": ",".join(map(str, shape_zyx)), "x-volume-encoding": "f32"}
+    if encoded is not None:
+        headers.update({"x-volume-encoding": encoded.encoding, "x-volume-scale": repr(encoded.scale),
+                        "x-volume-offset": repr(encoded.offset), "x-volume-exact": "1" if encoded.exact else "0"})
+    return headers

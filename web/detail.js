@@ -9,7 +9,7 @@ export const TEXTURE_BUDGET = 512 * 1048576;
 /** How long the slider rests before the full level is extracted, ms. */
 export const REST_MS = 150;
 
-const WORKER_URL = '/web/mc-worker.js';
+const WORKER_URL = new URL('./mc-worker.js', import.meta.url);  // beside this module, wherever the page is served
 
 /**
  * The GPU's limits for the volume texture: MAX_3D_TEXTURE_SIZE (lowered by the page's `?max3d=N`,

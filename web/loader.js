@@ -308,13 +308,21 @@ export async function decodeJobData(gridBuffer, volumeBuffer, volumeHeaders = ne
   return data;
 }
 
+/** `bytes` itself, or the bytes it holds when it is gzip (a published volume, fetched as stored). */
+async function gunzipped(bytes) {
+  const head = new Uint8Array(bytes, 0, Math.min(2, bytes.byteLength));
+  if (head[0] !== 0x1f || head[1] !== 0x8b) return bytes;
+  return new Response(new Blob([bytes]).stream().pipeThrough(new DecompressionStream('gzip'))).arrayBuffer();
+}
+
 /**
- * Download and decode a finished job's grid and volume (decodeJobData).
+ * Download and decode a grid and a volume (decodeJobData): the page's one loader, whether the
+ * files come from the API or from a published folder.
+ * @param {{grid: string, volume: string, volumeHeaders?: object}} urls  `volumeHeaders` stand
+ *   for the volume response's own x-volume-* headers where its host sends none (a manifest's)
  * @param {(fraction: number, text: string) => void} onProgress
- * @param {string} [encoding]  of the volume download (service/encodings.py): 'auto' (default; 8 or
- *   16 bits), 'u16', 'u8' or 'f32'
  */
-export async function loadJobData(id, onProgress, encoding = 'auto') {
+export async function loadViewerData({ grid: gridUrl, volume: volumeUrl, volumeHeaders = null }, onProgress) {
   const loaded = { grid: 0, volume: 0 };
   const totals = { grid: 0, volume: 0 };
   const report = () => {
@@ -324,12 +332,40 @@ export async function loadJobData(id, onProgress, encoding = 'auto') {
     onProgress(t ? l / t : 0, t ? `${mb(l)} / ${mb(t)} MB` : `${mb(l)} MB`);
   };
   const get = (key, url) => fetchWithProgress(url, (l, t) => { loaded[key] = l; totals[key] = t; report(); });
-  const base = `/jobs/${encodeURIComponent(id)}`;
-  const [grid, volume] = await Promise.all([
-    get('grid', `${base}/grid.exr`), get('volume', `${base}/volume?encoding=${encodeURIComponent(encoding)}`),
-  ]);
+  const [grid, volume] = await Promise.all([get('grid', gridUrl), get('volume', volumeUrl)]);
   onProgress(1, 'decoding');
-  return decodeJobData(grid.buffer, volume.buffer, volume.headers);
+  return decodeJobData(grid.buffer, await gunzipped(volume.buffer), volumeHeaders ? new Headers(volumeHeaders) : volume.headers);
+}
+
+/**
+ * Download and decode a finished job's grid and volume (loadViewerData).
+ * @param {(fraction: number, text: string) => void} onProgress
+ * @param {string} [encoding]  of the volume download (service/encodings.py): 'auto' (default; 8 or
+ *   16 bits), 'u16', 'u8' or 'f32'
+ */
+export async function loadJobData(id, onProgress, encoding = 'auto') {
+  const base = `/jobs/${encodeURIComponent(id)}`;
+  return loadViewerData({ grid: `${base}/grid.exr`, volume: `${base}/volume?encoding=${encodeURIComponent(encoding)}` }, onProgress);
+}
+
+/** The manifest of a published folder this page belongs to (its `illumgrid-manifest` meta), or null. */
+export function manifestUrl(doc = document) {
+  const href = doc.querySelector('meta[name="illumgrid-manifest"]')?.content;
+  return href ? new URL(href, doc.baseURI).href : null;
+}
+
+/**
+ * A published folder's manifest (service/publish.py `Manifest`) and its grid and volume
+ * (loadViewerData), the files named relative to the manifest.
+ * @returns {Promise<{manifest: object, data: object}>}
+ */
+export async function loadPublished(url, onProgress) {
+  const r = await fetch(url, { cache: 'no-store' });
+  if (!r.ok) throw new JobError(r.status === 404 ? 'unknown' : 'network', `GET ${url} answered ${r.status}.`);
+  const manifest = await r.json();
+  const at = (name) => new URL(name, r.url).href;
+  const data = await loadViewerData({ grid: at(manifest.grid.file), volume: at(manifest.volume.file), volumeHeaders: manifest.volume.headers }, onProgress);
+  return { manifest, data };
 }
 
 /**

@@ -191,3 +191,10 @@ export function bindOrbit(canvas, camera, changed) {
     changed();
   }, { passive: false });
 }
+
+/** A published page's title (the document's and the panel's heading) and caption, where given. */
+export function setTitle(title, caption) {
+  if (title) { document.title = title; $('title').textContent = title; }
+  $('caption').textContent = caption ?? '';
+  $('caption').hidden = !caption;
+}

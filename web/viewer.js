@@ -1,9 +1,9 @@
 // Entry point of /view/{id}: wait for the job, load it, extract surfaces in the worker, draw.
 
-import { JobError, describeJob, fetchJob, jobIdFromLocation, loadGridFile, loadJobData, waitForJob } from './loader.js';
+import { JobError, describeJob, fetchJob, jobIdFromLocation, loadGridFile, loadJobData, loadPublished, manifestUrl, waitForJob } from './loader.js';
 import { readScene, lightSamplePoints, seededRandom } from './scene.js';
 import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from './render.js';
-import { bindControls, bindOrbit, hideStatus, setBakeProgress, setErrorEstimate, setNote, setReadout, showStatus } from './ui.js';
+import { bindControls, bindOrbit, hideStatus, setBakeProgress, setErrorEstimate, setNote, setReadout, setTitle, showStatus } from './ui.js';
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
@@ -22,8 +22,9 @@ function fail(text, detail = '') {
 
 async function main() {
   const embed = embedding();  // in the notebook widget's frame: the data comes from the host page
-  const id = embed ? null : jobIdFromLocation();
-  if (!id && !embed) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
+  const published = embed ? null : manifestUrl();  // a published folder's page (service/publish.py)
+  const id = embed || published ? null : jobIdFromLocation();
+  if (!id && !embed && !published) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
   const probe = document.createElement('canvas').getContext('webgl2');
   if (!probe) {
     fail('WebGL2 is not available in this browser.', 'The viewer draws with WebGL2; try a current Chrome, Firefox or Safari.');
@@ -45,6 +46,14 @@ async function main() {
       showStatus('Receiving the volume and illumination grid…', { fraction: null });
       data = await embed.receive();
       start(await fitted(data), embed);
+      return;
+    }
+    if (published) {
+      document.body.dataset.state = 'loading';
+      const { manifest, data: loaded } = await loadPublished(published,
+        (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }));
+      setTitle(manifest.title, manifest.caption);
+      start(await fitted(loaded), null, null, manifest.view);
       return;
     }
     // A running job's first partial grid (coarse in value) is enough to start; newer ones follow.
@@ -99,9 +108,10 @@ function exposureBase(data) {
 
 /**
  * Draw `data` (loader.js decodeJobData); `embed`: the frame's messages (embed.js) or null;
- * `running`: {id, job} of a job still baking, whose newer grids replace the lighting as they come.
+ * `running`: {id, job} of a job still baking, whose newer grids replace the lighting as they come;
+ * `view`: the first view of a published folder (service/publish.py `PublishedView`) or null.
  */
-function start(data, embed = null, running = null) {
+function start(data, embed = null, running = null, view = null) {
   let isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);
   const range = { lo: isovalues[0], hi: isovalues[isovalues.length - 1] };
   let renderer;
@@ -129,6 +139,7 @@ function start(data, embed = null, running = null) {
   let iso = isovalues[Math.floor((isovalues.length - 1) / 2)] ?? range.lo;
   if (isovalues.length > 1) iso = 0.5 * (isovalues[Math.floor((isovalues.length - 1) / 2)] + isovalues[Math.ceil((isovalues.length - 1) / 2)]);
   if (embed?.isovalue != null) iso = embed.isovalue;
+  if (view?.isovalue != null) iso = view.isovalue;
   let meshIso = null;
   let triangles = 0;
   let dirty = true;
@@ -245,8 +256,8 @@ function start(data, embed = null, running = null) {
     const cores = navigator.hardwareConcurrency || 1;
     const count = asked > 0 ? asked : (cores >= 2 ? Math.min(Math.max(2, cores - 1), MAX_WORKERS) : 1);
     worker = count > 1
-      ? new MeshPool('/web/mc-worker.js', { workers: count })
-      : new Worker('/web/mc-worker.js', { type: 'module' });
+      ? new MeshPool(new URL('./mc-worker.js', import.meta.url), { workers: count })
+      : new Worker(new URL('./mc-worker.js', import.meta.url), { type: 'module' });
   } catch (e) {
     worker = null;
   }
@@ -322,6 +333,12 @@ function start(data, embed = null, running = null) {
     },
   });
   bindOrbit(canvas, camera, requestDraw);
+  if (view?.mode) { controls.setMode(view.mode); renderer.settings.mode = view.mode; }
+  if (view?.camera) {
+    const { azimuth_deg: az = 0, elevation_deg: el, zoom = 1 } = view.camera;
+    camera.orbit((az * Math.PI) / 180, el == null ? 0 : (el * Math.PI) / 180 - camera.elevation);
+    camera.zoom(1 / zoom);
+  }
   setErrorEstimate(isovalues, data.errorEstimate, range);
   let gridVersion = running?.job.grid_version ?? null;
   if (running) {

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.dependencies import get_config, get_job, get_store
-from illumgrid.service.encodings import ENCODINGS, encode_volume
+from illumgrid.service.encodings import ENCODINGS, encode_volume, volume_headers
 from illumgrid.service.errors import ApiError
 from illumgrid.service.jobs import check_volume_file, grid_version, gzipped, job_view, prepare_job
 from illumgrid.service.models import (
@@ -127,19 +127,13 @@ def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
     zipped = "gzip" in request.headers.get("accept-encoding", "").lower()
     tag = "" if encoding == "f32" else f"-{encoding}"
     etag = f'"{rec.volume.get("content_hash", rec.plan_hash)}{tag}{"-gz" if zipped else ""}"'
+    # Encoded once, on the first request: a revalidation (304) finds its file and says its map.
+    enc = None if encoding == "f32" else encode_volume(files.volume_npy, files.root, encoding)
     headers = {"etag": etag, "vary": "Accept-Encoding",
-               "x-volume-spacing": ",".join(map(repr, rec.volume["spacing"])),
-               "x-volume-origin": ",".join(map(repr, rec.volume["origin"])),
-               "x-volume-shape-zyx": ",".join(map(str, rec.volume["shape_zyx"]))}
+               **volume_headers(rec.volume["shape_zyx"], rec.volume["spacing"], rec.volume["origin"], enc)}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    path = files.volume_npy
-    headers["x-volume-encoding"] = "f32"
-    if encoding != "f32":
-        enc = encode_volume(files.volume_npy, files.root, encoding)
-        path = enc.path
-        headers.update({"x-volume-encoding": enc.encoding, "x-volume-scale": repr(enc.scale),
-                        "x-volume-offset": repr(enc.offset), "x-volume-exact": "1" if enc.exact else "0"})
+    path = files.volume_npy if enc is None else enc.path
     if zipped:
         # The small encodings are made on the viewer's first request: compress them fast.
         path = (gzipped(files.volume_npy, files.volume_npy_gz) if encoding == "f32"
