@@ -224,15 +224,6 @@ def cmd_settings(args) -> int:
     return 0
 
 
-def cmd_serve(args) -> int:
-    from illumgrid.service.app import serve
-
-    serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
-          scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
-          max_voxels=args.max_voxels, expire_after_s=args.expire_after_days * 86400.0, log_level=args.log_level)
-    return 0
-
-
 def _view(args):
     """The first view `--iso`, `--mode` and `--camera AZIMUTH,ELEVATION[,ZOOM]` (degrees) ask for."""
     from illumgrid.service.publish import PublishedCamera, PublishedView
@@ -296,6 +287,15 @@ def cmd_publish(args) -> int:
     print(f"wrote {out}: {folder_bytes(out) / 1e6:.1f} MB (volume {volume_gz.stat().st_size / 1e6:.1f} MB "
           f"{headers['x-volume-encoding']} gzipped); serve it with `python -m http.server -d {out}` and open "
           "http://127.0.0.1:8000/")
+    return 0
+
+
+def cmd_serve(args) -> int:
+    from illumgrid.service.app import serve
+
+    serve(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers,
+          scheduler=args.scheduler, max_upload_bytes=int(args.max_upload_mb * 2**20),
+          max_voxels=args.max_voxels, expire_after_s=args.expire_after_days * 86400.0, log_level=args.log_level)
     return 0
 
 
@@ -397,6 +397,17 @@ def build_parser() -> argparse.ArgumentParser:
                    help="NRRD / NIfTI: RGB radiance or its scalar luminance (default rgb)")
     p.set_defaults(func=cmd_export)
 
+    p = sub.add_parser("publish", help="write a bake as a folder any static file server opens in the viewer")
+    _add_bake_source_args(p)
+    p.add_argument("-o", "--output", required=True, help="folder to write (new, empty or published before)")
+    p.add_argument("--iso", type=float, help="the isovalue shown first (default: the page's)")
+    p.add_argument("--mode", choices=["hybrid", "grid", "local"], help="the lighting shown first")
+    p.add_argument("--camera", help="the first camera: AZIMUTH,ELEVATION[,ZOOM], degrees about the box's "
+                   "centre from its open front, zoom a factor on the default distance")
+    p.add_argument("--title", help="shown as the page's heading and title")
+    p.add_argument("--caption", help="shown under the title")
+    p.set_defaults(func=cmd_publish)
+
     p = sub.add_parser("settings", help="print the default bake settings as JSON")
     p.set_defaults(func=cmd_settings)
 
@@ -410,17 +421,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "every Dask worker reads and writes")
     p.add_argument("--max-upload-mb", type=float, default=2048, help="largest accepted upload (default 2048)")
     p.add_argument("--max-voxels", type=_positive_int, default=DEFAULT_MAX_VOXELS,
-    p = sub.add_parser("publish", help="write a bake as a folder any static file server opens in the viewer")
-    _add_bake_source_args(p)
-    p.add_argument("-o", "--output", required=True, help="folder to write (new, empty or published before)")
-    p.add_argument("--iso", type=float, help="the isovalue shown first (default: the page's)")
-    p.add_argument("--mode", choices=["hybrid", "grid", "local"], help="the lighting shown first")
-    p.add_argument("--camera", help="the first camera: AZIMUTH,ELEVATION[,ZOOM], degrees about the box's "
-                   "centre from its open front, zoom a factor on the default distance")
-    p.add_argument("--title", help="shown as the page's heading and title")
-    p.add_argument("--caption", help="shown under the title")
-    p.set_defaults(func=cmd_publish)
-
                    help=f"largest accepted volume in samples, x*y*z (default {DEFAULT_MAX_VOXELS} = 512*512*1024)")
     p.add_argument("--expire-after-days", type=float, default=7, help="finished jobs are deleted after this")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
@@ -460,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     from illumgrid.service.volumes import VolumeError
     from illumgrid.service.tasks import RunnerError
     from illumgrid.worker.bake import BakeError
+    from illumgrid.service.publish import PublishError
 
     try:
         return args.func(args)
@@ -473,7 +474,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
 
-    from illumgrid.service.publish import PublishError
 
 if __name__ == "__main__":
     sys.exit(main())
