@@ -10,6 +10,7 @@ import pytest
 
 from illumgrid.worker.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
                                  gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance)
+from illumgrid.worker.image import on_light
 from illumgrid.worker.radiosity import RadiosityError, solve_box
 from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
 from illumgrid.worker.transport import estimate_radiance
@@ -160,21 +161,28 @@ def test_ceiling_leaves_the_lights_hole_open():
 
 
 def test_empty_box_indirect_light_matches_radiosity():
-    """A coarse radiosity solution (10 patches per wall) against the tracer on the floor and the back
-    wall: the discretisation leaves ~0.5 %; a ceiling that covered the light was 3-4 % bright."""
+    """A coarse radiosity solution (10 patches per wall) against the tracer on every wall, every
+    channel (the red and green walls' bleed included): the discretisation leaves ~0.5 %; a ceiling
+    that covered the light was 3-4 % bright. Measured: within 0.5 % +- 0.5 % but the right wall's
+    +1.0 to +1.6 % (its 3 sigma 1.5-1.8 %)."""
     scene = build_scene(SceneSettings(light_size=0.2), (0, 0, 0), (1, 1, 1))
     walls = wall_points(scene, 4)
     s = np.linspace(0, 1, 5)
     inner = np.tile(np.outer((s > 0) & (s < 1), (s > 0) & (s < 1)).ravel(), 5)
-    keep = inner & np.isin(walls.wall, [walls.names.index("floor"), walls.names.index("back")])
+    keep = inner & ~on_light(scene, walls.points)
     solution = solve_box(scene, patches=10)
     _, indirect = solution.radiance(walls.points[keep], walls.wall[keep])
     material = walls.material()
     est = estimate_radiance(scene_geometry(scene, None, None), walls.points[keep], walls.normals[keep],
                             type(material)(material.albedo[keep], material.transmission, material.Le),
                             samples=8192, rng=np.random.default_rng(2))
-    bias, sigma = relative_bias(est.indirect[:, 1], est.indirect_stderr[:, 1], indirect[:, 1])
-    assert abs(bias) <= 0.015 + 3 * sigma, f"indirect light {bias:+.2%} +- {sigma:.2%} of radiosity"
+    wall = walls.wall[keep]
+    assert sorted(set(wall)) == list(range(5)), "every wall should be compared"
+    for k, name in enumerate(walls.names):
+        for c, channel in enumerate("RGB"):
+            on = wall == k
+            bias, sigma = relative_bias(est.indirect[on, c], est.indirect_stderr[on, c], indirect[on, c])
+            assert abs(bias) <= 0.005 + 3 * sigma, f"{name} {channel}: indirect light {bias:+.2%} +- {sigma:.2%} of radiosity"
 
 
 def test_radiosity_refuses_patches_that_cut_the_light():

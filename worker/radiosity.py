@@ -30,13 +30,17 @@ class RadiosityError(ValueError):
 @dataclass(frozen=True)
 class BoxRadiosity:
     """Solved radiosity of the empty box: patch corners (M, 4, 3) world xyz, wall index (M,),
-    albedo (M, 3), radiosity B (M, 3) W/m^2."""
+    albedo (M, 3), radiosity B (M, 3) W/m^2; the light's direct irradiance E (M, 3) W/m^2 and the
+    form factors F (M, M), both averaged over each receiving patch's Gauss points, so that
+    ``B = albedo * (E + F @ B)``."""
 
     scene: Scene
     corners: np.ndarray
     wall: np.ndarray
     albedo: np.ndarray
     B: np.ndarray
+    E: np.ndarray
+    F: np.ndarray
 
     def radiance(self, points: np.ndarray, wall: np.ndarray, chunk: int = 256
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -134,13 +138,16 @@ def solve_box(scene: Scene, patches: int = 20, order: int = 2, tol: float = 1e-1
     E = np.zeros((M, 3))
     F = np.zeros((M, M))
     g = order * order
+    # The receiving patch's mean over its Gauss points, by their weights (equal only up to order 2).
+    _, weight = gauss_legendre_rectangle(np.zeros(3), np.eye(3)[0], np.eye(3)[1], 1, order)
+    weight = weight / weight.sum()
     for s in range(0, M, chunk):
         i = np.arange(s, min(M, s + chunk))
         nodes = np.concatenate([gauss_legendre_rectangle(corners[a, 0], corners[a, 1] - corners[a, 0],
                                                          corners[a, 3] - corners[a, 0], 1, order)[0]
                                 for a in i])                                   # (len(i) * g, 3)
         normals = np.repeat(n[i], g, axis=0)
-        E[i] = _light_irradiance(scene, nodes, normals).reshape(len(i), g, 3).mean(axis=1)
+        E[i] = np.einsum("pgc,g->pc", _light_irradiance(scene, nodes, normals).reshape(len(i), g, 3), weight)
         for k in range(len(scene.walls)):
             j = np.flatnonzero(wall != k)
             rows = np.flatnonzero(wall[i] == k)
@@ -148,7 +155,7 @@ def solve_box(scene: Scene, patches: int = 20, order: int = 2, tol: float = 1e-1
                 continue
             sub = (rows[:, None] * g + np.arange(g)).ravel()
             F_nodes = _gather(nodes[sub], normals[sub], corners[j], np.eye(len(j)))  # (rows*g, len(j))
-            F[np.ix_(i[rows], j)] = F_nodes.reshape(len(rows), g, len(j)).mean(axis=1)
+            F[np.ix_(i[rows], j)] = np.einsum("pgj,g->pj", F_nodes.reshape(len(rows), g, len(j)), weight)
     B = albedo * E
     source = B.copy()
     for _ in range(10000):
@@ -157,4 +164,4 @@ def solve_box(scene: Scene, patches: int = 20, order: int = 2, tol: float = 1e-1
         B = new
         if done:
             break
-    return BoxRadiosity(scene=scene, corners=corners, wall=wall, albedo=albedo, B=B)
+    return BoxRadiosity(scene=scene, corners=corners, wall=wall, albedo=albedo, B=B, E=E, F=F)
