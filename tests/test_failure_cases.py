@@ -146,8 +146,18 @@ def test_level_set_touching_the_light_has_bounded_outliers(tmp_path):
     # A Lambertian surface reflects at most albedo * Le (its whole hemisphere is the light).
     assert gf.grid.total[..., :3].max() <= albedo * Le, f"grid max {gf.grid.total.max()} > {albedo * Le}"
     e = errors_at(volume, plan, gf, 0.05, cache=tmp_path)
-    # measured: grid max 6.4 (bound 12); errors grid 31 % (worst vertex 4.4x the mean), hybrid 2.4 %
+    # measured: grid max 5.5 (bound 12); grid errs 28 %, its worst vertex 4.0x the mean luminance
+    # off, at the ball's top; hybrid below the reference's noise, its worst vertex 0.64x (p95 0.20)
     assert e["hybrid"][0].rms < 0.06, f"near the light hybrid errs {e['hybrid'][0].rms:.1%}"
+    grid, shaded, ref = e["grid"]
+    off = np.abs(luminance(shaded.radiance) - luminance(ref.radiance)) / np.mean(luminance(ref.radiance))
+    worst = ref.points[np.argsort(off)[-5:], 2]
+    top = ref.points[:, 2].max()
+    assert np.all(worst >= top - 0.05), f"grid mode's outliers should be at the ball's top ({top:.3f}), are at z {worst}"
+    assert 2.0 <= grid.max <= 6.0, f"grid mode's worst vertex is {grid.max:.1f}x the mean luminance off (measured 4.0)"
+    hybrid = e["hybrid"][0]
+    assert hybrid.max <= 1.0 and hybrid.p95 <= 0.3, \
+        f"hybrid's outliers should stay bounded: worst {hybrid.max:.2f}x, p95 {hybrid.p95:.2f}x the mean luminance"
 
 
 def point_to_light_irradiance(scene, point, normal, n: int = 600) -> float:
