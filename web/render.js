@@ -255,7 +255,8 @@ export class Renderer {
   step(camera, pointsPerFrame = 4, { atRest = false } = {}) {
     this.lastCamera = camera;
     const key = JSON.stringify([camera, this.canvas.width, this.canvas.height, this.settings, this.version]);
-    if (key !== this.accumKey) { this.accumKey = key; this.frames = 0; }
+    const moved = key !== this.accumKey;
+    if (moved) { this.accumKey = key; this.frames = 0; }
     if (!this.floatTargets) {
       this.refineShadows(pointsPerFrame);
       this.#shade(camera, null, [0, 0]);
@@ -278,7 +279,8 @@ export class Renderer {
       if (whole) this.frames++;
     }
     this.present();
-    if (atRest && this.restWorking() && this.rest.work(this.indirect, this.restPaths)) this.version++;
+    // Paths only in frames the camera did not move in: an orbit keeps them but costs no frame time.
+    if (atRest && !moved && this.restWorking() && this.rest.work(this.indirect, this.restPaths)) this.version++;
   }
 
   /** Drop the running mean: the next step shades it anew. */

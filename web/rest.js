@@ -12,8 +12,10 @@ import { compile } from './programs.js';
 import { QUAD_VS } from './shaders/passes.glsl.js';
 import { MAX_BOUNCES, REST_FS } from './shaders/rest.glsl.js';
 
-/** Start texels per row of the start and estimate textures. */
-export const START_WIDTH = 1024;
+/** Start texels per row of the start and estimate textures, at least (a row is the least band
+ * of work: 256 paths take 15-35 ms on SwiftShader); wider for meshes over 2M vertices. */
+export const START_WIDTH = 256;
+const MAX_START_ROWS = 8192;
 /** Bounces a path makes before it reads the baked light, unless the page says (?bounces=K). */
 export const DEFAULT_BOUNCES = 3;
 /** Milliseconds of path work a frame aims at (the band of rows grows or shrinks to it). */
@@ -181,7 +183,7 @@ export class RestEstimate {
     const walls = wallStarts(this.walls, this.wallCells);
     const nWall = walls.kind.length;
     const n = nObject + nWall;
-    const W = START_WIDTH, H = Math.max(1, Math.ceil(n / W));
+    const W = START_WIDTH * Math.ceil(n / (START_WIDTH * MAX_START_ROWS) || 1), H = Math.max(1, Math.ceil(n / W));
     const pos = new Float32Array(W * H * 4), nrm = new Float32Array(W * H * 4);
     for (let i = 0; i < nObject; i++) {
       for (let a = 0; a < 3; a++) { pos[4 * i + a] = positions[3 * i + a]; nrm[4 * i + a] = normals[3 * i + a]; }
