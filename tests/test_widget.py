@@ -7,9 +7,10 @@ import json
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
+import comm
 import numpy as np
 import pytest
-from ipywidgets.widgets.widget import _remove_buffers
+from comm.base_comm import BaseComm
 
 import illumgrid
 from illumgrid.service.demos import make_demo
@@ -54,18 +55,50 @@ window.host.rendered = true;
 </script></body></html>"""
 
 
+class LoopbackComm(BaseComm):
+    """The kernel's end of a widget's comm, as a notebook server would carry it: what the widget
+    publishes is kept in `sent` for the host page; `deliver` hands it a front end's message."""
+
+    def __init__(self, *args, **kwargs):
+        self.sent: list[tuple[str, dict, list]] = []
+        super().__init__(*args, **kwargs)
+
+    def publish_msg(self, msg_type, data=None, metadata=None, buffers=None, **keys):
+        self.sent.append((msg_type, data or {}, list(buffers or [])))
+
+    def deliver(self, state: dict) -> None:
+        """A front end's ``update`` of `state` (no buffers), through the widget's own handler."""
+        self.handle_msg({"content": {"comm_id": self.comm_id,
+                                     "data": {"method": "update", "state": state, "buffer_paths": []}},
+                         "buffers": []})
+
+    def last_update(self) -> dict:
+        """The state of the last ``update`` the widget sent."""
+        return next(d["state"] for t, d, _ in reversed(self.sent) if t == "comm_msg" and d.get("method") == "update")
+
+
 @pytest.fixture(scope="module")
 def widget():
+    """The baked head's widget, its comm a `LoopbackComm` (comm's `create_comm` is the hook a
+    kernel sets to give widgets its comms)."""
     baked = illumgrid.bake(make_demo("head", size=24), settings=TINY, processes=1, progress=False)
-    return baked, baked.show(height=300)
+    default = comm.create_comm
+    comm.create_comm = LoopbackComm
+    try:
+        view = baked.show(height=300)
+    finally:
+        comm.create_comm = default
+    assert isinstance(view.comm, LoopbackComm)
+    return baked, view
 
 
 @pytest.fixture(scope="module")
 def host(widget):
-    """The host page's server (another origin than the widget's own): the page, the widget's
-    state as JSON and its binary buffers."""
-    state, buffer_paths, buffers = _remove_buffers(widget[1].get_state())
-    files = {"/": HOST.encode(), "/state.json": json.dumps({"state": state, "buffer_paths": buffer_paths}).encode(),
+    """The host page's server (another origin than the widget's own): the page, and the state
+    and binary buffers of the widget's ``comm_open`` message as a front end receives them."""
+    kind, data, buffers = widget[1].comm.sent[0]
+    assert kind == "comm_open", kind
+    files = {"/": HOST.encode(), "/state.json": json.dumps({"state": data["state"], "buffer_paths": data["buffer_paths"]}).encode(),
              **{f"/buffer/{i}": bytes(b) for i, b in enumerate(buffers)}}
 
     class Handler(BaseHTTPRequestHandler):
@@ -122,8 +155,9 @@ def test_the_widget_draws_the_bake_and_syncs_its_isovalue_both_ways(browser, wid
 
     # The page chose its first isovalue (the trait was None) and told the kernel.
     page.wait_for_function("window.host.model.synced.some((s) => 'isovalue' in s)", timeout=10_000)
-    first = page.evaluate("window.host.model.get('isovalue')")
-    w.set_state({"isovalue": first})
+    first = page.evaluate("window.host.model.synced.find((s) => 'isovalue' in s)")
+    w.comm.deliver(first)
+    assert w.isovalue == pytest.approx(first["isovalue"])
     lo, hi = float(baked.isovalues[0]), float(baked.isovalues[-1])
     assert lo < w.isovalue < hi, f"the first isovalue {w.isovalue} is outside the baked range {lo}..{hi}"
     rgb, coverage = picture(frame)
@@ -134,7 +168,8 @@ def test_the_widget_draws_the_bake_and_syncs_its_isovalue_both_ways(browser, wid
 
     # Python -> page: setting the trait redraws the surface at the new isovalue.
     w.isovalue = lo + 0.8 * (hi - lo)
-    page.evaluate("(patch) => window.host.model.fromKernel(patch)", w.get_state("isovalue"))
+    assert w.comm.last_update() == {"isovalue": w.isovalue}, "the trait's change should go out on the comm"
+    page.evaluate("(patch) => window.host.model.fromKernel(patch)", w.comm.last_update())
     wait_drawn(frame, w.isovalue, 1e-6)
     rgb2, _ = picture(frame)
     assert frame.evaluate("window.illumgrid.state().triangles") != triangles, "the surface did not change"
@@ -148,7 +183,7 @@ def test_the_widget_draws_the_bake_and_syncs_its_isovalue_both_ways(browser, wid
     frame.locator("#isovalue").fill(str(target))
     page.wait_for_function(f"Math.abs(window.host.model.synced.at(-1).isovalue - {target}) < {(hi - lo) / 500}",
                            timeout=10_000)
-    w.set_state(page.evaluate("window.host.model.synced.at(-1)"))
+    w.comm.deliver(page.evaluate("window.host.model.synced.at(-1)"))
     assert seen and abs(w.isovalue - target) < (hi - lo) / 500, f"the trait is {w.isovalue}, the slider {target}"
     wait_drawn(frame, w.isovalue, 1e-6)
     page.close()
