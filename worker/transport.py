@@ -13,6 +13,7 @@ each bounce as arrays (wavefront), dead paths are dropped after every bounce.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -26,6 +27,14 @@ _SHADOW_TMAX = np.float32(1 - 1e-5)  # fraction of the way to the light sample
 
 class TransportError(ValueError):
     """Inputs the estimator cannot use."""
+
+
+class PathCache(Protocol):
+    """Indirect radiance (3, m) leaving the vertices ``x`` (3, m) of triangles ``prim`` (m,) of the
+    scene's soup (-1: the path left the scene) toward the side ``n`` (3, m) faces, world xyz,
+    W/(sr m^2): where a path of the at-rest estimator ends."""
+
+    def __call__(self, x: np.ndarray, n: np.ndarray, prim: np.ndarray) -> np.ndarray: ...
 
 
 class TransportSettings(BaseModel):
@@ -64,8 +73,13 @@ class RadianceEstimate:
 def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.ndarray,
                       material: Material | SurfaceMaterial, samples: int | None = None,
                       rng: np.random.Generator | None = None,
-                      settings: TransportSettings | None = None) -> RadianceEstimate:
+                      settings: TransportSettings | None = None,
+                      cache: PathCache | None = None) -> RadianceEstimate:
     """Estimate emitted, direct and indirect radiance leaving `points` toward `normals`.
+
+    With a `cache`, every path makes exactly ``settings.max_bounces`` bounces (no Russian
+    roulette) and then takes the cache's indirect radiance at its last vertex: the at-rest
+    estimator of the viewer (`worker.rest`).
 
     Parameters
     ----------
@@ -80,6 +94,8 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
     rng : numpy.random.Generator
         Source of every random number.
     settings : TransportSettings, optional
+    cache : PathCache, optional
+        Indirect radiance leaving a path's last vertex toward where the path came from.
 
     Returns
     -------
@@ -103,7 +119,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
         direct = tracer.sample_light(path)
         for bounce in range(1, settings.max_bounces + 1):
             # continue: reflect or transmit by their weights, wi cosine-weighted, then roulette
-            path = tracer.scatter(path, roulette=bounce > settings.rr_start)
+            path = tracer.scatter(path, roulette=cache is None and bounce > settings.rr_start)
             if path.size == 0:
                 break
             # trace wi to the next vertex, collect emitters other than the area light there
@@ -111,6 +127,9 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
             tracer.add_emission(path)
             # next-event estimation at that vertex
             path.L += path.throughput * tracer.sample_light(path)
+        if cache is not None and path.size and path.prim is not None:
+            # the path's end: the light it would gather from here on, read from the cache
+            path.L += path.throughput * cache(path.x, path.n, path.prim)
         sums.add(chunk, direct, path.finish())
     emitted = np.broadcast_to(surface.Le, points.shape).astype(np.float32)
     return sums.estimate(emitted, tracer.rays_traced)
@@ -154,7 +173,8 @@ def _max3(a: np.ndarray) -> np.ndarray:
 class _Paths:
     """The live paths of a batch: vertex x, normal n on the side wo came from, material row `mat`,
     throughput, radiance L gathered so far, index `id` into the batch; wi and origin once
-    scattered. Vectors (3, m). Dropped paths leave their L in `out` (3, batch)."""
+    scattered; `prim` the triangle x lies on once traced (-1 off the scene). Vectors (3, m).
+    Dropped paths leave their L in `out` (3, batch)."""
 
     x: np.ndarray
     n: np.ndarray
@@ -165,6 +185,7 @@ class _Paths:
     out: np.ndarray
     wi: np.ndarray | None = None
     origin: np.ndarray | None = None
+    prim: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -179,7 +200,8 @@ class _Paths:
         self.out[:, self.id.take(gone)] = self.L.take(gone, axis=1)
         vec = lambda a: None if a is None else a.take(idx, axis=1)
         return _Paths(vec(self.x), vec(self.n), self.mat.take(idx), vec(self.throughput),
-                      vec(self.L), self.id.take(idx), self.out, vec(self.wi), vec(self.origin))
+                      vec(self.L), self.id.take(idx), self.out, vec(self.wi), vec(self.origin),
+                      None if self.prim is None else self.prim.take(idx))
 
     def finish(self) -> np.ndarray:
         """Radiance (3, batch) gathered by every path of the batch."""
@@ -305,6 +327,7 @@ class _Tracer:
         ng = self.normals.take(prim, axis=1)
         path.n = ng * np.where(_dot(path.wi, ng) < 0, np.float32(1), np.float32(-1))
         path.mat = np.where(found, self.prim_material.take(prim), self.mats.void)
+        path.prim = np.where(found, hits.prim, -1)
         path.wi = path.origin = None
         return path
 
