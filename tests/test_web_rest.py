@@ -9,7 +9,7 @@ import pytest
 
 from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
-from illumgrid.worker.gridfile import WallSamples, read_grid
+from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
 from tests.support import TINY_SETTINGS, open_page, sphere_values
 
@@ -88,23 +88,12 @@ PY_PATHS = 256     # paths per vertex in the Python twin
 DIRECT_SAMPLES = 4096
 
 
-def wall_constant_per_wall(walls: WallSamples) -> WallSamples:
-    """The walls' baked indirect light replaced by its mean over each wall (per level): the page
-    draws its walls lightly denoised (web/walls.js), which leaves such a field as it is, so the
-    page's cache and the twin's read the same colours."""
-    per_wall = len(walls.vertices) // 5
-    ind = walls.indirect.reshape(len(walls.indirect), 5, per_wall, 3)
-    flat = np.broadcast_to(ind.mean(axis=2, keepdims=True), ind.shape).reshape(walls.indirect.shape)
-    return replace(walls, indirect=flat.astype(np.float32), total=(walls.total - walls.indirect + flat).astype(np.float32))
-
-
 @pytest.fixture(scope="module")
 def rest_page(browser, tmp_path_factory):
     """A tiny bake of a ball (cubes and walls as the cache) and the page on it, resting at ISO
     until PASSES paths per start are in."""
     volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     plan, assembled = bake(volume, BakeSettings.model_validate(REST_SETTINGS), processes=1)
-    assembled = replace(assembled, walls=wall_constant_per_wall(assembled.walls))
     tmp = tmp_path_factory.mktemp("rest")
     write_bake(tmp / "grid.exr", volume, plan, assembled)
     buf = io.BytesIO()

@@ -200,7 +200,7 @@ export class Renderer {
     this.wallIso = iso;
     this.version++;
     // The at-rest paths read the walls' baked indirect light, as the hybrid view draws it.
-    const indirect = this.settings.mode === 'hybrid' ? colours : wallColoursAt(this.wallColours.indirect, w.vertexCount * 3, isovalues, iso);
+    const indirect = this.settings.mode === 'hybrid' ? colours : wallColoursAt(w.indirect, w.vertexCount * 3, isovalues, iso);
     this.rest?.setWallColours(indirect, Math.round(Math.sqrt(w.vertexCount / 5)) - 1);
     this.walls.perVertex(4, null);
   }
