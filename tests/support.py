@@ -40,6 +40,16 @@ def wait_until(client, job_id: str, pred, timeout: float = 120.0) -> dict:
         time.sleep(0.2)
 
 
+def wait_for(condition, what: str, timeout: float = 60.0):
+    """Poll `condition()` until it returns a true value (returned), failing after `timeout` s
+    with what was awaited: a wait on an event, not a fixed sleep."""
+    deadline = time.monotonic() + timeout
+    while not (value := condition()):
+        assert time.monotonic() < deadline, f"timed out after {timeout:g} s waiting for {what}"
+        time.sleep(0.05)
+    return value
+
+
 def wait_failed(client, job_id: str, timeout: float = 60.0) -> dict:
     """Poll until the job has failed; it may only be queued or running before."""
     deadline = time.monotonic() + timeout
@@ -222,6 +232,31 @@ def open_page(browser, url: str, viewport: tuple[int, int] = (800, 560)):
     page.add_init_script(RECORD_ENGINES)
     page.goto(url)
     return page, errors
+
+
+@contextmanager
+def static_server(folder: Path):
+    """`python -m http.server` serving `folder` on a loopback port; yields its URL."""
+    import httpx
+
+    from illumgrid.service.testing import free_port
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1",
+                             "--directory", str(folder)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        url = f"http://127.0.0.1:{port}"
+        for _ in range(100):
+            try:
+                httpx.get(url + "/manifest.json", timeout=1.0)
+                break
+            except httpx.HTTPError:
+                assert proc.poll() is None, "http.server exited"
+                time.sleep(0.1)
+        yield url
+    finally:
+        proc.terminate()
+        proc.wait(10)
 
 
 def canvas_pixels(page) -> np.ndarray:

@@ -11,7 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from tests.support import done, exr_pixels, level_events, submit, wait_until, worker_pids
+from illumgrid.service.store import Store
+from tests.support import done, exr_pixels, level_events, submit, wait_for, wait_until, worker_pids
 from tests.support import TINY_SETTINGS, sphere_values
 
 
@@ -79,7 +80,7 @@ def test_cancel_stops_running_work_within_seconds(server):
         created = submit(c, sphere_values(24), slow)
         job_id = created["id"]
         wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)
-        time.sleep(0.5)
+        wait_for(lambda: c.get("/stats").json()["tasks_running"] >= 1, "a worker to hold a level set")
         r = c.delete(f"/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["state"] == "cancelled"
         t0 = time.monotonic()
@@ -88,9 +89,9 @@ def test_cancel_stops_running_work_within_seconds(server):
             assert time.monotonic() - t0 < 5, f"cancelled work still running after 5 s: {stats}"
             time.sleep(0.1)
         assert len(level_events(c, job_id)) < 6, "the bake finished before the cancel"
-        before = len(level_events(c, job_id))
-        time.sleep(2.0)
-        assert len(level_events(c, job_id)) == before, "a cancelled job's level sets kept finishing"
+        # Nothing of the job is left to run, so no level set can finish after this.
+        left = {k: v for k, v in Store(server.data_dir).task_states(job_id).items() if v in ("queued", "running")}
+        assert not left, f"a cancelled job's tasks are still open: {left}"
         assert c.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
         assert c.delete(f"/jobs/{job_id}").status_code == 204
@@ -104,7 +105,7 @@ def test_worker_killed_mid_task_is_replaced_and_the_job_completes(server):
     with server.client() as c:
         job_id = submit(c, sphere_values(24), settings)["id"]
         wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)
-        time.sleep(0.3)
+        wait_for(lambda: c.get("/stats").json()["tasks_running"] >= 1, "a worker to hold a level set")
         victims = worker_pids(server)
         assert len(victims) == 2
         for pid in victims:

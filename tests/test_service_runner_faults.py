@@ -15,21 +15,13 @@ import pytest
 from illumgrid.service.runner import LocalRunner
 from illumgrid.service.tasks import worker_name
 from illumgrid.service.store import Store
-from tests.support import TINY_SETTINGS, make_job_folder
+from tests.support import TINY_SETTINGS, make_job_folder, wait_for
 from tests.support import database_locked
 
 BUSY_S = 0.3  # how long a write of the runner waits for the lock before it fails
 # Three level sets of ~1-3 s each on this machine: a worker is mid-task when the lock comes.
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 3, "range": [5.0, 8.0]},
             transport={"samples": 2000, "max_bounces": 6}, grid={"resolution": 16})
-
-
-def wait_for(condition, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while not (value := condition()):
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.05)
-    return value
 
 
 @pytest.fixture
@@ -46,7 +38,7 @@ def runner_on_a_job(tmp_path):
         started.append(runner)
         store = Store(tmp_path / "data", lease_seconds=lease_seconds)
         (pid,) = runner.worker_pids()
-        wait_for(lambda: worker_name(pid) in store.holders(), 60, "the worker to claim a task")
+        wait_for(lambda: worker_name(pid) in store.holders(), "the worker to claim a task", 60)
         return runner, store, files.root.name, worker_name(pid)
 
     yield start
@@ -55,7 +47,7 @@ def runner_on_a_job(tmp_path):
 
 
 def wait_done(store: Store, job_id: str) -> list[dict]:
-    wait_for(lambda: store.get_job(job_id).state.value in ("done", "failed"), 60, "the job to end")
+    wait_for(lambda: store.get_job(job_id).state.value in ("done", "failed"), "the job to end", 60)
     job = store.get_job(job_id)
     assert job.state.value == "done", f"the job ended {job.state.value}: {job.error}"
     return store.log_entries(job_id)
@@ -72,8 +64,8 @@ def test_a_worker_dying_while_the_database_is_locked_is_replaced_and_its_task_re
     with database_locked(store.db_path, 3.0):
         assert holder in store.holders(), "the worker should hold a task when the lock comes"
         os.kill(pid, signal.SIGKILL)
-        wait_for(lambda: runner.restarts >= 1 and runner.workers_alive() == 1, 10,
-                 "the supervisor to restart the worker while the database is locked")
+        wait_for(lambda: runner.restarts >= 1 and runner.workers_alive() == 1,
+                 "the supervisor to restart the worker while the database is locked", 10)
         assert holder in store.holders(), "nothing could requeue the task while the lock was held"
     entries = wait_done(store, job_id)
     assert runner._thread.is_alive(), "the supervisor died"
@@ -89,8 +81,8 @@ def test_a_worker_whose_heartbeat_fails_past_its_lease_gives_its_task_up_and_the
     (task,) = [t for t, state in store.task_states(job_id).items() if state == "running"]
     with database_locked(store.db_path, 4.0):
         # Nothing kills it: the worker ends itself once its lease has run out under the lock.
-        wait_for(lambda: runner.restarts >= 1, 10,
-                 "the worker to give its task up once its lease ran out under the lock")
+        wait_for(lambda: runner.restarts >= 1,
+                 "the worker to give its task up once its lease ran out under the lock", 10)
     entries = wait_done(store, job_id)
     # Requeued by the supervisor (claim not counted) or taken over by the next claim, whichever
     # reached the database first.

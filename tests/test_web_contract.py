@@ -7,6 +7,7 @@ page's modules read of a job must be in the service's OpenAPI schema.
 """
 from __future__ import annotations
 
+import math
 import re
 
 import pytest
@@ -67,26 +68,23 @@ def test_page_reads_only_fields_the_api_schema_has(running_job):
 
 
 def test_running_job_shows_level_count_and_time_left_as_the_api_reports(running_job, browser):
+    """The page's status carries the count, the fraction and the time left of the very `GET
+    /jobs/{id}` answer it polled (caught as it arrives, not bracketed by the test's own polls)."""
     server, job_id = running_job
     page, errors = open_page(browser, f"{server.url}/view/{job_id}")
+    polled = lambda r: r.request.method == "GET" and r.url.split("?")[0].endswith(f"/jobs/{job_id}")
     try:
-        page.wait_for_function("document.body.dataset.state === 'running'"
-                               " && document.getElementById('status').innerText.includes('level sets')",
-                               timeout=30_000)
-        with server.client() as c:
-            before = c.get(f"/jobs/{job_id}").json()
-            text = page.locator("#status").inner_text()
-            after = c.get(f"/jobs/{job_id}").json()
+        page.wait_for_function("document.body.dataset.state === 'running'", timeout=30_000)
+        with page.expect_response(polled, timeout=10_000) as answer:
+            pass
+        job = answer.value.json()
+        progress = job["progress"]
+        eta = progress["eta_seconds"]
+        assert job["state"] == "running" and progress["levels_done"] == FINISHED and 0 < eta < 90, job
+        want = [f"{round(100 * progress['fraction'])} %", f"{FINISHED} / {LEVELS} level sets",
+                f"about {math.ceil(eta)} s left"]
+        page.wait_for_function("(want) => want.every((w) => document.getElementById('status').innerText.includes(w))",
+                               arg=want, timeout=5_000)
     finally:
         page.close()
-    progress = before["progress"]
-    assert before["state"] == "running" and progress["levels_done"] == FINISHED, before
-    assert f"{FINISHED} / {LEVELS} level sets" in text, f"status says {text!r}"
-    assert f"{round(100 * progress['fraction'])} %" in text, f"status says {text!r}"
-    shown = re.search(r"about (\d+) s left", text)
-    assert shown, f"status shows no time left: {text!r}"
-    # The ETA grows while nothing finishes; the page shows the one of its last poll (every 1 s).
-    rate = (LEVELS - FINISHED) / FINISHED
-    lo, hi = before["progress"]["eta_seconds"] - 3 * rate, after["progress"]["eta_seconds"] + 1
-    assert lo - 1 <= int(shown[1]) <= hi + 1, f"page says {shown[0]}, the API {lo:.1f}-{hi:.1f} s"
     assert not errors, errors
