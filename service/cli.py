@@ -74,6 +74,10 @@ def _add_settings_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--levels", "--max-levels", dest="max_levels", type=int,
                    help="level sets to bake (uniform: the count; adaptive: the most)")
     p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--preset", choices=["cornell", "studio"],
+                   help="scene: cornell (red and green side walls, the default) or studio (neutral grey)")
+    p.add_argument("--solid", choices=["above", "below"],
+                   help="which side of the isovalue is the object: above (default) or below (a distance field)")
 
 
 def _settings(args):
@@ -100,6 +104,9 @@ def _settings(args):
         iso.setdefault("min_count", min(args.max_levels, 8))
     if getattr(args, "seed", None) is not None:
         data["seed"] = args.seed
+    for name in ("preset", "solid"):
+        if getattr(args, name, None) is not None:
+            data.setdefault("scene", {})[name] = getattr(args, name)
     return BakeSettings.model_validate(data)
 
 
@@ -142,6 +149,8 @@ def cmd_bake(args) -> int:
     print(f"wrote {args.output}: {len(plan.isovalues)} level sets, grid "
           f"{'x'.join(map(str, plan.grid.dims_xyz))}, {m['rays'] / 1e6:.1f} M rays, "
           f"{m['seconds_total']:.1f} s{said}")
+    for warning in m.get("warnings", []):
+        print(f"warning: {warning}", file=sys.stderr)
     return 0
 
 

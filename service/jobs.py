@@ -106,7 +106,8 @@ def job_view(rec: JobRecord, now: float | None = None) -> Job:
                timings=timings, settings=rec.settings, isovalues=rec.isovalues,
                plan_hash=rec.plan_hash, volume=VolumeInfo(**rec.volume), rays=rec.rays,
                error=rec.error, error_estimate=_error_estimate(rec), grid_version=grid_version(rec),
-               grid_versions=rec.previews + 1, tolerance=_tolerance(rec), links=links_of(rec.id))
+               grid_versions=rec.previews + 1, tolerance=_tolerance(rec), warnings=_warnings(rec),
+               links=links_of(rec.id))
 
 
 def _tolerance(rec: JobRecord) -> ToleranceRounds | None:
@@ -124,6 +125,10 @@ def grid_version(rec: JobRecord) -> int:
     if rec.state == JobState.done:
         return rec.previews + 1
     return 0 if rec.preview_round is None else rec.preview_round + 1
+
+
+def _warnings(rec: JobRecord) -> list[str]:
+    return list((rec.assembled or {}).get("warnings") or []) if rec.state == JobState.done else []
 
 
 def _error_estimate(rec: JobRecord) -> ErrorEstimate | None:

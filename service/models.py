@@ -132,6 +132,9 @@ class Job(BaseModel):
     grid_versions: int = Field(1, ge=1, description="the version of the finished grid (preview rounds + 1); "
                                "a bake to a tolerance adds one per round")
     tolerance: ToleranceRounds | None = Field(None, description="a bake to a tolerance: its rounds")
+    warnings: list[str] = Field(default_factory=list, description="once done: what the bake found wrong, "
+                                "each naming the setting to change (e.g. an object lit from its solid side: "
+                                "settings.scene.solid)")
     links: JobLinks
 
 

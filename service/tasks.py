@@ -158,7 +158,8 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
                            message=f"assembled the grid from {len(results)} level sets in {seconds:.2f} s{said}",
                            data={"points": assembled.meta.get("points", 0),
                                  "rays_total": assembled.meta.get("rays", 0),
-                                 "error_estimate": assembled.meta.get("error_estimate")})
+                                 "error_estimate": assembled.meta.get("error_estimate"),
+                                 "warnings": assembled.meta.get("warnings", [])})
     if preview_of(idx) is not None:
         return _preview(files, volume, plan, preview_of(idx), t0)
     path = files.level_npz(idx)
@@ -291,4 +292,4 @@ def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
     return TaskOutcome(seconds=seconds_taken, rays=0, message=f"{message} ({seconds_taken:.2f} s)", rounds=rounds,
                        data={"points": assembled.meta.get("points", 0), "rays_total": rays,
                              "error_estimate": assembled.meta.get("error_estimate"), "round": r,
-                             "stopped": step.stopped})
+                             "stopped": step.stopped, "warnings": assembled.meta.get("warnings", [])})

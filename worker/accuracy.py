@@ -193,7 +193,7 @@ def reference_level_set(volume: Volume, scene: Scene, isovalue: float, *, points
                                                transport=transport)
         if path.exists():
             return Reference.load(path)
-    level_set = extract_level_set(volume, isovalue)
+    level_set = extract_level_set(volume, isovalue, solid=scene.settings.solid)
     if level_set is None:
         return None
     t0 = time.perf_counter()

@@ -28,6 +28,7 @@ from illumgrid.worker.levelset import (ExtractionVolume, extract_level_set, extr
 from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
 from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geometry, smooth_walls, wall_points
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
+from illumgrid.worker.unlit import facing_light_radiance, lit_fraction, luminance_sums, solid_side_warning
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.volumefile import ValueSummary
 from illumgrid.worker.volume import Volume
@@ -110,6 +111,8 @@ class BakePlan:
         # The mixed sampling's share is named only where it is used: other plans keep their hashes.
         if self.settings.isovalues.method != "mixed":
             exclude = dict(exclude, isovalues={"mix"})
+        if self.settings.scene.hash_exclude():  # as Scene.hash: the scene's later fields at their old values
+            exclude = dict(exclude, scene=self.settings.scene.hash_exclude())
         return self.settings.model_dump_json(exclude=exclude or None)
 
     @property
@@ -261,7 +264,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
     rng = level_rng(plan, k)
     transport = plan.settings.transport
     source = extraction_volume(volume, plan)
-    level_set = source.extract(c)
+    level_set = source.extract(c, solid=plan.scene.settings.solid)
     t_extract = time.perf_counter() - t0
     if level_set is None:
         geometry = scene_geometry(plan.scene, None, None)
@@ -274,6 +277,9 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
     obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
                             samples=transport.samples, rng=rng, settings=transport)
     t_trace = time.perf_counter() - t0 - t_extract
+    material = plan.scene.object_material()
+    facing = facing_light_radiance(plan.scene.light, points,
+                                   np.add(material.albedo, material.transmission))
     walls = wall_points(plan.scene, plan.settings.wall_resolution)
     wall = estimate_radiance(geometry, walls.points, walls.normals, walls.material(),
                              samples=plan.settings.wall_samples, rng=rng, settings=transport)
@@ -293,6 +299,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         "pid": os.getpid(),
         "peak_rss_mb": peak_rss_mb(),
         "empty": level_set is None,
+        "lit": luminance_sums(obj.direct, facing),  # `worker.unlit`: is the object's lit side the lit one?
     }
     return LevelResult(
         index=k, isovalue=c, points=points, normals=normals,
@@ -368,6 +375,8 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
                                ).astype(np.float32),
                         indirect=wall_indirect.astype(np.float32))
     seconds_grid = time.perf_counter() - t0
+    lit = [lit_fraction(r.stats["lit"]) if "lit" in r.stats else None for r in results]
+    warning = solid_side_warning([r.isovalue for r in results], lit, plan.scene.settings.solid)
     meta = {
         "hash": plan.hash,
         "format_version": FORMAT_VERSION,
@@ -379,6 +388,8 @@ def assemble(volume: Volume, plan: BakePlan, results: list[LevelResult]) -> Asse
         "seconds_levels": float(sum(r.stats.get("seconds", 0.0) for r in results)),
         "seconds_grid": seconds_grid,
         "levels": [r.stats for r in results],
+        "lit_fractions": lit,
+        "warnings": [warning] if warning else [],
     }
     return Assembled(grid=grid, walls=walls, meta=meta, levels=levels)
 
@@ -519,7 +530,7 @@ def render_level_set(volume: Volume, isovalue: float, settings: BakeSettings | N
     total (direct and indirect estimates combined in quadrature).
     """
     settings = settings or BakeSettings()
-    level_set = extract_level_set(volume, isovalue)
+    level_set = extract_level_set(volume, isovalue, solid=settings.scene.solid)
     if level_set is None:
         return None
     scene = build_scene(settings.scene, *volume.bounds())

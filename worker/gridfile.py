@@ -19,7 +19,11 @@ Header attributes (EXR type in brackets):
 - ``volumeDims`` [v3i] (W, H, D) of the volume; ``volumeOrigin``, ``volumeSpacing`` [v3f]
 - ``isovalues`` [floatvector] the L baked isovalues, ascending
 - ``scene`` [string] JSON, as ``Scene.to_json()``; ``bake`` [string] JSON (settings, method,
-  sample counts, timings, hash; ``error_estimate``: ``worker.crossval.ErrorEstimate.to_dict()``)
+  sample counts, timings, hash; ``error_estimate``: ``worker.crossval.ErrorEstimate.to_dict()``;
+  ``warnings``: what the bake found wrong, e.g. an object lit from its solid side, ``worker.unlit``)
+- ``scenePreset`` [string] the scene's preset (``cornell``, ``studio``) and ``solid`` [string]
+  the object's side of the isovalue (``above``, ``below``), as in the scene's settings; a file
+  without them is ``cornell`` and ``above``
 - optional, in files baked with the error estimate (``worker.crossval``): ``errorEstimate``
   [floatvector] L figures, the hybrid viewer's estimated relative RMS error of luminance around
   each baked level (a fraction; -1 for a level without samples); ``errorEstimateOverall`` [float]
@@ -131,6 +135,8 @@ class GridFile:
         The bake's overall estimated error, when the file has it.
     preview_version : int or None
         The version of a partial file of a running bake; None for a finished bake's file.
+    scene_preset, solid : str
+        The scene's preset and the object's side of the isovalue (``SceneSettings``).
     """
 
     grid: IlluminationGrid
@@ -145,6 +151,8 @@ class GridFile:
     error_per_level: np.ndarray | None = None
     error_overall: float | None = None
     preview_version: int | None = None
+    scene_preset: str = "cornell"
+    solid: str = "above"
 
 
 def write_grid(
@@ -226,6 +234,7 @@ def write_grid(
         "scene": meta["scene"] if isinstance(meta["scene"], str) else json.dumps(meta["scene"]),
         "bake": meta["bake"] if isinstance(meta["bake"], str) else json.dumps(meta["bake"]),
         **_estimate_header(meta["bake"], isovalues.size),
+        **_scene_header(meta["scene"]),
     }
     grid_channels = {}
     for q, array in (("total", grid.total), ("indirect", grid.indirect)):
@@ -318,7 +327,10 @@ def read_grid(path: str | os.PathLike) -> GridFile:
     if per_level is not None and (not isinstance(per_level, list) or len(per_level) != isovalues.size):
         raise GridFileError(f"{path}: errorEstimate is not a list of {isovalues.size} figures")
     version = gh.get("previewVersion")
+    scene_header = {k: gh[k] for k in _SCENE_DEFAULTS if isinstance(gh.get(k), str)}
     return GridFile(
+        scene_preset=scene_header.get("scenePreset", _SCENE_DEFAULTS["scenePreset"]),
+        solid=scene_header.get("solid", _SCENE_DEFAULTS["solid"]),
         error_per_level=None if per_level is None else np.where(np.asarray(per_level) < 0, np.nan, per_level),
         error_overall=None if overall is None or overall < 0 else float(overall),
         preview_version=None if version is None else int(version),
@@ -332,6 +344,16 @@ def read_grid(path: str | os.PathLike) -> GridFile:
         volume_spacing=tuple(float(v) for v in _vec(gh, "volumeSpacing", np.float32, path)),
         levels=_read_levels(parts["levels"], isovalues, path) if "levels" in parts else None,
     )
+
+
+_SCENE_DEFAULTS = {"scenePreset": "cornell", "solid": "above"}
+
+
+def _scene_header(scene) -> dict:
+    """The header attributes naming the scene's preset and solid side (its settings' values)."""
+    settings = (json.loads(scene) if isinstance(scene, str) else scene).get("settings") or {}
+    return {"scenePreset": str(settings.get("preset", _SCENE_DEFAULTS["scenePreset"])),
+            "solid": str(settings.get("solid", _SCENE_DEFAULTS["solid"]))}
 
 
 def _estimate_header(bake, levels: int) -> dict:

@@ -1,8 +1,9 @@
 """One level set of the volume as a triangle mesh in world coordinates, and the points the bake lights.
 
-A level set ``L_c = {x : f(x) = c}`` is extracted with marching cubes. Its normals follow
-``-grad f``: they point out of the region ``f > c`` (out of a bright blob in a CT or MRI volume),
-and every face winds counter-clockwise seen from the side its normals point to.
+A level set ``L_c = {x : f(x) = c}`` is extracted with marching cubes. Its normals point out of
+the solid side: along ``-grad f``, out of the region ``f > c`` (out of a bright blob in a CT or
+MRI volume), or with ``solid="below"`` along ``+grad f``, out of ``f < c`` (a distance field, low
+inside its shape); every face winds counter-clockwise seen from the side its normals point to.
 
 The bake extracts at the resolution its grid needs, not the volume's (`ExtractionVolume`): the
 mesh only shadows and reflects light for the tracer and carries the representative points whose
@@ -47,7 +48,8 @@ class LevelSet:
     faces : ndarray, int32, shape (m, 3)
         Vertex indices, counter-clockwise seen from the side the normals point to.
     normals : ndarray, float32, shape (n, 3)
-        Unit normals along ``-grad f`` (out of the region ``f > c``), world xyz.
+        Unit normals out of the solid side, world xyz: along ``-grad f`` (out of the region
+        ``f > c``), or ``+grad f`` for a level set extracted with ``solid="below"``.
     grad_mag : ndarray, float32, shape (n,)
         ``|grad f|`` at the vertices, in value units per world unit.
     """
@@ -220,12 +222,13 @@ class ExtractionVolume:
         """Bricks the level set ``f = c`` crosses: a proxy of its extraction and tracing work."""
         return int(np.count_nonzero(self.bricks.crossed(c)))
 
-    def extract(self, c: float) -> LevelSet | None:
+    def extract(self, c: float, *, solid: str = "above") -> LevelSet | None:
         """The level set ``f = c`` of the coarse volume, marching only the box of crossed bricks."""
-        return extract_level_set(self.volume, c, bricks=self.bricks)
+        return extract_level_set(self.volume, c, bricks=self.bricks, solid=solid)
 
 
-def extract_level_set(volume: Volume, c: float, *, bricks: BrickRanges | None = None) -> LevelSet | None:
+def extract_level_set(volume: Volume, c: float, *, bricks: BrickRanges | None = None,
+                      solid: str = "above") -> LevelSet | None:
     """Extract the level set ``f = c`` with marching cubes.
 
     Parameters
@@ -238,6 +241,9 @@ def extract_level_set(volume: Volume, c: float, *, bricks: BrickRanges | None = 
         spanning the bricks ``c`` crosses, and makes the same faces as a pass over the whole
         volume, with vertices equal to float32 rounding. Without it, the whole volume is marched
         (the reference path).
+    solid : {"above", "below"}
+        The side that is the object (`SceneSettings.solid`): the normals point out of ``f > c``
+        (above) or out of ``f < c`` (below), and the faces wind to match.
 
     Returns
     -------
@@ -279,6 +285,10 @@ def extract_level_set(volume: Volume, c: float, *, bricks: BrickRanges | None = 
     flat = grad_mag <= 1e-12 * max(1.0, value_scale)
     normals = np.where(flat[:, None], fallback, -grad / np.where(flat, 1.0, grad_mag)[:, None])
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    if solid == "below":
+        normals = -normals
+    elif solid != "above":
+        raise ValueError(f"solid must be 'above' or 'below', got {solid!r}")
 
     faces = _drop_degenerate(vertices, faces)
     if faces.shape[0] == 0:

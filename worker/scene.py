@@ -1,6 +1,10 @@
 """The minimal scene of the paper: a Cornell-style box around the volume, its ceiling light, the
 level set's material and an optional emissive sphere (the paper's glowing lesion).
 
+A scene preset is a named set of `SceneSettings` values (`PRESETS`): ``cornell`` the paper's red
+and green side walls, ``studio`` neutral grey ones of the same mean albedo under the same light.
+`SceneSettings.solid` says which side of the level set is the object (its normals point out of it).
+
 `build_scene` places everything in world xyz from the user-facing `SceneSettings`; `Scene` is a
 frozen, JSON-serialisable description that another renderer can rebuild exactly.
 `scene_geometry` turns it (plus a level set's mesh) into the triangle soup the tracer needs, and
@@ -24,6 +28,20 @@ UpAxis = Literal["+x", "-x", "+y", "-y", "+z", "-z"]
 WHITE: RGB = (0.75, 0.75, 0.75)
 RED: RGB = (0.63, 0.065, 0.05)
 GREEN: RGB = (0.14, 0.45, 0.09)
+# The studio's side walls: the mean over channels and over both of the Cornell box's coloured
+# walls, so the box reflects as much light in all (averaged over RGB) with no tint.
+GREY: RGB = (round(sum(RED + GREEN) / 6, 4),) * 3
+
+ScenePreset = Literal["cornell", "studio"]
+SolidSide = Literal["above", "below"]
+PRESETS: dict[str, dict[str, RGB]] = {
+    "cornell": {"wall_albedo": WHITE, "left_albedo": RED, "right_albedo": GREEN},
+    "studio": {"wall_albedo": WHITE, "left_albedo": GREY, "right_albedo": GREY},
+}
+"""Each preset's `SceneSettings` values; a value given beside the preset wins over the preset's."""
+# Fields added after plans and references were first hashed: left out of the hashes at these
+# values, so the scenes that predate them keep their hashes (and their cached results).
+_HASH_DEFAULTS = {"preset": "cornell", "solid": "above"}
 
 
 class SceneError(ValueError):
@@ -57,9 +75,18 @@ class EmitterSettings(BaseModel):
 
 
 class SceneSettings(BaseModel):
-    """User-facing scene settings; every default reproduces the paper's Cornell box."""
+    """User-facing scene settings; every default reproduces the paper's Cornell box.
+
+    `preset` fills in the walls' albedos of `PRESETS` (those not given); `solid` is the side of
+    the level set ``f = c`` that is the object: ``above`` the region ``f > c`` (a bright blob in a
+    CT or MRI), ``below`` the region ``f < c`` (a distance field, low inside its shape).
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+    preset: ScenePreset = Field("cornell", description="named walls: 'cornell' (red left, green right, as "
+                                "the paper) or 'studio' (neutral grey sides of the same mean albedo)")
+    solid: SolidSide = Field("above", description="which side of the isovalue is the object: 'above' "
+                             "(values above it, e.g. bone in CT) or 'below' (e.g. a distance field)")
     margin: float = Field(0.15, ge=0, le=10,
                           description="gap between volume and walls, fraction of the volume's largest extent")
     up: UpAxis = "+z"
@@ -73,6 +100,17 @@ class SceneSettings(BaseModel):
     albedo: RGB = Field((0.75, 0.75, 0.75), description="object's diffuse reflectance")
     transmission: RGB = Field((0.0, 0.0, 0.0), description="object's diffuse transmittance")
     emitter: EmitterSettings | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data):
+        if isinstance(data, dict) and data.get("preset") in PRESETS:
+            data = {**PRESETS[data["preset"]], **data}
+        return data
+
+    def hash_exclude(self) -> set[str]:
+        """The fields a hash of these settings leaves out: those added later, at their old values."""
+        return {k for k, v in _HASH_DEFAULTS.items() if getattr(self, k) == v}
 
     @model_validator(mode="after")
     def _energy_conserving(self):
@@ -189,8 +227,9 @@ class Scene(BaseModel):
         return cls.model_validate_json(text)
 
     def hash(self) -> str:
-        """Stable hex digest of the scene's JSON."""
-        return hashlib.sha256(self.to_json().encode()).hexdigest()
+        """Stable hex digest of the scene's JSON (less `SceneSettings.hash_exclude`)."""
+        text = self.model_dump_json(exclude={"settings": self.settings.hash_exclude()})
+        return hashlib.sha256(text.encode()).hexdigest()
 
     def object_material(self) -> Material:
         return self.object

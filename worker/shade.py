@@ -95,14 +95,14 @@ def shade_level_set(grid_file: GridFile | str | os.PathLike, volume: Volume, iso
         raise ShadeError("the grid file holds no per-level cubes of indirect light (baked with level_resolution 0)")
     if tuple(gf.volume_dims) != tuple(volume.shape_xyz):
         raise ShadeError(f"grid was baked from a {gf.volume_dims} volume, got {volume.shape_xyz}")
-    level_set = extract_level_set(volume, isovalue)
+    scene = Scene.from_json(gf.scene_json)
+    level_set = extract_level_set(volume, isovalue, solid=scene.settings.solid)
     if level_set is None:
         return None
     index = np.arange(len(level_set.vertices)) if vertex_index is None else np.asarray(vertex_index)
     points, normals = level_set.vertices[index], level_set.normals[index]
     spec = gf.grid.spec
     light = sample_grid(gf.grid.indirect[..., :3], spec, points, filter=lookup)  # indirect
-    scene = Scene.from_json(gf.scene_json)
     if mode == "grid":
         total = sample_grid(gf.grid.total[..., :3], spec, points, filter=lookup)
         direct, stderr, rays = total - light, np.zeros_like(total), 0
