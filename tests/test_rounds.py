@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from illumgrid.worker.bake import BakeSettings
-from illumgrid.worker.rounds import Budget, BudgetError, bake_to_tolerance, parse_tolerance, preview_round
+from illumgrid.worker.crossval import ErrorEstimate
+from illumgrid.worker.rounds import (Budget, BudgetError, bake_to_tolerance, decide_round, parse_tolerance,
+                                   preview_round)
 from illumgrid.worker.volume import Volume
 from tests.support import npy_bytes, sphere_values
 
@@ -34,6 +36,39 @@ def test_budget_and_tolerance_are_read_or_refused_by_name():
             Budget.parse(bad)
     with pytest.raises(BudgetError, match="tolerance"):
         parse_tolerance("300%")
+
+
+def estimate_of(isovalues, per_level, floor) -> ErrorEstimate:
+    """An error estimate with these per-level figures (fractions), its overall their RMS."""
+    per_level, floor = np.asarray(per_level, float), np.asarray(floor, float)
+    nan = np.full(len(per_level), np.nan)
+    return ErrorEstimate(isovalues=np.asarray(isovalues, float), per_level=per_level, floor=floor, loo=nan,
+                         loo_wide=nan, noise=nan, exponent=2.0, overall=float(np.sqrt(np.mean(per_level ** 2))))
+
+
+def test_a_round_stops_converged_where_nothing_is_left_to_trace():
+    """One level over the tolerance, its error in its noise (floor) and its paths already doubled to
+    8 passes, no neighbour to add a level set beside: nothing would lower the estimate."""
+    est = estimate_of([5.0], [0.2], [0.2])
+    decide = lambda passes: decide_round(est, 0.05, passes, r=0, max_rounds=4, budget=Budget(), rays=1e6, seconds=1.0)
+    assert decide({5.0: 8}).stopped == "converged"
+    step = decide({5.0: 7})
+    assert step.stopped is None and step.again == (5.0,) and step.new == (), "one more pass of paths"
+
+
+def test_a_round_that_would_overrun_a_seconds_or_rays_budget_is_not_started():
+    """Two levels over the tolerance in value (no floor): the next round adds the level set between
+    them, 1 trace; 2 passes so far took 10 s and 4e6 rays, so it is predicted at 5 s and 2e6 rays."""
+    est = estimate_of([4.0, 6.0], [0.2, 0.2], [0.0, 0.0])
+    passes = {4.0: 1, 6.0: 1}
+    decide = lambda budget: decide_round(est, 0.05, passes, r=0, max_rounds=4, budget=budget, rays=4e6, seconds=10.0)
+    go = decide(Budget())
+    assert go.stopped is None and go.new == (5.0,) and go.again == ()
+    assert decide(Budget(seconds=14.9)).stopped == "budget" and decide(Budget(seconds=15.1)).stopped is None
+    assert decide(Budget(rays=5.9e6)).stopped == "budget" and decide(Budget(rays=6.1e6)).stopped is None
+    assert decide_round(est, 0.05, passes, r=3, max_rounds=4, budget=Budget(), rays=0, seconds=0).stopped == "rounds"
+    assert decide_round(est, 0.25, passes, r=0, max_rounds=4, budget=Budget(), rays=0, seconds=0).stopped == "met"
+    assert decide_round(est, None, passes, r=0, max_rounds=4, budget=Budget(), rays=0, seconds=0).stopped == "single"
 
 
 def test_rounds_add_levels_and_paths_reuse_traced_level_sets_and_stop_at_the_budget(tmp_path):
