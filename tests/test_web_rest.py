@@ -150,13 +150,18 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page)
     dropped = shade_at_rest(no_cache, rest_page["volume"], ISO, paths=PY_PATHS, bounces=3, rng=np.random.default_rng(12),
                             direct_samples=DIRECT_SAMPLES)
     rel_d, _, z_d, _ = agreement(obj["mean"], obj["stderr"], dropped.radiance_indirect[i], dropped.radiance_stderr[i])
+    # ... and with one bounce where the page makes three (this tiny bake's cache errs by a fifth).
+    one = shade_at_rest(gf, rest_page["volume"], ISO, paths=PY_PATHS, bounces=1, rng=np.random.default_rng(14),
+                        direct_samples=DIRECT_SAMPLES)
+    rel_1, _, _, _ = agreement(obj["mean"], obj["stderr"], one.radiance_indirect[i], one.radiance_stderr[i])
     print(f"\nobject, {len(i)} vertices, {rest['passes']} page passes, {PY_PATHS} twin paths: mean relative "
           f"difference {rel:+.4f} +- {rel_se:.4f}, z mean {z_mean:+.3f} std {z_std:.3f}; "
-          f"against the twin without its cache {rel_d:+.4f}, z mean {z_d:+.3f}")
+          f"against the twin without its cache {rel_d:+.4f}, z mean {z_d:+.3f}; against K = 1 {rel_1:+.4f}")
     assert len(i) > 200
     assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} (noise {rel_se:.2%})"
     assert abs(z_mean) <= 0.3 and 0.75 <= z_std <= 1.3, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
     assert abs(rel_d) > 4 * rel_se + 0.005, "dropping the cache should be seen by this comparison"
+    assert abs(rel_1) > 4 * rel_se + 0.005, "a twin of another K should be seen by this comparison"
     assert not rest_page["errors"], rest_page["errors"]
 
 
