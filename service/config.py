@@ -30,7 +30,8 @@ class ServiceConfig:
     lease_seconds : float
         Task lease; a dead worker's task is redone after at most this long.
     scheduler : str or None
-        Dask scheduler address (not available yet).
+        Where the level sets run: None on local worker processes, ``tcp://HOST:PORT`` on that Dask
+        scheduler's cluster, ``local`` on an embedded one (`service.app.make_runner`).
     web_dir : Path
         The viewer's static files.
     expire_after_s : float

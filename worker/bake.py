@@ -62,9 +62,9 @@ class BakeSettings(BaseModel):
     """Everything a bake depends on besides the volume; the same model for CLI and service."""
 
     model_config = ConfigDict(extra="forbid")
-    # Defaults: the measured speed-accuracy point "uniform24 r64 s16" (docs/accuracy.md): on the
-    # hybrid front of the head (13 %, against 12 % at twice the paths) and 12 % on the fluid,
-    # where 32 grid points (22 %) or 8 paths (17-21 %) fall far behind.
+    # Defaults: the measured speed-accuracy point "uniform24 r64 s16" (docs/speed_accuracy.csv):
+    # the head's held-out hybrid error 4.9 % at 100^3 (4.8 % at twice the paths), the fluid's 7.5 %
+    # at 48^3, where 32 grid points (6.6 %, 8.8 %) or 8 paths (5.8-6.0 %, 9.3 %) fall behind.
     isovalues: IsovalueSettings = Field(default_factory=IsovalueSettings)
     scene: SceneSettings = Field(default_factory=SceneSettings)
     transport: TransportSettings = Field(default_factory=TransportSettings)

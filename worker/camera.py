@@ -1,10 +1,10 @@
 """The viewer's pinhole camera: its default orbit view of a scene, primary rays and projection.
 
-Mirrors web/render.js `OrbitCamera` (40 degree vertical field of view, an orbit about the centre
+Mirrors web/camera.js `OrbitCamera` (40 degree vertical field of view, an orbit about the centre
 of the walls' box starting at the box's open front, azimuth 0, elevation 0.12 rad, at 0.95 times
-the distance that fits the box's bounding sphere) and its `lookAt` / `perspective` pair. All
-positions are world xyz; image coordinates are pixels, x to the right, y down, row 0 at the top,
-pixel (i, j) covering [i, i + 1] x [j, j + 1].
+the distance that fits the box's bounding sphere) and web/math.js's `lookAt` / `perspective`
+pair. All positions are world xyz; image coordinates are pixels, x to the right, y down, row 0 at
+the top, pixel (i, j) covering [i, i + 1] x [j, j + 1].
 
 The page averages `frames` frames per resting view, frame k shifted by a Halton (2, 3) sub-pixel
 jitter (none for frame 0): `frame_offsets` gives the points of each pixel those frames sample.

@@ -23,10 +23,6 @@ _K2_FRACTION = 0.05  # default k2: this fraction of the median non-zero |grad f|
 _SLAB = 32  # cell slabs along z per pass of the gMin table: bounds memory on big volumes
 
 
-class IsovalueError(ValueError):
-    """Settings that cannot give isovalues for this volume (e.g. explicit with no values)."""
-
-
 class IsovalueSettings(BaseModel):
     """How to choose the baked isovalues.
 

@@ -144,13 +144,6 @@ class ZipBundle(Bundle):
         self.zip.close()
 
 
-def open_bundle(source: BinaryIO | Path, name: str, limits: Limits) -> Bundle:
-    """A folder's or a zip archive's bundle (`source` a folder path, a zip path or a zip stream)."""
-    if isinstance(source, (str, os.PathLike)) and Path(source).is_dir():
-        return FolderBundle(Path(source), limits)
-    return ZipBundle(source, name, limits)
-
-
 def is_zip(head: bytes) -> bool:
     """Whether the first bytes are a zip archive's (a local file header or an empty archive)."""
     return head.startswith((b"PK\x03\x04", b"PK\x05\x06"))
