@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from illumgrid.service.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
+from illumgrid.service.config import LEASE_SECONDS  # noqa: E402
 from illumgrid.service.demos import make_demo  # noqa: E402
 from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
 from illumgrid.worker.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
@@ -259,7 +260,7 @@ def main() -> None:
 
     rows = []
     (cache / "service").mkdir(parents=True, exist_ok=True)
-    service = start_server(cache / "service", workers=2, max_upload_bytes=4 << 30, lease_seconds=15.0, log=False)
+    service = start_server(cache / "service", workers=2, max_upload_bytes=4 << 30, lease_seconds=LEASE_SECONDS, log=False)
     url = service.url
     try:
         with sync_playwright() as p:

@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from illumgrid.service.client import connect, wait_for  # noqa: E402
+from illumgrid.service.config import LEASE_SECONDS  # noqa: E402
 from illumgrid.service.store import Store, new_job_id  # noqa: E402
 from illumgrid.service.testing import RunningServer, free_port, start_server  # noqa: E402
 
@@ -65,7 +66,7 @@ def load() -> str:
 def start(data_dir: Path, workers: int, scheduler: str | None = None) -> RunningServer:
     """`serve(...)` in a subprocess on a free port, uploads up to 4 GiB, once healthy."""
     return start_server(data_dir, workers=workers, scheduler=scheduler, max_upload_bytes=4 << 30,
-                        lease_seconds=15.0, log=False)
+                        lease_seconds=LEASE_SECONDS, log=False)
 
 
 def start_dask(workers: int, tmp: Path, worker_args: tuple[str, ...] = ()) -> tuple[str, list[subprocess.Popen]]:

@@ -24,7 +24,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 
 from illumgrid.service.auth import BearerTokenGuard
-from illumgrid.service.config import DEFAULT_MAX_UPLOAD_BYTES, ServiceConfig
+from illumgrid.service.config import DB_BUSY_TIMEOUT_S, DEFAULT_MAX_UPLOAD_BYTES, LEASE_SECONDS, ServiceConfig
 from illumgrid.service.errors import add_error_handlers
 from illumgrid.service.guards import header_guarded_protocol
 from illumgrid.service.jobs import sweep
@@ -37,7 +37,7 @@ _log = logging.getLogger("illumgrid.service")
 
 
 def make_runner(data_dir: str | os.PathLike, *, workers: int = 2, scheduler: str | None = None,
-                lease_seconds: float = 15.0, busy_timeout_s: float = 30.0) -> Runner:
+                lease_seconds: float = LEASE_SECONDS, busy_timeout_s: float = DB_BUSY_TIMEOUT_S) -> Runner:
     """The runner for `serve`: local worker processes, or a Dask cluster.
 
     Parameters
@@ -108,7 +108,7 @@ def create_app(config: ServiceConfig, runner=None) -> FastAPI:
 
 def serve(host: str = "127.0.0.1", port: int = 8000, data_dir: str | os.PathLike = "data",
           workers: int = 2, token: str | None = None, scheduler: str | None = None, *,
-          max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, lease_seconds: float = 15.0,
+          max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, lease_seconds: float = LEASE_SECONDS,
           log_level: str = "info", **options) -> None:
     """Run the service under uvicorn until interrupted (the token defaults to $ILLUMGRID_TOKEN).
 

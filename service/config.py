@@ -9,6 +9,9 @@ from illumgrid.service.volumes.checks import DEFAULT_MAX_VOXELS
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3
 DEFAULT_EXPIRE_AFTER_S = 7 * 86400.0
+# Defined once here; the store, the runners and the worker command read them.
+LEASE_SECONDS = 15.0  # a task's lease: a dead worker's task is claimed again at most this long after
+DB_BUSY_TIMEOUT_S = 5.0  # a database write waits this long for a lock held elsewhere, then fails
 
 
 @dataclass(frozen=True)
@@ -57,7 +60,7 @@ class ServiceConfig:
     token: str | None = None
     max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES
     max_voxels: int = DEFAULT_MAX_VOXELS
-    lease_seconds: float = 15.0
+    lease_seconds: float = LEASE_SECONDS
     scheduler: str | None = None
     web_dir: Path = field(default_factory=lambda: _REPO_ROOT / "web")
     expire_after_s: float = DEFAULT_EXPIRE_AFTER_S
@@ -65,5 +68,5 @@ class ServiceConfig:
     upload_idle_timeout_s: float = 30.0
     upload_timeout_s: float = 3600.0
     header_timeout_s: float = 10.0
-    db_busy_timeout_s: float = 5.0
+    db_busy_timeout_s: float = DB_BUSY_TIMEOUT_S
     disk_usage_ttl_s: float = 30.0

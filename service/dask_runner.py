@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Callable
 from urllib.parse import urlsplit
 
+from illumgrid.service.config import LEASE_SECONDS
 from illumgrid.service.records import ASSEMBLE, Claim, JobFiles
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import (
@@ -275,7 +276,7 @@ class DaskRunner:
     """
 
     def __init__(self, data_dir: str | os.PathLike, scheduler: str, *, workers: int = 2,
-                 lease_seconds: float = 15.0, poll_seconds: float = 0.1, prefetch: int = 1):
+                 lease_seconds: float = LEASE_SECONDS, poll_seconds: float = 0.1, prefetch: int = 1):
         check_scheduler_address(scheduler)
         if scheduler == LOCAL_CLUSTER and workers < 1:
             raise RunnerError(f"an embedded Dask cluster wants workers >= 1, got {workers}")

@@ -29,6 +29,7 @@ import time
 import traceback
 from pathlib import Path
 
+from illumgrid.service.config import DB_BUSY_TIMEOUT_S, LEASE_SECONDS
 from illumgrid.service.records import Claim, StoreError
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import RunnerError, compute_task, load_job, release_dead_holders, worker_name
@@ -65,8 +66,8 @@ class LocalRunner:
         database before it fails (and is tried again later).
     """
 
-    def __init__(self, data_dir: str | os.PathLike, *, workers: int = 2, lease_seconds: float = 15.0,
-                 poll_seconds: float = 0.1, busy_timeout_s: float = 30.0):
+    def __init__(self, data_dir: str | os.PathLike, *, workers: int = 2, lease_seconds: float = LEASE_SECONDS,
+                 poll_seconds: float = 0.1, busy_timeout_s: float = DB_BUSY_TIMEOUT_S):
         if workers < 0:
             raise RunnerError(f"workers must be >= 0, got {workers}")
         self.data_dir = Path(data_dir)
@@ -268,8 +269,8 @@ def _watch_parent(parent: int) -> None:
         time.sleep(0.5)
 
 
-def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                poll_seconds: float = 0.1, busy_timeout_s: float = 30.0,
+def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = LEASE_SECONDS,
+                poll_seconds: float = 0.1, busy_timeout_s: float = DB_BUSY_TIMEOUT_S,
                 stop: threading.Event | None = None) -> None:
     """Claim and run tasks until `stop` is set (forever in a worker process).
 
@@ -310,9 +311,9 @@ def worker_loop(data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description="an illumgrid worker process")
     ap.add_argument("--data-dir", required=True)
-    ap.add_argument("--lease", type=float, default=15.0)
+    ap.add_argument("--lease", type=float, default=LEASE_SECONDS)
     ap.add_argument("--poll", type=float, default=0.1)
-    ap.add_argument("--busy-timeout", type=float, default=30.0)
+    ap.add_argument("--busy-timeout", type=float, default=DB_BUSY_TIMEOUT_S)
     ap.add_argument("--parent", type=int, help="exit when this process is no longer our parent")
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))

@@ -44,6 +44,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from illumgrid.service.claims import TaskQueue
+from illumgrid.service.config import DB_BUSY_TIMEOUT_S, LEASE_SECONDS
 from illumgrid.service.models import ACTIVE_STATES, JobState
 from illumgrid.service.records import (ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest,
                                        preview_of, preview_task)
@@ -91,8 +92,8 @@ class Store(TaskQueue):
         Size of the reserve file given up for the database when the disk is nearly full.
     """
 
-    def __init__(self, data_dir: str | os.PathLike, *, lease_seconds: float = 15.0,
-                 max_attempts: int = 3, busy_timeout_s: float = 30.0, reserve_bytes: int = 1 << 20):
+    def __init__(self, data_dir: str | os.PathLike, *, lease_seconds: float = LEASE_SECONDS,
+                 max_attempts: int = 3, busy_timeout_s: float = DB_BUSY_TIMEOUT_S, reserve_bytes: int = 1 << 20):
         self.data_dir = Path(data_dir)
         self.lease_seconds = float(lease_seconds)
         self.max_attempts = int(max_attempts)
