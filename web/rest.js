@@ -87,6 +87,9 @@ export class RestEstimate {
     this.wallColours = null;   // the walls' cache: their baked indirect colours per vertex
     this.targets = null;
     this.bvh = null;
+    this.built = null;         // the BVH's flattened textures once built (bvh-worker.js)
+    this.buildId = 0;          // the build the estimate waits for (later ones supersede it)
+    this.building = false;
     this.passes = 0;           // whole passes in the targets
     this.row = 0;              // the next band's first row of the pass under way
     this.rowsPerFrame = 4;
@@ -142,6 +145,9 @@ export class RestEstimate {
     if (this.bvh) for (const t of this.bvh.textures) gl.deleteTexture(t);
     this.targets = null;
     this.bvh = null;
+    this.built = null;
+    this.building = false;
+    this.buildId++;
     this.passes = 0;
     this.row = 0;
     this.shownPasses = 0;
@@ -162,20 +168,47 @@ export class RestEstimate {
     return { buffer: this.targets.pack, scale: 1 / this.shownPasses, objectStarts: this.targets.objectStarts };
   }
 
-  // Textures of the starts, the BVH, the walls' cache and the two pairs of estimate targets.
-  #prepare(indirect) {
-    const gl = this.gl;
-    let { positions, normals, indices } = this.mesh;
+  // Build the mesh's BVH in a worker (here where none starts); work() goes on once it is in.
+  #build() {
     if (this.mesh.readList) {
       // A triangle list made on the GPU: every corner is a start, as it is a vertex when drawn.
-      ({ positions, normals } = this.mesh.readList());
-      indices = new Uint32Array(positions.length / 3);
+      const { positions, normals } = this.mesh.readList();
+      const indices = new Uint32Array(positions.length / 3);
       for (let i = 0; i < indices.length; i++) indices[i] = i;
       this.mesh = { positions, normals, indices };
     }
-    const t0 = performance.now();
-    const flat = flattenBvh(positions, normals, indices);
-    this.bvhMs = performance.now() - t0;
+    const { positions, normals, indices } = this.mesh;
+    const id = this.buildId;
+    this.building = true;
+    if (this.builder === undefined) {
+      try {
+        this.builder = new Worker(new URL('./bvh-worker.js', import.meta.url), { type: 'module' });
+        this.builder.onmessage = (e) => this.#built(e.data);
+        this.builder.onerror = (e) => { e.preventDefault?.(); this.builder = null; this.building = false; };
+      } catch {
+        this.builder = null;
+      }
+    }
+    if (!this.builder) {
+      const t0 = performance.now();
+      this.#built({ id, flat: flattenBvh(positions, normals, indices), ms: performance.now() - t0 });
+      return;
+    }
+    this.builder.postMessage({ id, positions: positions.slice(), normals: normals.slice(), indices: indices.slice() });
+  }
+
+  #built({ id, flat, ms }) {
+    if (id !== this.buildId) return;  // a mesh since replaced
+    this.built = flat;
+    this.bvhMs = ms;
+    this.building = false;
+  }
+
+  // Textures of the starts, the BVH, the walls' cache and the two pairs of estimate targets.
+  #prepare(indirect) {
+    const gl = this.gl;
+    const { positions, normals } = this.mesh;
+    const flat = this.built;
     const tex = (part) => floatTexture(gl, TEXTURE_WIDTH, part.height, part.data);
     this.bvh = { flat, textures: [tex(flat.nodes), tex(flat.corners), tex(flat.normals)] };
 
@@ -229,7 +262,13 @@ export class RestEstimate {
   work(indirect, maxPasses) {
     if (!this.ready() || this.passes >= maxPasses) return false;
     const gl = this.gl;
-    if (!this.targets) this.#prepare(indirect);
+    if (!this.targets) {
+      if (!this.built) {
+        if (!this.building) this.#build();
+        if (!this.built) return false;
+      }
+      this.#prepare(indirect);
+    }
     const t = this.targets;
     const rows = Math.min(this.rowsPerFrame, t.H - this.row);
     const t0 = performance.now();
