@@ -299,6 +299,39 @@ def cmd_publish(args) -> int:
     return 0
 
 
+def cmd_movie(args) -> int:
+    import tempfile
+
+    from tqdm import tqdm
+
+    from illumgrid.service.movie import CODECS, WAITS, frame_views, parse_size, parse_sweep, render_movie, serve_folder
+    from illumgrid.service.publish import publish
+    from illumgrid.webserver import web_dir
+
+    out = Path(args.output)
+    if out.suffix.lower() not in CODECS:
+        raise CliError(f"{out.name}: movies are written as .mp4 (H.264) or .webm (VP9)")
+    if not (args.fps > 0 and args.seconds > 0):
+        raise CliError(f"--fps and --seconds must be positive, got {args.fps} and {args.seconds}")
+    if args.wait not in WAITS:
+        raise CliError(f"--wait is one of {', '.join(WAITS)}")
+    size = parse_size(args.size)
+    view = _view(args)
+    views = frame_views(round(args.fps * args.seconds), parse_sweep(args.sweep) if args.sweep else None,
+                        args.iso, args.orbit, view.camera.azimuth_deg if view.camera else 0.0)
+    with tempfile.TemporaryDirectory(prefix="illumgrid-movie-") as tmp:
+        folder = Path(tmp)
+        grid, volume_gz, headers = _bake_files(args, folder)
+        publish(folder, grid, volume_gz, headers, web_dir(), view=view)
+        # The page's own options: ?frames=N light sets a view at rest averages, ?paths=N at-rest paths.
+        query = "&".join(f"{k}={v}" for k, v in (("frames", args.light_sets), ("paths", args.paths)) if v)
+        query = f"?{query}" if query else ""
+        with serve_folder(folder) as url, tqdm(total=len(views), desc="drawing", unit="frame", file=sys.stderr) as bar:
+            n = render_movie(url + query, views, out, args.fps, size, args.wait, progress=lambda k: bar.update(k - bar.n))
+    print(f"wrote {out}: {n} frames, {size[0]}x{size[1]}, {args.fps:g} fps, {out.stat().st_size / 1e6:.2f} MB")
+    return 0
+
+
 def cmd_serve(args) -> int:
     from illumgrid.service.app import serve
 
@@ -417,6 +450,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--caption", help="shown under the title")
     p.set_defaults(func=cmd_publish)
 
+    p = sub.add_parser("movie", help="a movie of an isovalue sweep or a camera orbit, drawn by the viewer's page "
+                       "in headless Chromium (.mp4 H.264 or .webm VP9)")
+    _add_bake_source_args(p)
+    p.add_argument("-o", "--output", required=True, help="movie to write: .mp4 or .webm")
+    p.add_argument("--sweep", help="LO:HI, the isovalue from the first frame to the last")
+    p.add_argument("--orbit", type=float, help="degrees the camera turns about the up axis over the movie")
+    p.add_argument("--seconds", type=float, default=4.0, help="length (default 4)")
+    p.add_argument("--fps", type=int, default=24, help="frames per second (default 24)")
+    p.add_argument("--size", default="640x480", help="WIDTHxHEIGHT in pixels, even (default 640x480)")
+    p.add_argument("--wait", default="converged", help="each frame waits for: drawn (its first drawing), settled "
+                   "(one whole light set) or converged (default: the view at rest, every light set averaged)")
+    p.add_argument("--light-sets", type=_positive_int, help="light sets a converged frame averages (the page's "
+                   "?frames=N, default 32: 512 points on the light)")
+    p.add_argument("--paths", type=_positive_int, help="at-rest paths per vertex the page traces (its ?paths=N)")
+    p.add_argument("--iso", type=float, help="the isovalue without --sweep")
+    p.add_argument("--mode", choices=["hybrid", "grid", "local"], help="the lighting (default hybrid)")
+    p.add_argument("--camera", help="the first camera: AZIMUTH,ELEVATION[,ZOOM] as for publish")
+    p.set_defaults(func=cmd_movie)
+
     p = sub.add_parser("settings", help="print the default bake settings as JSON")
     p.set_defaults(func=cmd_settings)
 
@@ -469,11 +521,12 @@ def main(argv: list[str] | None = None) -> int:
     from illumgrid.service.volumes import VolumeError
     from illumgrid.service.tasks import RunnerError
     from illumgrid.worker.bake import BakeError
+    from illumgrid.service.movie import MovieError
     from illumgrid.service.publish import PublishError
 
     try:
         return args.func(args)
-    except (CliError, VolumeError, BakeError, RunnerError, PublishError) as e:
+    except (CliError, VolumeError, BakeError, RunnerError, PublishError, MovieError) as e:
         print(f"illumgrid {args.command}: {e}", file=sys.stderr)
         return 2
     except ValidationError as e:

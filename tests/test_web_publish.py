@@ -7,46 +7,22 @@ import json
 import math
 import subprocess
 import sys
-import time
-from contextlib import contextmanager
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import free_port
-from tests.support import bake_tiny_job, canvas_pixels, open_page, sphere_values
+from tests.support import bake_tiny_job, canvas_pixels, open_page, sphere_values, static_server
 
 pytestmark = pytest.mark.browser
 # The first one the published page is asked for (--mode); each compared after it switches.
-MODES = ("hybrid",)
+MODES = ("grid", "hybrid")
+VIEWPORT, LIGHT_SETS = (400, 300), 8  # a small view, converged over 8 light sets
 
 
 def cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
                           timeout=300)
-
-
-@contextmanager
-def static_server(folder: Path):
-    """`python -m http.server` serving `folder` on a loopback port; yields its URL."""
-    port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1",
-                             "--directory", str(folder)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        url = f"http://127.0.0.1:{port}"
-        for _ in range(100):
-            try:
-                httpx.get(url + "/manifest.json", timeout=1.0)
-                break
-            except httpx.HTTPError:
-                assert proc.poll() is None, "http.server exited"
-                time.sleep(0.1)
-        yield url
-    finally:
-        proc.terminate()
-        proc.wait(10)
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +93,7 @@ def test_published_folder_shows_the_frame_of_the_services_viewer(baked, browser,
             "--mode", MODES[0], "--camera", f"{az},{el}", "--title", "A sphere", "--caption", "distance to the centre")
     assert r.returncode == 0, r.stderr
     with static_server(site) as url:
-        page, errors = open_page(browser, url + "/", viewport=(480, 360))
+        page, errors = open_page(browser, f"{url}/?frames={LIGHT_SETS}", viewport=VIEWPORT)
         page.wait_for_selector("body[data-ready='1']", timeout=90_000)
         published = converged_frames(page, MODES)
         page.evaluate("() => window.illumgrid.setMode(%r)" % MODES[0])
@@ -126,7 +102,7 @@ def test_published_folder_shows_the_frame_of_the_services_viewer(baked, browser,
         assert page.title() == "A sphere" and page.locator("#caption").inner_text() == "distance to the centre"
         assert not errors, f"console errors on the published page: {errors}"
         page.close()
-    page, errors = open_page(browser, f"{s.url}/view/{job_id}", viewport=(480, 360))
+    page, errors = open_page(browser, f"{s.url}/view/{job_id}?frames={LIGHT_SETS}", viewport=VIEWPORT)
     page.wait_for_selector("body[data-ready='1']", timeout=90_000)
     page.evaluate(f"""async () => {{
         await window.illumgrid.setCamera({{azimuth: {math.radians(az)}, elevation: {math.radians(el)}}});

@@ -17,11 +17,14 @@ export function screenshotName({ isovalue, mode, job = null }) {
 export function saveScreenshot(canvas, view) {
   const fields = { isovalue: String(view.isovalue), mode: view.mode, ...(view.job ? { job: view.job } : {}),
     Software: 'illumgrid viewer' };
-  canvas.toBlob(async (blob) => {
-    const a = document.createElement('a');
-    a.href = URL.createObjectURL(await withTextChunks(blob, fields));
-    a.download = screenshotName(view);
-    a.click();
-    setTimeout(() => URL.revokeObjectURL(a.href), 1000);
-  }, 'image/png');
+  canvas.toBlob(async (blob) => download(await withTextChunks(blob, fields), screenshotName(view)), 'image/png');
+}
+
+/** Save `blob` as the file `name` (the browser's download). */
+export function download(blob, name) {
+  const a = document.createElement('a');
+  a.href = URL.createObjectURL(blob);
+  a.download = name;
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(a.href), 1000);
 }

@@ -10,6 +10,7 @@ import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
 import { readFrame } from './frame.js';
 import { embedding } from './embed.js';
 import { saveScreenshot } from './screenshot.js';
+import { bindRecord } from './record.js';
 import { CoarseLevel, REST_MS, fitToGpu, textureLimits } from './detail.js';
 
 const canvas = document.getElementById('view');
@@ -333,6 +334,7 @@ function start(data, embed = null, running = null, view = null) {
     },
   });
   bindOrbit(canvas, camera, requestDraw);
+  bindRecord(canvas, document.getElementById('record'), () => `illumgrid-${jobIdFromLocation() ?? 'view'}-${renderer.settings.mode}.webm`);
   if (view?.mode) { controls.setMode(view.mode); renderer.settings.mode = view.mode; }
   if (view?.camera) {
     const { azimuth_deg: az = 0, elevation_deg: el, zoom = 1 } = view.camera;
