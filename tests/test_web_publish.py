@@ -118,3 +118,26 @@ def test_published_folder_shows_the_frame_of_the_services_viewer(baked, browser,
         assert a.std() > 5, f"{mode}: the frame shows something (std {a.std():.1f})"
         assert diff.mean() < 0.5 and np.percentile(diff, 99.9) <= 3, (
             f"{mode}: the published frame differs from /view's: mean {diff.mean():.2f}, max {diff.max()} of 255")
+
+
+def test_published_folder_opens_in_firefox(baked, tmp_path):
+    from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
+
+    if FIREFOX is None or XVFB is None:
+        pytest.skip("firefox-esr and Xvfb are not installed (bin/setup installs them as root)")
+    _, _, tmp = baked
+    site = tmp_path / "site"
+    r = cli("publish", str(tmp / "grid.exr"), str(tmp / "sphere.npy"), "-o", str(site), "--iso", "6.5",
+            "--title", "A sphere")
+    assert r.returncode == 0, r.stderr
+    with static_server(site) as url, virtual_display() as display, \
+            Firefox(tmp_path / "profile", display=display) as ff:
+        ff.set_viewport(*VIEWPORT)
+        ff.navigate(f"{url}/?frames=4")
+        ff.wait_for("document.body.dataset.ready === '1' || document.body.dataset.state === 'error'", timeout=90)
+        status = ff.evaluate("document.getElementById('status').innerText")
+        assert ff.evaluate("document.body.dataset.ready") == "1", f"the published page failed in Firefox: {status!r}"
+        state = ff.evaluate("window.illumgrid.state()")
+        assert state["isovalue"] == 6.5 and state["triangles"] > 0, state
+        assert ff.evaluate("document.title") == "A sphere"
+        assert not ff.errors(), f"Firefox's console errors: {ff.errors()}"
