@@ -102,6 +102,7 @@ def test_dropped_npy_shows_upload_then_job_progress_and_opens_the_viewer(served,
     assert last_upload < names.index(next(n for n in names if n in ("queued", "running"))), phases
     assert names[-1] == "done", phases
     assert "ball.npy" in cells[0] and cells[1] == "done" and "20×20×20" in cells[3], cells
+    assert "left" not in cells[2] and "baked in" in cells[2], f"a finished job has no time left: {cells[2]!r}"
     assert links == {"viewer": f"/view/{job_id}", "grid": f"/jobs/{job_id}/grid.exr",
                      "volume": f"/jobs/{job_id}/volume"}, links
     with served.client() as c:

@@ -51,7 +51,8 @@ export function describeJob(job) {
   const progress = job.progress;
   const pct = `${Math.round(progress.fraction * 100)} %`;
   const count = progress.levels_total ? `${progress.levels_done} / ${progress.levels_total} level sets` : '';
-  const eta = progress.eta_seconds != null ? timeLeft(progress.eta_seconds) : '';
+  // The API's estimate as it gives it: none where it has none, and nothing left once it is 0 (done).
+  const eta = progress.eta_seconds > 0 ? timeLeft(progress.eta_seconds) : '';
   return { fraction: progress.fraction, detail: [pct, count, eta].filter(Boolean).join(' · ') };
 }
 
