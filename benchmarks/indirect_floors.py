@@ -23,6 +23,10 @@ the reference itself, so that what is left is the indirect model's own error. Ca
   rest. The rest is fitted and looked up as the shipped cubes (or the own level's samples), the
   near field traced exactly at the held-out vertex: the floor of any model that computes the
   near field live where the surface is (the page would have to trace it);
+- ``at rest``: the viewer at rest (`worker.rest`): K bounces traced from the held-out vertex
+  with the direct light at every hit, then the shipped bake read as a cache where the path ends,
+  after N paths per vertex; the estimator's own noise counts as error here (it is what the page
+  shows after N paths), and the walls the same;
 - walls: the baked colour vectors raw and smoothed (`worker.scene.smooth_walls`), and the floor
   of the wall mesh itself (the held-out isovalue's walls traced with 2048 paths per vertex).
 
@@ -45,7 +49,9 @@ from illumgrid.service.demos import make_demo
 from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, luminance, reference_level_set,
                                        reference_walls, shading_error)
 from illumgrid.worker.bake import (BakeSettings, assemble, extraction_volume, illuminate_all, level_cubes,
-                                   plan_bake)
+                                   plan_bake, write_bake)
+from illumgrid.worker.gridfile import read_grid
+from illumgrid.worker.rest import walls_at_rest, shade_at_rest
 from illumgrid.worker.grid import grid_spec_for
 from illumgrid.worker.levelcubes import LevelCubes, bracket_levels, sample_level_cubes, splat_level_cubes
 from illumgrid.worker.levelset import extract_level_set, representative_points
@@ -58,7 +64,8 @@ ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "build" / "accuracy"
 # --families keys and the CSV family names each one writes
 FAMILY_NAMES = {"cubes": ("cubes",), "knn": ("surface kNN",), "dense": ("dense",),
-                "own": ("own level", "AO-modulated"), "near": ("near field",), "walls": ("walls",)}
+                "own": ("own level", "AO-modulated"), "near": ("near field",), "walls": ("walls",),
+                "rest": ("at rest", "walls at rest")}
 
 
 class Field:
@@ -154,7 +161,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=1024)
     ap.add_argument("--quick", action="store_true", help="skip the dense and 256-path oracles")
     ap.add_argument("--families", default="all",
-                    help="comma-separated: cubes,knn,dense,own,near,walls (default all)")
+                    help="comma-separated: cubes,knn,dense,own,near,walls,rest (default all)")
+    ap.add_argument("--bounces", default="1,2,3,4", help="rest: the K values")
+    ap.add_argument("--paths", default="16,64,256,1024", help="rest: paths per vertex")
     ap.add_argument("--out", default=str(ROOT / "docs" / "indirect_floors.csv"))
     args = ap.parse_args()
     families = set(FAMILY_NAMES) if args.families == "all" else set(args.families.split(","))
@@ -284,6 +293,29 @@ def main() -> None:
                        error(refs, lambda r: knn_lookup(look[r.isovalue].points, look[r.isovalue].normals,
                                                         rest[r.isovalue], r.points, r.normals, k=16, h=cell)
                              + target[r.isovalue]))
+    if "rest" in families:  # the viewer at rest: K bounces traced, then the bake as the cache
+        baked_file = CACHE / f"{args.demo}_{args.size}_{volume.content_hash()[:12]}_default.exr"
+        if not baked_file.exists():
+            baked_file.parent.mkdir(parents=True, exist_ok=True)
+            write_bake(baked_file, volume, plan, assemble(volume, plan, results))
+        gf = read_grid(baked_file)
+        wall_refs = [reference_walls(volume, plan.scene, r.isovalue, points=512, cache_dir=CACHE / "references")
+                     for r in refs]
+        for K in map(int, args.bounces.split(",")):
+            for N in map(int, args.paths.split(",")):
+                rng = np.random.default_rng(K * 7919 + N)
+                rest = {r.isovalue: shade_at_rest(gf, volume, r.isovalue, paths=N, bounces=K, rng=rng,
+                                                  vertex_index=r.vertex_index, direct_samples=1).radiance_indirect
+                        for r in refs}
+                report("at rest", f"{K} bounces, then the cache, {N} paths", error(refs, lambda r: rest[r.isovalue]))
+                e = []
+                for w in wall_refs:
+                    ind, _ = walls_at_rest(gf, volume, w.isovalue, paths=N, bounces=K, rng=rng, points=w.points,
+                                           normals=w.normals, wall=np.asarray(w.meta["wall"]))
+                    e.append(shading_error(ind + w.direct, w).rms)
+                report("walls at rest", f"{K} bounces, then the cache, {N} paths",
+                       (float(np.sqrt(np.mean(np.square(e)))), e))
+
     if "walls" in families:
         # the walls
         wall_refs = [reference_walls(volume, plan.scene, r.isovalue, points=512, cache_dir=CACHE / "references")

@@ -189,21 +189,30 @@ def cmd_render_levelset(args) -> int:
 
 def cmd_shade(args) -> int:
     from illumgrid.worker.gridfile import GridFileError, read_grid
+    from illumgrid.worker.rest import shade_at_rest
     from illumgrid.worker.shade import ShadeError, shade_level_set
 
     if not Path(args.grid).exists():
         raise CliError(f"no such grid file: {args.grid}")
     volume = _load_volume(args)
+    rng = np.random.default_rng(args.seed or 0)
+    if args.paths < 1 or args.bounces < 1:
+        raise CliError(f"--paths and --bounces must be at least 1, got {args.paths} and {args.bounces}")
     try:
-        r = shade_level_set(read_grid(args.grid), volume, args.iso, args.mode,
-                            direct_samples=args.direct_samples, rng=np.random.default_rng(args.seed or 0),
-                            indirect=args.indirect)
+        if args.mode == "converged":
+            r = shade_at_rest(read_grid(args.grid), volume, args.iso, paths=args.paths, bounces=args.bounces,
+                              rng=rng, direct_samples=args.direct_samples)
+        else:
+            r = shade_level_set(read_grid(args.grid), volume, args.iso, args.mode,
+                                direct_samples=args.direct_samples, rng=rng, indirect=args.indirect)
     except (GridFileError, ShadeError) as e:
         raise CliError(str(e)) from None
     if r is None:
         raise CliError(f"the level set at isovalue {args.iso} is empty")
     np.savez(args.output, **r.arrays())
-    print(f"wrote {args.output}: {len(r.vertices)} vertices shaded in {args.mode} mode")
+    rel = float(np.mean(r.radiance_stderr) / max(np.mean(r.radiance), 1e-12))
+    print(f"wrote {args.output}: {len(r.vertices)} vertices shaded in {args.mode} mode, "
+          f"mean relative standard error {100 * rel:.2f} %")
     return 0
 
 
@@ -418,8 +427,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("grid", help="grid file (.exr) from a bake")
     _add_volume_args(p)
     p.add_argument("--iso", type=float, required=True, help="isovalue (need not be a baked one)")
-    p.add_argument("--mode", choices=["grid", "hybrid"], default="hybrid",
-                   help="grid: the grid's total; hybrid: indirect light plus traced direct light")
+    p.add_argument("--mode", choices=["grid", "hybrid", "converged"], default="hybrid",
+                   help="grid: the grid's total; hybrid: indirect light plus traced direct light; "
+                        "converged: what the viewer shows at rest after --paths paths per vertex")
+    p.add_argument("--paths", type=int, default=256, help="converged: paths per vertex (the page's passes)")
+    p.add_argument("--bounces", type=int, default=3,
+                   help="converged: bounces traced before a path reads the bake (the page's K)")
     p.add_argument("--indirect", choices=["auto", "grid", "levels"], default="auto",
                    help="hybrid: indirect light from the per-level cubes (auto: when the file has them) "
                         "or from the grid")
