@@ -7,6 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, Field
 
 from illumgrid.service.volumes.arrays import RAW_DTYPES
+from illumgrid.worker.bake import BakeSettings
 
 
 class JobState(str, Enum):
@@ -118,7 +119,7 @@ class Job(BaseModel):
     state: JobState
     progress: JobProgress
     timings: JobTimings
-    settings: dict = Field(description="the BakeSettings of the job, all fields")
+    settings: BakeSettings = Field(description="the job's bake settings, every field")
     isovalues: list[float]
     plan_hash: str
     volume: VolumeInfo

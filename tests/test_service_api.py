@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from illumgrid.worker.bake import BakeSettings
 from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 GOOD = npy_bytes(sphere_values(16))
@@ -107,7 +108,19 @@ def test_openapi_describes_the_routes(shared_server):
                  "/jobs/{job_id}/volume", "/healthz", "/stats", "/view/{job_id}"]:
         assert path in spec["paths"], path
     assert "multipart/form-data" in spec["paths"]["/jobs"]["post"]["requestBody"]["content"]
-    assert "Job" in spec["components"]["schemas"]
+    schemas = spec["components"]["schemas"]
+    assert "Job" in schemas
+    # A job's settings are the BakeSettings model, every field of it in the schema.
+    assert schemas["Job"]["properties"]["settings"]["$ref"] == "#/components/schemas/BakeSettings"
+    assert set(schemas["BakeSettings"]["properties"]) == set(BakeSettings.model_fields)
+
+
+def test_a_jobs_settings_are_its_bake_settings_every_field(shared_server):
+    with shared_server.client() as c:
+        created = post(c, npy_bytes(sphere_values(12)), settings=json.dumps(TINY_SETTINGS)).json()
+        got = c.get(f"/jobs/{created['id']}").json()["settings"]
+        c.delete(f"/jobs/{created['id']}")
+    assert got == BakeSettings.model_validate(TINY_SETTINGS).model_dump(mode="json"), got
 
 
 def test_stats_reports_workers_and_queue(shared_server):
