@@ -54,7 +54,8 @@ def test_page_reads_every_scene_field_it_uses_as_the_bake_wrote_it(browser, bake
                   "centre": tuple(np.add(light.corner, np.add(light.u, light.v) / 2))},
         "material": {"albedo": scene.object.albedo, "transmission": scene.object.transmission},
     }
-    assert set(got) == {"up", "depth", "light", "material"}, f"the page's scene has fields {sorted(got)}"
+    assert set(got) == {"up", "depth", "light", "material", "solidSign"}, f"the page's scene has fields {sorted(got)}"
+    assert got["solidSign"] == 1, "the object above the isovalue (scene.solid 'above')"
     assert set(got["light"]) == set(want["light"]), f"the page's light has fields {sorted(got['light'])}"
     for key in ("up", "depth"):
         np.testing.assert_allclose(got[key], want[key], rtol=1e-12, err_msg=f"scene {key}")

@@ -345,6 +345,7 @@ export class Renderer {
       gl.uniform3fv(u.uTrans, m.transmission);
       gl.uniform1f(u.uKs, m.specular);
       gl.uniform1f(u.uShin, m.shininess);
+      gl.uniform1f(u.uSolidSign, this.scene.solidSign);
       return u;
     };
 

@@ -35,6 +35,8 @@ function part(obj, key, path = '') {
  * `Scene.to_json()` (its pydantic model is the schema; no other names, no defaults): `light`
  * {corner, u, v, normal, area, radiance} (world xyz, normal into the box, area in world units^2,
  * Le in W/(sr m^2)), `object` {albedo, transmission}, and the `up` and `forward` unit axes.
+ * `solidSign` is -1 where `settings.solid` is 'below' (the object is f < iso, its normals +grad f),
+ * 1 where it is 'above' or absent (a file baked before the setting).
  *
  * @param {object} json   the parsed scene
  * @throws {SceneError} naming the first field missing or malformed
@@ -48,7 +50,10 @@ export function readScene(json) {
   const edgeV = vec3(light, 'v', 'light.');
   const area = light.area;
   if (typeof area !== 'number' || !(area > 0)) throw new SceneError(`the grid file's scene has no light.area (> 0), got ${JSON.stringify(area)}`);
+  const solid = json.settings?.solid ?? 'above';
+  if (solid !== 'above' && solid !== 'below') throw new SceneError(`the grid file's scene has settings.solid ${JSON.stringify(solid)}, not 'above' or 'below'`);
   return {
+    solidSign: solid === 'below' ? -1 : 1,
     up: vec3(json, 'up', ''),
     depth: vec3(json, 'forward', ''),
     light: {

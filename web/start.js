@@ -85,7 +85,14 @@ function jobRow(body, job) {
   const { detail } = describeJob(job);
   const ran = job.timings.run_seconds;
   const note = ACTIVE.has(job.state) || ran == null ? detail : `${detail} · baked in ${ran.toFixed(1)} s`;
-  cell(row, bar, document.createElement('br'), note).className = 'progress';
+  const progress = cell(row, bar, document.createElement('br'), note);
+  progress.className = 'progress';
+  for (const text of job.warnings ?? []) {
+    const p = document.createElement('p');
+    p.className = 'warning';
+    p.textContent = `Warning: ${text}`;
+    progress.append(p);
+  }
   const [D, H, W] = job.volume.shape_zyx;
   cell(row, `${W}×${H}×${D}`, document.createElement('br'), `${mb(4 * W * H * D)} MB`);
   const links = cell(row, link('viewer', job.links.viewer));
@@ -147,10 +154,27 @@ function setRaw(on) {
   $('raw-options').disabled = !on;
 }
 
+/**
+ * The settings JSON with the scene's choices of the form (`scene.preset`, `scene.solid` of
+ * BakeSettings) where they differ from the defaults; text that is not a JSON object goes as it is
+ * (the server names the problem).
+ */
+function settingsText() {
+  const text = $('settings').value.trim();
+  const chosen = Object.fromEntries(['preset', 'solid'].map((id) => [id, $(id)])
+    .filter(([, el]) => !el.options[el.selectedIndex].defaultSelected).map(([id, el]) => [id, el.value]));
+  if (!Object.keys(chosen).length) return text;
+  let settings;
+  try { settings = text ? JSON.parse(text) : {}; } catch { return text; }
+  if (settings === null || typeof settings !== 'object' || Array.isArray(settings)) return text;
+  settings.scene = { ...(settings.scene ?? {}), ...chosen };
+  return JSON.stringify(settings);
+}
+
 /** The multipart form of `POST /jobs`: settings and the raw layout first, the file last. */
 function uploadForm(file) {
   const form = new FormData();
-  const settings = $('settings').value.trim();
+  const settings = settingsText();
   if (settings) form.append('settings', settings);
   if ($('raw').checked) {
     form.append('format', 'raw');
@@ -201,6 +225,13 @@ async function follow(created) {
   refreshJobs();
   try {
     const job = await waitForJob(created.id, say, FOLLOW_MS);
+    if (job.warnings?.length) {  // say it here: the viewer would only show the unlit object
+      showPhase('done', 'Baked, with a warning.', 1);
+      showMessage(job.warnings.map((w) => `Warning: ${w}`).join('\n'));
+      $('message').append(' ', link('Open the viewer anyway', job.links.viewer));
+      refreshJobs();
+      return;
+    }
     showPhase('done', 'Baked; opening the viewer…', 1);
     window.location.assign(withToken(job.links.viewer));
   } catch (e) {

@@ -350,8 +350,13 @@ _SCENE_DEFAULTS = {"scenePreset": "cornell", "solid": "above"}
 
 
 def _scene_header(scene) -> dict:
-    """The header attributes naming the scene's preset and solid side (its settings' values)."""
-    settings = (json.loads(scene) if isinstance(scene, str) else scene).get("settings") or {}
+    """The header attributes naming the scene's preset and solid side (its settings' values; the
+    defaults for a scene without them, or one that is not JSON, which `read_grid` refuses)."""
+    try:
+        scene = json.loads(scene) if isinstance(scene, str) else scene
+    except json.JSONDecodeError:
+        scene = {}
+    settings = (scene.get("settings") if isinstance(scene, dict) else None) or {}
     return {"scenePreset": str(settings.get("preset", _SCENE_DEFAULTS["scenePreset"])),
             "solid": str(settings.get("solid", _SCENE_DEFAULTS["solid"]))}
 

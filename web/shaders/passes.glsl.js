@@ -46,11 +46,12 @@ uniform vec3 uEye;
 uniform sampler3D uGridTotal;
 uniform vec3 uAlbedo, uTrans;
 uniform float uKs, uShin;
+uniform float uSolidSign;            // -1: the object is below the isovalue, its normals +grad f
 out vec4 outColor;
 void main() {
   vec3 wo = normalize(uEye - vWorld);
-  vec3 n = normalize(vNormal);
-  vec3 nOut = n;                     // the mesh's own side, as the bake's normals
+  vec3 n = normalize(vNormal) * (uKind == 0 ? uSolidSign : 1.0);
+  vec3 nOut = n;                     // out of the object, as the bake's normals
   bool inner = false;                // the surface seen from its inner side (through an opening)
   if (uKind != 0) {
     if (dot(n, wo) < 0.0) discard;   // walls and light are seen from inside the box only

@@ -1,0 +1,91 @@
+"""The object's side and the scene preset in the pages, in headless Chromium: the viewer shades a
+distance field baked with `scene.solid = "below"` as it shades the negated field (and not as the
+unlit inside), and the start page's form sends the preset and the side, and says a bake lit from
+its solid side is so, naming the setting, instead of opening the viewer."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from illumgrid.worker.bake import BakeSettings
+from illumgrid.worker.volume import Volume
+from tests.support import TINY_SETTINGS, done, open_page, serve_bake, sphere_values, wait_until
+
+pytestmark = pytest.mark.browser
+
+ISO = 5.5
+# One level set: the negated field's is traced with the very same random numbers.
+SETTINGS = {"isovalues": {"method": "explicit", "values": [ISO], "min_count": 1}, "transport": {"samples": 128},
+            "grid": {"resolution": 8}, "wall_resolution": 4, "wall_samples": 512, "seed": 1}
+
+
+def hybrid_frame(browser, folder, values, settings: dict, iso: float) -> np.ndarray:
+    """The viewer's converged hybrid frame (linear radiance, (h, w, 3)) of `values` baked with
+    `settings`, at `iso`."""
+    service, _, _ = serve_bake(folder, Volume(values), BakeSettings.model_validate(settings), "ball")
+    with service:
+        page, errors = open_page(browser, f"{service.url}/view/ball?frames=4", viewport=(320, 240))
+        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+        page.evaluate("(c) => window.illumgrid.setIsovalue(c)", iso)
+        page.evaluate("window.illumgrid.setMode('hybrid')")
+        page.evaluate("window.illumgrid.converged()")
+        f = page.evaluate("window.illumgrid.readFrame()")
+        page.close()
+    assert not errors, f"console errors: {errors}"
+    return np.asarray(f["rgb"], np.float64).reshape(f["height"], f["width"], 3)
+
+
+def test_viewer_shades_solid_below_as_the_negated_field(browser, tmp_path):
+    d = sphere_values(16)
+    below = hybrid_frame(browser, tmp_path / "below", d, {**SETTINGS, "scene": {"solid": "below"}}, ISO)
+    negated = hybrid_frame(browser, tmp_path / "negated", -d,
+                           {**SETTINGS, "isovalues": {"method": "explicit", "values": [-ISO], "min_count": 1}}, -ISO)
+    inside = hybrid_frame(browser, tmp_path / "inside", d, SETTINGS, ISO)
+    lum = lambda f: f.mean(axis=2)
+    # Where the ball lit from inside is dark (its lower half, lit by indirect light alone), solid
+    # below must be as bright as the negated field.
+    dark = (lum(inside) < 0.5 * lum(negated)) & (lum(negated) > 0.01)
+    assert dark.sum() > 200, f"the unlit inside should darken the ball's lower half, darkens {dark.sum()} pixels"
+    lit, want = lum(below)[dark].mean(), lum(negated)[dark].mean()
+    print(f"\nthe ball's lower half: solid below {lit:.4g}, the negated field {want:.4g}, "
+          f"lit from inside {lum(inside)[dark].mean():.4g} W/(sr m^2)")
+    # Runs of the page differ by a few per cent there (0.04 % to 7 % seen); unflipped, by 90 %.
+    assert abs(lit - want) < 0.2 * abs(lum(inside)[dark].mean() - want), \
+        f"solid below shows {lit:.4g} where the negated field shows {want:.4g}"
+
+
+def upload(page, path) -> None:
+    page.set_input_files("#file", str(path))
+    page.click("details summary")
+    page.fill("#settings", json.dumps(TINY_SETTINGS))
+
+
+def test_start_page_sends_preset_and_side_and_says_when_a_bake_is_lit_inside(shared_server, browser, tmp_path):
+    np.save(tmp_path / "ball.npy", sphere_values(16))
+    client = shared_server.client()
+    page, _ = open_page(browser, f"{shared_server.url}/", viewport=(1000, 700))
+    page.wait_for_selector("body[data-ready='1']", timeout=15_000)
+    upload(page, tmp_path / "ball.npy")
+    page.select_option("#preset", "studio")
+    page.select_option("#solid", "below")
+    page.click("#submit")
+    page.wait_for_url("**/view/**", timeout=120_000)  # no warning: straight into the viewer
+    job_id = page.url.split("/view/")[1].split("?")[0]
+    job = wait_until(client, job_id, done)
+    assert job["settings"]["scene"]["preset"] == "studio" and job["settings"]["scene"]["solid"] == "below"
+    assert job["settings"]["transport"]["samples"] == TINY_SETTINGS["transport"]["samples"], "the JSON kept"
+    assert job["warnings"] == []
+
+    page.goto(f"{shared_server.url}/")
+    page.wait_for_selector("body[data-ready='1']", timeout=15_000)
+    upload(page, tmp_path / "ball.npy")
+    page.click("#submit")
+    page.wait_for_selector("body[data-phase='done']", timeout=120_000)
+    message = page.text_content("#message")
+    assert "scene.solid = 'below'" in message, f"the page says {message!r}"
+    assert "/view/" not in page.url and page.is_visible("#message a"), "a link to the viewer, not a jump"
+    page.wait_for_function("[...document.querySelectorAll('#jobs .warning')].some((p) => p.textContent.includes('scene.solid'))",
+                           timeout=15_000)
+    page.close()
