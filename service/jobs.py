@@ -16,7 +16,7 @@ from illumgrid.service.models import (ErrorEstimate, JobCreated, JobLinks, JobPr
 from illumgrid.service.records import JobFiles, JobRecord, file_digest
 from illumgrid.service.store import Store, new_job_id
 from illumgrid.service.tasks import write_tolerance
-from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload
+from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload, upload_fields
 from illumgrid.worker.files import write_atomic
 
 _log = logging.getLogger("illumgrid.service")
@@ -29,12 +29,13 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     from illumgrid.worker.rounds import MAX_ROUNDS
 
     t0 = time.perf_counter()
-    settings = parse_settings(up.fields.get("settings"))
-    tolerance = parse_tolerance_fields(up.fields)
+    form = upload_fields(up)
+    settings = parse_settings(form.settings)
+    tolerance = parse_tolerance_fields(form)
     if tolerance is not None and settings.grid.level_resolution == 0:
         raise ApiError(422, "invalid tolerance: a bake to a tolerance needs the per-level cubes its error "
                             "estimate is made from (settings grid.level_resolution > 0)")
-    volume = read_upload(up, config)
+    volume = read_upload(up, form, config)
     t_read = time.perf_counter() - t0
     try:
         plan = plan_bake(volume, settings)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from enum import Enum
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from illumgrid.service.volumes.arrays import RAW_DTYPES
 from illumgrid.worker.bake import BakeSettings
@@ -199,25 +199,37 @@ class Stats(BaseModel):
     expire_after_seconds: float = Field(description="finished jobs are deleted this long after they finished")
 
 
-class UploadForm(BaseModel):
-    """The `POST /jobs` multipart form (its schema; the body is streamed by `service.uploads`)."""
+class UploadFields(BaseModel):
+    """The `POST /jobs` form's fields besides the file, as the route validates them
+    (`service.uploads.upload_fields`; a field it does not know is a 422 naming it)."""
 
-    file: bytes = Field(description="the volume: .npy, .nrrd, .nii, .nii.gz, raw bytes, a .tif / .tiff "
-                        "stack (OME-TIFF, ImageJ), or a .zip of a DICOM series, TIFF slices or an OME-Zarr")
+    model_config = ConfigDict(extra="forbid")
     settings: str = Field("", description="BakeSettings as a JSON string (defaults if absent)")
-    format: str = Field("", description="npy, nrrd, nii, nii.gz, raw, tiff, dicom, omezarr or zip "
-                        "(default: from the file name)")
+    format: str = Field("", description="npy, nrrd, nii, nii.gz, raw, tiff, dicom, omezarr, metaimage or "
+                        "zip (default: from the file name)")
     level: str = Field("", description="OME-Zarr only: the multiscale level, 0 the finest (default: "
                        "the finest within the size limit)")
     shape: str = Field("", description="raw only: sample counts x,y,z")
     dtype: Literal[RAW_DTYPES] = Field(  # type: ignore[valid-type]
         "float32", description="raw only: numpy dtype name (default float32)")
     byte_order: Literal["little", "big"] = Field("little", description="raw only")
-    spacing: str = Field("", description="raw only: spacing x,y,z in world units")
+    spacing: str = Field("", description="spacing x,y,z in world units: a raw volume's samples' (default "
+                         "1,1,1), or in place of the spacing another format's file gives")
+    origin: str = Field("", description="world x,y,z of the first sample: a raw volume's (default 0,0,0), "
+                        "or in place of the origin another format's file gives")
     tolerance: str = Field("", description="bake in rounds until the estimated error meets this: 3% or 0.03 "
                            "(default: one round)")
     budget: str = Field("", description="with tolerance: stop before a round that would overrun this: trace "
                         "seconds (300, 300s, 5min) or rays (2e9rays)")
+
+
+class UploadForm(UploadFields):
+    """The `POST /jobs` multipart form: the volume file and `UploadFields` (the body is streamed
+    to disk by `service.uploads`, the fields validated by the same model)."""
+
+    file: bytes = Field(description="the volume: .npy, .nrrd, .nii, .nii.gz, raw bytes, a .tif / .tiff "
+                        "stack (OME-TIFF, ImageJ), a .mha MetaImage, or a .zip of a DICOM series, TIFF "
+                        "slices or an OME-Zarr")
 
 
 class ErrorBody(BaseModel):

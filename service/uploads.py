@@ -1,9 +1,9 @@
 """Uploads: the `POST /jobs` multipart body streamed to disk within limits, and its form read.
 
-The form is described by `service.models.UploadForm`; `receive_upload` writes the volume file
-part to the data folder in chunks (413 past the size limit, 408 when the client stalls), and
-`read_upload` / `parse_settings` turn it into a validated `Volume` and `BakeSettings` (4xx naming
-the problem).
+The form is the model `service.models.UploadForm`; `receive_upload` writes the volume file part
+to the data folder in chunks (413 past the size limit, 408 when the client stalls),
+`upload_fields` validates the other fields as `UploadFields`, and `read_upload` /
+`parse_settings` turn them into a validated `Volume` and `BakeSettings` (4xx naming the problem).
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError, validation_message
+from illumgrid.service.models import UploadFields
 
 _log = logging.getLogger("illumgrid.service")
 _MAX_FIELD_BYTES = 1 << 20
@@ -179,9 +180,24 @@ def _display_name(name: str) -> str:
     return "".join(c for c in name if c.isprintable())[:200]
 
 
-def _triple(fields: dict[str, str], key: str, kind):
-    text = fields.get(key)
-    if text is None or not text.strip():
+def upload_fields(up: Upload) -> UploadFields:
+    """The form's fields besides the file, validated as `UploadFields`; 422 naming each bad one."""
+    try:
+        return UploadFields.model_validate(up.fields)
+    except ValidationError as e:
+        problems = []
+        for err in e.errors():
+            name = ".".join(map(str, err["loc"]))
+            if err["type"] == "extra_forbidden":
+                problems.append(f"unknown field {name!r} (the form takes file, {', '.join(UploadFields.model_fields)})")
+            else:
+                problems.append(f"field {name!r}: {err['msg']}, got {str(err.get('input'))[:80]!r}")
+        raise ApiError(422, "invalid form: " + "; ".join(problems)) from None
+
+
+def _triple(form: UploadFields, key: str, kind):
+    text = getattr(form, key)
+    if not text.strip():
         return None
     try:
         values = tuple(kind(p) for p in text.replace(" ", ",").split(",") if p)
@@ -192,19 +208,19 @@ def _triple(fields: dict[str, str], key: str, kind):
     return values
 
 
-def _upload_format(up: Upload) -> str | None:
+def _upload_format(form: UploadFields) -> str | None:
     """The format the form names (field `format`), or None to let the file's name decide."""
-    fmt = up.fields.get("format", "").strip().lower().lstrip(".")
+    fmt = form.format.strip().lower().lstrip(".")
     if fmt:
         return {"nii": "nifti", "nii.gz": "nifti"}.get(fmt, fmt)
-    if "shape" in up.fields:
+    if form.shape.strip():
         return "raw"
     return None
 
 
-def _level(up: Upload) -> int | None:
+def _level(form: UploadFields) -> int | None:
     """The OME-Zarr multiscale level the form asks for (field `level`), or None for the default."""
-    text = up.fields.get("level", "").strip()
+    text = form.level.strip()
     if not text:
         return None
     if not (text.isascii() and text.isdigit()):
@@ -212,17 +228,16 @@ def _level(up: Upload) -> int | None:
     return int(text)
 
 
-def _raw_layout(up: Upload, fmt: str | None):
+def _raw_layout(form: UploadFields, filename: str, fmt: str | None):
     """The raw layout from the form's fields (or the file name's `name_NXxNYxNZ_dtype.raw`)."""
     from illumgrid.service.volumes import RawLayout, raw_layout_from_name
 
-    shape = _triple(up.fields, "shape", int)
+    shape = _triple(form, "shape", int)
     if shape is None:
-        return raw_layout_from_name(up.filename) if fmt in (None, "raw") else None
-    return RawLayout(shape_xyz=shape, dtype=up.fields.get("dtype", "float32").strip(),
-                     byte_order=up.fields.get("byte_order", "little").strip().lower(),
-                     spacing=_triple(up.fields, "spacing", float) or (1.0, 1.0, 1.0),
-                     origin=_triple(up.fields, "origin", float) or (0.0, 0.0, 0.0))
+        return raw_layout_from_name(filename) if fmt in (None, "raw") else None
+    return RawLayout(shape_xyz=shape, dtype=form.dtype, byte_order=form.byte_order,
+                     spacing=_triple(form, "spacing", float) or (1.0, 1.0, 1.0),
+                     origin=_triple(form, "origin", float) or (0.0, 0.0, 0.0))
 
 
 def _volume_error_status(e) -> int:
@@ -235,8 +250,10 @@ def _volume_error_status(e) -> int:
     return 422
 
 
-def read_upload(up: Upload, config: ServiceConfig):
-    """Parse and validate the uploaded volume; 4xx naming the problem (415 format, 413 size, 422)."""
+def read_upload(up: Upload, form: UploadFields, config: ServiceConfig):
+    """Parse and validate the uploaded volume as `form` describes it; 4xx naming the problem (415
+    format, 413 size, 422). Spacing and origin fields place a raw volume, and replace the
+    placement another format's file gives."""
     from illumgrid.service.volumes import VolumeError, read_volume
 
     # Read from our own file name with the upload's suffix, so the name never becomes a path.
@@ -244,12 +261,12 @@ def read_upload(up: Upload, config: ServiceConfig):
     path = up.path.with_name(up.path.stem + suffix)
     os.replace(up.path, path)
     up.path = path
-    fmt = _upload_format(up)
-    level = _level(up)
+    fmt = _upload_format(form)
+    level = _level(form)
     try:
-        raw = _raw_layout(up, fmt)
-        spacing = _triple(up.fields, "spacing", float) if raw is None else None
-        origin = _triple(up.fields, "origin", float) if raw is None else None
+        raw = _raw_layout(form, up.filename, fmt)
+        spacing = _triple(form, "spacing", float) if raw is None else None
+        origin = _triple(form, "origin", float) if raw is None else None
         return read_volume(path, fmt=fmt, raw=raw, spacing=spacing, origin=origin, level=level,
                            max_bytes=config.max_upload_bytes, max_voxels=config.max_voxels)
     except VolumeError as e:
@@ -273,12 +290,12 @@ def parse_settings(text: str | None):
         raise ApiError(422, f"invalid settings: {validation_message(e.errors(), 'settings')}") from None
 
 
-def parse_tolerance_fields(fields: dict[str, str]):
+def parse_tolerance_fields(form: UploadFields):
     """The form's `tolerance` ("3%" or "0.03") and `budget` ("300s", "5min", "2e9rays") as
     (tolerance, `worker.rounds.Budget`), or None without a tolerance; 422 naming the field."""
     from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
 
-    tolerance, budget = fields.get("tolerance", "").strip(), fields.get("budget", "").strip()
+    tolerance, budget = form.tolerance.strip(), form.budget.strip()
     if not tolerance:
         if budget:
             raise ApiError(422, "invalid budget: a budget limits a bake to a tolerance; give a tolerance too")

@@ -48,6 +48,10 @@ BAD_UPLOADS = [
     pytest.param(GOOD, "v.npy", {"settings": {"grid": {"colour": 1}}}, 422, ["grid.colour"],
                  id="settings-unknown-field"),
     pytest.param(GOOD, "v.npy", {"settings": "{not json"}, 422, ["settings"], id="settings-not-json"),
+    pytest.param(GOOD, "v.npy", {"priority": "high"}, 422, ["unknown field", "priority"], id="unknown-field"),
+    pytest.param(b"\0" * 2048, "v.raw", {"shape": "8,8,8", "byte_order": "middle"}, 422, ["byte_order", "middle"],
+                 id="raw-bad-byte-order"),
+    pytest.param(GOOD, "v.npy", {"origin": "1,2"}, 422, ["origin"], id="origin-not-3"),
 ]
 
 
@@ -113,6 +117,20 @@ def test_openapi_describes_the_routes(shared_server):
     # A job's settings are the BakeSettings model, every field of it in the schema.
     assert schemas["Job"]["properties"]["settings"]["$ref"] == "#/components/schemas/BakeSettings"
     assert set(schemas["BakeSettings"]["properties"]) == set(BakeSettings.model_fields)
+
+
+@pytest.mark.parametrize("name, content, fields", [
+    ("v.raw", sphere_values(12).astype("<f4").tobytes(), {"shape": "12,12,12", "dtype": "float32"}),
+    ("v.npy", npy_bytes(sphere_values(12)), {}),
+])
+def test_the_forms_spacing_and_origin_place_a_raw_volume_or_replace_a_files_own(shared_server, name, content, fields):
+    with shared_server.client() as c:
+        r = post(c, content, name, spacing="0.5,1,2", origin="-3,4,5.5", settings=json.dumps(TINY_SETTINGS), **fields)
+        assert r.status_code == 202, r.text
+        volume = c.get(f"/jobs/{r.json()['id']}").json()["volume"]
+        c.delete(f"/jobs/{r.json()['id']}")
+    assert volume["spacing"] == [0.5, 1.0, 2.0] and volume["origin"] == [-3.0, 4.0, 5.5], volume
+    assert volume["shape_zyx"] == [12, 12, 12], volume
 
 
 def test_a_jobs_settings_are_its_bake_settings_every_field(shared_server):
