@@ -122,6 +122,18 @@ def encode_volume(npy: Path, folder: Path, asked: str) -> Encoded:
     return result
 
 
+# The headers `volume_headers` sends, as GET /jobs/{id}/volume declares them in its OpenAPI answer.
+VOLUME_HEADERS = {
+    "x-volume-spacing": "the volume's spacing x,y,z, world units",
+    "x-volume-origin": "world x,y,z of its first sample",
+    "x-volume-shape-zyx": "sample counts z,y,x (C order, the .npy's shape)",
+    "x-volume-encoding": "f32, u16 or u8: the samples sent",
+    "x-volume-scale": "u16 / u8 only: value = offset + scale * sample",
+    "x-volume-offset": "u16 / u8 only: value = offset + scale * sample",
+    "x-volume-exact": "u16 / u8 only: 1 where every value is represented exactly, else 0",
+}
+
+
 def volume_headers(shape_zyx, spacing, origin, encoded: Encoded | None = None) -> dict[str, str]:
     """The ``x-volume-*`` headers of ``GET /jobs/{id}/volume``: what the page reads beside the .npy.
 

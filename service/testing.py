@@ -5,6 +5,7 @@ Neither a test nor a benchmark imports the other; both import this module.
 """
 from __future__ import annotations
 
+import io
 import os
 import signal
 import socket
@@ -17,8 +18,10 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import httpx
+import numpy as np
 
 from illumgrid.service.client import ClientError, wait_healthy
+from illumgrid.service.encodings import volume_headers
 from illumgrid.service.jobs import links_of
 from illumgrid.service.models import ErrorBody, Job, JobProgress, JobState, JobTimings, VolumeInfo
 
@@ -156,6 +159,31 @@ def web_file(parts: list[str]) -> Path | None:
     return file if file.is_file() and file.is_relative_to(WEB.resolve()) else None
 
 
+def _served_headers(job: Job, key: str, body: bytes) -> dict[str, str]:
+    """The headers the service sends with a job's `grid.exr` or `volume` (GRID_HEADERS,
+    VOLUME_HEADERS), for these bytes: the volume's shape and encoding from its .npy header."""
+    if key == "grid.exr":
+        version = job.grid_version or job.grid_versions
+        partial = {"x-grid-partial": "1"} if job.state == JobState.running else {}
+        return {"etag": f'"{job.plan_hash}-{version}"', "x-grid-version": str(version), **partial}
+    if key == "volume":
+        buf = io.BytesIO(body)
+        try:
+            major, _ = np.lib.format.read_magic(buf)
+            shape, _, dtype = (np.lib.format.read_array_header_1_0 if major == 1
+                               else np.lib.format.read_array_header_2_0)(buf)
+        except ValueError:  # not an .npy: a test of a broken volume
+            return {}
+        encoded = {"|u1": "u8", "<u2": "u16"}.get(dtype.str)
+        v = job.volume
+        headers = volume_headers(shape, v.spacing, v.origin)
+        if encoded:
+            headers.update({"x-volume-encoding": encoded, "x-volume-scale": "1.0", "x-volume-offset": "0.0",
+                            "x-volume-exact": "1"})
+        return {"etag": f'"{v.content_hash}"', **headers}
+    return {}
+
+
 class _Handler(BaseHTTPRequestHandler):
     service: FakeService
 
@@ -191,7 +219,8 @@ class _Handler(BaseHTTPRequestHandler):
                 return self.send(200, job.job.model_dump_json().encode(), "application/json")
             key = "/".join(parts[2:])
             if key in job.files:
-                return self.send(200, job.files[key], "application/octet-stream", job.headers.get(key))
+                headers = {**_served_headers(job.job, key, job.files[key]), **job.headers.get(key, {})}
+                return self.send(200, job.files[key], "application/octet-stream", headers)
         return self.send(404, ErrorBody(detail="not found").model_dump_json().encode(), "application/json")
 
 

@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from illumgrid.service.models import UploadForm
 from illumgrid.service.store import Store
 from illumgrid.service.testing import start_server
 from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
@@ -148,6 +149,7 @@ def test_bad_file_shows_the_servers_message(served, browser):
     page, _, _, _ = open_start(browser, f"{served.url}/")
     try:
         ready(page)
+        hint = page.inner_text("#formats")
         page.set_input_files("#file", files=[{"name": "broken.npy", "mimeType": "application/octet-stream",
                                               "buffer": data}])
         page.click("#submit")
@@ -158,6 +160,10 @@ def test_bad_file_shows_the_servers_message(served, browser):
         page.close()
     assert expected.json()["detail"] in message and str(expected.status_code) in message, message
     assert phase == "refused"
+    # The drop zone offers what the service's form says it takes, not a list typed into the page.
+    described = UploadForm.model_fields["file"].description
+    assert hint == described.removeprefix("the volume: "), f"the page offers {hint!r}, the API {described!r}"
+    assert all(f in hint for f in ("DICOM", "TIFF", "OME-Zarr", "MetaImage")), hint
 
 
 def test_token_server_works_from_the_page_given_the_token_and_says_so_without(tmp_path_factory, browser):

@@ -128,11 +128,16 @@ async function refreshJobs() {
 
 // ------------------------------------------------------------------------------- the upload
 
-/** The raw layout's choices, from the `POST /jobs` form schema (UploadForm in service/models.py). */
+/**
+ * The formats the server takes and the raw layout's choices, from the `POST /jobs` form schema
+ * (UploadForm in service/models.py): the drop zone's hint is the file field's description.
+ */
 async function fillRawChoices() {
   const r = await fetch('/openapi.json', authorized());
   if (!r.ok) return;
   const schema = (await r.json()).paths['/jobs'].post.requestBody.content['multipart/form-data'].schema;
+  const formats = schema.properties.file?.description?.replace(/^the volume:\s*/, '');
+  if (formats) $('formats').textContent = formats;
   for (const [id, field] of [['dtype', 'dtype'], ['byte-order', 'byte_order']]) {
     const prop = schema.properties[field];
     $(id).replaceChildren(...(prop.enum ?? [prop.default]).map((v) => new Option(v, v, v === prop.default, v === prop.default)));

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.dependencies import get_config, get_job, get_store
-from illumgrid.service.encodings import ENCODINGS, encode_volume, volume_headers
+from illumgrid.service.encodings import ENCODINGS, VOLUME_HEADERS, encode_volume, volume_headers
 from illumgrid.service.errors import ApiError
 from illumgrid.service.jobs import check_volume_file, grid_version, gzipped, job_view, prepare_job
 from illumgrid.service.models import (
@@ -86,11 +86,24 @@ def read_log(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store
     return JobLog(id=rec.id, entries=[LogEntry(**e) for e in store.log_entries(rec.id)])
 
 
+GRID_HEADERS = {
+    "etag": "the grid's version: the plan's hash, and the partial grid's version",
+    "x-grid-version": "the version served (the job's `grid_version`)",
+    "x-grid-partial": "1 on a partial grid of a running job; absent on the finished one",
+}
+
+
+def declared(headers: dict[str, str]) -> dict:
+    """OpenAPI header objects of a response, from header names and their descriptions."""
+    return {name: {"description": text, "schema": {"type": "string"}} for name, text in headers.items()}
+
+
 @router.get("/{job_id}/grid.exr", response_class=FileResponse,
             summary="The baked grid (OpenEXR); while the job runs, the latest partial grid",
             description="`x-grid-version` names the version served (the job's `grid_version`); "
                         "`x-grid-partial: 1` marks a partial grid of a running job (409 before the first).",
-            responses={200: {"content": {"image/x-exr": {}}}, 409: {"model": ErrorBody}})
+            responses={200: {"content": {"image/x-exr": {}}, "headers": declared(GRID_HEADERS)},
+                       409: {"model": ErrorBody}})
 def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_store)):
     version = grid_version(rec)
     if rec.state == JobState.running and rec.preview_round is not None:
@@ -116,7 +129,8 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
 @router.get("/{job_id}/volume", response_class=FileResponse,
             summary="The volume as .npy, C-order (z, y, x): float32, or 8/16 bits with "
                     "x-volume-scale and x-volume-offset (service/encodings.py); gzip if accepted",
-            responses={200: {"content": {"application/octet-stream": {}}}})
+            responses={200: {"content": {"application/octet-stream": {}},
+                             "headers": declared({"etag": "the volume's content and encoding", **VOLUME_HEADERS})}})
 def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
                      store: Store = Depends(get_store),
                      encoding: Literal[ENCODINGS] = Query(  # type: ignore[valid-type]
