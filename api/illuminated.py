@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -115,6 +116,12 @@ class IlluminatedVolume:
         """The baked isovalues, ascending, in the volume's value units."""
         return np.asarray(self.grid_file.isovalues)
 
+    @property
+    def warnings(self) -> list[str]:
+        """What the bake found wrong, each naming the setting to change (e.g. an object lit from
+        its solid side: ``settings={"scene": {"solid": "below"}}``); empty for a sound bake."""
+        return list(self.grid_file.bake_meta.get("warnings") or [])
+
     def __repr__(self) -> str:
         iso = self.isovalues
         return (f"<IlluminatedVolume {'x'.join(map(str, self.volume.shape_xyz))} (x, y, z), "
@@ -198,6 +205,8 @@ def bake(volume: VolumeLike, spacing=None, origin=None, *, axes: str = "zyx",
     Returns
     -------
     IlluminatedVolume
+        Its `warnings` are also issued as Python warnings (`UserWarning`), e.g. for a field that
+        is low inside its shape baked with the default ``scene.solid = "above"``.
 
     Raises
     ------
@@ -214,7 +223,10 @@ def bake(volume: VolumeLike, spacing=None, origin=None, *, axes: str = "zyx",
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "grid.exr"
         write_bake(path, volume, plan, assembled)
-        return IlluminatedVolume(volume, path.read_bytes(), plan)
+        baked = IlluminatedVolume(volume, path.read_bytes(), plan)
+    for text in baked.warnings:
+        warnings.warn(text, UserWarning, stacklevel=2)
+    return baked
 
 
 def open_bake(path: str | os.PathLike, volume: VolumeLike, spacing=None, origin=None, *,

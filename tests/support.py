@@ -259,6 +259,16 @@ def static_server(folder: Path):
         proc.wait(10)
 
 
+def converged_frame(page, iso: float, mode: str) -> dict:
+    """The viewer's resting frame (its `readFrame()`: linear radiance, coverage) at isovalue `iso`
+    in `mode`, once the page is ready and has averaged every light set."""
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.evaluate("(c) => window.illumgrid.setIsovalue(c)", iso)
+    page.evaluate("(m) => window.illumgrid.setMode(m)", mode)
+    page.evaluate("window.illumgrid.converged()")
+    return page.evaluate("window.illumgrid.readFrame()")
+
+
 def canvas_pixels(page) -> np.ndarray:
     """The canvas as an (h, w, 3) uint8 array, from a screenshot."""
     import io

@@ -106,3 +106,20 @@ def test_unlit_warning_reaches_the_job_status_over_http(shared_server):
     assert len(job["warnings"]) == 1 and "scene.solid = 'below'" in job["warnings"][0], job["warnings"]
     job = wait_until(client, outside, done)
     assert job["warnings"] == [] and job["settings"]["scene"]["solid"] == "below"
+
+
+def test_python_bake_warns_and_takes_the_side_in_its_settings():
+    import warnings
+
+    import illumgrid
+
+    with pytest.warns(UserWarning, match=r"scene\.solid = 'below'"):
+        inside = illumgrid.bake(sphere_values(16), settings=TINY_SETTINGS, processes=1, progress=False)
+    assert len(inside.warnings) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning for the shape's own side
+        outside = illumgrid.bake(sphere_values(16), settings={**TINY_SETTINGS, "scene": {"solid": "below"}},
+                                 processes=1, progress=False)
+    assert outside.warnings == [] and outside.grid_file.solid == "below"
+    shaded = outside.shade(5.0).radiance.mean()
+    assert shaded > 5 * inside.shade(5.0).radiance.mean(), "the shade follows the bake's side"

@@ -11,7 +11,7 @@ import pytest
 
 from illumgrid.worker.bake import BakeSettings
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, done, open_page, serve_bake, sphere_values, wait_until
+from tests.support import TINY_SETTINGS, converged_frame, done, open_page, serve_bake, sphere_values, wait_until
 
 pytestmark = pytest.mark.browser
 
@@ -27,11 +27,7 @@ def hybrid_frame(browser, folder, values, settings: dict, iso: float) -> np.ndar
     service, _, _ = serve_bake(folder, Volume(values), BakeSettings.model_validate(settings), "ball")
     with service:
         page, errors = open_page(browser, f"{service.url}/view/ball?frames=4", viewport=(320, 240))
-        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
-        page.evaluate("(c) => window.illumgrid.setIsovalue(c)", iso)
-        page.evaluate("window.illumgrid.setMode('hybrid')")
-        page.evaluate("window.illumgrid.converged()")
-        f = page.evaluate("window.illumgrid.readFrame()")
+        f = converged_frame(page, iso, "hybrid")
         page.close()
     assert not errors, f"console errors: {errors}"
     return np.asarray(f["rgb"], np.float64).reshape(f["height"], f["width"], 3)

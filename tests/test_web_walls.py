@@ -15,7 +15,7 @@ from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.scene import scene_geometry
 from illumgrid.worker.shade import interpolate_walls, wall_colours_at
 from illumgrid.worker.volume import Volume
-from tests.support import open_page, serve_bake, sphere_values
+from tests.support import converged_frame, open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -68,11 +68,7 @@ def test_page_draws_the_walls_that_worker_shade_measures(browser, tmp_path):
     with service:
         page, errors = open_page(browser, f"{service.url}/view/walls?frames={FRAMES}")
         page.add_style_tag(content=f"#view {{ width: {WIDTH}px !important; height: {HEIGHT}px !important; }}")
-        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
-        page.evaluate("(c) => window.illumgrid.setIsovalue(c)", HELD_OUT)
-        page.evaluate("window.illumgrid.setMode('grid')")
-        page.evaluate("window.illumgrid.converged()")
-        f = page.evaluate("window.illumgrid.readFrame()")
+        f = converged_frame(page, HELD_OUT, "grid")
         page.close()
     assert (f["width"], f["height"]) == (WIDTH, HEIGHT), f"the frame is {f['width']} x {f['height']}"
     rgb = np.asarray(f["rgb"], np.float64).reshape(HEIGHT, WIDTH, 3)
