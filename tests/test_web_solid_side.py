@@ -21,24 +21,27 @@ SETTINGS = {"isovalues": {"method": "explicit", "values": [ISO], "min_count": 1}
             "grid": {"resolution": 8}, "wall_resolution": 4, "wall_samples": 512, "seed": 1}
 
 
-def hybrid_frame(browser, folder, values, settings: dict, iso: float) -> np.ndarray:
+def hybrid_frame(browser, folder, values, settings: dict, iso: float) -> tuple[np.ndarray, str | None]:
     """The viewer's converged hybrid frame (linear radiance, (h, w, 3)) of `values` baked with
-    `settings`, at `iso`."""
+    `settings`, at `iso`, and the bake's warnings the panel shows (None: none shown)."""
     service, _, _ = serve_bake(folder, Volume(values), BakeSettings.model_validate(settings), "ball")
     with service:
         page, errors = open_page(browser, f"{service.url}/view/ball?frames=4", viewport=(320, 240))
         f = converged_frame(page, iso, "hybrid")
+        warning = page.text_content("#bake-warnings") if page.is_visible("#bake-warnings") else None
         page.close()
     assert not errors, f"console errors: {errors}"
-    return np.asarray(f["rgb"], np.float64).reshape(f["height"], f["width"], 3)
+    return np.asarray(f["rgb"], np.float64).reshape(f["height"], f["width"], 3), warning
 
 
 def test_viewer_shades_solid_below_as_the_negated_field(browser, tmp_path):
     d = sphere_values(16)
-    below = hybrid_frame(browser, tmp_path / "below", d, {**SETTINGS, "scene": {"solid": "below"}}, ISO)
-    negated = hybrid_frame(browser, tmp_path / "negated", -d,
-                           {**SETTINGS, "isovalues": {"method": "explicit", "values": [-ISO], "min_count": 1}}, -ISO)
-    inside = hybrid_frame(browser, tmp_path / "inside", d, SETTINGS, ISO)
+    negated_settings = {**SETTINGS, "isovalues": {"method": "explicit", "values": [-ISO], "min_count": 1}}
+    below, no_warning = hybrid_frame(browser, tmp_path / "below", d, {**SETTINGS, "scene": {"solid": "below"}}, ISO)
+    negated, _ = hybrid_frame(browser, tmp_path / "negated", -d, negated_settings, -ISO)
+    inside, warning = hybrid_frame(browser, tmp_path / "inside", d, SETTINGS, ISO)
+    assert no_warning is None, f"solid below: the viewer warns {no_warning!r}"
+    assert warning and "scene.solid = 'below'" in warning, f"lit from inside: the viewer shows {warning!r}"
     lum = lambda f: f.mean(axis=2)
     # Where the ball lit from inside is dark (its lower half, lit by indirect light alone), solid
     # below must be as bright as the negated field.

@@ -20,6 +20,13 @@ export function setReadout(id, text) { $(id).textContent = text; }
 
 export function setNote(text) { $('note').textContent = text; }
 
+/** The bake's warnings (grid.exr's `bake.warnings`, each naming the setting to change), if any. */
+export function setBakeWarnings(warnings) {
+  const box = $('bake-warnings');
+  box.hidden = !warnings?.length;
+  box.textContent = (warnings ?? []).map((w) => `Warning: ${w}`).join('\n');
+}
+
 /** The bake's estimate of the view's error (loader.js `errorEstimate`) and its isovalues. */
 let estimate = null;
 

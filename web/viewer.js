@@ -3,7 +3,7 @@
 import { JobError, describeJob, fetchJob, jobIdFromLocation, loadGridFile, loadJobData, loadPublished, manifestUrl, waitForJob } from './loader.js';
 import { readScene, lightSamplePoints, seededRandom } from './scene.js';
 import { Renderer, OrbitCamera, WebGLUnavailableError, MAX_LIGHT_POINTS } from './render.js';
-import { bindControls, bindOrbit, hideStatus, setBakeProgress, setErrorEstimate, setNote, setReadout, setTitle, showStatus } from './ui.js';
+import { bindControls, bindOrbit, hideStatus, setBakeProgress, setBakeWarnings, setErrorEstimate, setNote, setReadout, setTitle, showStatus } from './ui.js';
 import { volumeNormals } from './volume.js';
 import { transformPoint } from './math.js';
 import { MeshPool, MAX_WORKERS, meshBuffers } from './mc-pool.js';
@@ -136,6 +136,7 @@ function start(data, embed = null, running = null, view = null) {
   const camera = new OrbitCamera(renderer.bounds(), scene.up, scene.depth);
   const base = exposureBase(data);
   renderer.settings.exposure = base;
+  setBakeWarnings(data.bake?.warnings);
 
   let iso = isovalues[Math.floor((isovalues.length - 1) / 2)] ?? range.lo;
   if (isovalues.length > 1) iso = 0.5 * (isovalues[Math.floor((isovalues.length - 1) / 2)] + isovalues[Math.ceil((isovalues.length - 1) / 2)]);
