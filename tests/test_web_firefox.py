@@ -146,12 +146,14 @@ def test_firefox_logs_no_console_errors_and_no_refused_requests(firefox):
     assert not firefox.errors(), f"console errors in Firefox: {firefox.errors()}"
 
 
-def test_headless_firefox_without_webgl_says_so_plainly(tmp_path, baked_job):
+def test_firefox_without_webgl_says_so_plainly(tmp_path, baked_job):
+    """WebGL turned off by Firefox's own pref (`webgl.disabled`), so the case is reached whether or
+    not this Firefox draws WebGL2 headless."""
     url, job_id = baked_job
-    with Firefox(tmp_path / "profile") as ff:  # --headless
+    with Firefox(tmp_path / "profile", prefs={"webgl.disabled": True}) as ff:  # --headless
         ff.navigate(f"{url}/view/{job_id}?token={TOKEN}")
-        if ff.evaluate("!!document.createElement('canvas').getContext('webgl2')"):
-            pytest.skip("this Firefox has WebGL2 even headless; the no-WebGL message is not reachable")
+        assert not ff.evaluate("!!document.createElement('canvas').getContext('webgl2')"), \
+            "webgl.disabled should leave the page without WebGL2"
         ff.wait_for("document.body.dataset.state === 'error'", timeout=20)
         text = status_text(ff)
         assert "WebGL2 is not available" in text, f"without WebGL2 the page says {text!r}"
