@@ -5,6 +5,7 @@ without hanging."""
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 import numpy as np
@@ -335,3 +336,53 @@ def serve_bake(folder: Path, volume, settings, job_id: str = "baked"):
     service = FakeService([FakeJob(fake_job(job_id, isovalues=list(plan.isovalues)),
                                    {"grid.exr": path.read_bytes(), "volume": npy_bytes(volume.values)})])
     return service, plan, path
+
+
+# A test of a full disk runs on a small tmpfs. Mounting one needs root, or a user namespace of its
+# own: where this process cannot mount, the test runs again in `unshare --user --map-root-user
+# --mount` (root there, its mounts its own), and passes when it passes there.
+IN_MOUNT_NAMESPACE = "ILLUMGRID_TEST_MOUNT_NAMESPACE"
+
+
+@contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of `size` (e.g. "4m") mounted at `path` (created) while the block runs.
+
+    Raises
+    ------
+    PermissionError
+        This process may not mount (see `runs_with_a_small_disk`).
+    """
+    path.mkdir(parents=True, exist_ok=True)
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True, text=True)
+    if done.returncode != 0:
+        raise PermissionError(f"cannot mount a tmpfs at {path}: {done.stderr.strip() or done.returncode}")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+
+
+def runs_with_a_small_disk(request, tmp_path: Path) -> bool:
+    """Whether the calling test may mount its small disk in this process. If not, it is run again
+    in a user and mount namespace of its own, asserted to pass there, and False is returned: the
+    caller returns at once."""
+    probe = tmp_path / "mount-probe"
+    try:
+        with small_disk(probe, "64k"):
+            return True
+    except PermissionError as e:
+        if os.environ.get(IN_MOUNT_NAMESPACE):
+            raise AssertionError(f"no tmpfs even in a mount namespace of our own: {e}") from None
+    import shutil
+
+    if shutil.which("unshare") is None:
+        raise AssertionError("cannot mount a tmpfs here and util-linux's unshare is missing")
+    run = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", sys.executable, "-m", "pytest", "-q",
+                          "-p", "no:cacheprovider", "--basetemp", str(tmp_path / "in-namespace"),
+                          request.node.nodeid], cwd=Path(__file__).resolve().parent.parent,
+                         env={**os.environ, IN_MOUNT_NAMESPACE: "1"}, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, f"in a mount namespace of its own the test failed:\n{run.stdout[-3000:]}{run.stderr[-2000:]}"
+    assert " passed" in run.stdout, f"in a mount namespace of its own the test did not run:\n{run.stdout[-2000:]}"
+    return False

@@ -6,13 +6,13 @@ from __future__ import annotations
 import io
 import json
 import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
+from tests.support import runs_with_a_small_disk, small_disk
 from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
@@ -26,19 +26,6 @@ def expect(r, status: int, *words: str) -> dict:
 
 # ----------------------------------------------------------------------------- a full disk
 
-@pytest.fixture
-def small_disk(tmp_path):
-    """An 8 MiB tmpfs mounted at tmp_path/disk (skipped where mounting is not permitted)."""
-    where = tmp_path / "disk"
-    where.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=8m", "tmpfs", str(where)],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip() or r.returncode}")
-    yield where
-    subprocess.run(["umount", "-l", str(where)], check=False)
-
-
 def fill(disk: Path, leave_bytes: int) -> Path:
     """A file taking all the free space of `disk` but `leave_bytes`."""
     filler = disk / "filler"
@@ -49,7 +36,16 @@ def fill(disk: Path, leave_bytes: int) -> Path:
     return filler
 
 
-def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(small_disk, server_factory):
+def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(tmp_path, request, server_factory):
+    if not runs_with_a_small_disk(request, tmp_path):
+        return  # it ran, and passed, in a mount namespace of its own
+    with small_disk(tmp_path / "disk", "8m") as disk:
+        full_disk_case(disk, server_factory)
+
+
+def full_disk_case(small_disk: Path, server_factory) -> None:
+    """An 8 MiB disk: a job whose level result does not fit fails with a message, an upload
+    that does not fit is a 507, and with room again the service bakes."""
     data = small_disk / "data"
     big = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 1, "range": [28.0, 28.0]},
                grid={"resolution": 96})  # a level result of ~1 MB

@@ -4,18 +4,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 import time
-from contextlib import contextmanager
-from pathlib import Path
-
-import pytest
 
 from illumgrid.service.models import JobState
 from illumgrid.service.store import RESERVE_NAME, Store
 from tests.support import TINY_SETTINGS, sphere_values
 from tests.support import done, submit, wait_until
-from tests.support import add_job, finish
+from tests.support import add_job, finish, runs_with_a_small_disk, small_disk
 
 
 def finish_job(store: Store, job_id: str) -> None:
@@ -76,21 +71,9 @@ def test_disk_use_is_measured_at_most_once_per_max_age(tmp_path):
     assert fresh >= first + (1 << 20) and age < 1
 
 
-@contextmanager
-def small_disk(path: Path, size: str):
-    """A tmpfs of `size` mounted at `path` for the test's duration (skips where mounting is refused)."""
-    path.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a small disk here: {done.stderr.strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], capture_output=True)
-
-
-def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path):
+def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path, request):
+    if not runs_with_a_small_disk(request, tmp_path):
+        return  # it ran, and passed, in a mount namespace of its own
     with small_disk(tmp_path / "disk", "4m") as disk:
         store = Store(disk, reserve_bytes=512 << 10)
         reserve = disk / RESERVE_NAME
