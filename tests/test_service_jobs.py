@@ -10,6 +10,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import pytest
 
 from illumgrid.service.store import Store
 from tests.support import done, exr_pixels, level_events, submit, wait_for, wait_until, worker_pids
@@ -36,6 +37,15 @@ def test_served_grid_equals_an_in_process_bake(server, tmp_path):
         log = c.get(created["links"]["log"]).json()["entries"]
     assert sorted(e["task"] for e in log if e["event"] == "level_done") == [0, 1, 2]
     assert all(e["data"]["rays"] > 0 for e in log if e["event"] == "level_done")
+    # The job's figures by value: its timings from its own times, its sums those of its tasks' reports.
+    t = job["timings"]
+    assert t["created"] <= t["started"] <= t["finished"], t
+    assert t["queued_seconds"] == pytest.approx(t["started"] - t["created"], abs=1e-6), t
+    assert t["run_seconds"] == pytest.approx(t["finished"] - t["started"], abs=1e-6), t
+    tasks = [e for e in log if e["task"] is not None and "worker" in e["data"]]
+    assert len(tasks) == 4, f"3 level sets and the assembly report once each: {tasks}"
+    assert t["task_seconds"] == pytest.approx(sum(e["data"]["seconds"] for e in tasks), rel=1e-9), t
+    assert 0 < t["task_seconds"] and job["rays"] == sum(e["data"]["rays"] for e in log if e["event"] == "level_done")
 
     volume = Volume(values)
     plan = plan_bake(volume, BakeSettings.model_validate(TINY_SETTINGS))
