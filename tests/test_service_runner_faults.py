@@ -8,7 +8,7 @@ import os
 import signal
 import subprocess
 import sys
-import time
+from pathlib import Path
 
 import pytest
 
@@ -92,11 +92,24 @@ def test_a_worker_whose_heartbeat_fails_past_its_lease_gives_its_task_up_and_the
     assert done == [0, 1, 2], f"each level set is done once: {done}"
 
 
+def open_files(pid: int) -> set[str]:
+    """The paths a process has open (Linux /proc), those it closes meanwhile left out."""
+    paths = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            paths.add(os.readlink(fd))
+        except OSError:
+            pass
+    return paths
+
+
 def test_a_worker_stopped_by_ctrl_c_leaves_without_a_traceback(tmp_path):
     Store(tmp_path / "data")
     proc = subprocess.Popen([sys.executable, "-m", "illumgrid.service.runner", "--data-dir", str(tmp_path / "data"),
                              "--poll", "0.05"], stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)  # imports done, polling the empty store
+    # The worker opens the database (and keeps it open) once its imports are done and it polls.
+    db = str(tmp_path / "data" / "illumgrid.db")
+    wait_for(lambda: proc.poll() is not None or db in open_files(proc.pid), "the worker to poll the empty store", 60)
     assert proc.poll() is None, f"the worker ended early: {proc.stderr.read()}"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=20)
