@@ -17,6 +17,7 @@ from illumgrid.service.tasks import JobGoneError, RunnerError
 from tests.support import TINY_SETTINGS, make_job_folder, sphere_values
 from illumgrid.service.testing import free_port
 from tests.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
+from tests.support import wait_for
 
 DASK_CLI = Path(sys.executable).parent / "dask"
 needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),
@@ -130,7 +131,7 @@ def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, server
 @needs_dask_cli
 def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
         scheduler, dask_workers, server_factory):
-    address, _ = scheduler
+    address, client = scheduler
     first = dask_workers()
     server = server_factory(scheduler=address)
     with server.client() as c:
@@ -138,8 +139,8 @@ def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
         job = wait_until(c, job_id, lambda j: j["progress"]["levels_done"] >= 1)
         _kill_session(first)  # SIGKILL to the worker and its nanny
         assert job["progress"]["levels_done"] < 6, "the bake finished before the kill; make it slower"
-        time.sleep(1.0)
-        assert c.get(f"/jobs/{job_id}").json()["state"] == "running"
+        wait_for(lambda: not client.scheduler_info(n_workers=-1)["workers"], "the scheduler to lose its worker", 30)
+        assert c.get(f"/jobs/{job_id}").json()["state"] == "running", "a job without workers waits for one"
         dask_workers()
         job = wait_until(c, job_id, done)
         assert sorted(level_events(c, job_id)) == list(range(6)), "each level set done exactly once"
@@ -186,10 +187,12 @@ def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers,
             time.sleep(0.1)
         assert not keys, f"the scheduler still holds the cancelled job's tasks: {keys}"
         levels = server.data_dir / "jobs" / job_id / "levels"
-        time.sleep(1.5)  # a level set that was already running finishes, nothing starts after it
-        written = len(list(levels.glob("level_*.npz")))
-        time.sleep(1.0)
-        assert len(list(levels.glob("level_*.npz"))) == written < 8
+        # A level set already running when its future was cancelled may finish (Dask cannot stop a
+        # running task); once no worker executes anything, nothing of the job is left to write.
+        wait_for(lambda: sum(client.run(lambda dask_worker: dask_worker.state.executing_count).values()) == 0,
+                 "the workers to finish what they were running", 30)
+        assert not illumgrid_tasks_on(client), "nothing of the cancelled job should start again"
+        assert len(list(levels.glob("level_*.npz"))) < 8, "the cancelled job's level sets did not all finish"
         assert c.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
 
 
