@@ -383,6 +383,7 @@ def runs_with_a_small_disk(request, tmp_path: Path) -> bool:
                           "-p", "no:cacheprovider", "--basetemp", str(tmp_path / "in-namespace"),
                           request.node.nodeid], cwd=Path(__file__).resolve().parent.parent,
                          env={**os.environ, IN_MOUNT_NAMESPACE: "1"}, capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, f"in a mount namespace of its own the test failed:\n{run.stdout[-3000:]}{run.stderr[-2000:]}"
+    assert run.returncode == 0, \
+        f"in a mount namespace of its own the test failed:\n{run.stdout[-3000:]}{run.stderr[-2000:]}"
     assert " passed" in run.stdout, f"in a mount namespace of its own the test did not run:\n{run.stdout[-2000:]}"
     return False

@@ -194,7 +194,8 @@ def test_cli_shade_writes_what_the_viewer_shows_with_the_reference_arrays(tmp_pa
         assert set(a.files) == set(b.files)
         np.testing.assert_allclose(a["vertices"], b["vertices"])
         for name in ("vertices", "normals", "radiance", "radiance_direct", "radiance_indirect"):
-            np.testing.assert_array_equal(b[name], getattr(want, name), err_msg=f"the CLI's {name} is not shade_level_set's")
+            np.testing.assert_array_equal(b[name], getattr(want, name),
+                                          err_msg=f"the CLI's {name} is not shade_level_set's")
         Y, Yref = luminance(b["radiance"]), luminance(a["radiance"])
         err = float(np.sqrt(np.mean((Y - Yref) ** 2) / np.mean(Yref ** 2)))
         print(f"\nshade --mode hybrid: {err:.1%} relative RMS of luminance off render-levelset")

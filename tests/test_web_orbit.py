@@ -100,7 +100,8 @@ def test_the_wheel_zooms_by_exp_of_its_delta_and_reset_undoes_it(orbit_page):
     page.mouse.wheel(0, 200)
     want = orbit(scene, distance=distance * np.exp(0.2))
     off = np.abs(projected(page, points) - want.project(points, WIDTH, HEIGHT)).max()
-    assert off <= MAX_OFF_PX, f"after the wheel the box's corners are {off:.2f} px from a camera {np.exp(0.2):.3f}x as far"
+    assert off <= MAX_OFF_PX, \
+        f"after the wheel the box's corners are {off:.2f} px from a camera {np.exp(0.2):.3f}x as far"
     page.click("#reset-view")
     np.testing.assert_allclose(projected(page, points), default.project(points, WIDTH, HEIGHT), atol=MAX_OFF_PX,
                                err_msg="the reset button should bring the default view back")

@@ -63,7 +63,8 @@ def test_page_reads_every_scene_field_it_uses_as_the_bake_wrote_it(browser, bake
         for key, value in want[group].items():
             np.testing.assert_allclose(got[group][key], value, rtol=1e-12, err_msg=f"scene {group}.{key}")
             np.testing.assert_allclose(shown[group][key], value, rtol=1e-12, err_msg=f"the viewer's {group}.{key}")
-    np.testing.assert_allclose(got["light"]["radiance"], (12.0, 9.0, 6.0), err_msg="the bake's own light, not a default")
+    np.testing.assert_allclose(got["light"]["radiance"], (12.0, 9.0, 6.0),
+                               err_msg="the bake's own light, not a default")
     assert not errors, f"console errors: {errors}"
 
 
