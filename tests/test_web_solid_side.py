@@ -1,7 +1,7 @@
 """The object's side and the scene preset in the pages, in headless Chromium: the viewer shades a
 distance field baked with `scene.solid = "below"` as it shades the negated field (and not as the
-unlit inside), and the start page's form sends the preset and the side, and says a bake lit from
-its solid side is so, naming the setting, instead of opening the viewer."""
+unlit inside), and the start page's form sends the preset and the side; a bake lit from its solid
+side says so, naming the setting, in the viewer's panel and in the start page's job list."""
 from __future__ import annotations
 
 import json
@@ -61,7 +61,7 @@ def upload(page, path) -> None:
     page.fill("#settings", json.dumps(TINY_SETTINGS))
 
 
-def test_start_page_sends_preset_and_side_and_says_when_a_bake_is_lit_inside(shared_server, browser, tmp_path):
+def test_start_page_sends_preset_and_side_and_the_pages_say_when_a_bake_is_lit_inside(shared_server, browser, tmp_path):
     np.save(tmp_path / "ball.npy", sphere_values(16))
     client = shared_server.client()
     page, _ = open_page(browser, f"{shared_server.url}/", viewport=(1000, 700))
@@ -81,10 +81,10 @@ def test_start_page_sends_preset_and_side_and_says_when_a_bake_is_lit_inside(sha
     page.wait_for_selector("body[data-ready='1']", timeout=15_000)
     upload(page, tmp_path / "ball.npy")
     page.click("#submit")
-    page.wait_for_selector("body[data-phase='done']", timeout=120_000)
-    message = page.text_content("#message")
-    assert "scene.solid = 'below'" in message, f"the page says {message!r}"
-    assert "/view/" not in page.url and page.is_visible("#message a"), "a link to the viewer, not a jump"
+    page.wait_for_url("**/view/**", timeout=120_000)
+    page.wait_for_selector("#bake-warnings:not([hidden])", timeout=60_000)
+    assert "scene.solid = 'below'" in page.text_content("#bake-warnings"), "the viewer names the setting"
+    page.goto(f"{shared_server.url}/")  # and the jobs list, in the job's row
     page.wait_for_function("[...document.querySelectorAll('#jobs .warning')].some((p) => p.textContent.includes('scene.solid'))",
                            timeout=15_000)
     page.close()

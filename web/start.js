@@ -230,13 +230,6 @@ async function follow(created) {
   refreshJobs();
   try {
     const job = await waitForJob(created.id, say, FOLLOW_MS);
-    if (job.warnings?.length) {  // say it here: the viewer would only show the unlit object
-      showPhase('done', 'Baked, with a warning.', 1);
-      showMessage(job.warnings.map((w) => `Warning: ${w}`).join('\n'));
-      $('message').append(' ', link('Open the viewer anyway', job.links.viewer));
-      refreshJobs();
-      return;
-    }
     showPhase('done', 'Baked; opening the viewer…', 1);
     window.location.assign(withToken(job.links.viewer));
   } catch (e) {
