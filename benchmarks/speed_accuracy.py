@@ -136,11 +136,14 @@ def demo_volume(name: str, size: int):
 
 def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points: int,
              log, wall_points: int = 512, held_out_size: int | None = None,
-             only_assemblies: tuple[str, ...] = ()) -> list[dict]:
+             only_assemblies: tuple[str, ...] = (), preset: str = "cornell") -> list[dict]:
     """The rows of one demo; held out at fixed fractions of its value range, or of the range the
-    same demo has at `held_out_size` (the same isovalues at every size of one object)."""
+    same demo has at `held_out_size` (the same isovalues at every size of one object). Every
+    bake and reference is in the scene `preset` (`worker.scene.PRESETS`)."""
     volume = demo_volume(name, size)
-    default_plan = plan_bake(volume, BakeSettings())
+    scene = {"scene": {"preset": preset}}
+    light = {k: merged(v, scene) for k, v in light.items()}
+    default_plan = plan_bake(volume, BakeSettings.model_validate(scene))
     lo, hi = default_plan.report["range"]
     if held_out_size is not None and held_out_size != size:
         lo, hi = plan_bake(demo_volume(name, held_out_size), BakeSettings()).report["range"]
@@ -164,7 +167,7 @@ def run_demo(name: str, size: int, light: dict, extra: bool, cache: Path, points
         kw["wall_bias"] = float(np.mean([x.bias for x in wall_errors])) if len(w) else ""
         kw["wall_per_isovalue"] = " ".join(f"{r.isovalue:.4g}:{x.rms:.3f}" for r, x in zip(refs, wall_errors))
         error, low, high = combined_rms(errors)
-        rows.append(dict(demo=name, size=size, held_out_from=held_out_size or size, config=config, mode=mode, seconds=seconds,
+        rows.append(dict(demo=name, size=size, held_out_from=held_out_size or size, preset=preset, config=config, mode=mode, seconds=seconds,
                          error=error, error_low=low, error_high=high,
                          error_max=float(e.max()),
                          p95=float(np.mean([x.p95 for x in errors])),
@@ -343,6 +346,7 @@ def main() -> None:
                     help="hold out the isovalues the demo has at this size (default: its own range's)")
     ap.add_argument("--assemblies", default="", help="only these assemblies (comma list, e.g. 'bracket k16')")
     ap.add_argument("--configs", default="", help="only these illumination configurations (comma list of names)")
+    ap.add_argument("--preset", default="cornell", help="the scene preset of every bake (cornell, studio)")
     ap.add_argument("--chart-only", action="store_true", help="redraw the chart from the CSV")
     ap.add_argument("--cache", default=str(ROOT / "build" / "accuracy"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "speed_accuracy"),
@@ -369,7 +373,7 @@ def main() -> None:
         rows += [r for r in kept if r["demo"] == name]
         rows += run_demo(name, size, light, extra=not args.quick, cache=Path(args.cache),
                          points=min(args.points, 128) if args.quick else args.points, log=log,
-                         held_out_size=args.held_out_from,
+                         held_out_size=args.held_out_from, preset=args.preset,
                          only_assemblies=tuple(a for a in args.assemblies.split(",") if a))
         write(rows, Path(args.out + ("_quick" if args.quick else "")))
     log(f"load average {os.getloadavg()}")
