@@ -447,7 +447,7 @@ function start(data, embed = null, running = null, view = null) {
      * Live direct light (no specular) at world points, averaged over the light sets a resting
      * view converges over: the area light reflected once, soft shadows of the surface included.
      * @param {number[]|Float32Array} positions  flat n*3 world xyz
-     * @param {number[]|Float32Array} [normals]  flat n*3; default: -grad of the volume
+     * @param {number[]|Float32Array} [normals]  flat n*3; default: out of the object (-grad of the volume, +grad for solid below)
      * @param {{albedo, transmission}} [material] default: the object's
      * @param {{sets?: number, onSurface?: boolean}} [options]  light sets of MAX_LIGHT_POINTS
      *   points (default: as the view); false onSurface for points on the walls
@@ -455,7 +455,7 @@ function start(data, embed = null, running = null, view = null) {
      */
     readDirectAt(positions, normals = null, material = null, options = {}) {
       const p = Float32Array.from(positions);
-      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p);
+      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p).map((x) => x * scene.solidSign);
       const out = renderer.readDirectAt(p, n, material ?? scene.material, options ?? {});
       requestDraw();
       return out;
@@ -465,12 +465,12 @@ function start(data, embed = null, running = null, view = null) {
      * computes it: the ambient cubes of the baked levels bracketing the surface's isovalue, or
      * the grid's indirect part for a file without them.
      * @param {number[]|Float32Array} positions  flat n*3 world xyz
-     * @param {number[]|Float32Array} [normals]  flat n*3 unit, out of f > iso; default: -grad of the volume
+     * @param {number[]|Float32Array} [normals]  flat n*3 unit, out of the object; default: -grad of the volume (+grad for solid below)
      * @returns {Float32Array} flat n*3 radiance W/(sr m^2)
      */
     readIndirectAt(positions, normals = null) {
       const p = Float32Array.from(positions);
-      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p);
+      const n = normals ? Float32Array.from(normals) : volumeNormals(data.volume, p).map((x) => x * scene.solidSign);
       return renderer.readIndirectAt(p, n);
     },
     state() {

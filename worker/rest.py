@@ -134,7 +134,7 @@ def _scene_of(gf: GridFile, volume: Volume, isovalue: float):
     if tuple(gf.volume_dims) != tuple(volume.shape_xyz):
         raise ShadeError(f"grid was baked from a {gf.volume_dims} volume, got {volume.shape_xyz}")
     scene = Scene.from_json(gf.scene_json)
-    level_set = extract_level_set(volume, isovalue)
+    level_set = extract_level_set(volume, isovalue, solid=scene.settings.solid)
     geometry = (scene_geometry(scene, None, None) if level_set is None
                 else scene_geometry(scene, level_set.vertices, level_set.faces))
     return scene, level_set, geometry, BakedCache(gf, geometry, level_set, isovalue)
