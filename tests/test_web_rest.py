@@ -48,9 +48,65 @@ BVH_HITS = """async ([positions, indices, origins, dirs]) => {
 }"""
 
 
-def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
-    """Rays from inside and outside a sphere mesh and a soup of small triangles: the BVH's closest
-    hit is the brute force's, triangle and distance."""
+GPU_HITS = """async ([positions, indices, origins, dirs]) => {
+  const { flattenBvh, TEXTURE_WIDTH } = await import('/web/bvh.js');
+  const { TRACE_GLSL } = await import('/web/shaders/rest.glsl.js');
+  const { compile } = await import('/web/programs.js');
+  const { QUAD_VS } = await import('/web/shaders/passes.glsl.js');
+  const gl = document.createElement('canvas').getContext('webgl2');
+  gl.getExtension('EXT_color_buffer_float');
+  const p = Float32Array.from(positions);
+  const flat = flattenBvh(p, new Float32Array(p.length), Uint32Array.from(indices));
+  const n = origins.length / 3;
+  const texture = (width, height, data) => {
+    const t = gl.createTexture();
+    gl.bindTexture(gl.TEXTURE_2D, t);
+    gl.texStorage2D(gl.TEXTURE_2D, 1, gl.RGBA32F, width, height);
+    if (data) gl.texSubImage2D(gl.TEXTURE_2D, 0, 0, 0, width, height, gl.RGBA, gl.FLOAT, data);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MIN_FILTER, gl.NEAREST);
+    gl.texParameteri(gl.TEXTURE_2D, gl.TEXTURE_MAG_FILTER, gl.NEAREST);  // float: unfiltered
+    return t;
+  };
+  const rays = (xyz) => { const a = new Float32Array(4 * n); for (let i = 0; i < n; i++) a.set(xyz.slice(3 * i, 3 * i + 3), 4 * i); return a; };
+  const prog = compile(gl, QUAD_VS, `#version 300 es
+precision highp float;
+precision highp int;
+precision highp sampler2D;
+${TRACE_GLSL}
+uniform sampler2D uOrigins, uDirs;
+out vec4 outHit;
+void main() {
+  ivec2 px = ivec2(gl_FragCoord.xy);
+  Hit h = meshHit(texelFetch(uOrigins, px, 0).xyz, texelFetch(uDirs, px, 0).xyz, 3.4e38, false);
+  outHit = vec4(h.t, float(h.tri), h.u, h.v);
+}`);
+  const units = [texture(TEXTURE_WIDTH, flat.nodes.height, flat.nodes.data), texture(TEXTURE_WIDTH, flat.corners.height, flat.corners.data),
+                 texture(n, 1, rays(origins)), texture(n, 1, rays(dirs))];
+  const target = texture(n, 1);
+  gl.useProgram(prog.program);
+  ['uNodes', 'uCorners', 'uOrigins', 'uDirs'].forEach((name, i) => {
+    gl.activeTexture(gl.TEXTURE0 + i);
+    gl.bindTexture(gl.TEXTURE_2D, units[i]);
+    gl.uniform1i(prog.u[name], i);
+  });
+  gl.uniform1i(prog.u.uTriangles, flat.triangleCount);
+  gl.uniform1i(prog.u.uNodeCount, flat.nodeCount);
+  const fbo = gl.createFramebuffer();
+  gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+  gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, target, 0);
+  gl.viewport(0, 0, n, 1);
+  gl.bindVertexArray(gl.createVertexArray());
+  gl.drawArrays(gl.TRIANGLES, 0, 3);
+  const out = new Float32Array(4 * n);
+  gl.readPixels(0, 0, n, 1, gl.RGBA, gl.FLOAT, out);
+  const hits = [];
+  for (let i = 0; i < n; i++) hits.push(out[4 * i + 1] >= 0 ? [out[4 * i], flat.order[out[4 * i + 1]]] : [-1, -1]);
+  return hits;
+}"""
+
+
+def ray_scene():
+    """A sphere mesh and a soup of small triangles, rays from inside the sphere and around it."""
     from skimage.measure import marching_cubes
 
     rng = np.random.default_rng(3)
@@ -63,11 +119,19 @@ def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
     vertices = np.concatenate([sphere, soup]).astype(np.float32)
     faces = np.concatenate([faces, len(sphere) + np.arange(len(soup)).reshape(-1, 3)]).astype(np.uint32)
     origins = np.concatenate([rng.uniform(-0.5, 0.5, (150, 3)), rng.uniform(-3, 3, (150, 3))])
-    dirs = rng.normal(size=(300, 3))
+    return vertices, faces, origins, rng.normal(size=(300, 3))
+
+
+def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
+    """Rays from inside and outside a sphere mesh and a soup of small triangles: the BVH's closest
+    hit is the brute force's, triangle and distance, walked in JavaScript and in the tracer's GLSL
+    (float32 there: distances within 1e-5)."""
+    vertices, faces, origins, dirs = ray_scene()
+    args = [vertices.ravel().tolist(), faces.ravel().tolist(), origins.ravel().tolist(), dirs.ravel().tolist()]
     with FakeService() as service:
         page, errors = open_page(browser, service.url + "/view/none")
-        got = page.evaluate(BVH_HITS, [vertices.ravel().tolist(), faces.ravel().tolist(),
-                                       origins.ravel().tolist(), dirs.ravel().tolist()])
+        got = page.evaluate(BVH_HITS, args)
+        gpu = np.asarray(page.evaluate(GPU_HITS, args))
         page.close()
     hits = np.asarray(got["hits"])
     t, tri = brute_force_hits(vertices.astype(np.float64), faces.astype(np.int64), origins, dirs)
@@ -77,6 +141,8 @@ def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
     np.testing.assert_array_equal(hits[:, 1].astype(int), tri, err_msg="the BVH's closest triangle differs")
     hit = tri >= 0
     np.testing.assert_allclose(hits[hit, 0], t[hit], rtol=1e-9, err_msg="the BVH's hit distance differs")
+    np.testing.assert_array_equal(gpu[:, 1].astype(int), tri, err_msg="the shader's closest triangle differs")
+    np.testing.assert_allclose(gpu[hit, 0], t[hit], rtol=1e-5, err_msg="the shader's hit distance differs")
 
 
 # --- the page at rest against the Python twin (worker/rest.py) --------------------------------

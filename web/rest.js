@@ -294,6 +294,7 @@ export class RestEstimate {
     gl.uniform1i(u.uPass, this.passes);
     gl.uniform1i(u.uBounces, this.bounces);
     gl.uniform1i(u.uTriangles, this.bvh.flat.triangleCount);
+    gl.uniform1i(u.uNodeCount, this.bvh.flat.nodeCount);
     gl.uniform1i(u.uWallCells, this.wallCells);
     gl.uniform3fv(u.uObjectAlbedo, this.scene.material.albedo);
     const wallVec = (key) => new Float32Array(this.walls.flatMap((w) => w[key].map(Number)).concat(Array(15).fill(0)).slice(0, 15));

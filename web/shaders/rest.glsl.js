@@ -9,51 +9,18 @@ import { INDIRECT_GLSL } from './shade.glsl.js';
 /** Bounces a path makes at most (the shader's loop bound). */
 export const MAX_BOUNCES = 16;
 
-export const REST_FS = `#version 300 es
-precision highp float;
-precision highp int;
-precision highp sampler2D;
-precision highp sampler3D;
-#define PI 3.14159265
+/**
+ * The ray query against the mesh's BVH (web/bvh.js's layout): `meshHit(o, d, tMax, anyHit)`, the
+ * closest hit (or any hit) of the ray o + t d, 0 < t < tMax, as {t, tri, u, v}; tri in the BVH's
+ * triangle order, -1 for none. Needs precision highp and the uniforms it declares.
+ */
+export const TRACE_GLSL = `
 #define TW ${TEXTURE_WIDTH}
 #define STACK ${MAX_DEPTH + 2}
-#define MAX_BOUNCES ${MAX_BOUNCES}
-${INDIRECT_GLSL}
-uniform sampler2D uStartPos;     // xyz, and w: -1 the object, k wall k
-uniform sampler2D uStartNormal;  // unit normal, the side the start's light leaves on
-uniform sampler2D uPrevSum, uPrevSq;
-uniform sampler2D uNodes, uCorners, uNormals, uWallCache;
-uniform int uStarts, uStartWidth, uPass, uBounces, uTriangles, uWallCells;
-uniform vec3 uObjectAlbedo;
-uniform vec3 uWallCorner[5], uWallU[5], uWallV[5], uWallN[5], uWallAlbedo[5];
-uniform vec3 uLightCorner, uLightU, uLightV, uLightN, uLe;
-uniform float uLightArea, uEps;
-layout(location = 0) out vec4 outSum;
-layout(location = 1) out vec4 outSq;
-
+uniform sampler2D uNodes, uCorners;
+uniform int uTriangles, uNodeCount;
+#define MAX_VISITS uNodeCount
 vec4 fetch(sampler2D s, int i) { return texelFetch(s, ivec2(i % TW, i / TW), 0); }
-
-// PCG hash (Jarzynski and Olano 2020); a number per (start, pass, bounce, dimension).
-uint pcg(uint v) {
-  uint state = v * 747796405u + 2891336453u;
-  uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
-  return (word >> 22u) ^ word;
-}
-uint gStart, gPass;
-float random(int bounce, int dim) {
-  uint h = pcg(gStart + pcg(gPass + pcg(uint(bounce * 8 + dim))));
-  return float(h >> 8) * (1.0 / 16777216.0);
-}
-
-// Cosine-weighted around unit n: n plus a uniform point on the unit sphere, normalised.
-vec3 cosineDirection(vec3 n, float u1, float u2) {
-  float z = 1.0 - 2.0 * u1;
-  float r = sqrt(max(0.0, 1.0 - z * z));
-  float phi = 2.0 * PI * u2;
-  vec3 d = n + vec3(r * cos(phi), r * sin(phi), z);
-  float l = length(d);
-  return l < 1e-6 ? n : d / l;
-}
 
 bool boxHit(vec3 o, vec3 inv, vec3 lo, vec3 hi, float tMax) {
   vec3 ta = (lo - o) * inv, tb = (hi - o) * inv;
@@ -87,11 +54,15 @@ Hit meshHit(vec3 o, vec3 d, float tMax, bool anyHit) {
   int stack[STACK];
   int sp = 1;
   stack[0] = 0;
+  // Bounded (a node is visited at most once in a well-formed tree) and kept inside the stack.
+  int visits = 0;
   while (sp > 0) {
+    if (++visits > MAX_VISITS) break;
     int k = stack[--sp];
     vec4 a = fetch(uNodes, 2 * k), b = fetch(uNodes, 2 * k + 1);
     if (!boxHit(o, inv, a.xyz, b.xyz, h.t)) continue;
     if (b.w >= 0.0) {
+      if (sp + 2 > STACK) break;
       int right = int(a.w);
       if (d[int(b.w)] < 0.0) { stack[sp++] = k + 1; stack[sp++] = right; }   // nearer child on top
       else { stack[sp++] = right; stack[sp++] = k + 1; }
@@ -104,6 +75,50 @@ Hit meshHit(vec3 o, vec3 d, float tMax, bool anyHit) {
     }
   }
   return h;
+}
+`;
+
+export const REST_FS = `#version 300 es
+precision highp float;
+precision highp int;
+precision highp sampler2D;
+precision highp sampler3D;
+#define PI 3.14159265
+#define MAX_BOUNCES ${MAX_BOUNCES}
+${INDIRECT_GLSL}
+${TRACE_GLSL}
+uniform sampler2D uStartPos;     // xyz, and w: -1 the object, k wall k
+uniform sampler2D uStartNormal;  // unit normal, the side the start's light leaves on
+uniform sampler2D uPrevSum, uPrevSq;
+uniform sampler2D uNormals, uWallCache;
+uniform int uStarts, uStartWidth, uPass, uBounces, uWallCells;
+uniform vec3 uObjectAlbedo;
+uniform vec3 uWallCorner[5], uWallU[5], uWallV[5], uWallN[5], uWallAlbedo[5];
+uniform vec3 uLightCorner, uLightU, uLightV, uLightN, uLe;
+uniform float uLightArea, uEps;
+layout(location = 0) out vec4 outSum;
+layout(location = 1) out vec4 outSq;
+
+// PCG hash (Jarzynski and Olano 2020); a number per (start, pass, bounce, dimension).
+uint pcg(uint v) {
+  uint state = v * 747796405u + 2891336453u;
+  uint word = ((state >> ((state >> 28u) + 4u)) ^ state) * 277803737u;
+  return (word >> 22u) ^ word;
+}
+uint gStart, gPass;
+float random(int bounce, int dim) {
+  uint h = pcg(gStart + pcg(gPass + pcg(uint(bounce * 8 + dim))));
+  return float(h >> 8) * (1.0 / 16777216.0);
+}
+
+// Cosine-weighted around unit n: n plus a uniform point on the unit sphere, normalised.
+vec3 cosineDirection(vec3 n, float u1, float u2) {
+  float z = 1.0 - 2.0 * u1;
+  float r = sqrt(max(0.0, 1.0 - z * z));
+  float phi = 2.0 * PI * u2;
+  vec3 d = n + vec3(r * cos(phi), r * sin(phi), z);
+  float l = length(d);
+  return l < 1e-6 ? n : d / l;
 }
 
 // Ray against a quad seen from its normal's side: t in (0, tMax) and its (s, t) in [0, 1]^2.
