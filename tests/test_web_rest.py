@@ -171,7 +171,8 @@ def rest_page(browser, tmp_path_factory):
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
     page.wait_for_function(f"window.illumgrid.state().rest?.passes >= {PASSES}", timeout=240_000, polling=500)
     rest = page.evaluate("window.illumgrid.readRest()")
-    yield {"volume": volume, "grid": read_grid(tmp / "grid.exr"), "page": page, "errors": errors, "rest": rest}
+    yield {"volume": volume, "grid": read_grid(tmp / "grid.exr"), "page": page, "errors": errors, "rest": rest,
+           "url": f"{service.url}/view/ball"}
     page.close()
     service.close()
 
@@ -260,3 +261,25 @@ def test_rest_estimate_survives_an_orbit_and_restarts_on_a_new_isovalue(rest_pag
     page.wait_for_function("window.illumgrid.state().rest?.passes >= 2", timeout=60_000, polling=200)
     rest = page.evaluate("window.illumgrid.readRest()")
     assert rest["passes"] >= 2 and len(rest["object"]["mean"]) > 0
+
+
+def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
+    """Where the GPU makes the triangles from cut cells (a triangle list), every corner is a start
+    and the estimate is the CPU mesh's: the object's mean within its noise of the resting page's."""
+    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=8&vertices=cells")
+    page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+    page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
+    page.wait_for_function("window.illumgrid.state().rest?.passes >= 8", timeout=240_000, polling=500)
+    state = page.evaluate("window.illumgrid.state()")
+    rest = page.evaluate("window.illumgrid.readRest()")
+    page.close()
+    assert state["vertices"] == "cells"
+    assert state["rest"]["starts"]["object"] == 3 * state["triangles"], "every corner of the list is a start"
+    lum = lambda a: (np.asarray(a).reshape(-1, 3) @ np.array([0.2126, 0.7152, 0.0722]))
+    gpu, cpu = lum(rest["object"]["mean"]), lum(rest_page["rest"]["object"]["mean"])
+    se = np.sqrt((lum(rest["object"]["stderr"]) ** 2).sum()) / len(gpu)
+    print(f"\nlist of {len(gpu)} corners after 8 passes: mean luminance {gpu.mean():.4f} +- {se:.4f}, "
+          f"the CPU mesh's {cpu.mean():.4f}")
+    assert np.isfinite(gpu).all()
+    assert abs(gpu.mean() - cpu.mean()) <= 4 * se + 0.01 * cpu.mean(), "the list's estimate should be the mesh's"
+    assert not errors, errors
