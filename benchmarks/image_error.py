@@ -43,7 +43,7 @@ from illumgrid.worker.accuracy import held_out_isovalues, luminance, luminance_s
 from illumgrid.worker.bake import BakeSettings, plan_bake  # noqa: E402
 from illumgrid.worker.camera import default_camera, frame_offsets  # noqa: E402
 from illumgrid.worker.gridfile import read_grid  # noqa: E402
-from illumgrid.worker.image import RenderedImage, display, luminance_error, render_image  # noqa: E402
+from illumgrid.worker.image import RenderedImage, display, flip_error, luminance_error, render_image  # noqa: E402
 from illumgrid.worker.levelset import extract_level_set  # noqa: E402
 from illumgrid.worker.scene import Scene  # noqa: E402
 from illumgrid.worker.transport import TransportSettings  # noqa: E402
@@ -154,16 +154,6 @@ def reference_image(scene: Scene, volume: Volume, isovalue: float, frames: int, 
     return image
 
 
-def flip_mean(reference: np.ndarray, test: np.ndarray) -> tuple[float, np.ndarray]:
-    """Mean LDR FLIP of two display images (H, W, 3) in [0, 1], and its map (H, W)."""
-    import flip_evaluator
-
-    error_map, mean, _ = flip_evaluator.evaluate(np.ascontiguousarray(reference, np.float32),
-                                                 np.ascontiguousarray(test, np.float32), "LDR",
-                                                 applyMagma=False)
-    return float(mean), np.asarray(error_map).reshape(reference.shape[:2])
-
-
 # ----------------------------------------------------------------------------- the run
 
 
@@ -192,7 +182,7 @@ def run_demo(name: str, size: int, fractions, samples: int, frames: int, url: st
                                        f"the reference {frames} of {ref.radiance.shape}")
                 ref_display = display(ref.radiance, f["exposure"], ref.coverage)
                 test_display = display(f["rgb"], f["exposure"], f["coverage"])
-                flip, flip_map = flip_mean(ref_display, test_display)
+                flip, flip_map = flip_error(ref_display, test_display)
                 Yref = luminance(ref.radiance)
                 seen = ref.light == 0
                 rows.append(dict(

@@ -5,6 +5,7 @@ import argparse
 import json
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -309,13 +310,9 @@ def cmd_publish(args) -> int:
 
 
 def cmd_movie(args) -> int:
-    import tempfile
-
     from tqdm import tqdm
 
-    from illumgrid.service.movie import CODECS, WAITS, frame_views, parse_size, parse_sweep, render_movie, serve_folder
-    from illumgrid.service.publish import publish
-    from illumgrid.webserver import web_dir
+    from illumgrid.service.movie import CODECS, WAITS, frame_views, parse_size, parse_sweep, render_movie
 
     out = Path(args.output)
     if out.suffix.lower() not in CODECS:
@@ -328,16 +325,172 @@ def cmd_movie(args) -> int:
     view = _view(args)
     views = frame_views(round(args.fps * args.seconds), parse_sweep(args.sweep) if args.sweep else None,
                         args.iso, args.orbit, view.camera.azimuth_deg if view.camera else 0.0)
-    with tempfile.TemporaryDirectory(prefix="illumgrid-movie-") as tmp:
+    # The page's own options: ?frames=N light sets a view at rest averages, ?paths=N at-rest paths.
+    query = "&".join(f"{k}={v}" for k, v in (("frames", args.light_sets), ("paths", args.paths)) if v)
+    query = f"?{query}" if query else ""
+    with _served_viewer(args, view, "illumgrid-movie-") as url, \
+            tqdm(total=len(views), desc="drawing", unit="frame", file=sys.stderr) as bar:
+        n = render_movie(url + query, views, out, args.fps, size, args.wait, progress=lambda k: bar.update(k - bar.n))
+    print(f"wrote {out}: {n} frames, {size[0]}x{size[1]}, {args.fps:g} fps, {out.stat().st_size / 1e6:.2f} MB")
+    return 0
+
+
+@contextmanager
+def _served_viewer(args, view, prefix: str):
+    """The viewer page's URL for GRID VOLUME or `--server --job`: the bake published into a
+    temporary folder (service/publish.py) and served from a loopback port while in use."""
+    import tempfile
+
+    from illumgrid.service.movie import serve_folder
+    from illumgrid.service.publish import publish
+    from illumgrid.webserver import web_dir
+
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
         folder = Path(tmp)
         grid, volume_gz, headers = _bake_files(args, folder)
         publish(folder, grid, volume_gz, headers, web_dir(), view=view)
-        # The page's own options: ?frames=N light sets a view at rest averages, ?paths=N at-rest paths.
-        query = "&".join(f"{k}={v}" for k, v in (("frames", args.light_sets), ("paths", args.paths)) if v)
-        query = f"?{query}" if query else ""
-        with serve_folder(folder) as url, tqdm(total=len(views), desc="drawing", unit="frame", file=sys.stderr) as bar:
-            n = render_movie(url + query, views, out, args.fps, size, args.wait, progress=lambda k: bar.update(k - bar.n))
-    print(f"wrote {out}: {n} frames, {size[0]}x{size[1]}, {args.fps:g} fps, {out.stat().st_size / 1e6:.2f} MB")
+        with serve_folder(folder) as url:
+            yield url
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` -> (width, height) in pixels, each 8 to 4096."""
+    try:
+        w, h = (int(t) for t in text.lower().split("x"))
+    except ValueError:
+        raise CliError(f"--size wants WIDTHxHEIGHT in pixels, e.g. 320x240, got {text!r}") from None
+    if not (8 <= w <= 4096 and 8 <= h <= 4096):
+        raise CliError(f"--size wants widths and heights from 8 to 4096, got {w}x{h}")
+    return w, h
+
+
+def _write_image(path: str, image, info: dict) -> Path:
+    from illumgrid.worker.imagefile import ImageFileError, write_image
+
+    out = Path(path)
+    if out.suffix.lower() != ".exr":
+        raise CliError(f"{out.name}: images are written as OpenEXR (.exr)")
+    try:
+        return write_image(out, image, info)
+    except ImageFileError as e:
+        raise CliError(str(e)) from None
+
+
+def cmd_render_image(args) -> int:
+    from tqdm import tqdm
+
+    from illumgrid.service.publish import check_volume_matches
+    from illumgrid.worker.bake import BakeSettings
+    from illumgrid.worker.camera import default_camera, frame_offsets
+    from illumgrid.worker.gridfile import GridFileError, read_grid
+    from illumgrid.worker.image import page_exposure, render_image
+    from illumgrid.worker.levelset import extract_level_set
+    from illumgrid.worker.scene import Scene, build_scene
+    from illumgrid.worker.transport import TransportSettings
+
+    size = _image_size(args.size)
+    if args.grid and not Path(args.grid).is_file():
+        raise CliError(f"no such grid file: {args.grid}")
+    volume = _load_volume(args)
+    exposure = None
+    if args.grid:
+        check_volume_matches(Path(args.grid), volume)
+        try:
+            gf = read_grid(args.grid)
+        except GridFileError as e:
+            raise CliError(str(e)) from None
+        scene, exposure = Scene.from_json(gf.scene_json), page_exposure(gf.walls.total)
+    else:
+        asked = {k: getattr(args, k) for k in ("preset", "solid") if getattr(args, k) is not None}
+        scene = build_scene(BakeSettings.model_validate({"scene": asked}).scene, *volume.bounds())
+    level_set = extract_level_set(volume, args.iso, solid=scene.settings.solid)
+    if level_set is None:
+        raise CliError(f"the level set at isovalue {args.iso} is empty")
+    t0 = time.perf_counter()
+    with tqdm(total=args.frames, desc="tracing", unit="sub-pixel point", file=sys.stderr) as bar:
+        image = render_image(scene, level_set, default_camera(scene), *size, args.samples,
+                             np.random.default_rng(args.seed), offsets=frame_offsets(args.frames),
+                             settings=TransportSettings(threads=args.threads),
+                             progress=lambda done, total: bar.update(done - bar.n))
+    info = dict(source="render-image", isovalue=args.iso, samples=args.samples, frames=args.frames,
+                scene_hash=scene.hash(), seconds=round(time.perf_counter() - t0, 1))
+    if exposure is not None:
+        info["exposure"] = exposure
+    out = _write_image(args.output, image, info)
+    from illumgrid.worker.accuracy import luminance, luminance_stderr
+
+    seen = image.light == 0
+    noise = float(np.sqrt(np.sum(luminance_stderr(image.stderr)[seen] ** 2) / np.sum(luminance(image.radiance)[seen] ** 2)))
+    print(f"wrote {out}: {size[0]}x{size[1]}, {args.frames} x {args.samples} paths per pixel, relative noise "
+          f"{100 * noise:.2f} % (RMS of luminance), {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_snapshot(args) -> int:
+    from tqdm import tqdm
+
+    from illumgrid.service.movie import movie_page
+    from illumgrid.service.snapshot import SnapshotError, page_query, page_snapshot
+
+    if args.grid and not (args.volume or args.job) and not args.grid.lower().endswith(".exr"):
+        args.job, args.grid = args.grid, None  # `snapshot JOB --server URL`
+    size = _image_size(args.size)
+    try:
+        query = page_query(args.mode, args.paths, args.frames)
+    except SnapshotError as e:
+        raise CliError(str(e)) from None
+    bar = tqdm(total=args.paths, desc="paths at rest", unit="pass", file=sys.stderr) if args.mode == "rest" else None
+    try:
+        view = _view(argparse.Namespace(iso=args.iso, mode="hybrid" if args.mode == "rest" else args.mode,
+                                        camera=args.camera))
+        with _served_viewer(args, view, "illumgrid-snapshot-") as url, movie_page(url + query, size) as page:
+            image, info = page_snapshot(page, args.iso, args.mode, args.paths,
+                                        progress=(lambda k, n: bar.update(k - bar.n)) if bar else None)
+    except SnapshotError as e:
+        raise CliError(str(e)) from None
+    finally:
+        if bar:
+            bar.close()
+    if image.coverage.shape != (size[1], size[0]):
+        raise CliError(f"the page's frame is {image.coverage.shape[1]}x{image.coverage.shape[0]}, "
+                       f"not the asked {size[0]}x{size[1]}")
+    out = _write_image(args.output, image, info)
+    said = f", {info['paths']} paths per vertex at rest" if args.mode == "rest" else ""
+    print(f"wrote {out}: the page's {args.mode} frame at isovalue {args.iso:g}, {size[0]}x{size[1]}, "
+          f"{info['frames']} light sets{said}, {info['seconds']:.0f} s")
+    return 0
+
+
+def cmd_compare_images(args) -> int:
+    from illumgrid.worker.image import ImageError, display, flip_error, luminance_error
+    from illumgrid.worker.imagefile import ImageFileError, read_image
+    from illumgrid.worker.accuracy import luminance
+
+    try:
+        (a, info_a), (b, info_b) = read_image(args.a), read_image(args.b)
+    except ImageFileError as e:
+        raise CliError(str(e)) from None
+    if a.coverage.shape != b.coverage.shape:
+        raise CliError(f"{args.a} is {a.coverage.shape[1]}x{a.coverage.shape[0]}, {args.b} "
+                       f"{b.coverage.shape[1]}x{b.coverage.shape[0]}: compare images of one size")
+    error = luminance_error(a.radiance, b, stderr=a.stderr, light=a.light)
+    noisy = [name for name, im in ((args.a, a), (args.b, b)) if np.isfinite(im.stderr).any()]
+    exposure, said = args.exposure, "--exposure"
+    for name, info in ((args.a, info_a), (args.b, info_b)):
+        if exposure is None and info.get("exposure"):
+            exposure, said = float(info["exposure"]), f"the page's, from {name}"
+    if exposure is None:
+        seen = (b.light == 0) & (b.coverage > 0)
+        mean = float(luminance(b.radiance / np.maximum(b.coverage, 1e-12)[..., None])[seen].mean()) if seen.any() else 0.0
+        exposure, said = (0.6 / mean if mean > 0 else 1.0), f"0.6 / the mean luminance of {args.b}"
+    try:
+        flip, _ = flip_error(display(b.radiance, exposure, b.coverage), display(a.radiance, exposure, a.coverage))
+    except ImageError as e:
+        raise CliError(str(e)) from None
+    print(f"relative RMS of luminance {100 * error:.2f} % ({args.a} against {args.b}; "
+          f"{'noise of ' + ' and '.join(noisy) + ' subtracted' if noisy else 'no standard error to subtract'}; "
+          "pixels on the light left out)")
+    print(f"mean FLIP {flip:.4f} (LDR, the page's tone curve at exposure {exposure:.4g}: {said})")
     return 0
 
 
@@ -481,6 +634,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["hybrid", "grid", "local"], help="the lighting (default hybrid)")
     p.add_argument("--camera", help="the first camera: AZIMUTH,ELEVATION[,ZOOM] as for publish")
     p.set_defaults(func=cmd_movie)
+
+    p = sub.add_parser("render-image", help="path-trace the viewer's default camera on one level set to a "
+                       "linear OpenEXR image (float32 RGB, coverage, standard error)")
+    _add_volume_args(p)
+    p.add_argument("--preset", choices=["cornell", "studio"], help="without --grid: the scene preset")
+    p.add_argument("--solid", choices=["above", "below"], help="without --grid: the object's side of the isovalue")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--iso", type=float, required=True, help="isovalue")
+    p.add_argument("--grid", help="grid file (.exr) of a bake of this volume: its scene and the page's exposure "
+                   "(default: the default scene, or --preset / --solid)")
+    p.add_argument("--size", default="320x240", help="WIDTHxHEIGHT in pixels (default 320x240)")
+    p.add_argument("--frames", type=_positive_int, default=32, help="sub-pixel points per pixel, the page's "
+                   "jittered frames (default 32, as its ?frames=)")
+    p.add_argument("--samples", "--paths", dest="samples", type=_positive_int, default=8,
+                   help="paths per sub-pixel point (default 8)")
+    p.add_argument("--threads", type=_positive_int, default=2, help="threads per ray query (default 2)")
+    p.add_argument("-o", "--output", required=True, help="image to write (.exr)")
+    p.set_defaults(func=cmd_render_image)
+
+    p = sub.add_parser("snapshot", help="the viewer page's own linear frame (headless Chromium) as OpenEXR: "
+                       "GRID.exr VOLUME, or JOB (or --job ID) with --server URL")
+    _add_bake_source_args(p)
+    p.add_argument("--iso", type=float, required=True, help="isovalue")
+    p.add_argument("--mode", choices=["hybrid", "grid", "rest"], default="hybrid",
+                   help="hybrid: the baked view; grid: the grid alone; rest: hybrid at rest, after --paths "
+                        "traced paths per vertex (the page's ?paths=N)")
+    p.add_argument("--paths", type=_positive_int, help="rest: paths per vertex to wait for")
+    p.add_argument("--size", default="320x240", help="WIDTHxHEIGHT of the canvas in pixels (default 320x240)")
+    p.add_argument("--frames", type=_positive_int, default=32, help="light sets the resting view averages "
+                   "(the page's ?frames=, default 32)")
+    p.add_argument("--camera", help="AZIMUTH,ELEVATION[,ZOOM] as for publish (default: the page's default view)")
+    p.add_argument("-o", "--output", required=True, help="image to write (.exr)")
+    p.set_defaults(func=cmd_snapshot)
+
+    p = sub.add_parser("compare-images", help="image error of A against the reference B: noise-corrected "
+                       "relative RMS of luminance and mean FLIP")
+    p.add_argument("a", help="image (.exr), e.g. from snapshot")
+    p.add_argument("b", help="reference image (.exr), e.g. from render-image")
+    p.add_argument("--exposure", type=float, help="exposure of the tone curve FLIP sees (default: the page's, "
+                   "from either file)")
+    p.set_defaults(func=cmd_compare_images)
 
     p = sub.add_parser("settings", help="print the default bake settings as JSON")
     p.set_defaults(func=cmd_settings)

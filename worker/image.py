@@ -17,6 +17,7 @@ all the others). `display` is the page's tone curve
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,7 +62,8 @@ class RenderedImage:
 def render_image(scene: Scene, level_set: LevelSet | None, camera: PinholeCamera, width: int,
                  height: int, samples: int, rng: np.random.Generator, *,
                  offsets: np.ndarray | None = None, walls: bool = True,
-                 settings: TransportSettings | None = None) -> RenderedImage:
+                 settings: TransportSettings | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> RenderedImage:
     """Path-trace what the page shows of `scene` and `level_set` through `camera`.
 
     Parameters
@@ -81,6 +83,8 @@ def render_image(scene: Scene, level_set: LevelSet | None, camera: PinholeCamera
     walls : bool
         Whether the walls and the light are drawn (the page's walls option).
     settings : TransportSettings, optional
+    progress : callable, optional
+        Called as ``progress(done, total)`` after each sample point of the pixels is traced.
 
     Returns
     -------
@@ -91,8 +95,27 @@ def render_image(scene: Scene, level_set: LevelSet | None, camera: PinholeCamera
     vertices, faces = (None, None) if level_set is None else (level_set.vertices, level_set.faces)
     geometry = scene_geometry(scene, vertices, faces)
     settings = settings or TransportSettings()
-    origins, directions = camera.rays(width, height, offsets)
-    shape = origins.shape[:3]
+    offsets = np.full((1, 2), 0.5) if offsets is None else np.asarray(offsets, np.float64).reshape(-1, 2)
+    k = len(offsets)
+    L = np.zeros((height, width, 3), np.float64)
+    var, coverage, light = np.zeros_like(L), np.zeros((height, width)), np.zeros((height, width))
+    for i, offset in enumerate(offsets):  # one sample point of every pixel at a time: bounded memory
+        Li, vi, ci, li = _trace_pixels(geometry, scene, level_set, camera, width, height, offset[None],
+                                       samples, rng, walls, settings)
+        L, var, coverage, light = L + Li, var + vi, coverage + ci, light + li
+        if progress:
+            progress(i + 1, k)
+    f32 = lambda a: np.ascontiguousarray(a, np.float32)
+    return RenderedImage(radiance=f32(L / k), stderr=f32(np.sqrt(var) / k), coverage=f32(coverage / k),
+                         light=f32(light / k))
+
+
+def _trace_pixels(geometry: SceneGeometry, scene: Scene, level_set: LevelSet | None, camera: PinholeCamera,
+                  width: int, height: int, offset: np.ndarray, samples: int, rng: np.random.Generator,
+                  walls: bool, settings: TransportSettings):
+    """One sample point per pixel: radiance (H, W, 3), its variance, whether it sees a drawn
+    surface and whether it sees the light quad (H, W), as float64."""
+    origins, directions = camera.rays(width, height, offset)
     o, d = origins.reshape(-1, 3), directions.reshape(-1, 3)
     prim, x = first_drawn_hit(geometry, scene, o, d, walls=walls, threads=settings.threads)
     L = np.zeros((len(o), 3), np.float64)
@@ -110,12 +133,9 @@ def render_image(scene: Scene, level_set: LevelSet | None, camera: PinholeCamera
                                 settings=settings)
         L[sel] = est.total
         var[sel] = est.direct_stderr.astype(np.float64) ** 2 + est.indirect_stderr.astype(np.float64) ** 2
-    k = shape[2]
-    f32 = lambda a: np.ascontiguousarray(a, np.float32)
-    return RenderedImage(radiance=f32(L.reshape(*shape, 3).mean(axis=2)),
-                         stderr=f32(np.sqrt(var.reshape(*shape, 3).sum(axis=2)) / k),
-                         coverage=f32((material >= 0).reshape(shape).mean(axis=2)),
-                         light=f32((material == light).reshape(shape).mean(axis=2)))
+    shape = (height, width)
+    return (L.reshape(*shape, 3), var.reshape(*shape, 3), (material >= 0).reshape(shape).astype(np.float64),
+            (material == light).reshape(shape).astype(np.float64))
 
 
 def first_drawn_hit(geometry: SceneGeometry, scene: Scene, origins: np.ndarray,
@@ -240,7 +260,18 @@ def display(radiance: np.ndarray, exposure: float, coverage: np.ndarray | None =
     return BACKGROUND + (shown - BACKGROUND) * a
 
 
-def luminance_error(radiance: np.ndarray, reference: RenderedImage) -> float:
+def page_exposure(walls_total: np.ndarray) -> float:
+    """The page's default exposure factor for a bake (web/viewer.js exposureBase): the walls'
+    mean luminance near the middle of the tone curve, ``0.6 / mean Y`` of the baked total
+    radiance (n, 3) at the wall vertices (W/(sr m^2)); 1 without walls or light.
+    """
+    total = np.asarray(walls_total, np.float64).reshape(-1, 3)
+    mean = float(luminance(total).mean()) if len(total) else 0.0
+    return 0.6 / mean if mean > 0 else 1.0
+
+
+def luminance_error(radiance: np.ndarray, reference: RenderedImage, *, stderr: np.ndarray | None = None,
+                    light: np.ndarray | None = None) -> float:
     """Noise-corrected relative RMS error of luminance of an image against a traced reference.
 
     Parameters
@@ -249,16 +280,48 @@ def luminance_error(radiance: np.ndarray, reference: RenderedImage) -> float:
         Linear RGB, W/(sr m^2), times coverage (as the page's `readFrame`).
     reference : RenderedImage
         Same size; its standard error is the noise subtracted.
+    stderr : ndarray, shape (H, W, 3), optional
+        The image's own standard error (another traced image), subtracted too; NaN counts as 0.
+    light : ndarray, shape (H, W), optional
+        The image's own fraction of points on the light quad: those pixels are left out too.
 
     Returns
     -------
     float
-        ``sqrt(max(0, sum (Y - Yref)^2 - sum s_ref^2) / sum Yref^2)`` over the pixels where the
-        reference sees no part of the light quad.
+        ``sqrt(max(0, sum (Y - Yref)^2 - sum (s_ref^2 + s^2)) / sum Yref^2)`` over the pixels
+        where neither image sees any part of the light quad.
     """
     radiance = np.asarray(radiance, np.float64)
     if radiance.shape != reference.radiance.shape:
         raise ImageError(f"image is {radiance.shape}, its reference {reference.radiance.shape}")
     Y, Yref = luminance(radiance).ravel(), luminance(reference.radiance).ravel()
     noise2 = luminance_stderr(np.nan_to_num(reference.stderr)).ravel() ** 2
-    return relative_rms(Y, Yref, noise2, (reference.light.ravel() == 0).astype(np.float64))
+    if stderr is not None:
+        noise2 = noise2 + luminance_stderr(np.nan_to_num(stderr)).ravel() ** 2
+    seen = reference.light.ravel() == 0
+    if light is not None:
+        seen &= np.asarray(light).ravel() == 0
+    return relative_rms(Y, Yref, noise2, seen.astype(np.float64))
+
+
+def flip_error(reference: np.ndarray, test: np.ndarray) -> tuple[float, np.ndarray]:
+    """Mean LDR FLIP (NVIDIA's perceptual difference, `flip_evaluator`) of two display images.
+
+    Parameters
+    ----------
+    reference, test : ndarray, shape (H, W, 3)
+        Display values in [0, 1] (sRGB-like, as `display` gives them).
+
+    Returns
+    -------
+    (mean, map)
+        The mean FLIP error and its per-pixel map (H, W), both in [0, 1].
+    """
+    try:
+        import flip_evaluator
+    except ImportError:
+        raise ImageError("FLIP needs the flip-evaluator package: pip install flip-evaluator") from None
+    error_map, mean, _ = flip_evaluator.evaluate(np.ascontiguousarray(reference, np.float32),
+                                                 np.ascontiguousarray(test, np.float32), "LDR",
+                                                 applyMagma=False)
+    return float(mean), np.asarray(error_map).reshape(reference.shape[:2])
