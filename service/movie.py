@@ -123,7 +123,7 @@ def _png_rgb(png: bytes) -> np.ndarray:
 
 _SET_FRAME = """async ([iso, azimuth, wait]) => {
   const g = window.illumgrid;
-  if (azimuth !== null) await g.setCamera({ azimuth });
+  if (azimuth !== null) g.setCamera({ azimuth });  // not awaited: the isovalue's wait covers the new view
   await g.setIsovalue(iso, { until: wait === 'drawn' ? 'drawn' : 'settled' });
   if (wait === 'converged') await g.converged();
 }"""

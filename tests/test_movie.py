@@ -123,3 +123,14 @@ def test_record_control_saves_a_webm_that_decodes(bake, browser, tmp_path):
     assert codec in ("vp8", "vp9", "libvpx", "libvpx-vp9") and len(frames) >= 2, (codec, len(frames))
     assert frames[0].shape == (canvas[1], canvas[0], 3), (frames[0].shape, canvas)
     assert np.abs(frames[0].astype(float) - frames[-1]).mean() > 1, "the recording shows the sweep"
+
+
+def test_frames_put_the_sweeps_ends_on_the_first_and_last_and_an_orbit_loops():
+    from illumgrid.service.movie import frame_views
+
+    views = frame_views(12, (5.0, 8.0), None, 360.0, azimuth0_deg=-20.0)
+    assert views[0].isovalue == 5.0 and views[-1].isovalue == 8.0
+    assert np.allclose(np.diff([v.isovalue for v in views]), 3.0 / 11)
+    azimuths = [v.azimuth_deg for v in views]
+    assert azimuths[0] == -20.0 and np.allclose(np.diff(azimuths), 30.0), azimuths
+    assert all(v.azimuth_deg is None and v.isovalue == 6.0 for v in frame_views(3, None, 6.0, None))
