@@ -2,6 +2,8 @@
 reciprocal and, with the box's open side, sum to one; its solution conserves the light's power."""
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import pytest
 
@@ -10,11 +12,13 @@ from illumgrid.worker.radiosity import solve_box
 from illumgrid.worker.scene import SceneSettings, build_scene
 
 
-def solved(order: int):
-    """A box twice as wide as deep and high (patches of two sizes and shapes), solved on 10 x 10
-    patches a wall with `order` x `order` Gauss points per receiving patch; and the patches' areas."""
+@lru_cache(maxsize=None)
+def solved(order: int, patches: int = 5):
+    """A box twice as wide as deep and high (patches of two sizes and shapes), solved on `patches`
+    x `patches` patches a wall with `order` x `order` Gauss points per receiving patch; and the
+    patches' areas."""
     scene = build_scene(SceneSettings(light_size=0.2), (0, 0, 0), (2, 1, 1))
-    solution = solve_box(scene, patches=10, order=order)
+    solution = solve_box(scene, patches=patches, order=order)
     c = solution.corners
     areas = np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 3] - c[:, 0]), axis=1)
     return scene, solution, areas
@@ -44,12 +48,12 @@ def to_open_side(scene, solution) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("order, worst, overall", [(2, 0.08, 5e-3), (4, 0.01, 5e-4)])
+@pytest.mark.parametrize("order, worst, overall", [(2, 0.08, 1e-2), (4, 0.01, 1e-3)])
 def test_form_factors_are_reciprocal(order, worst, overall):
     """A_i F_ij = A_j F_ji. The receiving patch's Gauss points leave most between patches that
-    share an edge (measured: 6.9 % with 2 x 2 points on the long thin patches, 0.55 % with 4 x 4;
-    0.37 % and 0.03 % of all the exchanged flux); 4 x 4 points averaged with equal weights,
-    not Gauss's, erred 10 % and 1.2 %."""
+    share an edge (measured on 5 x 5 patches a wall: 6.9 % with 2 x 2 points on the long thin
+    patches, 0.55 % with 4 x 4; 0.69 % and 0.05 % of all the exchanged flux); on 10 x 10 patches
+    4 x 4 points averaged with equal weights, not Gauss's, erred 10 % and 1.2 %."""
     scene, solution, areas = solved(order)
     flux = areas[:, None] * solution.F
     off = np.abs(flux - flux.T)
