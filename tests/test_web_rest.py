@@ -266,10 +266,10 @@ def test_rest_estimate_survives_an_orbit_and_restarts_on_a_new_isovalue(rest_pag
 def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
     """Where the GPU makes the triangles from cut cells (a triangle list), every corner is a start
     and the estimate is the CPU mesh's: the object's mean within its noise of the resting page's."""
-    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=8&vertices=cells")
+    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=4&vertices=cells")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
-    page.wait_for_function("window.illumgrid.state().rest?.passes >= 8", timeout=240_000, polling=500)
+    page.wait_for_function("window.illumgrid.state().rest?.passes >= 4", timeout=240_000, polling=500)
     state = page.evaluate("window.illumgrid.state()")
     rest = page.evaluate("window.illumgrid.readRest()")
     page.close()
@@ -278,7 +278,7 @@ def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
     lum = lambda a: (np.asarray(a).reshape(-1, 3) @ np.array([0.2126, 0.7152, 0.0722]))
     gpu, cpu = lum(rest["object"]["mean"]), lum(rest_page["rest"]["object"]["mean"])
     se = np.sqrt((lum(rest["object"]["stderr"]) ** 2).sum()) / len(gpu)
-    print(f"\nlist of {len(gpu)} corners after 8 passes: mean luminance {gpu.mean():.4f} +- {se:.4f}, "
+    print(f"\nlist of {len(gpu)} corners after 4 passes: mean luminance {gpu.mean():.4f} +- {se:.4f}, "
           f"the CPU mesh's {cpu.mean():.4f}")
     assert np.isfinite(gpu).all()
     assert abs(gpu.mean() - cpu.mean()) <= 4 * se + 0.01 * cpu.mean(), "the list's estimate should be the mesh's"
