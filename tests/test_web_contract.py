@@ -17,6 +17,7 @@ import json
 import math
 import re
 
+import httpx
 import pytest
 
 from illumgrid.service.store import Store
@@ -292,3 +293,23 @@ def test_running_job_shows_level_count_and_time_left_as_the_api_reports(running_
     finally:
         page.close()
     assert not errors, errors
+
+
+def test_the_fake_service_sends_every_header_the_service_sends(service):
+    """FakeService, the page tests' stand-in, answers a job's grid and volume with the headers the
+    real service sends for them, each x- header with the same value (the etag's may differ)."""
+    from illumgrid.service.models import Job
+    from illumgrid.service.testing import FakeJob, FakeService
+
+    server, done_id, _ = service
+    with server.client() as c:
+        job = Job.model_validate(c.get(f"/jobs/{done_id}").json())
+        real = {key: c.get(f"/jobs/{done_id}/{key}", headers={"accept-encoding": "identity"}) for key in
+                ("grid.exr", "volume")}
+    ours = lambda r: {k: v for k, v in r.headers.items() if k.startswith("x-") or k == "etag"}
+    with FakeService([FakeJob(job, {key: r.content for key, r in real.items()})]) as fake:
+        for key, r in real.items():
+            got = ours(httpx.get(f"{fake.url}/jobs/{done_id}/{key}"))
+            assert set(got) == set(ours(r)), f"{key}: the fake sends {sorted(got)}, the service {sorted(ours(r))}"
+            values = {k: v for k, v in got.items() if k != "etag"}
+            assert values == {k: v for k, v in ours(r).items() if k != "etag"}, f"{key}: {values} against {ours(r)}"
