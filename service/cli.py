@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from illumgrid.service.volumes.checks import DEFAULT_MAX_VOXELS
+from illumgrid.worker.rest import DEFAULT_BOUNCES
 
 
 class CliError(Exception):
@@ -584,7 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="grid: the grid's total; hybrid: indirect light plus traced direct light; "
                         "converged: what the viewer shows at rest after --paths paths per vertex")
     p.add_argument("--paths", type=int, default=256, help="converged: paths per vertex (the page's passes)")
-    p.add_argument("--bounces", type=int, default=3,
+    p.add_argument("--bounces", type=int, default=DEFAULT_BOUNCES,
                    help="converged: bounces traced before a path reads the bake (the page's K)")
     p.add_argument("--indirect", choices=["auto", "grid", "levels"], default="auto",
                    help="hybrid: indirect light from the per-level cubes (auto: when the file has them) "

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from illumgrid.worker.closed_forms import SphericalCavity
-from illumgrid.worker.rest import barycentric, shade_at_rest, walls_at_rest
+from illumgrid.worker.rest import shade_at_rest, walls_at_rest
 from illumgrid.worker.scene import Material
 from illumgrid.worker.shade import ShadeError
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
@@ -56,14 +56,6 @@ def test_cavity_cache_error_shrinks_with_each_bounce():
     rho = np.asarray(CAVITY.albedo)
     assert np.allclose(errors[0], rho, atol=0.03), errors[0]
     assert np.allclose(errors[1], rho ** 3, atol=0.03), errors[1]
-
-
-def test_barycentric_weights_rebuild_the_point():
-    rng = np.random.default_rng(3)
-    a, b, c = (rng.normal(size=(50, 3)) for _ in range(3))
-    w = rng.dirichlet((1, 1, 1), 50)
-    p = w[:, :1] * a + w[:, 1:2] * b + w[:, 2:] * c
-    assert np.allclose(barycentric(p, a, b, c), w, atol=1e-9)
 
 
 def _cli(*args):

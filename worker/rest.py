@@ -32,6 +32,7 @@ import numpy as np
 from illumgrid.worker.bake import LevelSetRendering
 from illumgrid.worker.grid import sample_grid
 from illumgrid.worker.gridfile import GridFile, read_grid
+from illumgrid.worker.image import barycentric
 from illumgrid.worker.levelcubes import sample_level_cubes
 from illumgrid.worker.levelset import LevelSet, extract_level_set
 from illumgrid.worker.scene import Scene, SceneGeometry, SurfaceMaterial, scene_geometry, wall_points
@@ -76,8 +77,7 @@ class BakedCache:
         seen from the side n (m, 3) faces: the ambient cubes on the outer side, zero inside."""
         ls = self.level_set
         tri = ls.faces[face]
-        a, b, c = (ls.vertices[tri[:, k]].astype(np.float64) for k in range(3))
-        w = barycentric(x, a, b, c)
+        w = np.clip(barycentric(ls.vertices[tri].astype(np.float64), x), 0.0, 1.0)
         ns = np.einsum("mk,mkc->mc", w, ls.normals[tri].astype(np.float64))
         ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
         outer = np.einsum("mc,mc->m", ns, n) > 0
@@ -110,18 +110,6 @@ class BakedCache:
         if len(on_wall):
             out[on_wall] = self.wall_light(xt[on_wall], wall[row[on_wall]])
         return np.ascontiguousarray(out.T)
-
-
-def barycentric(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Barycentric weights (m, 3) of points p (m, 3) in triangles (a, b, c), each (m, 3)."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (np.einsum("mc,mc->m", s, t) for s, t in ((v0, v0), (v0, v1), (v1, v1)))
-    d20, d21 = np.einsum("mc,mc->m", v2, v0), np.einsum("mc,mc->m", v2, v1)
-    den = d00 * d11 - d01 * d01
-    den = np.where(np.abs(den) > 0, den, 1.0)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    return np.clip(np.stack([1 - v - w, v, w], axis=1), 0.0, 1.0)
 
 
 def _settings(transport: TransportSettings | None, bounces: int) -> TransportSettings:
