@@ -157,10 +157,14 @@ def movie_page(url: str, size: tuple[int, int]):
 
 
 def page_frame(page, view: FrameView, wait: str = "converged") -> np.ndarray:
-    """The canvas as (h, w, 3) uint8 once `view` is drawn (`wait`: one of WAITS)."""
+    """The canvas as (h, w, 3) uint8 once `view` is drawn (`wait`: one of WAITS).
+
+    The canvas fills the page (MOVIE_STYLE), so the frame is the page's picture: taken whole, with
+    no wait for the element to hold still, which a page drawing a frame a second never passes.
+    """
     azimuth = None if view.azimuth_deg is None else math.radians(view.azimuth_deg)
     page.evaluate(_SET_FRAME, [view.isovalue, azimuth, wait])
-    return _png_rgb(page.locator("#view").screenshot())
+    return _png_rgb(page.screenshot(timeout=PAGE_TIMEOUT_MS))
 
 
 def encode_movie(frames: Iterable[np.ndarray], out: Path, fps: int) -> int:
@@ -196,10 +200,16 @@ def render_movie(url: str, views: list[FrameView], out: Path, fps: int, size: tu
     """Draw `views` on the page at `url` and encode them into `out`; returns the frames written."""
     if out.suffix.lower() not in CODECS:
         raise MovieError(f"{out.name}: movies are written as .mp4 (H.264) or .webm (VP9)")
+    from playwright.sync_api import Error as PlaywrightError
+
     with movie_page(url, size) as page:
         def frames():
             for k, view in enumerate(views):
-                rgb = page_frame(page, view, wait)
+                try:
+                    rgb = page_frame(page, view, wait)
+                except PlaywrightError as e:
+                    raise MovieError(f"frame {k + 1} (isovalue {view.isovalue:g}) was not drawn: "
+                                     f"{str(e).splitlines()[0]}") from None
                 if rgb.shape[:2] != (size[1], size[0]):
                     raise MovieError(f"the canvas is {rgb.shape[1]}x{rgb.shape[0]}, not the asked {size[0]}x{size[1]}")
                 yield rgb
