@@ -171,6 +171,8 @@ def rest_page(browser, tmp_path_factory):
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
     page.wait_for_function(f"window.illumgrid.state().rest?.passes >= {PASSES}", timeout=240_000, polling=500)
     rest = page.evaluate("window.illumgrid.readRest()")
+    state = page.evaluate("window.illumgrid.state().rest")
+    print(f"\nat rest: {state['starts']} starts, {state['triangles']} triangles, a pass {state['passMs']:.0f} ms")
     yield {"volume": volume, "grid": read_grid(tmp / "grid.exr"), "page": page, "errors": errors, "rest": rest,
            "url": f"{service.url}/view/ball"}
     page.close()
@@ -233,21 +235,32 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page)
 
 
 def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
+    """A wall start traces WALL_PATHS_PER_PASS (16) paths a pass: the twin runs as many paths per
+    wall vertex as the page has traced, and the bound sees a twin without its cache."""
     from illumgrid.worker.rest import walls_at_rest
     from illumgrid.worker.scene import Scene, wall_points
 
     rest = rest_page["rest"]
+    assert rest["wallPaths"] == 16 * rest["passes"], f"{rest['wallPaths']} wall paths in {rest['passes']} passes"
     walls = {k: np.asarray(v, np.float64).reshape(-1, 3) for k, v in rest["walls"].items()}
     gf = rest_page["grid"]
     mesh = wall_points(Scene.from_json(gf.scene_json), REST_SETTINGS["wall_resolution"])
-    mean, se = walls_at_rest(gf, rest_page["volume"], ISO, paths=PY_PATHS, bounces=3, rng=np.random.default_rng(13))
+    mean, se = walls_at_rest(gf, rest_page["volume"], ISO, paths=rest["wallPaths"], bounces=3,
+                             rng=np.random.default_rng(13))
     i = matched(walls["positions"], mesh.points)
     assert len(np.unique(i)) == len(mesh.points), "every wall vertex should be a start"
     rel, rel_se, z_mean, z_std = agreement(walls["mean"], walls["stderr"], mean[i], se[i])
-    print(f"\nwalls, {len(i)} vertices: mean relative difference {rel:+.4f} +- {rel_se:.4f}, "
-          f"z mean {z_mean:+.3f} std {z_std:.3f}")
+    # The twin with the cache dropped (-12 % here; K = 1 gives -5 %, too near this bound to be seen).
+    no_cache = replace(gf, levels=replace(gf.levels, values=np.zeros_like(gf.levels.values)),
+                       walls=replace(gf.walls, indirect=np.zeros_like(gf.walls.indirect)))
+    dropped, dropped_se = walls_at_rest(no_cache, rest_page["volume"], ISO, paths=rest["wallPaths"], bounces=3,
+                                        rng=np.random.default_rng(15))
+    rel_d, _, _, _ = agreement(walls["mean"], walls["stderr"], dropped[i], dropped_se[i])
+    print(f"\nwalls, {len(i)} vertices, {rest['wallPaths']} paths each: mean relative difference {rel:+.4f} "
+          f"+- {rel_se:.4f}, z mean {z_mean:+.3f} std {z_std:.3f}; against the twin without its cache {rel_d:+.4f}")
     assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} on the walls (noise {rel_se:.2%})"
     assert abs(z_mean) <= 0.35 and 0.6 <= z_std <= 1.5, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+    assert abs(rel_d) > 4 * rel_se + 0.005, "dropping the cache should be seen on the walls"
 
 
 def test_rest_estimate_survives_an_orbit_and_restarts_on_a_new_isovalue(rest_page):

@@ -2,10 +2,11 @@
 // traced on the GPU (shaders/rest.glsl.js), the live direct light by next-event estimation at
 // every hit and the baked light (the per-level ambient cubes, the walls' colours) read only where
 // a path ends. The estimate lives per vertex, so orbiting keeps it; a new mesh, isovalue or grid
-// starts it anew. Each pass adds one path per start to float targets holding the sum and the sum
-// of squares of the estimate (one texel per start), in bands of rows so a frame stays short on a
-// renderer that rasterises on the CPU. The same estimator as worker/rest.py (the tests hold the
-// two equal). Radiance W/(sr m^2), positions world xyz.
+// starts it anew. Each pass adds one path per surface start (the mean of WALL_PATHS_PER_PASS per
+// wall start) to float targets holding the sum and the sum of squares of the estimate (one texel
+// per start), in bands of rows so a frame stays short on a renderer that rasterises on the CPU.
+// The same estimator as worker/rest.py (the tests hold the two equal). Radiance W/(sr m^2),
+// positions world xyz.
 
 import { TEXTURE_WIDTH, flattenBvh } from './bvh.js';
 import { compile } from './programs.js';
@@ -18,6 +19,11 @@ export const START_WIDTH = 256;
 const MAX_START_ROWS = 8192;
 /** Bounces a path makes before it reads the baked light, unless the page says (?bounces=K). */
 export const DEFAULT_BOUNCES = 3;
+/** Paths per wall vertex per pass: from a wall a path's estimate spreads far more than from the
+ * object (what it meets in full light is mostly the object's top right under the light), and
+ * the walls' mesh is small, so 16 per pass take them to about 1.2 % after 1024 passes
+ * (docs/accuracy.md, "At rest"). */
+export const WALL_PATHS_PER_PASS = 16;
 /** Milliseconds of path work a frame aims at (the band of rows grows or shrinks to it). */
 const FRAME_BUDGET_MS = 30;
 /** The shown estimate is refreshed once the passes grow by this factor (each refresh restarts
@@ -296,6 +302,7 @@ export class RestEstimate {
     gl.uniform1i(u.uTriangles, this.bvh.flat.triangleCount);
     gl.uniform1i(u.uNodeCount, this.bvh.flat.nodeCount);
     gl.uniform1i(u.uWallCells, this.wallCells);
+    gl.uniform1i(u.uWallPaths, WALL_PATHS_PER_PASS);
     gl.uniform3fv(u.uObjectAlbedo, this.scene.material.albedo);
     const wallVec = (key) => new Float32Array(this.walls.flatMap((w) => w[key].map(Number)).concat(Array(15).fill(0)).slice(0, 15));
     gl.uniform3fv(u.uWallCorner, wallVec('corner'));
@@ -368,8 +375,8 @@ export class RestEstimate {
 
   /**
    * The estimate per start, for the object and the walls: start positions (world xyz), mean
-   * indirect radiance RGB and its standard error (W/(sr m^2)), passes so far; null before the
-   * first pass.
+   * indirect radiance RGB and its standard error (W/(sr m^2)), passes so far and the paths per
+   * wall vertex (WALL_PATHS_PER_PASS a pass); null before the first pass.
    */
   read() {
     if (!this.targets || !this.passes) return null;
@@ -388,7 +395,8 @@ export class RestEstimate {
       }
       return { positions: starts.subarray(3 * first, 3 * (first + count)), mean, stderr };
     };
-    return { passes: N, bounces: this.bounces, object: slice(0, t.objectStarts), walls: slice(t.objectStarts, t.wallStarts) };
+    return { passes: N, bounces: this.bounces, wallPaths: N * WALL_PATHS_PER_PASS,
+      object: slice(0, t.objectStarts), walls: slice(t.objectStarts, t.wallStarts) };
   }
 
   #startPositions() {
@@ -416,18 +424,20 @@ export class RestEstimate {
     return mean > 0 ? Math.sqrt(variance) / mean : null;
   }
 
-  /** The readout: paths per vertex so far and the noise left (refreshed with the shown estimate). */
+  /** The readout: paths per vertex so far (the walls' WALL_PATHS_PER_PASS a pass) and the noise
+   * left (refreshed with the shown estimate). */
   readout() {
     if (!this.passes) return '–';
     if (this.noiseVersion !== this.version) { this.noiseVersion = this.version; this.noiseLeft = this.noise(); }
     const noise = this.noiseLeft == null ? '' : `, noise ${(100 * this.noiseLeft).toFixed(2)} %`;
-    return `${this.passes}${noise}`;
+    return `${this.passes} (walls ${this.passes * WALL_PATHS_PER_PASS})${noise}`;
   }
 
   /** What the readout and the test hook show. */
   state() {
     return {
       bounces: this.bounces, passes: this.passes, shownPasses: this.shownPasses, passMs: this.passMs,
+      wallPathsPerPass: WALL_PATHS_PER_PASS, wallPaths: this.passes * WALL_PATHS_PER_PASS,
       rowsPerFrame: this.rowsPerFrame, bvhMs: this.bvhMs ?? null,
       starts: this.targets ? { object: this.targets.objectStarts, walls: this.targets.wallStarts } : null,
       triangles: this.bvh?.flat.triangleCount ?? null, bvhNodes: this.bvh?.flat.nodeCount ?? null,

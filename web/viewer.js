@@ -500,13 +500,13 @@ function start(data, embed = null, running = null, view = null) {
     },
     /**
      * The at-rest estimate (web/rest.js) per start, or null before its first pass: {passes,
-     * bounces, object, walls}, each {positions (world xyz), mean, stderr (indirect RGB, W/(sr
+     * bounces, wallPaths (paths per wall vertex), object, walls}, each {positions (world xyz), mean, stderr (indirect RGB, W/(sr
      * m^2))} as flat plain arrays.
      */
     readRest() {
       const r = renderer.rest?.read();
       const plain = (p) => ({ positions: Array.from(p.positions), mean: Array.from(p.mean), stderr: Array.from(p.stderr) });
-      return r && { passes: r.passes, bounces: r.bounces, object: plain(r.object), walls: plain(r.walls) };
+      return r && { passes: r.passes, bounces: r.bounces, wallPaths: r.wallPaths, object: plain(r.object), walls: plain(r.walls) };
     },
     /** Resolves once one whole light set is shown. */
     settled,

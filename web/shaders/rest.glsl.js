@@ -1,6 +1,7 @@
-// The at-rest path tracer (web/rest.js): one path per start (a vertex of the surface or of the
-// walls) per pass, K bounces with next-event estimation at every hit, the baked light read where
-// a path ends; the mesh's BVH (web/bvh.js) in float textures, walls and light as analytic quads.
+// The at-rest path tracer (web/rest.js): per pass one path per start on the surface and
+// uWallPaths per start on the walls (their mean is the pass's sample there), K bounces with
+// next-event estimation at every hit, the baked light read where a path ends; the mesh's BVH
+// (web/bvh.js) in float textures, walls and light as analytic quads.
 // Radiance in W/(sr m^2), positions world xyz. The same estimator as worker/rest.py.
 
 import { MAX_DEPTH, TEXTURE_WIDTH } from '../bvh.js';
@@ -8,6 +9,8 @@ import { INDIRECT_GLSL } from './shade.glsl.js';
 
 /** Bounces a path makes at most (the shader's loop bound). */
 export const MAX_BOUNCES = 16;
+/** Paths a wall start traces per pass at most (the shader's loop bound). */
+export const MAX_WALL_PATHS = 64;
 
 /**
  * The ray query against the mesh's BVH (web/bvh.js's layout): `meshHit(o, d, tMax, anyHit)`, the
@@ -85,13 +88,14 @@ precision highp sampler2D;
 precision highp sampler3D;
 #define PI 3.14159265
 #define MAX_BOUNCES ${MAX_BOUNCES}
+#define MAX_WALL_PATHS ${MAX_WALL_PATHS}
 ${INDIRECT_GLSL}
 ${TRACE_GLSL}
 uniform sampler2D uStartPos;     // xyz, and w: -1 the object, k wall k
 uniform sampler2D uStartNormal;  // unit normal, the side the start's light leaves on
 uniform sampler2D uPrevSum, uPrevSq;
 uniform sampler2D uNormals, uWallCache;
-uniform int uStarts, uStartWidth, uPass, uBounces, uWallCells;
+uniform int uStarts, uStartWidth, uPass, uBounces, uWallCells, uWallPaths;
 uniform vec3 uObjectAlbedo;
 uniform vec3 uWallCorner[5], uWallU[5], uWallV[5], uWallN[5], uWallAlbedo[5];
 uniform vec3 uLightCorner, uLightU, uLightV, uLightN, uLe;
@@ -161,18 +165,11 @@ vec3 directLight(vec3 y, vec3 n, vec3 rho, int bounce) {
   return rho / PI * uLe * (cosY * cosLight / d2 * uLightArea);
 }
 
-void main() {
-  ivec2 px = ivec2(gl_FragCoord.xy);
-  int id = px.y * uStartWidth + px.x;
-  vec4 prevSum = texelFetch(uPrevSum, px, 0), prevSq = texelFetch(uPrevSq, px, 0);
-  if (id >= uStarts) { outSum = prevSum; outSq = prevSq; return; }
-  gStart = uint(id);
-  gPass = uint(uPass);
-  vec4 start = texelFetch(uStartPos, px, 0);
-  vec3 n = normalize(texelFetch(uStartNormal, px, 0).xyz);
-  int kind = int(start.w);
-  vec3 beta = kind < 0 ? uObjectAlbedo : uWallAlbedo[kind];
-  vec3 o = start.xyz + uEps * n;
+// One path from start x (unit normal n, albedo rho): K bounces, Ld at every hit, the cache at
+// the K-th; its estimate of the indirect radiance leaving x.
+vec3 tracePath(vec3 x, vec3 n, vec3 rho0) {
+  vec3 beta = rho0;
+  vec3 o = x + uEps * n;
   vec3 d = cosineDirection(n, random(0, 0), random(0, 1));
   vec3 L = vec3(0.0);
   for (int bounce = 1; bounce <= MAX_BOUNCES; bounce++) {
@@ -212,6 +209,31 @@ void main() {
     beta *= rho;
     o = y + uEps * ng;
     d = cosineDirection(ng, random(bounce, 0), random(bounce, 1));
+  }
+  return L;
+}
+
+void main() {
+  ivec2 px = ivec2(gl_FragCoord.xy);
+  int id = px.y * uStartWidth + px.x;
+  vec4 prevSum = texelFetch(uPrevSum, px, 0), prevSq = texelFetch(uPrevSq, px, 0);
+  if (id >= uStarts) { outSum = prevSum; outSq = prevSq; return; }
+  gStart = uint(id);
+  vec4 start = texelFetch(uStartPos, px, 0);
+  vec3 n = normalize(texelFetch(uStartNormal, px, 0).xyz);
+  int kind = int(start.w);
+  // A pass's sample: one path on the object, the mean of uWallPaths on a wall (noisier per path).
+  vec3 L = vec3(0.0);
+  if (kind < 0) {
+    gPass = uint(uPass);
+    L = tracePath(start.xyz, n, uObjectAlbedo);
+  } else {
+    for (int j = 0; j < MAX_WALL_PATHS; j++) {
+      if (j >= uWallPaths) break;
+      gPass = uint(uPass * uWallPaths + j);
+      L += tracePath(start.xyz, n, uWallAlbedo[kind]);
+    }
+    L /= float(uWallPaths);
   }
   float lum = dot(L, vec3(0.2126, 0.7152, 0.0722));
   outSum = prevSum + vec4(L, 1.0);
