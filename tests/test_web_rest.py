@@ -11,7 +11,7 @@ from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, open_page, sphere_values
+from tests.support import TINY_SETTINGS, converged_frame, open_page, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -296,3 +296,59 @@ def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
     assert np.isfinite(gpu).all()
     assert abs(gpu.mean() - cpu.mean()) <= 4 * se + 0.01 * cpu.mean(), "the list's estimate should be the mesh's"
     assert not errors, errors
+
+
+# --- when the estimate is shown, where it is on, and the object's side ------------------------
+
+SMALL_VIEW = (240, 180)
+
+
+def test_rest_estimate_is_shown_only_from_its_threshold_pass(browser, rest_page):
+    """Before ?restShownFrom passes (default 64) the surfaces keep the baked indirect light: the
+    frame is the baked page's, pixel for pixel; from then on it is the estimate's. Without ?paths
+    a renderer that rasterises on the CPU traces nothing (the baked page here)."""
+    baked_page, baked_errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1", viewport=SMALL_VIEW)
+    baked_frame = converged_frame(baked_page, ISO, "hybrid")
+    baked_state = baked_page.evaluate("window.illumgrid.state()")
+    baked_page.close()
+    assert baked_state["softwareGpu"] and baked_state["rest"] is None, "SwiftShader without ?paths: no paths"
+
+    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=12&restShownFrom=8",
+                             viewport=SMALL_VIEW)
+    converged_frame(page, ISO, "hybrid")
+    page.wait_for_function("window.illumgrid.state().rest?.passes >= 1", timeout=120_000, polling=100)
+    # The frame and the state read in one task of the page: no pass comes between them.
+    read = """async () => { await window.illumgrid.converged();
+      return {rest: window.illumgrid.state().rest, frame: window.illumgrid.readFrame()}; }"""
+    before = page.evaluate(read)
+    page.wait_for_function("window.illumgrid.state().rest?.shownPasses >= 8", timeout=240_000, polling=200)
+    after = page.evaluate(read)
+    page.close()
+    rgb = lambda f: np.asarray(f["rgb"], np.float64).reshape(f["height"], f["width"], 3)
+    baked = rgb(baked_frame)
+    scale = baked.mean()
+    diff_before = np.abs(rgb(before["frame"]) - baked).mean() / scale
+    diff_after = np.abs(rgb(after["frame"]) - baked).mean() / scale
+    print(f"\nframe against the baked page's: {diff_before:.2e} after {before['rest']['passes']} passes "
+          f"(shown {before['rest']['shownPasses']}), {diff_after:.2e} after {after['rest']['shownPasses']} shown")
+    assert before["rest"]["shownFrom"] == 8 and 1 <= before["rest"]["passes"] < 8
+    assert before["rest"]["shownPasses"] == 0, "nothing should be shown before the threshold"
+    assert diff_before <= 1e-4, f"before the threshold the frame should be the baked one (differs {diff_before:.2e})"
+    assert after["rest"]["shownPasses"] >= 8
+    assert diff_after > 3e-3 and diff_after > 30 * diff_before, f"the estimate should be shown ({diff_after:.2e})"
+    assert not errors and not baked_errors, errors + baked_errors
+
+
+def test_rest_paths_default_on_a_gpu_and_off_on_a_cpu_rasteriser(browser):
+    """restPathsFor: 1024 paths per vertex on a GPU, none on SwiftShader or llvmpipe unless asked,
+    ?paths=0 off anywhere, ?paths=N as asked."""
+    with FakeService() as service:
+        page, errors = open_page(browser, service.url + "/view/none")
+        got = page.evaluate("""async () => {
+          const { restPathsFor, DEFAULT_REST_PATHS, MIN_SHOWN_PASSES, WALL_PATHS_PER_PASS } = await import('/web/rest.js');
+          const cases = [[null, false], [null, true], [0, false], [0, true], [96, true], [96, false], [NaN, false], [NaN, true]];
+          return { got: cases.map(([a, s]) => restPathsFor(a, s)), constants: [DEFAULT_REST_PATHS, MIN_SHOWN_PASSES, WALL_PATHS_PER_PASS] };
+        }""")
+        page.close()
+    assert got["constants"] == [1024, 64, 16]
+    assert got["got"] == [1024, 0, 0, 0, 96, 96, 1024, 0], got["got"]

@@ -13,7 +13,7 @@ import { Accumulation, BACKGROUND, halton } from './accumulation.js';
 import { CellTriangles, volumeTexture } from './cells.js';
 import { GpuMesh, probePoints } from './gpu-mesh.js';
 import { IndirectLight } from './indirect.js';
-import { DEFAULT_BOUNCES, RestEstimate } from './rest.js';
+import { DEFAULT_BOUNCES, MIN_SHOWN_PASSES, RestEstimate, restPathsFor } from './rest.js';
 import { SOFTWARE_RENDERERS, compile, rendererName } from './programs.js';
 import { ShadowMaps } from './shadows.js';
 import { MAX_LIGHT_POINTS } from './shaders/shade.glsl.js';
@@ -41,13 +41,16 @@ export class WebGLUnavailableError extends Error {
  * @param {object} scene   readScene() output
  * @param {(k: number) => number[][]} lightSet  the k-th set of world xyz points on the light (at
  *   most MAX_LIGHT_POINTS, stratified; a fresh jitter for every k)
- * @param {{shadowSize?: number, maxFrames?: number, bounces?: number, restPaths?: number}} [options]
+ * @param {{shadowSize?: number, maxFrames?: number, bounces?: number, restPaths?: number|null,
+ *   restShownFrom?: number}} [options]
  *   shadow face size in texels; how many light sets a resting view averages before it stops
- *   refining; the at-rest paths' bounces and how many paths per vertex they stop after (rest.js)
+ *   refining; the at-rest paths' bounces, how many paths per vertex they stop after (null: as
+ *   rest.js restPathsFor decides for this renderer) and the passes before they are shown
  * @throws {WebGLUnavailableError} when WebGL2 is missing
  */
 export class Renderer {
-  constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32, bounces = DEFAULT_BOUNCES, restPaths = 0 } = {}) {
+  constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32, bounces = DEFAULT_BOUNCES, restPaths = null,
+    restShownFrom = MIN_SHOWN_PASSES } = {}) {
     const gl = canvas.getContext('webgl2', { antialias: true, preserveDrawingBuffer: false });
     if (!gl) throw new WebGLUnavailableError('This browser has no WebGL2, which the viewer needs.');
     this.canvas = canvas;
@@ -90,10 +93,11 @@ export class Renderer {
     const { lo, hi } = this.bounds();
     this.shadows = new ShadowMaps(gl, shadowSize, 2 * length(sub(hi, lo)));
     this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
-    /** The view at rest traces its own indirect light (hybrid mode, float targets only; none
-     * where restPaths is 0, the default for now: ?paths=N turns it on). */
-    this.rest = this.floatTargets && restPaths > 0 ? new RestEstimate(gl, scene, data.scene, { bounces, diagonal: length(sub(hi, lo)) }) : null;
-    this.restPaths = restPaths;
+    /** The view at rest traces its own indirect light (hybrid mode, float targets only): on a
+     * GPU by default, on a renderer that rasterises on the CPU where ?paths=N asks. */
+    this.restPaths = restPathsFor(restPaths, this.softwareGpu);
+    this.rest = this.floatTargets && this.restPaths > 0
+      ? new RestEstimate(gl, scene, data.scene, { bounces, diagonal: length(sub(hi, lo)), shownFrom: restShownFrom }) : null;
   }
 
   /** The isovalue of the drawn surface, for its indirect light (IndirectLight.setLevelIsovalue). */

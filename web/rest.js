@@ -24,6 +24,26 @@ export const DEFAULT_BOUNCES = 3;
  * the walls' mesh is small, so 16 per pass take them to about 1.2 % after 1024 passes
  * (docs/accuracy.md, "At rest"). */
 export const WALL_PATHS_PER_PASS = 16;
+/** Passes before the estimate is shown: below about 64 paths per vertex the at-rest view is
+ * noisier than the baked one (head 9.5 % after 16 paths, 4.4 % after 64, baked 4.8 %;
+ * docs/accuracy.md), so until then the surfaces keep the baked light (?restShownFrom=N). */
+export const MIN_SHOWN_PASSES = 64;
+/** Paths per vertex a view at rest traces on a GPU unless the page says (?paths=N). */
+export const DEFAULT_REST_PATHS = 1024;
+
+/**
+ * Paths per vertex the view at rest traces, 0 for none: `asked` where the page gives it
+ * (?paths=N; 0 turns the paths off anywhere), else DEFAULT_REST_PATHS, except on a renderer that
+ * rasterises on the CPU (SwiftShader, llvmpipe), where a pass over 10^5 vertices takes seconds
+ * of the CPU the page needs: there none unless asked.
+ * @param {number|null} asked  the page's ?paths=N, null (or NaN) where not given
+ * @param {boolean} softwareGpu
+ */
+export function restPathsFor(asked, softwareGpu) {
+  if (asked != null && Number.isFinite(asked) && asked >= 0) return Math.floor(asked);
+  return softwareGpu ? 0 : DEFAULT_REST_PATHS;
+}
+
 /** Milliseconds of path work a frame aims at (the band of rows grows or shrinks to it). */
 const FRAME_BUDGET_MS = 30;
 /** The shown estimate is refreshed once the passes grow by this factor (each refresh restarts
@@ -77,14 +97,16 @@ export class RestEstimate {
    * @param {WebGL2RenderingContext} gl  with EXT_color_buffer_float
    * @param {object} scene  readScene() output (light, material)
    * @param {object} sceneJson  the bake's scene (its walls: corner, u, v, normal, albedo)
-   * @param {{bounces?: number, diagonal: number}} options  K; the scene box's diagonal (the
-   *   offset eps is 1e-5 of it, as TransportSettings.eps)
+   * @param {{bounces?: number, diagonal: number, shownFrom?: number}} options  K; the scene box's
+   *   diagonal (the offset eps is 1e-5 of it, as TransportSettings.eps); passes before the
+   *   estimate is shown (MIN_SHOWN_PASSES, or all of them where the paths stop sooner)
    */
-  constructor(gl, scene, sceneJson, { bounces = DEFAULT_BOUNCES, diagonal }) {
+  constructor(gl, scene, sceneJson, { bounces = DEFAULT_BOUNCES, diagonal, shownFrom = MIN_SHOWN_PASSES }) {
     this.gl = gl;
     this.scene = scene;
     this.bounces = Math.max(1, Math.min(MAX_BOUNCES, Math.round(bounces)));
     this.eps = 1e-5 * diagonal;
+    this.shownFrom = Math.max(1, Math.round(Number.isFinite(shownFrom) ? shownFrom : MIN_SHOWN_PASSES));
     this.walls = (sceneJson?.walls ?? []).slice(0, 5);
     this.prog = compile(gl, QUAD_VS, REST_FS);
     this.quadVao = gl.createVertexArray();
@@ -336,7 +358,10 @@ export class RestEstimate {
     this.passes++;
     this.passMs = this.passWork;
     this.passWork = 0;
-    if (this.passes === 1 || this.passes >= REFRESH_GROWTH * this.shownPasses || this.passes >= maxPasses) {
+    // Shown from shownFrom passes on (or at the last, where the paths stop sooner): before, the
+    // surfaces keep the baked light, which errs less than so few paths.
+    if (this.passes < Math.min(this.shownFrom, maxPasses)) return false;
+    if (!this.shownPasses || this.passes >= REFRESH_GROWTH * this.shownPasses || this.passes >= maxPasses) {
       this.#refreshShown();
       return true;
     }
@@ -437,7 +462,7 @@ export class RestEstimate {
   state() {
     return {
       bounces: this.bounces, passes: this.passes, shownPasses: this.shownPasses, passMs: this.passMs,
-      wallPathsPerPass: WALL_PATHS_PER_PASS, wallPaths: this.passes * WALL_PATHS_PER_PASS,
+      wallPathsPerPass: WALL_PATHS_PER_PASS, wallPaths: this.passes * WALL_PATHS_PER_PASS, shownFrom: this.shownFrom,
       rowsPerFrame: this.rowsPerFrame, bvhMs: this.bvhMs ?? null,
       starts: this.targets ? { object: this.targets.objectStarts, walls: this.targets.wallStarts } : null,
       triangles: this.bvh?.flat.triangleCount ?? null, bvhNodes: this.bvh?.flat.nodeCount ?? null,

@@ -124,10 +124,12 @@ function start(data, embed = null, running = null, view = null) {
     const lightSet = (k) => lightSamplePoints(scene.light, side, seededRandom(7 + 7919 * k));
     // ?frames=N: light sets a resting view averages (default 32, i.e. 512 light points).
     const frames = Number(new URLSearchParams(window.location.search).get('frames')) || 32;
-    // ?bounces=K, ?paths=N: the at-rest paths' bounces before the baked light, and paths per vertex.
+    // ?bounces=K, ?paths=N, ?restShownFrom=N: the at-rest paths' bounces before the baked light,
+    // paths per vertex (0: none; default rest.js restPathsFor) and the passes before they show.
     const query = new URLSearchParams(window.location.search);
     renderer = new Renderer(canvas, data, scene, lightSet, { maxFrames: Math.max(1, Math.min(frames, 1024)),
-      bounces: Number(query.get('bounces')) || undefined, restPaths: Number(query.get('paths')) || undefined });
+      bounces: Number(query.get('bounces')) || undefined, restPaths: query.has('paths') ? Number(query.get('paths')) : null,
+      restShownFrom: Number(query.get('restShownFrom')) || undefined });
   } catch (e) {
     if (e instanceof WebGLUnavailableError) fail('WebGL2 is not available.', e.message);
     else fail('The viewer could not start.', String(e.message ?? e));
