@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -11,7 +12,7 @@ from illumgrid.service.testing import FakeJob, FakeService, fake_job
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, converged_frame, open_page, sphere_values
+from tests.support import TINY_SETTINGS, converged_frame, open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -352,3 +353,46 @@ def test_rest_paths_default_on_a_gpu_and_off_on_a_cpu_rasteriser(browser):
         page.close()
     assert got["constants"] == [1024, 64, 16]
     assert got["got"] == [1024, 0, 0, 0, 96, 96, 1024, 0], got["got"]
+
+
+def test_page_at_rest_follows_the_solid_side(browser, tmp_path):
+    """A distance-field ball baked with scene.solid 'below' (the object is f < iso): the page's
+    starts and cache normals point out of the ball, as the surface's shader turns them, and its
+    object estimate is the twin's (which follows the solid side); against the twin lit from the
+    other side (scene.solid 'above': the starts face into the dark cavity) it is far off."""
+    from illumgrid.worker.rest import shade_at_rest
+
+    iso, passes, twin_paths = 12 - ISO, 32, 128
+    volume = Volume(sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    settings = {**REST_SETTINGS, "isovalues": {"method": "uniform", "count": 3, "range": [3.0, 8.0]},
+                "scene": {"solid": "below"}}
+    service, _, path = serve_bake(tmp_path, volume, BakeSettings.model_validate(settings), "below")
+    with service:
+        page, errors = open_page(browser, f"{service.url}/view/below?frames=1&workers=1&paths={passes}",
+                                 viewport=SMALL_VIEW)
+        page.wait_for_selector("body[data-ready='1']", timeout=60_000)
+        page.evaluate(f"window.illumgrid.setIsovalue({iso})")
+        page.wait_for_function(f"window.illumgrid.state().rest?.passes >= {passes}", timeout=240_000, polling=500)
+        rest = page.evaluate("window.illumgrid.readRest()")
+        page.close()
+    gf = read_grid(path)
+    obj = {k: np.asarray(v, np.float64).reshape(-1, 3) for k, v in rest["object"].items()}
+    twin = shade_at_rest(gf, volume, iso, paths=twin_paths, bounces=3, rng=np.random.default_rng(21),
+                         direct_samples=DIRECT_SAMPLES)
+    i = matched(obj["positions"], twin.vertices)
+    rel, rel_se, z_mean, z_std = agreement(obj["mean"], obj["stderr"], twin.radiance_indirect[i], twin.radiance_stderr[i])
+    scene = json.loads(gf.scene_json)
+    above = {**scene, "settings": {**scene.get("settings", {}), "solid": "above"}}
+    other = shade_at_rest(replace(gf, scene_json=json.dumps(above)), volume, iso, paths=twin_paths, bounces=3, rng=np.random.default_rng(22),
+                          direct_samples=DIRECT_SAMPLES)
+    j = matched(obj["positions"], other.vertices)
+    rel_o, _, _, _ = agreement(obj["mean"], obj["stderr"], other.radiance_indirect[j], other.radiance_stderr[j])
+    print(f"\nsolid below, {len(i)} vertices, {rest['passes']} page passes, {twin_paths} twin paths: mean relative "
+          f"difference {rel:+.4f} +- {rel_se:.4f}, z mean {z_mean:+.3f} std {z_std:.3f}; against the other side {rel_o:+.4f}")
+    assert len(i) > 200
+    assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} (noise {rel_se:.2%})"
+    # After 32 passes a start's standard error is itself noisy and rises with a rare bright path: z
+    # leans further below 0 than after 96 (-0.32 here against -0.13).
+    assert abs(z_mean) <= 0.45 and 0.7 <= z_std <= 1.4, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+    assert abs(rel_o) > 4 * rel_se + 0.005, "the twin lit from the other side should be seen by this comparison"
+    assert not errors, errors

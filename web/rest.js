@@ -147,9 +147,16 @@ export class RestEstimate {
         v0 += n;
         i0 += m.indices.length;
       }
-      this.mesh = { positions, normals, indices };
+      this.mesh = { positions, normals: this.#outward(normals), indices };
     }
     this.#drop();
+  }
+
+  // The object's vertex normals out of its solid side, as the surface's shader turns them
+  // (uSolidSign: scene.solid 'below' flips them), in place.
+  #outward(normals) {
+    if (this.scene.solidSign === -1) for (let i = 0; i < normals.length; i++) normals[i] = -normals[i];
+    return normals;
   }
 
   /** The walls' baked indirect colours at the current isovalue (the page's wall colours, n*3),
@@ -203,7 +210,7 @@ export class RestEstimate {
       const { positions, normals } = this.mesh.readList();
       const indices = new Uint32Array(positions.length / 3);
       for (let i = 0; i < indices.length; i++) indices[i] = i;
-      this.mesh = { positions, normals, indices };
+      this.mesh = { positions, normals: this.#outward(Float32Array.from(normals)), indices };
     }
     const { positions, normals, indices } = this.mesh;
     const id = this.buildId;
