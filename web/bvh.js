@@ -150,15 +150,18 @@ export function flattenBvh(positions, normals, indices) {
 }
 
 /**
- * Closest hit of rays against a flattened BVH, walked as the shader walks it (for tests).
+ * Closest hit of rays against a flattened BVH, walked as the shader walks it (for tests and
+ * for counting the walk's work).
  * @param {ReturnType<typeof flattenBvh>} flat
  * @param {number[]} origin  world xyz
  * @param {number[]} dir     world xyz, any length (t in its units)
  * @param {number} tMax
+ * @param {{anyHit?: boolean, counts?: {nodes: number, triangles: number}}} [options]  the first
+ *   hit found (a shadow ray), and counts to add the nodes visited and triangles tested to
  * @returns {{t: number, triangle: number, u: number, v: number} | null}  triangle in the
  *   original mesh's numbering; u, v the barycentrics of corners 1 and 2
  */
-export function closestHit(flat, origin, dir, tMax = Infinity) {
+export function closestHit(flat, origin, dir, tMax = Infinity, { anyHit = false, counts = null } = {}) {
   const N = flat.nodes.data, C = flat.corners.data;
   const inv = dir.map((d) => 1 / d);
   const slab = (k) => {
@@ -175,6 +178,7 @@ export function closestHit(flat, origin, dir, tMax = Infinity) {
   if (!flat.triangleCount) return null;
   while (stack.length) {
     const k = stack.pop();
+    if (counts) counts.nodes++;
     if (!slab(k)) continue;
     const a = N[8 * k + 3], b = N[8 * k + 7];
     if (b >= 0) {
@@ -183,8 +187,12 @@ export function closestHit(flat, origin, dir, tMax = Infinity) {
       continue;
     }
     for (let i = a; i < a - b; i++) {
+      if (counts) counts.triangles++;
       const h = intersectTriangle(C, i, origin, dir, best ? best.t : tMax);
-      if (h) best = { ...h, triangle: flat.order[i] };
+      if (h) {
+        best = { ...h, triangle: flat.order[i] };
+        if (anyHit) return best;
+      }
     }
   }
   return best;
