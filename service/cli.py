@@ -365,12 +365,17 @@ def _image_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def _write_image(path: str, image, info: dict) -> Path:
-    from illumgrid.worker.imagefile import ImageFileError, write_image
-
+def _exr_output(path: str) -> Path:
     out = Path(path)
     if out.suffix.lower() != ".exr":
         raise CliError(f"{out.name}: images are written as OpenEXR (.exr)")
+    return out
+
+
+def _write_image(path: str, image, info: dict) -> Path:
+    from illumgrid.worker.imagefile import ImageFileError, write_image
+
+    out = _exr_output(path)
     try:
         return write_image(out, image, info)
     except ImageFileError as e:
@@ -390,6 +395,7 @@ def cmd_render_image(args) -> int:
     from illumgrid.worker.transport import TransportSettings
 
     size = _image_size(args.size)
+    _exr_output(args.output)
     if args.grid and not Path(args.grid).is_file():
         raise CliError(f"no such grid file: {args.grid}")
     volume = _load_volume(args)
@@ -436,6 +442,7 @@ def cmd_snapshot(args) -> int:
     if args.grid and not (args.volume or args.job) and not args.grid.lower().endswith(".exr"):
         args.job, args.grid = args.grid, None  # `snapshot JOB --server URL`
     size = _image_size(args.size)
+    _exr_output(args.output)
     try:
         query = page_query(args.mode, args.paths, args.frames)
     except SnapshotError as e:

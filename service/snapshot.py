@@ -59,10 +59,24 @@ def page_snapshot(page, isovalue: float, mode: str, paths: int | None = None,
         light fraction (0); info: what the frame is (isovalue, mode, frames averaged, the
         page's exposure, at-rest passes and bounces, seconds waited).
     """
-    t0 = time.perf_counter()
+    show(page, isovalue, mode)
+    return resting_frame(page, mode, paths, progress, poll_s)
+
+
+def show(page, isovalue: float, mode: str) -> None:
+    """Set the page's isovalue and lighting (one of MODES), specular highlights off."""
     page.evaluate("window.illumgrid.setOptions({ specular: false })")
     page.evaluate("(c) => window.illumgrid.setIsovalue(c)", isovalue)
     page.evaluate("(m) => window.illumgrid.setMode(m)", "hybrid" if mode == "rest" else mode)
+
+
+def resting_frame(page, mode: str, paths: int | None = None,
+                  progress: Callable[[int, int], None] | None = None, poll_s: float = 1.0
+                  ) -> tuple[RenderedImage, dict]:
+    """The frame of what `show` set, once at rest (for ``rest``: at least `paths` passes shown);
+    as `page_snapshot` returns it. Called again on the same page, the at-rest estimate goes on
+    from where it is (up to the page's ``?paths=``)."""
+    t0 = time.perf_counter()
     rest = None
     if mode == "rest":
         rest = _wait_for_passes(page, int(paths), progress, poll_s)
@@ -74,7 +88,7 @@ def page_snapshot(page, isovalue: float, mode: str, paths: int | None = None,
     image = RenderedImage(radiance=rgb, stderr=np.full(rgb.shape, np.nan, np.float32), coverage=coverage,
                           light=np.zeros((h, w), np.float32))
     state = page.evaluate("window.illumgrid.state()")
-    info = dict(source="snapshot", mode=mode, isovalue=float(isovalue), frames=int(f["frames"]),
+    info = dict(source="snapshot", mode=mode, isovalue=float(state["isovalue"]), frames=int(f["frames"]),
                 exposure=float(f["exposure"]), mesh_isovalue=state["meshIsovalue"],
                 triangles=state["triangles"], seconds=round(time.perf_counter() - t0, 1))
     if rest is not None:
