@@ -14,6 +14,7 @@ import time
 import numpy as np
 from skimage.measure import marching_cubes
 
+from illumgrid.worker.rays import QUERY_KINDS
 from illumgrid.worker.scene import SceneSettings, build_scene, scene_geometry, wall_points
 from illumgrid.worker.transport import TransportSettings, _cosine_direction, estimate_radiance
 
@@ -63,7 +64,6 @@ def main() -> None:
         rays = geometry.ray_scene(threads)
         hit = rate(lambda: rays.intersect(o, d), n)
         occ = rate(lambda: rays.occluded(o, seg, tmax), n)
-        calls = _count_calls(rays)
         settings = TransportSettings(threads=threads)
         walls = wall_points(scene, 16)
         t = time.perf_counter()
@@ -74,7 +74,8 @@ def main() -> None:
         est_w = estimate_radiance(geometry, walls.vertices, walls.normals, walls.material(),
                                   samples=args.samples, rng=np.random.default_rng(2), settings=settings)
         t_wall = time.perf_counter() - t
-        del rays.intersect, rays.occluded  # drop the counting wrappers
+        calls = {k: [est.queries.rays[k] + est_w.queries.rays[k], est.queries.seconds[k] + est_w.queries.seconds[k]]
+                 for k in QUERY_KINDS}
         traced = est.rays_traced + est_w.rays_traced
         ours = traced / (t_obj + t_wall) / 1e6
         # raw Embree time for the same numbers of closest-hit and shadow rays
@@ -86,22 +87,6 @@ def main() -> None:
               f"{t_obj:.2f} s object + {t_wall:.2f} s walls); "
               f"raw Embree on the same rays {t_raw:.2f} s = {t_raw / (t_obj + t_wall):.0%} of the estimator's time; "
               f"time inside Embree calls {in_embree / (t_obj + t_wall):.0%}")
-
-
-def _count_calls(rays) -> dict:
-    """Wrap a RayScene's queries to count rays and the seconds spent in them."""
-    calls = {"intersect": [0, 0.0], "occluded": [0, 0.0]}
-    for name in calls:
-        method = getattr(rays, name)
-
-        def wrapped(o, *rest, _method=method, _name=name):
-            t = time.perf_counter()
-            out = _method(o, *rest)
-            calls[_name][0] += len(o)
-            calls[_name][1] += time.perf_counter() - t
-            return out
-        setattr(rays, name, wrapped)
-    return calls
 
 
 if __name__ == "__main__":

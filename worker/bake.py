@@ -23,6 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from illumgrid.worker.grid import GridSpec, IlluminationGrid, grid_spec_for, splat_to_grid
 from illumgrid.worker.gridfile import WallSamples, write_grid
 from illumgrid.worker.levelcubes import LevelCubes, splat_level_cubes
+from illumgrid.worker.rays import QueryLog
 from illumgrid.worker.levelset import (ExtractionVolume, extract_level_set, extraction_step,
                                        representative_points)
 from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
@@ -194,7 +195,9 @@ class LevelResult:
     """Radiance samples of one baked level set (world xyz; radiance in scene units W/(sr m^2)).
 
     `points`/`normals` (n, 3) are the illuminated level-set points; the radiance arrays are (n, 3)
-    RGB; the `wall_*` arrays are (w, 3) at the wall vertices for this isovalue.
+    RGB; the `wall_*` arrays are (w, 3) at the wall vertices for this isovalue. `queries` holds the
+    object's and the walls' `QueryLog` when the level was illuminated with ``record_every`` (never
+    saved).
     """
 
     index: int
@@ -210,6 +213,7 @@ class LevelResult:
     wall_direct: np.ndarray
     wall_indirect: np.ndarray
     stats: dict = field(default_factory=dict)
+    queries: dict[str, QueryLog] | None = None
 
     @property
     def total(self) -> np.ndarray:
@@ -253,11 +257,15 @@ def _prepared(volume: Volume, step: tuple[int, int, int]) -> ExtractionVolume:
     return ExtractionVolume.prepare(volume, step)
 
 
-def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) -> LevelResult:
+def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int, *,
+                     record_every: int = 0) -> LevelResult:
     """Extract level set `k` of the plan, illuminate its grid-representative points and the walls.
 
     `volume` is the plan's volume or its prepared `extraction_volume`. The level set comes from
-    the volume at the plan's extraction step; its stats hold the time of each stage.
+    the volume at the plan's extraction step; its stats hold the time of each stage and, under
+    ``queries``, the object's and the walls' Embree rays and seconds per query kind. With
+    `record_every` > 0 every `record_every`-th batch of rays of each kind is kept in the result's
+    `queries` (`worker.rays.QueryLog`), to be replayed bare.
     """
     t0 = time.perf_counter()
     c = plan.isovalues[k]
@@ -274,15 +282,18 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         geometry = scene_geometry(plan.scene, level_set.vertices, level_set.faces)
         keep = representative_points(level_set, plan.grid)
         points, normals = level_set.vertices[keep], level_set.normals[keep]
+    geometry.ray_scene(transport.threads)  # Embree's BVH, timed here rather than in the first query
+    t_scene = time.perf_counter() - t0 - t_extract
     obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
-                            samples=transport.samples, rng=rng, settings=transport)
-    t_trace = time.perf_counter() - t0 - t_extract
+                            samples=transport.samples, rng=rng, settings=transport, record_every=record_every)
+    t_trace = time.perf_counter() - t0 - t_extract - t_scene
     material = plan.scene.object_material()
     facing = facing_light_radiance(plan.scene.light, points,
                                    np.add(material.albedo, material.transmission))
     walls = wall_points(plan.scene, plan.settings.wall_resolution)
     wall = estimate_radiance(geometry, walls.points, walls.normals, walls.material(),
-                             samples=plan.settings.wall_samples, rng=rng, settings=transport)
+                             samples=plan.settings.wall_samples, rng=rng, settings=transport,
+                             record_every=record_every)
     seconds = time.perf_counter() - t0
     stats = {
         "isovalue": c,
@@ -293,9 +304,11 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         "bricks_crossed": source.expected_cost(c),
         "extraction_step": list(source.step),
         "seconds_extract": t_extract,
+        "seconds_scene": t_scene,
         "seconds_trace": t_trace,
-        "seconds_walls": seconds - t_extract - t_trace,
+        "seconds_walls": seconds - t_extract - t_scene - t_trace,
         "seconds": seconds,
+        "queries": {"object": obj.queries.stats(), "walls": wall.queries.stats()},
         "pid": os.getpid(),
         "peak_rss_mb": peak_rss_mb(),
         "empty": level_set is None,
@@ -306,7 +319,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int) 
         emitted=obj.emitted, direct=obj.direct, indirect=obj.indirect,
         direct_stderr=obj.direct_stderr, indirect_stderr=obj.indirect_stderr,
         wall_emitted=wall.emitted, wall_direct=wall.direct, wall_indirect=wall.indirect,
-        stats=stats,
+        stats=stats, queries={"object": obj.queries, "walls": wall.queries} if record_every else None,
     )
 
 
@@ -432,18 +445,21 @@ def _pool_init(source: ExtractionVolume, plan_json: str):
     _POOL_PLAN = BakePlan.from_json(plan_json)
 
 
-def _pool_level(k: int) -> LevelResult:
-    return illuminate_level(_POOL_VOLUME, _POOL_PLAN, k)
+def _pool_level(k: int, record_every: int) -> LevelResult:
+    return illuminate_level(_POOL_VOLUME, _POOL_PLAN, k, record_every=record_every)
 
 
 def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
                    cache_dir: str | os.PathLike | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> list[LevelResult]:
+                   progress: Callable[[int, int], None] | None = None,
+                   record_level: int | None = None, record_every: int = 8) -> list[LevelResult]:
     """Illuminate every level set of the plan on `processes` processes (1: in this process).
 
     With `cache_dir`, results are kept as `cache_dir/<plan.light_hash>/level_<k>.npz` and reused.
     `progress(done, total)` is called after each level set. The level sets are started costliest
     first (`costliest_first`); each process receives only the volume they are extracted from.
+    With `record_level`, that level set (when not read from the cache) keeps every
+    `record_every`-th batch of its rays (`illuminate_level`).
     """
     n = len(plan.isovalues)
     cache = Path(cache_dir) / plan.light_hash if cache_dir is not None else None
@@ -471,16 +487,17 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
         return [results[k] for k in range(n)]
     source = extraction_volume(volume, plan)
     todo = costliest_first(source, plan, todo)
+    every = lambda k: record_every if k == record_level else 0
     if processes <= 1 or len(todo) <= 1:
         for k in todo:
-            done(illuminate_level(source, plan, k))
+            done(illuminate_level(source, plan, k, record_every=every(k)))
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(max_workers=processes, mp_context=ctx, initializer=_pool_init,
                                  initargs=(source, plan.to_json())) as pool:
-            futures = [pool.submit(_pool_level, k) for k in todo]
+            futures = [pool.submit(_pool_level, k, every(k)) for k in todo]
             for fut in as_completed(futures):
                 done(fut.result())
     return [results[k] for k in range(n)]
@@ -488,13 +505,22 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
 
 def bake(volume: Volume, settings: BakeSettings | None = None, *, processes: int = 2,
          cache_dir: str | os.PathLike | None = None,
-         progress: Callable[[int, int], None] | None = None) -> tuple[BakePlan, Assembled]:
-    """Plan, illuminate every level set and assemble the grid; returns the plan and the result."""
+         progress: Callable[[int, int], None] | None = None,
+         record_level: int | None = None, record_every: int = 8,
+         results_out: list | None = None) -> tuple[BakePlan, Assembled]:
+    """Plan, illuminate every level set and assemble the grid; returns the plan and the result.
+
+    `record_level`, `record_every`: a sample of one level set's rays, as in `illuminate_all`;
+    the level results (with that level's `queries`) are appended to `results_out` when given.
+    """
     t0 = time.perf_counter()
     plan = plan_bake(volume, settings)
     t_plan = time.perf_counter() - t0
-    results = illuminate_all(volume, plan, processes=processes, cache_dir=cache_dir, progress=progress)
+    results = illuminate_all(volume, plan, processes=processes, cache_dir=cache_dir, progress=progress,
+                             record_level=record_level, record_every=record_every)
     t_levels = time.perf_counter() - t0 - t_plan
+    if results_out is not None:
+        results_out.extend(results)
     assembled = assemble(volume, plan, results)
     assembled.meta.update(seconds_plan=t_plan, seconds_wall_levels=t_levels,
                           seconds_total=time.perf_counter() - t0, processes=processes)

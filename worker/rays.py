@@ -1,12 +1,15 @@
 """Ray queries against a triangle soup: the only module that talks to embreex.
 
 Everything here is in world xyz. Embree's tnear is fixed at 0, so callers move ray origins off the
-surface they leave with `offset` before tracing.
+surface they leave with `offset` before tracing. A `QueryLog` counts the rays and seconds of the
+queries made through it and can keep a sample of them, which `replay` traces again bare: the
+limit a tracer's rays per second are measured against.
 """
 from __future__ import annotations
 
+import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from embreex import rtcore_scene
@@ -166,3 +169,123 @@ class RayScene:
 
         self._map(run, len(o))
         return blocked
+
+
+QUERY_KINDS = ("intersect", "occluded")
+
+
+@dataclass(frozen=True, eq=False)
+class RecordedQuery:
+    """One batch of rays sent to Embree and Embree's answer (world xyz).
+
+    Attributes
+    ----------
+    kind : str
+        ``"intersect"`` (closest hit) or ``"occluded"`` (segments).
+    origins, directions : ndarray, float32, shape (n, 3)
+    tmax : ndarray, float32, shape (n,), or None
+        Segment ends in units of each direction's length (occlusion queries only).
+    answer : ndarray, shape (n,)
+        The hit triangle (int32, -1 on a miss) or whether the segment is blocked (bool).
+    """
+
+    kind: str
+    origins: np.ndarray
+    directions: np.ndarray
+    tmax: np.ndarray | None
+    answer: np.ndarray
+
+
+@dataclass(eq=False)
+class QueryLog:
+    """The ray queries made through it: rays and seconds inside `RayScene` calls per kind, and with
+    ``every > 0`` a copy of every `every`-th batch of each kind (the first included) to `replay`.
+
+    Counting costs two clock reads per batch; keeping nothing (``every = 0``) copies nothing.
+    """
+
+    every: int = 0
+    rays: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0))
+    seconds: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0.0))
+    batches: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0))
+    kept: list = field(default_factory=list)
+
+    def intersect(self, scene: RayScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
+        """`scene.intersect(origins, directions)`, counted (and kept when its turn comes)."""
+        t0 = time.perf_counter()
+        hits = scene.intersect(origins, directions)
+        self._count("intersect", t0, origins, directions, None, hits.prim)
+        return hits
+
+    def occluded(self, scene: RayScene, origins: np.ndarray, directions: np.ndarray,
+                 tmax: np.ndarray) -> np.ndarray:
+        """`scene.occluded(origins, directions, tmax)`, counted (and kept when its turn comes)."""
+        t0 = time.perf_counter()
+        blocked = scene.occluded(origins, directions, tmax)
+        self._count("occluded", t0, origins, directions, tmax, blocked)
+        return blocked
+
+    def _count(self, kind: str, t0: float, origins, directions, tmax, answer: np.ndarray) -> None:
+        self.seconds[kind] += time.perf_counter() - t0
+        self.rays[kind] += len(answer)
+        turn = self.batches[kind]
+        self.batches[kind] += 1
+        if self.every and turn % self.every == 0:
+            copy = lambda a: np.array(a, dtype=np.float32, copy=True)
+            self.kept.append(RecordedQuery(kind, copy(origins).reshape(-1, 3), copy(directions).reshape(-1, 3),
+                                           None if tmax is None else copy(tmax).reshape(-1), answer.copy()))
+
+    def stats(self) -> dict:
+        """``{kind: {"rays": int, "seconds": float}}``: every query, kept or not (JSON)."""
+        return {k: {"rays": int(self.rays[k]), "seconds": float(self.seconds[k])} for k in QUERY_KINDS}
+
+
+@dataclass(frozen=True, eq=False)
+class Replayed:
+    """The kept queries of one kind traced again: `rays` in `seconds` of wall time and
+    `cpu_seconds` of this process's CPU time (the fastest of the repeats), and the answers in
+    the order the batches were kept."""
+
+    kind: str
+    rays: int
+    seconds: float
+    cpu_seconds: float
+    answer: np.ndarray
+
+
+def replay(queries: list[RecordedQuery], scene: RayScene, *, repeat: int = 3) -> dict[str, Replayed]:
+    """Trace recorded queries again through `scene`, bare: all rays of a kind in one call.
+
+    Parameters
+    ----------
+    queries : list of RecordedQuery
+        Batches recorded against a scene over the same triangles (`QueryLog.kept`).
+    scene : RayScene
+        Its `threads` split each call.
+    repeat : int
+        Calls per kind; the fastest is kept.
+
+    Returns
+    -------
+    dict
+        `Replayed` per kind present in `queries`.
+    """
+    out = {}
+    for kind in QUERY_KINDS:
+        batches = [q for q in queries if q.kind == kind]
+        if not batches:
+            continue
+        o = np.concatenate([q.origins for q in batches])
+        d = np.concatenate([q.directions for q in batches])
+        if kind == "intersect":
+            run = lambda: scene.intersect(o, d).prim
+        else:
+            tmax = np.concatenate([q.tmax for q in batches])
+            run = lambda: scene.occluded(o, d, tmax)
+        best = (np.inf, np.inf)
+        for _ in range(max(1, repeat)):
+            t0, c0 = time.perf_counter(), time.process_time()
+            answer = run()
+            best = min(best, (time.perf_counter() - t0, time.process_time() - c0))
+        out[kind] = Replayed(kind=kind, rays=len(o), seconds=best[0], cpu_seconds=best[1], answer=answer)
+    return out

@@ -18,7 +18,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from illumgrid.worker.rays import offset
+from illumgrid.worker.rays import QueryLog, offset
 from illumgrid.worker.scene import Material, MaterialTable, SceneGeometry, SurfaceMaterial
 
 INV_PI = np.float32(1.0 / np.pi)
@@ -54,7 +54,9 @@ class TransportSettings(BaseModel):
 class RadianceEstimate:
     """Exitant radiance toward the normal at each point, (n, 3) float32 RGB, W/(sr m^2).
 
-    `direct_stderr`, `indirect_stderr` are standard errors of the means (NaN with one sample).
+    `direct_stderr`, `indirect_stderr` are standard errors of the means (NaN with one sample);
+    `queries` counts the rays and seconds of the Embree queries (and holds the batches kept when
+    ``record_every`` was given).
     """
 
     direct: np.ndarray
@@ -64,6 +66,7 @@ class RadianceEstimate:
     indirect_stderr: np.ndarray
     samples_per_point: int
     rays_traced: int
+    queries: QueryLog | None = None
 
     @property
     def total(self) -> np.ndarray:
@@ -74,7 +77,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
                       material: Material | SurfaceMaterial, samples: int | None = None,
                       rng: np.random.Generator | None = None,
                       settings: TransportSettings | None = None,
-                      cache: PathCache | None = None) -> RadianceEstimate:
+                      cache: PathCache | None = None, record_every: int = 0) -> RadianceEstimate:
     """Estimate emitted, direct and indirect radiance leaving `points` toward `normals`.
 
     With a `cache`, every path makes exactly ``settings.max_bounces`` bounces (no Russian
@@ -96,6 +99,9 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
     settings : TransportSettings, optional
     cache : PathCache, optional
         Indirect radiance leaving a path's last vertex toward where the path came from.
+    record_every : int
+        Keep a copy of every `record_every`-th batch of rays of each query kind in the
+        estimate's `queries` (0: none), to replay them bare (`worker.rays.replay`).
 
     Returns
     -------
@@ -111,7 +117,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
     if rng is None:
         raise TransportError("estimate_radiance needs a numpy Generator (rng=)")
     points, normals, surface = _inputs(points, normals, SurfaceMaterial.of(material))
-    tracer = _Tracer(geometry, settings, rng)
+    tracer = _Tracer(geometry, settings, rng, QueryLog(record_every))
     sums = _Sums(len(points), samples)
     for chunk in _point_chunks(len(points), samples, settings.batch_paths):
         path = tracer.start(points[chunk], normals[chunk], surface, chunk, samples)
@@ -132,7 +138,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
             path.L += path.throughput * cache(path.x, path.n, path.prim)
         sums.add(chunk, direct, path.finish())
     emitted = np.broadcast_to(surface.Le, points.shape).astype(np.float32)
-    return sums.estimate(emitted, tracer.rays_traced)
+    return sums.estimate(emitted, tracer.rays_traced, tracer.queries)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -239,11 +245,14 @@ class _Materials:
 
 
 class _Tracer:
-    """The stages of a bounce over a batch of paths, with the scene, the light and a ray count."""
+    """The stages of a bounce over a batch of paths, with the scene, the light, a ray count and
+    the log its queries go through."""
 
-    def __init__(self, geometry: SceneGeometry, settings: TransportSettings, rng: np.random.Generator):
+    def __init__(self, geometry: SceneGeometry, settings: TransportSettings, rng: np.random.Generator,
+                 queries: QueryLog):
         self.geometry = geometry
         self.rays = geometry.ray_scene(settings.threads)
+        self.queries = queries
         self.normals = np.ascontiguousarray(geometry.face_normals.T)
         self.prim_material = geometry.material
         self.eps = np.float32(settings.eps * max(geometry.diagonal, 1e-30))
@@ -290,8 +299,8 @@ class _Tracer:
             # the transposed views gathers and lays them out for Embree in one go
             origin = offset(path.x, path.n, np.where(cos_x > 0, self.eps, -self.eps))
             segment = y - origin
-            blocked = self.rays.occluded(origin.T.take(live, axis=0), segment.T.take(live, axis=0),
-                                         np.full(len(live), _SHADOW_TMAX))
+            blocked = self.queries.occluded(self.rays, origin.T.take(live, axis=0),
+                                            segment.T.take(live, axis=0), np.full(len(live), _SHADOW_TMAX))
             self.rays_traced += len(live)
             lit = live[~blocked]
             visible_G[lit] = G.take(lit)
@@ -319,7 +328,7 @@ class _Tracer:
 
     def trace(self, path: _Paths) -> _Paths:
         """Move paths to their next hit; those that leave the scene get the black `void` row."""
-        hits = self.rays.intersect(path.origin.T, path.wi.T)
+        hits = self.queries.intersect(self.rays, path.origin.T, path.wi.T)
         self.rays_traced += path.size
         found = hits.prim >= 0
         prim = np.where(found, hits.prim, 0)
@@ -370,7 +379,7 @@ class _Sums:
             self.s[k, chunk] = per_point.sum(axis=2, dtype=np.float64).T
             self.s2[k, chunk] = np.square(per_point, dtype=np.float64).sum(axis=2).T
 
-    def estimate(self, emitted: np.ndarray, rays_traced: int) -> RadianceEstimate:
+    def estimate(self, emitted: np.ndarray, rays_traced: int, queries: QueryLog) -> RadianceEstimate:
         N = self.samples
         mean = self.s / N
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -379,4 +388,4 @@ class _Sums:
         f32 = lambda a: np.ascontiguousarray(a, np.float32)
         return RadianceEstimate(direct=f32(mean[0]), indirect=f32(mean[1]), emitted=f32(emitted),
                                 direct_stderr=f32(stderr[0]), indirect_stderr=f32(stderr[1]),
-                                samples_per_point=N, rays_traced=int(rays_traced))
+                                samples_per_point=N, rays_traced=int(rays_traced), queries=queries)
