@@ -267,7 +267,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int, 
     `record_every` > 0 every `record_every`-th batch of rays of each kind is kept in the result's
     `queries` (`worker.rays.QueryLog`), to be replayed bare.
     """
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     c = plan.isovalues[k]
     rng = level_rng(plan, k)
     transport = plan.settings.transport
@@ -284,6 +284,7 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int, 
         points, normals = level_set.vertices[keep], level_set.normals[keep]
     geometry.ray_scene(transport.threads)  # Embree's BVH, timed here rather than in the first query
     t_scene = time.perf_counter() - t0 - t_extract
+    cpu_extract_scene = time.process_time() - cpu0
     obj = estimate_radiance(geometry, points, normals, plan.scene.object_material(),
                             samples=transport.samples, rng=rng, settings=transport, record_every=record_every)
     t_trace = time.perf_counter() - t0 - t_extract - t_scene
@@ -308,6 +309,8 @@ def illuminate_level(volume: Volume | ExtractionVolume, plan: BakePlan, k: int, 
         "seconds_trace": t_trace,
         "seconds_walls": seconds - t_extract - t_scene - t_trace,
         "seconds": seconds,
+        "cpu_seconds": time.process_time() - cpu0,  # this process's, all stages
+        "cpu_seconds_extract_scene": cpu_extract_scene,
         "queries": {"object": obj.queries.stats(), "walls": wall.queries.stats()},
         "pid": os.getpid(),
         "peak_rss_mb": peak_rss_mb(),

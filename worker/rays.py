@@ -198,35 +198,38 @@ class RecordedQuery:
 
 @dataclass(eq=False)
 class QueryLog:
-    """The ray queries made through it: rays and seconds inside `RayScene` calls per kind, and with
-    ``every > 0`` a copy of every `every`-th batch of each kind (the first included) to `replay`.
+    """The ray queries made through it: rays, wall seconds and this process's CPU seconds inside
+    `RayScene` calls per kind, and with ``every > 0`` a copy of every `every`-th batch of each kind
+    (the first included) to `replay`.
 
-    Counting costs two clock reads per batch; keeping nothing (``every = 0``) copies nothing.
+    Counting costs four clock reads per batch; keeping nothing (``every = 0``) copies nothing.
     """
 
     every: int = 0
     rays: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0))
     seconds: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0.0))
+    cpu_seconds: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0.0))
     batches: dict = field(default_factory=lambda: dict.fromkeys(QUERY_KINDS, 0))
     kept: list = field(default_factory=list)
 
     def intersect(self, scene: RayScene, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """`scene.intersect(origins, directions)`, counted (and kept when its turn comes)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         hits = scene.intersect(origins, directions)
-        self._count("intersect", t0, origins, directions, None, hits.prim)
+        self._count("intersect", t0, c0, origins, directions, None, hits.prim)
         return hits
 
     def occluded(self, scene: RayScene, origins: np.ndarray, directions: np.ndarray,
                  tmax: np.ndarray) -> np.ndarray:
         """`scene.occluded(origins, directions, tmax)`, counted (and kept when its turn comes)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         blocked = scene.occluded(origins, directions, tmax)
-        self._count("occluded", t0, origins, directions, tmax, blocked)
+        self._count("occluded", t0, c0, origins, directions, tmax, blocked)
         return blocked
 
-    def _count(self, kind: str, t0: float, origins, directions, tmax, answer: np.ndarray) -> None:
+    def _count(self, kind: str, t0: float, c0: float, origins, directions, tmax, answer: np.ndarray) -> None:
         self.seconds[kind] += time.perf_counter() - t0
+        self.cpu_seconds[kind] += time.process_time() - c0
         self.rays[kind] += len(answer)
         turn = self.batches[kind]
         self.batches[kind] += 1
@@ -236,8 +239,9 @@ class QueryLog:
                                            None if tmax is None else copy(tmax).reshape(-1), answer.copy()))
 
     def stats(self) -> dict:
-        """``{kind: {"rays": int, "seconds": float}}``: every query, kept or not (JSON)."""
-        return {k: {"rays": int(self.rays[k]), "seconds": float(self.seconds[k])} for k in QUERY_KINDS}
+        """``{kind: {"rays": int, "seconds": float, "cpu_seconds": float}}``: every query, kept or not (JSON)."""
+        return {k: {"rays": int(self.rays[k]), "seconds": float(self.seconds[k]),
+                    "cpu_seconds": float(self.cpu_seconds[k])} for k in QUERY_KINDS}
 
 
 @dataclass(frozen=True, eq=False)
