@@ -4,9 +4,10 @@ Run: `.venv/bin/python benchmarks/api_ct.py [--size 600] [--workers 2]`. Writes 
 an int16 NIfTI with the CLI (`illumgrid demo-volume ct`), starts `illumgrid serve` on a free
 loopback port with a temporary data folder, uploads the file over HTTP and polls the job until it
 is done. Prints the upload seconds, the job's seconds queued and running, the cores busy while it
-ran (CPU seconds of the server and all its descendant processes, read from /proc, over the wall
-time the job was running), the peak resident memory of each of those processes, and the load
-average before and after.
+ran (CPU seconds of the worker processes that bake, `illumgrid.service.runner`, and their
+descendants, read from /proc, over the wall time the job was running; the server's own CPU, which
+answers this script's polls, is printed apart), the peak resident memory of each process, and the
+load average before and after.
 
 Goals (docs/sizes.md): done within 300 s, cores busy >= 1.8, <= 6 GB per process.
 """
@@ -30,8 +31,12 @@ from illumgrid.service.testing import start_server  # noqa: E402
 TICK = os.sysconf("SC_CLK_TCK")
 
 
-def tree(pid: int) -> list[int]:
-    """`pid` and all its descendants now (from /proc/*/stat's parent ids)."""
+WORKER_MODULE = b"illumgrid.service.runner"
+
+
+def tree(pid: int) -> dict[int, bool]:
+    """`pid` and all its descendants now (from /proc/*/stat's parent ids), each with whether it is
+    a bake worker (`WORKER_MODULE` on its command line) or a descendant of one."""
     parent: dict[int, int] = {}
     for entry in os.listdir("/proc"):
         if entry.isdigit():
@@ -40,12 +45,21 @@ def tree(pid: int) -> list[int]:
                     parent[int(entry)] = int(fh.read().rsplit(")", 1)[1].split()[1])
             except (OSError, IndexError, ValueError):
                 pass
-    out, todo = [], [pid]
+    out, todo = {}, [(pid, False)]
     while todo:
-        p = todo.pop()
-        out.append(p)
-        todo += [c for c, pp in parent.items() if pp == p]
+        p, worker = todo.pop()
+        worker = worker or is_worker(p)
+        out[p] = worker
+        todo += [(c, worker) for c, pp in parent.items() if pp == p]
     return out
+
+
+def is_worker(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return WORKER_MODULE in fh.read().split(b"\0")
+    except OSError:
+        return False
 
 
 def cpu_seconds(pid: int) -> float:
@@ -75,13 +89,17 @@ class Sampler(threading.Thread):
         self.root, self.period = root, period
         self.cpu: dict[int, float] = {}
         self.rss: dict[int, float] = {}
+        self.workers: set[int] = set()
         self.stop_flag = threading.Event()
 
-    def total(self) -> float:
-        return sum(self.cpu.values())
+    def total(self, workers: bool = True) -> float:
+        """CPU seconds of the bake workers (or of every other process of the tree)."""
+        return sum(v for p, v in self.cpu.items() if (p in self.workers) == workers)
 
     def sample(self) -> None:
-        for p in tree(self.root):
+        for p, worker in tree(self.root).items():
+            if worker:
+                self.workers.add(p)
             self.cpu[p] = max(self.cpu.get(p, 0.0), cpu_seconds(p))
             self.rss[p] = max(self.rss.get(p, 0.0), peak_rss_mb(p))
 
@@ -121,7 +139,7 @@ def main() -> None:
                     job = job_status(c, job_id)
                     if job["state"] not in marks:
                         sampler.sample()
-                        marks[job["state"]] = (time.perf_counter(), sampler.total())
+                        marks[job["state"]] = (time.perf_counter(), sampler.total(), sampler.total(False))
                     if job["state"] in ("done", "failed", "cancelled"):
                         break
                     time.sleep(0.1)
@@ -138,7 +156,8 @@ def main() -> None:
         cores = (end[1] - start[1]) / wall
         print(f"upload: {t_upload:.1f} s for {nii.stat().st_size / 1e6:.0f} MB")
         print(f"job: {end[0] - t0:.1f} s from the upload's start to done; running {wall:.1f} s "
-              f"with {cores:.2f} cores busy (goal >= 1.8); {job['progress']}")
+              f"with {cores:.2f} cores busy in its {len(sampler.workers)} worker processes (goal >= 1.8), "
+              f"the server {(end[2] - start[2]) / wall:.2f} more; {job['progress']}")
         print(f"peak RSS per process (MB): {sorted(round(v) for v in sampler.rss.values() if v)[::-1][:6]}")
         print(f"load average {load0:.2f} before, {os.getloadavg()[0]:.2f} after")
 

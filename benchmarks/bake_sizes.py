@@ -2,8 +2,10 @@
 512 x 512 x 600 `ct` demo, each with the default settings on 2 processes.
 
 Each bake runs in a child process of its own (`--one NAME SIZE`), so its memory and CPU time are
-its own. Per size it prints: samples, the extraction step, wall seconds of `bake()`, rays, cores
-busy on average (CPU seconds of the bake's process and its pool processes, `cpu_s`, over the wall time),
+its own. Per size it prints: samples, the extraction step, wall seconds of `bake()`, CPU seconds of
+the bake's process and its pool processes (`cpu_s`), rays, the cores the pool kept busy while it
+illuminated the level sets (`pool_cores_busy`: the pool processes' own CPU seconds, read once they
+have been joined, over the level sets' wall time; 2.0 is all of a 2-process pool),
 peak RSS of the main process and of the largest pool process (VmHWM: a pool process's
 `ru_maxrss` counts its parent's memory at the fork), the per-level stages summed over
 level sets (extraction, tracing, walls; CPU seconds in the pool), the longest level set, and the
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-FIELDS = ("demo", "size", "voxels", "step", "levels", "seconds", "cpu_s", "mrays", "cores_busy", "rss_main_mb",
+FIELDS = ("demo", "size", "voxels", "step", "levels", "seconds", "cpu_s", "mrays", "pool_cores_busy", "rss_main_mb",
           "rss_pool_mb", "extract_s", "trace_s", "walls_s", "longest_level_s", "load_before", "load_after")
 
 
@@ -40,19 +42,19 @@ def one(name: str, size: int) -> dict:
 
     volume = make_demo(name, size=size)
     load_before = os.getloadavg()[0]
-    self0 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = lambda who: (lambda u: u.ru_utime + u.ru_stime)(resource.getrusage(who))
+    self0, pool0 = cpu_s(resource.RUSAGE_SELF), cpu_s(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     plan, assembled = bake(volume, processes=2)
     wall = time.perf_counter() - t0
-    self1 = resource.getrusage(resource.RUSAGE_SELF)
-    pool = resource.getrusage(resource.RUSAGE_CHILDREN)  # the pool's processes, joined by now
-    cpu = (self1.ru_utime + self1.ru_stime - self0.ru_utime - self0.ru_stime) + pool.ru_utime + pool.ru_stime
+    pool = cpu_s(resource.RUSAGE_CHILDREN) - pool0  # the pool's processes only, joined by now
+    cpu = cpu_s(resource.RUSAGE_SELF) - self0 + pool
     levels = assembled.meta["levels"]
     return {
         "demo": name, "size": size, "voxels": int(volume.values.size),
         "step": "x".join(map(str, plan.extraction_step)), "levels": len(levels),
         "seconds": round(wall, 2), "cpu_s": round(cpu, 1), "mrays": round(assembled.meta["rays"] / 1e6, 2),
-        "cores_busy": round(cpu / wall, 2),
+        "pool_cores_busy": round(pool / assembled.meta["seconds_wall_levels"], 2),
         "rss_main_mb": round(peak_rss_mb()), "rss_pool_mb": round(max(s["peak_rss_mb"] for s in levels)),
         "extract_s": round(sum(s["seconds_extract"] for s in levels), 2),
         "trace_s": round(sum(s["seconds_trace"] for s in levels), 2),
