@@ -68,7 +68,7 @@ def test_a_level_result_reports_each_stage_and_lies_on_the_coarse_surface():
     assert s["rays"] >= TINY.transport.samples * s["points"] + TINY.wall_samples * walls, "a ray at least per path"
     assert rss_before <= s["peak_rss_mb"] <= proc_status_mb("VmHWM"), \
         f"peak {s['peak_rss_mb']:.1f} MiB outside the process's resident {rss_before:.1f} MiB before and its peak after"
-    stages = [s[f"seconds_{x}"] for x in ("extract", "trace", "walls")]
+    stages = [s[f"seconds_{x}"] for x in ("extract", "scene", "trace", "walls")]
     assert all(0 < t for t in stages) and sum(stages) == pytest.approx(s["seconds"]) and s["seconds"] <= elapsed, \
         f"stages {stages} should add up to {s['seconds']:.3f} s, within the call's {elapsed:.3f} s"
     centre = (np.asarray(volume.shape_xyz) - 1) / 2 * 0.25
