@@ -90,7 +90,10 @@ def test_cancel_stops_running_work_within_seconds(server):
         created = submit(c, sphere_values(24), slow)
         job_id = created["id"]
         wait_until(c, job_id, lambda j: j["state"] == "running", timeout=60)
-        wait_for(lambda: c.get("/stats").json()["tasks_running"] >= 1, "a worker to hold a level set")
+        # a level set done means the workers are tracing the next ones (a task only claimed may
+        # still be dropped without a worker's restart)
+        wait_for(lambda: len(level_events(c, job_id)) >= 1 and c.get("/stats").json()["tasks_running"] >= 1,
+                 "a worker to be tracing a level set")
         r = c.delete(f"/jobs/{job_id}")
         assert r.status_code == 200 and r.json()["state"] == "cancelled"
         t0 = time.monotonic()
