@@ -88,6 +88,8 @@ def page_frames(folder: Path, isovalue: float, size, frames: int, paths: list[in
             show(page, isovalue, "rest")
             t0 = time.perf_counter()
             for n in targets:
+                if out[1:] and out[-1][1] >= n:  # a frame read later holds more passes than asked
+                    continue
                 state = page.evaluate("window.illumgrid.state().rest") or {}
                 done, per_pass = state.get("passes", 0), (time.perf_counter() - t0) / max(state.get("passes", 0), 1)
                 if out[1:] and time.perf_counter() - t0 + per_pass * (n - done) > 60 * minutes:
@@ -124,10 +126,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=64, help="samples along the folded demo's axes (default 64)")
     ap.add_argument("--paths", default="64,1024", help="at-rest paths per vertex to reach (default 64,1024)")
-    ap.add_argument("--minutes", type=float, default=12, help="wall time the at-rest passes may take")
+    ap.add_argument("--minutes", type=float, default=12, help="wall time the at-rest passes may take (the first "
+                    "frame at rest is always read)")
     ap.add_argument("--image", default="320x240", help="canvas and traced image size, WIDTHxHEIGHT")
     ap.add_argument("--frames", type=int, default=16, help="light sets the page averages = sub-pixel points traced")
-    ap.add_argument("--samples", type=int, default=8, help="reference paths per sub-pixel point")
+    ap.add_argument("--samples", type=int, default=64, help="reference paths per sub-pixel point (default 64: "
+                    "1024 per pixel; fewer leave the measure to the reference's fireflies)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "at_rest_images"))
     ap.add_argument("--out", default=str(ROOT / "docs" / "at_rest_images.csv"))
     ap.add_argument("--picture", default=str(ROOT / "docs" / "at_rest_folded.png"))
@@ -147,6 +151,8 @@ def main() -> None:
         publish(folder, grid_path, volume_gz, headers, web_dir())
         shots = page_frames(folder, isovalue, size, args.frames, [int(n) for n in args.paths.split(",")],
                             args.minutes, log)
+    for label, n, image, info in shots:  # kept, to measure again against another reference
+        write_image(cache / f"page_{args.size}_{args.image}_{'baked' if n == 0 else f'rest{n}'}.exr", image, info)
     exposure = page_exposure(gf.walls.total)
     ref_display = display(ref.radiance, exposure, ref.coverage)
     rows = []
