@@ -97,8 +97,8 @@ def test_compare_images_of_an_image_with_itself_is_zero_and_with_its_1_1x_ten_pe
 @pytest.mark.browser
 def test_snapshot_of_the_page_is_near_the_traced_image_and_rest_nearer(baked, tmp_path):
     """The page's hybrid frame of the tiny bake against its traced image: this tiny bake (8^3 grid,
-    2 paths per point) and the page's 4 light sets of soft shadows err 15-21 % here (three runs),
-    at rest after 8 paths 13-22 % (its own noise counted). The same frame against the reference at
+    2 paths per point) and the page's 4 light sets of soft shadows err 15-23 % here (four runs),
+    at rest after 8 paths 13-23 % (its own noise counted). The same frame against the reference at
     0.7x must be seen as worse."""
     _, grid, volume, ref = baked
     size = "x".join(map(str, SIZE))
