@@ -387,3 +387,10 @@ def runs_with_a_small_disk(request, tmp_path: Path) -> bool:
         f"in a mount namespace of its own the test failed:\n{run.stdout[-3000:]}{run.stderr[-2000:]}"
     assert " passed" in run.stdout, f"in a mount namespace of its own the test did not run:\n{run.stdout[-2000:]}"
     return False
+
+
+def cli(*args, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run the package's command line (`illumgrid ...`) in this interpreter: its exit code, stdout
+    and stderr as text."""
+    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout)

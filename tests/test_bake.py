@@ -1,6 +1,4 @@
 """The bake end to end: plan, level sets on processes, cache, grid file, reference render, CLI."""
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,6 +9,7 @@ from illumgrid.worker.accuracy import luminance
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.shade import shade_level_set
 from illumgrid.worker.volume import Volume
+from tests.support import cli
 
 
 def two_blobs(n=20):
@@ -149,16 +148,13 @@ def test_render_level_set_reports_every_vertex_with_its_error():
     assert render_level_set(volume, 5.0, SMALL, samples=2) is None
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
-                          timeout=300)
 
 
 def test_cli_bakes_a_volume_file(tmp_path):
     vol = tmp_path / "v.npy"
     np.save(vol, two_blobs(14).values)
     out = tmp_path / "g.exr"
-    r = _cli("bake", str(vol), "-o", str(out), "--samples", "2", "--grid", "8", "--max-levels", "3",
+    r = cli("bake", str(vol), "-o", str(out), "--samples", "2", "--grid", "8", "--max-levels", "3",
              "--processes", "1")
     assert r.returncode == 0, r.stderr
     assert read_grid(out).grid.spec.dims_xyz[0] == 8
@@ -173,7 +169,7 @@ def test_cli_bakes_a_volume_file(tmp_path):
 def test_cli_reports_bad_input_in_one_line(tmp_path, args, message):
     vol = tmp_path / "v.npy"
     np.save(vol, two_blobs(8).values)
-    r = _cli(*[a.format(vol=vol) for a in args])
+    r = cli(*[a.format(vol=vol) for a in args])
     assert r.returncode == 2, (r.returncode, r.stderr)
     assert message in r.stderr and "Traceback" not in r.stderr, r.stderr
 
@@ -182,11 +178,11 @@ def test_cli_shade_writes_what_the_viewer_shows_with_the_reference_arrays(tmp_pa
     vol = tmp_path / "v.npy"
     np.save(vol, two_blobs(14).values)
     grid = tmp_path / "g.exr"
-    assert _cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
+    assert cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
                 "--processes", "1").returncode == 0
     ref, shaded = tmp_path / "ref.npz", tmp_path / "shade.npz"
-    assert _cli("render-levelset", str(vol), "--iso", "0.5", "--paths", "16", "-o", str(ref)).returncode == 0
-    r = _cli("shade", str(grid), str(vol), "--iso", "0.5", "--mode", "hybrid", "-o", str(shaded))
+    assert cli("render-levelset", str(vol), "--iso", "0.5", "--paths", "16", "-o", str(ref)).returncode == 0
+    r = cli("shade", str(grid), str(vol), "--iso", "0.5", "--mode", "hybrid", "-o", str(shaded))
     assert r.returncode == 0, r.stderr
     volume = Volume(np.load(vol), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
     want = shade_level_set(read_grid(grid), volume, 0.5, "hybrid", rng=np.random.default_rng(0))
@@ -200,5 +196,5 @@ def test_cli_shade_writes_what_the_viewer_shows_with_the_reference_arrays(tmp_pa
         err = float(np.sqrt(np.mean((Y - Yref) ** 2) / np.mean(Yref ** 2)))
         print(f"\nshade --mode hybrid: {err:.1%} relative RMS of luminance off render-levelset")
         assert err < 0.2, f"what the viewer shows is {err:.1%} off the traced reference"
-    bad = _cli("shade", str(tmp_path / "missing.exr"), str(vol), "--iso", "0.5", "-o", str(shaded))
+    bad = cli("shade", str(tmp_path / "missing.exr"), str(vol), "--iso", "0.5", "-o", str(shaded))
     assert bad.returncode == 2 and "no such grid file" in bad.stderr

@@ -5,22 +5,18 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import numpy as np
 import OpenEXR
 import pytest
 
-from tests.support import TINY_SETTINGS, sphere_values
+from tests.support import cli, TINY_SETTINGS, sphere_values
 
 ISO = 5.3             # between the tiny bake's levels 4.0 and 6.5
 SIZE = (64, 48)
 FRAMES, SAMPLES = 4, 64
 
 
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=600)
 
 
 def exr_channels(path) -> tuple[dict[str, np.ndarray], dict]:

@@ -3,15 +3,13 @@ read back with PyAV; and the page's Record control's WebM."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import av
 import numpy as np
 import pytest
 
 from illumgrid.service.movie import MOVIE_STYLE, encode_movie
-from tests.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, static_server
+from tests.support import cli, TINY_SETTINGS, canvas_pixels, open_page, sphere_values, static_server
 
 pytestmark = pytest.mark.browser
 
@@ -20,9 +18,6 @@ FPS, SECONDS, SWEEP = 6, 2, (5.0, 8.0)
 LIGHT_SETS = 2  # a converged frame of 2 light sets: the same picture each time it is drawn
 
 
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
-                          timeout=600)
 
 
 @pytest.fixture(scope="module")

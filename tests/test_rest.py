@@ -1,8 +1,6 @@
 """The at-rest estimator (`worker.rest`): K traced bounces, then the bake read as a cache."""
 from __future__ import annotations
 
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,6 +10,7 @@ from illumgrid.worker.rest import shade_at_rest, walls_at_rest
 from illumgrid.worker.scene import Material
 from illumgrid.worker.shade import ShadeError
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
+from tests.support import cli
 
 CAVITY = SphericalCavity(subdivisions=4)
 
@@ -58,9 +57,6 @@ def test_cavity_cache_error_shrinks_with_each_bounce():
     assert np.allclose(errors[1], rho ** 3, atol=0.03), errors[1]
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
-                          timeout=300)
 
 
 def _ball(n: int = 14) -> np.ndarray:
@@ -75,7 +71,7 @@ def tiny_bake(tmp_path_factory):
     d = tmp_path_factory.mktemp("rest")
     vol, grid = d / "v.npy", d / "g.exr"
     np.save(vol, _ball())
-    r = _cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
+    r = cli("bake", str(vol), "-o", str(grid), "--samples", "2", "--grid", "8", "--levels", "3",
              "--processes", "1")
     assert r.returncode == 0, r.stderr
     return vol, grid
@@ -88,7 +84,7 @@ def test_cli_shade_converged_is_shade_at_rest_with_its_noise(tiny_bake, tmp_path
     vol, grid = tiny_bake
     outs = {n: tmp_path / f"rest{n}.npz" for n in (16, 64)}
     for n, out in outs.items():
-        r = _cli("shade", str(grid), str(vol), "--iso", "1.5", "--mode", "converged", "--paths", str(n),
+        r = cli("shade", str(grid), str(vol), "--iso", "1.5", "--mode", "converged", "--paths", str(n),
                  "--bounces", "2", "--direct-samples", "1024", "-o", str(out))
         assert r.returncode == 0 and "converged mode" in r.stdout, r.stderr
     volume = Volume(np.load(vol), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
@@ -139,7 +135,7 @@ def test_at_rest_shrinks_a_wrong_cache_by_the_bounces_it_traces(tiny_bake):
                                            (["--bounces", "0"], "--paths and --bounces")])
 def test_cli_shade_converged_refuses_no_paths_in_one_line(tiny_bake, tmp_path, args, message):
     vol, grid = tiny_bake
-    r = _cli("shade", str(grid), str(vol), "--iso", "1.5", "--mode", "converged", *args, "-o", str(tmp_path / "x.npz"))
+    r = cli("shade", str(grid), str(vol), "--iso", "1.5", "--mode", "converged", *args, "-o", str(tmp_path / "x.npz"))
     assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 

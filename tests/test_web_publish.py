@@ -5,14 +5,12 @@ from __future__ import annotations
 import gzip
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.support import bake_tiny_job, canvas_pixels, open_page, sphere_values, static_server
+from tests.support import cli, bake_tiny_job, canvas_pixels, open_page, sphere_values, static_server
 
 pytestmark = pytest.mark.browser
 # The first one the published page is asked for (--mode); each compared after it switches.
@@ -20,9 +18,6 @@ MODES = ("grid", "hybrid")
 VIEWPORT, LIGHT_SETS = (400, 300), 8  # a small view, converged over 8 light sets
 
 
-def cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "illumgrid.service.cli", *args], capture_output=True, text=True,
-                          timeout=300)
 
 
 @pytest.fixture(scope="module")
