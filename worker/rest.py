@@ -66,7 +66,10 @@ class BakedCache:
         names = geometry.materials.names
         self.prim_material = geometry.material
         self.object_row = names.index("object") if "object" in names else -1
-        self.wall_rows = {names.index(w.name): k for k, w in enumerate(self.scene.walls)}
+        # the wall index (into scene.walls) of each material row, -1 for rows that are no wall
+        self.wall_of_row = np.full(len(names), -1)
+        for k, w in enumerate(self.scene.walls):
+            self.wall_of_row[names.index(w.name)] = k
         self.level_set = level_set
         if level_set is not None:
             self.first_face = int(np.flatnonzero(geometry.material == self.object_row)[0])
@@ -104,11 +107,10 @@ class BakedCache:
         on_object = np.flatnonzero((row == self.object_row) & (prim >= 0))
         if len(on_object) and self.level_set is not None:
             out[on_object] = self.object_light(xt[on_object], nt[on_object], prim[on_object] - self.first_face)
-        wall = np.array([self.wall_rows.get(int(r), -1) for r in range(max(row.max(initial=-1) + 1, 1))])
-        on_wall = np.flatnonzero(row >= 0)
-        on_wall = on_wall[wall[row[on_wall]] >= 0]
+        wall = np.where(row >= 0, self.wall_of_row.take(np.maximum(row, 0)), -1)
+        on_wall = np.flatnonzero(wall >= 0)
         if len(on_wall):
-            out[on_wall] = self.wall_light(xt[on_wall], wall[row[on_wall]])
+            out[on_wall] = self.wall_light(xt[on_wall], wall[on_wall])
         return np.ascontiguousarray(out.T)
 
 

@@ -257,7 +257,6 @@ class _Tracer:
         self.prim_material = geometry.material
         self.eps = np.float32(settings.eps * max(geometry.diagonal, 1e-30))
         self.rng = rng
-        self.rays_traced = 0
         light = geometry.light
         self.light = None
         if light is not None and light.area > 0 and max(light.radiance) > 0:
@@ -265,6 +264,11 @@ class _Tracer:
                                for a in (light.corner, light.u, light.v, light.normal))
             self.light_area = np.float32(light.area)
         self.light_Le = np.asarray(light.radiance if self.light else (0.0, 0.0, 0.0))
+
+    @property
+    def rays_traced(self) -> int:
+        """Rays sent to Embree so far, both kinds (the log counts them)."""
+        return sum(self.queries.rays.values())
 
     def start(self, points, normals, surface: SurfaceMaterial, chunk: slice, samples: int) -> _Paths:
         """`samples` paths per point, at the points, throughput 1."""
@@ -301,7 +305,6 @@ class _Tracer:
             segment = y - origin
             blocked = self.queries.occluded(self.rays, origin.T.take(live, axis=0),
                                             segment.T.take(live, axis=0), np.full(len(live), _SHADOW_TMAX))
-            self.rays_traced += len(live)
             lit = live[~blocked]
             visible_G[lit] = G.take(lit)
         return self.mats.light_f.take(lobe, axis=1) * visible_G
@@ -329,14 +332,13 @@ class _Tracer:
     def trace(self, path: _Paths) -> _Paths:
         """Move paths to their next hit; those that leave the scene get the black `void` row."""
         hits = self.queries.intersect(self.rays, path.origin.T, path.wi.T)
-        self.rays_traced += path.size
         found = hits.prim >= 0
         prim = np.where(found, hits.prim, 0)
         path.x = path.origin + np.where(found, hits.t, 0) * path.wi
         ng = self.normals.take(prim, axis=1)
         path.n = ng * np.where(_dot(path.wi, ng) < 0, np.float32(1), np.float32(-1))
         path.mat = np.where(found, self.prim_material.take(prim), self.mats.void)
-        path.prim = np.where(found, hits.prim, -1)
+        path.prim = hits.prim  # -1 on a miss
         path.wi = path.origin = None
         return path
 
