@@ -200,7 +200,8 @@ def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
 def _shading_normals(geometry: SceneGeometry, scene: Scene, level_set: LevelSet | None,
                      prim: np.ndarray, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Unit normals (n, 3) on the side each ray sees: the level set's vertex normals blended by
-    the hit's barycentric coordinates, the walls' inward normals; 0 where nothing is hit."""
+    the hit's barycentric coordinates and turned by `seen_side`, the walls' inward normals; 0
+    where nothing is hit."""
     table = geometry.materials
     material = np.where(prim >= 0, geometry.material.take(np.maximum(prim, 0)), -1)
     n = np.zeros((len(prim), 3), np.float64)
@@ -213,10 +214,24 @@ def _shading_normals(geometry: SceneGeometry, scene: Scene, level_set: LevelSet 
         b = barycentric(level_set.vertices[face].astype(np.float64), points[obj].astype(np.float64))
         v = np.einsum("ij,ijk->ik", b, level_set.normals[face].astype(np.float64))
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-30)
-        # two-sided: the side facing the eye, as the page shades it
-        v *= np.where(np.einsum("ij,ij->i", v, directions[obj]) > 0, -1.0, 1.0)[:, None]
-        n[obj] = v
+        n[obj] = seen_side(v, geometry.face_normals[prim[obj]], directions[obj])
     return n.astype(np.float32)
+
+
+def seen_side(normals: np.ndarray, face_normals: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Shading normals (n, 3) turned to the side of their triangles that rays along `directions`
+    (n, 3) see, as the page shades a two-sided surface (web/shaders/passes.glsl.js SCENE_FS).
+
+    The triangle's own normal (`face_normals`, any length and winding) decides the side: the
+    shading normal keeps its sign where it lies on the eye's side of the triangle's plane and is
+    negated where it does not. On a surface seen at a grazing angle the shading normal may point a
+    little away from the eye while the triangle faces it; turning the shading normal itself to
+    the eye would then light the surface from inside its solid (the top of the folded demo's brain,
+    lit from the ceiling: traced 3x too dark, against the page).
+    """
+    toward_eye = np.einsum("ij,ij->i", np.asarray(face_normals, np.float64), directions) < 0
+    agree = np.einsum("ij,ij->i", normals, face_normals) > 0
+    return normals * np.where(toward_eye == agree, 1.0, -1.0)[:, None]
 
 
 def barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
