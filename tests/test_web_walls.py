@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
+from scipy.ndimage import binary_dilation, binary_erosion
 
 from illumgrid.service.testing import FakeService
+from illumgrid.worker.accuracy import luminance
 from illumgrid.worker.bake import BakeSettings
 from illumgrid.worker.camera import default_camera, frame_offsets
 from illumgrid.worker.gridfile import read_grid
@@ -115,3 +116,62 @@ def test_page_mixes_wall_levels_in_value_as_the_shading_code_does(browser):
     np.testing.assert_allclose(want[-1], levels[-1], atol=1e-6)
     linear = levels[3] + (95.0 - 91.6) / (102.9 - 91.6) * (levels[4] - levels[3])
     assert np.abs(want[7] - linear).max() > 1e-3, "a cubic, not the linear mix"
+
+
+OUTLINE_SIZE = (320, 240)  # as the image measure's pictures: the outline moved by a fraction of a pixel
+OUTLINE_FRAMES = 16
+# sample points on the light, page against tracer, at any pixel: SwiftShader's rasteriser places
+# the outline to within 1/16 pixel (measured here: the two long edges one sample off along their
+# length, both the same way), so an outline pixel may gain or lose one
+MAX_POINTS_OFF = 1
+
+
+def points_on_light(Y: np.ndarray, traced: np.ndarray, Le: float, frames: int) -> np.ndarray:
+    """How many of a pixel's `frames` sample points show the light, from the page's luminance Y
+    (H, W): the pixel mixes Le with the wall behind, read as the median of the pixels within two
+    of it where the tracer finds no light; 0 far from the light (H, W)."""
+    shown = np.zeros(Y.shape)
+    near = binary_dilation(traced > 0, np.ones((5, 5)))
+    for i, j in zip(*np.nonzero(near)):
+        window = (slice(max(i - 2, 0), i + 3), slice(max(j - 2, 0), j + 3))
+        wall = Y[window][traced[window] == 0]
+        W = float(np.median(wall)) if len(wall) else 0.0
+        shown[i, j] = np.rint((Y[i, j] - W) / (Le - W) * frames)
+    return shown
+
+
+def test_page_draws_the_light_where_the_tracer_sees_it(browser, tmp_path):
+    """Grid mode: at every pixel the page's frame shows the light quad at as many of its sample
+    points as `first_drawn_hit` with `on_light` finds there (what the image measure leaves out),
+    to within the rasteriser's one point at the outline. The page's quad, moved 1e-3 of its edge
+    off the ceiling against depth fighting, drew its outline 0.04 pixel lower at 320x240: two
+    points off along the far edge (the folded demo's picture showed the same)."""
+    width, height = OUTLINE_SIZE
+    volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
+    service, plan, _ = serve_bake(tmp_path, volume, SETTINGS, "light")
+    with service:
+        page, errors = open_page(browser, f"{service.url}/view/light?frames={OUTLINE_FRAMES}")
+        page.add_style_tag(content=f"#view {{ width: {width}px !important; height: {height}px !important; }}")
+        f = converged_frame(page, HELD_OUT, "grid")
+        page.close()
+    scene = plan.scene
+    rgb = np.asarray(f["rgb"], np.float64).reshape(height, width, 3)
+    camera = default_camera(scene)
+    origins, directions = camera.rays(width, height, frame_offsets(OUTLINE_FRAMES))
+    level_set = extract_level_set(volume, HELD_OUT)
+    geometry = scene_geometry(scene, level_set.vertices, level_set.faces)
+    prim, x = first_drawn_hit(geometry, scene, origins.reshape(-1, 3), directions.reshape(-1, 3))
+    material = np.where(prim >= 0, geometry.material.take(np.maximum(prim, 0)), -1)
+    names = geometry.materials.names
+    traced = (material == names.index("light")) | ((material == names.index("ceiling")) & on_light(scene, x))
+    traced = traced.reshape(height, width, OUTLINE_FRAMES).sum(axis=2)
+    edge = (traced > 0) & (traced < OUTLINE_FRAMES)
+    shown = points_on_light(luminance(rgb), traced, float(luminance(np.asarray(scene.light.radiance))),
+                            OUTLINE_FRAMES)
+    off = np.abs(shown - traced)
+    print(f"\nlight: {int((traced > 0).sum())} pixels, {int(edge.sum())} on its outline; the page's count of sample "
+          f"points on it differs at {int((off > 0).sum())} pixels, by at most {off.max():.0f}")
+    assert edge.sum() > 20, f"the view should show the light's outline, shows {edge.sum()} pixels of it"
+    assert off.max() <= MAX_POINTS_OFF, \
+        f"the page's light covers {off.max():.0f} sample points more or fewer than the tracer's at a pixel"
+    assert not errors, f"console errors: {errors}"

@@ -8,7 +8,7 @@
 // the grid file (indirect.js); a surface made on the GPU from cut cells from cells.js; shader
 // source lives in shaders/. All positions are world xyz.
 
-import { lookAt, multiply, perspective, sub, length, add, scale } from './math.js';
+import { lookAt, multiply, perspective, sub, length, add } from './math.js';
 import { Accumulation, BACKGROUND, halton } from './accumulation.js';
 import { CellTriangles, volumeTexture } from './cells.js';
 import { GpuMesh, probePoints } from './gpu-mesh.js';
@@ -138,8 +138,10 @@ export class Renderer {
 
   #buildLight() {
     const L = this.scene.light;
-    // Just inside the ceiling so it does not fight with the wall in depth.
-    const c = add(L.corner, scale(L.normal, 1e-3 * length(L.edgeU)));
+    // In the ceiling's plane, where the tracer has it: drawn with a depth offset toward the eye
+    // (draw) so it does not fight with the wall, not moved off the plane (the former 1e-3 of its
+    // edge moved its outline by 0.06 pixel at the folded demo's 320x240 view).
+    const c = L.corner;
     const p = [c, add(c, L.edgeU), add(add(c, L.edgeU), L.edgeV), add(c, L.edgeV)].flat();
     this.light.attribute(0, new Float32Array(p));
     this.light.attribute(1, new Float32Array([0, 1, 2, 3].flatMap(() => L.normal)));
@@ -367,7 +369,10 @@ export class Renderer {
       this.walls.draw();
       gl.uniform1i(u.uKind, 2);
       gl.uniform1i(u.uRest, 0);
+      gl.enable(gl.POLYGON_OFFSET_FILL);
+      gl.polygonOffset(-1, -1);
       this.light.draw();
+      gl.disable(gl.POLYGON_OFFSET_FILL);
     }
     if (rest) { this.surface.perVertex(4, null); this.walls.perVertex(4, null); }
     gl.bindFramebuffer(gl.FRAMEBUFFER, null);

@@ -189,9 +189,9 @@ def first_drawn_hit(geometry: SceneGeometry, scene: Scene, origins: np.ndarray,
 def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
     """Whether points (n, 3) of the light's plane lie on the light quad, world xyz.
 
-    The page draws the quad just in front of the ceiling, so wherever the ceiling is seen
-    inside the light's rectangle the light is what shows, whichever coplanar triangle the
-    tracer reports first.
+    The page draws the quad in the ceiling's plane, in front of it in depth, so wherever the
+    ceiling is seen inside the light's rectangle the light is what shows, whichever coplanar
+    triangle the tracer reports first.
     """
     s, t = scene.light.coordinates(points).T
     return (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
