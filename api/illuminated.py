@@ -19,7 +19,7 @@ import numpy as np
 from illumgrid.worker.bake import BakePlan, BakeSettings, LevelSetRendering, bake as bake_volume, write_bake
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.gridfile import GridFile, read_grid
-from illumgrid.worker.shade import ShadeError, ShadeMode, shade_level_set
+from illumgrid.worker.ruler.shade import ShadeError, ShadeMode, shade_level_set
 from illumgrid.worker.volume import Volume
 
 VolumeLike = Volume | np.ndarray | str | os.PathLike
@@ -49,10 +49,10 @@ def as_volume(volume: VolumeLike, spacing=None, origin=None, *, axes: str = "zyx
     ------
     ValueError
         An unknown `axes`.
-    illumgrid.service.volumes.VolumeError
+    illumgrid.worker.formats.VolumeError
         One of its subclasses, naming what is wrong with the array or the file.
     """
-    from illumgrid.service.volumes import read_volume, validate_volume
+    from illumgrid.worker.formats import read_volume, validate_volume
 
     if isinstance(volume, Volume):
         return Volume(volume.values, volume.spacing if spacing is None else spacing,

@@ -25,8 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from illumgrid.service.client import connect, job_status  # noqa: E402
-from illumgrid.service.testing import start_server  # noqa: E402
+from illumgrid.cli.client import connect, job_status  # noqa: E402
+from tests.kit.servers import start_server  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 
@@ -118,7 +118,7 @@ def main() -> None:
         tmp = Path(tmp)
         nii = tmp / "ct.nii"
         t = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "demo-volume", "ct", "--size",
+        subprocess.run([sys.executable, "-m", "illumgrid.cli.main", "demo-volume", "ct", "--size",
                         str(args.size), "-o", str(nii)], check=True, capture_output=True)
         print(f"demo: {nii.stat().st_size / 1e6:.0f} MB NIfTI written in {time.perf_counter() - t:.1f} s")
         server = start_server(tmp / "data", workers=args.workers)

@@ -24,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import make_demo
-from illumgrid.worker.accuracy import combined_rms, held_out_isovalues, reference_level_set, reference_walls, shading_error
+from illumgrid.worker.demos import make_demo
+from illumgrid.worker.ruler.accuracy import combined_rms, held_out_isovalues, reference_level_set, reference_walls, shading_error
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rest import shade_at_rest, walls_at_rest
-from illumgrid.worker.shade import interpolate_walls, shade_level_set, shade_walls, wall_colours_at
+from illumgrid.worker.ruler.rest import shade_at_rest, walls_at_rest
+from illumgrid.worker.ruler.shade import interpolate_walls, shade_level_set, shade_walls, wall_colours_at
 
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / "build" / "accuracy"

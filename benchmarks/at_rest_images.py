@@ -25,17 +25,17 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import DEMOS, make_demo
-from illumgrid.service.movie import movie_page, serve_folder
-from illumgrid.service.publish import encoded_volume, publish
-from illumgrid.service.snapshot import page_query, resting_frame, show
-from illumgrid.service.volumes import read_volume, write_volume
+from illumgrid.worker.demos import DEMOS, make_demo
+from illumgrid.cli.movie import movie_page, serve_folder
+from illumgrid.cli.publish import encoded_volume, publish
+from illumgrid.cli.snapshot import page_query, resting_frame, show
+from illumgrid.worker.formats import read_volume, write_volume
 from illumgrid.webserver import web_dir
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
-from illumgrid.worker.camera import default_camera, frame_offsets
+from illumgrid.worker.ruler.camera import default_camera, frame_offsets
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.image import display, flip_error, luminance_error, page_exposure, render_image
-from illumgrid.worker.imagefile import read_image, write_image
+from illumgrid.worker.ruler.image import display, flip_error, luminance_error, page_exposure, render_image
+from illumgrid.worker.ruler.imagefile import read_image, write_image
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.scene import Scene
 from illumgrid.worker.transport import TransportSettings

@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from illumgrid.service.demos import make_demo
+from illumgrid.worker.demos import make_demo
 from illumgrid.worker.bake import BakeSettings, bake, extraction_volume, plan_bake, write_bake
 from illumgrid.worker.rays import QUERY_KINDS, replay
 from illumgrid.worker.scene import scene_geometry

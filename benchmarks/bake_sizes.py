@@ -37,7 +37,7 @@ FIELDS = ("demo", "size", "voxels", "step", "levels", "seconds", "cpu_s", "mrays
 
 def one(name: str, size: int) -> dict:
     """Bake one demo in this process (2 pool processes) and return its figures."""
-    from illumgrid.service.demos import make_demo
+    from illumgrid.worker.demos import make_demo
     from illumgrid.worker.bake import bake, peak_rss_mb
 
     volume = make_demo(name, size=size)

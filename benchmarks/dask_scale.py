@@ -45,7 +45,7 @@ FIELDS = ("size", "voxels", "file_gib", "step", "levels", "workers", "memory_lim
 # ----------------------------------------------------------------------------- the volume
 def ct_cube(size: int):
     """Sample positions (x, y, z arrays, mm) and spacing of the CT phantom's field as a ``size``^3 cube."""
-    from illumgrid.service.ct_phantom import EXTENT_MM
+    from illumgrid.worker.demos.ct_phantom import EXTENT_MM
 
     spacing = np.asarray(EXTENT_MM) / size
     axes = [((np.arange(size) - (size - 1) / 2) * s).astype(np.float32) for s in spacing]
@@ -54,7 +54,7 @@ def ct_cube(size: int):
 
 def write_ct_cube(path: Path, size: int, seed: int = 0) -> float:
     """Write the ``size``^3 CT-like cube as a float32 .npy, a slab of z planes at a time; seconds taken."""
-    from illumgrid.service.ct_phantom import HU_MAX, HU_MIN, NOISE_HU, _anatomy
+    from illumgrid.worker.demos.ct_phantom import HU_MAX, HU_MIN, NOISE_HU, _anatomy
 
     (x, y, z), spacing = ct_cube(size)
     t0 = time.perf_counter()
@@ -82,7 +82,7 @@ def bake_one(address: str, path: str, spacing, origin, workers: int, grid_out: s
 
     from illumgrid.service.dask_runner import bake_file
     from illumgrid.worker.bake import peak_rss_mb, write_bake
-    from illumgrid.worker.volumefile import NpyVolume
+    from illumgrid.worker.formats.volumefile import NpyVolume
 
     volume = NpyVolume.open(path, spacing, origin)
     with Client(address, timeout="60s") as client:

@@ -28,13 +28,13 @@ import numpy as np
 from benchmarks.speed_accuracy import (DEFAULT_CONFIG, FULL_SIZE, LIGHT_FULL, PROCESSES, ROOT, demo_volume,
                                        light_plan, read_rows)
 from benchmarks.speed_accuracy import write as write_speed_chart
-from illumgrid.worker.accuracy import (ShadingError, combined_rms, held_out_isovalues, reference_level_set,
+from illumgrid.worker.ruler.accuracy import (ShadingError, combined_rms, held_out_isovalues, reference_level_set,
                                        shading_error)
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.crossval import estimate_bake_error
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.rounds import Budget, bake_to_tolerance, parse_tolerance
-from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.ruler.shade import shade_level_set
 
 LIGHT = DEFAULT_CONFIG.rsplit(" bracket", 1)[0]  # "uniform24 r64 s16"
 

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import make_demo
-from illumgrid.worker.accuracy import held_out_isovalues, luminance
+from illumgrid.worker.demos import make_demo
+from illumgrid.worker.ruler.accuracy import held_out_isovalues, luminance
 from illumgrid.worker.bake import BakeSettings, plan_bake
-from illumgrid.worker.camera import DISTANCE_FILL, FOVY_RAD, orbit_camera
-from illumgrid.worker.image import display, render_image
+from illumgrid.worker.ruler.camera import DISTANCE_FILL, FOVY_RAD, orbit_camera
+from illumgrid.worker.ruler.image import display, render_image
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.transport import TransportSettings
 

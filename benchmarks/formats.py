@@ -4,7 +4,7 @@ our readers: times, sizes, and whether the shape, spacing and origin came back.
     .venv/bin/python benchmarks/formats.py            # write, read, print the table
     .venv/bin/python benchmarks/formats.py --bake     # ... and bake each through the CLI
 
-The samples (`service/samples.py` writes them):
+The samples (`tests/kit/samples.py` writes them):
 - DICOM: a 120-slice slab of the CT demo (512 x 512 at 0.7 mm, 0.8 mm slices, int16 stored,
   RescaleSlope 1, RescaleIntercept -1024), one file per slice as a standard axial series, as a
   folder and zipped (what an upload sends).
@@ -30,9 +30,9 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from illumgrid.service.demos import make_demo  # noqa: E402
-from illumgrid.service.samples import write_dicom_series, write_ome_tiff, write_ome_zarr  # noqa: E402
-from illumgrid.service.volumes import read_volume  # noqa: E402
+from illumgrid.worker.demos import make_demo  # noqa: E402
+from tests.kit.samples import write_dicom_series, write_ome_tiff, write_ome_zarr  # noqa: E402
+from illumgrid.worker.formats import read_volume  # noqa: E402
 from illumgrid.worker.volume import Volume  # noqa: E402
 
 CT_SLICES = 120
@@ -96,7 +96,7 @@ def timed_read(path: Path, **kw) -> tuple[Volume, float]:
 
 
 def bake_cli(path: Path, out: Path, settings: Path) -> float:
-    from illumgrid.service.cli import main as cli
+    from illumgrid.cli.main import main as cli
 
     t0 = time.perf_counter()
     if cli(["bake", str(path), "-o", str(out), "--settings", str(settings)]) != 0:

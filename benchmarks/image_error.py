@@ -35,15 +35,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from illumgrid.service.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
+from illumgrid.cli.client import ClientError, connect, job_status, submit_volume, wait_for  # noqa: E402
 from illumgrid.service.config import LEASE_SECONDS  # noqa: E402
-from illumgrid.service.demos import make_demo  # noqa: E402
-from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
-from illumgrid.worker.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
+from illumgrid.worker.demos import make_demo  # noqa: E402
+from tests.kit.servers import CHROMIUM, CHROMIUM_ARGS, start_server  # noqa: E402
+from illumgrid.worker.ruler.accuracy import held_out_isovalues, luminance, luminance_stderr  # noqa: E402
 from illumgrid.worker.bake import BakeSettings, plan_bake  # noqa: E402
-from illumgrid.worker.camera import default_camera, frame_offsets  # noqa: E402
+from illumgrid.worker.ruler.camera import default_camera, frame_offsets  # noqa: E402
 from illumgrid.worker.gridfile import read_grid  # noqa: E402
-from illumgrid.worker.image import RenderedImage, display, flip_error, luminance_error, render_image  # noqa: E402
+from illumgrid.worker.ruler.image import RenderedImage, display, flip_error, luminance_error, render_image  # noqa: E402
 from illumgrid.worker.levelset import extract_level_set  # noqa: E402
 from illumgrid.worker.scene import Scene  # noqa: E402
 from illumgrid.worker.transport import TransportSettings  # noqa: E402

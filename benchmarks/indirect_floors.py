@@ -45,19 +45,19 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 from scipy.spatial import cKDTree
 
-from illumgrid.service.demos import make_demo
-from illumgrid.worker.accuracy import (_cosine_direction, held_out_isovalues, luminance, reference_level_set,
+from illumgrid.worker.demos import make_demo
+from illumgrid.worker.ruler.accuracy import (_cosine_direction, held_out_isovalues, luminance, reference_level_set,
                                        reference_walls, shading_error)
 from illumgrid.worker.bake import (BakeSettings, assemble, extraction_volume, illuminate_all, level_cubes,
                                    plan_bake, write_bake)
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rest import walls_at_rest, shade_at_rest
+from illumgrid.worker.ruler.rest import walls_at_rest, shade_at_rest
 from illumgrid.worker.grid import grid_spec_for
 from illumgrid.worker.levelcubes import LevelCubes, bracket_levels, sample_level_cubes, splat_level_cubes
 from illumgrid.worker.levelset import extract_level_set, representative_points
 from illumgrid.worker.rays import RayScene, offset
 from illumgrid.worker.scene import scene_geometry, smooth_walls, wall_points
-from illumgrid.worker.shade import interpolate_walls, wall_colours_at
+from illumgrid.worker.ruler.shade import interpolate_walls, wall_colours_at
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 
 ROOT = Path(__file__).resolve().parent.parent

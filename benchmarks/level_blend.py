@@ -21,11 +21,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks.speed_accuracy import ASSEMBLY, LIGHT_FULL, ROOT, demo_volume, light_plan  # noqa: E402
-from illumgrid.worker.accuracy import held_out_isovalues, reference_level_set, shading_error  # noqa: E402
+from illumgrid.worker.ruler.accuracy import held_out_isovalues, reference_level_set, shading_error  # noqa: E402
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake  # noqa: E402
 from illumgrid.worker.gridfile import read_grid  # noqa: E402
 from illumgrid.worker.levelcubes import bracket_levels  # noqa: E402
-from illumgrid.worker.shade import shade_level_set  # noqa: E402
+from illumgrid.worker.ruler.shade import shade_level_set  # noqa: E402
 
 
 def main() -> None:

@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from illumgrid.service.loadgen import run_load  # noqa: E402
+from tests.kit.loadgen import run_load  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--uploads", type=int, default=5, help="uploads per uploader")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args(argv)
-    from illumgrid.service.testing import start_server
+    from tests.kit.servers import start_server
 
     server = None
     url = a.url

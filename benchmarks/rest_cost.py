@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import make_demo
-from illumgrid.worker.accuracy import held_out_isovalues
+from illumgrid.worker.demos import make_demo
+from illumgrid.worker.ruler.accuracy import held_out_isovalues
 from illumgrid.worker.bake import BakeSettings, plan_bake
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.scene import SurfaceMaterial, scene_geometry, wall_points

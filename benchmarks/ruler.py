@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 
-from illumgrid.worker.accuracy import luminance, luminance_stderr
-from illumgrid.worker.closed_forms import EmissiveSphere, LitPlate, SphericalCavity, rectangle_irradiance
-from illumgrid.worker.radiosity import solve_box
+from illumgrid.worker.ruler.accuracy import luminance, luminance_stderr
+from illumgrid.worker.ruler.closed_forms import EmissiveSphere, LitPlate, SphericalCavity, rectangle_irradiance
+from illumgrid.worker.ruler.radiosity import solve_box
 from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 

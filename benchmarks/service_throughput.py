@@ -28,10 +28,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from illumgrid.service.client import connect, wait_for  # noqa: E402
+from illumgrid.cli.client import connect, wait_for  # noqa: E402
 from illumgrid.service.config import LEASE_SECONDS  # noqa: E402
 from illumgrid.service.store import Store, new_job_id  # noqa: E402
-from illumgrid.service.testing import RunningServer, free_port, start_server  # noqa: E402
+from tests.kit.servers import RunningServer, free_port, start_server  # noqa: E402
 
 TINY = {"isovalues": {"method": "uniform", "count": 2, "range": [3.0, 6.0]},
         "transport": {"samples": 2, "max_bounces": 2}, "grid": {"resolution": 6},
@@ -230,7 +230,7 @@ def bench_bake(demo: str, size: int, samples: int, repeats: int, tmp: Path) -> N
     """The demo bake: CLI `bake(processes=2)` against the service on 1 and 2 local workers and on a
     Dask cluster of 1 and 2 workers; same volume, settings and seed (so the same grid). The
     configurations take turns, `repeats` rounds, so a change of the machine's load hits all."""
-    from illumgrid.service.demos import make_demo
+    from illumgrid.worker.demos import make_demo
 
     volume = make_demo(demo, size=size)
     settings = {"transport": {"samples": samples}, "grid": {"resolution": 32}, "wall_samples": 64}

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-from illumgrid.service.demos import make_demo, make_head
-from illumgrid.worker.accuracy import (ambient_occlusion, combined_rms, fit_scale, headlight, held_out_isovalues,
+from illumgrid.worker.demos import make_demo, make_head
+from illumgrid.worker.ruler.accuracy import (ambient_occlusion, combined_rms, fit_scale, headlight, held_out_isovalues,
                              luminance, reference_level_set, reference_walls, shading_error)
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.levelset import extract_level_set
-from illumgrid.worker.shade import shade_level_set, shade_walls
+from illumgrid.worker.ruler.shade import shade_level_set, shade_walls
 
 ROOT = Path(__file__).resolve().parent.parent
 PROCESSES = 2

@@ -17,7 +17,7 @@ the platform's ANGLE backend) times the GPU's own work: the surface's triangle p
 
 `--real-sizes [head:256 head:512 ct]` measures the page on large volumes instead, once per volume
 encoding (`--encodings f32 auto`: the float32 download the page used to take, and the 8/16-bit one
-of service/encodings.py, served with its scale and offset headers as `GET /jobs/{id}/volume` sends
+of worker/formats/encodings.py, served with its scale and offset headers as `GET /jobs/{id}/volume` sends
 them): the download's bytes (raw, and gzipped as the route compresses them), the time to first
 picture (navigation to the first frame with a surface), the volume's download within it, the level
 the page shows (1/2 where the volume passes the GPU's texture limits), the full level's extraction
@@ -37,8 +37,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from illumgrid.service.demos import make_demo  # noqa: E402
-from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, FakeJob, FakeService, fake_job  # noqa: E402
+from illumgrid.worker.demos import make_demo  # noqa: E402
+from tests.kit.servers import CHROMIUM, CHROMIUM_ARGS, FakeJob, FakeService, fake_job  # noqa: E402
 from illumgrid.worker.grid import GridSpec, IlluminationGrid  # noqa: E402
 from illumgrid.worker.gridfile import WallSamples, write_grid  # noqa: E402
 from illumgrid.worker.scene import SceneSettings, build_scene, wall_points  # noqa: E402
@@ -144,7 +144,7 @@ def gzip_bytes(path: Path, level: int) -> int:
 
 def served_volume(volume, encoding: str, tmp: Path) -> tuple[bytes, dict, int]:
     """The volume as `GET /jobs/{id}/volume?encoding=` serves it: body, headers, gzipped bytes."""
-    from illumgrid.service.encodings import encode_volume
+    from illumgrid.worker.formats.encodings import encode_volume
 
     npy = tmp / "volume.npy"
     if not npy.exists():

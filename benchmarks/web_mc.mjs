@@ -19,7 +19,7 @@
 // extraction (so a busy spell of the machine hits them all), and first/this is the ratio of the first
 // engine's best CPU ms to each other engine's (and of their index builds). Engines ending in 16
 // ('js16', 'wasm16', with -c for cut cells) take the volume in 16 bits as the page keeps it
-// (service/encodings.py's rule: exact where the samples are whole numbers, else quantised), each
+// (worker/formats/encodings.py's rule: exact where the samples are whole numbers, else quantised), each
 // wasm sample type in a module instance of its own, so turns do not copy volumes.
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (gpu-mesh.js's
@@ -86,7 +86,7 @@ function demoFile(name, n) {
     const python = join(REPO, '.venv', 'bin', 'python');
     execFileSync(python, ['-c', `
 import json, sys
-from illumgrid.service.demos import make_demo
+from illumgrid.worker.demos import make_demo
 v = make_demo('${name}', size=${n === 'ct' ? 'None' : n})
 v.values.astype('<f4').tofile(sys.argv[1])
 json.dump({'dims': list(v.shape_xyz), 'spacing': list(v.spacing), 'origin': list(v.origin)}, open(sys.argv[2], 'w'))
@@ -103,7 +103,7 @@ function ctVolume() {
 }
 
 /**
- * `data` in 16 bits as service/encodings.py sends it: {data: Uint16Array, scale, offset} with
+ * `data` in 16 bits as worker/formats/encodings.py sends it: {data: Uint16Array, scale, offset} with
  * value = offset + scale * sample, exact where every sample is a whole number within 65535 steps.
  */
 function asUint16(data) {

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from illumgrid.service.volumes.checks import DEFAULT_MAX_VOXELS
+from illumgrid.worker.formats.checks import DEFAULT_MAX_VOXELS
 
 _REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MAX_UPLOAD_BYTES = 2 * 1024**3

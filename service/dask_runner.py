@@ -94,9 +94,10 @@ def _job_volume(files: JobFiles, plan, *, level: bool):
     the assembly and previews get the whole volume memory-mapped (they read it only at the
     grid's points). A file that cannot be read in place is loaded whole.
     """
-    from illumgrid.service.volumes import load_normalised
+    from illumgrid.worker.formats import load_normalised
     from illumgrid.worker.bake import extraction_volume
-    from illumgrid.worker.volumefile import NpyVolume, VolumeFileError, extraction_source
+    from illumgrid.worker.formats.volumefile import NpyVolume, VolumeFileError
+    from illumgrid.worker.levelset import extraction_source
 
     try:
         stored = NpyVolume.normalised(files.volume_npz)
@@ -145,8 +146,8 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
 
     The workers read the file in slabs of z planes and return their rows of the block mean the
     level sets are extracted from (and the slabs' value ranges) while this process hashes the
-    file, slab by slab; the plan comes from those (`worker.volumefile.plan_bake_file`, equal to
-    `plan_bake`'s of the volume in memory for uniform or explicit isovalues). Every worker then
+    file, slab by slab; the plan comes from those (`worker.bake.plan_bake` given them, equal to
+    its plan of the volume in memory for uniform or explicit isovalues). Every worker then
     receives the block mean alone (at most about ``(2 x grid resolution)^3`` samples), lights
     the level sets handed to it, costliest first, and one of them assembles the grid, reading the
     whole volume through a memory map only at the grid's points.
@@ -174,14 +175,14 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     """
     from distributed import as_completed
 
-    from illumgrid.worker.bake import BakeSettings, costliest_first
-    from illumgrid.worker.volumefile import (bake_geometry, extraction_source, join_rows,
-                                             plan_bake_file, row_ranges)
+    from illumgrid.worker.bake import BakeSettings, bake_geometry, costliest_first, plan_bake
+    from illumgrid.worker.formats.volumefile import join_rows, row_ranges
+    from illumgrid.worker.levelset import extraction_source
 
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
     settings = settings or BakeSettings()
-    _, step = bake_geometry(volume, settings)
+    _, step = bake_geometry(volume.mapped(), settings)
     ranges = row_ranges(volume.shape_zyx, step, rows)
     reads = [client.submit(_coarse_rows, volume, step, a, b, pure=False) for a, b in ranges]
     volume_hash = volume.content_hash()  # here, while the workers read their slabs
@@ -191,7 +192,7 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     coarse, summary = join_rows(client.gather(reads))
     del reads
     t_rows = time.perf_counter() - t0
-    plan = plan_bake_file(volume, coarse, summary, settings, volume_hash=volume_hash)
+    plan = plan_bake(volume.mapped(), settings, summary=summary, coarse=coarse, volume_hash=volume_hash)
     source = extraction_source(coarse, step)
     t_plan = time.perf_counter() - t0
 

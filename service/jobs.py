@@ -1,7 +1,6 @@
 """Jobs: an upload made into a queued job, the API's view of a job, its files served, the sweep."""
 from __future__ import annotations
 
-import gzip
 import logging
 import shutil
 import time
@@ -24,7 +23,7 @@ _log = logging.getLogger("illumgrid.service")
 
 def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
-    from illumgrid.service.volumes import save_normalised
+    from illumgrid.worker.formats import save_normalised
     from illumgrid.worker.bake import plan_bake
     from illumgrid.worker.rounds import MAX_ROUNDS
 
@@ -139,7 +138,7 @@ def _error_estimate(rec: JobRecord) -> ErrorEstimate | None:
 
 def check_volume_file(files: JobFiles, digest: str | None) -> None:
     """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
-    from illumgrid.service.volumes import VolumeError, load_normalised
+    from illumgrid.worker.formats import VolumeError, load_normalised
 
     try:
         if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):
@@ -159,17 +158,6 @@ def check_volume_file(files: JobFiles, digest: str | None) -> None:
         files.volume_npy_gz.unlink(missing_ok=True)
 
     write_atomic(files.volume_npy, write)
-
-
-def gzipped(src: Path, dst: Path, level: int = 6) -> Path:
-    """`dst`, the gzip of `src` (compression `level` 1-9), made once on first request (atomically)."""
-    def write(tmp: Path) -> None:
-        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=level) as fout:
-            shutil.copyfileobj(fin, fout, 1 << 20)
-
-    if not dst.exists():
-        write_atomic(dst, write)
-    return dst
 
 
 def sweep(store: Store, config: ServiceConfig) -> list[str]:

@@ -6,7 +6,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from illumgrid.service.volumes.arrays import RAW_DTYPES
+from illumgrid.worker.formats.arrays import RAW_DTYPES
 from illumgrid.worker.bake import BakeSettings
 
 

@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: os._exit(130))
     if args.parent:
         threading.Thread(target=_watch_parent, args=(args.parent,), daemon=True).start()
-    import illumgrid.service.volumes  # noqa: F401 - import the bake before claiming, not while holding a lease
+    import illumgrid.worker.formats  # noqa: F401 - import the bake before claiming, not while holding a lease
     import illumgrid.worker.bake  # noqa: F401
     worker_loop(args.data_dir, lease_seconds=args.lease, poll_seconds=args.poll,
                 busy_timeout_s=args.busy_timeout)

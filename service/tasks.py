@@ -74,7 +74,7 @@ def _pid_alive(pid: int) -> bool:
 
 def load_job(files: JobFiles):
     """The job's normalised volume and its `BakePlan`, read from the job folder."""
-    from illumgrid.service.volumes import load_normalised
+    from illumgrid.worker.formats import load_normalised
     from illumgrid.worker.bake import BakePlan
 
     return load_normalised(files.volume_npz), BakePlan.from_json(files.plan_json.read_text())

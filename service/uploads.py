@@ -230,7 +230,7 @@ def _level(form: UploadFields) -> int | None:
 
 def _raw_layout(form: UploadFields, filename: str, fmt: str | None):
     """The raw layout from the form's fields (or the file name's `name_NXxNYxNZ_dtype.raw`)."""
-    from illumgrid.service.volumes import RawLayout, raw_layout_from_name
+    from illumgrid.worker.formats import RawLayout, raw_layout_from_name
 
     shape = _triple(form, "shape", int)
     if shape is None:
@@ -241,7 +241,7 @@ def _raw_layout(form: UploadFields, filename: str, fmt: str | None):
 
 
 def _volume_error_status(e) -> int:
-    from illumgrid.service.volumes import UnknownFormatError, VolumeTooLargeError
+    from illumgrid.worker.formats import UnknownFormatError, VolumeTooLargeError
 
     if isinstance(e, UnknownFormatError):
         return 415
@@ -254,7 +254,7 @@ def read_upload(up: Upload, form: UploadFields, config: ServiceConfig):
     """Parse and validate the uploaded volume as `form` describes it; 4xx naming the problem (415
     format, 413 size, 422). Spacing and origin fields place a raw volume, and replace the
     placement another format's file gives."""
-    from illumgrid.service.volumes import VolumeError, read_volume
+    from illumgrid.worker.formats import VolumeError, read_volume
 
     # Read from our own file name with the upload's suffix, so the name never becomes a path.
     suffix = next((s for s in _SUFFIXES if up.filename.lower().endswith(s)), "")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, RunningServer, start_server
+from tests.kit.servers import CHROMIUM, CHROMIUM_ARGS, RunningServer, start_server
 
 
 @pytest.fixture

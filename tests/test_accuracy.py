@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from illumgrid.worker.accuracy import (AccuracyError, Reference, ambient_occlusion, fit_scale, headlight,
+from illumgrid.worker.ruler.accuracy import (AccuracyError, Reference, ambient_occlusion, fit_scale, headlight,
                              luminance, reference_level_set, sample_vertices, shading_error,
                              vertex_areas)
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.levelset import extract_level_set
-from illumgrid.worker.shade import ShadeError, shade_level_set
+from illumgrid.worker.ruler.shade import ShadeError, shade_level_set
 from illumgrid.worker.volume import Volume
 
 
@@ -138,7 +138,7 @@ def test_reference_reaches_its_stderr_target_and_is_read_back_from_cache(ball_ba
 def test_hybrid_direct_light_matches_lamberts_formula_on_a_plane(tmp_path):
     """The hybrid mode's direct light on a flat level set under the light (nothing between them)
     against the closed form ``albedo/pi * Le * E/L`` of the light's rectangle."""
-    from illumgrid.worker.closed_forms import rectangle_irradiance
+    from illumgrid.worker.ruler.closed_forms import rectangle_irradiance
     n = 17
     z = np.linspace(0.0, 1.0, n)[:, None, None] * np.ones((n, n, n))
     volume = Volume((1.0 - z).astype(np.float32), (1 / (n - 1),) * 3, (0.0, 0.0, 0.0))  # f > c below z = 1 - c
@@ -212,7 +212,7 @@ def test_hybrid_indirect_comes_from_the_level_cubes_when_the_file_has_them(ball_
 
 def test_wall_interpolation_is_the_rasterisers_barycentric_mix():
     from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
-    from illumgrid.worker.shade import interpolate_walls, wall_colours_at
+    from illumgrid.worker.ruler.shade import interpolate_walls, wall_colours_at
     scene = build_scene(SceneSettings(), (0, 0, 0), (1, 1, 1))
     mesh = wall_points(scene, 4)
     linear = np.c_[mesh.vertices @ [1.0, 2.0, -0.5], mesh.vertices @ [0.3, 0.0, 1.0], np.ones(len(mesh.vertices))]
@@ -230,8 +230,8 @@ def test_wall_interpolation_is_the_rasterisers_barycentric_mix():
 
 def test_wall_error_is_small_for_the_bake_and_sees_walls_that_are_off(tmp_path):
     import dataclasses
-    from illumgrid.worker.accuracy import reference_walls
-    from illumgrid.worker.shade import shade_walls
+    from illumgrid.worker.ruler.accuracy import reference_walls
+    from illumgrid.worker.ruler.shade import shade_walls
     volume = ball(20)
     plan, gf = small_bake(volume, tmp_path, samples=8, wall_samples=1024, wall_resolution=6, levels=3)
     c = float(plan.isovalues[1])
@@ -257,7 +257,7 @@ def test_wall_error_is_small_for_the_bake_and_sees_walls_that_are_off(tmp_path):
 def test_the_bootstrap_interval_of_the_error_covers_the_true_error():
     """Vertices with relative errors drawn N(0, 0.05): the 5-95 % interval of the resampled measure
     holds the population's 0.05 in about 90 % of draws, and narrows as 1 / sqrt(vertices)."""
-    from illumgrid.worker.accuracy import relative_rms_draws
+    from illumgrid.worker.ruler.accuracy import relative_rms_draws
 
     rng = np.random.default_rng(7)
     covered, widths = 0, {}

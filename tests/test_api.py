@@ -9,12 +9,12 @@ import pytest
 from pydantic import ValidationError
 
 import illumgrid
-from illumgrid.service.demos import make_demo
-from illumgrid.service.volumes import VolumeError, write_volume
-from illumgrid.worker.accuracy import luminance
+from illumgrid.worker.demos import make_demo
+from illumgrid.worker.formats import VolumeError, write_volume
+from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.bake import render_level_set
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.shade import ShadeError
+from illumgrid.worker.ruler.shade import ShadeError
 
 TINY = {"transport": {"samples": 4}, "grid": {"resolution": 12, "level_resolution": 8},
         "isovalues": {"method": "uniform", "count": 3}, "wall_resolution": 4, "wall_samples": 8}

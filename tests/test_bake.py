@@ -5,11 +5,11 @@ import pytest
 
 from illumgrid.worker.bake import (BakeError, BakeSettings, LevelResult, assemble, bake, illuminate_level, plan_bake,
                                    render_level_set, write_bake)
-from illumgrid.worker.accuracy import luminance
+from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.ruler.shade import shade_level_set
 from illumgrid.worker.volume import Volume
-from tests.support import cli
+from tests.kit.support import cli
 
 
 def two_blobs(n=20):

@@ -34,7 +34,7 @@ def fine_ball(n=48, spacing=0.25):
 
 
 def test_the_head_demo_at_100_cubed_is_extracted_at_full_resolution():
-    from illumgrid.service.demos import make_demo
+    from illumgrid.worker.demos import make_demo
 
     plan = plan_bake(make_demo("head", size=100))
     assert plan.extraction_step == (1, 1, 1), "2 mm samples are no finer than half a 3.2 mm cell"

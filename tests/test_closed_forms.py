@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from illumgrid.worker.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
+from illumgrid.worker.ruler.closed_forms import (ClosedFormError, EmissiveSphere, LitPlate, SphericalCavity,
                                  gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance)
-from illumgrid.worker.image import on_light
-from illumgrid.worker.radiosity import RadiosityError, solve_box
+from illumgrid.worker.ruler.image import on_light
+from illumgrid.worker.ruler.radiosity import RadiosityError, solve_box
 from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry, wall_points
 from illumgrid.worker.transport import estimate_radiance
 

@@ -13,7 +13,7 @@ import pytest
 from illumgrid.worker.bake import BakeSettings, LevelResult, level_cubes, plan_bake
 from illumgrid.worker.crossval import SHAPE, estimate_bake_error, predict_held_out, without_levels
 from illumgrid.worker.volume import Volume
-from tests.support import sphere_values
+from tests.kit.support import sphere_values
 
 DIRECT = 10.0  # W/(sr m^2), every sample's direct light
 
@@ -105,7 +105,7 @@ def test_estimate_round_trips_through_the_grid_file_header(tmp_path, setup):
     import OpenEXR
 
     from illumgrid.worker.gridfile import read_grid, write_grid
-    from tests.support import sample_bake
+    from tests.kit.support import sample_bake
 
     volume, plan = setup
     est = estimate_bake_error(volume, plan, synthetic_results(plan, lambda c: 0.05 * c * c)).to_dict()

@@ -6,9 +6,9 @@ import pytest
 from scipy import ndimage
 from skimage.measure import marching_cubes, mesh_surface_area
 
-from illumgrid.service.demos import DEMO_NAMES, DEMOS, DemoError, make_demo, make_head
-from illumgrid.service.volumes import validate_volume
-from illumgrid.worker.accuracy import held_out_isovalues
+from illumgrid.worker.demos import DEMO_NAMES, DEMOS, DemoError, make_demo, make_head
+from illumgrid.worker.formats import validate_volume
+from illumgrid.worker.ruler.accuracy import held_out_isovalues
 from illumgrid.worker.grid import grid_spec_for
 from illumgrid.worker.levelset import extract_level_set
 
@@ -171,7 +171,7 @@ def test_folded_rays_from_the_centre_cross_nested_shells_with_t1_contrast(at_100
 
 
 def test_ct_is_clinical_sized_int16_hounsfield_units_with_a_skull_around_soft_tissue():
-    from illumgrid.service.ct_phantom import ct_shape_xyz
+    from illumgrid.worker.demos.ct_phantom import ct_shape_xyz
 
     assert ct_shape_xyz(600) == (512, 512, 600)
     vol = make_demo("ct", size=120)
@@ -194,7 +194,7 @@ def test_ct_is_clinical_sized_int16_hounsfield_units_with_a_skull_around_soft_ti
 def test_demo_volume_cli_writes_the_ct_as_int16_with_its_spacing(tmp_path):
     import nibabel as nib
 
-    from illumgrid.service.cli import main
+    from illumgrid.cli.main import main
 
     out = tmp_path / "ct.nii"
     assert main(["demo-volume", "ct", "--size", "40", "-o", str(out)]) == 0

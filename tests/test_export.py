@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from illumgrid.service.cli import main
-from illumgrid.service.export import ExportError, export_nifti, export_nrrd, export_vti
-from illumgrid.service.volumes import read_volume
-from illumgrid.worker.accuracy import luminance
+from illumgrid.cli.main import main
+from illumgrid.worker.formats.export import ExportError, export_nifti, export_nrrd, export_vti
+from illumgrid.worker.formats import read_volume
+from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.grid import GridSpec, IlluminationGrid
 from illumgrid.worker.gridfile import GridFileError, WallSamples, read_grid, write_grid
 from illumgrid.worker.scene import SceneSettings, build_scene, wall_points
@@ -187,7 +187,7 @@ def png_text_chunks(data: bytes) -> dict[str, str]:
 def test_viewer_screenshot_names_and_carries_its_isovalue_and_mode(shared_server, browser, tmp_path):
     from PIL import Image
 
-    from tests.support import bake_tiny_job
+    from tests.kit.support import bake_tiny_job
 
     with shared_server.client() as c:
         job_id = bake_tiny_job(c, n=16)

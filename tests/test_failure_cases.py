@@ -9,7 +9,7 @@ import pytest
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from illumgrid.worker.accuracy import luminance, reference_level_set, shading_error
+from illumgrid.worker.ruler.accuracy import luminance, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.grid import GridSpec, sample_grid, splat_to_grid
 from illumgrid.worker.gridfile import read_grid
@@ -17,7 +17,7 @@ from illumgrid.worker.levelcubes import LevelCubes, sample_level_cubes, splat_le
 from illumgrid.worker.levelset import LevelSet, extract_level_set, representative_points
 from illumgrid.worker.sampling import IsovalueSettings, choose_isovalues
 from illumgrid.worker.scene import Material, SceneSettings, build_scene, scene_geometry
-from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.ruler.shade import shade_level_set
 from illumgrid.worker.transport import estimate_radiance
 from illumgrid.worker.volume import Volume
 

@@ -4,7 +4,7 @@ import struct
 
 import numpy as np
 
-from tests.support import sample_bake
+from tests.kit.support import sample_bake
 import OpenEXR
 import pytest
 

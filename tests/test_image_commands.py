@@ -10,7 +10,7 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from tests.support import cli, TINY_SETTINGS, sphere_values
+from tests.kit.support import cli, TINY_SETTINGS, sphere_values
 
 ISO = 5.3             # between the tiny bake's levels 4.0 and 6.5
 SIZE = (64, 48)

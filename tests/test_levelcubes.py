@@ -12,7 +12,7 @@ from illumgrid.worker.levelcubes import (AXES, BIN_NAMES, LevelCubes, bracket_le
 from illumgrid.worker.levelset import extract_level_set, representative_points
 from illumgrid.worker.volume import Volume
 
-from tests.support import sample_bake
+from tests.kit.support import sample_bake
 
 
 def unit_normals(rng, n):

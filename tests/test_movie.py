@@ -8,8 +8,8 @@ import av
 import numpy as np
 import pytest
 
-from illumgrid.service.movie import MOVIE_STYLE, encode_movie
-from tests.support import cli, TINY_SETTINGS, canvas_pixels, open_page, sphere_values, static_server
+from illumgrid.cli.movie import MOVIE_STYLE, encode_movie
+from tests.kit.support import cli, TINY_SETTINGS, canvas_pixels, open_page, sphere_values, static_server
 
 pytestmark = pytest.mark.browser
 
@@ -121,7 +121,7 @@ def test_record_control_saves_a_webm_that_decodes(bake, browser, tmp_path):
 
 
 def test_frames_put_the_sweeps_ends_on_the_first_and_last_and_an_orbit_loops():
-    from illumgrid.service.movie import frame_views
+    from illumgrid.cli.movie import frame_views
 
     views = frame_views(12, (5.0, 8.0), None, 360.0, azimuth0_deg=-20.0)
     assert views[0].isovalue == 5.0 and views[-1].isovalue == 8.0

@@ -1,4 +1,4 @@
-"""The empty box's radiosity solver (worker/radiosity.py) on its own: its form factors are
+"""The empty box's radiosity solver (worker/ruler/radiosity.py) on its own: its form factors are
 reciprocal and, with the box's open side, sum to one; its solution conserves the light's power."""
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from illumgrid.worker.closed_forms import gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance
-from illumgrid.worker.radiosity import solve_box
+from illumgrid.worker.ruler.closed_forms import gauss_legendre_rectangle, polygon_irradiance, rectangle_irradiance
+from illumgrid.worker.ruler.radiosity import solve_box
 from illumgrid.worker.scene import SceneSettings, build_scene
 
 

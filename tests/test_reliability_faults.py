@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
-from tests.support import runs_with_a_small_disk, small_disk
-from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.kit.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
+from tests.kit.support import runs_with_a_small_disk, small_disk
+from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
 def expect(r, status: int, *words: str) -> dict:

@@ -8,9 +8,9 @@ import time
 
 from illumgrid.service.models import JobState
 from illumgrid.service.store import RESERVE_NAME, Store
-from tests.support import TINY_SETTINGS, sphere_values
-from tests.support import done, submit, wait_until
-from tests.support import add_job, finish, runs_with_a_small_disk, small_disk
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.support import done, submit, wait_until
+from tests.kit.support import add_job, finish, runs_with_a_small_disk, small_disk
 
 
 def finish_job(store: Store, job_id: str) -> None:

@@ -6,7 +6,7 @@ import asyncio
 
 import pytest
 
-from illumgrid.service.loadgen import run_load
+from tests.kit.loadgen import run_load
 
 
 @pytest.mark.slow

@@ -16,9 +16,9 @@ from schemathesis.checks import (
     status_code_conformance,
 )
 
-from tests.support import TINY_SETTINGS, sphere_values
-from illumgrid.service.testing import start_server
-from tests.support import done, submit, wait_until
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.servers import start_server
+from tests.kit.support import done, submit, wait_until
 
 EXAMPLES = 150  # per operation and way of generating: under a minute in all
 # The contract; not "schema-valid data is accepted": a schema cannot say which bytes are a volume.

@@ -13,9 +13,9 @@ from hypothesis import strategies as st
 
 from illumgrid.service.records import UnknownJobError
 from illumgrid.service.store import Store
-from tests.support import TINY_SETTINGS, sphere_values
-from illumgrid.service.testing import REPO_ROOT
-from tests.support import submit
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.servers import REPO_ROOT
+from tests.kit.support import submit
 
 TOKEN = "s3cret-token"
 ID = "AAAAAAAAAAAAAAAA"

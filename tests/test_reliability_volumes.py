@@ -15,8 +15,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from illumgrid.service.volumes import FORMATS, RawLayout, VolumeError
-from tests.support import FUZZ, TINY_SETTINGS, read_or_refuse
+from illumgrid.worker.formats import FORMATS, RawLayout, VolumeError
+from tests.kit.support import FUZZ, TINY_SETTINGS, read_or_refuse
 
 
 def volume_values() -> np.ndarray:
@@ -179,7 +179,7 @@ def test_raw_with_fuzzed_layout_is_refused_or_read(shape, dtype, order, nbytes):
 # --- a gzip bomb over HTTP ---------------------------------------------------------------------
 
 def test_gzip_bomb_upload_is_refused_while_inflating(tmp_path):
-    from illumgrid.service.testing import start_server
+    from tests.kit.servers import start_server
 
     comp = zlib.compressobj(9, zlib.DEFLATED, zlib.MAX_WBITS | 16)
     bomb = b"".join([comp.compress(bytes(1 << 20)) for _ in range(512)] + [comp.flush()])  # 512 MiB

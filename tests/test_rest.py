@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from illumgrid.worker.closed_forms import SphericalCavity
-from illumgrid.worker.rest import shade_at_rest, walls_at_rest
+from illumgrid.worker.ruler.closed_forms import SphericalCavity
+from illumgrid.worker.ruler.rest import shade_at_rest, walls_at_rest
 from illumgrid.worker.scene import Material
-from illumgrid.worker.shade import ShadeError
+from illumgrid.worker.ruler.shade import ShadeError
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
-from tests.support import cli
+from tests.kit.support import cli
 
 CAVITY = SphericalCavity(subdivisions=4)
 
@@ -108,7 +108,7 @@ def test_at_rest_shrinks_a_wrong_cache_by_the_bounces_it_traces(tiny_bake):
 
     from illumgrid.worker.bake import render_level_set
     from illumgrid.worker.gridfile import read_grid
-    from illumgrid.worker.shade import shade_level_set
+    from illumgrid.worker.ruler.shade import shade_level_set
     from illumgrid.worker.volume import Volume
 
     vol, grid = tiny_bake

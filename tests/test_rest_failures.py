@@ -13,11 +13,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from illumgrid.worker.accuracy import luminance, reference_level_set, shading_error
+from illumgrid.worker.ruler.accuracy import luminance, reference_level_set, shading_error
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rest import shade_at_rest
-from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.ruler.rest import shade_at_rest
+from illumgrid.worker.ruler.shade import shade_level_set
 from illumgrid.worker.volume import Volume
 
 N = 32

@@ -14,7 +14,7 @@ from illumgrid.worker.crossval import ErrorEstimate
 from illumgrid.worker.rounds import (Budget, BudgetError, bake_to_tolerance, decide_round, parse_tolerance,
                                    preview_round)
 from illumgrid.worker.volume import Volume
-from tests.support import npy_bytes, sphere_values
+from tests.kit.support import npy_bytes, sphere_values
 
 BALL = {"isovalues": {"method": "uniform", "count": 5, "range": [-7.5, -2.5]},  # balls, normals out
         "transport": {"samples": 32, "max_bounces": 3}, "grid": {"resolution": 12, "level_resolution": 8},
@@ -102,7 +102,7 @@ def test_bake_command_reports_the_estimate_and_the_tolerance(tmp_path):
     import json
 
     (tmp_path / "s.json").write_text(json.dumps(BALL))
-    run = lambda *a: subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "bake", str(src), "-o",
+    run = lambda *a: subprocess.run([sys.executable, "-m", "illumgrid.cli.main", "bake", str(src), "-o",
                                      str(tmp_path / "g.exr"), "--settings", str(tmp_path / "s.json"),
                                      "--processes", "1", *a], capture_output=True, text=True, timeout=120)
     done = run("--tolerance", "50%", "--budget", "2e9rays")

@@ -147,7 +147,7 @@ def test_the_value_summary_in_slabs_chooses_what_the_whole_volume_chooses(kind):
     """The plan reads only a summary (range, distinct values) of the samples, in z slabs on
     threads: its uniform isovalues must be those of the volume itself, on data where the
     whole-number test could be fooled (values k + 0.5, values beyond int32, one fraction)."""
-    from illumgrid.worker.volumefile import ValueSummary
+    from illumgrid.worker.volume import ValueSummary
 
     rng = np.random.default_rng(3)
     values = rng.integers(-40, 60, (40, 9, 11)).astype(np.float32)

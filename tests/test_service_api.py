@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from illumgrid.worker.bake import BakeSettings
-from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 GOOD = npy_bytes(sphere_values(16))
 

@@ -5,9 +5,9 @@ import json
 
 import numpy as np
 
-from illumgrid.service.client import status, submit
-from tests.support import TINY_SETTINGS, sphere_values
-from illumgrid.service.testing import free_port
+from illumgrid.cli.client import status, submit
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.servers import free_port
 
 
 def test_submit_and_wait_reports_done_and_status_agrees(server_factory, tmp_path, capsys):

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from illumgrid.service.tasks import JobGoneError, RunnerError
-from tests.support import TINY_SETTINGS, make_job_folder, sphere_values
-from illumgrid.service.testing import free_port
-from tests.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
-from tests.support import wait_for
+from tests.kit.support import TINY_SETTINGS, make_job_folder, sphere_values
+from tests.kit.servers import free_port
+from tests.kit.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
+from tests.kit.support import wait_for
 
 DASK_CLI = Path(sys.executable).parent / "dask"
 needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),
@@ -255,9 +255,9 @@ COARSENED = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 3, "ran
 
 
 def _on_disk(tmp_path, values, spacing=(0.5, 0.5, 1.0), origin=(-3.0, 1.0, 2.0)):
-    from illumgrid.service.volumes import save_normalised
+    from illumgrid.worker.formats import save_normalised
     from illumgrid.worker.volume import Volume
-    from illumgrid.worker.volumefile import NpyVolume
+    from illumgrid.worker.formats.volumefile import NpyVolume
 
     volume = Volume(values, spacing, origin)
     np.save(tmp_path / "v.npy", volume.values)
@@ -267,15 +267,14 @@ def _on_disk(tmp_path, values, spacing=(0.5, 0.5, 1.0), origin=(-3.0, 1.0, 2.0))
 
 @pytest.mark.parametrize("whole_numbers", [False, True])
 def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume_in_memory(tmp_path, whole_numbers):
-    from illumgrid.worker.bake import BakeSettings, plan_bake
+    from illumgrid.worker.bake import BakeSettings, bake_geometry, plan_bake
     from illumgrid.worker.levelset import block_mean
-    from illumgrid.worker.volumefile import bake_geometry, plan_bake_file
 
     values = sphere_values(40) * 7.3
     values = np.round(values) if whole_numbers else values
     volume, npy, npz = _on_disk(tmp_path, values)
     settings = BakeSettings.model_validate(dict(COARSENED, isovalues={"method": "uniform", "count": 5}))
-    _, step = bake_geometry(npy, settings)
+    _, step = bake_geometry(npy.mapped(), settings)
     assert step[0] != step[2] and min(step) > 1, f"the test wants an anisotropic coarsening step, got {step}"
     expected = block_mean(volume, step)
     for stored in (npy, npz):
@@ -284,7 +283,7 @@ def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume
         assert (coarse.spacing, coarse.origin) == (expected.spacing, expected.origin)
         assert stored.content_hash() == volume.content_hash(), "the hash over slabs is the volume's"
         assert (summary.distinct is not None) == whole_numbers
-        plan = plan_bake_file(stored, coarse, summary, settings)
+        plan = plan_bake(stored.mapped(), settings, summary=summary, coarse=coarse, volume_hash=stored.content_hash())
         in_memory = plan_bake(volume, settings)
         assert plan.isovalues == in_memory.isovalues and plan.hash == in_memory.hash, \
             (plan.isovalues, in_memory.isovalues)

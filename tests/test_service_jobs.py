@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from illumgrid.service.store import Store
-from tests.support import done, exr_pixels, level_events, submit, wait_for, wait_until, worker_pids
-from tests.support import TINY_SETTINGS, sphere_values
+from tests.kit.support import done, exr_pixels, level_events, submit, wait_for, wait_until, worker_pids
+from tests.kit.support import TINY_SETTINGS, sphere_values
 
 
 def test_served_grid_equals_an_in_process_bake(server, tmp_path):

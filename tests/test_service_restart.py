@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import TINY_SETTINGS, sphere_values
-from tests.support import assert_completes_keeping, finished_levels, submit, wait_failed, wait_until, worker_pids
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.support import assert_completes_keeping, finished_levels, submit, wait_failed, wait_until, worker_pids
 
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
             transport={"samples": 2000, "max_bounces": 6})  # ~0.1-1 s per level set

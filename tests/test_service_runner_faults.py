@@ -15,8 +15,8 @@ import pytest
 from illumgrid.service.runner import LocalRunner
 from illumgrid.service.tasks import worker_name
 from illumgrid.service.store import Store
-from tests.support import TINY_SETTINGS, make_job_folder, wait_for
-from tests.support import database_locked
+from tests.kit.support import TINY_SETTINGS, make_job_folder, wait_for
+from tests.kit.support import database_locked
 
 BUSY_S = 0.3  # how long a write of the runner waits for the lock before it fails
 # Three level sets of ~1-3 s each on this machine: a worker is mid-task when the lock comes.

@@ -9,7 +9,7 @@ import pytest
 from illumgrid.service.models import JobState
 from illumgrid.service.records import ASSEMBLE, UnknownJobError
 from illumgrid.service.store import Store, is_job_id, new_job_id
-from tests.support import add_job, finish
+from tests.kit.support import add_job, finish
 
 
 def test_job_ids_are_unguessable_and_path_safe():

@@ -20,7 +20,7 @@ from illumgrid.worker.bake import BakeSettings, plan_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.rounds import Budget, bake_to_tolerance
 from illumgrid.worker.volume import Volume
-from tests.support import done, make_job_folder, npy_bytes, sphere_values, wait_until, worker_pids
+from tests.kit.support import done, make_job_folder, npy_bytes, sphere_values, wait_until, worker_pids
 
 # Balls (normals out) at 5 isovalues, few paths: round 0 traces in well under a second.
 BALL = {"isovalues": {"method": "uniform", "count": 5, "range": [-7.5, -2.5]},
@@ -101,7 +101,7 @@ def test_a_tolerance_met_stops_after_round_0_and_a_small_budget_before_round_1(s
     with server.client() as c:
         poor = submit(c, tolerance="0.01%", budget="1rays")["id"]
         plain = submit(c)["id"]
-        cli = subprocess.run([sys.executable, "-m", "illumgrid.service.cli", "submit", str(tmp_path / "ball.npy"),
+        cli = subprocess.run([sys.executable, "-m", "illumgrid.cli.main", "submit", str(tmp_path / "ball.npy"),
                               "--server", server.url, "--settings", str(tmp_path / "ball.json"),
                               "--tolerance", "50%", "--wait"], capture_output=True, text=True, timeout=120)
         assert cli.returncode == 0, cli.stderr

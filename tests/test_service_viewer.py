@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from tests.support import bake_tiny_job
-from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS
+from tests.kit.support import bake_tiny_job
+from tests.kit.servers import CHROMIUM, CHROMIUM_ARGS
 
 pytestmark = pytest.mark.browser
 

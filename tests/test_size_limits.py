@@ -8,11 +8,11 @@ import sys
 import httpx
 import pytest
 
-from illumgrid.service.cli import build_parser
-from illumgrid.service.client import wait_healthy
+from illumgrid.cli.main import build_parser
+from illumgrid.cli.client import wait_healthy
 from illumgrid.service.config import ServiceConfig
-from illumgrid.service.testing import free_port
-from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.kit.servers import free_port
+from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
 def test_default_limit_takes_a_clinical_ct_of_1024_slices(tmp_path):
@@ -24,7 +24,7 @@ def test_serve_max_voxels_refuses_larger_volumes_with_413_and_takes_the_rest(tmp
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     with open(tmp_path / "server.log", "wb") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "illumgrid.service.cli", "serve", "--port", str(port),
+        proc = subprocess.Popen([sys.executable, "-m", "illumgrid.cli.main", "serve", "--port", str(port),
                                  "--data-dir", str(tmp_path / "data"), "--workers", "0", "--max-voxels", "1000",
                                  "--log-level", "warning"], stdout=log, stderr=subprocess.STDOUT)
     try:

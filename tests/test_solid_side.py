@@ -10,14 +10,14 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from illumgrid.service.cli import main
-from illumgrid.worker.accuracy import luminance
+from illumgrid.cli.main import main
+from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.scene import GREY, RED, AreaLight, SceneSettings
 from illumgrid.worker.unlit import UNLIT_FRACTION, facing_light_radiance
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, done, submit, sphere_values, wait_until
+from tests.kit.support import TINY_SETTINGS, done, submit, sphere_values, wait_until
 
 # Closed spheres of radius 4 to 9 voxels in a 24^3 volume, paths enough for a mean within ~2 %.
 BALL = {"isovalues": {"method": "explicit", "values": [4.5, 6.5, 8.5]}, "transport": {"samples": 16},

@@ -22,7 +22,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from pydicom.uid import generate_uid
 
-from illumgrid.service.volumes import (
+from illumgrid.worker.formats import (
     UnknownFormatError,
     VolumeDtypeError,
     VolumeError,
@@ -32,8 +32,8 @@ from illumgrid.service.volumes import (
     VolumeTooLargeError,
     read_volume,
 )
-from illumgrid.service.samples import ct_slice
-from tests.support import FUZZ, TINY_SETTINGS, read_or_refuse
+from tests.kit.samples import ct_slice
+from tests.kit.support import FUZZ, TINY_SETTINGS, read_or_refuse
 
 SPACING = (0.5, 1.5, 2.5)  # x, y, z
 ORIGIN = (-1.0, 2.0, 3.0)
@@ -431,7 +431,7 @@ def test_random_bytes_behind_the_new_magics_are_refused(data, magic, suffix):
 # --- command line and service -----------------------------------------------------------------
 
 def test_cli_bakes_a_dicom_folder(tmp_path, stored):
-    from illumgrid.service.cli import main
+    from illumgrid.cli.main import main
     from illumgrid.worker.gridfile import read_grid
 
     folder = write_dicom_series(tmp_path / "ct", stored)
@@ -445,7 +445,7 @@ def test_cli_bakes_a_dicom_folder(tmp_path, stored):
 
 
 def test_cli_refuses_a_bad_folder_in_one_line(tmp_path, stored, capsys):
-    from illumgrid.service.cli import main
+    from illumgrid.cli.main import main
 
     write_dicom_series(tmp_path / "ct", stored, series_uids=["1.2.9"] * 4 + ["1.2.8"] * 4)
     assert main(["bake", str(tmp_path / "ct"), "-o", str(tmp_path / "x.exr")]) == 2
@@ -455,7 +455,7 @@ def test_cli_refuses_a_bad_folder_in_one_line(tmp_path, stored, capsys):
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    from illumgrid.service.testing import start_server
+    from tests.kit.servers import start_server
 
     tmp = tmp_path_factory.mktemp("formats-server")
     s = start_server(tmp / "data", workers=0, log_dir=tmp)
@@ -502,7 +502,7 @@ def test_each_format_uploaded_is_accepted_with_its_volume(server, tmp_path, valu
 
 
 def test_cli_submits_a_folder_zipped(server, tmp_path, stored, capsys):
-    from illumgrid.service.cli import main
+    from illumgrid.cli.main import main
 
     folder = write_dicom_series(tmp_path / "ct", stored)
     (tmp_path / "s.json").write_text(json.dumps(SETTINGS))

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from illumgrid.service.volumes import (
+from illumgrid.worker.formats import (
     RawLayout,
     UnknownFormatError,
     VolumeConstantError,
@@ -536,7 +536,7 @@ def test_load_normalised_refuses_other_files(tmp_path, values):
 
 @pytest.mark.parametrize("name", ["out.nrrd", "out.nii", "out.nii.gz"])
 def test_written_volume_reads_back_identical(tmp_path, values, name):
-    from illumgrid.service.volumes import write_volume
+    from illumgrid.worker.formats import write_volume
 
     path = write_volume(Volume(values, SPACING, ORIGIN), tmp_path / name)
     assert_same_volume(read_volume(path), values)

@@ -22,8 +22,8 @@ import pytest
 
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, load_job
-from illumgrid.service.testing import WEB, start_server
-from tests.support import npy_bytes, open_page, sphere_values
+from tests.kit.servers import WEB, start_server
+from tests.kit.support import npy_bytes, open_page, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -299,7 +299,7 @@ def test_the_fake_service_sends_every_header_the_service_sends(service):
     """FakeService, the page tests' stand-in, answers a job's grid and volume with the headers the
     real service sends for them, each x- header with the same value (the etag's may differ)."""
     from illumgrid.service.models import Job
-    from illumgrid.service.testing import FakeJob, FakeService
+    from tests.kit.servers import FakeJob, FakeService
 
     server, done_id, _ = service
     with server.client() as c:

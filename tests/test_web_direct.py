@@ -13,8 +13,8 @@ import io
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import FakeJob, FakeService, fake_job
-from tests.support import open_page
+from tests.kit.servers import FakeJob, FakeService, fake_job
+from tests.kit.support import open_page
 from illumgrid.worker.bake import BakeSettings, render_level_set
 from illumgrid.worker.grid import GridSpec, IlluminationGrid
 from illumgrid.worker.gridfile import WallSamples, write_grid

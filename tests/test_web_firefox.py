@@ -2,7 +2,7 @@
 
 A job baked by the real service (tiny settings, behind a token) is opened in Firefox on a private
 Xvfb display, where Mesa's llvmpipe gives it WebGL2; Firefox's own --headless mode has no WebGL,
-and there the page must say so plainly. See tests/firefox_bidi.py for why BiDi and why Xvfb.
+and there the page must say so plainly. See tests/kit/firefox.py for why BiDi and why Xvfb.
 """
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import CHROMIUM, CHROMIUM_ARGS, start_server
-from tests.support import bake_tiny_job
-from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
+from tests.kit.servers import CHROMIUM, CHROMIUM_ARGS, start_server
+from tests.kit.support import bake_tiny_job
+from tests.kit.firefox import FIREFOX, XVFB, Firefox, virtual_display
 
 pytestmark = [pytest.mark.browser,
               pytest.mark.skipif(FIREFOX is None, reason="firefox-esr is not installed (bin/setup installs it as root)")]

@@ -13,13 +13,13 @@ import io
 import numpy as np
 import pytest
 
-from tests.support import sphere_values
-from illumgrid.service.testing import FakeJob, FakeService, fake_job
-from tests.support import open_page
+from tests.kit.support import sphere_values
+from tests.kit.servers import FakeJob, FakeService, fake_job
+from tests.kit.support import open_page
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
-from illumgrid.worker.camera import default_camera, frame_offsets, orbit_camera
-from illumgrid.worker.accuracy import luminance
-from illumgrid.worker.image import first_drawn_hit, luminance_error, render_image
+from illumgrid.worker.ruler.camera import default_camera, frame_offsets, orbit_camera
+from illumgrid.worker.ruler.accuracy import luminance
+from illumgrid.worker.ruler.image import first_drawn_hit, luminance_error, render_image
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.scene import scene_geometry
 from illumgrid.worker.volume import Volume

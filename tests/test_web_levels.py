@@ -12,13 +12,13 @@ import io
 import numpy as np
 import pytest
 
-from tests.support import TINY_SETTINGS, sphere_values
-from illumgrid.service.testing import FakeJob, FakeService, fake_job
-from tests.support import canvas_pixels, open_page
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.servers import FakeJob, FakeService, fake_job
+from tests.kit.support import canvas_pixels, open_page
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid, write_grid
 from illumgrid.worker.levelcubes import bracket_levels
-from illumgrid.worker.shade import shade_level_set
+from illumgrid.worker.ruler.shade import shade_level_set
 from illumgrid.worker.volume import Volume
 
 pytestmark = pytest.mark.browser

@@ -14,7 +14,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from illumgrid.worker.volume import Volume
-from tests.mc_support import (REPO, CLI, NODE, CHROMIUM, Mesh, run_node, read_meshes, area_and_volume, skimage_mesh, world_grid, SPACING, ORIGIN, SHAPE, centre, sphere, exact_sample_near, volumes, isovalues_for, chromium_page, pool_runs)
+from tests.kit.mc import (REPO, CLI, NODE, CHROMIUM, Mesh, run_node, read_meshes, area_and_volume, skimage_mesh, world_grid, SPACING, ORIGIN, SHAPE, centre, sphere, exact_sample_near, volumes, isovalues_for, chromium_page, pool_runs)
 
 
 pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not installed")

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter
 
-from tests.mc_support import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, area_and_volume, centre, chromium_page,
+from tests.kit.mc import (CHROMIUM, NODE, SHAPE, SPACING, ORIGIN, area_and_volume, centre, chromium_page,
                                exact_sample_near, isovalues_for, pool_runs, read_meshes, run_node, skimage_mesh,
                                volumes, world_grid)
 from illumgrid.worker.volume import Volume

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from illumgrid.worker.bake import BakeSettings
-from illumgrid.worker.camera import ELEVATION_RAD, orbit_camera
+from illumgrid.worker.ruler.camera import ELEVATION_RAD, orbit_camera
 from illumgrid.worker.volume import Volume
-from tests.support import open_page, serve_bake, sphere_values
+from tests.kit.support import open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 

@@ -22,10 +22,10 @@ import numpy as np
 import pydicom
 import pytest
 
-from illumgrid.service.samples import write_dicom_series, write_ome_tiff, write_ome_zarr
-from illumgrid.service.testing import start_server
+from tests.kit.samples import write_dicom_series, write_ome_tiff, write_ome_zarr
+from tests.kit.servers import start_server
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, open_page
+from tests.kit.support import TINY_SETTINGS, open_page
 
 pytestmark = pytest.mark.browser
 

@@ -11,7 +11,7 @@ from illumgrid.service.records import ASSEMBLE, preview_of
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, load_job
 from illumgrid.worker.gridfile import read_grid
-from tests.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, submit
+from tests.kit.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, submit
 
 pytestmark = pytest.mark.browser
 

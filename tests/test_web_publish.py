@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.support import cli, bake_tiny_job, canvas_pixels, open_page, sphere_values, static_server
+from tests.kit.support import cli, bake_tiny_job, canvas_pixels, open_page, sphere_values, static_server
 
 pytestmark = pytest.mark.browser
 # The first one the published page is asked for (--mode); each compared after it switches.
@@ -23,7 +23,7 @@ VIEWPORT, LIGHT_SETS = (400, 300), 8  # a small view, converged over 8 light set
 @pytest.fixture(scope="module")
 def baked(tmp_path_factory):
     """A tiny bake on a real server: (server, job id, its grid.exr and its volume .npy on disk)."""
-    from illumgrid.service.testing import start_server
+    from tests.kit.servers import start_server
 
     tmp = tmp_path_factory.mktemp("publish")
     s = start_server(tmp / "data")
@@ -122,7 +122,7 @@ def test_published_folder_shows_the_frame_of_the_services_viewer(baked, browser,
 
 
 def test_published_folder_opens_in_firefox(baked, tmp_path):
-    from tests.firefox_bidi import FIREFOX, XVFB, Firefox, virtual_display
+    from tests.kit.firefox import FIREFOX, XVFB, Firefox, virtual_display
 
     if FIREFOX is None or XVFB is None:
         pytest.skip("firefox-esr and Xvfb are not installed (bin/setup installs them as root)")

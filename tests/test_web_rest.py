@@ -8,11 +8,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import FakeJob, FakeService, fake_job
+from tests.kit.servers import FakeJob, FakeService, fake_job
 from illumgrid.worker.bake import BakeSettings, bake, write_bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, converged_frame, open_page, serve_bake, sphere_values
+from tests.kit.support import TINY_SETTINGS, converged_frame, open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -146,7 +146,7 @@ def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
     np.testing.assert_allclose(gpu[hit, 0], t[hit], rtol=1e-5, err_msg="the shader's hit distance differs")
 
 
-# --- the page at rest against the Python twin (worker/rest.py) --------------------------------
+# --- the page at rest against the Python twin (worker/ruler/rest.py) --------------------------------
 
 REST_SETTINGS = {**TINY_SETTINGS, "grid": {"resolution": 8, "level_resolution": 8}, "wall_resolution": 4}
 ISO = 5.3          # between the baked 4.0 and 6.5
@@ -203,7 +203,7 @@ def matched(page_positions, points):
 
 
 def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page):
-    from illumgrid.worker.rest import shade_at_rest
+    from illumgrid.worker.ruler.rest import shade_at_rest
 
     rest = rest_page["rest"]
     assert rest["passes"] >= PASSES and rest["bounces"] == 3
@@ -238,7 +238,7 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page)
 def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
     """A wall start traces WALL_PATHS_PER_PASS (16) paths a pass: the twin runs as many paths per
     wall vertex as the page has traced, and the bound sees a twin without its cache."""
-    from illumgrid.worker.rest import walls_at_rest
+    from illumgrid.worker.ruler.rest import walls_at_rest
     from illumgrid.worker.scene import Scene, wall_points
 
     rest = rest_page["rest"]
@@ -360,7 +360,7 @@ def test_page_at_rest_follows_the_solid_side(browser, tmp_path):
     starts and cache normals point out of the ball, as the surface's shader turns them, and its
     object estimate is the twin's (which follows the solid side); against the twin lit from the
     other side (scene.solid 'above': the starts face into the dark cavity) it is far off."""
-    from illumgrid.worker.rest import shade_at_rest
+    from illumgrid.worker.ruler.rest import shade_at_rest
 
     iso, passes, twin_paths = 12 - ISO, 32, 128
     volume = Volume(sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))

@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from illumgrid.service.testing import FakeJob, fake_job
+from tests.kit.servers import FakeJob, fake_job
 from illumgrid.worker.bake import BakeSettings
 from illumgrid.worker.gridfile import read_grid, write_grid
 from illumgrid.worker.scene import Scene
 from illumgrid.worker.volume import Volume
-from tests.support import npy_bytes, open_page, serve_bake, sphere_values
+from tests.kit.support import npy_bytes, open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 

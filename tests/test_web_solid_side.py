@@ -11,7 +11,7 @@ import pytest
 
 from illumgrid.worker.bake import BakeSettings
 from illumgrid.worker.volume import Volume
-from tests.support import TINY_SETTINGS, converged_frame, done, open_page, serve_bake, sphere_values, wait_until
+from tests.kit.support import TINY_SETTINGS, converged_frame, done, open_page, serve_bake, sphere_values, wait_until
 
 pytestmark = pytest.mark.browser
 

@@ -11,8 +11,8 @@ import pytest
 
 from illumgrid.service.models import UploadForm
 from illumgrid.service.store import Store
-from illumgrid.service.testing import start_server
-from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.kit.servers import start_server
+from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 pytestmark = pytest.mark.browser
 

@@ -16,8 +16,8 @@ import OpenEXR
 import pytest
 
 from illumgrid.service.models import JobState
-from illumgrid.service.testing import FakeJob, FakeService, fake_job
-from tests.support import canvas_pixels, open_page
+from tests.kit.servers import FakeJob, FakeService, fake_job
+from tests.kit.support import canvas_pixels, open_page
 from illumgrid.worker.grid import GridSpec, IlluminationGrid
 from illumgrid.worker.gridfile import WallSamples, write_grid
 from illumgrid.worker.scene import SceneSettings, build_scene, wall_points

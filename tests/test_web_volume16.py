@@ -13,8 +13,8 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from illumgrid.worker.volume import Volume
-from tests.mc_support import NODE, REPO, run_node
-from tests.support import TINY_SETTINGS, done, open_page, submit, wait_until
+from tests.kit.mc import NODE, REPO, run_node
+from tests.kit.support import TINY_SETTINGS, done, open_page, submit, wait_until
 
 SCRIPT = REPO / "tests" / "js" / "volume16.mjs"
 

@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 from scipy.ndimage import binary_erosion
 
-from illumgrid.service.testing import FakeService
+from tests.kit.servers import FakeService
 from illumgrid.worker.bake import BakeSettings
-from illumgrid.worker.camera import default_camera, frame_offsets
+from illumgrid.worker.ruler.camera import default_camera, frame_offsets
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.image import first_drawn_hit, on_light
+from illumgrid.worker.ruler.image import first_drawn_hit, on_light
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.scene import scene_geometry
-from illumgrid.worker.shade import interpolate_walls, wall_colours_at
+from illumgrid.worker.ruler.shade import interpolate_walls, wall_colours_at
 from illumgrid.worker.volume import Volume
-from tests.support import converged_frame, open_page, serve_bake, sphere_values
+from tests.kit.support import converged_frame, open_page, serve_bake, sphere_values
 
 pytestmark = pytest.mark.browser
 

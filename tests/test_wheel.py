@@ -13,8 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from illumgrid.service.testing import REPO_ROOT, free_port
-from tests.support import TINY_SETTINGS, done, open_page, sphere_values, submit, wait_until
+from tests.kit.servers import REPO_ROOT, free_port
+from tests.kit.support import TINY_SETTINGS, done, open_page, sphere_values, submit, wait_until
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 

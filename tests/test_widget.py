@@ -13,7 +13,7 @@ import pytest
 from comm.base_comm import BaseComm
 
 import illumgrid
-from illumgrid.service.demos import make_demo
+from illumgrid.worker.demos import make_demo
 
 pytestmark = pytest.mark.browser
 

@@ -31,8 +31,7 @@ from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geom
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 from illumgrid.worker.unlit import facing_light_radiance, lit_fraction, luminance_sums, solid_side_warning
 from illumgrid.worker.files import write_atomic
-from illumgrid.worker.volumefile import ValueSummary
-from illumgrid.worker.volume import Volume
+from illumgrid.worker.volume import ValueSummary, Volume
 
 FORMAT_VERSION = 1
 # Bumped whenever the traced radiance of the same plan changes (2: the ceiling's hole left open
@@ -155,35 +154,46 @@ class BakePlan:
         )
 
 
-def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
-    """Choose the isovalues, build the scene and the grid for `volume`.
-
-    Uniform and explicit isovalues need only the samples' range and distinct values
-    (`ValueSummary`, computed in z slabs on two threads); the adaptive and mixed choices read the
-    gradients of the whole volume. The volume's hash is computed beside either, on a thread of its own.
-    """
+def bake_geometry(volume: Volume, settings: BakeSettings | None = None):
+    """The grid of a bake of `volume` with `settings` and the step its level sets are extracted at:
+    ``(GridSpec, (sx, sy, sz))``, from the volume's placement alone (no sample is read)."""
     settings = settings or BakeSettings()
     spec = grid_spec_for(volume, settings.grid.resolution)
+    return spec, extraction_step(volume.spacing, spec.spacing)
+
+
+def plan_bake(volume: Volume, settings: BakeSettings | None = None, *, summary: ValueSummary | None = None,
+              coarse: Volume | None = None, volume_hash: str | None = None) -> BakePlan:
+    """Choose the isovalues, build the scene and the grid for `volume`: the one planner of every bake.
+
+    Uniform and explicit isovalues need only the samples' range and distinct values
+    (`ValueSummary`); the adaptive and mixed choices read gradients. For a volume in memory both
+    come from its samples (the summary in z slabs on two threads, the gradients of the whole
+    volume) and its hash is computed beside them on a thread of its own. For a volume on disk
+    (a `formats.volumefile.MappedVolume`, whose samples are not read here) pass what a pass over
+    its file gave: `summary`, `coarse` (the block mean at `bake_geometry`'s step, whose gradients
+    the adaptive choice then reads) and `volume_hash`.
+    """
+    settings = settings or BakeSettings()
+    spec, step = bake_geometry(volume, settings)
+    adaptive = settings.isovalues.reads_gradients
     with ThreadPoolExecutor(max_workers=1) as pool:
-        digest = pool.submit(volume.content_hash)  # hashlib releases the GIL on large buffers
+        digest = pool.submit(volume.content_hash) if volume_hash is None else None  # hashlib releases the GIL
         t0 = time.perf_counter()
-        adaptive = settings.isovalues.reads_gradients
-        source = volume if adaptive else ValueSummary.of_slabs(volume.values).stand_in()
+        if adaptive:
+            source = volume if coarse is None else coarse
+        else:
+            source = (summary or ValueSummary.of_slabs(volume.values)).stand_in()
         choice = choose_isovalues(source, settings.isovalues, default_delta=float(max(spec.spacing)))
         report = dict(choice.report, seconds=time.perf_counter() - t0)
-        volume_hash = digest.result()
+        if adaptive and coarse is not None and step != (1, 1, 1):
+            report["gradients_from"] = f"the block mean by {list(step)}"
+        volume_hash = volume_hash or digest.result()
     if len(choice.isovalues) == 0:
         raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
-    scene = build_scene(settings.scene, *volume.bounds())
-    return BakePlan(
-        settings=settings,
-        isovalues=tuple(float(c) for c in choice.isovalues),
-        scene=scene,
-        grid=spec,
-        volume_hash=volume_hash,
-        report=report,
-        extraction_step=extraction_step(volume.spacing, spec.spacing),
-    )
+    return BakePlan(settings=settings, isovalues=tuple(float(c) for c in choice.isovalues),
+                    scene=build_scene(settings.scene, *volume.bounds()), grid=spec,
+                    volume_hash=volume_hash, report=report, extraction_step=step)
 
 
 _ARRAYS = ("points", "normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr",

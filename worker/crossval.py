@@ -53,7 +53,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from illumgrid.worker.accuracy import REC709, luminance, luminance_stderr, relative_rms
+from illumgrid.worker.measure import REC709, luminance, luminance_stderr, relative_rms
 from illumgrid.worker.levelcubes import LevelCubes, sample_level_cubes
 
 SHAPE = math.sqrt(1.0 / 30.0) / 0.25  # RMS over a gap of t(1-t), over its middle value

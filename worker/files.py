@@ -1,8 +1,10 @@
-"""Atomic file writes: a reader sees the old file or the whole new one, never a part."""
+"""Atomic file writes (a reader sees the old file or the whole new one, never a part), and gzip copies made that way."""
 from __future__ import annotations
 
+import gzip
 import os
 import secrets
+import shutil
 from pathlib import Path
 from typing import Callable
 
@@ -45,3 +47,14 @@ def write_atomic(path: str | os.PathLike, content: bytes | Callable[[Path], obje
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def gzipped(src: Path, dst: Path, level: int = 6) -> Path:
+    """`dst`, the gzip of `src` (compression `level` 1-9), made once on first request (atomically)."""
+    def write(tmp: Path) -> None:
+        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=level) as fout:
+            shutil.copyfileobj(fin, fout, 1 << 20)
+
+    if not dst.exists():
+        write_atomic(dst, write)
+    return dst

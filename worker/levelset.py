@@ -354,3 +354,9 @@ def representative_points(level_set: LevelSet, grid_spec: GridSpec) -> np.ndarra
     order = np.lexsort((d2, cell_id))
     _, first = np.unique(cell_id[order], return_index=True)
     return np.sort(order[first])
+
+
+def extraction_source(coarse: Volume, step) -> ExtractionVolume:
+    """The `ExtractionVolume` of a volume whose block mean by `step` is `coarse` (its bricks'
+    ranges made here): what a process needs to extract and light any of the plan's level sets."""
+    return ExtractionVolume(volume=coarse, step=tuple(int(s) for s in step), bricks=brick_ranges(coarse.values))

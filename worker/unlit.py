@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from illumgrid.worker.accuracy import luminance
+from illumgrid.worker.measure import luminance
 from illumgrid.worker.scene import AreaLight
 
 UNLIT_FRACTION = 0.03

@@ -11,9 +11,10 @@ from starlette.concurrency import run_in_threadpool
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.dependencies import get_config, get_job, get_store
-from illumgrid.service.encodings import ENCODINGS, VOLUME_HEADERS, encode_volume, volume_headers
+from illumgrid.worker.formats.encodings import ENCODINGS, VOLUME_HEADERS, encode_volume, volume_headers
 from illumgrid.service.errors import ApiError
-from illumgrid.service.jobs import check_volume_file, grid_version, gzipped, job_view, prepare_job
+from illumgrid.service.jobs import check_volume_file, grid_version, job_view, prepare_job
+from illumgrid.worker.files import gzipped
 from illumgrid.service.models import (
     ACTIVE_STATES,
     ErrorBody,
@@ -128,7 +129,7 @@ def read_grid(rec: JobRecord = Depends(get_job), store: Store = Depends(get_stor
 
 @router.get("/{job_id}/volume", response_class=FileResponse,
             summary="The volume as .npy, C-order (z, y, x): float32, or 8/16 bits with "
-                    "x-volume-scale and x-volume-offset (service/encodings.py); gzip if accepted",
+                    "x-volume-scale and x-volume-offset (worker/formats/encodings.py); gzip if accepted",
             responses={200: {"content": {"application/octet-stream": {}},
                              "headers": declared({"etag": "the volume's content and encoding", **VOLUME_HEADERS})}})
 def read_volume_file(request: Request, rec: JobRecord = Depends(get_job),
