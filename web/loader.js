@@ -72,7 +72,7 @@ export async function waitForJob(id, onState, intervalMs = 1000, until = () => f
   }
 }
 
-/** Bytes per sample of the volume encodings of GET /jobs/{id}/volume (service/encodings.py). */
+/** Bytes per sample of the volume encodings of GET /jobs/{id}/volume (worker/formats/encodings.py). */
 const SAMPLE_BYTES = { f32: 4, u16: 2, u8: 1 };
 
 /** Bytes a .npy of the service's `x-volume-shape-zyx` volume holds (header included). */
@@ -341,7 +341,7 @@ export async function loadViewerData({ grid: gridUrl, volume: volumeUrl, volumeH
 /**
  * Download and decode a finished job's grid and volume (loadViewerData).
  * @param {(fraction: number, text: string) => void} onProgress
- * @param {string} [encoding]  of the volume download (service/encodings.py): 'auto' (default; 8 or
+ * @param {string} [encoding]  of the volume download (worker/formats/encodings.py): 'auto' (default; 8 or
  *   16 bits), 'u16', 'u8' or 'f32'
  */
 export async function loadJobData(id, onProgress, encoding = 'auto') {
@@ -356,7 +356,7 @@ export function manifestUrl(doc = document) {
 }
 
 /**
- * A published folder's manifest (service/publish.py `Manifest`) and its grid and volume
+ * A published folder's manifest (cli/publish.py `Manifest`) and its grid and volume
  * (loadViewerData), the files named relative to the manifest.
  * @returns {Promise<{manifest: object, data: object}>}
  */

@@ -194,7 +194,7 @@ export class Renderer {
   }
 
   /** Wall radiance for isovalue `iso`: a monotone cubic in value through the baked levels around
-   * it (wallColoursAt, as worker/shade.py `wall_colours_at`). */
+   * it (wallColoursAt, as worker/ruler/shade.py `wall_colours_at`). */
   setWallIsovalue(iso, isovalues) {
     const w = this.data.walls;
     if (!w || !w.vertexCount) return;
@@ -429,7 +429,7 @@ export class Renderer {
 
 /**
  * The walls' vertex colours at isovalue `iso` from `levels` (L blocks of `n` floats, one per baked
- * isovalue, ascending): the monotone cubic in value of worker/shade.py `wall_colours_at` (Hermite,
+ * isovalue, ascending): the monotone cubic in value of worker/ruler/shade.py `wall_colours_at` (Hermite,
  * slopes by Fritsch-Butland's weighted harmonic mean, zero where the secants differ in sign, the
  * secant at either end), clamped at the ends; two levels mix linearly.
  * @param {Float32Array} levels

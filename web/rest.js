@@ -5,7 +5,7 @@
 // starts it anew. Each pass adds one path per surface start (the mean of WALL_PATHS_PER_PASS per
 // wall start) to float targets holding the sum and the sum of squares of the estimate (one texel
 // per start), in bands of rows so a frame stays short on a renderer that rasterises on the CPU.
-// The same estimator as worker/rest.py (the tests hold the two equal). Radiance W/(sr m^2),
+// The same estimator as worker/ruler/rest.py (the tests hold the two equal). Radiance W/(sr m^2),
 // positions world xyz.
 
 import { TEXTURE_WIDTH, flattenBvh } from './bvh.js';

@@ -23,7 +23,7 @@ function fail(text, detail = '') {
 
 async function main() {
   const embed = embedding();  // in the notebook widget's frame: the data comes from the host page
-  const published = embed ? null : manifestUrl();  // a published folder's page (service/publish.py)
+  const published = embed ? null : manifestUrl();  // a published folder's page (cli/publish.py)
   const id = embed || published ? null : jobIdFromLocation();
   if (!id && !embed && !published) { fail('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
   const probe = document.createElement('canvas').getContext('webgl2');
@@ -68,7 +68,7 @@ async function main() {
     }, 1000, (seen) => seen.grid_version > 0);
     document.body.dataset.state = 'loading';
     showStatus('Loading volume and illumination grid…', { fraction: 0 });
-    // ?volume=f32|u16|u8|auto: the download's encoding (service/encodings.py; default auto).
+    // ?volume=f32|u16|u8|auto: the download's encoding (worker/formats/encodings.py; default auto).
     data = await loadJobData(id, (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }),
       new URLSearchParams(location.search).get('volume') ?? 'auto');
     data = await fitted(data);
@@ -110,7 +110,7 @@ function exposureBase(data) {
 /**
  * Draw `data` (loader.js decodeJobData); `embed`: the frame's messages (embed.js) or null;
  * `running`: {id, job} of a job still baking, whose newer grids replace the lighting as they come;
- * `view`: the first view of a published folder (service/publish.py `PublishedView`) or null.
+ * `view`: the first view of a published folder (cli/publish.py `PublishedView`) or null.
  */
 function start(data, embed = null, running = null, view = null) {
   let isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);

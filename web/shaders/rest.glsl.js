@@ -2,7 +2,7 @@
 // uWallPaths per start on the walls (their mean is the pass's sample there), K bounces with
 // next-event estimation at every hit, the baked light read where a path ends; the mesh's BVH
 // (web/bvh.js) in float textures, walls and light as analytic quads.
-// Radiance in W/(sr m^2), positions world xyz. The same estimator as worker/rest.py.
+// Radiance in W/(sr m^2), positions world xyz. The same estimator as worker/ruler/rest.py.
 
 import { MAX_DEPTH, TEXTURE_WIDTH } from '../bvh.js';
 import { INDIRECT_GLSL } from './shade.glsl.js';
@@ -138,7 +138,7 @@ vec3 quadHit(vec3 o, vec3 d, vec3 c, vec3 u, vec3 v, vec3 n, float tMax) {
   return vec3(t, clamp(st, 0.0, 1.0));
 }
 
-// The walls' baked indirect radiance at (s, t) of wall k, as worker/shade.py interpolate_walls:
+// The walls' baked indirect radiance at (s, t) of wall k, as worker/ruler/shade.py interpolate_walls:
 // barycentric in the cell's triangle, cells split from (i, j) to (i + 1, j + 1).
 vec3 wallCache(int k, vec2 st) {
   int r1 = uWallCells + 1;
