@@ -72,8 +72,8 @@ def _job_inputs(job_dir: Path, plan_json: str, *, level: bool):
     plan = BakePlan.from_json(plan_json)
     kind = "level" if level else "whole"
     try:
-        st = files.volume_npz.stat()
-        key = (str(files.volume_npz), st.st_mtime_ns, st.st_size, tuple(plan.extraction_step))
+        st = files.volume_npy.stat()
+        key = (str(files.volume_npy), st.st_mtime_ns, st.st_size, tuple(plan.extraction_step))
     except FileNotFoundError:
         key = None
     with _cache_lock:
@@ -100,9 +100,10 @@ def _job_volume(files: JobFiles, plan, *, level: bool):
     from illumgrid.worker.levelset import extraction_source
 
     try:
-        stored = NpyVolume.normalised(files.volume_npz)
+        stored = NpyVolume.open(files.volume_npy, plan.volume_spacing, plan.volume_origin)
     except VolumeFileError:
-        volume = load_normalised(files.volume_npz)  # raises, naming the file, if it is unreadable
+        # raises, naming the file, if it is unreadable
+        volume = load_normalised(files.volume_npy, plan.volume_spacing, plan.volume_origin)
         return extraction_volume(volume, plan) if level else volume
     if not level:
         return stored.mapped()

@@ -6,7 +6,6 @@ import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError
@@ -48,8 +47,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     files = store.files(job_id)
     files.root.mkdir(parents=True)
     try:
-        save_normalised(volume, files.volume_npz)
-        write_atomic(files.volume_npy, lambda tmp: np.save(tmp, volume.values))
+        save_normalised(volume, files.volume_npy)
         npy_digest = file_digest(files.volume_npy)
         write_atomic(files.plan_json, plan.to_json().encode())
         spec = None if tolerance is None else write_tolerance(files, *tolerance, MAX_ROUNDS)
@@ -137,27 +135,15 @@ def _error_estimate(rec: JobRecord) -> ErrorEstimate | None:
 
 
 def check_volume_file(files: JobFiles, digest: str | None) -> None:
-    """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
-    from illumgrid.worker.formats import VolumeError, load_normalised
-
+    """Serve `volume.npy` only whole: a file missing or failing its checksum is a 404."""
     try:
         if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):
             return
     except OSError:
         pass
-    _log.warning("%s is missing or fails its checksum; rewriting it", files.volume_npy)
-    try:
-        values = load_normalised(files.volume_npz).values
-    except VolumeError:
-        raise ApiError(404, "the job's volume file is gone or damaged and cannot be rebuilt") from None
-
-    def write(tmp: Path) -> None:
-        np.save(tmp, values)
-        if digest is not None and file_digest(tmp) != digest:
-            raise ApiError(404, "the job's volume file is damaged and its copy disagrees with it")
-        files.volume_npy_gz.unlink(missing_ok=True)
-
-    write_atomic(files.volume_npy, write)
+    _log.warning("%s is missing or fails its checksum", files.volume_npy)
+    files.volume_npy_gz.unlink(missing_ok=True)
+    raise ApiError(404, "the job's volume file is gone or damaged on disk")
 
 
 def sweep(store: Store, config: ServiceConfig) -> list[str]:

@@ -94,11 +94,8 @@ class JobFiles:
     root: Path
 
     @property
-    def volume_npz(self) -> Path:
-        return self.root / "volume.npz"
-
-    @property
     def volume_npy(self) -> Path:
+        """The job's one volume file (`worker.formats.save_normalised`), read in place by all."""
         return self.root / "volume.npy"
 
     @property

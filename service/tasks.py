@@ -73,11 +73,14 @@ def _pid_alive(pid: int) -> bool:
 
 
 def load_job(files: JobFiles):
-    """The job's normalised volume and its `BakePlan`, read from the job folder."""
+    """The job's volume and its `BakePlan`, read from the job folder; a volume file that does not
+    match the plan's hash is refused (`VolumeFormatError`, naming the file)."""
     from illumgrid.worker.formats import load_normalised
     from illumgrid.worker.bake import BakePlan
 
-    return load_normalised(files.volume_npz), BakePlan.from_json(files.plan_json.read_text())
+    plan = BakePlan.from_json(files.plan_json.read_text())
+    return load_normalised(files.volume_npy, plan.volume_spacing, plan.volume_origin,
+                           content_hash=plan.volume_hash), plan
 
 
 class JobGoneError(FileNotFoundError):

@@ -162,16 +162,26 @@ def test_garbled_level_result_is_recomputed_before_the_grid_is_assembled(server,
     assert events.count(("level_done", 1)) == 2 and events.count(("level_done", 0)) == 1, events
 
 
-def test_damaged_volume_file_is_rewritten_from_its_copy_not_served(shared_server):
+def test_a_damaged_volume_file_is_never_served_nor_baked(shared_server):
+    """The job's one volume file: served only while it matches its checksum, baked only while it
+    matches the plan's hash; damaged, the download is a 404 naming it and a queued level fails."""
+    from illumgrid.service.tasks import load_job
+    from illumgrid.service.records import JobFiles
+    from illumgrid.worker.formats import VolumeFormatError
+
     values = sphere_values(12)
     with shared_server.client() as c:
         created = submit(c, values, TINY_SETTINGS)
         npy = shared_server.data_dir / "jobs" / created["id"] / "volume.npy"
-        garble(npy, at=0.9)
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
         assert got.status_code == 200, got.text
         np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        garble(npy, at=0.9)
+        got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
+        assert got.status_code == 404 and "volume file" in got.json()["detail"], got.text
+        with pytest.raises(VolumeFormatError, match="volume.npy.*damaged"):
+            load_job(JobFiles(npy.parent))
         npy.unlink()
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
-        np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        assert got.status_code == 404, got.text
         c.delete(f"/jobs/{created['id']}")

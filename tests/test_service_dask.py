@@ -261,8 +261,8 @@ def _on_disk(tmp_path, values, spacing=(0.5, 0.5, 1.0), origin=(-3.0, 1.0, 2.0))
 
     volume = Volume(values, spacing, origin)
     np.save(tmp_path / "v.npy", volume.values)
-    save_normalised(volume, tmp_path / "v.npz")
-    return volume, NpyVolume.open(tmp_path / "v.npy", spacing, origin), NpyVolume.normalised(tmp_path / "v.npz")
+    save_normalised(volume, tmp_path / "volume.npy")
+    return volume, NpyVolume.open(tmp_path / "v.npy", spacing, origin), NpyVolume.open(tmp_path / "volume.npy", spacing, origin)
 
 
 @pytest.mark.parametrize("whole_numbers", [False, True])

@@ -53,12 +53,12 @@ def test_a_task_that_raises_fails_its_job_with_the_reason(server_factory, tmp_pa
     with first.client() as c:
         job_id = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
     first.stop()
-    (data / "jobs" / job_id / "volume.npz").write_bytes(b"not a zip")  # the disk lost it
+    (data / "jobs" / job_id / "volume.npy").write_bytes(b"not a volume")  # the disk lost it
 
     second = server_factory(data)
     with second.client() as c:
         job = wait_failed(c, job_id)
-        assert "volume.npz" in job["error"] and "level set" in job["error"], job["error"]
+        assert "volume.npy" in job["error"] and "level set" in job["error"], job["error"]
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
         events = [e["event"] for e in c.get(f"/jobs/{job_id}/log").json()["entries"]]
         assert events[-1] == "failed"

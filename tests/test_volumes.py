@@ -506,32 +506,37 @@ def test_corrupt_files_raise_only_volume_errors(good_files, which, cut, flips):
 
 
 # --- the canonical on-disk form --------------------------------------------------------------------
-def test_normalised_round_trip_is_exact(tmp_path, values):
+def test_normalised_round_trip_is_exact_and_checked_against_the_hash(tmp_path, values):
     vol = Volume(values, SPACING, ORIGIN)
-    path = tmp_path / "jobs" / "volume.npz"
+    path = tmp_path / "jobs" / "volume.npy"
     save_normalised(vol, path)
-    back = load_normalised(path)
+    back = load_normalised(path, SPACING, ORIGIN, content_hash=vol.content_hash())
     assert_same_volume(back, values)
     assert back.content_hash() == vol.content_hash()
+    with pytest.raises(VolumeFormatError, match="damaged"):  # the placement is part of the hash
+        load_normalised(path, SPACING, (0.0, 0.0, 0.0), content_hash=vol.content_hash())
 
 
 def test_normalised_write_replaces_atomically_and_leaves_no_temp(tmp_path, values):
-    path = tmp_path / "volume.npz"
+    path = tmp_path / "volume.npy"
     save_normalised(Volume(values), path)
     save_normalised(Volume(values * 2, SPACING, ORIGIN), path)
-    assert [p.name for p in tmp_path.iterdir()] == ["volume.npz"]
-    assert_same_volume(load_normalised(path), values * 2)
+    assert [p.name for p in tmp_path.iterdir()] == ["volume.npy"]
+    assert_same_volume(load_normalised(path, SPACING, ORIGIN), values * 2)
 
 
 def test_load_normalised_refuses_other_files(tmp_path, values):
-    (tmp_path / "x.npz").write_bytes(b"junk")
+    (tmp_path / "x.npy").write_bytes(b"junk")
     with pytest.raises(VolumeFormatError, match="not a normalised volume file"):
-        load_normalised(tmp_path / "x.npz")
-    np.savez(tmp_path / "y.npz", values=values)
+        load_normalised(tmp_path / "x.npy")
+    np.save(tmp_path / "y.npy", values.astype(np.float64))
     with pytest.raises(VolumeFormatError, match="not a normalised volume file"):
-        load_normalised(tmp_path / "y.npz")
+        load_normalised(tmp_path / "y.npy")
+    np.save(tmp_path / "z.npy", values[0].astype(np.float32))
     with pytest.raises(VolumeFormatError, match="not a normalised volume file"):
-        load_normalised(tmp_path / "missing.npz")
+        load_normalised(tmp_path / "z.npy")
+    with pytest.raises(VolumeFormatError, match="not a normalised volume file"):
+        load_normalised(tmp_path / "missing.npy")
 
 
 @pytest.mark.parametrize("name", ["out.nrrd", "out.nii", "out.nii.gz"])

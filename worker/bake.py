@@ -91,6 +91,10 @@ class BakePlan:
     report: dict = field(default_factory=dict)
     extraction_step: tuple[int, int, int] = (1, 1, 1)
     """Samples block-averaged along x, y, z before extracting the level sets (`worker.levelset`)."""
+    volume_spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    volume_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The volume's placement, world xyz (its samples are the job's one volume file); `volume_hash`
+    covers it, so the plan's hash names it without these fields."""
 
     def _hash_extraction(self, h) -> None:
         # Named only when the volume is coarsened: plans extracted at full resolution keep their hashes.
@@ -137,6 +141,8 @@ class BakePlan:
                 "volume_hash": self.volume_hash,
                 "report": self.report,
                 "extraction_step": list(self.extraction_step),
+                "volume_spacing": list(self.volume_spacing),
+                "volume_origin": list(self.volume_origin),
             }
         )
 
@@ -151,6 +157,8 @@ class BakePlan:
             volume_hash=d["volume_hash"],
             report=d.get("report", {}),
             extraction_step=tuple(d.get("extraction_step", (1, 1, 1))),
+            volume_spacing=tuple(d.get("volume_spacing", (1.0, 1.0, 1.0))),
+            volume_origin=tuple(d.get("volume_origin", (0.0, 0.0, 0.0))),
         )
 
 
@@ -193,7 +201,8 @@ def plan_bake(volume: Volume, settings: BakeSettings | None = None, *, summary: 
         raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
     return BakePlan(settings=settings, isovalues=tuple(float(c) for c in choice.isovalues),
                     scene=build_scene(settings.scene, *volume.bounds()), grid=spec,
-                    volume_hash=volume_hash, report=report, extraction_step=step)
+                    volume_hash=volume_hash, report=report, extraction_step=step,
+                    volume_spacing=tuple(map(float, volume.spacing)), volume_origin=tuple(map(float, volume.origin)))
 
 
 _ARRAYS = ("points", "normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr",

@@ -200,7 +200,7 @@ def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
     job_id = job_id or new_job_id()
     files = store.files(job_id)
     files.root.mkdir(parents=True)
-    save_normalised(volume, files.volume_npz)
+    save_normalised(volume, files.volume_npy)
     files.plan_json.write_text(plan.to_json())
     if queue:
         store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,

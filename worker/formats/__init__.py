@@ -304,11 +304,14 @@ def write_volume(volume: Volume, path: str | os.PathLike, dtype: str | np.dtype 
 # Canonical on-disk form
 # ---------------------------------------------------------------------------------------------
 def save_normalised(volume: Volume, path: str | os.PathLike) -> Path:
-    """Write a volume in the canonical form the service and workers share, atomically.
+    """Write a volume's samples in the canonical form the service, the workers and the page share.
 
-    One uncompressed ``.npz`` holding ``values`` (float32, C-order (z, y, x)), ``spacing`` and
-    ``origin`` (float64, world xyz) and ``meta`` (a JSON string: shape_xyz, content_hash),
-    written with `write_atomic`, so a reader sees either the old file or the whole new one.
+    One ``.npy`` file: float32, C-order (z, y, x), little-endian; written with `write_atomic`
+    (fsynced), so a reader sees either the old file or the whole new one. It is the job's only
+    copy of the volume, read in place by every process (`load_normalised`, or
+    `volumefile.NpyVolume` in slabs) and served to the page as it is. The placement (spacing and
+    origin, world xyz) is the bake plan's (`worker.bake.BakePlan.volume_spacing`, `volume_origin`),
+    and the plan's `volume_hash` is the hash of both.
 
     Returns
     -------
@@ -317,36 +320,33 @@ def save_normalised(volume: Volume, path: str | os.PathLike) -> Path:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    meta = json.dumps({"format": "illumgrid-volume", "version": 1,
-                       "shape_xyz": list(volume.shape_xyz), "content_hash": volume.content_hash()})
-
-    def write(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:  # a file object: np.savez would add ".npz" to another name
-            np.savez(fh, values=volume.values, spacing=np.asarray(volume.spacing, np.float64),
-                     origin=np.asarray(volume.origin, np.float64), meta=np.asarray(meta))
-
-    return write_atomic(path, write, fsync=True)
+    values = np.ascontiguousarray(volume.values, dtype="<f4")
+    return write_atomic(path, lambda tmp: np.save(tmp, values), fsync=True)
 
 
-def load_normalised(path: str | os.PathLike) -> Volume:
-    """Read a volume written by `save_normalised`.
+def load_normalised(path: str | os.PathLike, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0), *,
+                    content_hash: str | None = None) -> Volume:
+    """The volume of a `save_normalised` file placed at `spacing` and `origin` (world xyz).
+
+    With `content_hash` (the plan's `volume_hash`), the samples and placement are checked against
+    it: a file damaged on disk is refused rather than baked.
 
     Raises
     ------
     VolumeFormatError
-        The file is missing, not an ``.npz`` of that form, or its arrays are malformed.
+        The file is missing, not a 3-D float32 ``.npy``, or does not match `content_hash`.
     """
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            values, spacing, origin = z["values"], z["spacing"], z["origin"]
-    except (OSError, ValueError, KeyError, zlib.error, EOFError) as exc:
+        values = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
         raise VolumeFormatError(f"{path.name}: not a normalised volume file: {exc}") from exc
-    if values.dtype != np.float32 or values.ndim != 3 or spacing.shape != (3,) or origin.shape != (3,):
-        raise VolumeFormatError(
-            f"{path.name}: not a normalised volume file: values {values.dtype} {values.shape}, "
-            f"spacing {spacing.shape}, origin {origin.shape}")
-    return Volume(values=values, spacing=tuple(spacing), origin=tuple(origin))
+    if values.dtype != np.float32 or values.ndim != 3:
+        raise VolumeFormatError(f"{path.name}: not a normalised volume file: values {values.dtype} {values.shape}")
+    volume = Volume(values=values, spacing=tuple(map(float, spacing)), origin=tuple(map(float, origin)))
+    if content_hash is not None and volume.content_hash() != content_hash:
+        raise VolumeFormatError(f"{path.name}: the volume file is damaged: its content hash differs from the plan's")
+    return volume
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """A volume on disk too big for one process's memory: a C-order float32 `.npy` read in z slabs
-(a file of its own, or the values of the service's normalised, uncompressed `.npz`).
+(a file of its own, or a job's normalised `volume.npy`, `save_normalised`).
 
 The bake needs the fine samples only for what it derives from them once: the volume's hash, its
 value range (and, for integer data, its distinct values), and the block mean it extracts the
@@ -18,8 +18,6 @@ placement in `write_bake`).
 from __future__ import annotations
 
 import os
-import struct
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -46,7 +44,7 @@ class NpyVolume:
     shape_zyx : tuple of 3 ints
         (D, H, W) samples.
     offset : int
-        Bytes before the first sample (the .npy header; in an .npz, the member's place too).
+        Bytes before the first sample (the .npy header).
     spacing, origin : tuple of 3 floats
         World xyz, as in `Volume`.
     """
@@ -58,9 +56,8 @@ class NpyVolume:
     origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     @classmethod
-    def open(cls, path: str | os.PathLike, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0), *,
-             offset: int = 0) -> "NpyVolume":
-        """Read the header of the .npy at byte `offset` of `path` (no samples).
+    def open(cls, path: str | os.PathLike, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0)) -> "NpyVolume":
+        """Read the header of the .npy at `path` (no samples).
 
         Raises
         ------
@@ -71,7 +68,6 @@ class NpyVolume:
         fmt = np.lib.format
         try:
             with open(path, "rb") as fh:
-                fh.seek(offset)
                 version = fmt.read_magic(fh)
                 read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(version)
                 if read is None:
@@ -89,31 +85,6 @@ class NpyVolume:
         return cls(str(path), tuple(int(n) for n in shape), int(data),
                    tuple(float(s) for s in spacing), tuple(float(o) for o in origin))
 
-    @classmethod
-    def normalised(cls, path: str | os.PathLike) -> "NpyVolume":
-        """The ``values`` of a `service.volumes.save_normalised` file (an uncompressed .npz), in place.
-
-        Raises
-        ------
-        VolumeFileError
-            Not such a file, or its values are compressed.
-        """
-        try:
-            with zipfile.ZipFile(path) as zf:
-                info = zf.getinfo("values.npy")
-                if info.compress_type != zipfile.ZIP_STORED:
-                    raise VolumeFileError(f"{path}: its values are compressed, not readable in place")
-                with zf.open("spacing.npy") as fh:
-                    spacing = np.lib.format.read_array(fh)
-                with zf.open("origin.npy") as fh:
-                    origin = np.lib.format.read_array(fh)
-            with open(path, "rb") as fh:  # the member's data follows its local header
-                fh.seek(info.header_offset)
-                local = fh.read(30)
-            name_len, extra_len = struct.unpack("<HH", local[26:30])
-        except (OSError, KeyError, ValueError, zipfile.BadZipFile, struct.error) as e:
-            raise VolumeFileError(f"{path}: not a normalised volume file ({e})") from None
-        return cls.open(path, spacing, origin, offset=info.header_offset + 30 + name_len + extra_len)
 
     def slab(self, z0: int, z1: int) -> np.ndarray:
         """Samples ``[z0:z1]``, float32 (z1 - z0, H, W), read from the file (nothing stays mapped)."""
