@@ -21,6 +21,7 @@ from illumgrid.worker.files import write_atomic
 from illumgrid.worker.gridfile import GridFile, read_grid
 from illumgrid.worker.ruler.shade import ShadeError, ShadeMode, shade_level_set
 from illumgrid.worker.volume import Volume
+from illumgrid.worker.formats import read_volume, validate_volume
 
 VolumeLike = Volume | np.ndarray | str | os.PathLike
 
@@ -52,8 +53,6 @@ def as_volume(volume: VolumeLike, spacing=None, origin=None, *, axes: str = "zyx
     illumgrid.worker.formats.VolumeError
         One of its subclasses, naming what is wrong with the array or the file.
     """
-    from illumgrid.worker.formats import read_volume, validate_volume
-
     if isinstance(volume, Volume):
         return Volume(volume.values, volume.spacing if spacing is None else spacing,
                       volume.origin if origin is None else origin)
@@ -177,7 +176,7 @@ class IlluminatedVolume:
         height : int
             The view's height in CSS pixels.
         """
-        from illumgrid.widget import ViewerWidget
+        from illumgrid.widget import ViewerWidget  # anywidget is for notebooks: imported on use
 
         return ViewerWidget.of(self, isovalue=isovalue, height=height)
 

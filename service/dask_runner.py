@@ -51,6 +51,11 @@ from illumgrid.service.tasks import (
     release_dead_holders,
     worker_name,
 )
+from illumgrid.worker.bake import (BakePlan, BakeSettings, assemble, bake_geometry, costliest_first,
+                                   extraction_volume, illuminate_level, plan_bake)
+from illumgrid.worker.formats import load_normalised
+from illumgrid.worker.formats.volumefile import NpyVolume, VolumeFileError, join_rows, row_ranges
+from illumgrid.worker.levelset import extraction_source
 
 LOCAL_CLUSTER = "local"
 
@@ -64,8 +69,6 @@ _cached: dict = {}  # per kind of task ("level", "whole"): (the file's identity,
 def _job_inputs(job_dir: Path, plan_json: str, *, level: bool):
     """The job's volume as its task needs it (`_job_volume`) and its plan; the last job's volume
     of each kind is kept per worker process."""
-    from illumgrid.worker.bake import BakePlan
-
     files = JobFiles(job_dir)
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
@@ -94,11 +97,6 @@ def _job_volume(files: JobFiles, plan, *, level: bool):
     the assembly and previews get the whole volume memory-mapped (they read it only at the
     grid's points). A file that cannot be read in place is loaded whole.
     """
-    from illumgrid.worker.formats import load_normalised
-    from illumgrid.worker.bake import extraction_volume
-    from illumgrid.worker.formats.volumefile import NpyVolume, VolumeFileError
-    from illumgrid.worker.levelset import extraction_source
-
     try:
         stored = NpyVolume.open(files.volume_npy, plan.volume_spacing, plan.volume_origin)
     except VolumeFileError:
@@ -176,10 +174,6 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     """
     from distributed import as_completed
 
-    from illumgrid.worker.bake import BakeSettings, bake_geometry, costliest_first, plan_bake
-    from illumgrid.worker.formats.volumefile import join_rows, row_ranges
-    from illumgrid.worker.levelset import extraction_source
-
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
     settings = settings or BakeSettings()
@@ -218,14 +212,10 @@ def _coarse_rows(volume, step, a: int, b: int):
 
 
 def _level(source, plan_json: str, k: int):
-    from illumgrid.worker.bake import BakePlan, illuminate_level
-
     return illuminate_level(source, BakePlan.from_json(plan_json), k)
 
 
 def _assemble_file(volume, plan_json: str, results: list):
-    from illumgrid.worker.bake import BakePlan, assemble
-
     return assemble(volume.mapped(), BakePlan.from_json(plan_json), results)
 
 

@@ -16,16 +16,15 @@ from illumgrid.service.store import Store, new_job_id
 from illumgrid.service.tasks import write_tolerance
 from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload, upload_fields
 from illumgrid.worker.files import write_atomic
+from illumgrid.worker.bake import plan_bake
+from illumgrid.worker.formats import save_normalised
+from illumgrid.worker.rounds import MAX_ROUNDS
 
 _log = logging.getLogger("illumgrid.service")
 
 
 def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
-    from illumgrid.worker.formats import save_normalised
-    from illumgrid.worker.bake import plan_bake
-    from illumgrid.worker.rounds import MAX_ROUNDS
-
     t0 = time.perf_counter()
     form = upload_fields(up)
     settings = parse_settings(form.settings)

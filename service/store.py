@@ -49,6 +49,7 @@ from illumgrid.service.models import ACTIVE_STATES, JobState
 from illumgrid.service.records import (ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest,
                                        preview_of, preview_task)
 from illumgrid.worker.files import write_atomic
+from illumgrid.worker.rounds import preview_round, preview_rounds
 
 JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
 _JOB_ID_CHARS = frozenset("ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789-_")
@@ -206,8 +207,6 @@ class Store(TaskQueue):
         ``history`` (a report per assembled round) and ``stopped`` as the rounds go
         (`TaskQueue.complete`).
         """
-        from illumgrid.worker.rounds import preview_round, preview_rounds
-
         n = len(isovalues)
         rounds = preview_rounds(n)
         tasks = ([(job_id, k, preview_round(k, n)) for k in range(n)]

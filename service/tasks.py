@@ -17,6 +17,11 @@ from typing import Protocol
 from illumgrid.service.records import ASSEMBLE, JobFiles, preview_of
 from illumgrid.service.store import Store
 from illumgrid.worker.files import write_atomic
+from illumgrid.worker.bake import BakePlan, LevelResult, assemble, illuminate_level, write_bake
+from illumgrid.worker.formats import load_normalised
+from illumgrid.worker.rounds import (Budget, annotate, assemble_round, decide_round, fold_round,
+                                     partial_bake, preview_round, preview_rounds, round_record, trace_plan,
+                                     traced)
 
 
 class RunnerError(RuntimeError):
@@ -75,9 +80,6 @@ def _pid_alive(pid: int) -> bool:
 def load_job(files: JobFiles):
     """The job's volume and its `BakePlan`, read from the job folder; a volume file that does not
     match the plan's hash is refused (`VolumeFormatError`, naming the file)."""
-    from illumgrid.worker.formats import load_normalised
-    from illumgrid.worker.bake import BakePlan
-
     plan = BakePlan.from_json(files.plan_json.read_text())
     return load_normalised(files.volume_npy, plan.volume_spacing, plan.volume_origin,
                            content_hash=plan.volume_hash), plan
@@ -142,9 +144,6 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
     JobGoneError
         The job's folder is gone (deleted while the task ran).
     """
-    from illumgrid.worker.bake import LevelResult, assemble, illuminate_level, write_bake
-    from illumgrid.worker.rounds import annotate
-
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
     t0 = time.perf_counter()
@@ -187,9 +186,6 @@ def _preview(files: JobFiles, volume, plan, round_: int, t0: float) -> TaskOutco
     """The partial grid of the level sets of rounds <= `round_` (`worker.rounds`), written
     atomically as `files.preview_exr(round_)` with its version in the header. A level file that
     cannot be read is left out: the preview shows what it has, the final grid checks every file."""
-    from illumgrid.worker.bake import LevelResult, assemble, write_bake
-    from illumgrid.worker.rounds import partial_bake, preview_round
-
     n = len(plan.isovalues)
     results = []
     for k in range(n):
@@ -223,8 +219,6 @@ def write_tolerance(files: JobFiles, tolerance: float, budget, max_rounds: int) 
 
 def _round_files(files: JobFiles):
     """The job's later rounds written so far: (r, first level task, plan, report of round r - 1)."""
-    from illumgrid.worker.bake import BakePlan
-
     r, out = 1, []
     while files.round_json(r).exists():
         d = json.loads(files.round_json(r).read_text())
@@ -253,10 +247,6 @@ def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
     and the grid so far to a partial grid; the last round's grid, with the rounds and why they
     stopped in its header, to `files.grid_exr`. The latest round is the last whose level results
     are all on disk (a round file written by an assembly that died before reporting has none)."""
-    from illumgrid.worker.bake import LevelResult, write_bake
-    from illumgrid.worker.rounds import (Budget, assemble_round, decide_round, fold_round, preview_rounds,
-                                         round_record, trace_plan, traced)
-
     spec = json.loads(files.tolerance_json.read_text())
     n0 = len(plan0.isovalues)
     by_value, passes = fold_round({}, {}, [LevelResult.load(files.level_npz(k)) for k in range(n0)])

@@ -22,6 +22,10 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError, validation_message
 from illumgrid.service.models import UploadFields
+from illumgrid.worker.bake import BakeSettings
+from illumgrid.worker.formats import (RawLayout, UnknownFormatError, VolumeError, VolumeTooLargeError,
+                                      raw_layout_from_name, read_volume)
+from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
 
 _log = logging.getLogger("illumgrid.service")
 _MAX_FIELD_BYTES = 1 << 20
@@ -230,8 +234,6 @@ def _level(form: UploadFields) -> int | None:
 
 def _raw_layout(form: UploadFields, filename: str, fmt: str | None):
     """The raw layout from the form's fields (or the file name's `name_NXxNYxNZ_dtype.raw`)."""
-    from illumgrid.worker.formats import RawLayout, raw_layout_from_name
-
     shape = _triple(form, "shape", int)
     if shape is None:
         return raw_layout_from_name(filename) if fmt in (None, "raw") else None
@@ -241,8 +243,6 @@ def _raw_layout(form: UploadFields, filename: str, fmt: str | None):
 
 
 def _volume_error_status(e) -> int:
-    from illumgrid.worker.formats import UnknownFormatError, VolumeTooLargeError
-
     if isinstance(e, UnknownFormatError):
         return 415
     if isinstance(e, VolumeTooLargeError):
@@ -254,8 +254,6 @@ def read_upload(up: Upload, form: UploadFields, config: ServiceConfig):
     """Parse and validate the uploaded volume as `form` describes it; 4xx naming the problem (415
     format, 413 size, 422). Spacing and origin fields place a raw volume, and replace the
     placement another format's file gives."""
-    from illumgrid.worker.formats import VolumeError, read_volume
-
     # Read from our own file name with the upload's suffix, so the name never becomes a path.
     suffix = next((s for s in _SUFFIXES if up.filename.lower().endswith(s)), "")
     path = up.path.with_name(up.path.stem + suffix)
@@ -280,8 +278,6 @@ def read_upload(up: Upload, form: UploadFields, config: ServiceConfig):
 
 def parse_settings(text: str | None):
     """The form's `settings` JSON as `BakeSettings`; 422 naming the offending field."""
-    from illumgrid.worker.bake import BakeSettings
-
     if text is None or not text.strip():
         return BakeSettings()
     try:
@@ -293,8 +289,6 @@ def parse_settings(text: str | None):
 def parse_tolerance_fields(form: UploadFields):
     """The form's `tolerance` ("3%" or "0.03") and `budget` ("300s", "5min", "2e9rays") as
     (tolerance, `worker.rounds.Budget`), or None without a tolerance; 422 naming the field."""
-    from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
-
     tolerance, budget = form.tolerance.strip(), form.budget.strip()
     if not tolerance:
         if budget:

@@ -55,6 +55,7 @@ import numpy as np
 
 from illumgrid.worker.measure import REC709, luminance, luminance_stderr, relative_rms
 from illumgrid.worker.levelcubes import LevelCubes, sample_level_cubes
+from illumgrid.worker.bake import level_cubes
 
 SHAPE = math.sqrt(1.0 / 30.0) / 0.25  # RMS over a gap of t(1-t), over its middle value
 EXPONENT_RANGE = (0.5, 2.0)
@@ -305,8 +306,6 @@ def _nearest_filled(values: np.ndarray, present: list[int]) -> np.ndarray:
 def estimate_bake_error(volume, plan, results, model: LevelCubes | None = None) -> ErrorEstimate:
     """`estimate_error` of a bake, with the spatial floor: the model (when not given) and the
     hold-out model are built as `assemble` builds the model (``worker.bake.level_cubes``)."""
-    from illumgrid.worker.bake import level_cubes
-
     if model is None:
         model = level_cubes(volume, plan, results)
     if model is None:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from illumgrid.worker.crossval import ErrorEstimate, estimate_bake_error
+from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
 
 PREVIEW_MIN_LEVELS = 8  # fewer level sets bake in one round: a preview would save nothing
 MAX_ROUNDS = 6  # rounds to a tolerance at most, round 0 included
@@ -205,8 +206,6 @@ def assemble_round(volume, plan0, by_value: dict, r: int):
     plan, results, assembled, estimate
         The plan assembled, its level results (indexed for it), the assembly and its estimate.
     """
-    from illumgrid.worker.bake import assemble
-
     values = sorted(by_value)
     plan = explicit_plan(plan0, values) if r else plan0
     results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
@@ -283,8 +282,6 @@ def bake_to_tolerance(volume, settings=None, *, tolerance: float | None = None, 
     -------
     RoundsOutcome
     """
-    from illumgrid.worker.bake import BakeSettings, illuminate_all, plan_bake
-
     t0 = time.perf_counter()
     settings = settings or BakeSettings()
     plan0 = plan_bake(volume, settings)

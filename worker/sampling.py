@@ -14,6 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from illumgrid.worker.volume import Volume
+from illumgrid.worker.grid import grid_spec_for
 
 _VALUE_BINS = 2048  # resolution of the gMin(c) table over the data's value range
 _GRAD_BINS = 256  # log-spaced |grad f| bins per value bin
@@ -312,8 +313,6 @@ def _adaptive(volume, settings, default_delta, lo, hi, vmin, vmax, gaps, report)
         delta = float(default_delta)
         report["delta_source"] = "default_delta (one illumination-grid cell)"
     else:
-        from illumgrid.worker.grid import grid_spec_for
-
         delta = grid_spec_for(volume).cell
         report["delta_source"] = "one cell of the default 64-point grid"
     edges, gmin, g_typical = _gmin_table(volume, vmin, vmax, settings.gmin_percentile)

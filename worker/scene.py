@@ -20,6 +20,7 @@ from typing import Literal
 import numpy as np
 from scipy.ndimage import gaussian_filter
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from illumgrid.worker.rays import RayScene
 
 RGB = tuple[float, float, float]
 Vec3 = tuple[float, float, float]
@@ -413,8 +414,6 @@ class SceneGeometry:
 
     def ray_scene(self, threads: int = 1):
         """The Embree scene over `triangles`, built once per process (never pickled)."""
-        from illumgrid.worker.rays import RayScene
-
         key = ("rays", threads)
         if key not in self._cache:
             self._cache[key] = RayScene(self.triangles, threads=threads)

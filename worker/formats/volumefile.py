@@ -25,6 +25,7 @@ from typing import Iterator
 import numpy as np
 
 from illumgrid.worker.volume import SLAB_SAMPLES, ValueSummary, Volume, hash_volume_slabs
+from illumgrid.worker.levelset import block_mean
 
 
 class VolumeFileError(ValueError):
@@ -127,8 +128,6 @@ class NpyVolume:
             Of the fine planes ``[a*sz : b*sz]`` (the last rows' also of the planes past the last
             whole block, which `block_mean` drops but the value range keeps).
         """
-        from illumgrid.worker.levelset import block_mean
-
         d = self.shape_zyx[0]
         sz = min(int(step[2]), d)
         nz = max(1, d // sz)
