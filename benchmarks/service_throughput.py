@@ -32,6 +32,7 @@ from illumgrid.cli.client import connect, wait_for  # noqa: E402
 from illumgrid.service.config import LEASE_SECONDS  # noqa: E402
 from illumgrid.service.store import Store, new_job_id  # noqa: E402
 from tests.kit.servers import RunningServer, free_port, start_server  # noqa: E402
+from tests.kit.support import tiny_plan  # noqa: E402
 
 TINY = {"isovalues": {"method": "uniform", "count": 2, "range": [3.0, 6.0]},
         "transport": {"samples": 2, "max_bounces": 2}, "grid": {"resolution": 6},
@@ -42,9 +43,9 @@ def bench_store(tasks: int, threads: int) -> None:
     """Claims + completions per second on one SQLite file, from `threads` threads."""
     with tempfile.TemporaryDirectory() as tmp:
         store = Store(tmp)
+        plan = tiny_plan(49)
         for _ in range(tasks // 50):
-            store.create_job(new_job_id(), filename="v", settings={}, plan_hash="h",
-                             isovalues=[0.0] * 49, volume={})
+            store.create_job(new_job_id(), filename="v", plan=plan, volume={})
         def work(name):
             while (c := store.claim(name)) is not None:
                 store.complete(c, seconds=0.0)

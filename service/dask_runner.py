@@ -359,7 +359,7 @@ class DaskRunner:
 
     def _submit(self, store: Store, claim: Claim) -> _InFlight:
         files = store.files(claim.job_id)
-        plan_json = files.plan_json.read_text()
+        plan_json = store.get_job(claim.job_id).plan
         # Unique per claim: a resubmission never attaches to a predecessor's key.
         key = f"illumgrid-{claim.job_id}-{claim.idx}-{os.getpid()}-{claim.worker.partition('@')[0]}"
         if claim.is_assemble:

@@ -15,7 +15,6 @@ from illumgrid.service.records import JobFiles, JobRecord, file_digest
 from illumgrid.service.store import Store, new_job_id
 from illumgrid.service.tasks import write_tolerance
 from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload, upload_fields
-from illumgrid.worker.files import write_atomic
 from illumgrid.worker.bake import plan_bake
 from illumgrid.worker.formats import save_normalised
 from illumgrid.worker.rounds import MAX_ROUNDS
@@ -48,15 +47,12 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     try:
         save_normalised(volume, files.volume_npy)
         npy_digest = file_digest(files.volume_npy)
-        write_atomic(files.plan_json, plan.to_json().encode())
         spec = None if tolerance is None else write_tolerance(files, *tolerance, MAX_ROUNDS)
         lo, hi = float(volume.values.min()), float(volume.values.max())
         info = VolumeInfo(shape_zyx=volume.values.shape, spacing=volume.spacing, origin=volume.origin,
                           value_range=(lo, hi), filename=up.filename,
                           content_hash=plan.volume_hash, npy_sha256=npy_digest)
-        store.create_job(job_id, filename=up.filename, settings=settings.model_dump(mode="json"),
-                         plan_hash=plan.hash, isovalues=list(plan.isovalues),
-                         volume=info.model_dump(mode="json"),
+        store.create_job(job_id, filename=up.filename, plan=plan, volume=info.model_dump(mode="json"),
                          data={"upload_bytes": up.size, "seconds_upload": up.seconds,
                                "seconds_read": t_read, "seconds_plan": t_plan,
                                "seconds_save": time.perf_counter() - t0 - t_read - t_plan,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +32,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     started REAL,
     finished REAL,
     filename TEXT NOT NULL,
-    settings TEXT NOT NULL,
+    plan TEXT NOT NULL,
     plan_hash TEXT NOT NULL,
     isovalues TEXT NOT NULL,
     volume TEXT NOT NULL,
@@ -103,10 +104,6 @@ class JobFiles:
         return self.root / "volume.npy.gz"
 
     @property
-    def plan_json(self) -> Path:
-        return self.root / "plan.json"
-
-    @property
     def grid_exr(self) -> Path:
         return self.root / "grid.exr"
 
@@ -139,7 +136,7 @@ class JobRecord:
     started: float | None
     finished: float | None
     filename: str
-    settings: dict
+    plan: str  # the job's `BakePlan` as JSON: its settings, stored once
     plan_hash: str
     isovalues: list[float]
     volume: dict
@@ -152,6 +149,11 @@ class JobRecord:
     previews: int = 0  # preview tasks the job has
     assembled: dict | None = None  # the assemble task's figures (its log line's data)
     rounds: dict | None = None  # a bake to a tolerance: `service.store.Store.create_job`'s `rounds`
+
+    @property
+    def settings(self) -> dict:
+        """The job's bake settings, from its plan (`worker.bake.BakeSettings` as JSON)."""
+        return json.loads(self.plan)["settings"]
 
 
 @dataclass(frozen=True)

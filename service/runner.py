@@ -203,7 +203,7 @@ class _JobCache:
 
     def get(self, store: Store, job_id: str):
         if job_id != self.job_id:
-            self.volume, self.plan = load_job(store.files(job_id))
+            self.volume, self.plan = load_job(store.files(job_id), store.get_job(job_id).plan)
             self.job_id = job_id
         return self.volume, self.plan
 

@@ -48,6 +48,7 @@ from illumgrid.service.config import DB_BUSY_TIMEOUT_S, LEASE_SECONDS
 from illumgrid.service.models import ACTIVE_STATES, JobState
 from illumgrid.service.records import (ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest,
                                        preview_of, preview_task)
+from illumgrid.worker.bake import BakePlan
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.rounds import preview_round, preview_rounds
 
@@ -115,9 +116,25 @@ class Store(TaskQueue):
                 db.execute("ALTER TABLE tasks ADD COLUMN digest TEXT")  # a database of before
             if "round" not in columns:  # before preview rounds: every task in round 0, by index
                 db.execute("ALTER TABLE tasks ADD COLUMN round INTEGER NOT NULL DEFAULT 0")
-            if "rounds" not in {r[1] for r in db.execute("PRAGMA table_info(jobs)")}:
+            job_columns = {r[1] for r in db.execute("PRAGMA table_info(jobs)")}
+            if "rounds" not in job_columns:
                 db.execute("ALTER TABLE jobs ADD COLUMN rounds TEXT")  # before bakes to a tolerance
+            if "plan" not in job_columns:  # before the plan moved into the row from the job's plan.json
+                self._move_plans_in(db)
         self.restore_reserve()
+
+    def _move_plans_in(self, db) -> None:
+        """A database of before: each job's plan from its folder's plan.json into the row (a job
+        whose file is gone gets an empty plan and fails when its next task loads it), the
+        settings column, which the plan holds, dropped."""
+        db.execute("ALTER TABLE jobs ADD COLUMN plan TEXT NOT NULL DEFAULT '{}'")
+        for (job_id,) in db.execute("SELECT id FROM jobs").fetchall():
+            try:
+                text = (self.files(job_id).root / "plan.json").read_text()
+            except OSError:
+                continue
+            db.execute("UPDATE jobs SET plan=? WHERE id=?", (text, job_id))
+        db.execute("ALTER TABLE jobs DROP COLUMN settings")
 
     # ------------------------------------------------------------------ plumbing
     @contextmanager
@@ -195,11 +212,13 @@ class Store(TaskQueue):
         return self.data_dir / "incoming" / f"{secrets.token_hex(8)}.part"
 
     # ------------------------------------------------------------------ jobs
-    def create_job(self, job_id: str, *, filename: str, settings: dict, plan_hash: str,
-                   isovalues: list[float], volume: dict, data: dict | None = None,
+    def create_job(self, job_id: str, *, filename: str, plan: BakePlan, volume: dict, data: dict | None = None,
                    tolerance: dict | None = None) -> None:
-        """Insert a queued job with one task per level set, a preview task per preview round but
-        the last (`worker.rounds`: coarse to fine in value) and the assemble task.
+        """Insert a queued job with one task per level set of `plan`, a preview task per preview
+        round but the last (`worker.rounds`: coarse to fine in value) and the assemble task.
+
+        The row holds the plan (its settings, isovalues, scene, grid and the volume's placement):
+        the one place a job's settings are stored; the job's view, its tasks and Dask's read it there.
 
         `data` (figures of the upload: sizes, seconds) goes into the job's "created" log line.
         `tolerance` makes it a bake to a tolerance: ``{"tolerance", "budget": {"seconds", "rays"},
@@ -207,6 +226,7 @@ class Store(TaskQueue):
         ``history`` (a report per assembled round) and ``stopped`` as the rounds go
         (`TaskQueue.complete`).
         """
+        isovalues, plan_hash = [float(c) for c in plan.isovalues], plan.hash
         n = len(isovalues)
         rounds = preview_rounds(n)
         tasks = ([(job_id, k, preview_round(k, n)) for k in range(n)]
@@ -214,15 +234,15 @@ class Store(TaskQueue):
         with self._write() as db:
             now = time.time()  # under the write lock, so `created` follows the insertion order
             db.execute(
-                "INSERT INTO jobs(id, state, created, filename, settings, plan_hash, isovalues,"
+                "INSERT INTO jobs(id, state, created, filename, plan, plan_hash, isovalues,"
                 " volume, n_levels, rounds) VALUES (?,?,?,?,?,?,?,?,?,?)",
-                (job_id, JobState.queued.value, now, filename, json.dumps(settings), plan_hash,
-                 json.dumps([float(c) for c in isovalues]), json.dumps(volume), n,
+                (job_id, JobState.queued.value, now, filename, plan.to_json(), plan_hash,
+                 json.dumps(isovalues), json.dumps(volume), n,
                  None if tolerance is None else json.dumps(
                      dict(tolerance, round=0, start=0, history=[], stopped=None))))
             db.executemany("INSERT INTO tasks(job_id, idx, state, round) VALUES (?,?,'queued',?)", tasks)
             self._log(db, job_id, "created", f"job created: {n} level sets, plan {plan_hash}",
-                      data=dict(data or {}, levels=n, isovalues=[float(c) for c in isovalues]),
+                      data=dict(data or {}, levels=n, isovalues=isovalues),
                       now=now)
 
     _JOB_SELECT = """
@@ -241,7 +261,7 @@ class Store(TaskQueue):
         return JobRecord(
             id=row["id"], seq=row["seq"], state=JobState(row["state"]), created=row["created"],
             started=row["started"], finished=row["finished"], filename=row["filename"],
-            settings=json.loads(row["settings"]), plan_hash=row["plan_hash"],
+            plan=row["plan"], plan_hash=row["plan_hash"],
             isovalues=json.loads(row["isovalues"]), volume=json.loads(row["volume"]),
             n_levels=row["n_levels"], error=row["error"], levels_done=row["levels_done"],
             task_seconds=float(row["task_seconds"]), rays=int(row["rays"]),

@@ -77,10 +77,10 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def load_job(files: JobFiles):
-    """The job's volume and its `BakePlan`, read from the job folder; a volume file that does not
-    match the plan's hash is refused (`VolumeFormatError`, naming the file)."""
-    plan = BakePlan.from_json(files.plan_json.read_text())
+def load_job(files: JobFiles, plan_json: str):
+    """The job's volume, read from its folder, and its `BakePlan` (the job row's `plan`); a volume
+    file that does not match the plan's hash is refused (`VolumeFormatError`, naming the file)."""
+    plan = BakePlan.from_json(plan_json)
     return load_normalised(files.volume_npy, plan.volume_spacing, plan.volume_origin,
                            content_hash=plan.volume_hash), plan
 

@@ -165,6 +165,7 @@ def test_garbled_level_result_is_recomputed_before_the_grid_is_assembled(server,
 def test_a_damaged_volume_file_is_never_served_nor_baked(shared_server):
     """The job's one volume file: served only while it matches its checksum, baked only while it
     matches the plan's hash; damaged, the download is a 404 naming it and a queued level fails."""
+    from illumgrid.service.store import Store
     from illumgrid.service.tasks import load_job
     from illumgrid.service.records import JobFiles
     from illumgrid.worker.formats import VolumeFormatError
@@ -180,7 +181,7 @@ def test_a_damaged_volume_file_is_never_served_nor_baked(shared_server):
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
         assert got.status_code == 404 and "volume file" in got.json()["detail"], got.text
         with pytest.raises(VolumeFormatError, match="volume.npy.*damaged"):
-            load_job(JobFiles(npy.parent))
+            load_job(JobFiles(npy.parent), Store(shared_server.data_dir).get_job(created["id"]).plan)
         npy.unlink()
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
         assert got.status_code == 404, got.text

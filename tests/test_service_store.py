@@ -155,3 +155,39 @@ def test_released_claims_count_only_when_the_worker_died(tmp_path):
     assert store.claim("w") is None
     assert store.get_job(died).state == JobState.failed
     assert "died" in " ".join(e["message"] for e in store.log_entries(died))
+
+
+def test_a_database_of_before_gets_each_job_plan_from_its_folder_and_keeps_its_settings_once(tmp_path):
+    """Jobs queued before the plan moved into the row: reopened, each row holds its folder's
+    plan.json (a job whose file is gone, an empty plan), and the settings column is dropped."""
+    import json
+    import sqlite3
+
+    from illumgrid.service.records import SCHEMA
+    from tests.kit.support import tiny_plan
+
+    old = SCHEMA.replace("    plan TEXT NOT NULL,\n", "    settings TEXT NOT NULL,\n")
+    assert old != SCHEMA
+    (tmp_path / "jobs").mkdir()
+    db = sqlite3.connect(tmp_path / "illumgrid.db")
+    db.executescript(old)
+    plan = tiny_plan(2)
+    ids = [new_job_id(), new_job_id()]
+    for job_id in ids:
+        db.execute("INSERT INTO jobs(id, state, created, filename, settings, plan_hash, isovalues, volume, n_levels)"
+                   " VALUES (?,?,?,?,?,?,?,?,?)", (job_id, "queued", time.time(), "v.npy", "{}", plan.hash,
+                                                   json.dumps(list(plan.isovalues)), "{}", 2))
+    db.commit()
+    db.close()
+    (tmp_path / "jobs" / ids[0]).mkdir()
+    (tmp_path / "jobs" / ids[0] / "plan.json").write_text(plan.to_json())
+
+    store = Store(tmp_path)
+    kept, lost = store.get_job(ids[0]), store.get_job(ids[1])
+    assert kept.plan == plan.to_json() and kept.settings == json.loads(plan.to_json())["settings"]
+    assert lost.plan == "{}"
+    with sqlite3.connect(tmp_path / "illumgrid.db") as db:
+        columns = {r[1] for r in db.execute("PRAGMA table_info(jobs)")}
+    assert "plan" in columns and "settings" not in columns, columns
+    store.create_job(new_job_id(), filename="w.npy", plan=plan, volume={})  # a new job in the old file
+    assert len(store.list_jobs()[0]) == 3

@@ -175,8 +175,7 @@ def test_an_assembly_that_died_before_reporting_decides_the_same_when_claimed_ag
     store = Store(tmp_path / "data")
     spec = write_tolerance(files, OUT_OF_REACH, Budget(), max_rounds=2)
     job_id = files.root.name
-    store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
-                     isovalues=list(plan.isovalues), volume={}, tolerance=spec)
+    store.create_job(job_id, filename="v.npy", plan=plan, volume={}, tolerance=spec)
     died = None
     while (claim := store.claim("host:1")) is not None:
         outcome = compute_task(files, volume, plan, claim.idx)

@@ -128,7 +128,7 @@ def service(tmp_path_factory):
         with server.client() as c:
             done_id = submit(c, DONE_SETTINGS)
             files = store.files(done_id)
-            volume, plan = load_job(files)
+            volume, plan = load_job(files, store.get_job(done_id).plan)
             while (claim := store.claim("contract-test")) is not None:
                 assert claim.job_id == done_id, claim
                 assert store.complete(claim, **compute_task(files, volume, plan, claim.idx).fields())

@@ -23,7 +23,7 @@ def run_round(data, job_id: str) -> int:
     preview (or the assemble task); returns the index of that last task."""
     store = Store(data)
     files = store.files(job_id)
-    volume, plan = load_job(files)
+    volume, plan = load_job(files, store.get_job(job_id).plan)
     while True:
         claim = store.claim("test-worker")
         assert claim is not None and claim.job_id == job_id, claim

@@ -100,10 +100,20 @@ def assert_completes_keeping(server, data: Path, job_id: str, kept: dict, levels
         assert now[name] == mtime, f"{name} was recomputed"
 
 
+def tiny_plan(levels: int = 3):
+    """A real `BakePlan` of `levels` explicit isovalues on an 8^3 ramp (nothing traced): what a
+    store test queues when only the job's tasks matter."""
+    from illumgrid.worker.bake import BakeSettings, plan_bake
+    from illumgrid.worker.volume import Volume
+
+    ramp = np.broadcast_to(np.arange(8, dtype=np.float32), (8, 8, 8)).copy()
+    values = [0.5 + 6.0 * (k + 0.5) / levels for k in range(levels)]
+    return plan_bake(Volume(ramp), BakeSettings.model_validate({"isovalues": {"method": "explicit", "values": values}}))
+
+
 def add_job(store: Store, levels: int = 3) -> str:
     job_id = new_job_id()
-    store.create_job(job_id, filename="v.npy", settings={}, plan_hash="h" * 8,
-                     isovalues=[float(k) for k in range(levels)],
+    store.create_job(job_id, filename="v.npy", plan=tiny_plan(levels),
                      volume={"shape_zyx": [4, 4, 4], "spacing": [1, 1, 1], "origin": [0, 0, 0],
                              "value_range": [0, 1], "filename": "v.npy", "content_hash": "x"})
     return job_id
@@ -201,10 +211,8 @@ def make_job_folder(data_dir: Path, settings: dict = TINY_SETTINGS, n: int = 16,
     files = store.files(job_id)
     files.root.mkdir(parents=True)
     save_normalised(volume, files.volume_npy)
-    files.plan_json.write_text(plan.to_json())
     if queue:
-        store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
-                         isovalues=list(plan.isovalues), volume={})
+        store.create_job(job_id, filename="v.npy", plan=plan, volume={})
     return files, volume, plan
 
 
