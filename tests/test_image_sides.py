@@ -4,15 +4,15 @@ A flat sheet under the ceiling light, seen at a grazing angle, with vertex norma
 from the eye (still toward the light): the face looks at the eye, the shading normal does not.
 The page shades that face's outer side with its own normal; the tracer must do the same, and
 with black walls its image holds at least the direct light, whose closed form is the rectangle's
-irradiance at the tilted normal (`worker.closed_forms.rectangle_irradiance`).
+irradiance at the tilted normal (`worker.ruler.closed_forms.rectangle_irradiance`).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from illumgrid.worker.camera import orbit_camera
-from illumgrid.worker.closed_forms import rectangle_irradiance
-from illumgrid.worker.image import first_drawn_hit, render_image, seen_side
+from illumgrid.worker.ruler.camera import orbit_camera
+from illumgrid.worker.ruler.closed_forms import rectangle_irradiance
+from illumgrid.worker.ruler.image import first_drawn_hit, render_image, seen_side
 from illumgrid.worker.levelset import LevelSet
 from illumgrid.worker.scene import Material, SceneSettings, SurfaceMaterial, build_scene, scene_geometry
 from illumgrid.worker.transport import estimate_radiance

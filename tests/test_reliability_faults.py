@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
-from tests.support import runs_with_a_small_disk, small_disk
-from tests.support import TINY_SETTINGS, npy_bytes, sphere_values
+from tests.kit.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
+from tests.kit.support import runs_with_a_small_disk, small_disk
+from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
 def expect(r, status: int, *words: str) -> dict:
@@ -162,16 +162,27 @@ def test_garbled_level_result_is_recomputed_before_the_grid_is_assembled(server,
     assert events.count(("level_done", 1)) == 2 and events.count(("level_done", 0)) == 1, events
 
 
-def test_damaged_volume_file_is_rewritten_from_its_copy_not_served(shared_server):
+def test_a_damaged_volume_file_is_never_served_nor_baked(shared_server):
+    """The job's one volume file: served only while it matches its checksum, baked only while it
+    matches the plan's hash; damaged, the download is a 404 naming it and a queued level fails."""
+    from illumgrid.service.store import Store
+    from illumgrid.service.tasks import load_job
+    from illumgrid.service.records import JobFiles
+    from illumgrid.worker.formats import VolumeFormatError
+
     values = sphere_values(12)
     with shared_server.client() as c:
         created = submit(c, values, TINY_SETTINGS)
         npy = shared_server.data_dir / "jobs" / created["id"] / "volume.npy"
-        garble(npy, at=0.9)
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
         assert got.status_code == 200, got.text
         np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        garble(npy, at=0.9)
+        got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
+        assert got.status_code == 404 and "volume file" in got.json()["detail"], got.text
+        with pytest.raises(VolumeFormatError, match="volume.npy.*damaged"):
+            load_job(JobFiles(npy.parent), Store(shared_server.data_dir).get_job(created["id"]).plan)
         npy.unlink()
         got = c.get(created["links"]["volume"], headers={"accept-encoding": "identity"})
-        np.testing.assert_array_equal(np.load(io.BytesIO(got.content)), values)
+        assert got.status_code == 404, got.text
         c.delete(f"/jobs/{created['id']}")

@@ -22,8 +22,8 @@ import pytest
 
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, load_job
-from illumgrid.service.testing import WEB, start_server
-from tests.support import npy_bytes, open_page, sphere_values
+from tests.kit.servers import WEB, start_server
+from tests.kit.support import npy_bytes, open_page, sphere_values
 
 pytestmark = pytest.mark.browser
 
@@ -128,7 +128,7 @@ def service(tmp_path_factory):
         with server.client() as c:
             done_id = submit(c, DONE_SETTINGS)
             files = store.files(done_id)
-            volume, plan = load_job(files)
+            volume, plan = load_job(files, store.get_job(done_id).plan)
             while (claim := store.claim("contract-test")) is not None:
                 assert claim.job_id == done_id, claim
                 assert store.complete(claim, **compute_task(files, volume, plan, claim.idx).fields())
@@ -299,7 +299,7 @@ def test_the_fake_service_sends_every_header_the_service_sends(service):
     """FakeService, the page tests' stand-in, answers a job's grid and volume with the headers the
     real service sends for them, each x- header with the same value (the etag's may differ)."""
     from illumgrid.service.models import Job
-    from illumgrid.service.testing import FakeJob, FakeService
+    from tests.kit.servers import FakeJob, FakeService
 
     server, done_id, _ = service
     with server.client() as c:

@@ -11,7 +11,7 @@ from illumgrid.service.records import ASSEMBLE, preview_of
 from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, load_job
 from illumgrid.worker.gridfile import read_grid
-from tests.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, submit
+from tests.kit.support import TINY_SETTINGS, canvas_pixels, open_page, sphere_values, submit
 
 pytestmark = pytest.mark.browser
 
@@ -23,7 +23,7 @@ def run_round(data, job_id: str) -> int:
     preview (or the assemble task); returns the index of that last task."""
     store = Store(data)
     files = store.files(job_id)
-    volume, plan = load_job(files)
+    volume, plan = load_job(files, store.get_job(job_id).plan)
     while True:
         claim = store.claim("test-worker")
         assert claim is not None and claim.job_id == job_id, claim

@@ -31,8 +31,7 @@ from illumgrid.worker.scene import Scene, SceneSettings, build_scene, scene_geom
 from illumgrid.worker.transport import TransportSettings, estimate_radiance
 from illumgrid.worker.unlit import facing_light_radiance, lit_fraction, luminance_sums, solid_side_warning
 from illumgrid.worker.files import write_atomic
-from illumgrid.worker.volumefile import ValueSummary
-from illumgrid.worker.volume import Volume
+from illumgrid.worker.volume import ValueSummary, Volume
 
 FORMAT_VERSION = 1
 # Bumped whenever the traced radiance of the same plan changes (2: the ceiling's hole left open
@@ -92,6 +91,10 @@ class BakePlan:
     report: dict = field(default_factory=dict)
     extraction_step: tuple[int, int, int] = (1, 1, 1)
     """Samples block-averaged along x, y, z before extracting the level sets (`worker.levelset`)."""
+    volume_spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    volume_origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """The volume's placement, world xyz (its samples are the job's one volume file); `volume_hash`
+    covers it, so the plan's hash names it without these fields."""
 
     def _hash_extraction(self, h) -> None:
         # Named only when the volume is coarsened: plans extracted at full resolution keep their hashes.
@@ -138,6 +141,8 @@ class BakePlan:
                 "volume_hash": self.volume_hash,
                 "report": self.report,
                 "extraction_step": list(self.extraction_step),
+                "volume_spacing": list(self.volume_spacing),
+                "volume_origin": list(self.volume_origin),
             }
         )
 
@@ -152,38 +157,52 @@ class BakePlan:
             volume_hash=d["volume_hash"],
             report=d.get("report", {}),
             extraction_step=tuple(d.get("extraction_step", (1, 1, 1))),
+            volume_spacing=tuple(d.get("volume_spacing", (1.0, 1.0, 1.0))),
+            volume_origin=tuple(d.get("volume_origin", (0.0, 0.0, 0.0))),
         )
 
 
-def plan_bake(volume: Volume, settings: BakeSettings | None = None) -> BakePlan:
-    """Choose the isovalues, build the scene and the grid for `volume`.
-
-    Uniform and explicit isovalues need only the samples' range and distinct values
-    (`ValueSummary`, computed in z slabs on two threads); the adaptive and mixed choices read the
-    gradients of the whole volume. The volume's hash is computed beside either, on a thread of its own.
-    """
+def bake_geometry(volume: Volume, settings: BakeSettings | None = None):
+    """The grid of a bake of `volume` with `settings` and the step its level sets are extracted at:
+    ``(GridSpec, (sx, sy, sz))``, from the volume's placement alone (no sample is read)."""
     settings = settings or BakeSettings()
     spec = grid_spec_for(volume, settings.grid.resolution)
+    return spec, extraction_step(volume.spacing, spec.spacing)
+
+
+def plan_bake(volume: Volume, settings: BakeSettings | None = None, *, summary: ValueSummary | None = None,
+              coarse: Volume | None = None, volume_hash: str | None = None) -> BakePlan:
+    """Choose the isovalues, build the scene and the grid for `volume`: the one planner of every bake.
+
+    Uniform and explicit isovalues need only the samples' range and distinct values
+    (`ValueSummary`); the adaptive and mixed choices read gradients. For a volume in memory both
+    come from its samples (the summary in z slabs on two threads, the gradients of the whole
+    volume) and its hash is computed beside them on a thread of its own. For a volume on disk
+    (a `formats.volumefile.MappedVolume`, whose samples are not read here) pass what a pass over
+    its file gave: `summary`, `coarse` (the block mean at `bake_geometry`'s step, whose gradients
+    the adaptive choice then reads) and `volume_hash`.
+    """
+    settings = settings or BakeSettings()
+    spec, step = bake_geometry(volume, settings)
+    adaptive = settings.isovalues.reads_gradients
     with ThreadPoolExecutor(max_workers=1) as pool:
-        digest = pool.submit(volume.content_hash)  # hashlib releases the GIL on large buffers
+        digest = pool.submit(volume.content_hash) if volume_hash is None else None  # hashlib releases the GIL
         t0 = time.perf_counter()
-        adaptive = settings.isovalues.reads_gradients
-        source = volume if adaptive else ValueSummary.of_slabs(volume.values).stand_in()
+        if adaptive:
+            source = volume if coarse is None else coarse
+        else:
+            source = (summary or ValueSummary.of_slabs(volume.values)).stand_in()
         choice = choose_isovalues(source, settings.isovalues, default_delta=float(max(spec.spacing)))
         report = dict(choice.report, seconds=time.perf_counter() - t0)
-        volume_hash = digest.result()
+        if adaptive and coarse is not None and step != (1, 1, 1):
+            report["gradients_from"] = f"the block mean by {list(step)}"
+        volume_hash = volume_hash or digest.result()
     if len(choice.isovalues) == 0:
         raise BakeError(f"nothing to bake: {choice.report.get('reason', 'no isovalue chosen')}")
-    scene = build_scene(settings.scene, *volume.bounds())
-    return BakePlan(
-        settings=settings,
-        isovalues=tuple(float(c) for c in choice.isovalues),
-        scene=scene,
-        grid=spec,
-        volume_hash=volume_hash,
-        report=report,
-        extraction_step=extraction_step(volume.spacing, spec.spacing),
-    )
+    return BakePlan(settings=settings, isovalues=tuple(float(c) for c in choice.isovalues),
+                    scene=build_scene(settings.scene, *volume.bounds()), grid=spec,
+                    volume_hash=volume_hash, report=report, extraction_step=step,
+                    volume_spacing=tuple(map(float, volume.spacing)), volume_origin=tuple(map(float, volume.origin)))
 
 
 _ARRAYS = ("points", "normals", "emitted", "direct", "indirect", "direct_stderr", "indirect_stderr",
