@@ -5,12 +5,13 @@ back as `illumgrid demo-volume` writes it, baked with the default settings (cach
 the page in headless Chromium (SwiftShader) at the page's default isovalue (midway between the
 middle two baked levels) and default camera, specular off, as `illumgrid snapshot` draws it: the
 baked hybrid view, then at rest (the page's ``?paths=N``) read at N = 1, 2, 4, ... and the asked
---paths while the at-rest passes fit in --minutes. `worker.image.render_image` path-traces the same
+--paths while the at-rest passes fit in --minutes. `worker.ruler.image.render_image` path-traces the same
 camera through the same sub-pixel points (`illumgrid render-image`; cached). Each frame's image
-error: noise-corrected relative RMS of luminance (`worker.image.luminance_error`, light quad left
-out) and mean FLIP on the page's tone curve and exposure.
+error: noise-corrected relative RMS of luminance (`worker.ruler.image.luminance_error`, light quad
+left out; and with the pixels within one pixel of it left out too) and mean FLIP on the page's
+tone curve and exposure.
 
-    .venv/bin/python benchmarks/at_rest_images.py [--size 64] [--paths 64,1024] [--minutes 12]
+    .venv/bin/python benchmarks/at_rest_images.py [--size 64] [--paths 64,1024] [--minutes 12] [--reuse]
 
 prints a table, writes docs/at_rest_images.csv and docs/at_rest_folded.png (side by side: baked,
 the two largest N reached at rest, path traced).
@@ -24,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 
 from illumgrid.worker.demos import DEMOS, make_demo
 from illumgrid.cli.movie import movie_page, serve_folder
@@ -102,6 +104,20 @@ def page_frames(folder: Path, isovalue: float, size, frames: int, paths: list[in
     return out
 
 
+def cached_frames(cache: Path, size: int, image: str):
+    """[(label, passes, image, info)] as `page_frames` gives them, read back from an earlier run's
+    page_*.exr in `cache` (to measure them against a new reference)."""
+    out = []
+    for path in sorted(cache.glob(f"page_{size}_{image}_*.exr"),
+                       key=lambda p: -1 if p.stem.endswith("baked") else int(p.stem.rsplit("rest", 1)[1])):
+        frame, info = read_image(path)
+        n = int(info.get("paths", 0)) if info.get("mode") == "rest" else 0
+        out.append(("baked (hybrid)" if n == 0 else f"at rest, {n} paths", n, frame, info))
+    if not out:
+        raise SystemExit(f"no page frames page_{size}_{image}_*.exr in {cache}: run without --reuse first")
+    return out
+
+
 def picture(path: Path, shots, ref, exposure: float, rows, title: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -133,6 +149,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=64, help="reference paths per sub-pixel point (default 64: "
                     "1024 per pixel; fewer leave the measure to the reference's fireflies)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "at_rest_images"))
+    ap.add_argument("--reuse", action="store_true", help="measure the page frames an earlier run kept in --cache "
+                    "instead of drawing them (the reference is traced if it is not cached)")
     ap.add_argument("--out", default=str(ROOT / "docs" / "at_rest_images.csv"))
     ap.add_argument("--picture", default=str(ROOT / "docs" / "at_rest_folded.png"))
     args = ap.parse_args()
@@ -149,16 +167,20 @@ def main() -> None:
         folder = Path(tmp)
         volume_gz, headers = encoded_volume(volume, folder)
         publish(folder, grid_path, volume_gz, headers, web_dir())
-        shots = page_frames(folder, isovalue, size, args.frames, [int(n) for n in args.paths.split(",")],
-                            args.minutes, log)
+        shots = cached_frames(cache, args.size, args.image) if args.reuse else \
+            page_frames(folder, isovalue, size, args.frames, [int(n) for n in args.paths.split(",")], args.minutes, log)
     for label, n, image, info in shots:  # kept, to measure again against another reference
         write_image(cache / f"page_{args.size}_{args.image}_{'baked' if n == 0 else f'rest{n}'}.exr", image, info)
     exposure = page_exposure(gf.walls.total)
     ref_display = display(ref.radiance, exposure, ref.coverage)
+    # the pixels within one of the light: the rasteriser places the light's outline to 1/16 pixel
+    # (docs/accuracy.md), and one sample point of its Le outweighs such a pixel's lighting
+    light_ring = binary_dilation(ref.light > 0, iterations=1).astype(np.float32)
     rows = []
     for label, n, image, info in shots:
         rows.append(dict(demo="folded", size=args.size, isovalue=isovalue, view="baked" if n == 0 else "rest",
                          paths=n, rel_rms=luminance_error(image.radiance, ref),
+                         rel_rms_ring_out=luminance_error(image.radiance, ref, light=light_ring),
                          flip=flip_error(ref_display, display(image.radiance, exposure, image.coverage))[0],
                          triangles=info["triangles"], pass_s=round(info.get("pass_ms", 0) / 1000, 1),
                          image=args.image, frames=args.frames, reference_paths_per_pixel=args.frames * args.samples))
@@ -168,9 +190,10 @@ def main() -> None:
         w.writerows(rows)
     picture(Path(args.picture), shots, ref, exposure, rows,
             f"folded {args.size}^3, isovalue {isovalue:.4g}, {args.image}, SwiftShader")
-    log(f"\n{'view':<7} {'paths':>6} {'rel RMS Y':>9} {'FLIP':>6} {'pass s':>7}")
+    log(f"\n{'view':<7} {'paths':>6} {'rel RMS Y':>9} {'ring out':>9} {'FLIP':>6} {'pass s':>7}")
     for r in rows:
-        log(f"{r['view']:<7} {r['paths']:>6} {r['rel_rms']:>9.2%} {r['flip']:>6.3f} {r['pass_s']:>7}")
+        log(f"{r['view']:<7} {r['paths']:>6} {r['rel_rms']:>9.2%} {r['rel_rms_ring_out']:>9.2%} {r['flip']:>6.3f} "
+            f"{r['pass_s']:>7}")
 
 
 if __name__ == "__main__":
