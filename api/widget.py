@@ -1,6 +1,6 @@
 """The notebook widget: the viewer page of web/ in a notebook, its isovalue a synced trait.
 
-The widget's module (web/widget.js, an anywidget module loaded by URL) puts the page's own
+The widget's module (web/page/widget.js, an anywidget module loaded by URL) puts the page's own
 index.html in a frame served by `illumgrid.webserver` and hands it the grid file and the volume,
 which reach the notebook's page as the widget's binary buffers; no second renderer exists.
 """
@@ -38,14 +38,14 @@ class ViewerWidget(anywidget.AnyWidget):
         The view's height, CSS pixels.
     """
 
-    _esm = traitlets.Unicode().tag(sync=True)  # the URL of web/widget.js
+    _esm = traitlets.Unicode().tag(sync=True)  # the URL of web/page/widget.js
     isovalue = traitlets.Float(None, allow_none=True).tag(sync=True)
     grid = traitlets.Bytes().tag(sync=True)
     volume = traitlets.Bytes().tag(sync=True)
     height = traitlets.Int(480).tag(sync=True)
 
     def __init__(self, **kwargs):
-        super().__init__(_esm=web_url() + "widget.js", **kwargs)
+        super().__init__(_esm=web_url() + "page/widget.js", **kwargs)
 
     @classmethod
     def of(cls, baked, *, isovalue: float | None = None, height: int = 480) -> "ViewerWidget":

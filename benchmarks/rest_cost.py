@@ -6,7 +6,7 @@
 The counts behind docs/viewer.md's cost per frame. Rays per path come from the Python twin
 (`worker.transport.estimate_radiance` with the at-rest settings: K bounces, no roulette, a cache
 at the end), less the start's own shadow ray, which the page does not trace (its direct light is
-the live one). The walk's work per ray comes from the page's own BVH (web/bvh.js, built and walked
+the live one). The walk's work per ray comes from the page's own BVH (web/light/bvh.js, built and walked
 in node as the shader walks it, `closestHit` counting): nodes visited and triangles tested for the
 first bounce's closest-hit rays (cosine-weighted from surface and wall starts) and for shadow rays
 from the surface to uniform points on the light. Counts, not times: no GPU is needed.
@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 WALK = """
 import { readFileSync } from 'node:fs';
-const { flattenBvh, closestHit } = await import(process.argv[1] + '/web/bvh.js');
+const { flattenBvh, closestHit } = await import(process.argv[1] + '/web/light/bvh.js');
 // A Buffer may sit inside a larger ArrayBuffer: copy out exactly its bytes.
 const bytes = (name) => { const b = readFileSync(process.argv[2] + '/' + name + '.bin'); return b.buffer.slice(b.byteOffset, b.byteOffset + b.byteLength); };
 const f32 = (name) => new Float32Array(bytes(name));

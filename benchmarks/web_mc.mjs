@@ -1,5 +1,5 @@
 // Time marching cubes per isovalue on the volumes users sweep: the `head` demo and a heavy synthetic
-// field; both engines, web/mc.js (plain JavaScript) and web/mc-wasm.js (WebAssembly), in one run.
+// field; both engines, web/mc/mc.js (plain JavaScript) and web/mc/wasm.js (WebAssembly), in one run.
 //
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15] [engines=js,js-c,wasm,wasm-c]
 //        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2c] [sweep=16] [sweeps=3]
@@ -24,7 +24,7 @@
 // Chromium mode (headless, playwright from the .venv) times a page's round trip per isovalue as the
 // viewer does it, from posting {type: 'extract'} to the mesh uploaded into GPU buffers (gpu-mesh.js's
 // GpuMesh) and handed back, for each target on the same volume in one page, the targets taking
-// turns round by round: 'wasm' (one mc-worker.js, wasm engine), 'js' (the same worker kept to
+// turns round by round: 'wasm' (one mc/worker.js, wasm engine), 'js' (the same worker kept to
 // mc.js: its wasm import blocked by the server), 'poolN' (MeshPool of N), 'poolNb' (MeshPool of N
 // with slabs re-cut per isovalue to split its active bricks evenly, outside the timings: what
 // such balancing could gain at best), and any of these with a trailing 'c' (e.g. 'pool2c', the
@@ -40,9 +40,9 @@ import { createServer } from 'node:http';
 import { loadavg, tmpdir } from 'node:os';
 import { dirname, join } from 'node:path';
 import { fileURLToPath, pathToFileURL } from 'node:url';
-import * as js from '../web/mc.js';
-import * as wasm from '../web/mc-wasm.js';
-import { seededRandom } from '../web/scene.js';
+import * as js from '../web/mc/mc.js';
+import * as wasm from '../web/mc/wasm.js';
+import { seededRandom } from '../web/light/scene.js';
 
 const REPO = join(dirname(fileURLToPath(import.meta.url)), '..');
 const CACHE = join(tmpdir(), 'illumgrid-web-mc');
@@ -145,7 +145,7 @@ function cpuMs(f) {
 }
 
 async function timeNode(sizes, repeats, names) {
-  const wasm16 = await import('../web/mc-wasm.js?16'); // a second instance: its own linear memory
+  const wasm16 = await import('../web/mc/wasm.js?16'); // a second instance: its own linear memory
   const modules = { js, 'js-c': js, wasm, 'wasm-c': wasm, js16: js, 'js16-c': js, wasm16, 'wasm16-c': wasm16 };
   const engines = names.map((name) => {
     if (!modules[name]) throw new Error(`unknown engine ${name}; known: ${Object.keys(modules).join(', ')}`);
@@ -241,16 +241,16 @@ function serve(volumes) {
 /**
  * In the page: the targets (one worker or a MeshPool each) on the same volume, timed in turns,
  * round by round, so a busy spell of the machine hits them all. Targets: 'wasm' (one
- * mc-worker.js, wasm engine), 'js' (one worker kept to mc.js), 'poolN' (MeshPool of N wasm
+ * mc/worker.js, wasm engine), 'js' (one worker kept to mc.js), 'poolN' (MeshPool of N wasm
  * workers, z slabs of equal extent), 'poolNb' (MeshPool of N whose slabs split the active bricks
  * of each isovalue evenly: the volume re-sent per isovalue, outside the timings, to measure what
  * such balancing could gain at best).
  */
 const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats, targets, sweep, sweeps]) => {
   const volume = new Float32Array(await (await fetch(volumeUrl)).arrayBuffer());
-  const { MeshPool, meshBuffers } = await import('/web/mc-pool.js');
-  const { CellTriangles, GpuMesh, volumeTexture } = await import('/web/render.js');
-  const { buildIndex } = await import('/web/mc.js');
+  const { MeshPool, meshBuffers } = await import('/web/mc/pool.js');
+  const { CellTriangles, GpuMesh, volumeTexture } = await import('/web/draw/render.js');
+  const { buildIndex } = await import('/web/mc/mc.js');
   const gl = document.createElement('canvas').getContext('webgl2');
   const BRICK = 4;
   const needsCells = targets.some((name) => name.endsWith('c'));
@@ -280,8 +280,8 @@ const PAGE_TIMING = async ([volumeUrl, dims, spacing, origin, isovalues, repeats
     const [, kind, workers, balanced, form] = /^(wasm|js|pool(\d+))(b?)(c?)$/.exec(name) || [];
     if (!kind) throw new Error(`unknown target ${name}`);
     const cells = form === 'c';
-    const worker = !workers ? new Worker(kind === 'js' ? '/nowasm/web/mc-worker.js' : '/web/mc-worker.js', { type: 'module' })
-      : new MeshPool('/web/mc-worker.js', { workers: Number(workers) });
+    const worker = !workers ? new Worker(kind === 'js' ? '/nowasm/web/mc/worker.js' : '/web/mc/worker.js', { type: 'module' })
+      : new MeshPool('/web/mc/worker.js', { workers: Number(workers) });
     return { name, worker, balanced: !!balanced, cells, workers: workers ? Number(workers) : 1, gpu: new GpuMesh(gl),
       rounds: [], first: null };
   };
@@ -367,7 +367,7 @@ async function timeChromium(sizes, repeats, targets, sweep, sweeps) {
   try {
     const page = await browser.newPage();
     const base = `http://127.0.0.1:${server.address().port}`;
-    await page.goto(`${base}/web/mc.js`);
+    await page.goto(`${base}/web/mc/mc.js`);
     console.log(`targets ${targets.join(', ')}, timed in turns round by round in one page;`);
     console.log(`round trip: post extract -> mesh on the GPU (uploaded, getError), best and median of ${repeats};`);
     console.log('upload: its GPU part (median); slabs: each slab\'s extraction in its worker (medians);');

@@ -10,7 +10,7 @@
                               ``GET /jobs/{id}/volume`` sends with the volume, the first view,
                               a title and a caption
 
-The page (web/loader.js ``loadPublished``) reads the manifest, then loads the two files through
+The page (web/page/loader.js ``loadPublished``) reads the manifest, then loads the two files through
 the loader a job's page uses; only where the bytes come from differs.
 """
 from __future__ import annotations
@@ -31,7 +31,7 @@ from illumgrid.worker.volume import Volume
 MANIFEST = "manifest.json"
 GRID = "grid.exr"
 # What of web/ the viewer's page loads: not the start page, the widget's module or the sources.
-_PAGE_GLOBS = ("*.js", "*.css", "*.ico", "shaders/*.js", "wasm/*.wasm")
+_PAGE_GLOBS = ("*.css", "*.ico", "**/*.js", "**/*.wasm")
 _NOT_PAGE = {"start.js", "start.css", "widget.js"}
 
 
@@ -66,7 +66,7 @@ class PublishedVolume(PublishedFile):
 
 
 class Manifest(BaseModel):
-    """The contract between a published folder and its page (web/loader.js loadPublished)."""
+    """The contract between a published folder and its page (web/page/loader.js loadPublished)."""
 
     format: Literal["illumgrid-published"] = "illumgrid-published"
     version: Literal[1] = 1

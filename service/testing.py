@@ -153,7 +153,7 @@ _WEB_TYPES = {".js": "text/javascript", ".css": "text/css", ".html": "text/html"
 
 
 def web_file(parts: list[str]) -> Path | None:
-    """The file under web/ (subfolders included: web/wasm/mc.wasm) a URL's path parts after
+    """The file under web/ (subfolders included: web/mc/wasm/mc.wasm) a URL's path parts after
     /web/ name, or None for one outside web/ or missing."""
     file = WEB.joinpath(*parts).resolve()
     return file if file.is_file() and file.is_relative_to(WEB.resolve()) else None

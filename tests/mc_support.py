@@ -158,7 +158,7 @@ def chromium_page():
             browser = p.chromium.launch(executable_path=str(CHROMIUM), args=[
                 "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
             page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{server.server_port}/mc.js")
+            page.goto(f"http://127.0.0.1:{server.server_port}/mc/mc.js")
             yield page
             browser.close()
     finally:
@@ -169,8 +169,8 @@ def chromium_page():
 # A MeshPool of 2 on one volume, once per entry of `cuts` (pool.slabs: null for zSlabs'), one
 # isovalue each; then, with `bad` cuts, the error posting a volume throws (null if none).
 POOL_RUNS_SCRIPT = """async ([values, dims, spacing, origin, iso, cuts, bad]) => {
-  const { MeshPool } = await import('/mc-pool.js');
-  const pool = new MeshPool('/mc-worker.js', { workers: 2 });
+  const { MeshPool } = await import('/mc/pool.js');
+  const pool = new MeshPool('/mc/worker.js', { workers: 2 });
   const next = () => new Promise((resolve) => { pool.onmessage = (e) => resolve(e.data); });
   const runs = [];
   for (const slabs of cuts) {

@@ -106,4 +106,4 @@ def test_the_widget_carries_the_grid_file_and_the_volume(baked):
     w = baked.show(isovalue=float(baked.isovalues[1]), height=320)
     assert w.grid == baked.file_bytes and w.height == 320 and w.isovalue == float(baked.isovalues[1])
     np.testing.assert_array_equal(np.load(io.BytesIO(w.volume)), baked.volume.values)
-    assert w._esm.startswith("http://127.0.0.1:") and w._esm.endswith("/web/widget.js")
+    assert w._esm.startswith("http://127.0.0.1:") and w._esm.endswith("/web/page/widget.js")

@@ -208,14 +208,14 @@ def test_token_guards_every_route(server_factory):
 def test_page_opened_with_token_query_lets_its_assets_load(server_factory):
     s = server_factory(token="s3cret/token+", workers=0)
     with s.client(token=None) as browser:
-        assert browser.get("/web/viewer.js").status_code == 401
+        assert browser.get("/web/page/viewer.js").status_code == 401
         page = browser.get("/", params={"token": "s3cret/token+"})
         assert page.status_code == 200 and "<html" in page.text.lower()
         assert "httponly" in page.headers["set-cookie"].lower()
-        assert browser.get("/web/viewer.js").status_code == 200, "the cookie should admit the assets"
+        assert browser.get("/web/page/viewer.js").status_code == 200, "the cookie should admit the assets"
     with s.client(token=None) as other:
         other.cookies.set("illumgrid_token", "wrong")
-        assert other.get("/web/viewer.js").status_code == 401
+        assert other.get("/web/page/viewer.js").status_code == 401
 
 
 def write_formats(tmp_path, values_zyx: np.ndarray) -> dict[str, tuple]:

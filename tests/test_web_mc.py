@@ -1,7 +1,7 @@
-"""web/mc.js, the viewer's marching cubes: geometry against scikit-image, closure, orientation, frames.
+"""web/mc/mc.js, the viewer's marching cubes: geometry against scikit-image, closure, orientation, frames.
 
 Volumes are written with numpy, extracted by node running tests/js/mc_cli.mjs, and read back.
-The worker (web/mc-worker.js) is also driven once in a real headless Chromium.
+The worker (web/mc/worker.js) is also driven once in a real headless Chromium.
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not ins
 
 
 def run_mc(volume: Volume, isovalues, tmp: Path, slab=None) -> list[Mesh]:
-    """Extract every isovalue of `volume` with web/mc.js (one node process, buffers reused)."""
+    """Extract every isovalue of `volume` with web/mc/mc.js (one node process, buffers reused)."""
     summary = run_node(CLI, volume, isovalues, tmp, slab)
     return read_meshes(summary, [tmp / f"mesh_{n}" for n in range(len(summary))])
 
@@ -227,7 +227,7 @@ def test_z_slabs_together_give_the_whole_mesh(tmp_path):
 def test_buffers_reused_across_volumes_of_other_dims_give_fresh_results():
     # Same row length W, other plane size: cached per-dims tables must not leak between volumes.
     script = """
-      import { buildIndex, extract } from './web/mc.js';
+      import { buildIndex, extract } from './web/mc/mc.js';
       const ball = (W, H, D) => {
         const v = new Float32Array(W * H * D);
         for (let k = 0; k < D; k++) for (let j = 0; j < H; j++) for (let i = 0; i < W; i++)
@@ -266,7 +266,7 @@ def test_thin_volume_two_samples_deep(tmp_path):
 
 def test_mismatched_dims_and_non_finite_samples_raise_typed_errors():
     script = """
-      import { buildIndex, extract, VolumeShapeError } from './web/mc.js';
+      import { buildIndex, extract, VolumeShapeError } from './web/mc/mc.js';
       const out = [];
       const tryIt = (f) => { try { f(); out.push('ok'); } catch (e) { out.push(e.name + ': ' + e.message); } };
       tryIt(() => buildIndex(new Float32Array(10), [2, 2, 2]));
@@ -301,7 +301,7 @@ def test_worker_protocol_in_headless_chromium(tmp_path):
     v = volumes()["torus"]
     with chromium_page() as page:
         got = page.evaluate("""async ([values, dims, spacing, origin]) => {
-          const worker = new Worker('/mc-worker.js', { type: 'module' });
+          const worker = new Worker('/mc/worker.js', { type: 'module' });
           const replies = [];
           const next = () => new Promise((resolve) => { worker.onmessage = (e) => resolve(e.data); });
           let reply = next();
@@ -344,7 +344,7 @@ def test_worker_protocol_in_headless_chromium(tmp_path):
 
 
 POOL_SCRIPT = """async ([values, dims, spacing, origin, isovalues, workers]) => {
-  const { MeshPool } = await import('/mc-pool.js');
+  const { MeshPool } = await import('/mc/pool.js');
   // Replies in arrival order, through addEventListener on the pool and onmessage on the worker.
   const collect = (target, count, useListener) => new Promise((resolve) => {
     const got = [];
@@ -356,8 +356,8 @@ POOL_SCRIPT = """async ([values, dims, spacing, origin, isovalues, workers]) => 
     };
     if (useListener) target.addEventListener('message', take); else target.onmessage = take;
   });
-  const single = new Worker('/mc-worker.js', { type: 'module' });
-  const pool = new MeshPool('/mc-worker.js', { workers });
+  const single = new Worker('/mc/worker.js', { type: 'module' });
+  const pool = new MeshPool('/mc/worker.js', { workers });
   const early = collect(pool, 1, true);
   pool.postMessage({ type: 'extract', iso: 0, id: 'early' });  // before any volume
   const before = await early;
@@ -419,7 +419,7 @@ def test_mesh_pool_merges_slabs_into_the_single_workers_surface():
 
 def test_z_slabs_of_the_pool_start_on_brick_layers_and_cover_the_volume():
     script = """
-      import { zSlabs } from './web/mc-pool.js';
+      import { zSlabs } from './web/mc/pool.js';
       console.log(JSON.stringify([[57, 2], [57, 3], [256, 8], [20, 4], [3, 2], [129, 16]].map(([d, n]) => zSlabs(d, n))));
     """
     done = subprocess.run([NODE, "--input-type=module", "-e", script], cwd=REPO, capture_output=True, text=True)
@@ -432,8 +432,8 @@ def test_z_slabs_of_the_pool_start_on_brick_layers_and_cover_the_volume():
 
 
 RECYCLE_SCRIPT = """async ([values, dims, spacing, origin, isovalues, workers]) => {
-  const target = workers ? new (await import('/mc-pool.js')).MeshPool('/mc-worker.js', { workers })
-    : new Worker('/mc-worker.js', { type: 'module' });
+  const target = workers ? new (await import('/mc/pool.js')).MeshPool('/mc/worker.js', { workers })
+    : new Worker('/mc/worker.js', { type: 'module' });
   const next = () => new Promise((resolve) => { target.onmessage = (e) => resolve(e.data); });
   const data = new Float32Array(values);
   let reply = next();
@@ -490,7 +490,7 @@ def test_recycled_buffers_give_the_same_meshes_and_parts_merge_to_the_whole(work
 
 
 GPU_PARTS_SCRIPT = """async () => {
-  const { GpuMesh } = await import('/render.js');
+  const { GpuMesh } = await import('/draw/render.js');
   const canvas = document.createElement('canvas');
   canvas.width = canvas.height = 64;
   const gl = canvas.getContext('webgl2', { antialias: false, preserveDrawingBuffer: true });
@@ -566,9 +566,9 @@ def test_mesh_pool_cuts_the_slabs_it_is_given_and_refuses_unaligned_ones():
 
 
 CELL_TRIANGLES_SCRIPT = """async ([values, dims, spacing, origin, isovalues, slabs]) => {
-  const { buildIndex, extract } = await import('/mc.js');
-  const wasm = await import('/mc-wasm.js');
-  const { CellTriangles, GpuMesh, volumeTexture } = await import('/render.js');
+  const { buildIndex, extract } = await import('/mc/mc.js');
+  const wasm = await import('/mc/wasm.js');
+  const { CellTriangles, GpuMesh, volumeTexture } = await import('/draw/render.js');
   const gl = document.createElement('canvas').getContext('webgl2');
   const data = new Float32Array(values);
   const volume = { data, dims, spacing, origin };

@@ -1,4 +1,4 @@
-"""web/mc-wasm.js, marching cubes in WebAssembly: the same mesh as web/mc.js, the committed build, the
+"""web/mc/wasm.js, marching cubes in WebAssembly: the same mesh as web/mc/mc.js, the committed build, the
 worker and the pool in Chromium (the viewer page's engine: tests/test_web_viewer.py).
 
 Volumes are written with numpy; tests/js/mc_wasm_compare.mjs extracts them with both engines in one
@@ -24,7 +24,7 @@ from illumgrid.worker.volume import Volume
 
 REPO = Path(__file__).resolve().parent.parent
 COMPARE = REPO / "tests" / "js" / "mc_wasm_compare.mjs"
-WASM = REPO / "web" / "wasm" / "mc.wasm"
+WASM = REPO / "web" / "mc" / "wasm" / "mc.wasm"
 CLANG = shutil.which("clang")
 
 pytestmark = pytest.mark.skipif(not Path(NODE).exists(), reason="node is not installed")
@@ -144,8 +144,8 @@ def test_cut_cells_are_every_cut_cell_with_its_case_by_triangle_count(tmp_path, 
 
 def test_cell_ids_that_would_pass_32_bits_are_refused():
     script = """
-      import * as js from './web/mc.js';
-      import * as wasm from './web/mc-wasm.js';
+      import * as js from './web/mc/mc.js';
+      import * as wasm from './web/mc/wasm.js';
       const volume = new Float32Array(27).map((_, i) => i);
       const out = [];
       for (const e of [js, wasm]) {
@@ -207,7 +207,7 @@ def test_non_finite_samples_raise_the_same_typed_error_as_js(tmp_path):
 
 def test_mismatched_arguments_raise_volume_shape_errors():
     script = """
-      import { buildIndex, extract } from './web/mc-wasm.js';
+      import { buildIndex, extract } from './web/mc/wasm.js';
       const out = [];
       const tryIt = (f) => { try { f(); out.push('ok'); } catch (e) { out.push(e.name + ': ' + e.message); } };
       tryIt(() => buildIndex(new Float32Array(10), [2, 2, 2]));
@@ -232,8 +232,8 @@ def test_mismatched_arguments_raise_volume_shape_errors():
 def test_alternating_volumes_and_a_js_index_give_each_volumes_own_mesh():
     # One volume is resident in wasm memory at a time: switching must re-place the right one.
     script = """
-      import * as js from './web/mc.js';
-      import * as wasm from './web/mc-wasm.js';
+      import * as js from './web/mc/mc.js';
+      import * as wasm from './web/mc/wasm.js';
       const ball = (W, H, D, r) => {
         const v = new Float32Array(W * H * D);
         for (let k = 0; k < D; k++) for (let j = 0; j < H; j++) for (let i = 0; i < W; i++)
@@ -262,10 +262,10 @@ def test_alternating_volumes_and_a_js_index_give_each_volumes_own_mesh():
 @pytest.mark.skipif(CLANG is None, reason="clang is not installed (apt-get install clang lld): cannot rebuild mc.wasm")
 def test_committed_wasm_is_what_build_sh_makes_from_mc_c(tmp_path):
     out = tmp_path / "mc.wasm"
-    done = subprocess.run(["sh", str(REPO / "web" / "wasm" / "build.sh"), str(out)], capture_output=True, text=True)
+    done = subprocess.run(["sh", str(REPO / "web" / "mc" / "wasm" / "build.sh"), str(out)], capture_output=True, text=True)
     assert done.returncode == 0, f"build.sh failed:\n{done.stderr}"
     assert out.read_bytes() == WASM.read_bytes(), \
-        "web/wasm/mc.wasm is stale: run web/wasm/build.sh and commit the result with its C sources"
+        "web/mc/wasm/mc.wasm is stale: run web/mc/wasm/build.sh and commit the result with its C sources"
 
 
 # ------------------------------------------------------------------------------- the browser
@@ -273,7 +273,7 @@ def test_committed_wasm_is_what_build_sh_makes_from_mc_c(tmp_path):
 needs_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
 
 WORKER_SCRIPT = """async ([values, dims, spacing, origin, isovalues]) => {
-  const worker = new Worker('/mc-worker.js', { type: 'module' });
+  const worker = new Worker('/mc/worker.js', { type: 'module' });
   const next = () => new Promise((resolve) => { worker.onmessage = (e) => resolve(e.data); });
   const data = new Float32Array(values);
   let reply = next();

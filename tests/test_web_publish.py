@@ -54,7 +54,7 @@ def test_published_volume_and_headers_are_the_services(baked, tmp_path):
         volume = gzip.decompress((folder / manifest["volume"]["file"]).read_bytes())
         assert volume == served.content, f"{folder.name}: the volume's bytes as the API sends them"
         assert (folder / manifest["grid"]["file"]).read_bytes() == (tmp / "grid.exr").read_bytes()
-        assert (folder / "web" / "wasm" / "mc.wasm").is_file() and (folder / "web" / "viewer.js").is_file()
+        assert (folder / "web" / "mc" / "wasm" / "mc.wasm").is_file() and (folder / "web" / "page" / "viewer.js").is_file()
 
 
 def test_publish_refuses_a_volume_that_is_not_the_grids(baked, tmp_path):

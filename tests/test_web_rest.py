@@ -1,4 +1,4 @@
-"""The page's at-rest estimator (web/bvh.js, web/rest.js), in headless Chromium."""
+"""The page's at-rest estimator (web/light/bvh.js, web/light/rest.js), in headless Chromium."""
 from __future__ import annotations
 
 import io
@@ -37,7 +37,7 @@ def brute_force_hits(vertices, faces, origins, dirs):
 
 
 BVH_HITS = """async ([positions, indices, origins, dirs]) => {
-  const m = await import('/web/bvh.js');
+  const m = await import('/web/light/bvh.js');
   const p = Float32Array.from(positions), idx = Uint32Array.from(indices);
   const flat = m.flattenBvh(p, new Float32Array(p.length), idx);
   const out = [];
@@ -50,10 +50,10 @@ BVH_HITS = """async ([positions, indices, origins, dirs]) => {
 
 
 GPU_HITS = """async ([positions, indices, origins, dirs]) => {
-  const { flattenBvh, TEXTURE_WIDTH } = await import('/web/bvh.js');
-  const { TRACE_GLSL } = await import('/web/shaders/rest.glsl.js');
-  const { compile } = await import('/web/programs.js');
-  const { QUAD_VS } = await import('/web/shaders/passes.glsl.js');
+  const { flattenBvh, TEXTURE_WIDTH } = await import('/web/light/bvh.js');
+  const { TRACE_GLSL } = await import('/web/light/rest.glsl.js');
+  const { compile } = await import('/web/draw/programs.js');
+  const { QUAD_VS } = await import('/web/draw/passes.glsl.js');
   const gl = document.createElement('canvas').getContext('webgl2');
   gl.getExtension('EXT_color_buffer_float');
   const p = Float32Array.from(positions);
@@ -346,7 +346,7 @@ def test_rest_paths_default_on_a_gpu_and_off_on_a_cpu_rasteriser(browser):
     with FakeService() as service:
         page, errors = open_page(browser, service.url + "/view/none")
         got = page.evaluate("""async () => {
-          const { restPathsFor, DEFAULT_REST_PATHS, MIN_SHOWN_PASSES, WALL_PATHS_PER_PASS } = await import('/web/rest.js');
+          const { restPathsFor, DEFAULT_REST_PATHS, MIN_SHOWN_PASSES, WALL_PATHS_PER_PASS } = await import('/web/light/rest.js');
           const cases = [[null, false], [null, true], [0, false], [0, true], [96, true], [96, false], [NaN, false], [NaN, true]];
           return { got: cases.map(([a, s]) => restPathsFor(a, s)), constants: [DEFAULT_REST_PATHS, MIN_SHOWN_PASSES, WALL_PATHS_PER_PASS] };
         }""")

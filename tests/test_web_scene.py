@@ -1,4 +1,4 @@
-"""The page's scene (web/scene.js `readScene` over web/loader.js) against `worker.scene.Scene`,
+"""The page's scene (web/light/scene.js `readScene` over web/page/loader.js) against `worker.scene.Scene`,
 the one schema, for a baked file; a scene the page cannot read is an error on its screen."""
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ SETTINGS = BakeSettings.model_validate({
               "albedo": [0.6, 0.5, 0.4], "transmission": [0.1, 0.2, 0.3]}})
 
 READ = """async (id) => {
-      const { loadJobData } = await import('/web/loader.js');
-      const { readScene } = await import('/web/scene.js');
+      const { loadJobData } = await import('/web/page/loader.js');
+      const { readScene } = await import('/web/light/scene.js');
       return readScene((await loadJobData(id, () => {})).scene);
     }"""
 

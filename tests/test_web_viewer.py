@@ -124,7 +124,7 @@ def test_exr_reader_matches_python_openexr(browser, fake_service):
 
     page, _ = open_page(browser, fake_service["url"] + "/view/none")  # an unknown job: just a page to run in
     got = page.evaluate("""async () => {
-      const m = await import('/web/exr.js');
+      const m = await import('/web/formats/exr.js');
       const out = {};
       for (const f of ['multi', 'single']) {
         const parts = await m.parseExr(await (await fetch(`/files/${f}.exr`)).arrayBuffer());

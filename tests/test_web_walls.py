@@ -84,7 +84,7 @@ def test_page_draws_the_walls_that_worker_shade_measures(browser, tmp_path):
 
 
 MIX = """async ([levels, n, isovalues, isos]) => {
-      const m = await import('/web/render.js');
+      const m = await import('/web/draw/render.js');
       return isos.map((c) => Array.from(m.wallColoursAt(Float32Array.from(levels), n, isovalues, c)));
     }"""
 

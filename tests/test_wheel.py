@@ -52,7 +52,7 @@ def test_the_wheel_holds_one_package_with_the_whole_page(installed):
             if p.is_file() and p.suffix in (".html", ".js", ".css", ".wasm", ".c", ".sh", ".ico")]
     missing = [p for p in page if f"illumgrid/{p}" not in names]
     assert not missing, f"page files left out of the wheel: {missing}"
-    assert "illumgrid/web/wasm/mc.wasm" in names and any(n.startswith("illumgrid/web/shaders/") for n in names)
+    assert "illumgrid/web/mc/wasm/mc.wasm" in names and "illumgrid/web/light/rest.glsl.js" in names
     assert "illumgrid/worker/bake.py" in names and "illumgrid/service/app.py" in names
     assert "illumgrid/__init__.py" in names and "illumgrid/widget.py" in names, "the Python API is left out"
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
@@ -80,8 +80,8 @@ def test_serve_from_the_fresh_venv_shows_the_viewer_with_its_webassembly(install
                     pass
                 assert server.poll() is None and time.monotonic() < deadline, "the installed server did not start"
                 time.sleep(0.2)
-            wasm = client.get("/web/wasm/mc.wasm")
-            assert wasm.status_code == 200 and wasm.content == (REPO_ROOT / "web" / "wasm" / "mc.wasm").read_bytes()
+            wasm = client.get("/web/mc/wasm/mc.wasm")
+            assert wasm.status_code == 200 and wasm.content == (REPO_ROOT / "web" / "mc" / "wasm" / "mc.wasm").read_bytes()
             job_id = submit(client, sphere_values(16), TINY_SETTINGS)["id"]
             wait_until(client, job_id, done)
         page, errors = open_page(browser, f"{url}/view/{job_id}")

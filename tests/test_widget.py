@@ -1,4 +1,4 @@
-"""The notebook widget's front end in a real headless Chromium: web/widget.js loaded by URL, as
+"""The notebook widget's front end in a real headless Chromium: web/page/widget.js loaded by URL, as
 anywidget loads it, into a page of another origin (as a notebook's is) with a small anywidget
 host, its state and binary buffers those of a real `illumgrid.widget.ViewerWidget`."""
 from __future__ import annotations

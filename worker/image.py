@@ -13,7 +13,7 @@ normal on the walls), one call per material.
 of Rec. 709 luminance, less the reference's noise, leaving out the pixels that show the light
 quad (its Le is no part of the lighting the grid predicts, and a few such pixels would outweigh
 all the others). `display` is the page's tone curve
-(web/render.js PRESENT_FS), for pictures and image metrics.
+(web/draw/render.js PRESENT_FS), for pictures and image metrics.
 """
 from __future__ import annotations
 
@@ -261,7 +261,7 @@ def display(radiance: np.ndarray, exposure: float, coverage: np.ndarray | None =
 
 
 def page_exposure(walls_total: np.ndarray) -> float:
-    """The page's default exposure factor for a bake (web/viewer.js exposureBase): the walls'
+    """The page's default exposure factor for a bake (web/page/viewer.js exposureBase): the walls'
     mean luminance near the middle of the tone curve, ``0.6 / mean Y`` of the baked total
     radiance (n, 3) at the wall vertices (W/(sr m^2)); 1 without walls or light.
     """

@@ -21,7 +21,7 @@ vertex only through K albedos and K hemisphere averages.
 
 What the page shows there is that indirect light plus the live direct light and Le, so
 `shade_at_rest` returns the arrays of ``worker.shade.shade_level_set`` (radiance W/(sr m^2) RGB,
-world xyz). web/rest.js computes the same on the GPU; the tests hold the two equal.
+world xyz). web/light/rest.js computes the same on the GPU; the tests hold the two equal.
 """
 from __future__ import annotations
 

@@ -153,7 +153,7 @@ def monotone_slope(x: np.ndarray, y: dict, k: int) -> np.ndarray:
     """The slope at knot `k` of the monotone piecewise cubic through ``(x[j], y[j])`` (Fritsch and
     Carlson's condition, Fritsch-Butland's weighted harmonic mean of the two secants; zero where
     they differ in sign; the secant at either end). `y` maps the knots k - 1..k + 1 it has to
-    arrays of one shape; web/render.js computes the same per vertex."""
+    arrays of one shape; web/draw/render.js computes the same per vertex."""
     L = len(x)
     secant = lambda j: (y[j + 1] - y[j]) / ((x[j + 1] - x[j]) or 1.0)
     if k == 0:

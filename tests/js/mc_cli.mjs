@@ -1,4 +1,4 @@
-// Extract isosurfaces with web/mc.js from the command line, for the Python tests.
+// Extract isosurfaces with web/mc/mc.js from the command line, for the Python tests.
 //
 // usage: node mc_cli.mjs VOLUME.f32 META.json OUTDIR
 //   VOLUME.f32  raw little-endian float32 samples, C-order (z, y, x)
@@ -8,7 +8,7 @@
 // OUTDIR/summary.json with the counts; each extraction reuses the previous one's buffers.
 import { readFileSync, writeFileSync } from 'node:fs';
 import { join } from 'node:path';
-import { buildIndex, extract } from '../../web/mc.js';
+import { buildIndex, extract } from '../../web/mc/mc.js';
 
 const [volumePath, metaPath, outDir] = process.argv.slice(2);
 const meta = JSON.parse(readFileSync(metaPath, 'utf8'));

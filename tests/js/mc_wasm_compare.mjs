@@ -1,4 +1,4 @@
-// Extract isosurfaces with web/mc.js and web/mc-wasm.js from the command line, for the Python tests.
+// Extract isosurfaces with web/mc/mc.js and web/mc/wasm.js from the command line, for the Python tests.
 //
 // usage: node mc_wasm_compare.mjs VOLUME.f32 META.json OUTDIR
 //   VOLUME.f32  raw little-endian float32 samples, C-order (z, y, x)
@@ -11,8 +11,8 @@
 // triangles per code. Each engine's extractions reuse its previous one's buffers.
 import { readFileSync, writeFileSync } from 'node:fs';
 import { join } from 'node:path';
-import * as js from '../../web/mc.js';
-import * as wasm from '../../web/mc-wasm.js';
+import * as js from '../../web/mc/mc.js';
+import * as wasm from '../../web/mc/wasm.js';
 
 const [volumePath, metaPath, outDir] = process.argv.slice(2);
 const meta = JSON.parse(readFileSync(metaPath, 'utf8'));

@@ -11,10 +11,10 @@
 // level of `factor` (coarse.js) of the stored samples ("coarse", with its dims, spacing, origin).
 import { readFileSync, writeFileSync } from 'node:fs';
 import { join } from 'node:path';
-import * as js from '../../web/mc.js';
-import * as wasm from '../../web/mc-wasm.js';
-import { downsample } from '../../web/coarse.js';
-import { toSamples } from '../../web/volume.js';
+import * as js from '../../web/mc/mc.js';
+import * as wasm from '../../web/mc/wasm.js';
+import { downsample } from '../../web/mc/coarse.js';
+import { toSamples } from '../../web/mc/volume.js';
 
 const [volumePath, metaPath, outDir] = process.argv.slice(2);
 const meta = JSON.parse(readFileSync(metaPath, 'utf8'));
