@@ -261,7 +261,7 @@ def display(radiance: np.ndarray, exposure: float, coverage: np.ndarray | None =
 
 
 def page_exposure(walls_total: np.ndarray) -> float:
-    """The page's default exposure factor for a bake (web/page/viewer.js exposureBase): the walls'
+    """The page's default exposure factor for a bake (web/page/controller.js exposureBase): the walls'
     mean luminance near the middle of the tone curve, ``0.6 / mean Y`` of the baked total
     radiance (n, 3) at the wall vertices (W/(sr m^2)); 1 without walls or light.
     """

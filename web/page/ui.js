@@ -16,7 +16,27 @@ export function showStatus(text, { fraction = null, detail = '', error = false }
 
 export function hideStatus() { $('status').hidden = true; }
 
+/** The viewer stopped: `text` over the canvas as an error, and the page's state 'error'. */
+export function showFailure(text, detail = '') {
+  showStatus(text, { error: true, detail });
+  document.body.dataset.state = 'error';
+}
+
 export function setReadout(id, text) { $(id).textContent = text; }
+
+/**
+ * A function that takes a time in ms and returns the mean of the last `n` it took, for a readout:
+ * browsers whose performance.now() steps by 1 ms (Firefox) time a short frame as 0 or 1, their
+ * mean as it is.
+ */
+export function recentMean(n) {
+  const last = [];
+  return (ms) => {
+    last.push(ms);
+    if (last.length > n) last.shift();
+    return last.reduce((a, b) => a + b, 0) / last.length;
+  };
+}
 
 export function setNote(text) { $('note').textContent = text; }
 
