@@ -148,7 +148,7 @@ def test_page_bracket_follows_bracket_levels(baked, samples, iso):
     page, _ = baked["pages"]["plain"]
     isovalues = [1.0, 2.0, 3.0, 4.0]
     got = page.evaluate("""async ([c, s, iso]) => {
-      const m = await import('/web/page/loader.js');
+      const m = await import('/web/light/indirect.js');
       return m.bracketLevels(Float32Array.from(c), Float32Array.from(s), iso);
     }""", [isovalues, samples, iso])
     lo, hi, t = bracket_levels(np.asarray(isovalues, np.float32), np.asarray(samples), iso)
@@ -157,5 +157,5 @@ def test_page_bracket_follows_bracket_levels(baked, samples, iso):
 
 def test_page_without_any_sampled_level_has_no_bracket(baked):
     page, _ = baked["pages"]["plain"]
-    got = page.evaluate("""async () => (await import('/web/page/loader.js')).bracketLevels([1, 2], [0, 0], 1.5)""")
+    got = page.evaluate("""async () => (await import('/web/light/indirect.js')).bracketLevels([1, 2], [0, 0], 1.5)""")
     assert got is None

@@ -52,8 +52,8 @@ BVH_HITS = """async ([positions, indices, origins, dirs]) => {
 GPU_HITS = """async ([positions, indices, origins, dirs]) => {
   const { flattenBvh, TEXTURE_WIDTH } = await import('/web/light/bvh.js');
   const { TRACE_GLSL } = await import('/web/light/rest.glsl.js');
-  const { compile } = await import('/web/draw/programs.js');
-  const { QUAD_VS } = await import('/web/draw/passes.glsl.js');
+  const { compile } = await import('/web/gl/programs.js');
+  const { QUAD_VS } = await import('/web/light/passes.glsl.js');
   const gl = document.createElement('canvas').getContext('webgl2');
   gl.getExtension('EXT_color_buffer_float');
   const p = Float32Array.from(positions);

@@ -2,7 +2,7 @@
 
 Mirrors web/draw/camera.js `OrbitCamera` (40 degree vertical field of view, an orbit about the centre
 of the walls' box starting at the box's open front, azimuth 0, elevation 0.12 rad, at 0.95 times
-the distance that fits the box's bounding sphere) and web/draw/math.js's `lookAt` / `perspective`
+the distance that fits the box's bounding sphere) and web/gl/math.js's `lookAt` / `perspective`
 pair. All positions are world xyz; image coordinates are pixels, x to the right, y down, row 0 at
 the top, pixel (i, j) covering [i, i + 1] x [j, j + 1].
 

@@ -1,6 +1,6 @@
 // The viewer's camera: an orbit about the box's centre in the scene's frame (world xyz).
 
-import { add, cross, length, normalize, scale, sub } from './math.js';
+import { add, cross, length, normalize, scale, sub } from '../gl/math.js';
 
 /**
  * Orbit camera about a target in the scene's frame: starts at the open front of the box looking

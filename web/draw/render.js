@@ -8,23 +8,23 @@
 // the grid file (indirect.js); a surface made on the GPU from cut cells from cells.js; shader
 // source lives in the *.glsl.js modules beside their users. All positions are world xyz.
 
-import { lookAt, multiply, perspective, sub, length, add, scale } from './math.js';
+import { lookAt, multiply, perspective, sub, length, add, scale } from '../gl/math.js';
 import { Accumulation, BACKGROUND, halton } from '../light/accumulation.js';
 import { CellTriangles, volumeTexture } from '../mc/cells.js';
-import { GpuMesh, probePoints } from './gpu-mesh.js';
+import { GpuMesh, probePoints } from '../gl/gpu-mesh.js';
 import { IndirectLight } from '../light/indirect.js';
 import { DEFAULT_BOUNCES, MIN_SHOWN_PASSES, RestEstimate, restPathsFor } from '../light/rest.js';
-import { SOFTWARE_RENDERERS, compile, rendererName } from './programs.js';
+import { SOFTWARE_RENDERERS, compile, rendererName } from '../gl/programs.js';
 import { ShadowMaps } from '../light/shadows.js';
 import { MAX_LIGHT_POINTS } from '../light/shade.glsl.js';
-import { INDIRECT_PROBE_FS, PROBE_FS, PROBE_VS, SCENE_FS, SCENE_VS } from './passes.glsl.js';
+import { INDIRECT_PROBE_FS, PROBE_FS, PROBE_VS, SCENE_FS, SCENE_VS } from '../light/passes.glsl.js';
 
 // What the page, the tests and the benchmarks take from the renderer, wherever it is defined.
 export { ACNE, MAX_LIGHT_POINTS } from '../light/shade.glsl.js';
 export { OrbitCamera } from './camera.js';
 export { CellTriangles, volumeTexture } from '../mc/cells.js';
-export { GpuMesh } from './gpu-mesh.js';
-export { rendererName } from './programs.js';
+export { GpuMesh } from '../gl/gpu-mesh.js';
+export { rendererName } from '../gl/programs.js';
 
 export class WebGLUnavailableError extends Error {
   constructor(message) {

@@ -1,8 +1,8 @@
 // The resting view's running mean: frames of fresh light sets averaged in linear radiance in
 // float targets (progressive refinement), shown through the tone curve by a full-screen pass.
 
-import { ACCUMULATE_FS, PRESENT_FS, QUAD_VS } from '../draw/passes.glsl.js';
-import { compile } from '../draw/programs.js';
+import { ACCUMULATE_FS, PRESENT_FS, QUAD_VS } from './passes.glsl.js';
+import { compile } from '../gl/programs.js';
 
 /** The canvas colour where nothing is drawn (linear). */
 export const BACKGROUND = [0.06, 0.06, 0.07];

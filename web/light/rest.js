@@ -9,8 +9,8 @@
 // positions world xyz.
 
 import { TEXTURE_WIDTH, flattenBvh } from './bvh.js';
-import { compile } from '../draw/programs.js';
-import { QUAD_VS } from '../draw/passes.glsl.js';
+import { compile } from '../gl/programs.js';
+import { QUAD_VS } from './passes.glsl.js';
 import { MAX_BOUNCES, REST_FS } from './rest.glsl.js';
 
 /** Start texels per row of the start and estimate textures, at least (a row is the least band

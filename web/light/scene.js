@@ -1,6 +1,6 @@
 // The bake's scene (the `scene` JSON in grid.exr) read into what the viewer draws and lights.
 
-import { scale, add } from '../draw/math.js';
+import { scale, add } from '../gl/math.js';
 
 /** A scene the page cannot read: the message names the field. */
 export class SceneError extends Error {

@@ -3,8 +3,8 @@
 // frame after each new surface. World xyz.
 
 import { MAX_LIGHT_POINTS } from './shade.glsl.js';
-import { SHADOW_FS, SHADOW_VS } from '../draw/passes.glsl.js';
-import { compile } from '../draw/programs.js';
+import { SHADOW_FS, SHADOW_VS } from './passes.glsl.js';
+import { compile } from '../gl/programs.js';
 
 export class ShadowMaps {
   /**

@@ -3,8 +3,8 @@
 
 import { CELL_BUCKETS, caseTable } from './mc.js';
 import { CAPTURE_FS, CELL_ROW, cellTrianglesVs } from './cells.glsl.js';
-import { capture } from '../draw/gpu-mesh.js';
-import { compile } from '../draw/programs.js';
+import { capture } from '../gl/gpu-mesh.js';
+import { compile } from '../gl/programs.js';
 import { toSamples } from './volume.js';
 
 /** Texture formats by the volume's sample type: exact, read with texelFetch (cells.glsl.js). */

@@ -160,26 +160,6 @@ export function interpretLevels(part, levelCount) {
 }
 
 /**
- * The two baked levels with samples that bracket `isovalue` and the blend `t` of the upper, as
- * worker/levelcubes.py `bracket_levels`: outside their range the end one with t = 0.
- * @param {ArrayLike<number>} isovalues  ascending
- * @param {ArrayLike<number>} samples  per level; levels with none bracket nothing
- * @returns {{lo: number, hi: number, t: number} | null}  null when no level has samples
- */
-export function bracketLevels(isovalues, samples, isovalue) {
-  const present = [];
-  for (let l = 0; l < samples.length; l++) if (samples[l] > 0) present.push(l);
-  if (!present.length) return null;
-  let hi = 0;  // the first present level whose isovalue is >= isovalue (searchsorted, side left)
-  while (hi < present.length && isovalues[present[hi]] < isovalue) hi++;
-  if (hi === 0) return { lo: present[0], hi: present[0], t: 0 };
-  if (hi === present.length) return { lo: present.at(-1), hi: present.at(-1), t: 0 };
-  const [lo, up] = [present[hi - 1], present[hi]];
-  const span = isovalues[up] - isovalues[lo];
-  return { lo, hi: up, t: span > 0 ? (isovalue - isovalues[lo]) / span : 0 };
-}
-
-/**
  * Turn the parsed grid.exr into the viewer's data.
  * @returns {{grid, walls, levels, volumeMeta, isovalues: Float32Array, scene: object, bake: object}}
  *   `levels` is null for a file without the `levels` part (see interpretLevels)

@@ -3,7 +3,7 @@
 // direct and the baked indirect light at points, and the at-rest estimate.
 
 import { volumeNormals } from '../mc/volume.js';
-import { transformPoint } from '../draw/math.js';
+import { transformPoint } from '../gl/math.js';
 import { readFrame } from '../draw/frame.js';
 
 /**

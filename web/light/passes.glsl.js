@@ -2,7 +2,7 @@
 // passes of the running mean, and the probes that shade arbitrary points for readDirectAt and
 // readIndirectAt.
 
-import { INDIRECT_GLSL, SHADE_GLSL, TONE_GLSL } from '../light/shade.glsl.js';
+import { INDIRECT_GLSL, SHADE_GLSL, TONE_GLSL } from './shade.glsl.js';
 
 export const SCENE_VS = `#version 300 es
 in vec3 aPos;
