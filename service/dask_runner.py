@@ -51,6 +51,11 @@ from illumgrid.service.tasks import (
     release_dead_holders,
     worker_name,
 )
+from illumgrid.worker.bake import (BakePlan, BakeSettings, assemble, bake_geometry, costliest_first,
+                                   extraction_volume, illuminate_level, plan_bake)
+from illumgrid.worker.formats import load_normalised
+from illumgrid.worker.formats.volumefile import NpyVolume, VolumeFileError, join_rows, row_ranges
+from illumgrid.worker.levelset import extraction_source
 
 LOCAL_CLUSTER = "local"
 
@@ -64,16 +69,14 @@ _cached: dict = {}  # per kind of task ("level", "whole"): (the file's identity,
 def _job_inputs(job_dir: Path, plan_json: str, *, level: bool):
     """The job's volume as its task needs it (`_job_volume`) and its plan; the last job's volume
     of each kind is kept per worker process."""
-    from illumgrid.worker.bake import BakePlan
-
     files = JobFiles(job_dir)
     if not files.root.is_dir():
         raise JobGoneError(f"the job folder {files.root} is gone")
     plan = BakePlan.from_json(plan_json)
     kind = "level" if level else "whole"
     try:
-        st = files.volume_npz.stat()
-        key = (str(files.volume_npz), st.st_mtime_ns, st.st_size, tuple(plan.extraction_step))
+        st = files.volume_npy.stat()
+        key = (str(files.volume_npy), st.st_mtime_ns, st.st_size, tuple(plan.extraction_step))
     except FileNotFoundError:
         key = None
     with _cache_lock:
@@ -94,14 +97,11 @@ def _job_volume(files: JobFiles, plan, *, level: bool):
     the assembly and previews get the whole volume memory-mapped (they read it only at the
     grid's points). A file that cannot be read in place is loaded whole.
     """
-    from illumgrid.service.volumes import load_normalised
-    from illumgrid.worker.bake import extraction_volume
-    from illumgrid.worker.volumefile import NpyVolume, VolumeFileError, extraction_source
-
     try:
-        stored = NpyVolume.normalised(files.volume_npz)
+        stored = NpyVolume.open(files.volume_npy, plan.volume_spacing, plan.volume_origin)
     except VolumeFileError:
-        volume = load_normalised(files.volume_npz)  # raises, naming the file, if it is unreadable
+        # raises, naming the file, if it is unreadable
+        volume = load_normalised(files.volume_npy, plan.volume_spacing, plan.volume_origin)
         return extraction_volume(volume, plan) if level else volume
     if not level:
         return stored.mapped()
@@ -145,8 +145,8 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
 
     The workers read the file in slabs of z planes and return their rows of the block mean the
     level sets are extracted from (and the slabs' value ranges) while this process hashes the
-    file, slab by slab; the plan comes from those (`worker.volumefile.plan_bake_file`, equal to
-    `plan_bake`'s of the volume in memory for uniform or explicit isovalues). Every worker then
+    file, slab by slab; the plan comes from those (`worker.bake.plan_bake` given them, equal to
+    its plan of the volume in memory for uniform or explicit isovalues). Every worker then
     receives the block mean alone (at most about ``(2 x grid resolution)^3`` samples), lights
     the level sets handed to it, costliest first, and one of them assembles the grid, reading the
     whole volume through a memory map only at the grid's points.
@@ -174,14 +174,10 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     """
     from distributed import as_completed
 
-    from illumgrid.worker.bake import BakeSettings, costliest_first
-    from illumgrid.worker.volumefile import (bake_geometry, extraction_source, join_rows,
-                                             plan_bake_file, row_ranges)
-
     say = progress or (lambda *_: None)
     t0 = time.perf_counter()
     settings = settings or BakeSettings()
-    _, step = bake_geometry(volume, settings)
+    _, step = bake_geometry(volume.mapped(), settings)
     ranges = row_ranges(volume.shape_zyx, step, rows)
     reads = [client.submit(_coarse_rows, volume, step, a, b, pure=False) for a, b in ranges]
     volume_hash = volume.content_hash()  # here, while the workers read their slabs
@@ -191,7 +187,7 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     coarse, summary = join_rows(client.gather(reads))
     del reads
     t_rows = time.perf_counter() - t0
-    plan = plan_bake_file(volume, coarse, summary, settings, volume_hash=volume_hash)
+    plan = plan_bake(volume.mapped(), settings, summary=summary, coarse=coarse, volume_hash=volume_hash)
     source = extraction_source(coarse, step)
     t_plan = time.perf_counter() - t0
 
@@ -216,14 +212,10 @@ def _coarse_rows(volume, step, a: int, b: int):
 
 
 def _level(source, plan_json: str, k: int):
-    from illumgrid.worker.bake import BakePlan, illuminate_level
-
     return illuminate_level(source, BakePlan.from_json(plan_json), k)
 
 
 def _assemble_file(volume, plan_json: str, results: list):
-    from illumgrid.worker.bake import BakePlan, assemble
-
     return assemble(volume.mapped(), BakePlan.from_json(plan_json), results)
 
 

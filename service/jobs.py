@@ -1,13 +1,11 @@
 """Jobs: an upload made into a queued job, the API's view of a job, its files served, the sweep."""
 from __future__ import annotations
 
-import gzip
 import logging
 import shutil
 import time
 from pathlib import Path
 
-import numpy as np
 
 from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError
@@ -18,16 +16,15 @@ from illumgrid.service.store import Store, new_job_id
 from illumgrid.service.tasks import write_tolerance
 from illumgrid.service.uploads import Upload, parse_settings, parse_tolerance_fields, read_upload, upload_fields
 from illumgrid.worker.files import write_atomic
+from illumgrid.worker.bake import plan_bake
+from illumgrid.worker.formats import save_normalised
+from illumgrid.worker.rounds import MAX_ROUNDS
 
 _log = logging.getLogger("illumgrid.service")
 
 
 def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     """Validate, normalise and save the volume, plan the bake and queue its tasks."""
-    from illumgrid.service.volumes import save_normalised
-    from illumgrid.worker.bake import plan_bake
-    from illumgrid.worker.rounds import MAX_ROUNDS
-
     t0 = time.perf_counter()
     form = upload_fields(up)
     settings = parse_settings(form.settings)
@@ -49,8 +46,7 @@ def prepare_job(store: Store, up: Upload, config: ServiceConfig) -> JobCreated:
     files = store.files(job_id)
     files.root.mkdir(parents=True)
     try:
-        save_normalised(volume, files.volume_npz)
-        write_atomic(files.volume_npy, lambda tmp: np.save(tmp, volume.values))
+        save_normalised(volume, files.volume_npy)
         npy_digest = file_digest(files.volume_npy)
         write_atomic(files.plan_json, plan.to_json().encode())
         spec = None if tolerance is None else write_tolerance(files, *tolerance, MAX_ROUNDS)
@@ -138,38 +134,15 @@ def _error_estimate(rec: JobRecord) -> ErrorEstimate | None:
 
 
 def check_volume_file(files: JobFiles, digest: str | None) -> None:
-    """Make sure `volume.npy` is whole, rewriting it from `volume.npz` if it is not; or 404."""
-    from illumgrid.service.volumes import VolumeError, load_normalised
-
+    """Serve `volume.npy` only whole: a file missing or failing its checksum is a 404."""
     try:
         if files.volume_npy.exists() and (digest is None or file_digest(files.volume_npy) == digest):
             return
     except OSError:
         pass
-    _log.warning("%s is missing or fails its checksum; rewriting it", files.volume_npy)
-    try:
-        values = load_normalised(files.volume_npz).values
-    except VolumeError:
-        raise ApiError(404, "the job's volume file is gone or damaged and cannot be rebuilt") from None
-
-    def write(tmp: Path) -> None:
-        np.save(tmp, values)
-        if digest is not None and file_digest(tmp) != digest:
-            raise ApiError(404, "the job's volume file is damaged and its copy disagrees with it")
-        files.volume_npy_gz.unlink(missing_ok=True)
-
-    write_atomic(files.volume_npy, write)
-
-
-def gzipped(src: Path, dst: Path, level: int = 6) -> Path:
-    """`dst`, the gzip of `src` (compression `level` 1-9), made once on first request (atomically)."""
-    def write(tmp: Path) -> None:
-        with open(src, "rb") as fin, gzip.open(tmp, "wb", compresslevel=level) as fout:
-            shutil.copyfileobj(fin, fout, 1 << 20)
-
-    if not dst.exists():
-        write_atomic(dst, write)
-    return dst
+    _log.warning("%s is missing or fails its checksum", files.volume_npy)
+    files.volume_npy_gz.unlink(missing_ok=True)
+    raise ApiError(404, "the job's volume file is gone or damaged on disk")
 
 
 def sweep(store: Store, config: ServiceConfig) -> list[str]:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import TINY_SETTINGS, sphere_values
-from tests.support import assert_completes_keeping, finished_levels, submit, wait_failed, wait_until, worker_pids
+from tests.kit.support import TINY_SETTINGS, sphere_values
+from tests.kit.support import assert_completes_keeping, finished_levels, submit, wait_failed, wait_until, worker_pids
 
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
             transport={"samples": 2000, "max_bounces": 6})  # ~0.1-1 s per level set
@@ -53,12 +53,12 @@ def test_a_task_that_raises_fails_its_job_with_the_reason(server_factory, tmp_pa
     with first.client() as c:
         job_id = submit(c, sphere_values(16), TINY_SETTINGS)["id"]
     first.stop()
-    (data / "jobs" / job_id / "volume.npz").write_bytes(b"not a zip")  # the disk lost it
+    (data / "jobs" / job_id / "volume.npy").write_bytes(b"not a volume")  # the disk lost it
 
     second = server_factory(data)
     with second.client() as c:
         job = wait_failed(c, job_id)
-        assert "volume.npz" in job["error"] and "level set" in job["error"], job["error"]
+        assert "volume.npy" in job["error"] and "level set" in job["error"], job["error"]
         assert c.get(f"/jobs/{job_id}/grid.exr").status_code == 409
         events = [e["event"] for e in c.get(f"/jobs/{job_id}/log").json()["entries"]]
         assert events[-1] == "failed"

@@ -39,7 +39,7 @@ function firstIsovalue(isovalues, embed, view) {
 /**
  * Draw `data` (loader.js decodeJobData) on `canvas`; `embed`: the frame's messages (embed.js) or
  * null; `running`: {id, job} of a job still baking, whose newer grids replace the lighting as they
- * come; `view`: the first view of a published folder (service/publish.py `PublishedView`) or null.
+ * come; `view`: the first view of a published folder (cli/publish.py `PublishedView`) or null.
  */
 export function start(canvas, data, embed = null, running = null, view = null) {
   const isovalues = data.isovalues.length ? data.isovalues : Float32Array.of(0.5);

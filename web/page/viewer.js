@@ -11,7 +11,7 @@ const canvas = document.getElementById('view');
 
 async function main() {
   const embed = embedding();  // in the notebook widget's frame: the data comes from the host page
-  const published = embed ? null : manifestUrl();  // a published folder's page (service/publish.py)
+  const published = embed ? null : manifestUrl();  // a published folder's page (cli/publish.py)
   const id = embed || published ? null : jobIdFromLocation();
   if (!id && !embed && !published) { showFailure('No job given.', 'Open /view/{job id} or add ?job={id}.'); return; }
   const gl = document.createElement('canvas').getContext('webgl2');
@@ -56,7 +56,7 @@ async function main() {
     }, 1000, (seen) => seen.grid_version > 0);
     document.body.dataset.state = 'loading';
     showStatus('Loading volume and illumination grid…', { fraction: 0 });
-    // ?volume=f32|u16|u8|auto: the download's encoding (service/encodings.py; default auto).
+    // ?volume=f32|u16|u8|auto: the download's encoding (worker/formats/encodings.py; default auto).
     data = await loadJobData(id, (fraction, detail) => showStatus('Loading volume and illumination grid…', { fraction, detail }),
       new URLSearchParams(location.search).get('volume') ?? 'auto');
     data = await fitted(data);
