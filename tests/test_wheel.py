@@ -31,7 +31,7 @@ def installed(tmp_path_factory):
     site-packages by a plain path entry, so no editable hook of the checkout is loaded)."""
     tmp = tmp_path_factory.mktemp("wheel")
     source = tmp / "source"  # a copy of what the package is made of: no build/ left from before
-    for folder in ("api", "worker", "service", "web"):
+    for folder in ("api", "cli", "worker", "service", "web"):
         shutil.copytree(REPO_ROOT / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(REPO_ROOT / "pyproject.toml", source)
     run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp / "dist", source)
