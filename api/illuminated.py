@@ -16,7 +16,8 @@ from typing import Callable
 
 import numpy as np
 
-from illumgrid.worker.bake import BakePlan, BakeSettings, LevelSetRendering, bake as bake_volume, write_bake
+from illumgrid.worker.bake import BakePlan, BakeSettings, LevelSetRendering, write_bake
+from illumgrid.worker.driver import bake as bake_volume
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.gridfile import GridFile, read_grid
 from illumgrid.worker.ruler.shade import ShadeError, ShadeMode, shade_level_set

@@ -31,7 +31,8 @@ from illumgrid.cli.publish import encoded_volume, publish
 from illumgrid.cli.snapshot import page_query, resting_frame, show
 from illumgrid.worker.formats import read_volume, write_volume
 from illumgrid.webserver import web_dir
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.ruler.camera import default_camera, frame_offsets
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.ruler.image import display, flip_error, luminance_error, page_exposure, render_image

@@ -21,7 +21,8 @@ import time
 from pathlib import Path
 
 from illumgrid.worker.demos import make_demo
-from illumgrid.worker.bake import BakeSettings, bake, extraction_volume, plan_bake, write_bake
+from illumgrid.worker.bake import BakeSettings, extraction_volume, plan_bake, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.rays import QUERY_KINDS, replay
 from illumgrid.worker.scene import scene_geometry
 

@@ -38,7 +38,8 @@ FIELDS = ("demo", "size", "voxels", "step", "levels", "seconds", "cpu_s", "mrays
 def one(name: str, size: int) -> dict:
     """Bake one demo in this process (2 pool processes) and return its figures."""
     from illumgrid.worker.demos import make_demo
-    from illumgrid.worker.bake import bake, peak_rss_mb
+    from illumgrid.worker.bake import peak_rss_mb
+    from illumgrid.worker.driver import bake
 
     volume = make_demo(name, size=size)
     load_before = os.getloadavg()[0]

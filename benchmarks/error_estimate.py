@@ -11,7 +11,7 @@ measured, with the y = x and factor-1.5 lines.
                                                   [--tolerance 5% | head=5%,fluid=6% --budget 600s]
 
 With --tolerance (one for all, or one per demo), each demo is also baked to that tolerance
-(`worker.rounds.bake_to_tolerance`, from the default bake's level sets) and its measured error
+(`worker.driver.bake_to_tolerance`, from the default bake's level sets) and its measured error
 shown as its own point; the tolerance bakes also go into docs/speed_accuracy.csv as their own
 rows (mode ``tolerance``: bake time from the level sets' own seconds over 2 processes, as that
 chart counts it) and the chart is redrawn.
@@ -33,7 +33,8 @@ from illumgrid.worker.ruler.accuracy import (ShadingError, combined_rms, held_ou
 from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake, write_bake
 from illumgrid.worker.crossval import estimate_bake_error
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rounds import Budget, bake_to_tolerance, parse_tolerance
+from illumgrid.worker.rounds import Budget, parse_tolerance
+from illumgrid.worker.driver import bake_to_tolerance
 from illumgrid.worker.ruler.shade import shade_level_set
 
 LIGHT = DEFAULT_CONFIG.rsplit(" bracket", 1)[0]  # "uniform24 r64 s16"

@@ -204,7 +204,8 @@ def same_grid(a: Path, b: Path) -> bool:
 
 def cli_bake(volume, settings: dict, out: Path):
     """`illumgrid bake`'s work in this process: bake(processes=2) and write the grid file."""
-    from illumgrid.worker.bake import BakeSettings, bake, write_bake
+    from illumgrid.worker.bake import BakeSettings, write_bake
+    from illumgrid.worker.driver import bake
 
     t0 = time.perf_counter()
     plan, assembled = bake(volume, BakeSettings.model_validate(settings), processes=2)

@@ -130,7 +130,8 @@ def _bar(desc: str):
 
 def cmd_bake(args) -> int:
     from illumgrid.worker.bake import write_bake
-    from illumgrid.worker.rounds import Budget, BudgetError, bake_to_tolerance, parse_tolerance
+    from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
+    from illumgrid.worker.driver import bake_to_tolerance
 
     try:
         tolerance = None if args.tolerance is None else parse_tolerance(args.tolerance)

@@ -51,11 +51,13 @@ from illumgrid.service.tasks import (
     release_dead_holders,
     worker_name,
 )
-from illumgrid.worker.bake import (BakePlan, BakeSettings, assemble, bake_geometry, costliest_first,
+from illumgrid.worker.bake import (BakePlan, BakeSettings, bake_geometry, costliest_first,
                                    extraction_volume, illuminate_level, plan_bake)
+from illumgrid.worker.driver import bake_to_tolerance
 from illumgrid.worker.formats import load_normalised
 from illumgrid.worker.formats.volumefile import NpyVolume, VolumeFileError, join_rows, row_ranges
 from illumgrid.worker.levelset import extraction_source
+from illumgrid.worker.rounds import Budget
 
 LOCAL_CLUSTER = "local"
 
@@ -139,25 +141,29 @@ def assemble_task(job_dir: str, plan_json: str) -> TaskOutcome:
 
 # ----------------------------------------------------------------------------- a volume file
 
-def bake_file(client, volume, settings=None, *, rows: int | None = None,
-              progress: Callable[[str, int, int], None] | None = None):
+def bake_file(client, volume, settings=None, *, tolerance: float | None = None, budget: Budget = Budget(),
+              rows: int | None = None, progress: Callable[[str, int, int], None] | None = None):
     """Bake a volume file on a Dask cluster; no process holds more of it than a slab.
 
     The workers read the file in slabs of z planes and return their rows of the block mean the
     level sets are extracted from (and the slabs' value ranges) while this process hashes the
     file, slab by slab; the plan comes from those (`worker.bake.plan_bake` given them, equal to
     its plan of the volume in memory for uniform or explicit isovalues). Every worker then
-    receives the block mean alone (at most about ``(2 x grid resolution)^3`` samples), lights
-    the level sets handed to it, costliest first, and one of them assembles the grid, reading the
-    whole volume through a memory map only at the grid's points.
+    receives the block mean alone (at most about ``(2 x grid resolution)^3`` samples) and lights
+    the level sets handed to it, costliest first. The rest is the bake driver's
+    (`worker.driver.bake_to_tolerance`, its level sets traced on the cluster): this process
+    assembles the grid with its error estimate, reading the whole volume through a memory map only
+    at the grid's points, and with a `tolerance` runs the later rounds on the cluster too.
 
     Parameters
     ----------
     client : distributed.Client
         Its workers read `volume.path` at that same path.
-    volume : worker.volumefile.NpyVolume
-        The volume: a C-order float32 .npy (or a normalised .npz), placed in the world.
+    volume : worker.formats.volumefile.NpyVolume
+        The volume: a C-order float32 .npy, placed in the world.
     settings : worker.bake.BakeSettings, optional
+    tolerance, budget : optional
+        Rounds to a tolerance within a budget, as `worker.driver.bake_to_tolerance`.
     rows : int, optional
         Block-mean rows (z) per reading task; default about 64 MiB of the file each.
     progress : callable, optional
@@ -167,7 +173,7 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     Returns
     -------
     (BakePlan, Assembled)
-        As `worker.bake.bake`: the same grid as a bake of the volume in memory. The meta has
+        As `worker.driver.bake`: the same grid as a bake of the volume in memory. The meta has
         ``seconds_plan`` (reading, hashing, planning; of which ``seconds_hash`` until this
         process has hashed the file, ``seconds_rows`` until the workers' rows are in),
         ``seconds_wall_levels``, ``seconds_total`` and ``processes`` (the cluster's workers).
@@ -191,20 +197,26 @@ def bake_file(client, volume, settings=None, *, rows: int | None = None,
     source = extraction_source(coarse, step)
     t_plan = time.perf_counter() - t0
 
-    n, plan_json = len(plan.isovalues), plan.to_json()
     shared = client.scatter(source, broadcast=True, hash=False)
-    order = costliest_first(source, plan, list(range(n)))
-    levels = [client.submit(_level, shared, plan_json, k, priority=n - i, pure=False)
-              for i, k in enumerate(order)]
-    for i, _ in enumerate(as_completed(levels), 1):
-        say("levels", i, n)
-    t_levels = time.perf_counter() - t0 - t_plan
-    assembled = client.submit(_assemble_file, volume, plan_json, levels, pure=False).result()
+
+    def on_cluster(p) -> list:
+        """Every level set of plan `p` traced on the workers, costliest first; in level order."""
+        n, plan_json = len(p.isovalues), p.to_json()
+        order = costliest_first(source, p, list(range(n)))
+        levels = [client.submit(_level, shared, plan_json, k, priority=n - i, pure=False)
+                  for i, k in enumerate(order)]
+        for i, _ in enumerate(as_completed(levels), 1):
+            say("levels", i, n)
+        return sorted(client.gather(levels), key=lambda r: r.index)
+
+    out = bake_to_tolerance(volume.mapped(), settings, tolerance=tolerance, budget=budget, plan=plan,
+                            illuminate=on_cluster)
     say("assemble", 1, 1)
-    assembled.meta.update(seconds_hash=t_hash, seconds_rows=t_rows, seconds_plan=t_plan, seconds_wall_levels=t_levels,
+    assembled = out.assembled
+    assembled.meta.update(seconds_hash=t_hash, seconds_rows=t_rows, seconds_plan=t_plan,
                           seconds_total=time.perf_counter() - t0,
                           processes=len(client.scheduler_info(n_workers=-1).get("workers", {})))
-    return plan, assembled
+    return out.plan, assembled
 
 
 def _coarse_rows(volume, step, a: int, b: int):
@@ -213,10 +225,6 @@ def _coarse_rows(volume, step, a: int, b: int):
 
 def _level(source, plan_json: str, k: int):
     return illuminate_level(source, BakePlan.from_json(plan_json), k)
-
-
-def _assemble_file(volume, plan_json: str, results: list):
-    return assemble(volume.mapped(), BakePlan.from_json(plan_json), results)
 
 
 # ----------------------------------------------------------------------------- in the server

@@ -19,7 +19,7 @@ from illumgrid.service.store import Store
 from illumgrid.worker.files import write_atomic
 from illumgrid.worker.bake import BakePlan, LevelResult, assemble, illuminate_level, write_bake
 from illumgrid.worker.formats import load_normalised
-from illumgrid.worker.rounds import (Budget, annotate, assemble_round, decide_round, fold_round,
+from illumgrid.worker.rounds import (Budget, assemble_round, decide_round, finish, fold_round,
                                      partial_bake, preview_round, preview_rounds, round_record, trace_plan,
                                      traced)
 
@@ -151,8 +151,7 @@ def compute_task(files: JobFiles, volume, plan, idx: int) -> TaskOutcome:
         return _assemble_round(files, volume, plan, t0)
     if idx == ASSEMBLE:
         results = [LevelResult.load(files.level_npz(k)) for k in range(len(plan.isovalues))]
-        assembled = assemble(volume, plan, results)
-        est = annotate(volume, plan, results, assembled)
+        assembled, est = finish(volume, plan, results)
         write_bake(files.grid_exr, volume, plan, assembled)  # atomic (write_grid)
         seconds = time.perf_counter() - t0
         said = f"; estimated error {est.overall:.1%}" if est is not None else ""
@@ -240,7 +239,7 @@ def round_of_level(files: JobFiles, plan, idx: int):
 
 def _assemble_round(files: JobFiles, volume, plan0, t0: float) -> TaskOutcome:
     """Assemble the latest round of a bake to a tolerance and decide what follows, as
-    `worker.rounds.bake_to_tolerance` does: the level results of every round merged in round order
+    `worker.driver.bake_to_tolerance` does: the level results of every round merged in round order
     (`fold_round`), assembled with the error estimate, and the next round (`decide_round`) costed
     from the rays and seconds the level results recorded, not the wall clock, so an assembly
     claimed again after a crash decides the same. A next round's plan goes to `files.round_json`

@@ -7,7 +7,8 @@ import pytest
 from illumgrid.worker.ruler.accuracy import (AccuracyError, Reference, ambient_occlusion, fit_scale, headlight,
                              luminance, reference_level_set, sample_vertices, shading_error,
                              vertex_areas)
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.levelset import extract_level_set
 from illumgrid.worker.ruler.shade import ShadeError, shade_level_set

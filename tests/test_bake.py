@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from illumgrid.worker.bake import (BakeError, BakeSettings, LevelResult, assemble, bake, illuminate_level, plan_bake,
+from illumgrid.worker.bake import (BakeError, BakeSettings, LevelResult, assemble, illuminate_level, plan_bake,
                                    render_level_set, write_bake)
+from illumgrid.worker.driver import bake
 from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.ruler.shade import shade_level_set
@@ -87,6 +88,30 @@ def test_bake_is_reproducible_on_two_processes_and_resumes_from_its_cache(baked,
     poisoned.save(cached[0])
     _, resumed = bake(volume, SMALL, processes=1, cache_dir=tmp_path)
     assert resumed.grid.indirect[..., :3].max() > assembled.grid.indirect[..., :3].max() + 1.0
+
+
+def test_the_queue_tasks_make_the_bake_drivers_grid_with_its_error_estimate(baked, tmp_path):
+    """One bake driver: the service's tasks (each level set, then the assemble task, one claim
+    at a time) give the grid file that `worker.driver.bake` (the command line's, the Python
+    API's, Dask's) writes for the same plan, its error estimate included."""
+    from illumgrid.service.records import ASSEMBLE, JobFiles
+    from illumgrid.service.tasks import compute_task
+    from illumgrid.worker.formats import save_normalised
+
+    volume, plan, assembled = baked
+    files = JobFiles(tmp_path / "job")
+    files.root.mkdir()
+    save_normalised(volume, files.volume_npy)
+    for k in [*range(len(plan.isovalues)), ASSEMBLE]:
+        compute_task(files, volume, plan, k)
+    write_bake(tmp_path / "driver.exr", volume, plan, assembled)
+    queued, driven = read_grid(files.grid_exr), read_grid(tmp_path / "driver.exr")
+    assert assembled.meta["error_estimate"] is not None and driven.error_overall is not None
+    np.testing.assert_array_equal(queued.error_per_level, driven.error_per_level)
+    assert queued.error_overall == driven.error_overall
+    for name in ("total", "indirect"):
+        np.testing.assert_array_equal(getattr(queued.grid, name), getattr(driven.grid, name), err_msg=name)
+    np.testing.assert_array_equal(queued.walls.total, driven.walls.total)
 
 
 def test_walls_smooth_only_their_indirect_light(baked):

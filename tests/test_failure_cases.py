@@ -10,7 +10,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from illumgrid.worker.ruler.accuracy import luminance, reference_level_set, shading_error
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.grid import GridSpec, sample_grid, splat_to_grid
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.levelcubes import LevelCubes, sample_level_cubes, splat_level_cubes

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from illumgrid.worker.ruler.accuracy import luminance, reference_level_set, shading_error
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.ruler.rest import shade_at_rest
 from illumgrid.worker.ruler.shade import shade_level_set

@@ -11,8 +11,8 @@ import pytest
 
 from illumgrid.worker.bake import BakeSettings
 from illumgrid.worker.crossval import ErrorEstimate
-from illumgrid.worker.rounds import (Budget, BudgetError, bake_to_tolerance, decide_round, parse_tolerance,
-                                   preview_round)
+from illumgrid.worker.rounds import Budget, BudgetError, decide_round, parse_tolerance, preview_round
+from illumgrid.worker.driver import bake_to_tolerance
 from illumgrid.worker.volume import Volume
 from tests.kit.support import npy_bytes, sphere_values
 

@@ -296,7 +296,8 @@ def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume
 @needs_dask_cli
 def test_a_volume_file_baked_on_dask_gives_the_grid_of_the_bake_in_memory(scheduler, dask_workers, tmp_path):
     from illumgrid.service.dask_runner import bake_file
-    from illumgrid.worker.bake import BakeSettings, bake
+    from illumgrid.worker.bake import BakeSettings
+    from illumgrid.worker.driver import bake
 
     _, client = scheduler
     dask_workers()
@@ -316,6 +317,8 @@ def test_a_volume_file_baked_on_dask_gives_the_grid_of_the_bake_in_memory(schedu
                                       err_msg=f"grid {name}: Dask from the file against the bake in memory")
     np.testing.assert_array_equal(on_dask.walls.total, in_memory.walls.total)
     np.testing.assert_array_equal(on_dask.levels.values, in_memory.levels.values)
+    assert on_dask.meta["error_estimate"] is not None, "the bake driver estimates every bake's error"
+    assert on_dask.meta["error_estimate"] == in_memory.meta["error_estimate"]
 
 
 def test_a_level_task_holds_only_the_block_mean_read_from_the_normalised_file(tmp_path):

@@ -1,5 +1,5 @@
 """A job submitted with a tolerance (and a budget) bakes in rounds through the service as
-`worker.rounds.bake_to_tolerance` does in one process: the same isovalues, estimate and reason to
+`worker.driver.bake_to_tolerance` does in one process: the same isovalues, estimate and reason to
 stop, reported by `GET /jobs/{id}` and in the grid file's header; bad values are refused by name,
 and a worker and the server killed in a later round leave a job that completes the same."""
 from __future__ import annotations
@@ -18,7 +18,8 @@ from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, write_tolerance
 from illumgrid.worker.bake import BakeSettings, plan_bake
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rounds import Budget, bake_to_tolerance
+from illumgrid.worker.rounds import Budget
+from illumgrid.worker.driver import bake_to_tolerance
 from illumgrid.worker.volume import Volume
 from tests.kit.support import done, make_job_folder, npy_bytes, sphere_values, wait_until, worker_pids
 

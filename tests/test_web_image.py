@@ -16,7 +16,8 @@ import pytest
 from tests.kit.support import sphere_values
 from tests.kit.servers import FakeJob, FakeService, fake_job
 from tests.kit.support import open_page
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.ruler.camera import default_camera, frame_offsets, orbit_camera
 from illumgrid.worker.ruler.accuracy import luminance
 from illumgrid.worker.ruler.image import first_drawn_hit, luminance_error, render_image

@@ -15,7 +15,8 @@ import pytest
 from tests.kit.support import TINY_SETTINGS, sphere_values
 from tests.kit.servers import FakeJob, FakeService, fake_job
 from tests.kit.support import canvas_pixels, open_page
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.gridfile import read_grid, write_grid
 from illumgrid.worker.levelcubes import bracket_levels
 from illumgrid.worker.ruler.shade import shade_level_set

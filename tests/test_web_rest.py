@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from tests.kit.servers import FakeJob, FakeService, fake_job
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.gridfile import read_grid
 from illumgrid.worker.volume import Volume
 from tests.kit.support import TINY_SETTINGS, converged_frame, open_page, serve_bake, sphere_values

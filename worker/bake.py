@@ -3,7 +3,8 @@
 A `BakePlan` fixes everything a bake depends on (isovalues, scene, grid, settings) and is named by
 a stable hash; `illuminate_level` turns one level set of the plan into radiance samples
 (`LevelResult`, cached as `.npz`); `assemble` scatters all samples into the illumination grid.
-`bake` runs the three on a process pool with a progress callback and an optional on-disk cache.
+`illuminate_all` runs the level sets on a process pool with a progress callback and an optional
+on-disk cache; the driver that runs a whole bake is `worker.driver`.
 """
 from __future__ import annotations
 
@@ -523,30 +524,6 @@ def illuminate_all(volume: Volume, plan: BakePlan, *, processes: int = 2,
             for fut in as_completed(futures):
                 done(fut.result())
     return [results[k] for k in range(n)]
-
-
-def bake(volume: Volume, settings: BakeSettings | None = None, *, processes: int = 2,
-         cache_dir: str | os.PathLike | None = None,
-         progress: Callable[[int, int], None] | None = None,
-         record_level: int | None = None, record_every: int = 8,
-         results_out: list | None = None) -> tuple[BakePlan, Assembled]:
-    """Plan, illuminate every level set and assemble the grid; returns the plan and the result.
-
-    `record_level`, `record_every`: a sample of one level set's rays, as in `illuminate_all`;
-    the level results (with that level's `queries`) are appended to `results_out` when given.
-    """
-    t0 = time.perf_counter()
-    plan = plan_bake(volume, settings)
-    t_plan = time.perf_counter() - t0
-    results = illuminate_all(volume, plan, processes=processes, cache_dir=cache_dir, progress=progress,
-                             record_level=record_level, record_every=record_every)
-    t_levels = time.perf_counter() - t0 - t_plan
-    if results_out is not None:
-        results_out.extend(results)
-    assembled = assemble(volume, plan, results)
-    assembled.meta.update(seconds_plan=t_plan, seconds_wall_levels=t_levels,
-                          seconds_total=time.perf_counter() - t0, processes=processes)
-    return plan, assembled
 
 
 @dataclass(frozen=True, eq=False)

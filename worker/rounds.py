@@ -7,20 +7,21 @@ every 4th level set (and the last, so the first round spans the whole range) fir
 same plan the same way.
 
 The estimate of the bake's own error (`worker.crossval`) goes into the assembled metadata with
-`annotate`; `bake_to_tolerance` adds level sets and paths in rounds until that estimate meets a
-tolerance or a budget runs out.
+`annotate`; `finish` is how every bake's grid is made (assembled, then annotated). Rounds to a
+tolerance add level sets and paths until that estimate meets a tolerance or a budget runs out:
+the pieces are here (`decide_round`, `trace_plan`, `fold_round`, `assemble_round`), the loop that
+runs them is the bake driver's (`worker.driver.bake_to_tolerance`).
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from illumgrid.worker.crossval import ErrorEstimate, estimate_bake_error
-from illumgrid.worker.bake import BakeSettings, assemble, illuminate_all, plan_bake
+from illumgrid.worker.bake import assemble
 
 PREVIEW_MIN_LEVELS = 8  # fewer level sets bake in one round: a preview would save nothing
 MAX_ROUNDS = 6  # rounds to a tolerance at most, round 0 included
@@ -56,6 +57,19 @@ def annotate(volume, plan, results, assembled) -> ErrorEstimate | None:
     est = estimate_bake_error(volume, plan, results, assembled.levels)
     assembled.meta["error_estimate"] = est.to_dict()
     return est
+
+
+def finish(volume, plan, results):
+    """The grid of `plan`'s level results with the bake's own error estimate in its metadata: how
+    every bake ends, the driver's (`worker.driver`) and the queue's assemble task alike.
+
+    Returns
+    -------
+    assembled, estimate
+        `worker.bake.assemble`'s result and `annotate`'s estimate (None without per-level cubes).
+    """
+    assembled = assemble(volume, plan, results)
+    return assembled, annotate(volume, plan, results, assembled)
 
 
 # ----------------------------------------------------------------------------- rounds to a tolerance
@@ -209,8 +223,7 @@ def assemble_round(volume, plan0, by_value: dict, r: int):
     values = sorted(by_value)
     plan = explicit_plan(plan0, values) if r else plan0
     results = [dataclasses.replace(by_value[c], index=i) for i, c in enumerate(values)]
-    assembled = assemble(volume, plan, results)
-    return plan, results, assembled, annotate(volume, plan, results, assembled)
+    return (plan, results, *finish(volume, plan, results))
 
 
 def traced(results) -> tuple[int, float]:
@@ -263,43 +276,3 @@ def round_record(r: int, results, estimate: ErrorEstimate | None, rays: int, sec
     """One round's line of `RoundsOutcome.rounds` (and of the grid file's ``rounds``)."""
     return {"round": r, "levels": len(results), "estimate": None if estimate is None else estimate.overall,
             "rays": rays, "seconds": seconds}
-
-
-def bake_to_tolerance(volume, settings=None, *, tolerance: float | None = None, budget: Budget = Budget(),
-                      processes: int = 2, cache_dir=None, progress=None, max_rounds: int = MAX_ROUNDS) -> RoundsOutcome:
-    """Bake, then add level sets and paths in rounds until the error estimate meets `tolerance`.
-
-    Round 0 is the plan of `settings` (`worker.bake.plan_bake`). Round r > 0 is itself a plan
-    (`trace_plan`): the isovalues it adds or traces again, listed explicitly, with a seed of its
-    own derived from the bake's and r; so every round is a pure function of the inputs and the
-    rounds before, and its level sets are cached by `illuminate_all` under that plan's hash like
-    any bake's (a rerun traces nothing it has traced). Before each round its cost is predicted
-    from the rays and seconds (wall clock, here) per level set so far (`decide_round`); a round
-    that would overrun `budget` is not started. The service bakes the same rounds as tasks
-    (`illumgrid.service.tasks`).
-
-    Returns
-    -------
-    RoundsOutcome
-    """
-    t0 = time.perf_counter()
-    settings = settings or BakeSettings()
-    plan0 = plan_bake(volume, settings)
-    by_value, passes = fold_round({}, {}, illuminate_all(volume, plan0, processes=processes,
-                                                         cache_dir=cache_dir, progress=progress))
-    rounds, r = [], 0
-    while True:
-        plan, results, assembled, est = assemble_round(volume, plan0, by_value, r)
-        rays = traced(results)[0]
-        rounds.append(round_record(r, results, est, rays, time.perf_counter() - t0))
-        step = decide_round(est, tolerance, passes, r=r, max_rounds=max_rounds, budget=budget, rays=rays,
-                            seconds=time.perf_counter() - t0)
-        if step.stopped is not None:
-            break
-        r += 1
-        by_value, passes = fold_round(by_value, passes, illuminate_all(
-            volume, trace_plan(plan0, step.todo, r), processes=processes, cache_dir=cache_dir, progress=progress))
-        rounds[-1]["added"], rounds[-1]["traced_again"] = len(step.new), len(step.again)
-    assembled.meta.update(rounds=rounds, stopped=step.stopped, tolerance=tolerance,
-                          seconds_total=time.perf_counter() - t0, processes=processes)
-    return RoundsOutcome(plan=plan, assembled=assembled, estimate=est, rounds=rounds, stopped=step.stopped)

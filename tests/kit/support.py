@@ -336,7 +336,8 @@ def serve_bake(folder: Path, volume, settings, job_id: str = "baked"):
     """`volume` baked with `settings` (a `BakeSettings`), written to `folder/grid.exr` and served
     with its volume as job `job_id` by a `FakeService`; returns (service, plan, grid path)."""
     from tests.kit.servers import FakeJob, FakeService, fake_job
-    from illumgrid.worker.bake import bake, write_bake
+    from illumgrid.worker.bake import write_bake
+    from illumgrid.worker.driver import bake
 
     plan, assembled = bake(volume, settings, processes=1)
     path = Path(folder) / "grid.exr"
