@@ -15,7 +15,8 @@ import pytest
 from tests.kit.support import TINY_SETTINGS, sphere_values
 from tests.kit.servers import FakeJob, FakeService, fake_job
 from tests.kit.support import canvas_pixels, open_page
-from illumgrid.worker.bake import BakeSettings, bake, write_bake
+from illumgrid.worker.bake import BakeSettings, write_bake
+from illumgrid.worker.driver import bake
 from illumgrid.worker.gridfile import read_grid, write_grid
 from illumgrid.worker.levelcubes import bracket_levels
 from illumgrid.worker.ruler.shade import shade_level_set
@@ -148,7 +149,7 @@ def test_page_bracket_follows_bracket_levels(baked, samples, iso):
     page, _ = baked["pages"]["plain"]
     isovalues = [1.0, 2.0, 3.0, 4.0]
     got = page.evaluate("""async ([c, s, iso]) => {
-      const m = await import('/web/loader.js');
+      const m = await import('/web/light/indirect.js');
       return m.bracketLevels(Float32Array.from(c), Float32Array.from(s), iso);
     }""", [isovalues, samples, iso])
     lo, hi, t = bracket_levels(np.asarray(isovalues, np.float32), np.asarray(samples), iso)
@@ -157,5 +158,5 @@ def test_page_bracket_follows_bracket_levels(baked, samples, iso):
 
 def test_page_without_any_sampled_level_has_no_bracket(baked):
     page, _ = baked["pages"]["plain"]
-    got = page.evaluate("""async () => (await import('/web/loader.js')).bracketLevels([1, 2], [0, 0], 1.5)""")
+    got = page.evaluate("""async () => (await import('/web/light/indirect.js')).bracketLevels([1, 2], [0, 0], 1.5)""")
     assert got is None
