@@ -54,14 +54,13 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.bincount(faces.ravel(), np.repeat(area / 3, 3), minlength=len(vertices))
 
 
-@pytest.fixture(scope="module")
-def scene_page(browser, tmp_path_factory):
-    """The tracer's reference at every vertex and the page on the same scene, surface drawn."""
-    volume = Volume(two_balls(), SPACING, ORIGIN)
+def serve_balls(browser, tmp, values, origin=ORIGIN, query=""):
+    """The tracer's two runs at every vertex of `values`' level set at ISO (world origin `origin`)
+    and the page on the same scene, surface drawn: (runs, page, errors, service)."""
+    volume = Volume(values, SPACING, origin)
     runs = [render_level_set(volume, ISO, SETTINGS, samples=SAMPLES, rng=np.random.default_rng(seed))
             for seed in (1, 2)]
     scene = build_scene(SETTINGS.scene, *volume.bounds())
-    tmp = tmp_path_factory.mktemp("direct")
     mesh = wall_points(scene, 4)
     lo, hi = (np.asarray(b) for b in volume.bounds())
     dims = (6, 6, 8)
@@ -76,9 +75,16 @@ def scene_page(browser, tmp_path_factory):
     np.save(buf, volume.values)
     service = FakeService([FakeJob(fake_job("balls", isovalues=isovalues.tolist()),
                                    {"grid.exr": (tmp / "grid.exr").read_bytes(), "volume": buf.getvalue()})])
-    page, errors = open_page(browser, f"{service.url}/view/balls")
+    page, errors = open_page(browser, f"{service.url}/view/balls{query}")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
+    return runs, page, errors, service
+
+
+@pytest.fixture(scope="module")
+def scene_page(browser, tmp_path_factory):
+    """The tracer's reference at every vertex and the page on the same scene, surface drawn."""
+    runs, page, errors, service = serve_balls(browser, tmp_path_factory.mktemp("direct"), two_balls())
     yield runs, page, errors
     page.close()
     service.close()
@@ -125,3 +131,83 @@ def test_live_direct_light_matches_ray_traced_direct_light(scene_page):
     assert err_plain <= MAX_REL_RMS, f"live direct light is {err_plain:.2%} RMS off the tracer's (per vertex)"
     # Few vertices, near the terminator: check the meaning (transmission/pi * E_back), not the noise.
     assert abs(bias_behind) <= 0.1, f"transmitted direct light is {bias_behind:+.1%} off the tracer's on average"
+
+
+# --- at rest: the direct light's visibility traced through the mesh's BVH ---------------------------
+
+SLIT_DIMS_ZYX = (21, 15, 21)
+SLIT_ORIGIN = (-10.0, -7.0, 0.0)
+BLOCK_TOP = 12.0                 # z of the block's top
+SLIT_BOTTOM = 4.0                # the slit's floor
+SLIT_HALF_WIDTH = 0.15           # the slit, a sample row wide, is 0.3 units across (a voxel is 1)
+MAX_CREASE_REL_RMS = 0.08        # traced visibility on the slit's walls (measured 5.1 %; the maps 15.4 %)
+LIGHT_SETS = 32                  # light sets the probes average (512 light points)
+REST_QUERY = "?frames=1&workers=1&paths=1&restShownFrom=1"
+
+
+def slit_block() -> np.ndarray:
+    """C-order (z, y, x) float32: a block filling the volume's floor, cut from its top by a slit
+    narrower than a voxel (f falls below 0.5 on the sample row x = 0 only, from z = SLIT_BOTTOM
+    up; f falls by 1/12 per unit out of the solid). Seen from the slit's walls, the light is hidden
+    by the opposite wall, 0.3 units away: within the shadow maps' acne bias."""
+    z, y, x = np.meshgrid(*(np.arange(n) * s + o for n, s, o in zip(SLIT_DIMS_ZYX, SPACING[::-1], SLIT_ORIGIN[::-1])),
+                          indexing="ij")
+    block = 0.5 + (BLOCK_TOP - z) / 12.0
+    slit = 0.5 + np.maximum(np.abs(x) - SLIT_HALF_WIDTH, SLIT_BOTTOM - z) / 12.0
+    return np.minimum(block, slit).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def crease_page(browser, tmp_path_factory):
+    """The tracer's reference on the slit block and the page on it, at rest with its estimate
+    shown (so its BVH is on the GPU)."""
+    runs, page, errors, service = serve_balls(browser, tmp_path_factory.mktemp("crease"), slit_block(),
+                                              SLIT_ORIGIN, REST_QUERY)
+    page.wait_for_function("window.illumgrid.state().rest?.shownPasses >= 1", timeout=120_000, polling=200)
+    yield runs, page, errors
+    page.close()
+    service.close()
+
+
+def test_traced_visibility_shades_a_slit_as_the_tracer_does(crease_page):
+    """On the walls of a slit narrower than a voxel the shadow maps misjudge how much of the light
+    the opposite wall hides (their texels and acne guards are as wide as the slit); the same direct
+    light with visibility traced through the page's BVH agrees with the tracer there and elsewhere."""
+    (a, b), page, errors = crease_page
+    reference = 0.5 * (a.radiance_direct + b.radiance_direct).astype(np.float64)
+    noise_var = (a.radiance_direct - b.radiance_direct).astype(np.float64) ** 2 / 4
+    weights = vertex_areas(a.vertices, a.faces)
+    maps = page_direct(page, a.vertices, a.normals, sets=LIGHT_SETS)
+    traced = page_direct(page, a.vertices, a.normals, sets=LIGHT_SETS, traced=True)
+    # The slit's walls below its mouth (where the light is partly hidden), not its floor's corners.
+    z = a.vertices[:, 2]
+    crease = (np.abs(a.vertices[:, 0]) < 2 * SLIT_HALF_WIDTH) & (z > SLIT_BOTTOM + 0.5) & (z < BLOCK_TOP - 1.0)
+    err = {name: (relative_rms(got, reference, noise_var, weights),
+                  relative_rms(got[crease], reference[crease], noise_var[crease], weights[crease]))
+           for name, got in (("maps", maps), ("traced", traced))}
+    excess = {name: (weights[crease, None] * (got[crease] - reference[crease])).sum()
+              / (weights[crease, None] * reference[crease]).sum() for name, got in (("maps", maps), ("traced", traced))}
+    print(f"\ndirect light against the tracer's on {len(weights)} vertices ({crease.sum()} in the slit): "
+          + "; ".join(f"{k} {v[0]:.4f} all, {v[1]:.4f} slit (mean excess {excess[k]:+.4f})" for k, v in err.items()))
+    assert crease.sum() > 20, "the scene should have a slit"
+    assert err["traced"][0] <= MAX_REL_RMS, f"traced direct light is {err['traced'][0]:.2%} RMS off the tracer's"
+    assert err["traced"][1] <= MAX_CREASE_REL_RMS, f"traced direct light is {err['traced'][1]:.2%} RMS off in the slit"
+    assert err["maps"][1] > 1.5 * MAX_CREASE_REL_RMS, f"the shadow maps should err in the slit ({err['maps'][1]:.2%})"
+    assert not errors, errors
+
+
+def test_direct_light_is_traced_only_while_the_view_rests(crease_page):
+    """At rest with the estimate shown the frame traces its visibility; an orbit's frames and a new
+    isovalue's use the shadow maps (sliding stays as fast as the baked view), and the view at rest
+    traces again."""
+    _, page, errors = crease_page
+    state = lambda: page.evaluate("window.illumgrid.state().directVisibility")
+    page.evaluate("window.illumgrid.converged()")
+    assert state() == "traced", "the view at rest should trace its direct light"
+    page.evaluate("window.illumgrid.setCamera({azimuth: 0.4}, {until: 'drawn'})")
+    assert state() == "shadow maps", "an orbit's frame should use the shadow maps"
+    page.evaluate("window.illumgrid.converged()")
+    assert state() == "traced", "the view at rest after an orbit should trace again"
+    page.evaluate(f"window.illumgrid.setIsovalue({ISO + 0.02}, {{until: 'drawn'}})")
+    assert state() == "shadow maps", "a new isovalue's frame should use the shadow maps"
+    assert not errors, errors

@@ -52,7 +52,7 @@ BVH_HITS = """async ([positions, indices, origins, dirs]) => {
 
 GPU_HITS = """async ([positions, indices, origins, dirs]) => {
   const { flattenBvh, TEXTURE_WIDTH } = await import('/web/light/bvh.js');
-  const { TRACE_GLSL } = await import('/web/light/rest.glsl.js');
+  const { TRACE_GLSL } = await import('/web/light/trace.glsl.js');
   const { compile } = await import('/web/gl/programs.js');
   const { QUAD_VS } = await import('/web/light/passes.glsl.js');
   const gl = document.createElement('canvas').getContext('webgl2');

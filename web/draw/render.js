@@ -4,7 +4,10 @@
 // each with six depth faces (shadows.js), drawn a few points per frame after each new mesh. While
 // the view rests, the frames of fresh sets (new jitter in every stratum, sub-pixel camera jitter)
 // are averaged in linear radiance (accumulation.js), so penumbrae and edges converge without
-// banding; a new surface, camera, size or setting restarts the average. Indirect light comes from
+// banding; a new surface, camera, size or setting restarts the average. Once the at-rest estimate
+// is shown and the camera stands still, the direct light's visibility is traced through the
+// mesh's BVH instead (no shadow-map bias in the folds); a switch either way restarts the average,
+// and sliding or orbiting goes back to the shadow maps. Indirect light comes from
 // the grid file (indirect.js); a surface made on the GPU from cut cells from cells.js; shader
 // source lives in the *.glsl.js modules beside their users. All positions are world xyz.
 
@@ -25,6 +28,10 @@ export { OrbitCamera } from './camera.js';
 export { CellTriangles, volumeTexture } from '../mc/cells.js';
 export { GpuMesh } from '../gl/gpu-mesh.js';
 export { rendererName } from '../gl/programs.js';
+
+/** Texture units of the BVH's nodes and corners in the shading passes (trace.glsl.js): their
+ * own, as a sampler2D on the shadow maps' unit would fail the draw even when nothing is traced. */
+const TRACE_UNIT = 13;
 
 export class WebGLUnavailableError extends Error {
   constructor(message) {
@@ -64,6 +71,9 @@ export class Renderer {
     this.maxFrames = maxFrames;
     this.frames = 0;          // light sets averaged into the accumulation target
     this.accumKey = null;     // what the average was taken of (camera, size, settings)
+    this.cameraKey = null;    // the last frame's camera and size
+    /** The direct light's visibility in the last frame shaded: 'shadow maps' or 'traced'. */
+    this.visibility = 'shadow maps';
     this.version = 0;         // bumped when the walls' colours or the indirect light change
     this.floatTargets = !!gl.getExtension('EXT_color_buffer_float');
 
@@ -260,7 +270,12 @@ export class Renderer {
    */
   step(camera, pointsPerFrame = 4, { atRest = false } = {}) {
     this.lastCamera = camera;
-    const key = JSON.stringify([camera, this.canvas.width, this.canvas.height, this.settings, this.version]);
+    const cameraKey = JSON.stringify([camera, this.canvas.width, this.canvas.height]);
+    const still = cameraKey === this.cameraKey;
+    this.cameraKey = cameraKey;
+    // Traced where the resting view shows its traced indirect light and the camera stands still.
+    this.traced = atRest && still && this.tracesDirectLight();
+    const key = JSON.stringify([cameraKey, this.settings, this.version, this.traced]);
     const moved = key !== this.accumKey;
     if (moved) { this.accumKey = key; this.frames = 0; }
     if (!this.floatTargets) {
@@ -287,6 +302,21 @@ export class Renderer {
     this.present();
     // Paths only in frames the camera did not move in: an orbit keeps them but costs no frame time.
     if (atRest && !moved && this.restWorking() && this.rest.work(this.indirect, this.restPaths)) this.version++;
+  }
+
+  /** Whether a frame now may trace its direct light's visibility: hybrid mode with the at-rest
+   * estimate shown (its BVH on the GPU). */
+  tracesDirectLight() {
+    return this.settings.mode === 'hybrid' && !!this.rest?.shown() && this.rest.traceable();
+  }
+
+  // TRACE_GLSL's samplers on their own units in every shading pass, and its BVH where `traced`.
+  #bindVisibility(u, traced) {
+    const gl = this.gl;
+    gl.uniform1i(u.uNodes, TRACE_UNIT);
+    gl.uniform1i(u.uCorners, TRACE_UNIT + 1);
+    gl.uniform1i(u.uTracedVisibility, traced ? 1 : 0);
+    if (traced) this.rest.bindTrace(u, TRACE_UNIT);
   }
 
   /** Drop the running mean: the next step shades it anew. */
@@ -356,6 +386,9 @@ export class Renderer {
     };
 
     const u = use(this.sceneProg);
+    const traced = !!this.traced && this.tracesDirectLight();
+    this.#bindVisibility(u, traced);
+    this.visibility = traced ? 'traced' : 'shadow maps';
     // At rest in hybrid mode, once a pass is in: the traced indirect light per vertex.
     const rest = s.mode === 'hybrid' ? this.rest?.shown() : null;
     gl.uniform1i(u.uRest, rest ? 1 : 0);
@@ -384,14 +417,17 @@ export class Renderer {
    * @param {Float32Array} positions  n*3 world xyz
    * @param {Float32Array} normals    n*3 unit normals (the side to light)
    * @param {{albedo: number[], transmission: number[]}} material
-   * @param {{sets?: number, onSurface?: boolean}} [options]  light sets averaged (MAX_LIGHT_POINTS
-   *   points each; default as a resting view); whether the points lie on the isosurface (shadow
-   *   lookups offset along the normal, as the view does there) or on a wall (no offset)
+   * @param {{sets?: number, onSurface?: boolean, traced?: boolean}} [options]  light sets averaged
+   *   (MAX_LIGHT_POINTS points each; default as a resting view); whether the points lie on the
+   *   isosurface (shadow lookups offset along the normal, as the view does there) or on a wall (no
+   *   offset); whether the visibility is traced through the mesh's BVH, as the view at rest does
+   *   (needs the at-rest estimate's BVH: a pass traced since the last reset)
    * @returns {Float32Array} n*3 radiance, W/(sr m^2)
    */
-  readDirectAt(positions, normals, material, { sets = this.maxFrames, onSurface = true } = {}) {
+  readDirectAt(positions, normals, material, { sets = this.maxFrames, onSurface = true, traced = false } = {}) {
     // The shown set, if already averaged into the image, must not be averaged twice.
     if (!this.floatTargets) throw new WebGLUnavailableError('float render targets (EXT_color_buffer_float) are missing');
+    if (traced && !this.rest?.traceable()) throw new Error('traced visibility needs the at-rest BVH (?paths=N, one pass traced)');
     const shownSet = this.setIndex + (this.frames > 0 && this.pointsReady >= this.lightPoints.length ? 1 : 0);
     const n = positions.length / 3;
     const sum = new Float64Array(n * 3);
@@ -403,6 +439,7 @@ export class Renderer {
       gl.uniform3fv(u.uAlbedo, material.albedo);
       gl.uniform3fv(u.uTrans, material.transmission);
       gl.uniform1f(u.uAcne, onSurface ? 1 : 0);
+      this.#bindVisibility(u, traced);
     }, (rgba) => {
       for (let i = 0; i < n; i++) for (let c = 0; c < 3; c++) sum[i * 3 + c] += rgba[i * 4 + c];
     });

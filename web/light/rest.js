@@ -203,6 +203,26 @@ export class RestEstimate {
     return { buffer: this.targets.pack, scale: 1 / this.shownPasses, objectStarts: this.targets.objectStarts };
   }
 
+  /** Whether the mesh's BVH is on the GPU (from the first pass until a reset). */
+  traceable() { return !!this.bvh; }
+
+  /**
+   * Bind TRACE_GLSL's BVH (trace.glsl.js) for another program: its textures on texture units
+   * `unit` and `unit + 1`, its counts, and uTraceEps, the shadow rays' offset (world units).
+   */
+  bindTrace(u, unit) {
+    const gl = this.gl;
+    this.bvh.textures.slice(0, 2).forEach((t, i) => {
+      gl.activeTexture(gl.TEXTURE0 + unit + i);
+      gl.bindTexture(gl.TEXTURE_2D, t);
+    });
+    gl.uniform1i(u.uNodes, unit);
+    gl.uniform1i(u.uCorners, unit + 1);
+    gl.uniform1i(u.uTriangles, this.bvh.flat.triangleCount);
+    gl.uniform1i(u.uNodeCount, this.bvh.flat.nodeCount);
+    gl.uniform1f(u.uTraceEps, this.eps);
+  }
+
   // Build the mesh's BVH in a worker (here where none starts); work() goes on once it is in.
   #build() {
     if (this.mesh.readList) {

@@ -1,6 +1,8 @@
-// GLSL shared by the passes that shade: the area light with its shadow maps (SHADE_GLSL), the
-// hybrid view's indirect light (INDIRECT_GLSL) and the tone curve (TONE_GLSL). Radiance in
-// W/(sr m^2), positions world xyz.
+// GLSL shared by the passes that shade: the area light with its shadow maps or, at rest, with
+// visibility traced through the mesh's BVH (SHADE_GLSL), the hybrid view's indirect light
+// (INDIRECT_GLSL) and the tone curve (TONE_GLSL). Radiance in W/(sr m^2), positions world xyz.
+
+import { TRACE_GLSL } from './trace.glsl.js';
 
 /** Light points per light set: the shadow maps hold six depth faces for each. */
 export const MAX_LIGHT_POINTS = 16;
@@ -24,6 +26,9 @@ uniform vec3 uLe;
 uniform float uLightArea;
 uniform float uShadowFar;
 uniform float uShadowTexel;   // 2 / map size: a face texel's width at unit distance
+uniform bool uTracedVisibility;  // at rest: shadow rays through the mesh's BVH, not the maps
+uniform float uTraceEps;         // the shadow rays' origin offset along the normal, world units
+${TRACE_GLSL}
 
 // Visibility of light point l from world point p (1 lit, 0 shadowed), filtered 2x2 by the sampler;
 // biasTexels moves the compared depth toward the light (in texels at p's distance).
@@ -41,10 +46,19 @@ float visibility(int l, vec3 p, float biasTexels) {
   return texture(uShadow, vec4(0.5 * u / major + 0.5, 0.5 * v / major + 0.5, float(l * 6 + face), ref));
 }
 
+// Visibility of light point l from p by a shadow ray against the mesh (any hit), from p moved
+// uTraceEps along n on the side facing the point; the box's walls never occlude the ceiling's
+// light for points inside it.
+float tracedVisibility(int l, vec3 p, vec3 n) {
+  vec3 q = uLightPts[l];
+  vec3 o = p + (dot(n, q - p) >= 0.0 ? uTraceEps : -uTraceEps) * n;
+  return meshHit(o, q - o, ${(1 - 1e-5).toFixed(6)}, true).tri >= 0 ? 0.0 : 1.0;
+}
+
 // Lo from the area light at p: albedo/pi * E_front + transmission/pi * E_back, with a Phong
 // lobe (normalised, exponent shin, weight ks) seen from direction wo. n is the unit normal.
 // acne: 1 where p's own surface is in the shadow maps (the isosurface), 0 for receivers that cast
-// no shadow (walls). Against acne the compared depth moves toward the light by a slope-scaled bias
+// no shadow (walls); with uTracedVisibility the shadow rays need no such guard. Against acne the compared depth moves toward the light by a slope-scaled bias
 // (it ignores only occluders within a few texels of p) and p by a small normal offset (which moves
 // the whole shadow, so it is kept small: larger ones lit the contact shadows of nearby surfaces).
 vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float shin, float acne, out vec3 spec) {
@@ -61,7 +75,8 @@ vec3 areaLight(vec3 p, vec3 n, vec3 wo, vec3 albedo, vec3 trans, float ks, float
     float acn = abs(cn);
     float slope = min(sqrt(max(1.0 - acn * acn, 0.0)) / max(acn, 1e-3), ACNE_MAX_SLOPE);
     float off = acne * ACNE_NORMAL_TEXELS * texel;
-    float V = visibility(l, p + n * (cn >= 0.0 ? off : -off), acne * (ACNE_BIAS_TEXELS + ACNE_SLOPE_TEXELS * slope));
+    float V = uTracedVisibility ? tracedVisibility(l, p, n)
+      : visibility(l, p + n * (cn >= 0.0 ? off : -off), acne * (ACNE_BIAS_TEXELS + ACNE_SLOPE_TEXELS * slope));
     float g = cl / d2 * V;
     if (cn >= 0.0) {
       Ef += g * cn;

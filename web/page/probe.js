@@ -54,12 +54,14 @@ export function installProbe(viewer) {
       if (exposureEv !== undefined) renderer.settings.exposure = viewer.base * 2 ** exposureEv;
       return settled();
     },
-    /** Camera angles in radians about the box centre; distance in world units. */
-    setCamera({ azimuth, elevation, distance } = {}) {
+    /** Camera angles in radians about the box centre; distance in world units. Resolves once the
+     * view is drawn with one whole light set, or with `until: 'drawn'` after the first frame that
+     * shows it (as while orbiting). */
+    setCamera({ azimuth, elevation, distance } = {}, { until = 'settled' } = {}) {
       if (azimuth !== undefined) camera.azimuth = azimuth;
       if (elevation !== undefined) camera.elevation = elevation;
       if (distance !== undefined) camera.distance = distance;
-      return settled();
+      return until === 'drawn' ? nextFrame() : settled();
     },
     resetView() { camera.reset(); return settled(); },
     /** Canvas CSS-pixel coordinates [x, y] of world points (array of [x, y, z]). */
@@ -109,7 +111,7 @@ export function installProbe(viewer) {
         canvas: [canvas.width, canvas.height], ...x.timing,
         light: scene.light, material: scene.material, bounds: renderer.bounds(), frameMs: viewer.frameMs,
         levels: renderer.levelState(), vertices: x.vertices, gpu: renderer.gpuName, softwareGpu: renderer.softwareGpu,
-        rest: renderer.rest?.state() ?? null,
+        rest: renderer.rest?.state() ?? null, directVisibility: renderer.visibility,
         meshLevel: x.meshLevel, coarseFactor: x.coarse?.factor ?? 1, gridVersion: viewer.gridVersion,
         volume: {
           dims: data.volume.dims, encoding: data.volume.encoding, exact: data.volume.exact,
