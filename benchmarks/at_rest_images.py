@@ -5,13 +5,16 @@ back as `illumgrid demo-volume` writes it, baked with the default settings (cach
 the page in headless Chromium (SwiftShader) at the page's default isovalue (midway between the
 middle two baked levels) and default camera, specular off, as `illumgrid snapshot` draws it: the
 baked hybrid view, then at rest (the page's ``?paths=N``) read at N = 1, 2, 4, ... and the asked
---paths while the at-rest passes fit in --minutes. `worker.ruler.image.render_image` path-traces the same
+--paths while the at-rest passes fit in --minutes; at rest the page traces its direct light's
+visibility through the mesh's BVH, and with --compare-maps each N is read again with the shadow
+maps instead (the same at-rest estimate: the difference is the direct light's alone). `worker.ruler.image.render_image` path-traces the same
 camera through the same sub-pixel points (`illumgrid render-image`; cached). Each frame's image
 error: noise-corrected relative RMS of luminance (`worker.ruler.image.luminance_error`, light quad
 left out; and with the pixels within one pixel of it left out too) and mean FLIP on the page's
 tone curve and exposure.
 
     .venv/bin/python benchmarks/at_rest_images.py [--size 64] [--paths 64,1024] [--minutes 12] [--reuse]
+        [--shown-from N] [--compare-maps]
 
 prints a table, writes docs/at_rest_images.csv and docs/at_rest_folded.png (side by side: baked,
 the two largest N reached at rest, path traced).
@@ -76,18 +79,22 @@ def reference(volume, gf, isovalue: float, size: tuple[int, int], frames: int, s
     return image
 
 
-def page_frames(folder: Path, isovalue: float, size, frames: int, paths: list[int], minutes: float, log):
-    """[(label, passes, image, info)]: the baked hybrid frame, then at rest at each N reached."""
+def page_frames(folder: Path, isovalue: float, size, frames: int, paths: list[int], minutes: float, log,
+                shown_from: int | None = None, compare_maps: bool = False):
+    """[(label, passes, image, info)]: the baked hybrid frame, then at rest at each N reached
+    (shown from `shown_from` passes, the page's ?restShownFrom; its default where None), and
+    with `compare_maps` each again with the direct light from the shadow maps (info["direct"])."""
     out = []
     with serve_folder(folder) as url:
         with movie_page(url + page_query("hybrid", None, frames), size) as page:
             show(page, isovalue, "hybrid")
             image, info = resting_frame(page, "hybrid")
-            out.append(("baked (hybrid)", 0, image, info))
+            out.append(("baked (hybrid)", 0, image, {**info, "direct": "maps"}))
             log(f"page, baked hybrid: {info['seconds']:.0f} s, {info['triangles']} triangles")
         top = max(paths)
         targets = sorted({2 ** k for k in range(top.bit_length()) if 2 ** k < top} | set(paths))
-        with movie_page(url + page_query("rest", top, frames), size) as page:
+        query = page_query("rest", top, frames) + (f"&restShownFrom={shown_from}" if shown_from else "")
+        with movie_page(url + query, size) as page:
             show(page, isovalue, "rest")
             t0 = time.perf_counter()
             for n in targets:
@@ -99,21 +106,36 @@ def page_frames(folder: Path, isovalue: float, size, frames: int, paths: list[in
                     log(f"  at rest: {n} passes would not fit in {minutes:g} min ({per_pass:.0f} s per pass)")
                     break
                 image, info = resting_frame(page, "rest", n)
-                out.append((f"at rest, {info['paths']} paths", info["paths"], image, info))
+                out.append((f"at rest, {info['paths']} paths", info["paths"], image, {**info, "direct": "traced"}))
                 log(f"  at rest after {info['paths']} passes: {time.perf_counter() - t0:.0f} s "
-                    f"(last pass {info['pass_ms'] / 1000:.1f} s)")
+                    f"(last pass {info['pass_ms'] / 1000:.1f} s, the frame {info['seconds']:.0f} s)")
+                if compare_maps:
+                    page.evaluate("window.illumgrid.setOptions({ traceDirect: false })")
+                    image, info = resting_frame(page, "rest", n)
+                    page.evaluate("window.illumgrid.setOptions({ traceDirect: true })")
+                    out.append((f"at rest, {info['paths']} paths, shadow maps", info["paths"], image,
+                                {**info, "direct": "maps"}))
     return out
+
+
+def frame_name(size: int, image: str, n: int, direct: str) -> str:
+    """The kept page frame's file name: baked, or at rest after n passes (traced direct light, or
+    ``maps`` appended for the shadow maps' one)."""
+    return f"page_{size}_{image}_{'baked' if n == 0 else f'rest{n}' + ('maps' if direct == 'maps' else '')}.exr"
 
 
 def cached_frames(cache: Path, size: int, image: str):
     """[(label, passes, image, info)] as `page_frames` gives them, read back from an earlier run's
-    page_*.exr in `cache` (to measure them against a new reference)."""
+    page_*.exr in `cache` (to measure them against a new reference); frames kept before the
+    direct light was traced at rest say nothing of it: theirs came from the shadow maps."""
     out = []
-    for path in sorted(cache.glob(f"page_{size}_{image}_*.exr"),
-                       key=lambda p: -1 if p.stem.endswith("baked") else int(p.stem.rsplit("rest", 1)[1])):
+    for path in cache.glob(f"page_{size}_{image}_*.exr"):
         frame, info = read_image(path)
         n = int(info.get("paths", 0)) if info.get("mode") == "rest" else 0
-        out.append(("baked (hybrid)" if n == 0 else f"at rest, {n} paths", n, frame, info))
+        direct = info.get("direct", "maps")
+        label = "baked (hybrid)" if n == 0 else f"at rest, {n} paths" + (", shadow maps" if direct == "maps" else "")
+        out.append((label, n, frame, {**info, "direct": direct}))
+    out.sort(key=lambda shot: (shot[1], shot[3]["direct"] == "traced"))
     if not out:
         raise SystemExit(f"no page frames page_{size}_{image}_*.exr in {cache}: run without --reuse first")
     return out
@@ -149,6 +171,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=16, help="light sets the page averages = sub-pixel points traced")
     ap.add_argument("--samples", type=int, default=64, help="reference paths per sub-pixel point (default 64: "
                     "1024 per pixel; fewer leave the measure to the reference's fireflies)")
+    ap.add_argument("--shown-from", type=int, default=None, help="at-rest passes before the page shows them "
+                    "(its ?restShownFrom; default the page's 64): fewer to measure at fewer passes")
+    ap.add_argument("--compare-maps", action="store_true", help="read each at-rest frame again with the direct "
+                    "light from the shadow maps (the page's settings.traceDirect off)")
     ap.add_argument("--cache", default=str(ROOT / "build" / "at_rest_images"))
     ap.add_argument("--reuse", action="store_true", help="measure the page frames an earlier run kept in --cache "
                     "instead of drawing them (the reference is traced if it is not cached)")
@@ -169,9 +195,10 @@ def main() -> None:
         volume_gz, headers = encoded_volume(volume, folder)
         publish(folder, grid_path, volume_gz, headers, web_dir())
         shots = cached_frames(cache, args.size, args.image) if args.reuse else \
-            page_frames(folder, isovalue, size, args.frames, [int(n) for n in args.paths.split(",")], args.minutes, log)
+            page_frames(folder, isovalue, size, args.frames, [int(n) for n in args.paths.split(",")], args.minutes, log,
+                        shown_from=args.shown_from, compare_maps=args.compare_maps)
     for label, n, image, info in shots:  # kept, to measure again against another reference
-        write_image(cache / f"page_{args.size}_{args.image}_{'baked' if n == 0 else f'rest{n}'}.exr", image, info)
+        write_image(cache / frame_name(args.size, args.image, n, info["direct"]), image, info)
     exposure = page_exposure(gf.walls.total)
     ref_display = display(ref.radiance, exposure, ref.coverage)
     # the pixels within one of the light: the rasteriser places the light's outline to 1/16 pixel
@@ -180,7 +207,7 @@ def main() -> None:
     rows = []
     for label, n, image, info in shots:
         rows.append(dict(demo="folded", size=args.size, isovalue=isovalue, view="baked" if n == 0 else "rest",
-                         paths=n, rel_rms=luminance_error(image.radiance, ref),
+                         paths=n, direct=info["direct"], rel_rms=luminance_error(image.radiance, ref),
                          rel_rms_ring_out=luminance_error(image.radiance, ref, light=light_ring),
                          flip=flip_error(ref_display, display(image.radiance, exposure, image.coverage))[0],
                          triangles=info["triangles"], pass_s=round(info.get("pass_ms", 0) / 1000, 1),
@@ -191,9 +218,9 @@ def main() -> None:
         w.writerows(rows)
     picture(Path(args.picture), shots, ref, exposure, rows,
             f"folded {args.size}^3, isovalue {isovalue:.4g}, {args.image}, SwiftShader")
-    log(f"\n{'view':<7} {'paths':>6} {'rel RMS Y':>9} {'ring out':>9} {'FLIP':>6} {'pass s':>7}")
+    log(f"\n{'view':<7} {'paths':>6} {'direct':>7} {'rel RMS Y':>9} {'ring out':>9} {'FLIP':>6} {'pass s':>7}")
     for r in rows:
-        log(f"{r['view']:<7} {r['paths']:>6} {r['rel_rms']:>9.2%} {r['rel_rms_ring_out']:>9.2%} {r['flip']:>6.3f} "
+        log(f"{r['view']:<7} {r['paths']:>6} {r['direct']:>7} {r['rel_rms']:>9.2%} {r['rel_rms_ring_out']:>9.2%} {r['flip']:>6.3f} "
             f"{r['pass_s']:>7}")
 
 

@@ -49,15 +49,16 @@ export class WebGLUnavailableError extends Error {
  * @param {(k: number) => number[][]} lightSet  the k-th set of world xyz points on the light (at
  *   most MAX_LIGHT_POINTS, stratified; a fresh jitter for every k)
  * @param {{shadowSize?: number, maxFrames?: number, bounces?: number, restPaths?: number|null,
- *   restShownFrom?: number}} [options]
+ *   restShownFrom?: number, traceDirect?: boolean}} [options]
  *   shadow face size in texels; how many light sets a resting view averages before it stops
  *   refining; the at-rest paths' bounces, how many paths per vertex they stop after (null: as
- *   rest.js restPathsFor decides for this renderer) and the passes before they are shown
+ *   rest.js restPathsFor decides for this renderer) and the passes before they are shown;
+ *   whether the view at rest traces its direct light's visibility (settings.traceDirect)
  * @throws {WebGLUnavailableError} when WebGL2 is missing
  */
 export class Renderer {
   constructor(canvas, data, scene, lightSet, { shadowSize = 256, maxFrames = 32, bounces = DEFAULT_BOUNCES, restPaths = null,
-    restShownFrom = MIN_SHOWN_PASSES } = {}) {
+    restShownFrom = MIN_SHOWN_PASSES, traceDirect = true } = {}) {
     const gl = canvas.getContext('webgl2', { antialias: true, preserveDrawingBuffer: false });
     if (!gl) throw new WebGLUnavailableError('This browser has no WebGL2, which the viewer needs.');
     this.canvas = canvas;
@@ -102,7 +103,7 @@ export class Renderer {
 
     const { lo, hi } = this.bounds();
     this.shadows = new ShadowMaps(gl, shadowSize, 2 * length(sub(hi, lo)));
-    this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1 };
+    this.settings = { mode: 'hybrid', specular: true, walls: true, exposure: 1, traceDirect };
     /** The view at rest traces its own indirect light (hybrid mode, float targets only): on a
      * GPU by default, on a renderer that rasterises on the CPU where ?paths=N asks. */
     this.restPaths = restPathsFor(restPaths, this.softwareGpu);
@@ -305,9 +306,9 @@ export class Renderer {
   }
 
   /** Whether a frame now may trace its direct light's visibility: hybrid mode with the at-rest
-   * estimate shown (its BVH on the GPU). */
+   * estimate shown (its BVH on the GPU), unless settings.traceDirect is off. */
   tracesDirectLight() {
-    return this.settings.mode === 'hybrid' && !!this.rest?.shown() && this.rest.traceable();
+    return this.settings.mode === 'hybrid' && this.settings.traceDirect && !!this.rest?.shown() && this.rest.traceable();
   }
 
   // TRACE_GLSL's samplers on their own units in every shading pass, and its BVH where `traced`.

@@ -53,11 +53,12 @@ export function start(canvas, data, embed = null, running = null, view = null) {
     // ?frames=N: light sets a resting view averages (default 32, i.e. 512 light points).
     const frames = Number(new URLSearchParams(window.location.search).get('frames')) || 32;
     // ?bounces=K, ?paths=N, ?restShownFrom=N: the at-rest paths' bounces before the baked light,
-    // paths per vertex (0: none; default rest.js restPathsFor) and the passes before they show.
+    // paths per vertex (0: none; default rest.js restPathsFor) and the passes before they show;
+    // ?traceDirect=0: the resting view's direct light keeps the shadow maps (to compare them).
     const query = new URLSearchParams(window.location.search);
     renderer = new Renderer(canvas, data, scene, lightSet, { maxFrames: Math.max(1, Math.min(frames, 1024)),
       bounces: Number(query.get('bounces')) || undefined, restPaths: query.has('paths') ? Number(query.get('paths')) : null,
-      restShownFrom: Number(query.get('restShownFrom')) || undefined });
+      restShownFrom: Number(query.get('restShownFrom')) || undefined, traceDirect: query.get('traceDirect') !== '0' });
   } catch (e) {
     if (e instanceof WebGLUnavailableError) showFailure('WebGL2 is not available.', e.message);
     else showFailure('The viewer could not start.', String(e.message ?? e));

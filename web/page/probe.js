@@ -47,8 +47,9 @@ export function installProbe(viewer) {
       renderer.setWallIsovalue(viewer.iso, viewer.isovalues);
       return settled();
     },
-    setOptions({ specular, walls, exposureEv } = {}) {
+    setOptions({ specular, walls, exposureEv, traceDirect } = {}) {
       viewer.controls.setOptions({ specular, walls, exposureEv });
+      if (traceDirect !== undefined) renderer.settings.traceDirect = traceDirect;
       if (specular !== undefined) renderer.settings.specular = specular;
       if (walls !== undefined) renderer.settings.walls = walls;
       if (exposureEv !== undefined) renderer.settings.exposure = viewer.base * 2 ** exposureEv;
