@@ -48,7 +48,7 @@ from illumgrid.service.config import DB_BUSY_TIMEOUT_S, LEASE_SECONDS
 from illumgrid.service.models import ACTIVE_STATES, JobState
 from illumgrid.service.records import (ASSEMBLE, SCHEMA, JobFiles, JobRecord, UnknownJobError, file_digest,
                                        preview_of, preview_task)
-from illumgrid.worker.files import write_atomic
+from illumgrid.worker.files import free_bytes, write_atomic
 from illumgrid.worker.rounds import preview_round, preview_rounds
 
 JOB_ID_BYTES = 12  # token_urlsafe(12) -> 16 characters, 96 random bits
@@ -137,7 +137,7 @@ class Store(TaskQueue):
     @contextmanager
     def _write(self):
         """One write transaction, taking the write lock at its start."""
-        if self.reserve_bytes and shutil.disk_usage(self.data_dir).free < _LOW_FREE_BYTES:
+        if self.reserve_bytes and free_bytes(self.data_dir) < _LOW_FREE_BYTES:
             self._release_reserve()
         with self._connect() as db:
             db.execute("BEGIN IMMEDIATE")
@@ -176,7 +176,7 @@ class Store(TaskQueue):
         path = self.data_dir / RESERVE_NAME
         if not self.reserve_bytes or path.exists():
             return path.exists()
-        if shutil.disk_usage(self.data_dir).free < 4 * self.reserve_bytes:
+        if free_bytes(self.data_dir) < 4 * self.reserve_bytes:
             return False
         try:
             write_atomic(path, bytes(self.reserve_bytes))  # zeros written, not a sparse file

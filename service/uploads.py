@@ -23,6 +23,7 @@ from illumgrid.service.config import ServiceConfig
 from illumgrid.service.errors import ApiError, validation_message
 from illumgrid.service.models import UploadFields
 from illumgrid.worker.bake import BakeSettings
+from illumgrid.worker.files import check_room
 from illumgrid.worker.formats import (RawLayout, UnknownFormatError, VolumeError, VolumeTooLargeError,
                                       raw_layout_from_name, read_volume)
 from illumgrid.worker.rounds import Budget, BudgetError, parse_tolerance
@@ -108,6 +109,7 @@ async def receive_upload(request: Request, dest: Path, max_bytes: int, *,
                 problems.append((413, f"the volume file is over the limit of {max_bytes} bytes"))
                 return
             out.write(data[start:end])
+            check_room(dest)
         else:
             part["field"] += data[start:end]
             if len(part["field"]) > _MAX_FIELD_BYTES:

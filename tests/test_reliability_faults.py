@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import io
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.kit.support import database_locked, done, exr_pixels, submit, wait_failed, wait_until
-from tests.kit.support import runs_with_a_small_disk, small_disk
+from tests.kit.support import fill, small_disk
 from tests.kit.support import TINY_SETTINGS, npy_bytes, sphere_values
 
 
@@ -26,20 +25,8 @@ def expect(r, status: int, *words: str) -> dict:
 
 # ----------------------------------------------------------------------------- a full disk
 
-def fill(disk: Path, leave_bytes: int) -> Path:
-    """A file taking all the free space of `disk` but `leave_bytes`."""
-    filler = disk / "filler"
-    size = shutil.disk_usage(disk).free - leave_bytes
-    with open(filler, "wb") as f:
-        for _ in range(size >> 16):
-            f.write(bytes(1 << 16))
-    return filler
-
-
-def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(tmp_path, request, server_factory):
-    if not runs_with_a_small_disk(request, tmp_path):
-        return  # it ran, and passed, in a mount namespace of its own
-    with small_disk(tmp_path / "disk", "8m") as disk:
+def test_full_disk_fails_the_bake_with_a_message_and_the_server_keeps_answering(tmp_path, server_factory):
+    with small_disk(tmp_path / "disk", 8 << 20) as disk:
         full_disk_case(disk, server_factory)
 
 

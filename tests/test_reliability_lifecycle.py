@@ -3,14 +3,13 @@ abandoned uploads are swept; disk use in /stats is a cached figure, not a walk p
 from __future__ import annotations
 
 import os
-import shutil
 import time
 
 from illumgrid.service.models import JobState
 from illumgrid.service.store import RESERVE_NAME, Store
 from tests.kit.support import TINY_SETTINGS, sphere_values
 from tests.kit.support import done, submit, wait_until
-from tests.kit.support import add_job, finish, runs_with_a_small_disk, small_disk
+from tests.kit.support import add_job, fill, finish, small_disk
 
 
 def finish_job(store: Store, job_id: str) -> None:
@@ -71,21 +70,12 @@ def test_disk_use_is_measured_at_most_once_per_max_age(tmp_path):
     assert fresh >= first + (1 << 20) and age < 1
 
 
-def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path, request):
-    if not runs_with_a_small_disk(request, tmp_path):
-        return  # it ran, and passed, in a mount namespace of its own
-    with small_disk(tmp_path / "disk", "4m") as disk:
+def test_reserve_file_is_given_up_when_the_disk_is_nearly_full_and_put_back(tmp_path):
+    with small_disk(tmp_path / "disk", 4 << 20) as disk:
         store = Store(disk, reserve_bytes=512 << 10)
         reserve = disk / RESERVE_NAME
         assert reserve.stat().st_size == 512 << 10
-        filler = disk / "filler"
-        with open(filler, "wb") as f:  # until the disk is all but full
-            try:
-                while shutil.disk_usage(disk).free > 32 << 10:
-                    f.write(bytes(16 << 10))
-                    f.flush()
-            except OSError:
-                pass
+        filler = fill(disk, leave_bytes=24 << 10)  # the disk all but full
         job_id = add_job(store)
         assert not reserve.exists(), "a write on a nearly full disk must give up the reserve first"
         assert store.task_states(job_id), "the job was recorded with the reserve's room"

@@ -1,8 +1,6 @@
 """The pages and figures of the service: the start page, the viewer, its favicon, `/healthz` and `/stats`."""
 from __future__ import annotations
 
-import shutil
-
 from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import FileResponse
 
@@ -12,6 +10,7 @@ from illumgrid.service.errors import ApiError
 from illumgrid.service.models import ErrorBody, Health, Stats
 from illumgrid.service.records import JobRecord
 from illumgrid.service.store import Store
+from illumgrid.worker.files import free_bytes
 
 viewer = APIRouter(tags=["viewer"])
 
@@ -58,5 +57,5 @@ def stats(store: Store = Depends(get_store), config: ServiceConfig = Depends(get
     return Stats(**store.queue_figures(), workers_configured=runner.workers_configured,
                  workers_alive=runner.workers_alive(), worker_restarts=runner.restarts,
                  disk_bytes=used, disk_bytes_age_seconds=age,
-                 disk_free_bytes=shutil.disk_usage(store.data_dir).free,
+                 disk_free_bytes=free_bytes(store.data_dir),
                  expire_after_seconds=config.expire_after_s)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from illumgrid.service.store import Store, new_job_id
 from illumgrid.worker.grid import GridSpec, IlluminationGrid
+from illumgrid.worker.files import DISK_LIMIT_ENV, free_bytes
 from illumgrid.worker.gridfile import WallSamples
 import subprocess
 import sys
@@ -338,55 +339,35 @@ def serve_bake(folder: Path, volume, settings, job_id: str = "baked"):
     return service, plan, path
 
 
-# A test of a full disk runs on a small tmpfs. Mounting one needs root, or a user namespace of its
-# own: where this process cannot mount, the test runs again in `unshare --user --map-root-user
-# --mount` (root there, its mounts its own), and passes when it passes there.
-IN_MOUNT_NAMESPACE = "ILLUMGRID_TEST_MOUNT_NAMESPACE"
-
-
 @contextmanager
-def small_disk(path: Path, size: str):
-    """A tmpfs of `size` (e.g. "4m") mounted at `path` (created) while the block runs.
-
-    Raises
-    ------
-    PermissionError
-        This process may not mount (see `runs_with_a_small_disk`).
-    """
+def small_disk(path: Path, size_bytes: int):
+    """`path` (created) as a disk of `size_bytes` while the block runs: a disk limit
+    (`worker.files.DISK_LIMIT_ENV`) in this process and in every server and worker started in the
+    block, so its writes fail with ENOSPC once the files under `path` pass `size_bytes`. Needs no
+    mount, so a full disk is tested wherever the suite runs."""
     path.mkdir(parents=True, exist_ok=True)
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        raise PermissionError(f"cannot mount a tmpfs at {path}: {done.stderr.strip() or done.returncode}")
+    before = os.environ.get(DISK_LIMIT_ENV)
+    os.environ[DISK_LIMIT_ENV] = f"{os.path.abspath(path)}:{int(size_bytes)}"
     try:
         yield path
     finally:
-        subprocess.run(["umount", "-l", str(path)], capture_output=True)
+        if before is None:
+            os.environ.pop(DISK_LIMIT_ENV, None)
+        else:
+            os.environ[DISK_LIMIT_ENV] = before
 
 
-def runs_with_a_small_disk(request, tmp_path: Path) -> bool:
-    """Whether the calling test may mount its small disk in this process. If not, it is run again
-    in a user and mount namespace of its own, asserted to pass there, and False is returned: the
-    caller returns at once."""
-    probe = tmp_path / "mount-probe"
-    try:
-        with small_disk(probe, "64k"):
-            return True
-    except PermissionError as e:
-        if os.environ.get(IN_MOUNT_NAMESPACE):
-            raise AssertionError(f"no tmpfs even in a mount namespace of our own: {e}") from None
-    import shutil
-
-    if shutil.which("unshare") is None:
-        raise AssertionError("cannot mount a tmpfs here and util-linux's unshare is missing")
-    run = subprocess.run(["unshare", "--user", "--map-root-user", "--mount", sys.executable, "-m", "pytest", "-q",
-                          "-p", "no:cacheprovider", "--basetemp", str(tmp_path / "in-namespace"),
-                          request.node.nodeid], cwd=Path(__file__).resolve().parents[2],
-                         env={**os.environ, IN_MOUNT_NAMESPACE: "1"}, capture_output=True, text=True, timeout=600)
-    assert run.returncode == 0, \
-        f"in a mount namespace of its own the test failed:\n{run.stdout[-3000:]}{run.stderr[-2000:]}"
-    assert " passed" in run.stdout, f"in a mount namespace of its own the test did not run:\n{run.stdout[-2000:]}"
-    return False
+def fill(disk: Path, leave_bytes: int) -> Path:
+    """A file on a `small_disk` taking all its free space but `leave_bytes` (never more than the
+    disk's size, so a limit not in force cannot fill the real disk)."""
+    filler = disk / "filler"
+    size = free_bytes(disk) - leave_bytes
+    assert 0 < size <= int(os.environ[DISK_LIMIT_ENV].rpartition(":")[2]), f"{size} bytes to fill on {disk}"
+    with open(filler, "wb") as f:
+        for _ in range(size >> 16):
+            f.write(bytes(1 << 16))
+        f.write(bytes(size & 0xFFFF))
+    return filler
 
 
 def cli(*args, timeout: float = 600) -> subprocess.CompletedProcess:
