@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,9 +18,9 @@ from tests.kit.servers import free_port
 from tests.kit.support import assert_completes_keeping, done, finished_levels, exr_pixels, level_events, submit, wait_until
 from tests.kit.support import wait_for
 
-DASK_CLI = Path(sys.executable).parent / "dask"
-needs_dask_cli = pytest.mark.skipif(not DASK_CLI.exists(),
-                                    reason=f"the dask command line ({DASK_CLI}) is not installed")
+# The dask command line of this interpreter, not the script beside it: a script's first line may
+# name another environment's Python (a copied virtual environment), whose illumgrid differs.
+DASK_CLI = [sys.executable, "-m", "dask"]
 
 # ~0.05-1.5 s per level set on this machine: a job is still running when we act on it.
 SLOW = dict(TINY_SETTINGS, isovalues={"method": "uniform", "count": 6, "range": [3.0, 10.0]},
@@ -53,7 +52,7 @@ def scheduler(tmp_path_factory):
     # (not Dask's retry) is what a killed worker exercises.
     env = dict(_env(), DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES="0")
     with open(log, "wb") as out:
-        proc = subprocess.Popen([str(DASK_CLI), "scheduler", "--host", "127.0.0.1", "--port",
+        proc = subprocess.Popen([*DASK_CLI, "scheduler", "--host", "127.0.0.1", "--port",
                                  str(port), "--no-dashboard"], stdout=out, stderr=subprocess.STDOUT,
                                 env=env, start_new_session=True)
     address = f"tcp://127.0.0.1:{port}"
@@ -75,7 +74,7 @@ def dask_workers(scheduler, tmp_path):
 
     def start() -> subprocess.Popen:
         log = open(tmp_path / f"worker-{len(started)}.log", "wb")
-        proc = subprocess.Popen([str(DASK_CLI), "worker", address, "--nworkers", "1", "--nthreads",
+        proc = subprocess.Popen([*DASK_CLI, "worker", address, "--nworkers", "1", "--nthreads",
                                  "1", "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT,
                                 env=_env(), cwd=str(tmp_path), start_new_session=True)
         log.close()
@@ -100,7 +99,6 @@ def illumgrid_tasks_on(client) -> list[str]:
 
 # ----------------------------------------------------------------------------- on a real cluster
 
-@needs_dask_cli
 def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, server_factory, tmp_path):
     address, client = scheduler
     dask_workers()
@@ -128,7 +126,6 @@ def test_dask_bake_equals_the_local_runners_grid(scheduler, dask_workers, server
                                       err_msg=f"{channel} differs between Dask and local workers")
 
 
-@needs_dask_cli
 def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
         scheduler, dask_workers, server_factory):
     address, client = scheduler
@@ -152,7 +149,6 @@ def test_a_dask_worker_killed_mid_job_is_replaced_and_the_job_completes(
         assert c.get("/stats").json()["worker_restarts"] >= 1, "the lost Dask worker is counted"
 
 
-@needs_dask_cli
 def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones(
         scheduler, dask_workers, server_factory, tmp_path):
     address, _ = scheduler
@@ -170,7 +166,6 @@ def test_a_killed_server_resubmits_unfinished_level_sets_and_keeps_finished_ones
     assert_completes_keeping(server_factory(data, scheduler=address), data, job_id, kept, levels=6)
 
 
-@needs_dask_cli
 def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers, server_factory):
     address, client = scheduler
     dask_workers()
@@ -196,7 +191,6 @@ def test_cancel_cancels_the_jobs_futures_on_the_cluster(scheduler, dask_workers,
         assert c.get(f"/jobs/{job_id}").json()["state"] == "cancelled"
 
 
-@needs_dask_cli
 def test_an_embedded_local_cluster_bakes_a_job(server_factory):
     server = server_factory(scheduler="local", workers=2)
     with server.client() as c:
@@ -293,7 +287,6 @@ def test_a_volume_read_in_slabs_gives_the_block_mean_hash_and_plan_of_the_volume
                                       err_msg="look-ups read plane by plane from the file")
 
 
-@needs_dask_cli
 def test_a_volume_file_baked_on_dask_gives_the_grid_of_the_bake_in_memory(scheduler, dask_workers, tmp_path):
     from illumgrid.service.dask_runner import bake_file
     from illumgrid.worker.bake import BakeSettings, bake
