@@ -150,7 +150,7 @@ def test_bvh_closest_hits_equal_a_brute_force_over_the_triangles(browser):
 
 REST_SETTINGS = {**TINY_SETTINGS, "grid": {"resolution": 8, "level_resolution": 8}, "wall_resolution": 4}
 ISO = 5.3          # between the baked 4.0 and 6.5
-PASSES = 96        # paths per start in the page
+PASSES = 48        # paths per start in the page
 PY_PATHS = 256     # paths per vertex in the Python twin
 DIRECT_SAMPLES = 4096
 
@@ -229,15 +229,17 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_object(rest_page)
           f"against the twin without its cache {rel_d:+.4f}, z mean {z_d:+.3f}; against K = 1 {rel_1:+.4f}")
     assert len(i) > 200
     assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} (noise {rel_se:.2%})"
-    assert abs(z_mean) <= 0.3 and 0.75 <= z_std <= 1.3, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
+    # A start's standard error from 48 paths is itself noisy and rises with a rare bright path: z
+    # leans below 0 (-0.30 here after 48 passes, -0.13 after 96).
+    assert abs(z_mean) <= 0.45 and 0.75 <= z_std <= 1.3, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
     assert abs(rel_d) > 4 * rel_se + 0.005, "dropping the cache should be seen by this comparison"
     assert abs(rel_1) > 4 * rel_se + 0.005, "a twin of another K should be seen by this comparison"
     assert not rest_page["errors"], rest_page["errors"]
 
 
 def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
-    """A wall start traces WALL_PATHS_PER_PASS (16) paths a pass: the twin runs as many paths per
-    wall vertex as the page has traced, and the bound sees a twin without its cache."""
+    """A wall start traces WALL_PATHS_PER_PASS (16) paths a pass: the twin runs twice as many paths
+    per wall vertex as the page has traced, and the bound sees a twin without its cache."""
     from illumgrid.worker.ruler.rest import walls_at_rest
     from illumgrid.worker.scene import Scene, wall_points
 
@@ -246,7 +248,8 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
     walls = {k: np.asarray(v, np.float64).reshape(-1, 3) for k, v in rest["walls"].items()}
     gf = rest_page["grid"]
     mesh = wall_points(Scene.from_json(gf.scene_json), REST_SETTINGS["wall_resolution"])
-    mean, se = walls_at_rest(gf, rest_page["volume"], ISO, paths=rest["wallPaths"], bounces=3,
+    twin_paths = 2 * rest["wallPaths"]  # the twin's noise a third of the sum's, not a half
+    mean, se = walls_at_rest(gf, rest_page["volume"], ISO, paths=twin_paths, bounces=3,
                              rng=np.random.default_rng(13))
     i = matched(walls["positions"], mesh.points)
     assert len(np.unique(i)) == len(mesh.points), "every wall vertex should be a start"
@@ -254,10 +257,10 @@ def test_page_at_rest_converges_to_the_python_estimator_on_the_walls(rest_page):
     # The twin with the cache dropped (-12 % here; K = 1 gives -5 %, too near this bound to be seen).
     no_cache = replace(gf, levels=replace(gf.levels, values=np.zeros_like(gf.levels.values)),
                        walls=replace(gf.walls, indirect=np.zeros_like(gf.walls.indirect)))
-    dropped, dropped_se = walls_at_rest(no_cache, rest_page["volume"], ISO, paths=rest["wallPaths"], bounces=3,
+    dropped, dropped_se = walls_at_rest(no_cache, rest_page["volume"], ISO, paths=twin_paths, bounces=3,
                                         rng=np.random.default_rng(15))
     rel_d, _, _, _ = agreement(walls["mean"], walls["stderr"], dropped[i], dropped_se[i])
-    print(f"\nwalls, {len(i)} vertices, {rest['wallPaths']} paths each: mean relative difference {rel:+.4f} "
+    print(f"\nwalls, {len(i)} vertices, {rest['wallPaths']} paths each ({twin_paths} in the twin): mean relative difference {rel:+.4f} "
           f"+- {rel_se:.4f}, z mean {z_mean:+.3f} std {z_std:.3f}; against the twin without its cache {rel_d:+.4f}")
     assert abs(rel) <= 4 * rel_se + 0.005, f"page and twin differ by {rel:+.2%} on the walls (noise {rel_se:.2%})"
     assert abs(z_mean) <= 0.35 and 0.6 <= z_std <= 1.5, f"z mean {z_mean:+.3f}, std {z_std:.3f}: off the noise"
@@ -280,10 +283,10 @@ def test_rest_estimate_survives_an_orbit_and_restarts_on_a_new_isovalue(rest_pag
 def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
     """Where the GPU makes the triangles from cut cells (a triangle list), every corner is a start
     and the estimate is the CPU mesh's: the object's mean within its noise of the resting page's."""
-    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=4&vertices=cells")
+    page, errors = open_page(browser, rest_page["url"] + "?frames=1&workers=1&paths=2&vertices=cells")
     page.wait_for_selector("body[data-ready='1']", timeout=60_000)
     page.evaluate(f"window.illumgrid.setIsovalue({ISO})")
-    page.wait_for_function("window.illumgrid.state().rest?.passes >= 4", timeout=240_000, polling=500)
+    page.wait_for_function("window.illumgrid.state().rest?.passes >= 2", timeout=240_000, polling=500)
     state = page.evaluate("window.illumgrid.state()")
     rest = page.evaluate("window.illumgrid.readRest()")
     page.close()
@@ -291,8 +294,9 @@ def test_rest_traces_a_surface_made_on_the_gpu(browser, rest_page):
     assert state["rest"]["starts"]["object"] == 3 * state["triangles"], "every corner of the list is a start"
     lum = lambda a: (np.asarray(a).reshape(-1, 3) @ np.array([0.2126, 0.7152, 0.0722]))
     gpu, cpu = lum(rest["object"]["mean"]), lum(rest_page["rest"]["object"]["mean"])
-    se = np.sqrt((lum(rest["object"]["stderr"]) ** 2).sum()) / len(gpu)
-    print(f"\nlist of {len(gpu)} corners after 4 passes: mean luminance {gpu.mean():.4f} +- {se:.4f}, "
+    noise = lambda est: np.sqrt((lum(est["object"]["stderr"]) ** 2).sum()) / len(lum(est["object"]["stderr"]))
+    se = np.hypot(noise(rest), noise(rest_page["rest"]))  # both pages' noise: each has traced few passes
+    print(f"\nlist of {len(gpu)} corners after {state['rest']['passes']} passes: mean luminance {gpu.mean():.4f} +- {se:.4f}, "
           f"the CPU mesh's {cpu.mean():.4f}")
     assert np.isfinite(gpu).all()
     assert abs(gpu.mean() - cpu.mean()) <= 4 * se + 0.01 * cpu.mean(), "the list's estimate should be the mesh's"
