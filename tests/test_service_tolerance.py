@@ -1,5 +1,5 @@
 """A job submitted with a tolerance (and a budget) bakes in rounds through the service as
-`worker.rounds.bake_to_tolerance` does in one process: the same isovalues, estimate and reason to
+`worker.driver.bake_to_tolerance` does in one process: the same isovalues, estimate and reason to
 stop, reported by `GET /jobs/{id}` and in the grid file's header; bad values are refused by name,
 and a worker and the server killed in a later round leave a job that completes the same."""
 from __future__ import annotations
@@ -18,7 +18,8 @@ from illumgrid.service.store import Store
 from illumgrid.service.tasks import compute_task, write_tolerance
 from illumgrid.worker.bake import BakeSettings, plan_bake
 from illumgrid.worker.gridfile import read_grid
-from illumgrid.worker.rounds import Budget, bake_to_tolerance
+from illumgrid.worker.rounds import Budget
+from illumgrid.worker.driver import bake_to_tolerance
 from illumgrid.worker.volume import Volume
 from tests.kit.support import done, make_job_folder, npy_bytes, sphere_values, wait_until, worker_pids
 
@@ -175,8 +176,7 @@ def test_an_assembly_that_died_before_reporting_decides_the_same_when_claimed_ag
     store = Store(tmp_path / "data")
     spec = write_tolerance(files, OUT_OF_REACH, Budget(), max_rounds=2)
     job_id = files.root.name
-    store.create_job(job_id, filename="v.npy", settings=settings, plan_hash=plan.hash,
-                     isovalues=list(plan.isovalues), volume={}, tolerance=spec)
+    store.create_job(job_id, filename="v.npy", plan=plan, volume={}, tolerance=spec)
     died = None
     while (claim := store.claim("host:1")) is not None:
         outcome = compute_task(files, volume, plan, claim.idx)
