@@ -130,7 +130,7 @@ class IlluminatedVolume:
 
     def shade(self, isovalue: float, mode: ShadeMode = "hybrid", *, direct_samples: int = 64,
               seed: int = 0) -> LevelSetRendering:
-        """The level set ``f = isovalue`` lit as the viewer lights it (`worker.shade.shade_level_set`).
+        """The level set ``f = isovalue`` lit as the viewer lights it (`worker.ruler.shade.shade_level_set`).
 
         Parameters
         ----------

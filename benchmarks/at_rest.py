@@ -6,7 +6,7 @@
 The chart's measure (`benchmarks/speed_accuracy.py`: noise-corrected relative RMS of luminance at
 area-drawn vertices of the held-out isovalues, the walls at their own reference points), on the
 default bake. The baked point is the hybrid view as the page shows it while the slider moves; the
-at-rest points are what it shows after N passes (`worker.rest`: K bounces traced from the vertex,
+at-rest points are what it shows after N passes (`worker.ruler.rest`: K bounces traced from the vertex,
 then the bake read as a cache), each pass one path per surface vertex and `--wall-paths` per
 wall vertex. Both take the same direct light (256 light samples, its noise subtracted: the page's
 live shadows converge on their own); the at-rest estimate's own noise after N passes counts as

@@ -2,7 +2,7 @@
 samples baked with the default settings by `dask worker`s under a memory limit.
 
 Per size it writes the volume to disk as a .npy slab by slab (the CT demo's anatomy,
-`service.ct_phantom`, evaluated on a cube of ``size`` samples per axis over its 358.4 x 358.4 x
+`worker.demos.ct_phantom`, evaluated on a cube of ``size`` samples per axis over its 358.4 x 358.4 x
 480 mm field of view, with its noise, rounded to whole HU: 4 GiB at 1024^3), never holding it
 whole; then starts a `dask scheduler` and ``--workers`` `dask worker --nworkers 1 --nthreads 1
 --memory-limit LIMIT` processes on loopback (fresh for each size, so each peak is that size's)

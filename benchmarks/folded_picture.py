@@ -3,7 +3,7 @@
 Left: an axial and a coronal slice of the T1-like values (grey) with the two mid-range held-out
 level sets of the benchmarks (35 % and 60 % of the range: the pial and the white-matter
 surfaces, with the scalp's) drawn over them, and one cell of the default 64-point grid for
-scale. Right: the 35 % level set in the bake's scene, path traced (`worker.image.render_image`,
+scale. Right: the 35 % level set in the bake's scene, path traced (`worker.ruler.image.render_image`,
 every pixel's radiance estimated with ``--samples`` paths) through the viewer's orbit camera
 about the volume's box, raised to look into the open top, tone mapped as the page does.
 

@@ -2,16 +2,16 @@
 
 For each demo volume, the real service (`illumgrid serve`, on a loopback port, its data folder kept
 under the cache) bakes it with the default settings; the viewer in headless Chromium (SwiftShader)
-draws a held-out isovalue (`worker.accuracy.held_out_isovalues`) in hybrid and grid mode, specular
+draws a held-out isovalue (`worker.ruler.accuracy.held_out_isovalues`) in hybrid and grid mode, specular
 off, default camera and exposure, on a WIDTH x HEIGHT canvas, and hands back its converged
-linear frame (`illumgrid.readFrame`). `worker.image.render_image` path-traces the same pinhole
+linear frame (`illumgrid.readFrame`). `worker.ruler.image.render_image` path-traces the same pinhole
 camera through the same sub-pixel points (the page's jittered frames; cached on disk by a hash of
 its inputs). Reported per demo, isovalue and mode:
 
 - `rel_rms`: relative RMS of Rec. 709 luminance, less the reference's noise (light quad's
-  pixels left out; `worker.image.luminance_error`),
+  pixels left out; `worker.ruler.image.luminance_error`),
 - `flip`: mean FLIP (LDR, `flip_evaluator`) between both images tone mapped by the page's own
-  curve and exposure (`worker.image.display`).
+  curve and exposure (`worker.ruler.image.display`).
 
     .venv/bin/python benchmarks/image_error.py [--demos head,fluid,neuron,pasta] [--size 64]
 

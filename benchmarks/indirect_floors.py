@@ -23,7 +23,7 @@ the reference itself, so that what is left is the indirect model's own error. Ca
   rest. The rest is fitted and looked up as the shipped cubes (or the own level's samples), the
   near field traced exactly at the held-out vertex: the floor of any model that computes the
   near field live where the surface is (the page would have to trace it);
-- ``at rest``: the viewer at rest (`worker.rest`): K bounces traced from the held-out vertex
+- ``at rest``: the viewer at rest (`worker.ruler.rest`): K bounces traced from the held-out vertex
   with the direct light at every hit, then the shipped bake read as a cache where the path ends,
   after N paths per vertex; the estimator's own noise counts as error here (it is what the page
   shows after N paths), and the walls the same;

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/ruler.py [--scale 1.0] [--patches 20,40]
 
 Prints, per case and channel, the tracer's relative deviation from the answer that shares none of
-its code (`worker.closed_forms`, `worker.radiosity`) with its standard error, at sample counts
+its code (`worker.ruler.closed_forms`, `worker.ruler.radiosity`) with its standard error, at sample counts
 far above the tests'. `--scale` multiplies every sample count.
 """
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Speed against accuracy: held-out error of what the viewer shows against bake time, per method.
 
-For each demo volume, references are traced at held-out isovalues (`worker.accuracy`, cached on
+For each demo volume, references are traced at held-out isovalues (`worker.ruler.accuracy`, cached on
 disk); every configuration is baked (level results cached too), written to and read back from
-the grid file, shaded as the viewer does (`worker.shade`) and compared. Bake time is the time on
+the grid file, shaded as the viewer does (`worker.ruler.shade`) and compared. Bake time is the time on
 2 processes: isovalue choice + (sum of the level sets' illumination seconds) / 2 + assembly,
 taken from the level results' own timings so that cached re-runs report the same figures.
 

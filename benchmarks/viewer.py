@@ -1,7 +1,7 @@
 """The viewer in headless Chromium: surface extraction per isovalue, a whole sweep, frame times.
 
-For each size N the `head` demo (`service.demos.make_demo('head', size=N)`) is served as a job
-by a tiny local server (service.testing.FakeService, as in the browser tests), with a made-up
+For each size N the `head` demo (`worker.demos.make_demo('head', size=N)`) is served as a job
+by a tiny local server (tests.kit.servers.FakeService, as in the browser tests), with a made-up
 flat grid and walls (frame cost does not depend on the grid's values). Printed per size:
 
 - extraction time per isovalue (in the Web Worker, copies excluded) at three isovalues, the

@@ -4,7 +4,7 @@
 // usage: node benchmarks/web_mc.mjs [sizes=64,128,256] [repeats=15] [engines=js,js-c,wasm,wasm-c]
 //        node benchmarks/web_mc.mjs --chromium [sizes=64,128,256] [repeats=10] [targets=wasm,pool2,pool2c] [sweep=16] [sweeps=3]
 //
-// head: service.demos.make_demo('head', size=N), written to raw float32 once by a small Python
+// head: worker.demos.make_demo('head', size=N), written to raw float32 once by a small Python
 // step (the project's .venv) and cached under the system's temp folder; isovalues 50, 130, 170
 // (T1-like intensities 0..265: scalp and cortex, skull, white matter). heavy: a ball whose shell
 // is folded by a gyroid and roughened by random waves; isovalues 0.15, 0.3, 0.45. A size 'ct'

@@ -1,5 +1,5 @@
 """Fixtures: a real illumgrid server (uvicorn in a subprocess) on a free loopback port, small
-volumes, headless Chromium and pages of the viewer in it (servers: `service.testing`)."""
+volumes, headless Chromium and pages of the viewer in it (servers: `tests.kit.servers`)."""
 from __future__ import annotations
 
 from pathlib import Path

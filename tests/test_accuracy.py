@@ -1,4 +1,4 @@
-"""The error measure, the references and the viewer-side shading (worker.accuracy, worker.shade)."""
+"""The error measure, the references and the viewer-side shading (worker.ruler.accuracy, worker.ruler.shade)."""
 from __future__ import annotations
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""The path tracer against closed forms it shares no code with (`worker.closed_forms`).
+"""The path tracer against closed forms it shares no code with (`worker.ruler.closed_forms`).
 
 Each check compares a noise-corrected deviation with a tolerance: a bias larger than the
 tolerance fails whatever the noise, and the sample counts keep the noise well below it.

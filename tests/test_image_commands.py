@@ -104,7 +104,7 @@ def test_snapshot_of_the_page_is_near_the_traced_image_and_rest_nearer(baked, tm
     assert px["R"].shape == (SIZE[1], SIZE[0]) and px["A"].max() > 0
     info, ref_info = json.loads(header["illumgrid"]), json.loads(exr_channels(ref)[1]["illumgrid"])
     assert info["mode"] == "hybrid" and info["frames"] == FRAMES
-    assert info["exposure"] == pytest.approx(ref_info["exposure"], rel=1e-5), "worker.image.page_exposure is the page's"
+    assert info["exposure"] == pytest.approx(ref_info["exposure"], rel=1e-5), "worker.ruler.image.page_exposure is the page's"
     r = cli("snapshot", grid, volume, "--iso", ISO, "--size", size, "--frames", FRAMES, "--mode", "rest", "--paths", 8,
             "-o", tmp_path / "rest.exr")
     assert r.returncode == 0, r.stderr

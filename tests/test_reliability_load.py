@@ -1,5 +1,5 @@
 """Under load on loopback (many pollers, a few uploaders, the workers baking) no job is lost and no
-request gets a 5xx (the load: service.loadgen). Figures: benchmarks/load.py."""
+request gets a 5xx (the load: tests.kit.loadgen). Figures: benchmarks/load.py."""
 from __future__ import annotations
 
 import asyncio

@@ -1,4 +1,4 @@
-"""The at-rest estimator (`worker.rest`): K traced bounces, then the bake read as a cache."""
+"""The at-rest estimator (`worker.ruler.rest`): K traced bounces, then the bake read as a cache."""
 from __future__ import annotations
 
 

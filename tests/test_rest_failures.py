@@ -1,6 +1,6 @@
 """Where the at-rest estimator's ray query could fail, each measured against a traced reference.
 
-The page and `worker.rest` query the extracted mesh itself (a BVH in the page, Embree here), so the
+The page and `worker.ruler.rest` query the extracted mesh itself (a BVH in the page, Embree here), so the
 surface a path meets is the one drawn; what is left to fail is where paths start: on a sheet
 thinner than a voxel (a start offset into the solid, or a normal turned into it, puts the path on
 the far face, in the light) and in a crease of the mesh (half the hemisphere meets the neighbouring

@@ -1,8 +1,8 @@
 """The viewer's own frame against a path-traced image through the same pinhole camera.
 
-A small ball is baked (`worker.bake`) and served to the page; `worker.camera` must place world
+A small ball is baked (`worker.bake`) and served to the page; `worker.ruler.camera` must place world
 points where the page's `illumgrid.project` does, and the page's linear frame
-(`illumgrid.readFrame`) must cover the pixels `worker.image.render_image` sees and agree with its
+(`illumgrid.readFrame`) must cover the pixels `worker.ruler.image.render_image` sees and agree with its
 radiance within the bake's error. A half ball open towards the camera checks the inner side of
 an open surface against the traced image.
 """
@@ -109,7 +109,7 @@ def test_python_camera_projects_world_points_where_the_page_does(ball):
     got = np.asarray(ball["page"].evaluate("(p) => window.illumgrid.project(p)", points.tolist()))
     expected = default_camera(scene).project(points, WIDTH, HEIGHT)
     off = np.abs(got - expected).max()
-    assert off <= MAX_PROJECTION_PX, f"the page projects world points up to {off:.3f} px from worker.camera's"
+    assert off <= MAX_PROJECTION_PX, f"the page projects world points up to {off:.3f} px from worker.ruler.camera's"
     assert not ball["errors"], f"console errors: {ball['errors']}"
 
 

@@ -2,7 +2,7 @@
 
 A small volume is baked with a `levels` part (`worker.levelcubes`); the page reads back its
 indirect term at the vertices of a level set between two baked ones, which must match
-`worker.shade.shade_level_set(..., mode="hybrid")`: the two bracketing levels' cubes, trilinear,
+`worker.ruler.shade.shade_level_set(..., mode="hybrid")`: the two bracketing levels' cubes, trilinear,
 binned by the normal. The same bake written without the part falls back to the grid's indirect.
 """
 from __future__ import annotations

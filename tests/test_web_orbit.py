@@ -1,7 +1,7 @@
 """The viewer's orbit controls (web/page/ui.js `bindOrbit` over web/draw/camera.js `OrbitCamera`) driven by
 real mouse input in headless Chromium: a drag orbits by 3 radians per canvas height, a shift drag
 pans so the point under the pointer follows it, the wheel zooms by exp(deltaY / 1000), and the
-view's reset undoes them; each checked against `worker.camera.orbit_camera`'s projection."""
+view's reset undoes them; each checked against `worker.ruler.camera.orbit_camera`'s projection."""
 from __future__ import annotations
 
 import numpy as np

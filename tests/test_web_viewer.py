@@ -1,6 +1,6 @@
 """The browser viewer (web/) in a real headless Chromium: EXR reading, drawing, shadows, job states.
 
-A stand-in for the service (service.testing.FakeService, its JSON from service.models) serves web/
+A stand-in for the service (tests.kit.servers.FakeService, its JSON from service.models) serves web/
 (subfolders included, so the wasm engine loads as users get it) and fake jobs under its routes (`/view/{id}`, `/web/*`, `/jobs/{id}`,
 `/jobs/{id}/grid.exr`, `/jobs/{id}/volume`). The job's grid.exr is written by worker/gridfile.py
 around a scene built by worker/scene.py.

@@ -1,4 +1,4 @@
-"""The walls as the page draws them against `worker.shade` (what the accuracy figures measure),
+"""The walls as the page draws them against `worker.ruler.shade` (what the accuracy figures measure),
 in headless Chromium."""
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ MAX_WALL_OFF = 0.01  # relative, per pixel: the frame's half floats and rasteris
 
 
 def shown_on_walls(scene, level_set, grid_file, isovalue, camera) -> tuple[np.ndarray, np.ndarray]:
-    """What `worker.shade` says grid mode shows on the walls at every pixel's frame sample points:
+    """What `worker.ruler.shade` says grid mode shows on the walls at every pixel's frame sample points:
     `wall_colours_at` at `isovalue`, `interpolate_walls` at the wall point each sample point sees.
 
     Returns the pixels' mean radiance (H, W, 3) and a mask (H, W) of the pixels whose every
@@ -77,10 +77,10 @@ def test_page_draws_the_walls_that_worker_shade_measures(browser, tmp_path):
                                  HELD_OUT, default_camera(plan.scene))
     assert walls.sum() > 0.15 * walls.size, f"the view should show the walls, shows {walls.sum()} wall pixels"
     off = np.abs(rgb[walls] - want[walls]) / want[walls].max(axis=1, keepdims=True)
-    print(f"\nwalls in grid mode at {HELD_OUT}: {walls.sum()} pixels, page off worker.shade by "
+    print(f"\nwalls in grid mode at {HELD_OUT}: {walls.sum()} pixels, page off worker.ruler.shade by "
           f"median {np.median(off):.2e}, max {off.max():.2e}")
     assert off.max() <= MAX_WALL_OFF, \
-        f"the page's walls differ from worker.shade's by up to {off.max():.2%} (median {np.median(off):.2%})"
+        f"the page's walls differ from worker.ruler.shade's by up to {off.max():.2%} (median {np.median(off):.2%})"
     assert not errors, f"console errors: {errors}"
 
 
@@ -92,7 +92,7 @@ MIX = """async ([levels, n, isovalues, isos]) => {
 
 def test_page_mixes_wall_levels_in_value_as_the_shading_code_does(browser):
     """The walls' colours between baked levels: the page's monotone cubic equals
-    `worker.shade.wall_colours_at` (what the accuracy figures measure), passes through every baked
+    `worker.ruler.shade.wall_colours_at` (what the accuracy figures measure), passes through every baked
     level, stays within the two levels around it, and is clamped outside their range."""
     rng = np.random.default_rng(7)
     isovalues = np.array([1.3, 12.6, 20.0, 91.6, 102.9, 160.0])

@@ -6,7 +6,7 @@ in value). Each baked level ``k`` has its own traced samples (points, normals, i
 and its standard error), so predicting them from the model *without* ``k`` measures the model's
 error at ``c_k`` for no extra rays. With Rec. 709 luminance ``Y``, the samples' total radiance
 ``T`` (emitted + direct + indirect), their indirect part ``I``, its standard error ``s`` and the
-prediction ``P``, the error of one prediction is `worker.accuracy.relative_rms`, the measure of
+prediction ``P``, the error of one prediction is `worker.measure.relative_rms`, the measure of
 docs/accuracy.md::
 
     e^2 = max(0, sum (P - I)^2 - sum s^2) / sum T^2        (equal weights: one sample per cell)

@@ -82,7 +82,7 @@ def estimate_radiance(geometry: SceneGeometry, points: np.ndarray, normals: np.n
 
     With a `cache`, every path makes exactly ``settings.max_bounces`` bounces (no Russian
     roulette) and then takes the cache's indirect radiance at its last vertex: the at-rest
-    estimator of the viewer (`worker.rest`).
+    estimator of the viewer (`worker.ruler.rest`).
 
     Parameters
     ----------

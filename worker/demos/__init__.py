@@ -19,7 +19,7 @@ vectorised, and has level sets of rich shape over much of its value range:
   narrower than a cell of the default 64-point grid, an interhemispheric fissure, white matter
   and two ventricles, within CSF, a dark skull and a bright scalp: nested shells, their top cut
   away so that the light reaches the cortex; partial-volume edges, mild Rician noise.
-- ``ct``: a clinical-size CT of head and neck in Hounsfield units (``service.ct_phantom``):
+- ``ct``: a clinical-size CT of head and neck in Hounsfield units (``worker.demos.ct_phantom``):
   512 x 512 x 600 samples of 0.7 x 0.7 x 0.8 mm at its default size, whole numbers within int16.
 
 The physical extent of each demo is fixed; ``size`` sets the number of samples per axis (and so

@@ -7,7 +7,7 @@ volume frame and isovalues as field data, raw little-endian binary in an appende
 
 The NRRD and NIfTI files hold one radiance field (the indirect part, or the total) on the grid's
 points, placed in the volume's world frame: world xyz is RAS+ in the volume's units (mm for
-medical volumes), as `service.volumes` reads NRRD's space fields and NIfTI's affine, so the file
+medical volumes), as `worker.formats` reads NRRD's space fields and NIfTI's affine, so the file
 read back by our readers or by the formats' own libraries lies on the volume it was baked from.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Medical formats: NRRD and NIfTI-1/2, brought to the RAS+ world frame (see `service.volumes`)."""
+"""Medical formats: NRRD and NIfTI-1/2, brought to the RAS+ world frame (see `worker.formats`)."""
 from __future__ import annotations
 
 import gzip

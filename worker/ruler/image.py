@@ -1,6 +1,6 @@
 """A path-traced image of the scene through the viewer's camera, and the viewer's tone curve.
 
-Each pixel is the mean over sample points of the pixel (`worker.camera.frame_offsets`, as the
+Each pixel is the mean over sample points of the pixel (`worker.ruler.camera.frame_offsets`, as the
 page's running mean of jittered frames) of the radiance (W/(sr m^2), linear RGB) leaving the
 first surface the page draws toward the eye, 0 where a point sees nothing. The page draws the
 level set from both sides, the walls and the light only from inside the box (a wall seen from
@@ -9,7 +9,7 @@ point's radiance is traced by `worker.transport.estimate_radiance` toward the si
 level set's interpolated per-vertex gradient normal as the page shades it (the walls' inward
 normal on the walls), one call per material.
 
-`luminance_error` is `worker.accuracy`'s measure over pixels (each weighted 1): the relative RMS
+`luminance_error` is `worker.ruler.accuracy`'s measure over pixels (each weighted 1): the relative RMS
 of Rec. 709 luminance, less the reference's noise, leaving out the pixels that show the light
 quad (its Le is no part of the lighting the grid predicts, and a few such pixels would outweigh
 all the others). `display` is the page's tone curve

@@ -1,6 +1,6 @@
 """Linear images on disk: one OpenEXR file per image, float32, rows top to bottom.
 
-The channels are the `worker.image.RenderedImage` fields:
+The channels are the `worker.ruler.image.RenderedImage` fields:
 
 - ``R``, ``G``, ``B``: radiance, W/(sr m^2), linear Rec. 709 RGB, times coverage (premultiplied,
   as OpenEXR defines colour beside alpha, and as the page's float target holds it);

@@ -4,7 +4,7 @@ The box is convex and empty, so every wall patch sees every other unoccluded and
 transport is the radiosity equation ``B_i = rho_i (E_i + sum_j F_ij B_j)`` (B radiosity, W/m^2;
 E the light's direct irradiance). Each wall is cut into `patches` x `patches` squares of constant
 radiosity; the form factors from a point to a patch are exact (Lambert's polygon formula,
-`worker.closed_forms`), averaged over Gauss points of the receiving patch; the light's quad is
+`worker.ruler.closed_forms`), averaged over Gauss points of the receiving patch; the light's quad is
 black, as in the tracer's scene. At a query point the light is gathered exactly from the solved
 patches:
 

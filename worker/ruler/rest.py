@@ -1,6 +1,6 @@
 """The viewer at rest: a few bounces traced from the surface, the baked grid read where a path ends.
 
-While the user sweeps, the viewer shows the baked light (``worker.shade``, hybrid). Once the view
+While the user sweeps, the viewer shows the baked light (``worker.ruler.shade``, hybrid). Once the view
 rests it traces, per vertex of the extracted mesh and per vertex of the walls' mesh, paths of
 exactly K bounces (no Russian roulette), with the area light's direct light by next-event
 estimation at every hit, and at the K-th hit it reads the bake as a *cache* of the indirect light
@@ -14,13 +14,13 @@ cache: at an object hit seen from the side its normals face (the outer side), th
 ambient cubes of the two baked levels bracketing the isovalue (``worker.levelcubes``), read with
 the vertex normals interpolated at the hit; at an object hit on its inner side nothing (the bake
 holds only outer sides, as the viewer's rule for inner sides says); at a wall hit the walls'
-baked indirect colours at the isovalue (``worker.shade.wall_colours_at``), interpolated in the
+baked indirect colours at the isovalue (``worker.ruler.shade.wall_colours_at``), interpolated in the
 wall's mesh cell as the rasteriser does. A path that leaves through the open side or meets the
 light ends with nothing (next-event estimation counts the light). The cache's error reaches the
 vertex only through K albedos and K hemisphere averages.
 
 What the page shows there is that indirect light plus the live direct light and Le, so
-`shade_at_rest` returns the arrays of ``worker.shade.shade_level_set`` (radiance W/(sr m^2) RGB,
+`shade_at_rest` returns the arrays of ``worker.ruler.shade.shade_level_set`` (radiance W/(sr m^2) RGB,
 world xyz). web/light/rest.js computes the same on the GPU; the tests hold the two equal.
 """
 from __future__ import annotations

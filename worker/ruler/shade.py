@@ -10,7 +10,7 @@ The viewer's view-independent radiance at a surface point x (world xyz, scene un
   traced exactly at x (the viewer's live area-light term).
 
 `shade_level_set` returns the same arrays as `worker.bake.render_level_set`, so the two compare
-vertex for vertex (`worker.accuracy`).
+vertex for vertex (`worker.ruler.accuracy`).
 """
 from __future__ import annotations
 
@@ -194,7 +194,7 @@ def shade_walls(grid_file: GridFile | str | os.PathLike, volume: Volume, isovalu
                 rng: np.random.Generator, transport: TransportSettings | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """What the viewer shows on the walls at the points of a wall reference
-    (`worker.accuracy.reference_walls`), with the level set ``f = isovalue`` in the box.
+    (`worker.ruler.accuracy.reference_walls`), with the level set ``f = isovalue`` in the box.
 
     ``grid``: the baked colour vectors' total; ``hybrid``: their indirect part plus the area
     light's direct light traced at the points (the page's live term).
