@@ -1,6 +1,6 @@
 """A path-traced image of the scene through the viewer's camera, and the viewer's tone curve.
 
-Each pixel is the mean over sample points of the pixel (`worker.camera.frame_offsets`, as the
+Each pixel is the mean over sample points of the pixel (`worker.ruler.camera.frame_offsets`, as the
 page's running mean of jittered frames) of the radiance (W/(sr m^2), linear RGB) leaving the
 first surface the page draws toward the eye, 0 where a point sees nothing. The page draws the
 level set from both sides, the walls and the light only from inside the box (a wall seen from
@@ -9,7 +9,7 @@ point's radiance is traced by `worker.transport.estimate_radiance` toward the si
 level set's interpolated per-vertex gradient normal as the page shades it (the walls' inward
 normal on the walls), one call per material.
 
-`luminance_error` is `worker.accuracy`'s measure over pixels (each weighted 1): the relative RMS
+`luminance_error` is `worker.ruler.accuracy`'s measure over pixels (each weighted 1): the relative RMS
 of Rec. 709 luminance, less the reference's noise, leaving out the pixels that show the light
 quad (its Le is no part of the lighting the grid predicts, and a few such pixels would outweigh
 all the others). `display` is the page's tone curve
@@ -189,9 +189,9 @@ def first_drawn_hit(geometry: SceneGeometry, scene: Scene, origins: np.ndarray,
 def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
     """Whether points (n, 3) of the light's plane lie on the light quad, world xyz.
 
-    The page draws the quad just in front of the ceiling, so wherever the ceiling is seen
-    inside the light's rectangle the light is what shows, whichever coplanar triangle the
-    tracer reports first.
+    The page draws the quad in the ceiling's plane, in front of it in depth, so wherever the
+    ceiling is seen inside the light's rectangle the light is what shows, whichever coplanar
+    triangle the tracer reports first.
     """
     s, t = scene.light.coordinates(points).T
     return (s >= 0) & (s <= 1) & (t >= 0) & (t <= 1)
@@ -200,7 +200,8 @@ def on_light(scene: Scene, points: np.ndarray) -> np.ndarray:
 def _shading_normals(geometry: SceneGeometry, scene: Scene, level_set: LevelSet | None,
                      prim: np.ndarray, points: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Unit normals (n, 3) on the side each ray sees: the level set's vertex normals blended by
-    the hit's barycentric coordinates, the walls' inward normals; 0 where nothing is hit."""
+    the hit's barycentric coordinates and turned by `seen_side`, the walls' inward normals; 0
+    where nothing is hit."""
     table = geometry.materials
     material = np.where(prim >= 0, geometry.material.take(np.maximum(prim, 0)), -1)
     n = np.zeros((len(prim), 3), np.float64)
@@ -213,10 +214,24 @@ def _shading_normals(geometry: SceneGeometry, scene: Scene, level_set: LevelSet 
         b = barycentric(level_set.vertices[face].astype(np.float64), points[obj].astype(np.float64))
         v = np.einsum("ij,ijk->ik", b, level_set.normals[face].astype(np.float64))
         v /= np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-30)
-        # two-sided: the side facing the eye, as the page shades it
-        v *= np.where(np.einsum("ij,ij->i", v, directions[obj]) > 0, -1.0, 1.0)[:, None]
-        n[obj] = v
+        n[obj] = seen_side(v, geometry.face_normals[prim[obj]], directions[obj])
     return n.astype(np.float32)
+
+
+def seen_side(normals: np.ndarray, face_normals: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Shading normals (n, 3) turned to the side of their triangles that rays along `directions`
+    (n, 3) see, as the page shades a two-sided surface (web/light/passes.glsl.js SCENE_FS).
+
+    The triangle's own normal (`face_normals`, any length and winding) decides the side: the
+    shading normal keeps its sign where it lies on the eye's side of the triangle's plane and is
+    negated where it does not. On a surface seen at a grazing angle the shading normal may point a
+    little away from the eye while the triangle faces it; turning the shading normal itself to
+    the eye would then light the surface from inside its solid (the top of the folded demo's brain,
+    lit from the ceiling: traced 3x too dark, against the page).
+    """
+    toward_eye = np.einsum("ij,ij->i", np.asarray(face_normals, np.float64), directions) < 0
+    agree = np.einsum("ij,ij->i", normals, face_normals) > 0
+    return normals * np.where(toward_eye == agree, 1.0, -1.0)[:, None]
 
 
 def barycentric(triangles: np.ndarray, points: np.ndarray) -> np.ndarray:
