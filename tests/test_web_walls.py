@@ -59,20 +59,28 @@ def shown_on_walls(scene, level_set, grid_file, isovalue, camera) -> tuple[np.nd
     return radiance.reshape(HEIGHT, WIDTH, FRAMES, 3).mean(axis=2), binary_erosion(same, np.ones((3, 3)))
 
 
+def grid_frame(browser, tmp_path, volume, name: str, size: tuple[int, int], frames: int):
+    """The page's converged linear frame in grid mode at `HELD_OUT`, `size` (width, height) CSS
+    pixels, of `volume` baked with `SETTINGS`: (plan, grid file path, rgb (height, width, 3), the
+    frame as read, console errors)."""
+    width, height = size
+    service, plan, path = serve_bake(tmp_path, volume, SETTINGS, name)
+    with service:
+        page, errors = open_page(browser, f"{service.url}/view/{name}?frames={frames}")
+        page.add_style_tag(content=f"#view {{ width: {width}px !important; height: {height}px !important; }}")
+        f = converged_frame(page, HELD_OUT, "grid")
+        page.close()
+    return plan, path, np.asarray(f["rgb"], np.float64).reshape(height, width, 3), f, errors
+
+
 def test_page_draws_the_walls_that_worker_shade_measures(browser, tmp_path):
     """Grid mode at a held-out isovalue: every wall pixel of the page's linear frame equals the
     baked wall colours mixed in value (`wall_colours_at`) and read at the pixel's wall points
     (`interpolate_walls`): no smoothing or blend of the page's own on top of the bake's (the
     page's former step of neighbour averaging at weight 0.5 put them up to 6 % apart, median 1.2 %)."""
     volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    service, plan, path = serve_bake(tmp_path, volume, SETTINGS, "walls")
-    with service:
-        page, errors = open_page(browser, f"{service.url}/view/walls?frames={FRAMES}")
-        page.add_style_tag(content=f"#view {{ width: {WIDTH}px !important; height: {HEIGHT}px !important; }}")
-        f = converged_frame(page, HELD_OUT, "grid")
-        page.close()
+    plan, path, rgb, f, errors = grid_frame(browser, tmp_path, volume, "walls", (WIDTH, HEIGHT), FRAMES)
     assert (f["width"], f["height"]) == (WIDTH, HEIGHT), f"the frame is {f['width']} x {f['height']}"
-    rgb = np.asarray(f["rgb"], np.float64).reshape(HEIGHT, WIDTH, 3)
     want, walls = shown_on_walls(plan.scene, extract_level_set(volume, HELD_OUT), read_grid(path),
                                  HELD_OUT, default_camera(plan.scene))
     assert walls.sum() > 0.15 * walls.size, f"the view should show the walls, shows {walls.sum()} wall pixels"
@@ -148,14 +156,8 @@ def test_page_draws_the_light_where_the_tracer_sees_it(browser, tmp_path):
     points off along the far edge (the folded demo's picture showed the same)."""
     width, height = OUTLINE_SIZE
     volume = Volume(12 - sphere_values(16), (1.0, 1.0, 1.0), (0.0, 0.0, 0.0))
-    service, plan, _ = serve_bake(tmp_path, volume, SETTINGS, "light")
-    with service:
-        page, errors = open_page(browser, f"{service.url}/view/light?frames={OUTLINE_FRAMES}")
-        page.add_style_tag(content=f"#view {{ width: {width}px !important; height: {height}px !important; }}")
-        f = converged_frame(page, HELD_OUT, "grid")
-        page.close()
+    plan, _, rgb, _, errors = grid_frame(browser, tmp_path, volume, "light", OUTLINE_SIZE, OUTLINE_FRAMES)
     scene = plan.scene
-    rgb = np.asarray(f["rgb"], np.float64).reshape(height, width, 3)
     camera = default_camera(scene)
     origins, directions = camera.rays(width, height, frame_offsets(OUTLINE_FRAMES))
     level_set = extract_level_set(volume, HELD_OUT)
